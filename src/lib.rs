@@ -28,6 +28,7 @@ pub mod curves;
 pub mod fade;
 pub mod filter;
 pub mod gi;
+pub mod io;
 pub mod mesh;
 pub mod normals;
 pub mod pipeline;

@@ -1,1 +1,327 @@
-//! In progress.
+//! One frame through every stage, with the report of what each did.
+//!
+//! The bridge calls [`plan`] once, at the reference frame, then [`run_frame`]
+//! for every frame; each frame is computed on its own (a farm can split a shot by
+//! frames), and only the plan, fixed at the reference frame, is shared.
+
+use std::time::Instant;
+
+use glam::Vec3;
+use serde::{Deserialize, Serialize};
+
+use crate::bake::{self, BakeParams, BakePlan};
+use crate::bvh::TriangleBvh;
+use crate::curves::{self, CurveSet};
+use crate::fade::{self, FadeParams};
+use crate::filter::{self, FilterParams};
+use crate::gi::{self, GiParams, Receivers, Surfels};
+use crate::mesh;
+use crate::normals;
+use crate::report::{stats_json, FrameReport, HairPrimSummary, SkippedPrim, MAX_LISTED};
+use crate::types::{Frame, HairPoints, Progress, TriMesh, Warning};
+
+/// Mesh albedo when a mesh has neither a bound `diffuseColor` nor a `displayColor`.
+pub const DEFAULT_MESH_ALBEDO: Vec3 = Vec3::splat(0.5);
+
+/// Which optional stages run. Each is also skipped, with a reason in the report,
+/// when the frame does not need it.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Stages {
+    /// Filter and normals (true).
+    pub filter: bool,
+    /// Fade near collision meshes (true).
+    pub fade: bool,
+    /// Ambient occlusion and colour bleeding (true).
+    pub gi: bool,
+}
+
+impl Default for Stages {
+    fn default() -> Self {
+        Self { filter: true, fade: true, gi: true }
+    }
+}
+
+/// Every parameter of a run, as one JSON object.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Params {
+    pub stages: Stages,
+    pub bake: BakeParams,
+    pub filter: FilterParams,
+    pub fade: FadeParams,
+    pub gi: GiParams,
+}
+
+impl Params {
+    /// Parses the JSON the bridge passes; unknown keys are an error.
+    pub fn from_json(text: &str) -> Result<Self, String> {
+        let text = if text.trim().is_empty() { "{}" } else { text };
+        serde_json::from_str(text).map_err(|e| e.to_string())
+    }
+}
+
+/// What a frame gives back: the hair rows and each mesh's per-vertex results.
+#[derive(Debug, Default)]
+pub struct FrameResult {
+    /// Hair points after every stage that ran; `prim` indexes `Frame::hair`.
+    pub points: HairPoints,
+    /// Per hair row: ambient occlusion, 0 = open, 1 = fully occluded.
+    pub ao: Option<Vec<f32>>,
+    /// Per hair row: one-bounce indirect diffuse (linear RGB).
+    pub indirect: Option<Vec<Vec3>>,
+    /// Per hair row: the unoccluded (bent normal) direction.
+    pub bent_normal: Option<Vec<Vec3>>,
+    /// Per mesh of `Frame::meshes`, in order.
+    pub meshes: Vec<MeshResult>,
+    /// Names of the hair prims that were used (`Frame::hair` order); a prim that
+    /// had to be skipped is absent.
+    pub hair_names: Vec<(u32, String)>,
+    pub report: FrameReport,
+}
+
+#[derive(Debug, Default)]
+pub struct MeshResult {
+    pub name: String,
+    pub ao: Option<Vec<f32>>,
+    pub indirect: Option<Vec<Vec3>>,
+}
+
+/// Validates the hair prims of a frame; prims that cannot be used are reported.
+fn validate_hair(frame: &Frame, report: &mut FrameReport) -> (Vec<CurveSet>, Vec<u32>) {
+    let mut sets = Vec::new();
+    let mut source = Vec::new();
+    for (i, hair) in frame.hair.iter().enumerate() {
+        match curves::validate(hair.clone()) {
+            Ok((set, warnings)) => {
+                report.warnings.extend(warnings);
+                report.hair_prims.push(HairPrimSummary {
+                    prim: hair.name.clone(),
+                    curves: set.n_curves(),
+                    valid_curves: set.n_valid(),
+                    cvs: hair.points.len(),
+                    invalid_curves: (0..set.n_curves()).filter(|&i| !set.is_valid(i)).take(MAX_LISTED).collect(),
+                });
+                sets.push(set);
+                source.push(i as u32);
+            }
+            Err(e) => report.skipped_prims.push(SkippedPrim {
+                prim: hair.name.clone(),
+                attribute: e.attribute().map(str::to_string),
+                message: format!("{e}; prim skipped"),
+            }),
+        }
+    }
+    (sets, source)
+}
+
+/// Chooses the curves and their sample parameters at the reference frame.
+pub fn plan(frame: &Frame, params: &Params) -> (BakePlan, FrameReport) {
+    let mut report = FrameReport::default();
+    let (sets, _) = validate_hair(frame, &mut report);
+    let n_curves: usize = sets.iter().map(|s| s.n_curves()).sum();
+    let plan = report.time(
+        "plan",
+        n_curves,
+        || bake::plan(&sets, frame.camera.as_ref(), &params.bake),
+        |p| (p.n_points(), None),
+    );
+    if frame.camera.is_none() {
+        report.skip("camera", "no camera: points are spaced in world space (bake.spacing)");
+    }
+    (plan, report)
+}
+
+/// Runs every stage on one frame.
+pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn Progress) -> FrameResult {
+    let mut report = FrameReport::default();
+    let (sets, source) = validate_hair(frame, &mut report);
+    let n_cvs: usize = report.hair_prims.iter().map(|s| s.cvs).sum();
+
+    // Bake.
+    let (mut points, bake_warnings) = report.time(
+        "bake",
+        n_cvs,
+        || {
+            let (points, stats, warnings) = bake::bake(&sets, plan, &params.bake);
+            ((points, warnings), stats)
+        },
+        |((p, _), stats)| (p.len(), stats_json(stats)),
+    ).0;
+    report.warnings.extend(bake_warnings);
+    // `prim` indexes the validated sets; map it back to the frame's hair list.
+    for prim in points.prim.iter_mut() {
+        *prim = source[*prim as usize];
+    }
+    let hair_names = source.iter().map(|&i| (i, frame.hair[i as usize].name.clone())).collect();
+
+    // Filter and normals.
+    let mut have_normals = false;
+    if !params.stages.filter {
+        report.skip("filter", "turned off (stages.filter = false)");
+        report.skip("normals", "needs the field of the filter stage");
+    } else if points.is_empty() {
+        report.skip("filter", "no hair points");
+        report.skip("normals", "no hair points");
+    } else {
+        let n_in = points.len();
+        let taken = std::mem::take(&mut points);
+        let result = report.time("filter", n_in, || filter::filter(taken, &params.filter), |r| match r {
+            Ok(out) => (out.points.len(), stats_json(&out.stats)),
+            Err(_) => (0, None),
+        });
+        match result {
+            Ok(out) => {
+                points = out.points;
+                let field = out.field;
+                let n = points.len();
+                let (normals, n_degenerate) =
+                    report.time("normals", n, || normals::normals(&field), |(n, d)| {
+                        (n.len(), Some(serde_json::json!({ "degenerate": d })))
+                    });
+                let _ = n_degenerate;
+                points.normal = normals;
+                have_normals = true;
+            }
+            Err(e) => {
+                report.warnings.push(Warning {
+                    prim: String::new(),
+                    attribute: None,
+                    curve: None,
+                    message: format!("filter: {e}; the frame has no hair points"),
+                });
+                report.skip("normals", "the filter stage failed");
+            }
+        }
+    }
+
+    // Meshes: triangulated once, used by fade (colliders) and GI (occluders, receivers).
+    let mut tris: Vec<TriMesh> = Vec::new();
+    let mut tri_source: Vec<usize> = Vec::new();
+    if !frame.meshes.is_empty() {
+        let t0 = Instant::now();
+        let n_faces: usize = frame.meshes.iter().map(|m| m.face_vertex_counts.len()).sum();
+        let mut stats = Vec::new();
+        for (i, m) in frame.meshes.iter().enumerate() {
+            match mesh::triangulate(m, DEFAULT_MESH_ALBEDO) {
+                Ok((t, s, warnings)) => {
+                    report.warnings.extend(warnings);
+                    stats.push(s);
+                    tris.push(t);
+                    tri_source.push(i);
+                }
+                Err(e) => report.skipped_prims.push(SkippedPrim {
+                    prim: m.name.clone(),
+                    attribute: e.attribute().map(str::to_string),
+                    message: format!("{e}; mesh skipped"),
+                }),
+            }
+        }
+        let n_tris = tris.iter().map(|t| t.triangles.len()).sum();
+        report.record("triangulate", t0, n_faces, n_tris, stats_json(&stats));
+    }
+
+    // Fade.
+    let colliders: Vec<&TriMesh> = tris.iter().filter(|t| t.collide && !t.triangles.is_empty()).collect();
+    if !params.stages.fade {
+        report.skip("fade", "turned off (stages.fade = false)");
+    } else if colliders.is_empty() {
+        report.skip("fade", "no collision meshes in the scene: nothing to fade towards");
+    } else if points.is_empty() {
+        report.skip("fade", "no hair points");
+    } else {
+        let t0 = Instant::now();
+        let n_in = points.len();
+        let bvh = TriangleBvh::build(&colliders);
+        let stats = fade::fade(&mut points, &bvh, &params.fade);
+        report.record("fade", t0, n_in, points.len(), stats_json(&stats));
+    }
+
+    // GI.
+    let mut result = FrameResult { hair_names, ..Default::default() };
+    result.meshes = tri_source
+        .iter()
+        .map(|&i| MeshResult { name: frame.meshes[i].name.clone(), ..Default::default() })
+        .collect();
+    if !params.stages.gi {
+        report.skip("gi", "turned off (stages.gi = false)");
+    } else if !have_normals && !points.is_empty() {
+        report.skip("gi", "needs the hair normals of the filter stage (stages.filter = false)");
+    } else if points.is_empty() && tris.is_empty() {
+        report.skip("gi", "nothing to shade: no hair points and no meshes");
+    } else {
+        run_gi(&points, &tris, frame, params, progress, &mut report, &mut result);
+    }
+    if frame.lights.is_empty() && params.stages.gi {
+        report.skip("colour bleeding", "no lights in the scene: ao only, no indirect primvar");
+    }
+    let prefilter = report.seconds_of(&["filter", "normals"]);
+    let gi_seconds = report.seconds_of(&["gi"]);
+    if prefilter > 0.0 && gi_seconds > 0.0 {
+        report.prefilter_over_gi = Some(prefilter / gi_seconds);
+    }
+    result.points = points;
+    result.report = report;
+    result
+}
+
+/// Builds the surfel cloud (hair + meshes) and the receivers, runs GI and
+/// splits its output back onto hair rows and mesh vertices.
+fn run_gi(
+    points: &HairPoints,
+    tris: &[TriMesh],
+    frame: &Frame,
+    params: &Params,
+    progress: &dyn Progress,
+    report: &mut FrameReport,
+    result: &mut FrameResult,
+) {
+    let t0 = Instant::now();
+    let spacing = params.gi.mesh_spacing.unwrap_or_else(|| gi::default_mesh_spacing(tris, points));
+    let (mut surfels, _origin) = gi::mesh_surfels(tris, spacing);
+    let n_mesh_surfels = surfels.p.len();
+    let n_hair = points.len();
+    for i in 0..n_hair {
+        let fade = points.fade.get(i).copied().unwrap_or(1.0);
+        surfels.p.push(points.p[i]);
+        surfels.n.push(points.normal[i]);
+        surfels.area.push(points.area[i] * fade);
+        surfels.albedo.push(points.color[i]);
+        surfels.radiosity.push(Vec3::ZERO);
+        surfels.two_sided.push(true);
+    }
+    report.record("surfels", t0, n_hair + tris.len(), surfels.p.len(), Some(serde_json::json!({
+        "mesh_surfels": n_mesh_surfels, "hair_surfels": n_hair, "mesh_spacing": spacing,
+    })));
+
+    if !frame.lights.is_empty() {
+        let t0 = Instant::now();
+        gi::direct_lighting(&mut surfels, &frame.lights, &params.gi);
+        report.record("direct", t0, surfels.p.len(), surfels.p.len(), None);
+    }
+
+    let mut receivers = Receivers { p: points.p.clone(), n: points.normal.clone() };
+    let mut offsets = Vec::with_capacity(tris.len());
+    for t in tris {
+        offsets.push(receivers.p.len());
+        receivers.p.extend_from_slice(&t.positions);
+        receivers.n.extend_from_slice(&t.vertex_normals);
+    }
+    let t0 = Instant::now();
+    let out = gi::gi(&surfels, &receivers, &frame.lights, &params.gi, progress);
+    report.record("gi", t0, receivers.p.len(), out.ao.len(), stats_json(&out.stats));
+
+    let split = |v: &[f32], a: usize, b: usize| v[a..b].to_vec();
+    result.ao = Some(split(&out.ao, 0, n_hair));
+    if let Some(ind) = &out.indirect {
+        result.indirect = Some(ind[..n_hair].to_vec());
+    }
+    if let Some(bent) = &out.bent_normal {
+        result.bent_normal = Some(bent[..n_hair].to_vec());
+    }
+    for (k, t) in tris.iter().enumerate() {
+        let (a, b) = (offsets[k], offsets[k] + t.positions.len());
+        result.meshes[k].ao = Some(split(&out.ao, a, b));
+        result.meshes[k].indirect = out.indirect.as_ref().map(|ind| ind[a..b].to_vec());
+    }
+}

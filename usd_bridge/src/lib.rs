@@ -1,1 +1,399 @@
-use pyo3::prelude::*; #[pymodule] fn _core(_m:&Bound<PyModule>)->PyResult<()>{Ok(())}
+//! `hairgi._core`: the pyo3 face of the core.
+//!
+//! The Python side (`hairgi.usd_io`) reads a frame into a dict of numpy arrays
+//! (object-space points, a world-from-object matrix per prim). Here they are
+//! checked, moved to the frame's local space in f64, handed to
+//! `hairgi::pipeline`, and the results go back as numpy arrays in world space.
+//! No USD here; no numerics beyond the space change.
+
+use std::io::Write;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use glam::{DMat3, DMat4, DVec3, Mat3, Vec3};
+use numpy::{IntoPyArray, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2};
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList};
+
+use hairgi::bake::BakePlan;
+use hairgi::pipeline::{self, Params};
+use hairgi::types::{
+    Camera, CurveBasis, CurveType, CurveWrap, Frame, HairCurves, Interpolation, Light, LightKind, Mesh,
+    Primvar, Progress,
+};
+
+fn err(msg: impl Into<String>) -> PyErr {
+    PyValueError::new_err(msg.into())
+}
+
+fn item<'py>(d: &Bound<'py, PyDict>, key: &str) -> PyResult<Option<Bound<'py, PyAny>>> {
+    Ok(d.get_item(key)?.filter(|v| !v.is_none()))
+}
+
+fn req<'py>(d: &Bound<'py, PyDict>, key: &str) -> PyResult<Bound<'py, PyAny>> {
+    item(d, key)?.ok_or_else(|| err(format!("frame dict: missing {key:?}")))
+}
+
+fn vec3s(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<[f32; 3]>> {
+    let arr: PyReadonlyArray2<f32> = obj.extract().map_err(|_| err(format!("{what}: expected a float32 (N, 3) array")))?;
+    let view = arr.as_array();
+    if view.ncols() != 3 && view.nrows() != 0 {
+        return Err(err(format!("{what}: expected (N, 3), got {:?}", view.shape())));
+    }
+    Ok(view.rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect())
+}
+
+fn floats(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<f32>> {
+    let arr: PyReadonlyArray1<f32> = obj.extract().map_err(|_| err(format!("{what}: expected a float32 array")))?;
+    Ok(arr.as_array().to_vec())
+}
+
+fn mat4(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<DMat4> {
+    let v: Vec<f64> = obj.extract().map_err(|_| err(format!("{what}: expected 16 floats")))?;
+    let a: [f64; 16] = v.try_into().map_err(|_| err(format!("{what}: expected 16 floats")))?;
+    // USD's row-major, row-vector matrices are glam's column-major, column-vector ones.
+    Ok(DMat4::from_cols_array(&a))
+}
+
+fn interpolation(d: &Bound<'_, PyDict>, what: &str) -> PyResult<Interpolation> {
+    let token: String = req(d, "interpolation")?.extract()?;
+    Interpolation::from_token(&token).ok_or_else(|| err(format!("{what}: unknown interpolation {token:?}")))
+}
+
+/// Local-space points: world_from_object * p − origin, in f64.
+fn to_local(points: &[[f32; 3]], world_from_object: &DMat4, origin: DVec3) -> Vec<Vec3> {
+    points
+        .iter()
+        .map(|p| (world_from_object.transform_point3(DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64)) - origin).as_vec3())
+        .collect()
+}
+
+/// How object-space lengths (widths) scale into world space: the cube root of
+/// the linear part's volume scale.
+fn length_scale(m: &DMat4) -> f32 {
+    let s = DMat3::from_mat4(*m).determinant().abs().cbrt();
+    if s.is_finite() && s > 0.0 { s as f32 } else { 1.0 }
+}
+
+fn hair_from_py(d: &Bound<'_, PyDict>, origin: DVec3) -> PyResult<HairCurves> {
+    let name: String = req(d, "name")?.extract()?;
+    let curve_type = match req(d, "type")?.extract::<String>()?.as_str() {
+        "linear" => CurveType::Linear,
+        "cubic" => CurveType::Cubic,
+        t => return Err(err(format!("{name}.type: {t:?}"))),
+    };
+    let basis = match req(d, "basis")?.extract::<String>()?.as_str() {
+        "bezier" => CurveBasis::Bezier,
+        "bspline" => CurveBasis::Bspline,
+        "catmullRom" => CurveBasis::CatmullRom,
+        b => return Err(err(format!("{name}.basis: {b:?}"))),
+    };
+    let wrap = match req(d, "wrap")?.extract::<String>()?.as_str() {
+        "nonperiodic" => CurveWrap::Nonperiodic,
+        "periodic" => CurveWrap::Periodic,
+        "pinned" => CurveWrap::Pinned,
+        w => return Err(err(format!("{name}.wrap: {w:?}"))),
+    };
+    let m = mat4(&req(d, "world_from_object")?, &name)?;
+    let counts: PyReadonlyArray1<i32> = req(d, "curve_vertex_counts")?.extract()?;
+    let points = vec3s(&req(d, "points")?, &format!("{name}.points"))?;
+    let scale = length_scale(&m);
+    let widths = match item(d, "widths")? {
+        Some(w) => {
+            let w = w.downcast_into::<PyDict>()?;
+            let values = floats(&req(&w, "values")?, &format!("{name}.widths"))?;
+            Some(Primvar { values: values.into_iter().map(|x| x * scale).collect(), interpolation: interpolation(&w, &name)? })
+        }
+        None => None,
+    };
+    let display_color = match item(d, "display_color")? {
+        Some(c) => {
+            let c = c.downcast_into::<PyDict>()?;
+            let values = vec3s(&req(&c, "values")?, &format!("{name}.primvars:displayColor"))?;
+            Some(Primvar { values: values.into_iter().map(Vec3::from).collect(), interpolation: interpolation(&c, &name)? })
+        }
+        None => None,
+    };
+    let curve_ids = match item(d, "curve_ids")? {
+        Some(ids) => Some(ids.extract::<PyReadonlyArray1<i64>>()?.as_array().to_vec()),
+        None => None,
+    };
+    Ok(HairCurves {
+        name,
+        curve_type,
+        basis,
+        wrap,
+        curve_vertex_counts: counts.as_array().to_vec(),
+        points: to_local(&points, &m, origin),
+        widths,
+        display_color,
+        curve_ids,
+    })
+}
+
+fn mesh_from_py(d: &Bound<'_, PyDict>, origin: DVec3) -> PyResult<Mesh> {
+    let name: String = req(d, "name")?.extract()?;
+    let m = mat4(&req(d, "world_from_object")?, &name)?;
+    let points = vec3s(&req(d, "points")?, &format!("{name}.points"))?;
+    let ints = |key: &str| -> PyResult<Vec<i32>> {
+        Ok(req(d, key)?.extract::<PyReadonlyArray1<i32>>()?.as_array().to_vec())
+    };
+    let albedo = match item(d, "albedo")? {
+        Some(a) => {
+            let a = a.downcast_into::<PyDict>()?;
+            let values = vec3s(&req(&a, "values")?, &format!("{name} albedo"))?;
+            Some(Primvar { values: values.into_iter().map(Vec3::from).collect(), interpolation: interpolation(&a, &name)? })
+        }
+        None => None,
+    };
+    Ok(Mesh {
+        points: to_local(&points, &m, origin),
+        face_vertex_counts: ints("face_vertex_counts")?,
+        face_vertex_indices: ints("face_vertex_indices")?,
+        hole_indices: ints("hole_indices")?,
+        albedo,
+        collide: req(d, "collide")?.extract()?,
+        name,
+    })
+}
+
+fn camera_from_py(d: &Bound<'_, PyDict>, origin: DVec3) -> PyResult<Camera> {
+    let name: String = req(d, "name")?.extract()?;
+    let clip_from_world = mat4(&req(d, "clip_from_world")?, &name)?;
+    let resolution: [u32; 2] = req(d, "resolution")?.extract()?;
+    let world_from_local = DMat4::from_translation(origin);
+    let m = clip_from_world * world_from_local;
+    Ok(Camera { name, clip_from_local: m.as_mat4(), resolution })
+}
+
+fn light_from_py(d: &Bound<'_, PyDict>, origin: DVec3) -> PyResult<Light> {
+    let name: String = req(d, "name")?.extract()?;
+    let color: [f32; 3] = req(d, "color")?.extract()?;
+    let kind = match req(d, "kind")?.extract::<String>()?.as_str() {
+        "distant" => {
+            let dir: [f32; 3] = req(d, "direction")?.extract()?;
+            LightKind::Distant { direction: Vec3::from(dir).normalize_or_zero(), angle_deg: req(d, "angle")?.extract()? }
+        }
+        "sphere" => {
+            let p: [f64; 3] = req(d, "position")?.extract()?;
+            LightKind::Sphere { position: (DVec3::from(p) - origin).as_vec3(), radius: req(d, "radius")?.extract()? }
+        }
+        "dome" => {
+            let rot: [f32; 9] = req(d, "local_from_dome")?.extract()?;
+            // Rows of USD's matrix are the images of the axes: glam columns.
+            let local_from_dome = Mat3::from_cols_array(&rot);
+            let texture = match item(d, "texture")? {
+                Some(path) => {
+                    let path: String = path.extract()?;
+                    Some(hairgi::io::read_latlong_exr(std::path::Path::new(&path)).map_err(|e| err(format!("{name}.inputs:texture:file: {e}")))?)
+                }
+                None => None,
+            };
+            LightKind::Dome { texture, local_from_dome }
+        }
+        k => return Err(err(format!("{name}: unknown light kind {k:?}"))),
+    };
+    Ok(Light { name, kind, color: Vec3::from(color) })
+}
+
+fn frame_from_py(d: &Bound<'_, PyDict>, origin: DVec3) -> PyResult<Frame> {
+    let time = item(d, "time")?.map(|t| t.extract::<f64>()).transpose()?.unwrap_or(0.0);
+    let list = |key: &str| -> PyResult<Vec<Bound<'_, PyDict>>> {
+        let l = req(d, key)?.downcast_into::<PyList>()?;
+        l.iter().map(|x| Ok(x.downcast_into::<PyDict>()?)).collect()
+    };
+    let hair = list("hair")?.iter().map(|h| hair_from_py(h, origin)).collect::<PyResult<_>>()?;
+    let meshes = list("meshes")?.iter().map(|m| mesh_from_py(m, origin)).collect::<PyResult<_>>()?;
+    let lights = list("lights")?.iter().map(|l| light_from_py(l, origin)).collect::<PyResult<_>>()?;
+    let camera = match item(d, "camera")? {
+        Some(c) => Some(camera_from_py(&c.downcast_into::<PyDict>()?, origin)?),
+        None => None,
+    };
+    Ok(Frame { time, origin, hair, meshes, camera, lights })
+}
+
+/// The local origin: the centre of the hair's world bounding box at the
+/// reference frame (else the meshes'), in f64, so that the core's f32 positions
+/// are small numbers even for a scene far from the world origin.
+fn choose_origin(d: &Bound<'_, PyDict>) -> PyResult<DVec3> {
+    let mut lo = DVec3::splat(f64::INFINITY);
+    let mut hi = DVec3::splat(f64::NEG_INFINITY);
+    for key in ["hair", "meshes"] {
+        for prim in req(d, key)?.downcast_into::<PyList>()?.iter() {
+            let prim = prim.downcast_into::<PyDict>()?;
+            let m = mat4(&req(&prim, "world_from_object")?, "world_from_object")?;
+            for p in vec3s(&req(&prim, "points")?, "points")? {
+                let w = m.transform_point3(DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64));
+                if w.is_finite() {
+                    lo = lo.min(w);
+                    hi = hi.max(w);
+                }
+            }
+        }
+        if lo.x <= hi.x {
+            return Ok((lo + hi) * 0.5);
+        }
+    }
+    Ok(DVec3::ZERO)
+}
+
+/// Progress on stderr, at most ten updates a second.
+struct StderrProgress {
+    label: String,
+    start: Instant,
+    last_ms: AtomicU64,
+    lock: Mutex<()>,
+}
+
+impl Progress for StderrProgress {
+    fn update(&self, stage: &str, done: usize, total: usize) {
+        let now = self.start.elapsed().as_millis() as u64;
+        let last = self.last_ms.load(Ordering::Relaxed);
+        if now < last + 100 && done < total {
+            return;
+        }
+        self.last_ms.store(now, Ordering::Relaxed);
+        if let Ok(_guard) = self.lock.try_lock() {
+            let pct = if total > 0 { 100.0 * done as f64 / total as f64 } else { 100.0 };
+            let mut err = std::io::stderr().lock();
+            let _ = write!(err, "\rhairgi: frame {} {stage} {pct:5.1}% ({done}/{total})      ", self.label);
+            let _ = err.flush();
+        }
+    }
+}
+
+fn numpy_vec3<'py>(py: Python<'py>, v: &[Vec3], origin: DVec3) -> PyResult<Bound<'py, PyAny>> {
+    let flat: Vec<f32> = v
+        .iter()
+        .flat_map(|p| {
+            let w = p.as_dvec3() + origin;
+            [w.x as f32, w.y as f32, w.z as f32]
+        })
+        .collect();
+    Ok(flat.into_pyarray(py).reshape([v.len(), 3])?.into_any())
+}
+
+fn numpy_dirs<'py>(py: Python<'py>, v: &[Vec3]) -> PyResult<Bound<'py, PyAny>> {
+    numpy_vec3(py, v, DVec3::ZERO)
+}
+
+/// A run: parameters, the thread pool, and the plan fixed at the reference frame.
+#[pyclass(module = "hairgi._core")]
+struct Session {
+    params: Params,
+    pool: rayon::ThreadPool,
+    progress: bool,
+    plan: Option<(BakePlan, DVec3)>,
+}
+
+#[pymethods]
+impl Session {
+    /// `Session(params_json, threads, progress)`; raises ValueError on bad parameters.
+    #[new]
+    fn new(params_json: &str, threads: usize, progress: bool) -> PyResult<Self> {
+        let params = Params::from_json(params_json).map_err(err)?;
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| err(e.to_string()))?;
+        Ok(Session { params, pool, progress, plan: None })
+    }
+
+    /// The parameters in force, defaults filled in, as JSON.
+    fn params_json(&self) -> String {
+        serde_json::to_string(&self.params).unwrap_or_default()
+    }
+
+    /// Fixes the local origin and the bake plan at the reference frame. Returns the plan report (JSON).
+    fn plan(&mut self, py: Python<'_>, frame: &Bound<'_, PyDict>) -> PyResult<String> {
+        let origin = choose_origin(frame)?;
+        let frame = frame_from_py(frame, origin)?;
+        let params = &self.params;
+        let pool = &self.pool;
+        let (plan, report) = py.allow_threads(|| pool.install(|| pipeline::plan(&frame, params)));
+        let mut value = serde_json::to_value(&report).map_err(|e| err(e.to_string()))?;
+        value["origin"] = serde_json::json!([origin.x, origin.y, origin.z]);
+        value["n_points"] = serde_json::json!(plan.n_points());
+        self.plan = Some((plan, origin));
+        Ok(value.to_string())
+    }
+
+    /// Runs every stage on one frame; returns `{"hair": [...], "meshes": [...], "report": json}`.
+    fn run_frame<'py>(&self, py: Python<'py>, frame: &Bound<'py, PyDict>, label: &str) -> PyResult<Bound<'py, PyDict>> {
+        let (plan, origin) = self.plan.as_ref().ok_or_else(|| err("Session.plan must run before run_frame"))?;
+        let origin = *origin;
+        let frame = frame_from_py(frame, origin)?;
+        let params = &self.params;
+        let pool = &self.pool;
+        let progress = StderrProgress { label: label.to_string(), start: Instant::now(), last_ms: AtomicU64::new(0), lock: Mutex::new(()) };
+        let quiet = hairgi::types::NoProgress;
+        let progress: &dyn Progress = if self.progress { &progress } else { &quiet };
+        let result = py.allow_threads(|| pool.install(|| pipeline::run_frame(&frame, plan, params, progress)));
+
+        let out = PyDict::new(py);
+        let hair = PyList::empty(py);
+        let pts = &result.points;
+        let n_prims = result.hair_names.iter().map(|(i, _)| *i as usize + 1).max().unwrap_or(0);
+        let mut rows_of: Vec<Vec<usize>> = vec![Vec::new(); n_prims];
+        for (r, &p) in pts.prim.iter().enumerate() {
+            rows_of[p as usize].push(r);
+        }
+        for (i_prim, name) in &result.hair_names {
+            let rows = &rows_of[*i_prim as usize];
+            let d = PyDict::new(py);
+            d.set_item("name", name)?;
+            let pick3 = |v: &[Vec3]| -> Vec<Vec3> { rows.iter().map(|&r| v[r]).collect() };
+            let pick = |v: &[f32]| -> Vec<f32> { rows.iter().map(|&r| v[r]).collect() };
+            d.set_item("p", numpy_vec3(py, &pick3(&pts.p), origin)?)?;
+            d.set_item("width", pick(&pts.width).into_pyarray(py))?;
+            d.set_item("area", pick(&pts.area).into_pyarray(py))?;
+            d.set_item("color", numpy_dirs(py, &pick3(&pts.color))?)?;
+            d.set_item("curve", rows.iter().map(|&r| pts.curve[r] as i32).collect::<Vec<i32>>().into_pyarray(py))?;
+            d.set_item("u", pick(&pts.u).into_pyarray(py))?;
+            if !pts.normal.is_empty() {
+                d.set_item("normal", numpy_dirs(py, &pick3(&pts.normal))?)?;
+            }
+            if !pts.fade.is_empty() {
+                d.set_item("fade", pick(&pts.fade).into_pyarray(py))?;
+            }
+            if let Some(ao) = &result.ao {
+                d.set_item("ao", pick(ao).into_pyarray(py))?;
+            }
+            if let Some(ind) = &result.indirect {
+                d.set_item("indirect", numpy_dirs(py, &pick3(ind))?)?;
+            }
+            if let Some(bent) = &result.bent_normal {
+                d.set_item("bent_normal", numpy_dirs(py, &pick3(bent))?)?;
+            }
+            hair.append(d)?;
+        }
+        out.set_item("hair", hair)?;
+        let meshes = PyList::empty(py);
+        for m in &result.meshes {
+            let d = PyDict::new(py);
+            d.set_item("name", &m.name)?;
+            if let Some(ao) = &m.ao {
+                d.set_item("ao", ao.clone().into_pyarray(py))?;
+            }
+            if let Some(ind) = &m.indirect {
+                d.set_item("indirect", numpy_dirs(py, ind)?)?;
+            }
+            meshes.append(d)?;
+        }
+        out.set_item("meshes", meshes)?;
+        out.set_item("report", serde_json::to_string(&result.report).map_err(|e| err(e.to_string()))?)?;
+        Ok(out)
+    }
+}
+
+#[pyfunction]
+fn core_version() -> &'static str {
+    env!("CARGO_PKG_VERSION")
+}
+
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add_class::<Session>()?;
+    m.add_function(wrap_pyfunction!(core_version, m)?)?;
+    Ok(())
+}

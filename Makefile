@@ -1,0 +1,44 @@
+# hairgi: the two commands a new machine needs are `make demo` and `make test`.
+# Both create .venv, install the pinned requirements and build the extension.
+
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+OUT    := out
+
+.PHONY: demo test build venv rust-test py-test bench clean
+
+$(VENV)/.installed: requirements.txt
+	$(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/pip install --quiet --upgrade pip
+	$(VENV)/bin/pip install --quiet -r requirements.txt
+	touch $@
+
+venv: $(VENV)/.installed
+
+build: venv
+	VIRTUAL_ENV=$(abspath $(VENV)) PATH=$(abspath $(VENV))/bin:$$PATH \
+	  $(VENV)/bin/maturin develop --quiet --release -m usd_bridge/Cargo.toml
+
+# The main job on the bundled example scene.
+demo: build
+	mkdir -p $(OUT)
+	$(PY) examples/make_groom.py $(OUT)/groom.usda
+	$(VENV)/bin/hairgi bake $(OUT)/groom.usda --out $(OUT)/groom_gi.usdc --report $(OUT)/groom_gi.report.json
+	@echo "result: $(abspath $(OUT))/groom_gi.usdc (open it with usdview; it sublayers the scene)"
+	@echo "report: $(abspath $(OUT))/groom_gi.report.json"
+
+# Every test: the Rust core's unit and integration tests, then the scene tests.
+test: build rust-test py-test
+
+rust-test:
+	cargo test --release -p hairgi
+
+py-test: build
+	$(PY) -m pytest -q tests usd_bridge/tests
+
+bench: build
+	cargo bench -p hairgi
+
+clean:
+	rm -rf $(VENV) $(OUT) target

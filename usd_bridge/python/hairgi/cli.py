@@ -1,0 +1,171 @@
+"""The ``hairgi`` command line. ``main()`` returns the exit code.
+
+Exit codes: 0 success; 1 ``--strict`` found problems in the input; 2 an error
+(bad arguments, unreadable input, input that cannot be used safely).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from . import _core
+from .errors import HairGIError, InputError, StrictError
+
+
+def _resolution(text):
+    try:
+        w, h = text.lower().split("x")
+        w, h = int(w), int(h)
+        if w <= 0 or h <= 0:
+            raise ValueError
+        return (w, h)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected WIDTHxHEIGHT, e.g. 1920x1080") from None
+
+
+def _set(params, stage, key, value):
+    if value is not None:
+        params.setdefault(stage, {})[key] = value
+
+
+def _add_bake_args(p):
+    p.add_argument("input", help="input USD file (never modified)")
+    p.add_argument("--out", "-o", required=True, help="output layer, .usda or .usdc/.usd (written atomically)")
+    p.add_argument("--report", help="write the JSON run report here (written atomically)")
+    p.add_argument("--hair", action="append", default=[], metavar="PATH",
+                   help="hair prim(s): BasisCurves at or below PATH; repeatable (default: every BasisCurves)")
+    p.add_argument("--collide", action="append", default=[], metavar="PATH",
+                   help="collision (fade target) mesh(es) at or below PATH; repeatable (default: every Mesh)")
+    p.add_argument("--camera", metavar="PATH", help="camera prim (default: the only camera, else the render settings' camera)")
+    p.add_argument("--frames", help="A:B[:step] (inclusive) or f1,f2,... (default: the stage's start..end, else the default time)")
+    p.add_argument("--reference-frame", type=float, help="frame at which sample positions are fixed (default: startTimeCode, else the first frame)")
+    p.add_argument("--resolution", type=_resolution, default=(1920, 1080), help="image size when the stage has no render settings (default: 1920x1080)")
+    p.add_argument("--threads", type=int, default=0, help="worker threads, 0 = all cores (default: 0); results do not depend on it")
+    p.add_argument("--strict", action="store_true", help="fail (exit 1, write nothing) if anything in the input had to be skipped")
+    p.add_argument("--params", metavar="JSON", help="core parameters as a JSON file or string (see schemas/params.schema.json); flags override it")
+    p.add_argument("--no-progress", action="store_true", help="no progress display on stderr")
+    g = p.add_argument_group("bake")
+    g.add_argument("--curve-fraction", type=float, help="fraction of curves baked, chosen by a seeded hash of their identity (default: 0.15)")
+    g.add_argument("--pixels-per-point", type=float, help="screen pixels of curve length per point (default: 3)")
+    g.add_argument("--spacing", type=float, help="world-space point spacing when there is no camera, scene units (default: derived from the hair)")
+    g.add_argument("--seed", type=int, help="seed of the curve choice (default: 0)")
+    g = p.add_argument_group("filter")
+    g.add_argument("--no-filter", action="store_true", help="skip the filter and normals stages (keep every baked point)")
+    g.add_argument("--radius", type=float, help="field radius R, scene units (default: derived from the hair)")
+    g.add_argument("--interior-threshold", type=float, help="|V| / total weight below which a point is interior and dropped")
+    g.add_argument("--thin-spacing", type=float, help="minimum spacing of kept points, as a fraction of R")
+    g.add_argument("--eval-spacing", type=float, help="evaluate the field only on points this fraction of R apart (0 = exact)")
+    g.add_argument("--neighbour-fraction", type=float, help="fraction of neighbours sampled per distance shell (1 = exact)")
+    g = p.add_argument_group("fade")
+    g.add_argument("--no-fade", action="store_true", help="skip the fade stage")
+    g.add_argument("--fade-distance", type=float, help="distance to a collision mesh at which hair is fully present, scene units (default: derived)")
+    g = p.add_argument_group("gi")
+    g.add_argument("--no-gi", action="store_true", help="skip the GI stage (no ao / indirect)")
+    g.add_argument("--gi", choices=["approx", "exact"], help="approx: octree + clusters + micro-buffer; exact: every disc (default: approx)")
+    g.add_argument("--max-solid-angle", type=float, help="cluster solid-angle threshold, steradians (default: 0.05)")
+    g.add_argument("--microbuffer", type=int, help="micro-buffer resolution, pixels per cube face side")
+    g.add_argument("--bias", type=float, help="receiver offset along its normal, scene units")
+    g.add_argument("--max-distance", type=float, help="occluders further than this are ignored, scene units")
+    g.add_argument("--bounces", type=int, help="bounces of colour bleeding (default: 1)")
+    g.add_argument("--bent-normals", action="store_true", default=None, help="write the unoccluded direction as primvars:hairgi:bentNormal")
+    return p
+
+
+def _params_from_args(args):
+    params = {}
+    if args.params:
+        text = args.params
+        try:
+            if text.lstrip().startswith("{"):
+                params = json.loads(text)
+            else:
+                with open(text, encoding="utf-8") as f:
+                    params = json.load(f)
+        except (OSError, json.JSONDecodeError) as exc:
+            raise InputError(f"--params {text}: {exc}") from None
+        if not isinstance(params, dict):
+            raise InputError(f"--params {text}: expected a JSON object")
+    _set(params, "bake", "curve_fraction", args.curve_fraction)
+    _set(params, "bake", "pixels_per_point", args.pixels_per_point)
+    _set(params, "bake", "spacing", args.spacing)
+    _set(params, "bake", "seed", args.seed)
+    _set(params, "filter", "radius", args.radius)
+    _set(params, "filter", "interior_threshold", args.interior_threshold)
+    _set(params, "filter", "thin_spacing", args.thin_spacing)
+    _set(params, "filter", "eval_spacing", args.eval_spacing)
+    _set(params, "filter", "neighbour_fraction", args.neighbour_fraction)
+    _set(params, "fade", "distance", args.fade_distance)
+    _set(params, "gi", "mode", args.gi)
+    _set(params, "gi", "max_solid_angle", args.max_solid_angle)
+    _set(params, "gi", "microbuffer", args.microbuffer)
+    _set(params, "gi", "bias", args.bias)
+    _set(params, "gi", "max_distance", args.max_distance)
+    _set(params, "gi", "bounces", args.bounces)
+    _set(params, "gi", "bent_normals", args.bent_normals)
+    for flag, stage in (("no_filter", "filter"), ("no_fade", "fade"), ("no_gi", "gi")):
+        if getattr(args, flag):
+            params.setdefault("stages", {})[stage] = False
+    return params
+
+
+def _cmd_bake(args):
+    from . import usd_io
+    from .run import bake
+
+    params = _params_from_args(args)
+    stage = usd_io.open_stage(args.input)
+    result = bake(
+        stage,
+        args.out,
+        hair=args.hair,
+        collide=args.collide,
+        camera=args.camera,
+        frames=args.frames,
+        reference_frame=args.reference_frame,
+        resolution=args.resolution,
+        params=params,
+        threads=args.threads,
+        report=args.report,
+        progress=False if args.no_progress else None,
+        strict=args.strict,
+        input_path=args.input,
+    )
+    rep = result.report
+    n_points = [sum(s["n_out"] for s in f["stages"] if s["stage"] == "write") for f in rep["frame_reports"]]
+    print(f"hairgi: wrote {result.out_path} ({len(rep['frames'])} frame(s), {max(n_points, default=0)} points at most per frame, "
+          f"{rep['n_warnings']} warning(s), {rep['seconds']:.2f} s)")
+    for f in rep["frame_reports"][:1]:
+        for s in f.get("skipped_stages", []):
+            print(f"hairgi: skipped {s['stage']}: {s['reason']}")
+    if args.report:
+        print(f"hairgi: report {args.report}")
+    return 0
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(prog="hairgi", description="Point-based ambient occlusion and colour bleeding for hair in USD scenes.")
+    parser.add_argument("--version", action="version", version=f"hairgi {_core.__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_bake_args(sub.add_parser("bake", help="bake hair points with ao / indirect into a USD layer"))
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "bake":
+            return _cmd_bake(args)
+    except StrictError as exc:
+        print(f"hairgi: error: {exc}", file=sys.stderr)
+        return 1
+    except HairGIError as exc:
+        print(f"hairgi: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("hairgi: interrupted; nothing written", file=sys.stderr)
+        return 130
+    parser.error(f"unknown command {args.command}")
+    return 2

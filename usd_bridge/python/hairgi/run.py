@@ -1,0 +1,223 @@
+"""The whole run: read each frame, call the core, write the layer and the report."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time as _time
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import _core, usd_io
+from .errors import InputError, StrictError
+
+REPORT_FORMAT = "hairgi.report/1"
+
+
+@dataclass
+class BakeResult:
+    """What :func:`bake` returns.
+
+    ``layer`` is the output ``Sdf.Layer`` (saved to ``out_path`` when one was
+    given, anonymous otherwise: a live pipeline step can add it as a sublayer);
+    ``report`` is the run report as a dict (the JSON of ``--report``).
+    """
+
+    layer: object
+    report: dict
+    out_path: str | None
+
+
+def _stderr_is_terminal():
+    try:
+        return sys.stderr.isatty()
+    except (AttributeError, ValueError):
+        return False
+
+
+def bake(
+    stage,
+    out: str | None = None,
+    *,
+    hair=(),
+    collide=(),
+    camera: str | None = None,
+    frames: str | None = None,
+    reference_frame: float | None = None,
+    resolution=(1920, 1080),
+    params: dict | None = None,
+    threads: int = 0,
+    report: str | None = None,
+    progress: bool | None = None,
+    strict: bool = False,
+    input_path: str | None = None,
+) -> BakeResult:
+    """Bakes hair points with AO and colour bleeding for an open ``Usd.Stage``.
+
+    Arguments:
+        stage: an open ``Usd.Stage`` (it is only read, never edited).
+        out: path of the output layer (``.usda`` or ``.usdc``/``.usd``), written
+            atomically; ``None`` keeps the layer in memory only.
+        hair, collide: prim paths; each selects the BasisCurves (hair) or Mesh
+            (fade targets) prims at and below it. Empty: all of them.
+        camera: camera prim path; default: the stage's only camera, else the
+            render settings' camera, else none (world-space spacing).
+        frames: ``"A:B[:step]"`` or ``"f1,f2,..."``; default: the stage's
+            start..end time codes, else the default time.
+        reference_frame: where sample positions are fixed; default: the stage's
+            startTimeCode if authored, else the first frame computed.
+        resolution: image size when the stage has no render settings.
+        params: the core's parameters, ``{"bake": {...}, "filter": {...}, ...}``
+            (see ``schemas/params.schema.json``); unknown keys are an error.
+        threads: worker threads (0: all cores). Results do not depend on it.
+        report: path of the JSON run report, written atomically.
+        progress: show progress on stderr (default: when stderr is a terminal).
+        strict: raise ``StrictError`` (and write nothing) if anything in the
+            input had to be skipped.
+        input_path: the file the output sublayers (default: the stage's root layer).
+
+    Returns:
+        A :class:`BakeResult`.
+
+    Raises:
+        InputError: bad arguments or input that cannot be used safely.
+        StrictError: ``strict`` and the input had problems.
+    """
+    t_run = _time.perf_counter()
+    label = usd_io.stage_label(stage)
+    if input_path is None:
+        root = stage.GetRootLayer()
+        input_path = root.realPath or root.identifier
+    if out is not None:
+        _check_output_path(out, input_path, label)
+    if progress is None:
+        progress = _stderr_is_terminal()
+    try:
+        width, height = (int(resolution[0]), int(resolution[1]))
+    except (TypeError, ValueError, IndexError):
+        raise InputError(f"resolution {resolution!r}: expected two positive integers") from None
+    if width <= 0 or height <= 0:
+        raise InputError(f"resolution {resolution!r}: expected two positive integers")
+    params = dict(params or {})
+    try:
+        session = _core.Session(json.dumps(params), int(threads), bool(progress))
+    except ValueError as exc:
+        raise InputError(f"parameters: {exc}") from None
+
+    selection = usd_io.Selection(list(hair), list(collide), camera)
+    times = usd_io.frame_times(stage, frames)
+    ref_time = usd_io.reference_time(stage, times) if reference_frame is None else usd_io.time_code(reference_frame)
+    index = usd_io.index_stage(stage, selection, ref_time)
+    warnings: list = []
+    t0 = _time.perf_counter()
+    ref_frame = usd_io.read_frame(stage, index, ref_time, (width, height), [])
+    plan_report = json.loads(session.plan(ref_frame))
+    plan_report["read_seconds"] = _time.perf_counter() - t0
+    plan_report["reference_frame"] = ref_frame["time"]
+
+    out_layer = usd_io.OutputLayer(stage, out or "", input_path)
+    run_info = {
+        "version": _core.__version__,
+        "referenceFrame": "default" if ref_frame["time"] is None else ref_frame["time"],
+        "params": session.params_json(),
+    }
+    explicit = {str(p) for p in selection.hair}
+    frame_reports = []
+    for i_frame, tc in enumerate(times):
+        frame_warnings: list = []
+        t0 = _time.perf_counter()
+        frame = usd_io.read_frame(stage, index, tc, (width, height), frame_warnings)
+        t_read = _time.perf_counter() - t0
+        frame_label = "default" if frame["time"] is None else f"{frame['time']:g}"
+        if progress:
+            sys.stderr.write(f"\rhairgi: frame {frame_label} ({i_frame + 1}/{len(times)})          ")
+            sys.stderr.flush()
+        result = session.run_frame(frame, frame_label)
+        rep = json.loads(result["report"])
+        for skipped in rep.get("skipped_prims", []):
+            if skipped["prim"] in explicit:
+                raise InputError(f"{label}: {skipped['message']}")
+        t0 = _time.perf_counter()
+        for h in result["hair"]:
+            out_layer.write_hair(h["name"], tc, h, run_info)
+        for m in result["meshes"]:
+            out_layer.write_mesh(m["name"], tc, m.get("ao"), m.get("indirect"))
+        t_write = _time.perf_counter() - t0
+        rep["time"] = frame["time"]
+        rep["stages"].insert(0, {"stage": "read", "seconds": t_read,
+                                 "n_in": sum(len(h["points"]) for h in frame["hair"]),
+                                 "n_out": sum(len(h["points"]) for h in frame["hair"])})
+        rep["stages"].append({"stage": "write", "seconds": t_write,
+                              "n_in": sum(len(h["p"]) for h in result["hair"]),
+                              "n_out": sum(len(h["p"]) for h in result["hair"])})
+        rep["warnings"] = frame_warnings + rep.get("warnings", [])
+        warnings.extend(rep["warnings"])
+        frame_reports.append(rep)
+    if progress:
+        sys.stderr.write("\n")
+
+    run_report = {
+        "format": REPORT_FORMAT,
+        "version": _core.__version__,
+        "input": input_path or label,
+        "output": os.path.abspath(out) if out else None,
+        "threads": int(threads),
+        "params": json.loads(session.params_json()),
+        "frames": [f["time"] for f in frame_reports],
+        "plan": plan_report,
+        "left_out": index.left_out,
+        "camera": str(index.camera.GetPath()) if index.camera is not None else None,
+        "frame_reports": frame_reports,
+        "n_warnings": len(warnings),
+        "seconds": 0.0,
+    }
+    if strict and (warnings or any(f.get("skipped_prims") for f in frame_reports)):
+        first = (warnings or [f["skipped_prims"][0] for f in frame_reports if f.get("skipped_prims")])[0]
+        raise StrictError(f"{label}: --strict and the input has problems, first: {_warning_text(first)}")
+    run_report["seconds"] = _time.perf_counter() - t_run
+    if out:
+        out_layer.save()
+    if report:
+        write_json_atomic(report, run_report)
+    return BakeResult(out_layer.layer, run_report, os.path.abspath(out) if out else None)
+
+
+def _warning_text(w):
+    where = w.get("prim", "")
+    if w.get("attribute"):
+        where += f".{w['attribute']}"
+    if w.get("curve") is not None:
+        where += f" curve {w['curve']}"
+    return f"{where}: {w.get('message', '')}"
+
+
+def _check_output_path(out, input_path, label):
+    ext = os.path.splitext(out)[1].lower()
+    if ext not in (".usda", ".usdc", ".usd"):
+        raise InputError(f"--out {out}: the output must end in .usda, .usdc or .usd")
+    if input_path and os.path.exists(out) and os.path.samefile(out, input_path):
+        raise InputError(f"--out {out}: is the input {label}; hairgi never overwrites its input")
+    out_dir = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(out_dir):
+        raise InputError(f"--out {out}: folder {out_dir} does not exist")
+
+
+def write_json_atomic(path, data):
+    path = os.path.abspath(path)
+    tmp = f"{path}.tmp-{os.getpid()}"
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(data, f, indent=1, sort_keys=False, default=_json_default)
+            f.write("\n")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")

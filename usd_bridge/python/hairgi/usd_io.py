@@ -1,0 +1,558 @@
+"""USD reading and writing: the only module of hairgi that imports ``pxr``.
+
+Reading turns a ``Usd.Stage`` at one time code into a plain ``dict`` of numpy
+arrays (the shape ``hairgi._core`` expects, see ``_core.pyi``). Writing turns the
+core's results into an ``Sdf.Layer`` that sublayers the input.
+
+Arrays cross into Rust as contiguous numpy buffers made from USD's Vt arrays
+through the buffer protocol: never element by element in Python.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, Vt
+
+from .errors import InputError
+
+# Per-curve identity primvars we accept, in order of preference (uniform ints).
+CURVE_ID_PRIMVARS = ("id", "ids", "curveId", "curve_id", "hairId", "strandId")
+_CURVE_TYPES = ("linear", "cubic")
+_CURVE_BASES = ("bezier", "bspline", "catmullRom")
+_CURVE_WRAPS = ("nonperiodic", "periodic", "pinned")
+_SKIPPED_CURVE_TYPES = ("NurbsCurves", "HermiteCurves", "NurbsPatch")
+
+
+@dataclass
+class Selection:
+    """Which prims take part: what ``--hair``, ``--collide`` and ``--camera`` said."""
+
+    hair: list = field(default_factory=list)  # Sdf.Path roots; empty: every BasisCurves
+    collide: list = field(default_factory=list)  # Sdf.Path roots; empty: every Mesh
+    camera: str | None = None
+
+
+@dataclass
+class SceneIndex:
+    """The prims of a stage sorted by role, found once per run."""
+
+    hair: list  # Usd.Prim (BasisCurves)
+    meshes: list  # (Usd.Prim, collide: bool)
+    camera: Usd.Prim | None
+    lights: list  # Usd.Prim
+    resolution: tuple[int, int] | None
+    left_out: list  # {"prim", "reason"} for the report
+
+
+def stage_label(stage) -> str:
+    layer = stage.GetRootLayer()
+    return layer.realPath or layer.identifier
+
+
+def open_stage(path: str):
+    if not os.path.exists(path):
+        raise InputError(f"{path}: no such file")
+    try:
+        stage = Usd.Stage.Open(path)
+    except Exception as exc:  # pxr raises Tf.ErrorException
+        raise InputError(f"{path}: not a USD file that usd-core can open ({_first_line(exc)})") from exc
+    if stage is None:
+        raise InputError(f"{path}: not a USD file that usd-core can open")
+    return stage
+
+
+def _first_line(exc) -> str:
+    text = str(exc).strip().splitlines()
+    return text[-1].strip() if text else type(exc).__name__
+
+
+def _prim_at(stage, path: str, flag: str):
+    try:
+        sdf_path = Sdf.Path(path)
+    except Exception:
+        sdf_path = Sdf.Path()
+    if sdf_path.isEmpty or not sdf_path.IsAbsolutePath():
+        raise InputError(f"{stage_label(stage)}: {flag} {path!r} is not an absolute prim path")
+    prim = stage.GetPrimAtPath(sdf_path)
+    if not prim or not prim.IsValid():
+        raise InputError(f"{stage_label(stage)}: {flag} {path} names no prim")
+    return prim
+
+
+def _under(path, roots) -> bool:
+    return any(path.HasPrefix(r) for r in roots)
+
+
+def index_stage(stage, selection: Selection, time) -> SceneIndex:
+    """Finds the hair, meshes, camera and lights, leaving out what a renderer would."""
+    label = stage_label(stage)
+    hair_roots = [_prim_at(stage, p, "--hair").GetPath() for p in selection.hair]
+    collide_roots = [_prim_at(stage, p, "--collide").GetPath() for p in selection.collide]
+    hair, meshes, cameras, lights, left_out = [], [], [], [], []
+    settings = []
+    it = iter(Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)))
+    for prim in it:
+        type_name = prim.GetTypeName()
+        if prim.IsA(UsdGeom.Imageable):
+            img = UsdGeom.Imageable(prim)
+            vis = img.GetVisibilityAttr().Get(time)
+            if vis == UsdGeom.Tokens.invisible:
+                left_out.append({"prim": str(prim.GetPath()), "reason": "invisible (and all below it)"})
+                it.PruneChildren()
+                continue
+            purpose = img.GetPurposeAttr().Get()
+            if purpose in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
+                left_out.append({"prim": str(prim.GetPath()), "reason": f"purpose {purpose} (and all below it)"})
+                it.PruneChildren()
+                continue
+        if prim.IsA(UsdGeom.BasisCurves):
+            if not hair_roots or _under(prim.GetPath(), hair_roots):
+                hair.append(prim)
+        elif type_name in _SKIPPED_CURVE_TYPES:
+            left_out.append({"prim": str(prim.GetPath()), "reason": f"{type_name} is not read (only BasisCurves are hair)"})
+        elif prim.IsA(UsdGeom.Mesh):
+            meshes.append((prim, (not collide_roots) or _under(prim.GetPath(), collide_roots)))
+        elif prim.IsA(UsdGeom.Camera):
+            cameras.append(prim)
+        elif prim.HasAPI(UsdLux.LightAPI) or prim.IsA(UsdLux.BoundableLightBase) or prim.IsA(UsdLux.NonboundableLightBase):
+            lights.append(prim)
+        elif prim.IsA(UsdRender.Settings):
+            settings.append(prim)
+    for root in hair_roots:
+        if not any(p.GetPath().HasPrefix(root) for p in hair):
+            raise InputError(f"{label}: --hair {root} selects no visible BasisCurves prim")
+    if collide_roots and not any(c for _, c in meshes):
+        raise InputError(f"{label}: --collide {', '.join(map(str, collide_roots))} selects no visible Mesh prim")
+
+    render_camera, resolution = None, None
+    settings_path = stage.GetMetadata("renderSettingsPrimPath")
+    if settings_path:
+        settings.sort(key=lambda p: str(p.GetPath()) != settings_path)
+    if settings:
+        rs = UsdRender.Settings(settings[0])
+        res = rs.GetResolutionAttr().Get()
+        if res is not None:
+            resolution = (int(res[0]), int(res[1]))
+        targets = rs.GetCameraRel().GetForwardedTargets()
+        if targets:
+            render_camera = stage.GetPrimAtPath(targets[0])
+
+    camera = None
+    if selection.camera:
+        camera = _prim_at(stage, selection.camera, "--camera")
+        if not camera.IsA(UsdGeom.Camera):
+            raise InputError(f"{label}: --camera {selection.camera} is a {camera.GetTypeName() or 'typeless prim'}, not a Camera")
+    elif len(cameras) == 1:
+        camera = cameras[0]
+    elif render_camera is not None and render_camera.IsA(UsdGeom.Camera):
+        camera = render_camera
+    elif len(cameras) > 1:
+        left_out.append({"prim": "", "reason": f"{len(cameras)} cameras and no --camera: none used (world-space spacing)"})
+    return SceneIndex(hair, meshes, camera, lights, resolution, left_out)
+
+
+# ---------------------------------------------------------------- reading
+
+
+def _get(attr, time):
+    """``attr`` at ``time``; at the default time, an attribute that has only time
+    samples gives its earliest one (what usdview shows for such a file)."""
+    if not attr:
+        return None
+    value = attr.Get(time)
+    if value is None and time.IsDefault() and attr.GetNumTimeSamples() > 0:
+        value = attr.Get(Usd.TimeCode.EarliestTime())
+    return value
+
+
+def _world(prim, time):
+    """World-from-object as 16 doubles, glam column-major (= USD's row-major)."""
+    m = UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(time)
+    return np.array(m, dtype=np.float64).reshape(16)
+
+
+def _vt(value, dtype, shape_tail=()):
+    if value is None:
+        return None
+    arr = np.asarray(value, dtype=dtype)
+    if shape_tail:
+        arr = arr.reshape((-1,) + shape_tail)
+    return np.ascontiguousarray(arr)
+
+
+def _primvar(prim, name, time, dtype, shape_tail=()):
+    pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar(name)
+    if not pv or not pv.HasAuthoredValue():
+        return None
+    value = pv.ComputeFlattened(time)
+    if value is None and time.IsDefault():
+        value = pv.ComputeFlattened(Usd.TimeCode.EarliestTime())
+    if value is None:
+        return None
+    return {"values": _vt(value, dtype, shape_tail), "interpolation": str(pv.GetInterpolation()),
+            "authored_interpolation": pv.HasAuthoredInterpolation()}
+
+
+def _curve_ids(prim, time):
+    api = UsdGeom.PrimvarsAPI(prim)
+    for name in CURVE_ID_PRIMVARS:
+        pv = api.GetPrimvar(name)
+        if pv and pv.HasAuthoredValue() and pv.GetInterpolation() == UsdGeom.Tokens.uniform:
+            value = pv.ComputeFlattened(time)
+            type_name = pv.GetTypeName().scalarType
+            if value is not None and type_name in (Sdf.ValueTypeNames.Int, Sdf.ValueTypeNames.Int64, Sdf.ValueTypeNames.UInt, Sdf.ValueTypeNames.UInt64):
+                return _vt(value, np.int64), f"primvars:{name}"
+    return None, None
+
+
+def read_curves(prim, time, label):
+    """One BasisCurves prim as a dict, or ``(None, reason)`` when it cannot be read."""
+    curves = UsdGeom.BasisCurves(prim)
+    path = str(prim.GetPath())
+    ctype = _get(curves.GetTypeAttr(), time)
+    basis = _get(curves.GetBasisAttr(), time)
+    wrap = _get(curves.GetWrapAttr(), time)
+    if ctype not in _CURVE_TYPES:
+        return None, f"{label}: {path}.type = {ctype!r} is not linear or cubic"
+    if ctype == "cubic" and basis not in _CURVE_BASES:
+        return None, f"{label}: {path}.basis = {basis!r} is not bezier, bspline or catmullRom"
+    if wrap not in _CURVE_WRAPS:
+        return None, f"{label}: {path}.wrap = {wrap!r} is not nonperiodic, periodic or pinned"
+    points = _get(curves.GetPointsAttr(), time)
+    counts = _get(curves.GetCurveVertexCountsAttr(), time)
+    if points is None:
+        points = []
+    if counts is None:
+        counts = []
+    widths = None
+    wattr = curves.GetWidthsAttr()
+    if wattr.HasAuthoredValue():
+        wvalue = _get(wattr, time)
+        if wvalue is not None and len(wvalue) > 0:
+            interp = curves.GetWidthsInterpolation()
+            authored = wattr.GetMetadata("interpolation") is not None
+            if len(wvalue) == 1 and not authored:
+                interp = "constant"  # one value, no interpolation authored: constant
+            widths = {"values": _vt(wvalue, np.float32), "interpolation": str(interp)}
+    color = _primvar(prim, "displayColor", time, np.float32, (3,))
+    if color is not None and len(color["values"]) == 1 and not color["authored_interpolation"]:
+        color["interpolation"] = "constant"
+    ids, id_attr = _curve_ids(prim, time)
+    return {
+        "name": path,
+        "type": str(ctype),
+        "basis": str(basis) if basis else "bezier",
+        "wrap": str(wrap),
+        "curve_vertex_counts": _vt(counts, np.int32),
+        "points": _vt(points, np.float32, (3,)),
+        "world_from_object": _world(prim, time),
+        "widths": widths,
+        "display_color": color,
+        "curve_ids": ids,
+        "curve_id_attribute": id_attr,
+    }, None
+
+
+def _material_diffuse(prim, time):
+    try:
+        material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
+    except Exception:
+        return None
+    if not material:
+        return None
+    shader = material.ComputeSurfaceSource()[0]
+    if not shader:
+        return None
+    inp = shader.GetInput("diffuseColor")
+    if not inp:
+        return None
+    if inp.HasConnectedSource():
+        return None  # a texture: not read; fall back to displayColor
+    value = inp.Get(time)
+    if value is None:
+        return None
+    return {"values": np.array([value], dtype=np.float32).reshape(1, 3), "interpolation": "constant"}
+
+
+def read_mesh(prim, collide, time):
+    mesh = UsdGeom.Mesh(prim)
+    albedo = _material_diffuse(prim, time) or _primvar(prim, "displayColor", time, np.float32, (3,))
+    if albedo is not None:
+        albedo = {"values": albedo["values"], "interpolation": albedo["interpolation"]}
+    return {
+        "name": str(prim.GetPath()),
+        "points": _vt(_get(mesh.GetPointsAttr(), time) or [], np.float32, (3,)),
+        "face_vertex_counts": _vt(_get(mesh.GetFaceVertexCountsAttr(), time) or [], np.int32),
+        "face_vertex_indices": _vt(_get(mesh.GetFaceVertexIndicesAttr(), time) or [], np.int32),
+        "hole_indices": _vt(_get(mesh.GetHoleIndicesAttr(), time) or [], np.int32),
+        "world_from_object": _world(prim, time),
+        "albedo": albedo,
+        "collide": bool(collide),
+    }
+
+
+def _conform_window(frustum, aspect):
+    """Widens the frustum window to the image aspect (CameraUtil's 'fit')."""
+    window = frustum.GetWindow()
+    lo, hi = window.GetMin(), window.GetMax()
+    w, h = hi[0] - lo[0], hi[1] - lo[1]
+    if w <= 0 or h <= 0:
+        return
+    cx, cy = (lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2
+    if w / h < aspect:
+        w = h * aspect
+    else:
+        h = w / aspect
+    frustum.SetWindow(Gf.Range2d(Gf.Vec2d(cx - w / 2, cy - h / 2), Gf.Vec2d(cx + w / 2, cy + h / 2)))
+
+
+def read_camera(prim, time, resolution):
+    cam = UsdGeom.Camera(prim).GetCamera(time)
+    frustum = cam.frustum
+    _conform_window(frustum, resolution[0] / resolution[1])
+    clip_from_world = frustum.ComputeViewMatrix() * frustum.ComputeProjectionMatrix()
+    return {
+        "name": str(prim.GetPath()),
+        "clip_from_world": np.array(clip_from_world, dtype=np.float64).reshape(16),
+        "resolution": [int(resolution[0]), int(resolution[1])],
+    }
+
+
+def _light_input(light, name, default, time):
+    attr = light.GetPrim().GetAttribute(f"inputs:{name}")
+    if attr and attr.HasAuthoredValue():
+        value = attr.Get(time)
+        if value is not None:
+            return value
+    attr = light.GetPrim().GetAttribute(name)  # pre-connectable-API files
+    if attr and attr.HasAuthoredValue():
+        value = attr.Get(time)
+        if value is not None:
+            return value
+    return default
+
+
+def read_light(prim, time, warnings):
+    """One UsdLux light as a dict, or None (with a warning) when unsupported."""
+    path = str(prim.GetPath())
+    light = UsdLux.LightAPI(prim)
+    color = Gf.Vec3f(_light_input(light, "color", Gf.Vec3f(1, 1, 1), time))
+    intensity = float(_light_input(light, "intensity", 1.0, time))
+    exposure = float(_light_input(light, "exposure", 0.0, time))
+    radiance = [float(c) * intensity * 2.0 ** exposure for c in color]
+    world = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(time), dtype=np.float64)
+    if prim.IsA(UsdLux.DistantLight):
+        # Lights emit along their local -Z.
+        d = -world[2, :3]
+        d = d / (np.linalg.norm(d) or 1.0)
+        return {"name": path, "kind": "distant", "color": radiance, "direction": d.tolist(),
+                "angle": float(_light_input(light, "angle", 0.53, time))}
+    if prim.IsA(UsdLux.SphereLight):
+        return {"name": path, "kind": "sphere", "color": radiance, "position": world[3, :3].tolist(),
+                "radius": float(_light_input(light, "radius", 0.5, time))}
+    if prim.IsA(UsdLux.DomeLight) or prim.GetTypeName() == "DomeLight_1":
+        tex = _light_input(light, "texture:file", None, time)
+        tex_path = None
+        if tex is not None:
+            tex_path = tex.resolvedPath or tex.path or None
+            if tex_path and not os.path.isabs(tex_path):
+                tex_path = os.path.join(os.path.dirname(prim.GetStage().GetRootLayer().realPath or "."), tex_path)
+        rot = world[:3, :3]
+        return {"name": path, "kind": "dome", "color": radiance, "texture": tex_path,
+                "local_from_dome": np.ascontiguousarray(rot, dtype=np.float64).reshape(9).tolist()}
+    warnings.append({"prim": path, "message": f"{prim.GetTypeName()} is not supported for colour bleeding; light ignored"})
+    return None
+
+
+def read_frame(stage, index: SceneIndex, time, default_resolution, warnings):
+    """The scene at one time code, as the dict ``_core`` reads."""
+    label = stage_label(stage)
+    hair = []
+    for prim in index.hair:
+        data, err = read_curves(prim, time, label)
+        if data is None:
+            warnings.append({"prim": str(prim.GetPath()), "attribute": "basis" if "basis" in err else None,
+                             "message": err + "; prim skipped"})
+            continue
+        hair.append(data)
+    meshes = [read_mesh(prim, collide, time) for prim, collide in index.meshes]
+    resolution = index.resolution or default_resolution
+    camera = read_camera(index.camera, time, resolution) if index.camera is not None else None
+    lights = []
+    for prim in index.lights:
+        light = read_light(prim, time, warnings)
+        if light is not None:
+            lights.append(light)
+    return {"time": _time_value(time), "hair": hair, "meshes": meshes, "camera": camera, "lights": lights}
+
+
+def _time_value(time):
+    return None if time.IsDefault() else float(time.GetValue())
+
+
+def frame_times(stage, frames: str | None):
+    """The time codes to compute: ``--frames`` or the stage's authored range."""
+    if frames:
+        return [Usd.TimeCode(t) for t in parse_frames(frames)]
+    if stage.HasAuthoredTimeCodeRange():
+        start, end = stage.GetStartTimeCode(), stage.GetEndTimeCode()
+        if end < start:
+            raise InputError(f"{stage_label(stage)}: endTimeCode {end} is before startTimeCode {start}")
+        n = int(math.floor(end - start + 1e-9)) + 1
+        return [Usd.TimeCode(start + i) for i in range(n)]
+    return [Usd.TimeCode.Default()]
+
+
+def parse_frames(text: str):
+    """``A:B[:step]`` (inclusive) or ``f1,f2,...``."""
+    text = text.strip()
+    try:
+        if ":" in text:
+            parts = [float(x) for x in text.split(":")]
+            if len(parts) not in (2, 3):
+                raise ValueError
+            a, b = parts[0], parts[1]
+            step = parts[2] if len(parts) == 3 else 1.0
+            if step <= 0 or b < a or not all(math.isfinite(x) for x in parts):
+                raise ValueError
+            n = int(math.floor((b - a) / step + 1e-9)) + 1
+            return [a + i * step for i in range(n)]
+        values = [float(x) for x in text.split(",") if x.strip()]
+        if not values or not all(math.isfinite(x) for x in values):
+            raise ValueError
+        return sorted(set(values))
+    except ValueError:
+        raise InputError(f"--frames {text!r}: expected A:B[:step] with A <= B and step > 0, or a list f1,f2,...") from None
+
+
+def time_code(value):
+    return Usd.TimeCode(float(value))
+
+
+def reference_time(stage, times):
+    """The frame at which sample positions are fixed: the shot's first frame.
+
+    The stage's startTimeCode when authored (so that farm chunks of one shot
+    agree), else the first frame computed.
+    """
+    if stage.HasAuthoredTimeCodeRange():
+        return Usd.TimeCode(stage.GetStartTimeCode())
+    return times[0]
+
+
+# ---------------------------------------------------------------- writing
+
+
+def _rel_path(target, start_dir):
+    try:
+        return os.path.relpath(target, start_dir)
+    except ValueError:
+        return target
+
+
+class OutputLayer:
+    """The output layer, built in memory and saved atomically at the end."""
+
+    def __init__(self, stage, out_path, input_path):
+        self.out_path = out_path
+        self.layer = Sdf.Layer.CreateAnonymous(".usda")
+        self.stage = Usd.Stage.Open(self.layer)
+        out_dir = os.path.dirname(os.path.abspath(out_path))
+        if input_path and Sdf.Layer.IsAnonymousLayerIdentifier(input_path):
+            self.layer.subLayerPaths.append(input_path)  # a live in-memory stage
+        elif input_path:
+            self.layer.subLayerPaths.append(_rel_path(os.path.abspath(input_path), out_dir))
+        for key in ("framesPerSecond", "timeCodesPerSecond", "startTimeCode", "endTimeCode"):
+            if stage.HasAuthoredMetadata(key):
+                self.stage.SetMetadata(key, stage.GetMetadata(key))
+        # Always authored, so that the output says what it was computed in.
+        UsdGeom.SetStageUpAxis(self.stage, UsdGeom.GetStageUpAxis(stage))
+        UsdGeom.SetStageMetersPerUnit(self.stage, UsdGeom.GetStageMetersPerUnit(stage))
+        UsdGeom.Scope.Define(self.stage, "/HairGI")
+        # The composed stage takes its default prim from the root layer: keep the input's.
+        default_prim = stage.GetDefaultPrim()
+        self.layer.defaultPrim = default_prim.GetName() if default_prim else "HairGI"
+        self.points = {}
+
+    def _points_prim(self, hair_path):
+        prim_path = Sdf.Path("/HairGI").AppendPath(Sdf.Path(hair_path).MakeRelativePath(Sdf.Path.absoluteRootPath))
+        if prim_path not in self.points:
+            for ancestor in reversed(prim_path.GetParentPath().GetPrefixes()):
+                if not self.stage.GetPrimAtPath(ancestor):
+                    UsdGeom.Scope.Define(self.stage, ancestor)
+            pts = UsdGeom.Points.Define(self.stage, prim_path)
+            self.points[prim_path] = pts
+        return self.points[prim_path]
+
+    def write_hair(self, hair_path, time, rows, run_info):
+        """One hair prim's points at one time. ``rows``: dict of numpy arrays."""
+        pts = self._points_prim(hair_path)
+        tc = time
+        p = rows["p"]
+        pts.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(p), tc)
+        pts.GetWidthsAttr().Set(Vt.FloatArray.FromNumpy(rows["width"]), tc)
+        pts.SetWidthsInterpolation(UsdGeom.Tokens.vertex)
+        if len(p):
+            half = float(rows["width"].max()) * 0.5
+            lo, hi = p.min(axis=0) - half, p.max(axis=0) + half
+            extent = Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))])
+        else:
+            extent = Vt.Vec3fArray(0)
+        pts.GetExtentAttr().Set(extent, tc)
+        api = UsdGeom.PrimvarsAPI(pts)
+        _set_primvar(api, "hairgi:curveIndex", Sdf.ValueTypeNames.IntArray, Vt.IntArray.FromNumpy(rows["curve"].astype(np.int32)), tc)
+        _set_primvar(api, "hairgi:u", Sdf.ValueTypeNames.FloatArray, Vt.FloatArray.FromNumpy(rows["u"]), tc)
+        _set_primvar(api, "hairgi:area", Sdf.ValueTypeNames.FloatArray, Vt.FloatArray.FromNumpy(rows["area"]), tc)
+        if rows.get("normal") is not None:
+            pts.GetNormalsAttr().Set(Vt.Vec3fArray.FromNumpy(rows["normal"]), tc)
+            pts.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
+        if rows.get("fade") is not None:
+            _set_primvar(api, "hairgi:fade", Sdf.ValueTypeNames.FloatArray, Vt.FloatArray.FromNumpy(rows["fade"]), tc)
+        if rows.get("ao") is not None:
+            ao = rows["ao"]
+            _set_primvar(api, "ao", Sdf.ValueTypeNames.FloatArray, Vt.FloatArray.FromNumpy(ao), tc)
+            shown = np.repeat((1.0 - ao).reshape(-1, 1), 3, axis=1).astype(np.float32)
+        else:
+            shown = rows["color"]
+        _set_primvar(api, "displayColor", Sdf.ValueTypeNames.Color3fArray, Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(shown)), tc)
+        if rows.get("indirect") is not None:
+            _set_primvar(api, "indirect", Sdf.ValueTypeNames.Color3fArray, Vt.Vec3fArray.FromNumpy(rows["indirect"]), tc)
+        if rows.get("bent_normal") is not None:
+            _set_primvar(api, "hairgi:bentNormal", Sdf.ValueTypeNames.Normal3fArray, Vt.Vec3fArray.FromNumpy(rows["bent_normal"]), tc)
+        prim = pts.GetPrim()
+        prim.SetCustomDataByKey("hairgi:source", hair_path)
+        for key, value in run_info.items():
+            prim.SetCustomDataByKey(f"hairgi:{key}", value)
+
+    def write_mesh(self, mesh_path, time, ao, indirect):
+        """An ``over`` of a receiving mesh with per-vertex ``ao`` and ``indirect``."""
+        prim = self.stage.OverridePrim(mesh_path)
+        api = UsdGeom.PrimvarsAPI(prim)
+        if ao is not None:
+            _set_primvar(api, "ao", Sdf.ValueTypeNames.FloatArray, Vt.FloatArray.FromNumpy(ao), time)
+        if indirect is not None:
+            _set_primvar(api, "indirect", Sdf.ValueTypeNames.Color3fArray, Vt.Vec3fArray.FromNumpy(indirect), time)
+
+    def save(self):
+        """Writes the layer to a temporary file beside the target, then renames it."""
+        out = os.path.abspath(self.out_path)
+        base, ext = os.path.splitext(out)
+        tmp = f"{base}.tmp-{os.getpid()}{ext}"
+        try:
+            if not self.layer.Export(tmp):
+                raise OSError(f"{out}: usd-core could not write the layer")
+            os.replace(tmp, out)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
+
+def _set_primvar(api, name, type_name, value, time):
+    pv = api.GetPrimvar(name)
+    if not pv:
+        pv = api.CreatePrimvar(name, type_name, UsdGeom.Tokens.vertex)
+    pv.Set(value, time)

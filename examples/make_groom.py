@@ -298,7 +298,7 @@ def build_hair(rng, n_curves, n_cvs, n_frames):
 
 def q(a, step):
     """Quantize to a grid (keeps the .usda compact: float32 prints shortest form)."""
-    return np.round(np.asarray(a, float) / step) * step
+    return np.round(np.asarray(a, float) / step) * step + 0.0  # + 0.0: no "-0" in the text
 
 
 def vec3f(a):

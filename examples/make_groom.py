@@ -93,10 +93,10 @@ HEAD = Superellipsoid(HEAD_CENTER, HEAD_RADII, HEAD_POWER)
 TORSO = Superellipsoid(TORSO_CENTER, TORSO_RADII, TORSO_POWER)
 
 
-def collide(pts):
+def collide(pts, extra=0.0):
     for _ in range(2):
-        pts = HEAD.push_out(pts, HEAD_MARGIN)
-        pts = TORSO.push_out(pts, TORSO_MARGIN)
+        pts = HEAD.push_out(pts, HEAD_MARGIN + extra)
+        pts = TORSO.push_out(pts, TORSO_MARGIN + extra)
     return pts
 
 
@@ -239,7 +239,7 @@ def build_hair(rng, n_curves, n_cvs, n_frames):
     guide_dirs = farthest_points(sample_scalp(rng, 20000), n_clumps)
     guide_roots = HEAD.surface(guide_dirs)
     guide_roots = guide_roots + ROOT_LIFT * HEAD.normal(guide_roots)
-    guide_len = rng.uniform(35.0, 45.0, n_clumps)
+    guide_len = rng.uniform(38.0, 46.0, n_clumps)
     sim_steps = 97
     guides = grow_guides(guide_roots, guide_len, sim_steps)
 
@@ -254,7 +254,7 @@ def build_hair(rng, n_curves, n_cvs, n_frames):
     offset = roots - guide_roots[clump]
 
     t = np.linspace(0.0, 1.0, n_cvs)[None, :]                  # (1, M)
-    length_frac = rng.uniform(0.90, 1.0, (n_curves, 1))
+    length_frac = rng.uniform(0.93, 1.0, (n_curves, 1))
     base = sample_polyline(guides[clump], t * length_frac * (sim_steps - 1))
     tip_tight = rng.uniform(0.15, 0.35, (n_curves, 1))
     w = 1.0 - (1.0 - tip_tight) * t ** 0.7                       # clump narrows to the tip
@@ -274,11 +274,15 @@ def build_hair(rng, n_curves, n_cvs, n_frames):
     sw_dir = rng.normal(size=(n_clumps, 3)) * np.array([1.0, 0.15, 0.6])
     sw_dir /= np.linalg.norm(sw_dir, axis=1, keepdims=True)
     sw_amp = rng.uniform(0.8, 1.8, n_clumps)
+    # B-spline curves cut inside their CVs where they bend round a shape: keep the CVs
+    # further out when they are sparse (chord sag ~ seg^2 / 8r, r >= 5 cm here)
+    seg = 45.0 / (n_cvs - 1)
+    extra = 1.5 * seg * seg / (8.0 * 5.0)
     frames = []
     for fi in range(n_frames):
         s = sw_amp * (np.sin(0.9 * fi + sw_ph) - np.sin(sw_ph))          # frame 1 is the rest pose
         disp = (s[:, None] * sw_dir)[clump][:, None, :] * (t ** 2)[..., None]
-        pts = collide((rest + disp).reshape(-1, 3))
+        pts = collide((rest + disp).reshape(-1, 3), extra)
         pts = pts.reshape(n_curves, n_cvs, 3)
         pts[:, 0] = roots
         frames.append(pts)

@@ -519,11 +519,9 @@ fn arc_length(set: &CurveSet, i: usize, a: f32, b: f32) -> f64 {
     length
 }
 
-/// What one planned curve gave at this frame.
-enum CurveOut {
-    Points(HairPoints, usize),
-    Degenerate,
-}
+/// What one planned curve gave at this frame: its rows and how many were
+/// dropped as non-finite; `None`: degenerate (zero length), skipped.
+type CurveOut = Option<(HairPoints, usize)>;
 
 /// One job of [`bake`]: a planned curve found at this frame.
 struct Job<'a> {
@@ -623,8 +621,8 @@ pub fn bake(sets: &[CurveSet], plan: &BakePlan, params: &BakeParams) -> (HairPoi
     let mut points = HairPoints::default();
     for out in outs {
         match out {
-            CurveOut::Degenerate => stats.curves_degenerate += 1,
-            CurveOut::Points(p, dropped) => {
+            None => stats.curves_degenerate += 1,
+            Some((p, dropped)) => {
                 stats.points_non_finite += dropped;
                 if p.is_empty() {
                     continue;
@@ -647,7 +645,7 @@ pub fn bake(sets: &[CurveSet], plan: &BakePlan, params: &BakeParams) -> (HairPoi
 fn bake_curve(set: &CurveSet, job: &Job, params: &BakeParams) -> CurveOut {
     let (i, us) = (job.curve, job.u);
     if is_point_curve(set, i) {
-        return CurveOut::Degenerate;
+        return None;
     }
     let n = us.len();
     // Piece boundaries: 0, midpoints, 1.
@@ -658,7 +656,7 @@ fn bake_curve(set: &CurveSet, job: &Job, params: &BakeParams) -> CurveOut {
     let lengths: Vec<f64> = bounds.windows(2).map(|b| arc_length(set, i, b[0], b[1])).collect();
     let total: f64 = lengths.iter().sum();
     if !(total > 0.0 && total.is_finite()) {
-        return CurveOut::Degenerate;
+        return None;
     }
     let mut out = HairPoints::default();
     let mut dropped = 0;
@@ -679,7 +677,7 @@ fn bake_curve(set: &CurveSet, job: &Job, params: &BakeParams) -> CurveOut {
         out.curve.push(i as u32);
         out.u.push(u);
     }
-    CurveOut::Points(out, dropped)
+    Some((out, dropped))
 }
 
 #[cfg(test)]

@@ -188,7 +188,12 @@ pub fn selection_hash(seed: u64, prim: &str, identity: u64) -> u64 {
 
 /// The selection hash mapped to [0, 1) (top 53 bits).
 pub fn selection_value(seed: u64, prim: &str, identity: u64) -> f64 {
-    (selection_hash(seed, prim, identity) >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+    unit_interval(selection_hash(seed, prim, identity))
+}
+
+/// A 64-bit hash to [0, 1) through its top 53 bits (exact in f64).
+fn unit_interval(h: u64) -> f64 {
+    (h >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
 }
 
 /// One chosen curve and where its points go.
@@ -448,7 +453,8 @@ fn sample_curve(
 /// let (set, _) = curves::validate(hair).unwrap();
 /// let params = bake::BakeParams { spacing: Some(0.5), ..Default::default() };
 /// let plan = bake::plan(&[set], None, &params);
-/// // The prim's only curve is chosen (forced), with a point every 0.5 units.
+/// // The prim's only curve is baked (forced if the hash did not choose it),
+/// // with a point every 0.5 units.
 /// assert_eq!(plan.prims[0].curves[0].u.len(), 20);
 /// ```
 pub fn plan(sets: &[CurveSet], camera: Option<&Camera>, params: &BakeParams) -> BakePlan {
@@ -459,12 +465,13 @@ pub fn plan(sets: &[CurveSet], camera: Option<&Camera>, params: &BakeParams) -> 
         .iter()
         .map(|set| {
             let name = set.name();
-            // (index, hash value) of valid curves; chosen below the fraction.
+            // Valid curves whose hash maps below the fraction; and the one
+            // with the smallest hash, forced in if none is chosen.
             let mut chosen: Vec<usize> = Vec::new();
             let mut best: Option<(u64, usize)> = None;
             for i in (0..set.n_curves()).filter(|&i| set.is_valid(i)) {
                 let h = selection_hash(params.seed, name, set.identity(i));
-                if selection_value(params.seed, name, set.identity(i)) < fraction {
+                if unit_interval(h) < fraction {
                     chosen.push(i);
                 }
                 if best.map_or(true, |(bh, _)| h < bh) {
@@ -987,6 +994,62 @@ mod tests {
         assert!(pts.width.iter().all(|&w| w == 0.01));
         assert!(pts.color.iter().all(|&c| c == Vec3::splat(0.18)));
         assert_eq!((stats.prims_default_width, stats.prims_default_color), (1, 1));
+    }
+
+    /// A valid CV count for the combination, the `k`-th one.
+    fn valid_count(t: CurveType, b: CurveBasis, w: CurveWrap, k: i32) -> i32 {
+        use CurveBasis::*;
+        use CurveWrap::*;
+        match (t, b, w) {
+            (CurveType::Linear, _, Periodic) => 3 + k,
+            (CurveType::Linear, _, _) => 2 + k,
+            (CurveType::Cubic, Bezier, Periodic) => 3 * (k + 1),
+            (CurveType::Cubic, _, Periodic) => 3 + k,
+            (CurveType::Cubic, Bezier, _) => 4 + 3 * k,
+            (CurveType::Cubic, _, Pinned) => 2 + k,
+            (CurveType::Cubic, _, Nonperiodic) => 4 + k,
+        }
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+        /// Any valid topology, wild coordinates (incl. repeated CVs), with or
+        /// without a camera: every planned curve is valid and no output
+        /// value is NaN or infinite.
+        #[test]
+        fn never_nan(
+            combo in 0usize..12,
+            ks in proptest::collection::vec(0i32..6, 1..6),
+            coords in proptest::collection::vec(-1e4f32..1e4, 3 * 200),
+            repeat in proptest::bool::ANY,
+            with_camera in proptest::bool::ANY,
+            widths in proptest::option::of(0.0f32..1.0),
+        ) {
+            let t = if combo < 3 { CurveType::Linear } else { CurveType::Cubic };
+            let b = [CurveBasis::Bezier, CurveBasis::Bspline, CurveBasis::CatmullRom][combo % 3];
+            let w = [CurveWrap::Nonperiodic, CurveWrap::Periodic, CurveWrap::Pinned][(combo / 3) % 3];
+            let counts: Vec<i32> = ks.iter().map(|&k| valid_count(t, b, w, k)).collect();
+            let n_points: usize = counts.iter().map(|&c| c as usize).sum();
+            let points: Vec<Vec3> = (0..n_points)
+                .map(|j| {
+                    let j = if repeat && j % 2 == 1 { j - 1 } else { j };
+                    Vec3::new(coords[3 * j], coords[3 * j + 1], coords[3 * j + 2])
+                })
+                .collect();
+            let mut h = prim("/p", t, b, counts, points);
+            h.wrap = w;
+            h.widths = widths.map(|v| Primvar { values: vec![v; n_points], interpolation: Interpolation::Vertex });
+            let (set, warnings) = validate(h).unwrap();
+            proptest::prop_assert!(warnings.is_empty());
+            let s = vec![set];
+            let cam = camera();
+            let params = BakeParams { curve_fraction: 1.0, ..Default::default() };
+            let plan = plan(&s, with_camera.then_some(&cam), &params);
+            let (pts, stats, _) = bake(&s, &plan, &params);
+            assert_all_finite(&pts);
+            proptest::prop_assert_eq!(stats.points_non_finite, 0);
+            proptest::prop_assert_eq!(stats.curves_baked + stats.curves_degenerate, ks.len());
+        }
     }
 
     #[test]

@@ -1117,6 +1117,35 @@ mod tests {
     }
 
     #[test]
+    fn closed_forms_at_zero_half_one() {
+        let p = [Vec3::new(0.0, 0.0, 0.0), Vec3::new(2.0, 4.0, 0.0), Vec3::new(6.0, 4.0, 2.0), Vec3::new(8.0, 0.0, 2.0)];
+        // Catmull-Rom, one segment: C(0) = P1, C(½) = (−P0 + 9P1 + 9P2 − P3)/16, C(1) = P2.
+        let s = set1(Cubic, CatmullRom, Nonperiodic, p.to_vec());
+        assert!(close(s.position(0, 0.0), p[1]));
+        assert!(close(s.position(0, 0.5), Vec3::new(4.0, 4.5, 1.0)));
+        assert!(close(s.position(0, 1.0), p[2]));
+        // Pinned B-spline, 3 CVs: 2 segments; u = ½ starts segment 1 (P0 P1 P2 phantom):
+        // (P0 + 4P1 + P2)/6.
+        let s = set1(Cubic, Bspline, Pinned, p[..3].to_vec());
+        assert!(close(s.position(0, 0.0), p[0]));
+        assert!(close(s.position(0, 0.5), (p[0] + p[1] * 4.0 + p[2]) / 6.0));
+        assert!(close(s.position(0, 1.0), p[2]));
+        // Pinned Catmull-Rom, 3 CVs: passes through P1 at u = ½.
+        let s = set1(Cubic, CatmullRom, Pinned, p[..3].to_vec());
+        assert!(close(s.position(0, 0.5), p[1]));
+        // Periodic B-spline, 4 CVs: u = ½ starts segment 2 (P2 P3 P0 P1): (P2 + 4P3 + P0)/6.
+        let s = set1(Cubic, Bspline, Periodic, p.to_vec());
+        assert!(close(s.position(0, 0.5), (p[2] + p[3] * 4.0 + p[0]) / 6.0));
+        assert!(close(s.position(0, 0.0), (p[0] + p[1] * 4.0 + p[2]) / 6.0));
+        assert!(close(s.position(0, 1.0), s.position(0, 0.0)));
+        // Periodic Catmull-Rom, 4 CVs: u = ½ is P3 (segment 2 runs P3 → P0).
+        let s = set1(Cubic, CatmullRom, Periodic, p.to_vec());
+        assert!(close(s.position(0, 0.0), p[1]));
+        assert!(close(s.position(0, 0.5), p[3]));
+        assert!(close(s.position(0, 1.0), p[1]));
+    }
+
+    #[test]
     fn pinned_curves_start_and_end_at_end_cvs() {
         for basis in [Bspline, CatmullRom] {
             for n in [2, 3, 4, 7] {

@@ -1353,7 +1353,7 @@ mod tests {
     }
 
     #[test]
-    fn colors_vertex_and_varying() {
+    fn colors_vertex_on_a_linear_curve() {
         // testUsdImagingGLBasisCurvesWithColor/curveWithVertexColor.usda: linear, vertex colour.
         let mut h = hair(Linear, Bezier, Nonperiodic, vec![4], wiggle(4));
         h.display_color = Some(Primvar {

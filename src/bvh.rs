@@ -193,6 +193,12 @@ impl TriangleBvh {
         self.trees.iter().map(|t| t.tris.len()).sum()
     }
 
+    /// Whether any mesh is closed, so that [`is_inside`](Self::is_inside) can
+    /// be true anywhere.
+    pub fn any_closed(&self) -> bool {
+        self.trees.iter().any(|t| t.closed.is_some())
+    }
+
     /// Whether mesh `mesh` (caller's index) is closed and so has an inside;
     /// `false` also for a mesh not in the BVH.
     pub fn is_closed(&self, mesh: usize) -> bool {
@@ -570,10 +576,17 @@ fn closest_on_triangle(p: Vec3, a: Vec3, b: Vec3, c: Vec3) -> (Vec3, Feature) {
         let w = (d4 - d3) / ((d4 - d3) + (d5 - d6));
         return (b + w * (c - b), Feature::Edge(1));
     }
-    let denom = 1.0 / (va + vb + vc);
-    let v = vb * denom;
-    let w = vc * denom;
-    (a + ab * v + ac * w, Feature::Face)
+    // Inside the face: project onto the plane. This is more accurate than
+    // rebuilding the point from barycentrics (Ericson's `a + ab v + ac w`),
+    // and exact for a point lying on an axis-aligned plane.
+    let n = ab.cross(ac);
+    let q = p - n * (ap.dot(n) / n.length_squared());
+    if q.is_finite() {
+        (q, Feature::Face)
+    } else {
+        let denom = 1.0 / (va + vb + vc);
+        (a + ab * (vb * denom) + ac * (vc * denom), Feature::Face)
+    }
 }
 
 /// Möller–Trumbore, both sides: `(t, u, v)` with the hit at
@@ -954,7 +967,8 @@ pub(crate) mod tests {
         // plane is still inside.
         let b = cube(Vec3::new(-1.0, -1.0, -1.0), Vec3::new(1.0, 1.0, 3.0));
         let bvh = TriangleBvh::build(&[&plane, &b]);
-        assert!(!bvh.is_closed(0) && bvh.is_closed(1));
+        assert!(!bvh.is_closed(0) && bvh.is_closed(1) && bvh.any_closed());
+        assert!(!TriangleBvh::build(&[&plane]).any_closed());
         let p = Vec3::new(0.0, 0.0, 0.1);
         let (hit, inside) = bvh.closest_point_and_inside(p);
         assert_eq!(hit.unwrap().mesh, 0);

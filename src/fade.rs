@@ -1,1 +1,525 @@
-//! In progress.
+//! Fade: hair points fade away as they approach a collision surface.
+//!
+//! *Tangled*'s hair GI (section 4): "the hair pointcloud fades away as it
+//! approaches any other surface. This prevents overly dark occlusion at the
+//! root of the hair and makes interpenetration problems less obvious."
+//!
+//! Each hair point gets the distance `d` to the nearest collision triangle
+//! ([`TriangleBvh`]); a point inside a closed collision mesh counts as `d = 0`.
+//! Its weight is `falloff(d / D)` for a fade distance `D`
+//! ([`FadeParams::distance`]), 0 on the surface and 1 from `D` out. Points whose
+//! weight is at most [`FadeParams::min_weight`] leave the cloud; the others
+//! keep their weight in [`HairPoints::fade`] for the GI stage to scale their
+//! occluding area and colour by.
+
+use glam::Vec3;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::bvh::TriangleBvh;
+use crate::types::{HairPoints, Warning};
+
+/// The default fade distance is this many mean hair widths (diameters).
+///
+/// A groom ~20 units across with widths 0.01–0.05 gets `D` = 0.2–1.0: the first
+/// few percent of the hair's length off the scalp, the layer whose occlusion
+/// the paper calls "overly dark", while the mid-lengths and ends are untouched.
+pub const DEFAULT_WIDTH_MULTIPLE: f32 = 20.0;
+
+/// Without usable widths, the default fade distance is this fraction of the
+/// diagonal of the points' bounding box (0.35 for a 20 × 20 × 20 groom, in line
+/// with [`DEFAULT_WIDTH_MULTIPLE`] for typical widths).
+pub const DEFAULT_BBOX_FRACTION: f32 = 0.01;
+
+/// Default [`FadeParams::min_weight`]: such a point adds at most a thousandth
+/// of its occlusion, and with smoothstep it lies within 1.8% of `D` of the
+/// surface, i.e. it is touching it up to the groom's modelling accuracy (and,
+/// at the low end, f32 rounding of the distance: a point authored on a tilted
+/// surface is ~1e-7 units off it).
+pub const DEFAULT_MIN_WEIGHT: f32 = 1e-3;
+
+/// The shape of the fade between the surface (`x = d / D = 0`) and `D` (`x = 1`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "camelCase")]
+pub enum Falloff {
+    /// `3x² − 2x³`: flat at both ends. At `D` the weight meets 1 with no kink,
+    /// so the AO shows no contour line where the fade begins; at the surface
+    /// it rises slowly, so the points nearest the skin (the cause of the dark
+    /// roots) contribute least.
+    #[default]
+    Smoothstep,
+    /// `6x⁵ − 15x⁴ + 10x³`: flat up to the second derivative; a thinner fade
+    /// near the surface and a sharper middle.
+    Smootherstep,
+    /// `x`: kinks at both ends, visible as a band in smooth AO gradients.
+    Linear,
+}
+
+impl Falloff {
+    /// The weight at `x = d / D`, clamped to [0, 1]; NaN gives 0. Monotone
+    /// non-decreasing, 0 at 0 and exactly 1 from 1 on.
+    pub fn eval(self, x: f32) -> f32 {
+        // max/min map NaN to 0 here.
+        let x = x.max(0.0).min(1.0);
+        // The polynomials are point-symmetric about (0.5, 0.5); evaluating the
+        // upper half as 1 - f(1 - x) keeps f32 rounding from making them dip
+        // near 1.
+        let half = |x: f32| match self {
+            Self::Smoothstep => x * x * (3.0 - 2.0 * x),
+            Self::Smootherstep => x * x * x * (x * (6.0 * x - 15.0) + 10.0),
+            Self::Linear => x,
+        };
+        if x <= 0.5 {
+            half(x)
+        } else {
+            1.0 - half(1.0 - x)
+        }
+    }
+}
+
+/// Knobs of the fade stage.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FadeParams {
+    /// Fade distance `D`, scene units: points this far or farther from every
+    /// collision surface keep weight 1. Must be finite and > 0.
+    /// `None`: [`DEFAULT_WIDTH_MULTIPLE`] × the mean hair width, or without
+    /// usable widths [`DEFAULT_BBOX_FRACTION`] × the points' bounding-box
+    /// diagonal. Default `None`.
+    pub distance: Option<f32>,
+    /// The weight's shape between the surface and `D`. Default
+    /// [`Falloff::Smoothstep`].
+    pub falloff: Falloff,
+    /// Points with weight at most this leave the cloud, in [0, 1). Default
+    /// [`DEFAULT_MIN_WEIGHT`]. 0 keeps every point not on or inside a surface,
+    /// however faint.
+    pub min_weight: f32,
+}
+
+impl Default for FadeParams {
+    fn default() -> Self {
+        Self { distance: None, falloff: Falloff::Smoothstep, min_weight: DEFAULT_MIN_WEIGHT }
+    }
+}
+
+/// Where the fade distance came from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "camelCase")]
+pub enum DistanceSource {
+    /// [`FadeParams::distance`].
+    Explicit,
+    /// [`DEFAULT_WIDTH_MULTIPLE`] × the mean width.
+    MeanWidth,
+    /// [`DEFAULT_BBOX_FRACTION`] × the bounding-box diagonal.
+    BoundingBox,
+    /// Nothing to derive a distance from (no widths, all points at one
+    /// place): `D = 0`, only points on or inside a surface fade.
+    Degenerate,
+}
+
+/// What the fade stage did.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct FadeStats {
+    /// The fade distance `D` used, scene units.
+    pub distance: f32,
+    pub distance_source: DistanceSource,
+    pub points_in: usize,
+    /// Points kept in the cloud.
+    pub points_out: usize,
+    /// Points whose weight was at most `min_weight`: removed.
+    pub faded_fully: usize,
+    /// Kept points with weight below 1.
+    pub faded_partially: usize,
+    /// Mean weight of the kept points; `None` when none are kept.
+    pub mean_weight: Option<f32>,
+    /// Points inside a closed collision mesh (all faded fully).
+    pub points_inside: usize,
+    /// Points with a NaN or infinite position: left at weight 1.
+    pub non_finite_points: usize,
+    pub warnings: Vec<Warning>,
+}
+
+/// Fades `points` near the collision surfaces in `colliders` and drops the
+/// fully faded ones; fills `points.fade` (overwriting any previous weights).
+///
+/// With no colliders every point keeps weight 1. Parallel over points; the
+/// result does not depend on the thread count.
+///
+/// ```
+/// use glam::Vec3;
+/// use hairgi::{bvh::TriangleBvh, fade::{fade, FadeParams}, types::{HairPoints, TriMesh}};
+/// let floor = TriMesh {
+///     positions: vec![Vec3::new(-9.0, 0.0, -9.0), Vec3::new(9.0, 0.0, -9.0), Vec3::new(0.0, 0.0, 9.0)],
+///     triangles: vec![[0, 2, 1]],
+///     collide: true,
+///     ..Default::default()
+/// };
+/// let mut points = HairPoints {
+///     p: vec![Vec3::ZERO, Vec3::new(0.0, 0.5, 0.0), Vec3::new(0.0, 2.0, 0.0)],
+///     ..Default::default()
+/// };
+/// let params = FadeParams { distance: Some(1.0), ..Default::default() };
+/// let stats = fade(&mut points, &TriangleBvh::build(&[&floor]), &params);
+/// assert_eq!(stats.faded_fully, 1); // the point on the floor left
+/// assert_eq!(points.fade, vec![0.5, 1.0]); // smoothstep(0.5), untouched
+/// ```
+pub fn fade(points: &mut HairPoints, colliders: &TriangleBvh, params: &FadeParams) -> FadeStats {
+    let mut warnings = Vec::new();
+    let (distance, distance_source) = fade_distance(points, params, &mut warnings);
+    let mut min_weight = params.min_weight;
+    if !(0.0..1.0).contains(&min_weight) {
+        warnings.push(Warning {
+            prim: String::new(),
+            attribute: Some("min_weight".into()),
+            curve: None,
+            message: format!(
+                "min_weight {min_weight} is outside [0, 1); using {DEFAULT_MIN_WEIGHT}"
+            ),
+        });
+        min_weight = DEFAULT_MIN_WEIGHT;
+    }
+
+    let any_closed = colliders.any_closed();
+    // (weight, inside) per point, in order.
+    let per_point: Vec<(f32, bool)> = points
+        .p
+        .par_iter()
+        .map(|&p| {
+            if colliders.is_empty() || !p.is_finite() {
+                return (1.0, false);
+            }
+            let (d, inside) = if any_closed {
+                let (hit, inside) = colliders.closest_point_and_inside(p);
+                (hit.map_or(f32::INFINITY, |h| h.distance), inside)
+            } else {
+                // No inside to find: only distances under D matter (D = 0:
+                // only contact, which a bound of 0 would exclude).
+                let hit = if distance > 0.0 {
+                    colliders.closest_point_within(p, distance)
+                } else {
+                    colliders.closest_point(p)
+                };
+                (hit.map_or(f32::INFINITY, |h| h.distance), false)
+            };
+            let weight = if inside {
+                0.0
+            } else if distance > 0.0 {
+                params.falloff.eval(d / distance)
+            } else if d > 0.0 {
+                1.0
+            } else {
+                0.0
+            };
+            (weight, inside)
+        })
+        .collect();
+
+    let points_in = points.len();
+    let non_finite_points = points.p.iter().filter(|p| !p.is_finite()).count();
+    if non_finite_points > 0 {
+        warnings.push(Warning {
+            prim: String::new(),
+            attribute: Some("p".into()),
+            curve: None,
+            message: format!("{non_finite_points} hair points are NaN or infinite; left at weight 1"),
+        });
+    }
+    let keep: Vec<bool> = per_point.iter().map(|&(w, _)| w > min_weight).collect();
+    let points_inside = per_point.iter().filter(|&&(_, inside)| inside).count();
+    let mut weight_sum = 0.0f64;
+    let mut faded_partially = 0;
+    for (&(w, _), &k) in per_point.iter().zip(&keep) {
+        if k {
+            weight_sum += w as f64;
+            faded_partially += usize::from(w < 1.0);
+        }
+    }
+    points.fade = per_point.iter().map(|&(w, _)| w).collect();
+    points.retain_rows(&keep);
+    let points_out = points.len();
+
+    FadeStats {
+        distance,
+        distance_source,
+        points_in,
+        points_out,
+        faded_fully: points_in - points_out,
+        faded_partially,
+        mean_weight: (points_out > 0).then(|| (weight_sum / points_out as f64) as f32),
+        points_inside,
+        non_finite_points,
+        warnings,
+    }
+}
+
+/// The fade distance `D` and where it came from; an unusable explicit
+/// distance gives a warning and the default.
+fn fade_distance(
+    points: &HairPoints,
+    params: &FadeParams,
+    warnings: &mut Vec<Warning>,
+) -> (f32, DistanceSource) {
+    if let Some(d) = params.distance {
+        if d.is_finite() && d > 0.0 {
+            return (d, DistanceSource::Explicit);
+        }
+        warnings.push(Warning {
+            prim: String::new(),
+            attribute: Some("distance".into()),
+            curve: None,
+            message: format!("fade distance {d} is not a positive finite number; using the default"),
+        });
+    }
+    // Sequential f64 sums: the same answer on any thread count.
+    let (sum, n) = points
+        .width
+        .iter()
+        .filter(|w| w.is_finite() && **w > 0.0)
+        .fold((0.0f64, 0usize), |(s, n), &w| (s + w as f64, n + 1));
+    if n > 0 {
+        let d = DEFAULT_WIDTH_MULTIPLE * (sum / n as f64) as f32;
+        if d.is_finite() && d > 0.0 {
+            return (d, DistanceSource::MeanWidth);
+        }
+    }
+    let (lo, hi) = points
+        .p
+        .iter()
+        .filter(|p| p.is_finite())
+        .fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), &p| (lo.min(p), hi.max(p)));
+    let diagonal = (hi - lo).length();
+    let d = DEFAULT_BBOX_FRACTION * diagonal;
+    if d.is_finite() && d > 0.0 {
+        (d, DistanceSource::BoundingBox)
+    } else {
+        (0.0, DistanceSource::Degenerate)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bvh::tests::{cube, torus, Rng};
+    use crate::types::TriMesh;
+
+    /// The plane z = 0 as two triangles, ±half wide: an open mesh.
+    fn plane(half: f32) -> TriMesh {
+        TriMesh {
+            name: "/ground".into(),
+            positions: vec![
+                Vec3::new(-half, -half, 0.0),
+                Vec3::new(half, -half, 0.0),
+                Vec3::new(half, half, 0.0),
+                Vec3::new(-half, half, 0.0),
+            ],
+            triangles: vec![[0, 1, 2], [0, 2, 3]],
+            vertex_normals: vec![Vec3::Z; 4],
+            vertex_albedo: vec![Vec3::splat(0.18); 4],
+            collide: true,
+        }
+    }
+
+    /// A cloud with every column filled, row i tagged by `curve = i`.
+    fn cloud(p: Vec<Vec3>) -> HairPoints {
+        let n = p.len();
+        HairPoints {
+            width: vec![0.02; n],
+            area: vec![0.1; n],
+            color: vec![Vec3::ONE; n],
+            prim: vec![0; n],
+            curve: (0..n as u32).collect(),
+            u: vec![0.5; n],
+            normal: vec![Vec3::Z; n],
+            fade: vec![],
+            p,
+        }
+    }
+
+    fn explicit(d: f32) -> FadeParams {
+        FadeParams { distance: Some(d), ..Default::default() }
+    }
+
+    #[test]
+    fn falloffs_are_monotone_from_0_to_1() {
+        for f in [Falloff::Smoothstep, Falloff::Smootherstep, Falloff::Linear] {
+            assert_eq!(f.eval(0.0), 0.0);
+            assert_eq!(f.eval(1.0), 1.0);
+            assert_eq!(f.eval(7.0), 1.0);
+            assert_eq!(f.eval(-1.0), 0.0);
+            assert_eq!(f.eval(f32::NAN), 0.0);
+            let mut prev = 0.0;
+            for k in 1..=1000 {
+                let w = f.eval(k as f32 / 1000.0);
+                // Strictly increasing until f32 rounds it to 1.
+                assert!(w > prev || w == 1.0, "{f:?} not increasing at {k}");
+                prev = w;
+            }
+        }
+        assert_eq!(Falloff::Smoothstep.eval(0.5), 0.5);
+    }
+
+    #[test]
+    fn on_surface_is_0_far_is_1_and_monotone_between() {
+        let ground = plane(10.0);
+        let bvh = TriangleBvh::build(&[&ground]);
+        let d = 0.5;
+        // Heights from the surface to twice D, and below the (open) plane.
+        let heights: Vec<f32> = (0..=40).map(|k| k as f32 * d / 20.0).collect();
+        let mut p: Vec<Vec3> = heights.iter().map(|&h| Vec3::new(1.0, 2.0, h)).collect();
+        p.extend(heights.iter().map(|&h| Vec3::new(-3.0, 1.0, -h)));
+        let mut points = cloud(p);
+        let stats = fade(&mut points, &bvh, &explicit(d));
+        // The two points exactly on the plane left; nothing is inside an open mesh.
+        assert_eq!(stats.faded_fully, 2);
+        assert_eq!(stats.points_inside, 0);
+        assert_eq!(points.len(), 80);
+        assert_eq!(points.fade.len(), 80);
+        for side in [&points.fade[..40], &points.fade[40..]] {
+            for k in 0..40 {
+                let h = heights[k + 1];
+                assert!((side[k] - Falloff::Smoothstep.eval(h / d)).abs() < 1e-6);
+                if h >= d {
+                    assert_eq!(side[k], 1.0);
+                } else {
+                    assert!(k + 1 == 40 || side[k] < side[k + 1], "not increasing at {k}");
+                }
+            }
+        }
+        // Rows stay aligned: curve tags of the kept rows, in order.
+        let expected: Vec<u32> = (1..41).chain(42..82).collect();
+        assert_eq!(points.curve, expected);
+        assert_eq!(stats.faded_partially, 2 * 19);
+    }
+
+    #[test]
+    fn inside_a_closed_box_is_0() {
+        let b = cube(Vec3::splat(-2.0), Vec3::splat(2.0));
+        let bvh = TriangleBvh::build(&[&b]);
+        let p = vec![
+            Vec3::ZERO,                 // deep inside: 2 units from every wall, D = 0.5
+            Vec3::new(1.9, 0.0, 0.0),   // just inside a wall
+            Vec3::new(1.95, 1.95, 1.95), // just inside a corner
+            Vec3::new(2.1, 0.0, 0.0),   // just outside
+            Vec3::new(3.0, 3.0, 3.0),   // far outside
+        ];
+        let mut points = cloud(p);
+        let stats = fade(&mut points, &bvh, &explicit(0.5));
+        assert_eq!(stats.points_inside, 3);
+        assert_eq!(stats.faded_fully, 3);
+        assert_eq!(points.curve, vec![3, 4]);
+        assert!((points.fade[0] - Falloff::Smoothstep.eval(0.2)).abs() < 1e-5);
+        assert_eq!(points.fade[1], 1.0);
+    }
+
+    #[test]
+    fn no_colliders_leaves_points_untouched() {
+        let mut rng = Rng(2);
+        let p: Vec<Vec3> = (0..100).map(|_| rng.vec3(-1.0, 1.0)).collect();
+        let mut points = cloud(p);
+        let before = points.clone();
+        let stats = fade(&mut points, &TriangleBvh::build(&[]), &FadeParams::default());
+        assert_eq!(points.fade, vec![1.0; 100]);
+        points.fade.clear();
+        assert_eq!(points, before);
+        assert_eq!((stats.points_out, stats.faded_partially, stats.mean_weight), (100, 0, Some(1.0)));
+    }
+
+    #[test]
+    fn deterministic_on_1_and_2_threads_and_no_nan() {
+        let mut rng = Rng(9);
+        let t = torus(3.0, 1.0, 40, 20, Vec3::ZERO);
+        let ground = plane(6.0);
+        let mut p: Vec<Vec3> = (0..20_000).map(|_| rng.vec3(-5.0, 5.0)).collect();
+        // Points exactly on vertices and edges, and a NaN.
+        p.extend(t.positions.iter().take(50).copied());
+        p.extend(t.positions.windows(2).take(50).map(|w| (w[0] + w[1]) * 0.5));
+        p.push(Vec3::new(f32::NAN, 0.0, 0.0));
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| {
+                let bvh = TriangleBvh::build(&[&t, &ground]);
+                let mut points = cloud(p.clone());
+                let stats = fade(&mut points, &bvh, &FadeParams::default());
+                (points, serde_json::to_string(&stats).unwrap())
+            })
+        };
+        let (one, stats_one) = run(1);
+        let (two, stats_two) = run(2);
+        // Compare bits: the NaN point is not equal to itself.
+        let bits = |h: &HairPoints| -> (Vec<[u32; 3]>, Vec<u32>, Vec<u32>) {
+            (
+                h.p.iter().map(|p| p.to_array().map(f32::to_bits)).collect(),
+                h.fade.iter().map(|w| w.to_bits()).collect(),
+                h.curve.clone(),
+            )
+        };
+        assert!(bits(&one) == bits(&two), "1 and 2 threads differ");
+        assert_eq!(stats_one, stats_two);
+        assert!(one.fade.iter().all(|w| w.is_finite() && *w > DEFAULT_MIN_WEIGHT && *w <= 1.0));
+        let stats: serde_json::Value = serde_json::from_str(&stats_one).unwrap();
+        assert_eq!(stats["non_finite_points"], 1);
+        assert_eq!(stats["distance_source"], "meanWidth");
+        assert!(stats["points_inside"].as_u64().unwrap() > 1000);
+        assert!(stats["faded_partially"].as_u64().unwrap() > 100);
+    }
+
+    #[test]
+    fn default_distance_comes_from_widths_then_bounds() {
+        let mut w = Vec::new();
+        let mut points = cloud(vec![Vec3::ZERO, Vec3::new(20.0, 0.0, 0.0)]);
+        points.width = vec![0.01, 0.03];
+        let (d, source) = fade_distance(&points, &FadeParams::default(), &mut w);
+        assert_eq!(source, DistanceSource::MeanWidth);
+        assert!((d - 20.0 * 0.02).abs() < 1e-6, "{d}");
+        points.width.clear();
+        let (d, source) = fade_distance(&points, &FadeParams::default(), &mut w);
+        assert_eq!(source, DistanceSource::BoundingBox);
+        assert!((d - 0.01 * 20.0).abs() < 1e-6, "{d}");
+        let mut single = cloud(vec![Vec3::ONE]);
+        single.width.clear();
+        assert_eq!(fade_distance(&single, &FadeParams::default(), &mut w).1, DistanceSource::Degenerate);
+        assert!(w.is_empty());
+        assert_eq!(fade_distance(&points, &explicit(-1.0), &mut w).1, DistanceSource::BoundingBox);
+        assert_eq!(w.len(), 1);
+        assert_eq!(w[0].attribute.as_deref(), Some("distance"));
+    }
+
+    #[test]
+    fn degenerate_distance_fades_only_contact() {
+        let ground = plane(5.0);
+        let bvh = TriangleBvh::build(&[&ground]);
+        // Inside a face, where the distance to the plane z = 0 is exact.
+        let mut points = cloud(vec![Vec3::new(1.0, 2.0, 0.0); 2]);
+        points.width.clear();
+        let stats = fade(&mut points, &bvh, &FadeParams::default());
+        assert_eq!((stats.distance_source, stats.points_out), (DistanceSource::Degenerate, 0));
+        let mut points = cloud(vec![Vec3::new(1.0, 2.0, 1e-3); 2]);
+        points.width.clear();
+        let stats = fade(&mut points, &bvh, &FadeParams::default());
+        assert_eq!((stats.points_out, points.fade.clone()), (2, vec![1.0, 1.0]));
+    }
+
+    #[test]
+    fn min_weight_drops_faint_points() {
+        let ground = plane(5.0);
+        let bvh = TriangleBvh::build(&[&ground]);
+        let d = 1.0;
+        let mut points = cloud((1..=10).map(|k| Vec3::new(0.0, 0.0, k as f32 * 0.1)).collect());
+        let params = FadeParams { min_weight: Falloff::Smoothstep.eval(0.35), ..explicit(d) };
+        let stats = fade(&mut points, &bvh, &params);
+        assert_eq!(stats.faded_fully, 3);
+        assert!(points.fade.iter().all(|&w| w > params.min_weight));
+        let bad = FadeParams { min_weight: 1.0, ..explicit(d) };
+        let stats = fade(&mut cloud(vec![Vec3::Z]), &bvh, &bad);
+        assert_eq!(stats.warnings.len(), 1);
+    }
+
+    #[test]
+    fn params_serde() {
+        let p: FadeParams = serde_json::from_str("{}").unwrap();
+        assert_eq!((p.distance, p.falloff, p.min_weight), (None, Falloff::Smoothstep, DEFAULT_MIN_WEIGHT));
+        let p: FadeParams = serde_json::from_str(r#"{"distance": 0.3, "falloff": "linear"}"#).unwrap();
+        assert_eq!((p.distance, p.falloff), (Some(0.3), Falloff::Linear));
+        assert!(serde_json::from_str::<FadeParams>(r#"{"distanse": 0.3}"#).is_err());
+    }
+}

@@ -180,11 +180,14 @@ pub fn fade(points: &mut HairPoints, colliders: &TriangleBvh, params: &FadeParam
     }
 
     let any_closed = colliders.any_closed();
-    // (weight, inside) per point, in order.
-    let per_point: Vec<(f32, bool)> = points
-        .p
+    // Queries run in Morton order, so that neighbouring queries walk the same
+    // BVH nodes (a large speed-up when the points come shuffled); each result
+    // depends on its point only, so the order changes nothing else.
+    let order = if colliders.is_empty() { Vec::new() } else { morton_order(&points.p) };
+    let in_order: Vec<(f32, bool)> = order
         .par_iter()
-        .map(|&p| {
+        .map(|&i| points.p[i as usize])
+        .map(|p| {
             if colliders.is_empty() || !p.is_finite() {
                 return (1.0, false);
             }
@@ -213,6 +216,11 @@ pub fn fade(points: &mut HairPoints, colliders: &TriangleBvh, params: &FadeParam
             (weight, inside)
         })
         .collect();
+    // (weight, inside) per point, in the cloud's order.
+    let mut per_point = vec![(1.0f32, false); points.len()];
+    for (&i, &r) in order.iter().zip(&in_order) {
+        per_point[i as usize] = r;
+    }
 
     let points_in = points.len();
     let non_finite_points = points.p.iter().filter(|p| !p.is_finite()).count();
@@ -250,6 +258,40 @@ pub fn fade(points: &mut HairPoints, colliders: &TriangleBvh, params: &FadeParam
         non_finite_points,
         warnings,
     }
+}
+
+/// Indices of `p` sorted along a Z-order (Morton) curve over their bounding
+/// box, ties by index; non-finite points last.
+fn morton_order(p: &[Vec3]) -> Vec<u32> {
+    let (lo, hi) = p
+        .iter()
+        .filter(|p| p.is_finite())
+        .fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), &p| (lo.min(p), hi.max(p)));
+    const BITS: u32 = 21;
+    let scale = ((1u32 << BITS) - 1) as f32 / (hi - lo).max_element().max(f32::MIN_POSITIVE);
+    /// Spreads the low 21 bits of `x` to every third bit.
+    fn spread(x: u64) -> u64 {
+        let mut x = x & 0x1f_ffff;
+        x = (x | x << 32) & 0x1f_0000_0000_ffff;
+        x = (x | x << 16) & 0x1f_0000_ff00_00ff;
+        x = (x | x << 8) & 0x100f_00f0_0f00_f00f;
+        x = (x | x << 4) & 0x10c3_0c30_c30c_30c3;
+        (x | x << 2) & 0x1249_2492_4924_9249
+    }
+    let mut keyed: Vec<(u64, u32)> = p
+        .par_iter()
+        .enumerate()
+        .map(|(i, &q)| {
+            if !q.is_finite() {
+                return (u64::MAX, i as u32);
+            }
+            let c = ((q - lo) * scale).as_uvec3();
+            let code = spread(c.x as u64) | spread(c.y as u64) << 1 | spread(c.z as u64) << 2;
+            (code, i as u32)
+        })
+        .collect();
+    keyed.par_sort_unstable();
+    keyed.into_iter().map(|(_, i)| i).collect()
 }
 
 /// The fade distance `D` and where it came from; an unusable explicit
@@ -461,6 +503,25 @@ mod tests {
         assert_eq!(stats["distance_source"], "meanWidth");
         assert!(stats["points_inside"].as_u64().unwrap() > 1000);
         assert!(stats["faded_partially"].as_u64().unwrap() > 100);
+    }
+
+    #[test]
+    fn morton_order_is_a_permutation_that_groups_neighbours() {
+        let mut rng = Rng(4);
+        let mut p: Vec<Vec3> = (0..1000).map(|_| rng.vec3(0.0, 1.0)).collect();
+        p[10] = Vec3::NAN;
+        // Bounds exactly [0, 1]³, so the octants split at 0.5.
+        p[0] = Vec3::ZERO;
+        p[1] = Vec3::ONE;
+        let order = morton_order(&p);
+        let mut sorted = order.clone();
+        sorted.sort_unstable();
+        assert_eq!(sorted, (0..1000).collect::<Vec<u32>>());
+        assert_eq!(*order.last().unwrap(), 10);
+        // The first and second octants come first and second.
+        let octant = |q: Vec3| (q.x >= 0.5) as u32 | ((q.y >= 0.5) as u32) << 1 | ((q.z >= 0.5) as u32) << 2;
+        let octants: Vec<u32> = order[..999].iter().map(|&i| octant(p[i as usize])).collect();
+        assert!(octants.windows(2).all(|w| w[0] <= w[1]));
     }
 
     #[test]

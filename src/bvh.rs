@@ -27,6 +27,9 @@
 //! Points within rounding distance of the surface can be classed either way;
 //! callers that care (the fade stage) treat them as distance 0 anyway.
 
+// `!(a < b)` is used on purpose where a NaN must take the "no" branch.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use std::collections::HashMap;
 
 use glam::Vec3;
@@ -470,11 +473,9 @@ fn build_node(
     if order.len() <= MAX_LEAF || depth + 1 >= MAX_DEPTH {
         return index;
     }
-    let split = sah_split(order, tri_bounds, centroids).unwrap_or_else(|| {
-        // All centroids in one bin (or no split beats a leaf): halve by
-        // position in the order, which is deterministic.
-        order.len() / 2
-    });
+    // All centroids at one place: halve by position in the order, which is
+    // deterministic.
+    let split = sah_split(order, tri_bounds, centroids).unwrap_or(order.len() / 2);
     let (left, right) = order.split_at_mut(split);
     build_node(nodes, left, offset, tri_bounds, centroids, depth + 1);
     let r = build_node(nodes, right, offset + split, tri_bounds, centroids, depth + 1);
@@ -623,7 +624,8 @@ fn pseudo_normals(m: &TriMesh, tri_ids: &[u32]) -> Option<PseudoNormals> {
         .positions
         .iter()
         .map(|p| {
-            let key = [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()];
+            // + 0.0 turns -0.0 into 0.0, which compare equal but differ in bits.
+            let key = (*p + Vec3::ZERO).to_array().map(f32::to_bits);
             let next = weld_of.len() as u32;
             *weld_of.entry(key).or_insert(next)
         })

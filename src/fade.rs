@@ -59,7 +59,8 @@ impl Falloff {
     /// The weight at `x = d / D`, clamped to [0, 1]; NaN gives 0. Monotone
     /// non-decreasing, 0 at 0 and exactly 1 from 1 on.
     pub fn eval(self, x: f32) -> f32 {
-        // max/min map NaN to 0 here.
+        // Not `clamp`, which keeps NaN: max/min map NaN to 0 here.
+        #[allow(clippy::manual_clamp)]
         let x = x.max(0.0).min(1.0);
         // The polynomials are point-symmetric about (0.5, 0.5); evaluating the
         // upper half as 1 - f(1 - x) keeps f32 rounding from making them dip
@@ -450,6 +451,38 @@ mod tests {
         assert_eq!(stats.faded_fully, 3);
         assert_eq!(points.curve, vec![3, 4]);
         assert!((points.fade[0] - Falloff::Smoothstep.eval(0.2)).abs() < 1e-5);
+        assert_eq!(points.fade[1], 1.0);
+    }
+
+    #[test]
+    fn triangulated_usd_cube_fades_and_drops_inside_points() {
+        // A USD-style cube: 6 quads, counter-clockwise seen from outside.
+        let points = (0..8)
+            .map(|i| Vec3::new((i & 1) as f32, ((i >> 1) & 1) as f32, ((i >> 2) & 1) as f32) * 4.0)
+            .collect();
+        let quads = [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]];
+        let usd = crate::types::Mesh {
+            name: "/body".into(),
+            points,
+            face_vertex_counts: vec![4; 6],
+            face_vertex_indices: quads.iter().flatten().copied().collect(),
+            hole_indices: vec![],
+            albedo: None,
+            collide: true,
+        };
+        let (tri, _, _) = crate::mesh::triangulate(&usd, Vec3::splat(0.18)).unwrap();
+        let bvh = TriangleBvh::colliders(&[tri]);
+        assert!(bvh.is_closed(0));
+        let mut points = cloud(vec![
+            Vec3::splat(2.0),           // centre: 2 from every wall
+            Vec3::new(2.0, 2.0, 4.1),   // 0.1 above the top
+            Vec3::new(2.0, 2.0, 3.9),   // 0.1 below the top, inside
+            Vec3::new(2.0, 2.0, 5.0),   // far above
+        ]);
+        let stats = fade(&mut points, &bvh, &explicit(0.4));
+        assert_eq!(stats.points_inside, 2);
+        assert_eq!(points.curve, vec![1, 3]);
+        assert!((points.fade[0] - Falloff::Smoothstep.eval(0.25)).abs() < 1e-5);
         assert_eq!(points.fade[1], 1.0);
     }
 

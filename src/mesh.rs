@@ -17,6 +17,9 @@
 //! - triangles of zero area are dropped from every face; a face left with no
 //!   triangle is counted as degenerate.
 
+// `!(a > b)` is used on purpose where a NaN must take the "yes" branch.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use std::fmt;
 
 use glam::{Vec2, Vec3};
@@ -387,10 +390,9 @@ fn vertex_albedo(
             "{} albedo has {found} values, expected {expected}",
             primvar.interpolation.token()
         ))
-    } else if let Some(i) = primvar.values.iter().position(|v| !v.is_finite()) {
-        Some(format!("albedo value {i} is not finite ({:?})", primvar.values[i]))
     } else {
-        None
+        let bad = primvar.values.iter().position(|v| !v.is_finite());
+        bad.map(|i| format!("albedo value {i} is not finite ({:?})", primvar.values[i]))
     };
     if let Some(problem) = problem {
         warnings.push(Warning {
@@ -711,6 +713,30 @@ mod tests {
         assert_eq!(t.triangles.len(), 4);
         assert!((area(&t) - 3.0).abs() < 1e-5, "area {}", area(&t));
         assert!(all_facing(&t, tilt * Vec3::Z));
+    }
+
+    #[test]
+    fn star_is_ear_clipped_with_its_exact_area() {
+        // 10 points, alternating radii 2 and 1: concave at every inner vertex.
+        let n = 10;
+        let (outer, inner) = (2.0f32, 1.0f32);
+        let points: Vec<Vec3> = (0..2 * n)
+            .map(|k| {
+                let a = k as f32 / (2 * n) as f32 * std::f32::consts::TAU;
+                let r = if k % 2 == 0 { outer } else { inner };
+                Vec3::new(r * a.cos(), 0.5, r * a.sin())
+            })
+            .collect();
+        // Counter-clockwise about +z in (x, z) is clockwise about +y: the
+        // polygon faces -y.
+        let m = mesh(points, vec![2 * n], (0..2 * n).collect());
+        let (t, stats, warnings) = triangulate(&m, grey()).unwrap();
+        assert_eq!(stats.polygons_ear_clipped, 1);
+        assert!(warnings.is_empty());
+        assert_eq!(t.triangles.len(), 2 * n as usize - 2);
+        let expected = n as f32 * outer * inner * (std::f32::consts::PI / n as f32).sin();
+        assert!((area(&t) - expected).abs() < 1e-4, "{} vs {expected}", area(&t));
+        assert!(all_facing(&t, -Vec3::Y));
     }
 
     #[test]

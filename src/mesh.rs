@@ -116,6 +116,9 @@ pub struct FacesSkipped {
 pub struct MeshStats {
     /// Entries of `faceVertexCounts`.
     pub faces_in: usize,
+    /// Faces that gave at least one triangle; `faces_in` is this plus every
+    /// count in `faces_skipped`.
+    pub faces_triangulated: usize,
     /// Triangles in the `TriMesh`.
     pub triangles_out: usize,
     pub faces_skipped: FacesSkipped,
@@ -293,6 +296,7 @@ pub fn triangulate(
         }
     }
     stats.triangles_out = triangles.len();
+    stats.faces_triangulated = kept_faces.len();
     let skipped = &stats.faces_skipped;
     let n_skipped = skipped.negative_count
         + skipped.hole
@@ -804,6 +808,73 @@ mod tests {
         assert_eq!(w.len(), 1);
         assert!(w[0].message.contains("found") || w[0].message.contains("4 values"), "{}", w[0].message);
         assert_eq!(w[0].attribute.as_deref(), Some("albedo"));
+    }
+
+    mod properties {
+        use super::*;
+        use proptest::prelude::*;
+
+        fn point() -> impl Strategy<Value = Vec3> {
+            prop_oneof![
+                8 => (-3i8..=3, -3i8..=3, -3i8..=3).prop_map(|(x, y, z)| Vec3::new(x as f32, y as f32, z as f32)),
+                8 => (-3.0f32..3.0, -3.0f32..3.0, -3.0f32..3.0).prop_map(|(x, y, z)| Vec3::new(x, y, z)),
+                1 => Just(Vec3::new(f32::NAN, 0.0, 0.0)),
+                1 => Just(Vec3::new(0.0, f32::INFINITY, 0.0)),
+            ]
+        }
+
+        proptest! {
+            /// Whatever the faces, triangulation either fails with a typed
+            /// error or gives valid, non-degenerate triangles and consistent counts.
+            #[test]
+            fn any_topology_is_handled(
+                points in proptest::collection::vec(point(), 0..12),
+                counts in proptest::collection::vec(-2i32..8, 0..8),
+                seed in any::<u64>(),
+                holes in proptest::collection::vec(-1i32..9, 0..3),
+                corrupt in 0u8..4,
+            ) {
+                let n_points = points.len().max(1) as u64;
+                let n_indices: i32 = counts.iter().map(|c| (*c).max(0)).sum();
+                let mut rng = crate::bvh::tests::Rng(seed);
+                let mut indices: Vec<i32> =
+                    (0..n_indices).map(|_| (rng.next_u64() % n_points) as i32).collect();
+                match corrupt {
+                    0 => indices.push(0),
+                    1 if !indices.is_empty() => indices[0] = n_points as i32,
+                    _ => {}
+                }
+                let m = Mesh { hole_indices: holes, ..mesh(points.clone(), counts.clone(), indices.clone()) };
+                match triangulate(&m, grey()) {
+                    Err(MeshError::CountSumMismatch { sum, n_indices, .. }) => {
+                        prop_assert_ne!(sum, n_indices as i64);
+                    }
+                    Err(MeshError::IndexOutOfRange { index, n_points, .. }) => {
+                        prop_assert!(index < 0 || index as usize >= n_points);
+                    }
+                    Ok((t, stats, _)) => {
+                        let s = &stats.faces_skipped;
+                        prop_assert_eq!(
+                            stats.faces_in,
+                            stats.faces_triangulated + s.negative_count + s.hole
+                                + s.too_few_vertices + s.non_finite_point + s.degenerate
+                        );
+                        prop_assert_eq!(stats.triangles_out, t.triangles.len());
+                        prop_assert_eq!(t.vertex_normals.len(), points.len());
+                        prop_assert_eq!(t.vertex_albedo.len(), points.len());
+                        for &tri in &t.triangles {
+                            prop_assert!(tri.iter().all(|&i| (i as usize) < points.len()));
+                            prop_assert!(tri.iter().all(|&i| points[i as usize].is_finite()));
+                            prop_assert!(!is_degenerate(&points, tri));
+                        }
+                        for n in &t.vertex_normals {
+                            let l = n.length();
+                            prop_assert!(l == 0.0 || (l - 1.0).abs() < 1e-4);
+                        }
+                    }
+                }
+            }
+        }
     }
 
     #[test]

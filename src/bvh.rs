@@ -30,8 +30,6 @@
 // `!(a < b)` is used on purpose where a NaN must take the "no" branch.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
-use std::collections::HashMap;
-
 use glam::Vec3;
 use rayon::prelude::*;
 
@@ -41,8 +39,8 @@ use crate::types::TriMesh;
 const MAX_LEAF: usize = 4;
 /// SAH bins per axis.
 const N_BINS: usize = 16;
-/// Deepest a tree gets: a median split fallback halves the count, so 64 levels
-/// hold far more triangles than `u32` can index.
+/// Deepest a tree gets (a deeper subtree becomes one leaf); bounds the
+/// traversal stacks. Binned SAH on real meshes stays far shallower.
 const MAX_DEPTH: usize = 64;
 
 /// The closest point of the collision surfaces to a query point.
@@ -294,7 +292,7 @@ impl MeshTree {
             return None;
         }
         let tri_bounds: Vec<Aabb> = all
-            .iter()
+            .par_iter()
             .map(|(_, t)| {
                 let mut b = Aabb::EMPTY;
                 b.grow(t.a);
@@ -305,8 +303,7 @@ impl MeshTree {
             .collect();
         let centroids: Vec<Vec3> = tri_bounds.iter().map(|b| (b.min + b.max) * 0.5).collect();
         let mut order: Vec<u32> = (0..all.len() as u32).collect();
-        let mut nodes = Vec::with_capacity(2 * all.len() / MAX_LEAF + 1);
-        build_node(&mut nodes, &mut order, 0, &tri_bounds, &centroids, 0);
+        let nodes = build_tree(&mut order, 0, &tri_bounds, &centroids, 0);
         let tris: Vec<Tri> = order.iter().map(|&k| all[k as usize].1).collect();
         let tri_ids: Vec<u32> = order.iter().map(|&k| all[k as usize].0).collect();
         let closed = pseudo_normals(m, &tri_ids);
@@ -457,8 +454,49 @@ impl MeshTree {
     }
 }
 
-/// Builds the subtree over `order` (whose first entry is at `offset` in the
-/// full order) and returns its node index.
+/// Subtrees with more triangles than this are built with `rayon::join`.
+const PARALLEL_BUILD_MIN: usize = 4096;
+
+/// Builds the tree over `order` (whose first entry is at `offset` in the full
+/// order), nodes in depth-first order with the root first. Large subtrees are
+/// built in parallel into their own vectors and spliced; the result is the
+/// same node for node as a sequential build.
+fn build_tree(
+    order: &mut [u32],
+    offset: usize,
+    tri_bounds: &[Aabb],
+    centroids: &[Vec3],
+    depth: usize,
+) -> Vec<Node> {
+    if order.len() <= PARALLEL_BUILD_MIN || depth + 1 >= MAX_DEPTH {
+        let mut nodes = Vec::with_capacity(2 * order.len() / MAX_LEAF + 1);
+        build_node(&mut nodes, order, offset, tri_bounds, centroids, depth);
+        return nodes;
+    }
+    let bounds = order.iter().fold(Aabb::EMPTY, |b, &k| b.union(tri_bounds[k as usize]));
+    let split = sah_split(order, tri_bounds, centroids).unwrap_or(order.len() / 2);
+    let (left, right) = order.split_at_mut(split);
+    let (l, r) = rayon::join(
+        || build_tree(left, offset, tri_bounds, centroids, depth + 1),
+        || build_tree(right, offset + split, tri_bounds, centroids, depth + 1),
+    );
+    let mut nodes = Vec::with_capacity(1 + l.len() + r.len());
+    nodes.push(Node { bounds, first: (1 + l.len()) as u32, count: 0 });
+    let shift = |nodes: &mut Vec<Node>, sub: Vec<Node>, by: u32| {
+        nodes.extend(sub.into_iter().map(|mut n| {
+            if n.count == 0 {
+                n.first += by;
+            }
+            n
+        }));
+    };
+    let l_len = l.len() as u32;
+    shift(&mut nodes, l, 1);
+    shift(&mut nodes, r, 1 + l_len);
+    nodes
+}
+
+/// Builds the subtree over `order` into `nodes` and returns its node index.
 fn build_node(
     nodes: &mut Vec<Node>,
     order: &mut [u32],
@@ -618,35 +656,49 @@ fn ray_triangle(origin: Vec3, dir: Vec3, a: Vec3, b: Vec3, c: Vec3) -> Option<(f
 /// Pseudo-normals in tree order if the mesh is closed (see the module doc).
 fn pseudo_normals(m: &TriMesh, tri_ids: &[u32]) -> Option<PseudoNormals> {
     // Weld vertices at bit-identical positions, so split vertices (hard
-    // edges, UV seams baked into points) do not open the mesh.
-    let mut weld_of: HashMap<[u32; 3], u32> = HashMap::new();
-    let weld: Vec<u32> = m
+    // edges, UV seams baked into points) do not open the mesh. Sorting, not
+    // hashing: parallel, and the same ids on any thread count.
+    let mut keyed: Vec<([u32; 3], u32)> = m
         .positions
-        .iter()
-        .map(|p| {
-            // + 0.0 turns -0.0 into 0.0, which compare equal but differ in bits.
-            let key = (*p + Vec3::ZERO).to_array().map(f32::to_bits);
-            let next = weld_of.len() as u32;
-            *weld_of.entry(key).or_insert(next)
-        })
+        .par_iter()
+        .enumerate()
+        // + 0.0 turns -0.0 into 0.0, which compare equal but differ in bits.
+        .map(|(i, p)| ((*p + Vec3::ZERO).to_array().map(f32::to_bits), i as u32))
         .collect();
+    keyed.par_sort_unstable();
+    let mut weld = vec![0u32; m.positions.len()];
+    let mut n_welded = 0u32;
+    for (k, &(key, i)) in keyed.iter().enumerate() {
+        if k > 0 && keyed[k - 1].0 != key {
+            n_welded += 1;
+        }
+        weld[i as usize] = n_welded;
+    }
+    let n_welded = n_welded as usize + 1;
     let tris: Vec<[u32; 3]> = tri_ids
         .iter()
         .map(|&t| m.triangles[t as usize].map(|v| weld[v as usize]))
         .collect();
 
-    // Each directed edge once, its reverse once.
-    let mut edges: HashMap<(u32, u32), (usize, u8)> = HashMap::with_capacity(tris.len() * 3);
-    for (slot, t) in tris.iter().enumerate() {
-        for e in 0..3u8 {
-            let key = (t[e as usize], t[(e as usize + 1) % 3]);
-            if edges.insert(key, (slot, e)).is_some() {
-                return None;
-            }
-        }
-    }
-    if edges.keys().any(|&(a, b)| !edges.contains_key(&(b, a))) {
+    // Directed edges (from << 32 | to, slot): each once, and its reverse once.
+    let edge_key = |from: u32, to: u32| (from as u64) << 32 | to as u64;
+    let mut edges: Vec<(u64, u32)> = tris
+        .par_iter()
+        .enumerate()
+        .flat_map_iter(|(slot, t)| {
+            (0..3).map(move |e| (edge_key(t[e], t[(e + 1) % 3]), slot as u32))
+        })
+        .collect();
+    edges.par_sort_unstable();
+    if edges.windows(2).any(|w| w[0].0 == w[1].0) {
         return None;
+    }
+    let find = |key: u64| edges.binary_search_by_key(&key, |e| e.0).ok().map(|k| edges[k].1 as usize);
+    let mut other_face = vec![[0usize; 3]; tris.len()];
+    for (slot, t) in tris.iter().enumerate() {
+        for e in 0..3 {
+            other_face[slot][e] = find(edge_key(t[(e + 1) % 3], t[e]))?;
+        }
     }
 
     let pos = |slot: usize| {
@@ -659,7 +711,7 @@ fn pseudo_normals(m: &TriMesh, tri_ids: &[u32]) -> Option<PseudoNormals> {
             (b - a).cross(c - a).normalize_or_zero()
         })
         .collect();
-    let mut vertex_sum = vec![Vec3::ZERO; weld_of.len()];
+    let mut vertex_sum = vec![Vec3::ZERO; n_welded];
     let mut signed_volume = 0.0f64;
     let origin = m.positions[m.triangles[tri_ids[0] as usize][0] as usize];
     for (s, t) in tris.iter().enumerate() {
@@ -675,15 +727,10 @@ fn pseudo_normals(m: &TriMesh, tri_ids: &[u32]) -> Option<PseudoNormals> {
         let (a, b, c) = (p[0] - origin, p[1] - origin, p[2] - origin);
         signed_volume += a.dot(b.cross(c)) as f64;
     }
-    let edge: Vec<[Vec3; 3]> = tris
+    let edge: Vec<[Vec3; 3]> = other_face
         .iter()
         .enumerate()
-        .map(|(s, t)| {
-            std::array::from_fn(|e| {
-                let (other, _) = edges[&(t[(e + 1) % 3], t[e])];
-                face[s] + face[other]
-            })
-        })
+        .map(|(s, others)| others.map(|o| face[s] + face[o]))
         .collect();
     let vertex: Vec<[Vec3; 3]> = tris.iter().map(|t| t.map(|v| vertex_sum[v as usize])).collect();
     Some(PseudoNormals { face, edge, vertex, flip: signed_volume < 0.0 })
@@ -1004,7 +1051,23 @@ pub(crate) mod tests {
     #[test]
     fn build_is_deterministic_and_colliders_keep_indices() {
         let mut rng = Rng(5);
-        let a = soup(&mut rng, 1000);
+        let a = soup(&mut rng, 3 * PARALLEL_BUILD_MIN);
+        // The parallel build equals the sequential one node for node.
+        let tree = &TriangleBvh::build(&[&a]).trees[0];
+        let bounds: Vec<Aabb> = a
+            .triangles
+            .iter()
+            .map(|t| t.iter().fold(Aabb::EMPTY, |mut b, &v| {
+                b.grow(a.positions[v as usize]);
+                b
+            }))
+            .collect();
+        let centroids: Vec<Vec3> = bounds.iter().map(|b| (b.min + b.max) * 0.5).collect();
+        let mut order: Vec<u32> = (0..a.triangles.len() as u32).collect();
+        let mut sequential = Vec::new();
+        build_node(&mut sequential, &mut order, 0, &bounds, &centroids, 0);
+        assert_eq!(tree.nodes, sequential);
+        assert_eq!(tree.tri_ids, order);
         let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
         let one = pool.install(|| TriangleBvh::build(&[&a, &a]));
         let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();

@@ -23,8 +23,8 @@ build: venv
 # The main job on the bundled example scene.
 demo: build
 	mkdir -p $(OUT)
-	$(PY) examples/make_groom.py $(OUT)/groom.usda
-	$(VENV)/bin/hairgi bake $(OUT)/groom.usda --out $(OUT)/groom_gi.usdc --report $(OUT)/groom_gi.report.json
+	$(PY) examples/make_groom.py $(OUT)/groom.usdc
+	$(VENV)/bin/hairgi bake $(OUT)/groom.usdc --out $(OUT)/groom_gi.usdc --report $(OUT)/groom_gi.report.json
 	@echo "result: $(abspath $(OUT))/groom_gi.usdc (open it with usdview; it sublayers the scene)"
 	@echo "report: $(abspath $(OUT))/groom_gi.report.json"
 

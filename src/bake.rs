@@ -250,6 +250,13 @@ pub struct BakePlan {
     pub warnings: Vec<Warning>,
 }
 
+impl BakePlan {
+    /// Points the plan places per frame (before filtering).
+    pub fn n_points(&self) -> usize {
+        self.prims.iter().flat_map(|p| p.curves.iter()).map(|c| c.u.len()).sum()
+    }
+}
+
 /// Counts of one [`bake`] call.
 #[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct BakeStats {

@@ -101,6 +101,15 @@ pub enum CurvesError {
     },
 }
 
+impl CurvesError {
+    /// The attribute at fault.
+    pub fn attribute(&self) -> Option<&str> {
+        match self {
+            Self::CountSumMismatch { attribute, .. } | Self::TooLarge { attribute, .. } => Some(attribute),
+        }
+    }
+}
+
 impl fmt::Display for CurvesError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {

@@ -126,8 +126,9 @@ pub fn plan(frame: &Frame, params: &Params) -> (BakePlan, FrameReport) {
         || bake::plan(&sets, frame.camera.as_ref(), &params.bake),
         |p| (p.n_points(), None),
     );
+    report.warnings.extend(plan.warnings.iter().cloned());
     if frame.camera.is_none() {
-        report.skip("camera", "no camera: points are spaced in world space (bake.spacing)");
+        report.skip("camera", format!("no camera: points are spaced {} scene units apart in world space (bake.spacing)", plan.spacing));
     }
     (plan, report)
 }
@@ -212,7 +213,7 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
                 }
                 Err(e) => report.skipped_prims.push(SkippedPrim {
                     prim: m.name.clone(),
-                    attribute: e.attribute().map(str::to_string),
+                    attribute: Some(e.attribute().to_string()),
                     message: format!("{e}; mesh skipped"),
                 }),
             }
@@ -234,6 +235,7 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
         let n_in = points.len();
         let bvh = TriangleBvh::build(&colliders);
         let stats = fade::fade(&mut points, &bvh, &params.fade);
+        report.warnings.extend(stats.warnings.iter().cloned());
         report.record("fade", t0, n_in, points.len(), stats_json(&stats));
     }
 

@@ -54,10 +54,38 @@ pub struct Params {
 }
 
 impl Params {
-    /// Parses the JSON the bridge passes; unknown keys are an error.
+    /// Parses the JSON the bridge passes; unknown keys and values out of range
+    /// are an error (the message names the parameter).
     pub fn from_json(text: &str) -> Result<Self, String> {
         let text = if text.trim().is_empty() { "{}" } else { text };
-        serde_json::from_str(text).map_err(|e| e.to_string())
+        let params: Self = serde_json::from_str(text).map_err(|e| e.to_string())?;
+        params.validate()?;
+        Ok(params)
+    }
+
+    /// Checks every value against its documented range.
+    pub fn validate(&self) -> Result<(), String> {
+        let b = &self.bake;
+        check(b.curve_fraction > 0.0 && b.curve_fraction <= 1.0, "bake.curve_fraction", b.curve_fraction, "in (0, 1]")?;
+        check(b.pixels_per_point.is_finite() && b.pixels_per_point > 0.0, "bake.pixels_per_point", b.pixels_per_point, "> 0")?;
+        if let Some(s) = b.spacing {
+            check(s.is_finite() && s > 0.0, "bake.spacing", s, "> 0")?;
+        }
+        check(b.default_width.is_finite() && b.default_width >= 0.0, "bake.default_width", b.default_width, ">= 0")?;
+        check(b.default_color.is_finite() && b.default_color.min_element() >= 0.0, "bake.default_color", b.default_color, "finite and >= 0")?;
+        if let Some(d) = self.fade.distance {
+            check(d.is_finite() && d >= 0.0, "fade.distance", d, ">= 0")?;
+        }
+        check((0.0..1.0).contains(&self.fade.min_weight), "fade.min_weight", self.fade.min_weight, "in [0, 1)")?;
+        Ok(())
+    }
+}
+
+fn check(ok: bool, name: &str, value: impl std::fmt::Debug, range: &str) -> Result<(), String> {
+    if ok {
+        Ok(())
+    } else {
+        Err(format!("{name} = {value:?} is out of range: expected {range}"))
     }
 }
 

@@ -1,1 +1,1305 @@
-//! In progress.
+//! Point-cloud filtering: drop the points inside the hair volume, thin the rest.
+//!
+//! Section 3 of the *Tangled* hair-GI poster. Every point q pushes every point p
+//! within a radius R away from itself, with a strength that dies off smoothly
+//! at R. The pushes are summed per point:
+//!
+//! ```text
+//! V(p) = Σ_{q ≠ p, |p−q| < R}  w(|p−q| / R) · (p − q) / |p − q|,     W(p) = Σ w(|p−q| / R)
+//! ```
+//!
+//! Inside the hair volume the pushes cancel (|V| ≪ W); on the visible surface,
+//! or at an internal density change, they add up and V points away from the
+//! hair mass. Points with |V| / W < `interior_threshold` are *interior* and are
+//! dropped before GI. The survivors are then thinned: a point closer than
+//! `thin_spacing · R` to an already kept point is merged into it, its area
+//! moved to the survivor. The normalised field V / W of each survivor becomes
+//! its normal ([`crate::normals`]).
+//!
+//! ## The falloff
+//!
+//! w(r) = (1 − r²)³ for r < 1, 0 beyond ([`falloff`]): the Wyvills' "soft
+//! object" kernel (Wyvill, McPheeters & Wyvill 1986), the compact member of the
+//! family Blinn (1982) started with his exponential "blobs". Chosen because it
+//! is exactly zero at R with zero first and second derivatives (points entering
+//! or leaving the neighbourhood between frames change V continuously, so the
+//! normals do not flicker), it is a polynomial in r² (no transcendental per
+//! pair), and it weights near neighbours most, which is what makes V a low-pass
+//! filter with feature size R.
+//!
+//! ## Strands and sheets are never interior
+//!
+//! |V| ≈ 0 also holds on a lone straight strand or a single layer of hair,
+//! which are visible features, not insides. So a point is interior only if its
+//! neighbourhood is also a *volume*: the smallest eigenvalue of the weighted
+//! second moment of the neighbour directions, Σ w u uᵀ / Σ w (1/3 each for
+//! neighbours all around, 0 for a line or a plane), must reach
+//! `volume_threshold`. This is our addition to the poster's method.
+//!
+//! ## Area
+//!
+//! Thinned points hand their `area` to their survivor (total area kept, up to
+//! f32 rounding of each survivor's sum, done in f64). The area of *interior*
+//! points is dropped, not moved: the poster discards them, the kept layer
+//! (about R/2 deep at a flat surface) already occludes nearly fully, and piling
+//! a volume's area onto its surface points would make each surface disc many
+//! times larger than the spacing between them, blurring exactly the detail the
+//! filter keeps and over-darkening contact regions. [`FilterStats`] reports the
+//! dropped area (`area_interior`).
+//!
+//! ## Speed-ups (poster: "we do not need to compute the vector on every single
+//! point … consider a fraction of points at each distance")
+//!
+//! - `eval_spacing` (fraction of R, 0 = exact): V is computed only on a subset
+//!   of points at least `eval_spacing · R` apart (greedy in row order), and
+//!   interpolated for the others from the evaluated points within
+//!   `1.5 · eval_spacing · R` with the same (1 − r²)³ kernel (every point has
+//!   an evaluated point closer than `eval_spacing · R`, so the weights never all
+//!   vanish).
+//! - `neighbour_fraction` (1 = exact): neighbours are grouped into
+//!   [`N_SHELLS`] distance shells (equal steps in r²); in each shell a pair
+//!   (p, q) is used when a seeded hash of the two row indices falls below the
+//!   fraction, and the shell's sum is scaled by (neighbours in shell) / (used in
+//!   shell), so the expected sum is unchanged and each shell's weight is kept.
+//!   A shell where no pair was drawn is summed in full.
+//!
+//! ## Numerics
+//!
+//! Positions are recentred on the bounding-box centre and divided by the
+//! box's largest half-extent, in f64, before anything else: a groom 1e5 units
+//! from the origin, or scaled by 1e-4, is filtered like the same groom at the
+//! origin at unit scale (exactly, for offsets that f32 represents exactly; see
+//! the tests for the tolerances of a scale change). Each V is summed in f64,
+//! relative to p (differences of f32 positions are exact in f64), so a symmetric
+//! neighbourhood cancels to |V| / W < [`SYMMETRIC_TOLERANCE`].
+//!
+//! ## Determinism
+//!
+//! Parallel work is `par_iter().map().collect()`; every sum is taken by one
+//! thread in the kd-tree's traversal order, which depends only on the tree;
+//! random choices come from a seeded hash of row indices. The output does not
+//! depend on the number of threads.
+
+use crate::spatial::PointIndex;
+use crate::types::HairPoints;
+use glam::{DVec3, Vec3};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::fmt;
+
+/// Neighbour count the default radius aims at: the median distance to the
+/// 128th nearest neighbour. The interior test's noise on |V| / W in a uniform
+/// random cloud is about 1.7 / √(neighbours), ≈ 0.15 here, so 128 keeps noise
+/// well under the default `interior_threshold`.
+pub const DEFAULT_RADIUS_NEIGHBOURS: usize = 128;
+
+/// The default radius is at least this many median hair widths: features
+/// thinner than a few strands are not features.
+pub const DEFAULT_RADIUS_MIN_WIDTHS: f64 = 10.0;
+
+/// Points sampled (evenly by row) to estimate the default radius.
+const DEFAULT_RADIUS_SAMPLES: usize = 2048;
+
+/// Distance shells of the `neighbour_fraction` speed-up (equal steps in r²).
+pub const N_SHELLS: usize = 8;
+
+/// |V| / W of a point whose neighbourhood is point-symmetric: at most this
+/// (f64 sums of exact differences, rounded once to f32).
+pub const SYMMETRIC_TOLERANCE: f64 = 1e-6;
+
+/// Queries reach at most this far in normalised units (the cloud fits in
+/// [−1, 1]³, diagonal 2√3 ≈ 3.46): a larger R finds every point anyway.
+const QUERY_RADIUS_CAP: f64 = 4.0;
+
+/// Interpolation reach of the `eval_spacing` speed-up, in eval spacings.
+const INTERPOLATION_REACH: f64 = 1.5;
+
+/// Mean neighbour count below which the stats carry a noise warning.
+const FEW_NEIGHBOURS: f64 = 20.0;
+
+/// Parameters of [`filter`]. All optional in JSON (`#[serde(default)]`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FilterParams {
+    /// Radius R of each point's field, scene units: the smallest hair feature
+    /// to keep (poster, figure 3: smaller R keeps more detail). `None`
+    /// (default): the larger of the median distance to the 128th nearest
+    /// neighbour ([`DEFAULT_RADIUS_NEIGHBOURS`]) and 10 median hair widths
+    /// ([`DEFAULT_RADIUS_MIN_WIDTHS`]); 1 scene unit for a cloud of one point
+    /// without width. For a groom of a few thousand hairs on a head 20 units
+    /// across this gives R ≈ 0.3–1, about the size of a clump.
+    /// Must be finite and > 0. A radius larger than the cloud is allowed but
+    /// makes every point a neighbour of every other: cost grows as n², and
+    /// the stats carry a warning.
+    pub radius: Option<f32>,
+    /// |V| / W below which a point is interior (dimensionless, in [0, 1];
+    /// default 0.3). At a flat surface of a uniform volume |V| / W ≈ 0.5,
+    /// falling to 0 about R deep; random noise deep inside is ≈ 0.15 with 128
+    /// neighbours. 0 keeps every point.
+    pub interior_threshold: f32,
+    /// Smallest eigenvalue of the neighbour directions' second moment (in
+    /// [0, 1/3]; default 0.1) that a neighbourhood needs to count as a volume.
+    /// Below it (a strand, a sheet, a slab thinner than about R/2) no point is
+    /// interior. 0: the poster's plain |V| test.
+    pub volume_threshold: f32,
+    /// Kept points closer than `thin_spacing · R` to an already kept point
+    /// (row order) are merged into it, area moved (fraction of R, ≥ 0;
+    /// default 0.1; 0: no thinning).
+    pub thin_spacing: f32,
+    /// Evaluate V only on points at least `eval_spacing · R` apart and
+    /// interpolate the rest (fraction of R, ≥ 0; 0 = exact; default 0.5,
+    /// chosen from the sweep in `docs/filter.md`).
+    pub eval_spacing: f32,
+    /// Fraction of the neighbours summed per distance shell, reweighted
+    /// (in (0, 1]; 1 = exact; default 0.5, from the sweep in `docs/filter.md`).
+    pub neighbour_fraction: f32,
+    /// Seed of the neighbour-sampling hash. Keep it fixed across frames.
+    pub seed: u64,
+}
+
+impl Default for FilterParams {
+    fn default() -> Self {
+        Self {
+            radius: None,
+            interior_threshold: 0.3,
+            volume_threshold: 0.1,
+            thin_spacing: 0.1,
+            eval_spacing: 0.5,
+            neighbour_fraction: 0.5,
+            seed: 0,
+        }
+    }
+}
+
+impl FilterParams {
+    /// The parameters with both speed-ups off.
+    pub fn exact(&self) -> Self {
+        Self { eval_spacing: 0.0, neighbour_fraction: 1.0, ..self.clone() }
+    }
+}
+
+/// What [`filter`] returns.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FilterOutput {
+    /// The kept rows, in input order, every column kept; `area` includes the
+    /// area of the points thinned into each row.
+    pub points: HairPoints,
+    /// Normalised field V / W per kept row (dimensionless, length in [0, 1];
+    /// zero for a point without neighbours). Its direction is the normal.
+    pub field: Vec<Vec3>,
+    pub stats: FilterStats,
+}
+
+/// Counts and areas of one [`filter`] run (areas summed in f64).
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct FilterStats {
+    /// R used, scene units.
+    pub radius: f32,
+    /// R was derived from the cloud (`FilterParams::radius` was `None`).
+    pub radius_is_default: bool,
+    pub n_in: usize,
+    /// Rows dropped because their position was NaN or infinite.
+    pub n_non_finite: usize,
+    /// Rows dropped as inside the hair volume.
+    pub n_interior: usize,
+    /// Rows merged into a nearby kept row.
+    pub n_thinned: usize,
+    pub n_out: usize,
+    /// Points where V was computed (the rest were interpolated).
+    pub n_evaluated: usize,
+    /// Mean neighbour count (within R, self excluded) over the evaluated points.
+    pub mean_neighbours: f64,
+    pub area_in: f64,
+    pub area_non_finite: f64,
+    pub area_interior: f64,
+    /// = area_in − area_non_finite − area_interior, up to f32 rounding.
+    pub area_out: f64,
+    /// Cost or quality warnings (huge radius, few neighbours).
+    pub warnings: Vec<String>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub enum FilterError {
+    /// `radius` was zero, negative, NaN or infinite.
+    InvalidRadius(f32),
+    /// Another parameter out of its range.
+    InvalidParam { name: &'static str, value: f32, expected: &'static str },
+    /// A column's length differs from the number of points.
+    ColumnLength { column: &'static str, found: usize, expected: usize },
+    /// An `area` that is negative or not finite.
+    InvalidArea { row: usize, value: f32 },
+}
+
+impl fmt::Display for FilterError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::InvalidRadius(r) => write!(
+                f,
+                "invalid filter radius {r}: it must be a finite number of scene units > 0 \
+                 (or unset, for the default derived from the cloud)"
+            ),
+            Self::InvalidParam { name, value, expected } => {
+                write!(f, "invalid filter parameter {name} = {value}: expected {expected}")
+            }
+            Self::ColumnLength { column, found, expected } => write!(
+                f,
+                "hair point column `{column}` has {found} values, expected {expected} (one per point)"
+            ),
+            Self::InvalidArea { row, value } => {
+                write!(f, "hair point {row} has area {value}: expected a finite value >= 0")
+            }
+        }
+    }
+}
+
+impl std::error::Error for FilterError {}
+
+/// The falloff w(r) = (1 − r²)³ for r² < 1, else 0, of a squared relative
+/// distance `r_sq` = |p − q|² / R².
+#[inline]
+pub fn falloff(r_sq: f64) -> f64 {
+    if r_sq < 1.0 {
+        let t = 1.0 - r_sq;
+        t * t * t
+    } else {
+        0.0
+    }
+}
+
+/// Drops interior points, thins the rest, and returns each kept point's field.
+///
+/// See the [module documentation](self) for the method. Rows with a
+/// non-finite position are dropped (and counted). The output does not depend
+/// on the rayon thread count.
+///
+/// # Errors
+/// [`FilterError`] for an invalid parameter, a column whose length is not the
+/// point count (empty optional columns are fine), or a negative or non-finite
+/// area.
+///
+/// ```
+/// use glam::Vec3;
+/// use hairgi::filter::{filter, FilterParams};
+/// use hairgi::types::HairPoints;
+/// // A lone strand of 50 points: a line, not a volume, so nothing is interior.
+/// let n = 50;
+/// let points = HairPoints {
+///     p: (0..n).map(|i| Vec3::new(i as f32 * 0.1, 0.0, 0.0)).collect(),
+///     width: vec![0.01; n],
+///     area: vec![0.001; n],
+///     ..Default::default()
+/// };
+/// let params = FilterParams { radius: Some(1.0), thin_spacing: 0.0, ..Default::default() };
+/// let out = filter(points, &params).unwrap();
+/// assert_eq!(out.stats.n_out, 50);
+/// assert!(out.field[0].x < -0.9); // the first point is pushed outwards along the strand
+/// ```
+pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOutput, FilterError> {
+    validate(&points, params)?;
+    let n_in = points.len();
+    let mut stats = FilterStats { n_in, ..Default::default() };
+    stats.area_in = points.area.iter().map(|&a| a as f64).sum();
+
+    // Compact, normalised positions of the finite rows.
+    let rows: Vec<u32> = (0..n_in as u32).filter(|&i| points.p[i as usize].is_finite()).collect();
+    stats.n_non_finite = n_in - rows.len();
+    let finite: Vec<bool> = points.p.iter().map(|p| p.is_finite()).collect();
+    stats.area_non_finite =
+        points.area.iter().zip(&finite).filter(|(_, &f)| !f).map(|(&a, _)| a as f64).sum();
+    let frame = NormalisedFrame::of(rows.iter().map(|&i| points.p[i as usize]));
+    let xs: Vec<Vec3> = rows.iter().map(|&i| frame.to_unit(points.p[i as usize])).collect();
+    let index = PointIndex::new(&xs);
+    debug_assert_eq!(index.len(), xs.len());
+
+    let radius = match params.radius {
+        Some(r) => r as f64,
+        None => {
+            stats.radius_is_default = true;
+            default_radius(&points, &rows, &xs, &index, frame.scale)
+        }
+    };
+    stats.radius = radius as f32;
+    let rn = radius / frame.scale; // R in normalised units
+    let diagonal = frame.diagonal();
+    if radius > diagonal && xs.len() > 1 {
+        stats.warnings.push(format!(
+            "filter radius {radius} exceeds the cloud's bounding-box diagonal {diagonal}: every point \
+             is a neighbour of every other, cost grows as n² ({} points)",
+            xs.len()
+        ));
+    }
+
+    let ctx = FieldContext {
+        xs: &xs,
+        rows: &rows,
+        index: &index,
+        inv_rn_sq: 1.0 / (rn * rn),
+        query_radius_sq: (rn.min(QUERY_RADIUS_CAP).powi(2) * (1.0 + 1e-5)) as f32,
+        fraction: params.neighbour_fraction as f64,
+        seed: params.seed,
+    };
+
+    // The field: exact on the evaluated subset, interpolated elsewhere.
+    let eval_spacing = params.eval_spacing as f64 * rn;
+    let samples: Vec<Sample> = if params.eval_spacing > 0.0 && xs.len() > 1 {
+        let all: Vec<u32> = (0..xs.len() as u32).collect();
+        let survivor = greedy_merge(&xs, &all, eval_spacing);
+        let evaluated: Vec<u32> =
+            all.iter().copied().filter(|&c| survivor[c as usize] == c).collect();
+        let evaluated_samples: Vec<Sample> = evaluated
+            .par_iter()
+            .map_init(Vec::new, |buf, &c| ctx.field_at(c, buf))
+            .collect();
+        stats.n_evaluated = evaluated.len();
+        stats.mean_neighbours = mean_neighbours(&evaluated_samples);
+        let mut slot = vec![u32::MAX; xs.len()];
+        for (k, &c) in evaluated.iter().enumerate() {
+            slot[c as usize] = k as u32;
+        }
+        let evaluated_xs: Vec<Vec3> = evaluated.iter().map(|&c| xs[c as usize]).collect();
+        let evaluated_index = PointIndex::new(&evaluated_xs);
+        let reach = INTERPOLATION_REACH * eval_spacing;
+        let inv_reach_sq = 1.0 / (reach * reach);
+        let reach_sq = (reach * reach * (1.0 + 1e-5)) as f32;
+        (0..xs.len() as u32)
+            .into_par_iter()
+            .map_init(Vec::new, |buf, c| {
+                let k = slot[c as usize];
+                if k != u32::MAX {
+                    return evaluated_samples[k as usize];
+                }
+                buf.clear();
+                evaluated_index.within_unsorted_into(xs[c as usize], reach_sq, buf);
+                let x = xs[c as usize].as_dvec3();
+                let mut sum = Sample::default();
+                let mut total = 0.0;
+                for &(k, _) in buf.iter() {
+                    let kernel = falloff((evaluated_xs[k as usize].as_dvec3() - x).length_squared() * inv_reach_sq);
+                    if kernel > 0.0 {
+                        sum.add_scaled(&evaluated_samples[k as usize], kernel);
+                        total += kernel;
+                    }
+                }
+                if total > 0.0 {
+                    sum.scale(1.0 / total);
+                    sum.n_neighbours = 0;
+                    sum
+                } else {
+                    // Cannot happen for a greedy cover (an evaluated point is
+                    // always closer than the spacing); evaluate to be safe.
+                    let mut inner = Vec::new();
+                    ctx.field_at(c, &mut inner)
+                }
+            })
+            .collect()
+    } else {
+        let samples: Vec<Sample> = (0..xs.len() as u32)
+            .into_par_iter()
+            .map_init(Vec::new, |buf, c| ctx.field_at(c, buf))
+            .collect();
+        stats.n_evaluated = samples.len();
+        stats.mean_neighbours = mean_neighbours(&samples);
+        samples
+    };
+    if stats.n_evaluated > 0 && stats.mean_neighbours < FEW_NEIGHBOURS {
+        stats.warnings.push(format!(
+            "only {:.1} neighbours per point within the filter radius {radius}: the interior test \
+             is noisy; a larger radius averages more points",
+            stats.mean_neighbours
+        ));
+    }
+
+    // Interior points.
+    let interior: Vec<bool> = samples
+        .iter()
+        .map(|s| s.is_interior(params.interior_threshold as f64, params.volume_threshold as f64))
+        .collect();
+    stats.n_interior = interior.iter().filter(|&&b| b).count();
+    stats.area_interior = interior
+        .iter()
+        .zip(&rows)
+        .filter(|(&b, _)| b)
+        .map(|(_, &r)| points.area[r as usize] as f64)
+        .sum();
+
+    // Thinning of the surface points, area moved to the survivors.
+    let surface: Vec<u32> = (0..xs.len() as u32).filter(|&c| !interior[c as usize]).collect();
+    let survivor = if params.thin_spacing > 0.0 {
+        greedy_merge(&xs, &surface, params.thin_spacing as f64 * rn)
+    } else {
+        surface.clone()
+    };
+    let mut area_sum = vec![0.0f64; xs.len()];
+    for (&c, &s) in surface.iter().zip(&survivor) {
+        area_sum[s as usize] += points.area[rows[c as usize] as usize] as f64;
+    }
+    let mut keep = vec![false; n_in];
+    let mut field = Vec::new();
+    for (&c, &s) in surface.iter().zip(&survivor) {
+        if c == s {
+            let row = rows[c as usize] as usize;
+            keep[row] = true;
+            points.area[row] = area_sum[c as usize] as f32;
+            field.push(samples[c as usize].normalised_field());
+        }
+    }
+    stats.n_out = field.len();
+    stats.n_thinned = surface.len() - stats.n_out;
+    points.retain_rows(&keep);
+    stats.area_out = points.area.iter().map(|&a| a as f64).sum();
+    Ok(FilterOutput { points, field, stats })
+}
+
+fn validate(points: &HairPoints, params: &FilterParams) -> Result<(), FilterError> {
+    if let Some(r) = params.radius {
+        if !(r.is_finite() && r > 0.0) {
+            return Err(FilterError::InvalidRadius(r));
+        }
+    }
+    let check = |name, value: f32, ok: bool, expected| {
+        if ok { Ok(()) } else { Err(FilterError::InvalidParam { name, value, expected }) }
+    };
+    let t = params.interior_threshold;
+    check("interior_threshold", t, (0.0..=1.0).contains(&t), "a value in [0, 1]")?;
+    let t = params.volume_threshold;
+    check("volume_threshold", t, (0.0..=1.0).contains(&t), "a value in [0, 1/3]")?;
+    let t = params.thin_spacing;
+    check("thin_spacing", t, t.is_finite() && t >= 0.0, "a finite fraction of R >= 0")?;
+    let t = params.eval_spacing;
+    check("eval_spacing", t, t.is_finite() && t >= 0.0, "a finite fraction of R >= 0 (0 = exact)")?;
+    let t = params.neighbour_fraction;
+    check("neighbour_fraction", t, t > 0.0 && t <= 1.0, "a fraction in (0, 1] (1 = exact)")?;
+
+    let n = points.len();
+    let columns: [(&'static str, usize, bool); 8] = [
+        ("width", points.width.len(), true),
+        ("area", points.area.len(), false),
+        ("color", points.color.len(), true),
+        ("prim", points.prim.len(), true),
+        ("curve", points.curve.len(), true),
+        ("u", points.u.len(), true),
+        ("normal", points.normal.len(), true),
+        ("fade", points.fade.len(), true),
+    ];
+    for (column, found, may_be_empty) in columns {
+        if found != n && !(may_be_empty && found == 0) {
+            return Err(FilterError::ColumnLength { column, found, expected: n });
+        }
+    }
+    if let Some((row, &value)) = points.area.iter().enumerate().find(|(_, a)| !(a.is_finite() && **a >= 0.0)) {
+        return Err(FilterError::InvalidArea { row, value });
+    }
+    Ok(())
+}
+
+/// Local positions recentred on the bounding-box centre and divided by the
+/// largest half-extent (f64), so the cloud fits in [−1, 1]³.
+struct NormalisedFrame {
+    centre: DVec3,
+    /// Largest half-extent, scene units (1 for a cloud of coincident points).
+    scale: f64,
+    half_extent: DVec3,
+}
+
+impl NormalisedFrame {
+    fn of(points: impl Iterator<Item = Vec3>) -> Self {
+        let (mut lo, mut hi) = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
+        for p in points {
+            lo = lo.min(p.as_dvec3());
+            hi = hi.max(p.as_dvec3());
+        }
+        if !(lo.x <= hi.x) {
+            return Self { centre: DVec3::ZERO, scale: 1.0, half_extent: DVec3::ZERO };
+        }
+        let centre = (lo + hi) * 0.5;
+        let half_extent = (hi - lo) * 0.5;
+        let scale = half_extent.max_element();
+        let scale = if scale > 0.0 { scale } else { 1.0 };
+        Self { centre, scale, half_extent }
+    }
+
+    fn to_unit(&self, p: Vec3) -> Vec3 {
+        ((p.as_dvec3() - self.centre) / self.scale).as_vec3()
+    }
+
+    /// Bounding-box diagonal, scene units.
+    fn diagonal(&self) -> f64 {
+        2.0 * self.half_extent.length()
+    }
+}
+
+/// R from the cloud, scene units: see [`FilterParams::radius`].
+fn default_radius(points: &HairPoints, rows: &[u32], xs: &[Vec3], index: &PointIndex, scale: f64) -> f64 {
+    let stride = xs.len().div_ceil(DEFAULT_RADIUS_SAMPLES).max(1);
+    let k = DEFAULT_RADIUS_NEIGHBOURS.min(xs.len().saturating_sub(1));
+    let spacing = if k > 0 {
+        let sample: Vec<usize> = (0..xs.len()).step_by(stride).collect();
+        let mut d: Vec<f64> = sample
+            .par_iter()
+            .map(|&c| index.nearest_n(xs[c], k + 1).last().map_or(0.0, |&(_, d_sq)| (d_sq as f64).sqrt()))
+            .collect();
+        median(&mut d) * scale
+    } else {
+        0.0
+    };
+    let mut widths: Vec<f64> = rows
+        .iter()
+        .step_by(stride)
+        .filter_map(|&r| points.width.get(r as usize))
+        .filter(|w| w.is_finite() && **w > 0.0)
+        .map(|&w| w as f64)
+        .collect();
+    let width_floor = if widths.is_empty() { 0.0 } else { DEFAULT_RADIUS_MIN_WIDTHS * median(&mut widths) };
+    let r = spacing.max(width_floor);
+    if r > 0.0 && r.is_finite() {
+        r
+    } else {
+        1.0
+    }
+}
+
+fn median(values: &mut [f64]) -> f64 {
+    values.sort_unstable_by(f64::total_cmp);
+    values[values.len() / 2]
+}
+
+fn mean_neighbours(samples: &[Sample]) -> f64 {
+    if samples.is_empty() {
+        return 0.0;
+    }
+    samples.iter().map(|s| s.n_neighbours as f64).sum::<f64>() / samples.len() as f64
+}
+
+/// The field sums at one point (all linear in the neighbours, so they can be
+/// interpolated).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+struct Sample {
+    /// V = Σ w u.
+    v: DVec3,
+    /// W = Σ w (coincident neighbours included, with w = 1).
+    w: f64,
+    /// Σ w u uᵀ: xx, yy, zz, xy, xz, yz.
+    m: [f64; 6],
+    /// Neighbours within R (self excluded); 0 for an interpolated sample.
+    n_neighbours: u32,
+}
+
+impl Sample {
+    #[inline]
+    fn add_push(&mut self, u: DVec3, w: f64) {
+        let wu = u * w;
+        self.v += wu;
+        self.w += w;
+        self.m[0] += wu.x * u.x;
+        self.m[1] += wu.y * u.y;
+        self.m[2] += wu.z * u.z;
+        self.m[3] += wu.x * u.y;
+        self.m[4] += wu.x * u.z;
+        self.m[5] += wu.y * u.z;
+    }
+
+    fn add_scaled(&mut self, other: &Sample, k: f64) {
+        self.v += other.v * k;
+        self.w += other.w * k;
+        for (a, b) in self.m.iter_mut().zip(other.m) {
+            *a += b * k;
+        }
+    }
+
+    fn scale(&mut self, k: f64) {
+        self.v *= k;
+        self.w *= k;
+        for a in &mut self.m {
+            *a *= k;
+        }
+    }
+
+    /// V / W, zero without neighbours.
+    fn normalised_field(&self) -> Vec3 {
+        if self.w > 0.0 { (self.v / self.w).as_vec3() } else { Vec3::ZERO }
+    }
+
+    fn is_interior(&self, interior_threshold: f64, volume_threshold: f64) -> bool {
+        self.w > 0.0
+            && self.v.length() < interior_threshold * self.w
+            && smallest_direction_eigenvalue(&self.m) >= volume_threshold
+    }
+}
+
+/// Smallest eigenvalue of the symmetric matrix `m` (xx, yy, zz, xy, xz, yz)
+/// divided by its trace: 1/3 for directions all around, 0 for a line or plane;
+/// 0 for a zero matrix. Closed form (Smith 1961).
+fn smallest_direction_eigenvalue(m: &[f64; 6]) -> f64 {
+    let trace = m[0] + m[1] + m[2];
+    if !(trace > 0.0) {
+        return 0.0;
+    }
+    let [a, b, c, d, e, f] = m.map(|x| x / trace);
+    let off = d * d + e * e + f * f;
+    let q = 1.0 / 3.0;
+    if off == 0.0 {
+        return a.min(b).min(c).max(0.0);
+    }
+    let p2 = (a - q).powi(2) + (b - q).powi(2) + (c - q).powi(2) + 2.0 * off;
+    let p = (p2 / 6.0).sqrt();
+    let (ba, bb, bc, bd, be, bf) = ((a - q) / p, (b - q) / p, (c - q) / p, d / p, e / p, f / p);
+    let det = ba * (bb * bc - bf * bf) - bd * (bd * bc - bf * be) + be * (bd * bf - bb * be);
+    let phi = (det / 2.0).clamp(-1.0, 1.0).acos() / 3.0;
+    (q + 2.0 * p * (phi + 2.0 * std::f64::consts::PI / 3.0).cos()).max(0.0)
+}
+
+/// What the per-point field evaluation reads.
+struct FieldContext<'a> {
+    /// Normalised positions (compact: finite rows only).
+    xs: &'a [Vec3],
+    /// Input row of each compact point (the stable identity for hashing).
+    rows: &'a [u32],
+    index: &'a PointIndex,
+    /// 1 / R² in normalised units.
+    inv_rn_sq: f64,
+    query_radius_sq: f32,
+    fraction: f64,
+    seed: u64,
+}
+
+impl FieldContext<'_> {
+    /// The field sums at compact point `c`; `buf` is scratch space.
+    fn field_at(&self, c: u32, buf: &mut Vec<(u32, f32)>) -> Sample {
+        buf.clear();
+        let x = self.xs[c as usize];
+        self.index.within_unsorted_into(x, self.query_radius_sq, buf);
+        let x = x.as_dvec3();
+        if self.fraction >= 1.0 {
+            let mut s = Sample::default();
+            for &(j, _) in buf.iter() {
+                if j != c {
+                    self.push(&mut s, x, j);
+                }
+            }
+            return s;
+        }
+        // Pass 1: neighbours and drawn pairs per shell.
+        let row_c = self.rows[c as usize] as u64;
+        let mut n_shell = [0u32; N_SHELLS];
+        let mut n_drawn = [0u32; N_SHELLS];
+        buf.retain_mut(|(j, tag)| {
+            if *j == c {
+                return false;
+            }
+            let r_sq = (self.xs[*j as usize].as_dvec3() - x).length_squared() * self.inv_rn_sq;
+            if r_sq >= 1.0 {
+                return false;
+            }
+            let shell = ((r_sq * N_SHELLS as f64) as usize).min(N_SHELLS - 1);
+            n_shell[shell] += 1;
+            let drawn = unit_hash(self.seed, row_c, self.rows[*j as usize] as u64) < self.fraction;
+            n_drawn[shell] += drawn as u32;
+            // Reuse the distance slot as a tag: shell, and whether drawn.
+            *tag = (shell * 2 + drawn as usize) as f32;
+            true
+        });
+        // Pass 2: sum the drawn pairs per shell (all pairs of an undrawn shell).
+        let mut shells = [Sample::default(); N_SHELLS];
+        for &(j, tag) in buf.iter() {
+            let (shell, drawn) = (tag as usize / 2, tag as usize % 2 == 1);
+            if drawn || n_drawn[shell] == 0 {
+                self.push(&mut shells[shell], x, j);
+            }
+        }
+        let mut s = Sample::default();
+        for (k, shell) in shells.iter().enumerate() {
+            let used = if n_drawn[k] == 0 { n_shell[k] } else { n_drawn[k] };
+            if used > 0 {
+                s.add_scaled(shell, n_shell[k] as f64 / used as f64);
+            }
+            s.n_neighbours += n_shell[k];
+        }
+        s
+    }
+
+    /// Adds the push of compact point `j` on the point at `x`.
+    #[inline]
+    fn push(&self, s: &mut Sample, x: DVec3, j: u32) {
+        // Relative to p and in f64: exact differences of f32 positions.
+        let d = x - self.xs[j as usize].as_dvec3();
+        let len_sq = d.length_squared();
+        let w = falloff(len_sq * self.inv_rn_sq);
+        if w == 0.0 {
+            return;
+        }
+        if len_sq == 0.0 {
+            // Coincident: weight without direction.
+            s.w += w;
+        } else {
+            s.add_push(d / len_sq.sqrt(), w);
+        }
+        s.n_neighbours += 1;
+    }
+}
+
+/// Greedy merge in the order of `order` (compact indices): each point joins
+/// the nearest survivor closer than `spacing` (ties: the lower index), or
+/// becomes a survivor. Returns each listed point's survivor.
+fn greedy_merge(xs: &[Vec3], order: &[u32], spacing: f64) -> Vec<u32> {
+    let inv_cell = 1.0 / spacing;
+    let spacing_sq = spacing * spacing;
+    let cell_of = |x: Vec3| -> [i64; 3] {
+        let c = x.as_dvec3() * inv_cell;
+        [c.x.floor() as i64, c.y.floor() as i64, c.z.floor() as i64]
+    };
+    let mut grid: HashMap<[i64; 3], Vec<u32>> = HashMap::new();
+    let mut survivor = Vec::with_capacity(order.len());
+    for &c in order {
+        let x = xs[c as usize];
+        let key = cell_of(x);
+        let mut best: Option<(f64, u32)> = None;
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    let Some(cell) = grid.get(&[key[0] + dx, key[1] + dy, key[2] + dz]) else { continue };
+                    for &s in cell {
+                        let d_sq = (xs[s as usize].as_dvec3() - x.as_dvec3()).length_squared();
+                        if d_sq < spacing_sq && best.map_or(true, |b| (d_sq, s) < b) {
+                            best = Some((d_sq, s));
+                        }
+                    }
+                }
+            }
+        }
+        match best {
+            Some((_, s)) => survivor.push(s),
+            None => {
+                grid.entry(key).or_default().push(c);
+                survivor.push(c);
+            }
+        }
+    }
+    survivor
+}
+
+/// A uniform number in [0, 1) from the seed and a pair of row indices
+/// (splitmix64 finaliser).
+#[inline]
+fn unit_hash(seed: u64, a: u64, b: u64) -> f64 {
+    let h = splitmix64(seed ^ splitmix64(a.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ b));
+    (h >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+}
+
+#[inline]
+fn splitmix64(x: u64) -> u64 {
+    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Synthetic clouds for tests, benchmarks and parameter sweeps.
+pub mod synthetic {
+    use super::splitmix64;
+    use crate::types::HairPoints;
+    use glam::Vec3;
+
+    /// A seeded stream of uniform numbers in [0, 1).
+    pub struct Rng(u64);
+
+    impl Rng {
+        pub fn new(seed: u64) -> Self {
+            Self(splitmix64(seed))
+        }
+        pub fn next_f32(&mut self) -> f32 {
+            self.0 = self.0.wrapping_add(1);
+            (splitmix64(self.0) >> 40) as f32 / (1u64 << 24) as f32
+        }
+        /// Uniform in the unit ball.
+        pub fn in_ball(&mut self) -> Vec3 {
+            loop {
+                let v = Vec3::new(self.next_f32(), self.next_f32(), self.next_f32()) * 2.0 - 1.0;
+                if v.length_squared() <= 1.0 {
+                    return v;
+                }
+            }
+        }
+    }
+
+    /// A clumped groom on a head.
+    #[derive(Clone, Debug)]
+    pub struct Groom {
+        pub n_hairs: usize,
+        pub points_per_hair: usize,
+        pub n_clumps: usize,
+        pub head_radius: f32,
+        pub hair_length: f32,
+        /// Clump radius at the root; clumps narrow to 30% at the tips.
+        pub clump_radius: f32,
+        /// Hair diameter.
+        pub width: f32,
+        pub seed: u64,
+    }
+
+    impl Default for Groom {
+        /// 4000 hairs of 250 points (1,000,000 points) in 200 clumps, on a
+        /// head of radius 10.
+        fn default() -> Self {
+            Self {
+                n_hairs: 4000,
+                points_per_hair: 250,
+                n_clumps: 200,
+                head_radius: 10.0,
+                hair_length: 12.0,
+                clump_radius: 0.5,
+                width: 0.01,
+                seed: 1,
+            }
+        }
+    }
+
+    /// Hairs grow from the upper part of a sphere, outwards then falling, in
+    /// clumps that follow a shared guide; each point jittered by 2% of the
+    /// clump radius. `area` = width × point spacing; `curve` = hair index.
+    pub fn clumped_groom(g: &Groom) -> HairPoints {
+        let mut rng = Rng::new(g.seed);
+        let clumps: Vec<Vec3> = (0..g.n_clumps)
+            .map(|_| loop {
+                let d = rng.in_ball();
+                if d.y > -0.2 && d.length_squared() > 1e-4 {
+                    break d.normalize();
+                }
+            })
+            .collect();
+        let spacing = g.hair_length / (g.points_per_hair.max(2) - 1) as f32;
+        let mut out = HairPoints::default();
+        for i_hair in 0..g.n_hairs {
+            let dir = clumps[i_hair % g.n_clumps];
+            let offset = rng.in_ball() * g.clump_radius;
+            for k in 0..g.points_per_hair {
+                let s = k as f32 / (g.points_per_hair.max(2) - 1) as f32;
+                let guide = dir * (g.head_radius + 0.5 * g.hair_length * s)
+                    - Vec3::Y * (0.5 * g.hair_length * s * s);
+                let guide = guide.normalize() * guide.length().max(g.head_radius * (1.0 + 0.05 * s));
+                let p = guide + offset * (1.0 - 0.7 * s) + rng.in_ball() * (0.02 * g.clump_radius);
+                out.p.push(p);
+                out.width.push(g.width);
+                out.area.push(g.width * spacing);
+                out.color.push(Vec3::splat(0.5));
+                out.prim.push(0);
+                out.curve.push(i_hair as u32);
+                out.u.push(s);
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use super::synthetic::{clumped_groom, Groom, Rng};
+    use crate::normals::{normals, DEGENERATE_FIELD_LENGTH};
+
+    /// Area of each test point: a power of two, so sums of a few thousand are exact in f32.
+    const AREA: f32 = 1.0 / 1024.0;
+
+    fn cloud(ps: Vec<Vec3>) -> HairPoints {
+        let n = ps.len();
+        HairPoints {
+            p: ps,
+            width: vec![0.01; n],
+            area: vec![AREA; n],
+            curve: (0..n as u32).collect(),
+            ..Default::default()
+        }
+    }
+
+    fn exact(radius: f32) -> FilterParams {
+        FilterParams { radius: Some(radius), ..FilterParams::default().exact() }
+    }
+
+    fn ball(n: usize, radius: f32, seed: u64) -> Vec<Vec3> {
+        let mut rng = Rng::new(seed);
+        (0..n).map(|_| rng.in_ball() * radius).collect()
+    }
+
+    fn angle_deg(a: Vec3, b: Vec3) -> f32 {
+        a.normalize().dot(b.normalize()).clamp(-1.0, 1.0).acos().to_degrees()
+    }
+
+    fn small_groom() -> HairPoints {
+        clumped_groom(&Groom { n_hairs: 300, points_per_hair: 40, n_clumps: 30, ..Groom::default() })
+    }
+
+    #[test]
+    fn falloff_is_smooth_and_compact() {
+        assert_eq!(falloff(0.0), 1.0);
+        assert_eq!(falloff(1.0), 0.0);
+        assert_eq!(falloff(4.0), 0.0);
+        // Value and slope vanish at R: w(1 − ε) = ε³ in r².
+        assert!(falloff(1.0 - 1e-3) < 1.1e-9);
+    }
+
+    #[test]
+    fn eigenvalue_of_line_plane_and_sphere() {
+        let iso = [1.0, 1.0, 1.0, 0.0, 0.0, 0.0];
+        assert!((smallest_direction_eigenvalue(&iso) - 1.0 / 3.0).abs() < 1e-12);
+        // A line along (1, 1, 0)/√2: u uᵀ.
+        let line = [0.5, 0.5, 0.0, 0.5, 0.0, 0.0];
+        assert!(smallest_direction_eigenvalue(&line).abs() < 1e-9);
+        // A plane through x and (0, 1, 1)/√2.
+        let plane = [1.0, 0.5, 0.5, 0.0, 0.0, 0.5];
+        assert!(smallest_direction_eigenvalue(&plane).abs() < 1e-9);
+        // diag(1, 2, 3) rotated 90° about z: eigenvalues 1/6, 1/3, 1/2.
+        let m = [2.0, 1.0, 3.0, 0.0, 0.0, 0.0];
+        assert!((smallest_direction_eigenvalue(&m) - 1.0 / 6.0).abs() < 1e-12);
+        let r = [1.5, 1.5, 3.0, -0.5, 0.0, 0.0]; // diag(1, 2) rotated 45° in xy, 3 in z
+        assert!((smallest_direction_eigenvalue(&r) - 1.0 / 6.0).abs() < 1e-9);
+        assert_eq!(smallest_direction_eigenvalue(&[0.0; 6]), 0.0);
+    }
+
+    #[test]
+    fn invalid_radius_is_an_error() {
+        for r in [0.0, -1.0, f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            let err = filter(cloud(ball(10, 1.0, 1)), &exact(r)).unwrap_err();
+            assert!(matches!(err, FilterError::InvalidRadius(_)), "{r}: {err:?}");
+            assert!(err.to_string().contains("invalid filter radius"));
+        }
+    }
+
+    #[test]
+    fn invalid_params_and_columns_are_errors() {
+        let bad = [
+            FilterParams { neighbour_fraction: 0.0, ..Default::default() },
+            FilterParams { neighbour_fraction: 1.5, ..Default::default() },
+            FilterParams { eval_spacing: -0.1, ..Default::default() },
+            FilterParams { thin_spacing: f32::NAN, ..Default::default() },
+            FilterParams { interior_threshold: 2.0, ..Default::default() },
+        ];
+        for p in bad {
+            assert!(matches!(filter(cloud(ball(10, 1.0, 1)), &p), Err(FilterError::InvalidParam { .. })));
+        }
+        let mut points = cloud(ball(10, 1.0, 1));
+        points.area.pop();
+        let err = filter(points, &FilterParams::default()).unwrap_err();
+        assert_eq!(err, FilterError::ColumnLength { column: "area", found: 9, expected: 10 });
+        let mut points = cloud(ball(10, 1.0, 1));
+        points.area[4] = -1.0;
+        assert_eq!(
+            filter(points, &FilterParams::default()).unwrap_err(),
+            FilterError::InvalidArea { row: 4, value: -1.0 }
+        );
+    }
+
+    #[test]
+    fn params_from_json() {
+        let p: FilterParams = serde_json::from_str(r#"{"radius": 0.5, "seed": 3}"#).unwrap();
+        assert_eq!(p, FilterParams { radius: Some(0.5), seed: 3, ..Default::default() });
+        assert!(serde_json::from_str::<FilterParams>(r#"{"radious": 0.5}"#).is_err());
+        let p: FilterParams = serde_json::from_str("{}").unwrap();
+        assert_eq!(p, FilterParams::default());
+    }
+
+    #[test]
+    fn empty_cloud() {
+        let out = filter(HairPoints::default(), &FilterParams::default()).unwrap();
+        assert_eq!((out.stats.n_out, out.field.len()), (0, 0));
+    }
+
+    #[test]
+    fn isolated_point_is_kept_with_no_direction() {
+        let out = filter(cloud(vec![Vec3::new(3.0, 4.0, 5.0)]), &FilterParams::default()).unwrap();
+        assert_eq!(out.stats.n_out, 1);
+        assert_eq!(out.field, vec![Vec3::ZERO]);
+        assert_eq!(out.stats.radius, 0.1); // 10 widths of 0.01
+        let (n, n_degenerate) = normals(&out.field);
+        assert_eq!((n[0], n_degenerate), (crate::normals::DEGENERATE_NORMAL, 1));
+
+        // A point far from a ball of points is isolated too.
+        let mut ps = ball(2000, 1.0, 2);
+        ps.push(Vec3::new(10.0, 0.0, 0.0));
+        let out = filter(cloud(ps), &exact(0.5)).unwrap();
+        assert_eq!(*out.points.curve.last().unwrap(), 2000);
+        assert_eq!(*out.field.last().unwrap(), Vec3::ZERO);
+    }
+
+    #[test]
+    fn coincident_points_never_nan() {
+        let mut ps = vec![Vec3::new(1.0, 2.0, 3.0); 500];
+        ps.extend(ball(200, 0.3, 4).into_iter().map(|p| p + Vec3::new(1.0, 2.0, 3.0)));
+        let params = FilterParams { radius: Some(0.5), ..Default::default() };
+        let out = filter(cloud(ps.clone()), &params).unwrap();
+        assert!(out.field.iter().all(|v| v.is_finite()));
+        // The 500 coincident points merge into one survivor (row 0), with their area.
+        assert_eq!(out.points.curve[0], 0);
+        assert!(out.points.area[0] >= 500.0 * AREA);
+
+        // Only coincident points: weight without direction, not a volume: all kept.
+        let out = filter(cloud(vec![Vec3::ONE; 3]), &FilterParams { thin_spacing: 0.0, ..exact(1.0) }).unwrap();
+        assert_eq!(out.stats.n_out, 3);
+        assert!(out.field.iter().all(|&v| v == Vec3::ZERO));
+    }
+
+    #[test]
+    fn symmetric_neighbourhood_cancels() {
+        // 4000 point pairs mirrored through the centre, all within one R.
+        let half = ball(4000, 1.0, 5);
+        let mut ps = vec![Vec3::ZERO];
+        for p in &half {
+            ps.push(*p);
+            ps.push(-*p);
+        }
+        let params = FilterParams { interior_threshold: 0.0, thin_spacing: 0.0, ..exact(2.0) };
+        let out = filter(cloud(ps), &params).unwrap();
+        assert_eq!(out.points.curve[0], 0);
+        assert!((out.field[0].length() as f64) < SYMMETRIC_TOLERANCE, "{}", out.field[0].length());
+        assert!(out.stats.mean_neighbours > 7000.0);
+    }
+
+    #[test]
+    fn thousands_in_one_radius_huge_radius() {
+        let ps = ball(3000, 1.0, 6);
+        for r in [10.0, 1e30] {
+            let out = filter(cloud(ps.clone()), &FilterParams { radius: Some(r), ..Default::default() }).unwrap();
+            assert!(out.stats.warnings.iter().any(|w| w.contains("bounding-box diagonal")), "{r}");
+            assert!(out.field.iter().all(|v| v.is_finite()));
+            // Every point sees (almost) every other with w ≈ 1: each pushes away from the centroid,
+            // |V| / W ≈ |p| · 3/4 for a uniform ball, so the core is interior and the rim kept.
+            assert!(out.stats.n_interior > 0 && out.stats.n_out > 0);
+            for (p, v) in out.points.p.iter().zip(&out.field) {
+                if p.length() > 0.8 {
+                    assert!(angle_deg(*p, *v) < 20.0);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn single_strand_is_kept_and_its_inner_points_are_degenerate() {
+        let ps: Vec<Vec3> = (0..100).map(|i| Vec3::new(0.3, i as f32 * 0.05 - 2.0, 0.7)).collect();
+        let params = FilterParams { thin_spacing: 0.0, ..exact(0.5) };
+        let out = filter(cloud(ps), &params).unwrap();
+        assert_eq!(out.stats.n_out, 100, "a strand is a line, not a volume");
+        let (n, n_degenerate) = normals(&out.field);
+        // Points more than R from both ends see a symmetric neighbourhood.
+        assert_eq!(n_degenerate, 100 - 2 * 10);
+        for i in 10..90 {
+            assert!(out.field[i].length() < DEGENERATE_FIELD_LENGTH);
+        }
+        assert!(n[0].dot(-Vec3::Y) > 0.999 && n[99].dot(Vec3::Y) > 0.999);
+        // With the plain |V| test (volume_threshold 0) the strand's inside is dropped.
+        let plain = FilterParams { volume_threshold: 0.0, ..params };
+        let ps: Vec<Vec3> = (0..100).map(|i| Vec3::new(0.3, i as f32 * 0.05 - 2.0, 0.7)).collect();
+        assert!(filter(cloud(ps), &plain).unwrap().stats.n_out < 40);
+    }
+
+    #[test]
+    fn uniform_ball_keeps_a_shell_with_outward_normals() {
+        // ~120 neighbours per point within R = 1.
+        let radius = 4.0;
+        let out = filter(cloud(ball(8000, radius, 7)), &exact(1.0)).unwrap();
+        let s = &out.stats;
+        assert!(s.n_interior > 3000, "{s:?}");
+        let mut angle_sum = 0.0;
+        for (p, v) in out.points.p.iter().zip(&out.field) {
+            assert!(p.length() > radius - 1.0, "kept point {p} deeper than R");
+            angle_sum += angle_deg(*p, *v);
+        }
+        let mean = angle_sum / out.points.len() as f32;
+        assert!(mean < 12.0, "mean angle to the outward normal {mean}°");
+        // The area of the interior points is dropped, not moved; the rest is kept exactly.
+        assert!(s.area_interior > 0.0);
+        assert_eq!(s.area_out, s.area_in - s.area_interior);
+    }
+
+    #[test]
+    fn uniform_slab_keeps_its_faces() {
+        let mut rng = Rng::new(8);
+        let ps: Vec<Vec3> = (0..9000)
+            .map(|_| (Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()) * 2.0 - 1.0) * Vec3::new(5.0, 5.0, 2.0))
+            .collect();
+        let out = filter(cloud(ps), &exact(1.0)).unwrap();
+        let mut angles = Vec::new();
+        for (p, v) in out.points.p.iter().zip(&out.field) {
+            if p.x.abs() < 3.5 && p.y.abs() < 3.5 {
+                assert!(p.z.abs() > 1.0, "kept point {p} deeper than R below a face");
+                angles.push(angle_deg(Vec3::Z * p.z.signum(), *v));
+            }
+        }
+        let mean = angles.iter().sum::<f32>() / angles.len() as f32;
+        assert!(angles.len() > 300 && mean < 12.0, "{} points, mean angle {mean}°", angles.len());
+    }
+
+    #[test]
+    fn thinning_moves_area_exactly() {
+        let points = cloud(ball(3000, 2.0, 9));
+        let params = FilterParams { thin_spacing: 0.3, ..exact(1.0) };
+        let out = filter(points.clone(), &params).unwrap();
+        let s = &out.stats;
+        assert!(s.n_thinned > 100, "{s:?}");
+        assert_eq!(s.n_in, s.n_interior + s.n_thinned + s.n_out);
+        assert_eq!(s.area_out, s.area_in - s.area_interior);
+        assert_eq!(s.area_out, (s.n_thinned + s.n_out) as f64 * AREA as f64);
+        // Survivors are at least thin_spacing · R apart.
+        let index = PointIndex::new(&out.points.p);
+        for p in &out.points.p {
+            assert_eq!(index.within(*p, 0.3 * 0.3 * 0.999).len(), 1);
+        }
+        // Without thinning, the same points are kept or dropped.
+        let unthinned = filter(points, &FilterParams { thin_spacing: 0.0, ..params }).unwrap();
+        assert_eq!(unthinned.stats.n_out, s.n_out + s.n_thinned);
+    }
+
+    #[test]
+    fn offset_and_scale_give_the_same_result() {
+        // Coordinates on a 1/64 grid: exact in f32 at 1e5 + x too.
+        let ps: Vec<Vec3> = small_groom().p.iter().map(|p| (*p * 64.0).round() / 64.0).collect();
+        let params = FilterParams { radius: Some(1.0), ..Default::default() };
+        let base = filter(cloud(ps.clone()), &params).unwrap();
+        assert!(base.stats.n_interior > 0 && base.stats.n_out > 0);
+
+        let offset = Vec3::splat(1e5);
+        let shifted = filter(cloud(ps.iter().map(|p| *p + offset).collect()), &params).unwrap();
+        assert_eq!(shifted.points.curve, base.points.curve);
+        assert_eq!(shifted.field, base.field);
+        assert_eq!(shifted.points.area, base.points.area);
+
+        let scale = 1e-4;
+        let scaled_params = FilterParams { radius: Some(scale), ..params };
+        let scaled = filter(cloud(ps.iter().map(|p| *p * scale).collect()), &scaled_params).unwrap();
+        // Decisions may differ only for points within rounding of a threshold.
+        let base_rows: std::collections::HashSet<u32> = base.points.curve.iter().copied().collect();
+        let same = scaled.points.curve.iter().filter(|c| base_rows.contains(c)).count();
+        let differ = base.points.len() + scaled.points.len() - 2 * same;
+        assert!(differ * 1000 <= base.points.len(), "{differ} of {} decisions differ", base.points.len());
+        let base_field: HashMap<u32, Vec3> = base.points.curve.iter().copied().zip(base.field.iter().copied()).collect();
+        for (c, v) in scaled.points.curve.iter().zip(&scaled.field) {
+            if let Some(b) = base_field.get(c) {
+                assert!((*v - *b).length() < 1e-4, "row {c}: {v} vs {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn non_finite_rows_are_dropped_and_change_nothing_else() {
+        let base_points = cloud(ball(2000, 2.0, 10));
+        let mut points = base_points.clone();
+        for (k, bad) in [Vec3::NAN, Vec3::new(0.0, f32::INFINITY, 0.0), Vec3::splat(f32::NEG_INFINITY)].into_iter().enumerate() {
+            points.p.insert(k * 500, bad);
+            points.width.insert(k * 500, 0.01);
+            points.area.insert(k * 500, 0.5);
+            points.curve.insert(k * 500, u32::MAX);
+        }
+        for params in [exact(1.0), FilterParams { radius: None, ..FilterParams::default().exact() }] {
+            let with_nan = filter(points.clone(), &params).unwrap();
+            let base = filter(base_points.clone(), &params).unwrap();
+            assert_eq!(with_nan.stats.n_non_finite, 3);
+            assert_eq!(with_nan.stats.area_non_finite, 1.5);
+            assert_eq!(with_nan.points.curve, base.points.curve);
+            assert_eq!(with_nan.field, base.field);
+            assert!(with_nan.points.p.iter().all(|p| p.is_finite()));
+        }
+    }
+
+    #[test]
+    fn smaller_radius_keeps_more_of_a_clumped_groom() {
+        // Figure 3 of the poster.
+        let groom = small_groom();
+        let mut kept = Vec::new();
+        for r in [0.4, 1.0, 3.0] {
+            let params = FilterParams { radius: Some(r), thin_spacing: 0.0, ..Default::default() };
+            kept.push(filter(groom.clone(), &params).unwrap().stats.n_out);
+        }
+        assert!(kept[0] > kept[1] && kept[1] > kept[2], "{kept:?}");
+    }
+
+    #[test]
+    fn default_radius_on_a_groom() {
+        let out = filter(small_groom(), &FilterParams::default()).unwrap();
+        let s = &out.stats;
+        assert!(s.radius_is_default);
+        assert!(s.radius > 0.1 && s.radius < 2.0, "{s:?}");
+        assert!(s.n_interior > 0 && s.n_out > 0, "{s:?}");
+    }
+
+    #[test]
+    fn thread_count_does_not_change_the_output() {
+        let groom = small_groom();
+        let run = |threads: usize, params: &FilterParams| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| filter(groom.clone(), params).unwrap())
+        };
+        for params in [FilterParams::default(), FilterParams::default().exact()] {
+            let one = run(1, &params);
+            let two = run(2, &params);
+            assert!(one.stats.n_out > 0);
+            assert_eq!(one, two);
+        }
+    }
+
+    #[test]
+    fn speed_ups_off_are_exact() {
+        let groom = small_groom();
+        let params = FilterParams { radius: Some(1.0), ..FilterParams::default() };
+        let exact = filter(groom.clone(), &params.exact()).unwrap();
+        assert_eq!(exact.stats.n_evaluated, groom.len());
+        // An eval spacing below every point distance evaluates every point: the
+        // interpolation path must hand back the exact samples.
+        let tiny = FilterParams { eval_spacing: 1e-7, ..params.exact() };
+        let out = filter(groom.clone(), &tiny).unwrap();
+        assert_eq!(out.stats.n_evaluated, groom.len());
+        assert_eq!((out.points, out.field), (exact.points.clone(), exact.field.clone()));
+        // With the speed-ups on, fewer points are evaluated and normals stay close.
+        let fast = filter(groom, &params).unwrap();
+        assert!(fast.stats.n_evaluated * 3 < exact.stats.n_evaluated, "{:?}", fast.stats);
+        let exact_field: HashMap<(u32, u32), Vec3> = exact
+            .points.curve.iter().zip(&exact.points.u).map(|(c, u)| (*c, u.to_bits()))
+            .zip(exact.field.iter().copied()).collect();
+        let mut angles = Vec::new();
+        for ((c, u), v) in fast.points.curve.iter().zip(&fast.points.u).zip(&fast.field) {
+            if let Some(e) = exact_field.get(&(*c, u.to_bits())) {
+                angles.push(angle_deg(*e, *v));
+            }
+        }
+        let mean = angles.iter().sum::<f32>() / angles.len() as f32;
+        assert!(mean < 10.0, "mean normal angle {mean}°");
+    }
+
+    #[test]
+    fn neighbour_sampling_is_unbiased_in_weight() {
+        // Per-shell reweighting keeps W close to the exact W.
+        let points = cloud(ball(6000, 2.0, 11));
+        let base = FilterParams { interior_threshold: 0.0, thin_spacing: 0.0, ..exact(1.0) };
+        let e = filter(points.clone(), &base).unwrap();
+        let h = filter(points, &FilterParams { neighbour_fraction: 0.3, ..base }).unwrap();
+        assert_eq!(e.stats.n_out, h.stats.n_out);
+        let mean_len = |f: &[Vec3]| f.iter().map(|v| v.length()).sum::<f32>() / f.len() as f32;
+        let mean_angle = e.field.iter().zip(&h.field).map(|(a, b)| angle_deg(*a, *b)).sum::<f32>() / e.field.len() as f32;
+        assert!((mean_len(&e.field) - mean_len(&h.field)).abs() < 0.05);
+        assert!(mean_angle < 20.0, "{mean_angle}");
+        assert_ne!(e.field, h.field);
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+        #[test]
+        fn random_clouds_never_give_nan_normals(
+            coords in proptest::collection::vec((-3i32..3, -3i32..3, -3i32..3, 0u8..4), 1..80),
+            radius in 0.05f32..5.0,
+            eval_spacing in proptest::prop_oneof![proptest::strategy::Just(0.0f32), 0.1f32..1.0],
+            neighbour_fraction in 0.1f32..=1.0,
+            thin_spacing in 0.0f32..0.5,
+        ) {
+            // Small integer lattice with repeats: coincident and collinear points are common.
+            let ps: Vec<Vec3> = coords.iter().map(|&(x, y, z, s)| Vec3::new(x as f32, y as f32, z as f32) * (0.25 * s as f32 + 0.1)).collect();
+            let params = FilterParams { radius: Some(radius), eval_spacing, neighbour_fraction, thin_spacing, ..Default::default() };
+            let out = filter(cloud(ps), &params).unwrap();
+            let (n, _) = normals(&out.field);
+            proptest::prop_assert_eq!(n.len(), out.points.len());
+            for n in n {
+                proptest::prop_assert!(n.is_finite() && (n.length() - 1.0).abs() < 1e-5);
+            }
+            proptest::prop_assert!(out.field.iter().all(|v| v.is_finite() && v.length() <= 1.0 + 1e-5));
+        }
+    }
+}

@@ -18,14 +18,25 @@
 //!
 //! ## The falloff
 //!
-//! w(r) = (1 − r²)³ for r < 1, 0 beyond ([`falloff`]): the Wyvills' "soft
-//! object" kernel (Wyvill, McPheeters & Wyvill 1986), the compact member of the
-//! family Blinn (1982) started with his exponential "blobs". Chosen because it
-//! is exactly zero at R with zero first and second derivatives (points entering
-//! or leaving the neighbourhood between frames change V continuously, so the
-//! normals do not flicker), it is a polynomial in r² (no transcendental per
-//! pair), and it weights near neighbours most, which is what makes V a low-pass
-//! filter with feature size R.
+//! w(r) = r (1 − r²)² for r = |p − q| / R < 1, 0 beyond ([`falloff`]). It is
+//! the slope of the Wyvills' "soft object" kernel K(r) = (1 − r²)³ (Wyvill,
+//! McPheeters & Wyvill 1986; [`soft_object`]), the compact member of the blob
+//! family Blinn (1982) started with exponentials. So V = −(R/6) ∇ Σ K: the
+//! pushes add up to the outward gradient of a smooth density, and V points
+//! along the normal of Blinn's blobby surface through p. Chosen over using
+//! K itself as the push strength because:
+//! - the push vector (p − q)/R · (1 − r²)² is smooth in p, also at q (K as a
+//!   strength pushes with full force from an infinitesimal distance, in a
+//!   direction that flips as p passes q). V is then a true low-pass filter of
+//!   the points, which the `eval_spacing` interpolation relies on, and the
+//!   nearest neighbours along a strand, which say nothing about the volume,
+//!   weigh least; with K as the strength the measured normals of the
+//!   interpolated field were off by 30°–70° on a clumped groom;
+//! - it vanishes at R with zero slope (points entering or leaving the
+//!   neighbourhood between frames change V continuously: no flicker);
+//! - a coincident point pushes with w(0) = 0: no direction, no NaN;
+//! - noise: in a uniform random cloud of N neighbours the rms |V| / W is
+//!   ≈ 1.28 / √N, against 1.71 / √N with K as the strength.
 //!
 //! ## Strands and sheets are never interior
 //!
@@ -87,10 +98,11 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::fmt;
+use std::hash::{BuildHasherDefault, Hasher};
 
 /// Neighbour count the default radius aims at: the median distance to the
 /// 128th nearest neighbour. The interior test's noise on |V| / W in a uniform
-/// random cloud is about 1.7 / √(neighbours), ≈ 0.15 here, so 128 keeps noise
+/// random cloud is about 1.28 / √(neighbours), ≈ 0.11 here, so 128 keeps noise
 /// well under the default `interior_threshold`.
 pub const DEFAULT_RADIUS_NEIGHBOURS: usize = 128;
 
@@ -131,7 +143,8 @@ pub struct FilterParams {
     /// across this gives R ≈ 0.3–1, about the size of a clump.
     /// Must be finite and > 0. A radius larger than the cloud is allowed but
     /// makes every point a neighbour of every other: cost grows as n², and
-    /// the stats carry a warning.
+    /// the stats carry a warning; `thin_spacing` and `eval_spacing` are then
+    /// fractions of the cloud's largest extent instead of R.
     pub radius: Option<f32>,
     /// |V| / W below which a point is interior (dimensionless, in [0, 1];
     /// default 0.3). At a flat surface of a uniform volume |V| / W ≈ 0.5,
@@ -255,10 +268,24 @@ impl fmt::Display for FilterError {
 
 impl std::error::Error for FilterError {}
 
-/// The falloff w(r) = (1 − r²)³ for r² < 1, else 0, of a squared relative
-/// distance `r_sq` = |p − q|² / R².
+/// The push strength w(r) = r (1 − r²)² for r < 1, else 0, of a squared
+/// relative distance `r_sq` = r² = |p − q|² / R²: the slope of the soft-object
+/// kernel [`soft_object`] (up to the constant 6 / R).
 #[inline]
 pub fn falloff(r_sq: f64) -> f64 {
+    if r_sq < 1.0 {
+        let t = 1.0 - r_sq;
+        r_sq.sqrt() * t * t
+    } else {
+        0.0
+    }
+}
+
+/// The Wyvills' soft-object kernel K(r) = (1 − r²)³ for r < 1, else 0, of a
+/// squared relative distance `r_sq` = r². Also the interpolation kernel of the
+/// `eval_spacing` speed-up.
+#[inline]
+pub fn soft_object(r_sq: f64) -> f64 {
     if r_sq < 1.0 {
         let t = 1.0 - r_sq;
         t * t * t
@@ -330,28 +357,38 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         ));
     }
 
-    let ctx = FieldContext {
+    let t0 = std::time::Instant::now();
+    let mut ctx = FieldContext {
         xs: &xs,
         rows: &rows,
         index: &index,
+        inv_rn: 1.0 / rn,
         inv_rn_sq: 1.0 / (rn * rn),
+        gradients: false,
         query_radius_sq: (rn.min(QUERY_RADIUS_CAP).powi(2) * (1.0 + 1e-5)) as f32,
         fraction: params.neighbour_fraction as f64,
         seed: params.seed,
     };
 
+    // Spacings are fractions of R, but of at most the cloud's largest extent
+    // (2 in normalised units): with a huge R the field still varies across
+    // the cloud, and one evaluated point would otherwise stand for all.
+    let spacing_unit = rn.min(2.0);
     // The field: exact on the evaluated subset, interpolated elsewhere.
-    let eval_spacing = params.eval_spacing as f64 * rn;
+    let eval_spacing = params.eval_spacing as f64 * spacing_unit;
     let samples: Vec<Sample> = if params.eval_spacing > 0.0 && xs.len() > 1 {
         let all: Vec<u32> = (0..xs.len() as u32).collect();
         let survivor = greedy_merge(&xs, &all, eval_spacing);
         let evaluated: Vec<u32> =
             all.iter().copied().filter(|&c| survivor[c as usize] == c).collect();
+        ctx.gradients = true;
+        let ctx = &ctx;
         let evaluated_samples: Vec<Sample> = evaluated
             .par_iter()
             .map_init(Vec::new, |buf, &c| ctx.field_at(c, buf))
             .collect();
         stats.n_evaluated = evaluated.len();
+        if std::env::var_os("HAIRGI_FILTER_TIMING").is_some() { eprintln!("greedy+eval {:?}", t0.elapsed()); }
         stats.mean_neighbours = mean_neighbours(&evaluated_samples);
         let mut slot = vec![u32::MAX; xs.len()];
         for (k, &c) in evaluated.iter().enumerate() {
@@ -375,21 +412,24 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
                 let mut sum = Sample::default();
                 let mut total = 0.0;
                 for &(k, _) in buf.iter() {
-                    let kernel = falloff((evaluated_xs[k as usize].as_dvec3() - x).length_squared() * inv_reach_sq);
+                    let dx = x - evaluated_xs[k as usize].as_dvec3();
+                    let kernel = soft_object(dx.length_squared() * inv_reach_sq);
                     if kernel > 0.0 {
-                        sum.add_scaled(&evaluated_samples[k as usize], kernel);
+                        sum.add_scaled(&evaluated_samples[k as usize].extrapolated(dx), kernel);
                         total += kernel;
                     }
                 }
                 if total > 0.0 {
                     sum.scale(1.0 / total);
-                    sum.n_neighbours = 0;
+                    sum.w = sum.w.max(0.0);
                     sum
                 } else {
                     // Cannot happen for a greedy cover (an evaluated point is
                     // always closer than the spacing); evaluate to be safe.
                     let mut inner = Vec::new();
-                    ctx.field_at(c, &mut inner)
+                    let mut s = ctx.field_at(c, &mut inner);
+                    (s.jv, s.gw) = ([0.0; 6], DVec3::ZERO);
+                    s
                 }
             })
             .collect()
@@ -402,6 +442,7 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         stats.mean_neighbours = mean_neighbours(&samples);
         samples
     };
+    if std::env::var_os("HAIRGI_FILTER_TIMING").is_some() { eprintln!("field {:?}", t0.elapsed()); }
     if stats.n_evaluated > 0 && stats.mean_neighbours < FEW_NEIGHBOURS {
         stats.warnings.push(format!(
             "only {:.1} neighbours per point within the filter radius {radius}: the interior test \
@@ -426,7 +467,7 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     // Thinning of the surface points, area moved to the survivors.
     let surface: Vec<u32> = (0..xs.len() as u32).filter(|&c| !interior[c as usize]).collect();
     let survivor = if params.thin_spacing > 0.0 {
-        greedy_merge(&xs, &surface, params.thin_spacing as f64 * rn)
+        greedy_merge(&xs, &surface, params.thin_spacing as f64 * spacing_unit)
     } else {
         surface.clone()
     };
@@ -577,10 +618,15 @@ fn mean_neighbours(samples: &[Sample]) -> f64 {
 struct Sample {
     /// V = Σ w u.
     v: DVec3,
-    /// W = Σ w (coincident neighbours included, with w = 1).
+    /// W = Σ w.
     w: f64,
     /// Σ w u uᵀ: xx, yy, zz, xy, xz, yz.
     m: [f64; 6],
+    /// ∂V/∂p (symmetric: V is a gradient), xx, yy, zz, xy, xz, yz, per
+    /// normalised unit; only with `FieldContext::gradients`.
+    jv: [f64; 6],
+    /// ∂W/∂p; only with `FieldContext::gradients`.
+    gw: DVec3,
     /// Neighbours within R (self excluded); 0 for an interpolated sample.
     n_neighbours: u32,
 }
@@ -602,7 +648,11 @@ impl Sample {
     fn add_scaled(&mut self, other: &Sample, k: f64) {
         self.v += other.v * k;
         self.w += other.w * k;
+        self.gw += other.gw * k;
         for (a, b) in self.m.iter_mut().zip(other.m) {
+            *a += b * k;
+        }
+        for (a, b) in self.jv.iter_mut().zip(other.jv) {
             *a += b * k;
         }
     }
@@ -610,14 +660,34 @@ impl Sample {
     fn scale(&mut self, k: f64) {
         self.v *= k;
         self.w *= k;
-        for a in &mut self.m {
+        self.gw *= k;
+        for a in self.m.iter_mut().chain(self.jv.iter_mut()) {
             *a *= k;
         }
     }
 
-    /// V / W, zero without neighbours.
+    /// First-order Taylor estimate of V and W at an offset `dx` (normalised
+    /// units) from this sample's point; M is carried over unchanged.
+    fn extrapolated(&self, dx: DVec3) -> Sample {
+        let j = &self.jv;
+        let jdx = DVec3::new(
+            j[0] * dx.x + j[3] * dx.y + j[4] * dx.z,
+            j[3] * dx.x + j[1] * dx.y + j[5] * dx.z,
+            j[4] * dx.x + j[5] * dx.y + j[2] * dx.z,
+        );
+        Sample { v: self.v + jdx, w: self.w + self.gw.dot(dx), m: self.m, ..Default::default() }
+    }
+
+    /// V / W, of length at most 1 (an extrapolated W may fall short of |V|);
+    /// zero without neighbours.
     fn normalised_field(&self) -> Vec3 {
-        if self.w > 0.0 { (self.v / self.w).as_vec3() } else { Vec3::ZERO }
+        if self.w > 0.0 {
+            let f = self.v / self.w;
+            let len = f.length();
+            (if len > 1.0 { f / len } else { f }).as_vec3()
+        } else {
+            Vec3::ZERO
+        }
     }
 
     fn is_interior(&self, interior_threshold: f64, volume_threshold: f64) -> bool {
@@ -656,8 +726,11 @@ struct FieldContext<'a> {
     /// Input row of each compact point (the stable identity for hashing).
     rows: &'a [u32],
     index: &'a PointIndex,
-    /// 1 / R² in normalised units.
+    /// 1 / R and 1 / R² in normalised units.
+    inv_rn: f64,
     inv_rn_sq: f64,
+    /// Also sum the field's derivatives (for interpolation).
+    gradients: bool,
     query_radius_sq: f32,
     fraction: f64,
     seed: u64,
@@ -679,32 +752,40 @@ impl FieldContext<'_> {
             }
             return s;
         }
-        // Pass 1: neighbours and drawn pairs per shell.
-        let row_c = self.rows[c as usize] as u64;
+        // One pass: count neighbours per shell, sum the drawn pairs per shell.
+        let row_c = (self.rows[c as usize] as u64) << 32;
         let mut n_shell = [0u32; N_SHELLS];
         let mut n_drawn = [0u32; N_SHELLS];
-        buf.retain_mut(|(j, tag)| {
-            if *j == c {
-                return false;
+        let mut shells = [Sample::default(); N_SHELLS];
+        for &(j, _) in buf.iter() {
+            if j == c {
+                continue;
             }
-            let r_sq = (self.xs[*j as usize].as_dvec3() - x).length_squared() * self.inv_rn_sq;
+            let r_sq = (self.xs[j as usize].as_dvec3() - x).length_squared() * self.inv_rn_sq;
             if r_sq >= 1.0 {
-                return false;
+                continue;
             }
             let shell = ((r_sq * N_SHELLS as f64) as usize).min(N_SHELLS - 1);
             n_shell[shell] += 1;
-            let drawn = unit_hash(self.seed, row_c, self.rows[*j as usize] as u64) < self.fraction;
-            n_drawn[shell] += drawn as u32;
-            // Reuse the distance slot as a tag: shell, and whether drawn.
-            *tag = (shell * 2 + drawn as usize) as f32;
-            true
-        });
-        // Pass 2: sum the drawn pairs per shell (all pairs of an undrawn shell).
-        let mut shells = [Sample::default(); N_SHELLS];
-        for &(j, tag) in buf.iter() {
-            let (shell, drawn) = (tag as usize / 2, tag as usize % 2 == 1);
-            if drawn || n_drawn[shell] == 0 {
+            if unit_hash(self.seed, row_c | self.rows[j as usize] as u64) < self.fraction {
+                n_drawn[shell] += 1;
                 self.push(&mut shells[shell], x, j);
+            }
+        }
+        // A shell where no pair was drawn is summed in full (rare: a second pass).
+        if (0..N_SHELLS).any(|k| n_drawn[k] == 0 && n_shell[k] > 0) {
+            for &(j, _) in buf.iter() {
+                if j == c {
+                    continue;
+                }
+                let r_sq = (self.xs[j as usize].as_dvec3() - x).length_squared() * self.inv_rn_sq;
+                if r_sq >= 1.0 {
+                    continue;
+                }
+                let shell = ((r_sq * N_SHELLS as f64) as usize).min(N_SHELLS - 1);
+                if n_drawn[shell] == 0 {
+                    self.push(&mut shells[shell], x, j);
+                }
             }
         }
         let mut s = Sample::default();
@@ -724,17 +805,31 @@ impl FieldContext<'_> {
         // Relative to p and in f64: exact differences of f32 positions.
         let d = x - self.xs[j as usize].as_dvec3();
         let len_sq = d.length_squared();
-        let w = falloff(len_sq * self.inv_rn_sq);
-        if w == 0.0 {
+        let r_sq = len_sq * self.inv_rn_sq;
+        if r_sq >= 1.0 {
             return;
         }
-        if len_sq == 0.0 {
-            // Coincident: weight without direction.
-            s.w += w;
-        } else {
-            s.add_push(d / len_sq.sqrt(), w);
-        }
         s.n_neighbours += 1;
+        // Coincident (r = 0): w = 0, no direction.
+        if len_sq == 0.0 {
+            return;
+        }
+        let t = 1.0 - r_sq;
+        let r = r_sq.sqrt();
+        let u = d / len_sq.sqrt();
+        s.add_push(u, r * t * t);
+        if self.gradients {
+            // push = d/R (1 − r²)²: ∂/∂p = [(1 − r²)² I − 4 (1 − r²) d dᵀ / R²] / R.
+            let (a, b) = (t * t * self.inv_rn, 4.0 * t * self.inv_rn_sq * self.inv_rn);
+            s.jv[0] += a - b * d.x * d.x;
+            s.jv[1] += a - b * d.y * d.y;
+            s.jv[2] += a - b * d.z * d.z;
+            s.jv[3] -= b * d.x * d.y;
+            s.jv[4] -= b * d.x * d.z;
+            s.jv[5] -= b * d.y * d.z;
+            // w = r (1 − r²)²: ∂w/∂p = (1 − r²)(1 − 5r²) u / R.
+            s.gw += u * (t * (1.0 - 5.0 * r_sq) * self.inv_rn);
+        }
     }
 }
 
@@ -748,7 +843,7 @@ fn greedy_merge(xs: &[Vec3], order: &[u32], spacing: f64) -> Vec<u32> {
         let c = x.as_dvec3() * inv_cell;
         [c.x.floor() as i64, c.y.floor() as i64, c.z.floor() as i64]
     };
-    let mut grid: HashMap<[i64; 3], Vec<u32>> = HashMap::new();
+    let mut grid: HashMap<[i64; 3], Vec<u32>, BuildHasherDefault<CellHasher>> = HashMap::default();
     let mut survivor = Vec::with_capacity(order.len());
     for &c in order {
         let x = xs[c as usize];
@@ -778,11 +873,35 @@ fn greedy_merge(xs: &[Vec3], order: &[u32], spacing: f64) -> Vec<u32> {
     survivor
 }
 
-/// A uniform number in [0, 1) from the seed and a pair of row indices
-/// (splitmix64 finaliser).
+/// A fast hasher for integer grid cells (multiply-rotate; no DoS concern here).
+#[derive(Default)]
+struct CellHasher(u64);
+
+impl Hasher for CellHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(b as u64);
+        }
+    }
+    fn write_usize(&mut self, i: usize) {
+        self.write_u64(i as u64);
+    }
+    fn write_i64(&mut self, i: i64) {
+        self.write_u64(i as u64);
+    }
+    fn write_u64(&mut self, i: u64) {
+        self.0 = (self.0.rotate_left(21) ^ i).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    }
+}
+
+/// A uniform number in [0, 1) from the seed and a pair of row indices packed
+/// as `row_p << 32 | row_q` (splitmix64).
 #[inline]
-fn unit_hash(seed: u64, a: u64, b: u64) -> f64 {
-    let h = splitmix64(seed ^ splitmix64(a.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ b));
+fn unit_hash(seed: u64, pair: u64) -> f64 {
+    let h = splitmix64(pair ^ seed.wrapping_mul(0xD1B5_4A32_D192_ED03));
     (h >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
 }
 
@@ -847,7 +966,7 @@ pub mod synthetic {
                 n_clumps: 200,
                 head_radius: 10.0,
                 hair_length: 12.0,
-                clump_radius: 0.5,
+                clump_radius: 1.0,
                 width: 0.01,
                 seed: 1,
             }
@@ -930,11 +1049,19 @@ mod tests {
 
     #[test]
     fn falloff_is_smooth_and_compact() {
-        assert_eq!(falloff(0.0), 1.0);
+        assert_eq!(falloff(0.0), 0.0);
         assert_eq!(falloff(1.0), 0.0);
         assert_eq!(falloff(4.0), 0.0);
-        // Value and slope vanish at R: w(1 − ε) = ε³ in r².
-        assert!(falloff(1.0 - 1e-3) < 1.1e-9);
+        // Peak at r² = 1/5; value and slope vanish at R: w ≈ ε² for r² = 1 − ε.
+        let peak = falloff(0.2);
+        assert!(falloff(0.19) < peak && falloff(0.21) < peak);
+        assert!(falloff(1.0 - 1e-3) < 1.1e-6);
+        assert_eq!(soft_object(0.0), 1.0);
+        assert_eq!(soft_object(1.0), 0.0);
+        // w is the slope of the soft-object kernel: −dK/dr = 6 r (1 − r²)².
+        let (r, h) = (0.6f64, 1e-6);
+        let slope = (soft_object((r - h).powi(2)) - soft_object((r + h).powi(2))) / (2.0 * h);
+        assert!((slope - 6.0 * falloff(r * r)).abs() < 1e-6);
     }
 
     #[test]

@@ -1,0 +1,29 @@
+//! Filter stage: exact vs the default speed-ups, by cloud size and radius.
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+use hairgi::filter::synthetic::{clumped_groom, Groom};
+use hairgi::filter::{filter, FilterParams};
+
+fn bench_filter(c: &mut Criterion) {
+    let mut group = c.benchmark_group("filter");
+    group.sample_size(10);
+    for n_points in [25_000usize, 100_000] {
+        let groom = Groom::default();
+        let points = clumped_groom(&Groom { n_hairs: n_points / groom.points_per_hair, ..groom });
+        for radius in [0.25f32, 0.5] {
+            for (mode, params) in [
+                ("exact", FilterParams { radius: Some(radius), ..FilterParams::default().exact() }),
+                ("default", FilterParams { radius: Some(radius), ..FilterParams::default() }),
+            ] {
+                let id = BenchmarkId::new(mode, format!("n{n_points}_r{radius}"));
+                group.bench_with_input(id, &params, |b, params| {
+                    b.iter(|| filter(points.clone(), params).unwrap())
+                });
+            }
+        }
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_filter);
+criterion_main!(benches);

@@ -64,9 +64,14 @@
 //! - `eval_spacing` (fraction of R, 0 = exact): V is computed only on a subset
 //!   of points at least `eval_spacing · R` apart (greedy in row order), and
 //!   interpolated for the others from the evaluated points within
-//!   `1.5 · eval_spacing · R` with the same (1 − r²)³ kernel (every point has
-//!   an evaluated point closer than `eval_spacing · R`, so the weights never all
-//!   vanish).
+//!   `1.5 · eval_spacing · R`, weighted by the (1 − r²)³ kernel (every point
+//!   has an evaluated point closer than `eval_spacing · R`, so the weights never
+//!   all vanish). Each evaluated point also sums the field's derivatives
+//!   (∂V/∂p, ∂W/∂p, in closed form), and contributes its first-order Taylor
+//!   estimate at the target, not its bare value: the error is then second
+//!   order in the spacing (a plain weighted average of values was off by 6° at
+//!   spacing R/4, against 1° for this; `docs/filter.md`). The second moment M
+//!   is averaged plainly.
 //! - `neighbour_fraction` (1 = exact): neighbours are grouped into
 //!   [`N_SHELLS`] distance shells (equal steps in r²); in each shell a pair
 //!   (p, q) is used when a seeded hash of the two row indices falls below the
@@ -101,10 +106,13 @@ use std::fmt;
 use std::hash::{BuildHasherDefault, Hasher};
 
 /// Neighbour count the default radius aims at: the median distance to the
-/// 128th nearest neighbour. The interior test's noise on |V| / W in a uniform
-/// random cloud is about 1.28 / √(neighbours), ≈ 0.11 here, so 128 keeps noise
-/// well under the default `interior_threshold`.
-pub const DEFAULT_RADIUS_NEIGHBOURS: usize = 128;
+/// 1024th nearest neighbour. The poster averages "amongst thousands of
+/// points"; with ~1000 the interior test's noise on |V| / W in a uniform random
+/// cloud (≈ 1.28 / √N) is 0.04, far under the default `interior_threshold`,
+/// and the field is smooth enough for the `eval_spacing` speed-up (with ~130
+/// neighbours the field follows single strands and the speed-ups do not pay;
+/// see `docs/filter.md`).
+pub const DEFAULT_RADIUS_NEIGHBOURS: usize = 1024;
 
 /// The default radius is at least this many median hair widths: features
 /// thinner than a few strands are not features.
@@ -136,11 +144,12 @@ const FEW_NEIGHBOURS: f64 = 20.0;
 pub struct FilterParams {
     /// Radius R of each point's field, scene units: the smallest hair feature
     /// to keep (poster, figure 3: smaller R keeps more detail). `None`
-    /// (default): the larger of the median distance to the 128th nearest
+    /// (default): the larger of the median distance to the 1024th nearest
     /// neighbour ([`DEFAULT_RADIUS_NEIGHBOURS`]) and 10 median hair widths
     /// ([`DEFAULT_RADIUS_MIN_WIDTHS`]); 1 scene unit for a cloud of one point
-    /// without width. For a groom of a few thousand hairs on a head 20 units
-    /// across this gives R ≈ 0.3–1, about the size of a clump.
+    /// without width. On the synthetic groom of `docs/filter.md` (4000 hairs
+    /// of 250 points on a head of radius 10, clumps of radius 1) this gives
+    /// R ≈ 0.5, half a clump; set R smaller to keep finer detail.
     /// Must be finite and > 0. A radius larger than the cloud is allowed but
     /// makes every point a neighbour of every other: cost grows as n², and
     /// the stats carry a warning; `thin_spacing` and `eval_spacing` are then
@@ -161,11 +170,13 @@ pub struct FilterParams {
     /// default 0.1; 0: no thinning).
     pub thin_spacing: f32,
     /// Evaluate V only on points at least `eval_spacing · R` apart and
-    /// interpolate the rest (fraction of R, ≥ 0; 0 = exact; default 0.5,
+    /// interpolate the rest (fraction of R, ≥ 0; 0 = exact; default 0.25,
     /// chosen from the sweep in `docs/filter.md`).
     pub eval_spacing: f32,
     /// Fraction of the neighbours summed per distance shell, reweighted
-    /// (in (0, 1]; 1 = exact; default 0.5, from the sweep in `docs/filter.md`).
+    /// (in (0, 1]; 1 = exact; default 1: on the sweep in `docs/filter.md` it
+    /// cost accuracy without saving time, as the kd-tree query, which finds
+    /// every neighbour anyway, dominates).
     pub neighbour_fraction: f32,
     /// Seed of the neighbour-sampling hash. Keep it fixed across frames.
     pub seed: u64,
@@ -178,8 +189,8 @@ impl Default for FilterParams {
             interior_threshold: 0.3,
             volume_threshold: 0.1,
             thin_spacing: 0.1,
-            eval_spacing: 0.5,
-            neighbour_fraction: 0.5,
+            eval_spacing: 0.25,
+            neighbour_fraction: 1.0,
             seed: 0,
         }
     }
@@ -357,7 +368,6 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         ));
     }
 
-    let t0 = std::time::Instant::now();
     let mut ctx = FieldContext {
         xs: &xs,
         rows: &rows,
@@ -388,8 +398,7 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
             .map_init(Vec::new, |buf, &c| ctx.field_at(c, buf))
             .collect();
         stats.n_evaluated = evaluated.len();
-        if std::env::var_os("HAIRGI_FILTER_TIMING").is_some() { eprintln!("greedy+eval {:?}", t0.elapsed()); }
-        stats.mean_neighbours = mean_neighbours(&evaluated_samples);
+            stats.mean_neighbours = mean_neighbours(&evaluated_samples);
         let mut slot = vec![u32::MAX; xs.len()];
         for (k, &c) in evaluated.iter().enumerate() {
             slot[c as usize] = k as u32;
@@ -442,7 +451,6 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         stats.mean_neighbours = mean_neighbours(&samples);
         samples
     };
-    if std::env::var_os("HAIRGI_FILTER_TIMING").is_some() { eprintln!("field {:?}", t0.elapsed()); }
     if stats.n_evaluated > 0 && stats.mean_neighbours < FEW_NEIGHBOURS {
         stats.warnings.push(format!(
             "only {:.1} neighbours per point within the filter radius {radius}: the interior test \
@@ -1043,8 +1051,17 @@ mod tests {
         a.normalize().dot(b.normalize()).clamp(-1.0, 1.0).acos().to_degrees()
     }
 
+    /// 12,000 points: 400 hairs of 30 points in 20 clumps on a head of radius 3.
     fn small_groom() -> HairPoints {
-        clumped_groom(&Groom { n_hairs: 300, points_per_hair: 40, n_clumps: 30, ..Groom::default() })
+        clumped_groom(&Groom {
+            n_hairs: 400,
+            points_per_hair: 30,
+            n_clumps: 20,
+            head_radius: 3.0,
+            hair_length: 4.0,
+            clump_radius: 0.5,
+            ..Groom::default()
+        })
     }
 
     #[test]
@@ -1135,7 +1152,7 @@ mod tests {
         let out = filter(cloud(vec![Vec3::new(3.0, 4.0, 5.0)]), &FilterParams::default()).unwrap();
         assert_eq!(out.stats.n_out, 1);
         assert_eq!(out.field, vec![Vec3::ZERO]);
-        assert_eq!(out.stats.radius, 0.1); // 10 widths of 0.01
+        assert!((out.stats.radius - 0.1).abs() < 1e-6); // 10 widths of 0.01
         let (n, n_degenerate) = normals(&out.field);
         assert_eq!((n[0], n_degenerate), (crate::normals::DEGENERATE_NORMAL, 1));
 
@@ -1149,14 +1166,21 @@ mod tests {
 
     #[test]
     fn coincident_points_never_nan() {
+        // 500 coincident points inside a ball of points, and 500 more on their own.
         let mut ps = vec![Vec3::new(1.0, 2.0, 3.0); 500];
-        ps.extend(ball(200, 0.3, 4).into_iter().map(|p| p + Vec3::new(1.0, 2.0, 3.0)));
-        let params = FilterParams { radius: Some(0.5), ..Default::default() };
-        let out = filter(cloud(ps.clone()), &params).unwrap();
-        assert!(out.field.iter().all(|v| v.is_finite()));
-        // The 500 coincident points merge into one survivor (row 0), with their area.
-        assert_eq!(out.points.curve[0], 0);
-        assert!(out.points.area[0] >= 500.0 * AREA);
+        ps.extend(ball(2000, 0.6, 4).into_iter().map(|p| p + Vec3::new(1.0, 2.0, 3.0)));
+        ps.extend(vec![Vec3::new(5.0, 2.0, 3.0); 500]);
+        for eval_spacing in [0.0, 0.25] {
+            let params = FilterParams { radius: Some(0.5), eval_spacing, ..Default::default() };
+            let out = filter(cloud(ps.clone()), &params).unwrap();
+            assert!(out.field.iter().all(|v| v.is_finite()));
+            // The lone coincident points have no direction and no volume: kept,
+            // merged into one survivor (row 2500) that carries their area.
+            let k = out.points.curve.iter().position(|&c| c == 2500).expect("row 2500 kept");
+            assert_eq!(out.points.area[k], 500.0 * AREA);
+            assert_eq!(out.field[k], Vec3::ZERO);
+            assert!(!out.points.curve.contains(&2501));
+        }
 
         // Only coincident points: weight without direction, not a volume: all kept.
         let out = filter(cloud(vec![Vec3::ONE; 3]), &FilterParams { thin_spacing: 0.0, ..exact(1.0) }).unwrap();
@@ -1206,8 +1230,9 @@ mod tests {
         assert_eq!(out.stats.n_out, 100, "a strand is a line, not a volume");
         let (n, n_degenerate) = normals(&out.field);
         // Points more than R from both ends see a symmetric neighbourhood.
-        assert_eq!(n_degenerate, 100 - 2 * 10);
-        for i in 10..90 {
+        // Point i has min(i, 9) neighbours on either side (spacing R/10).
+        assert_eq!(n_degenerate, 100 - 2 * 9);
+        for i in 9..=90 {
             assert!(out.field[i].length() < DEGENERATE_FIELD_LENGTH);
         }
         assert!(n[0].dot(-Vec3::Y) > 0.999 && n[99].dot(Vec3::Y) > 0.999);
@@ -1219,16 +1244,21 @@ mod tests {
 
     #[test]
     fn uniform_ball_keeps_a_shell_with_outward_normals() {
-        // ~120 neighbours per point within R = 1.
-        let radius = 4.0;
-        let out = filter(cloud(ball(8000, radius, 7)), &exact(1.0)).unwrap();
+        // ~400 neighbours per point within R = 1.5.
+        let (radius, r) = (4.0, 1.5);
+        let points = ball(8000, radius, 7);
+        let n_deep = points.iter().filter(|p| p.length() < radius - r).count();
+        let out = filter(cloud(points), &exact(r)).unwrap();
         let s = &out.stats;
-        assert!(s.n_interior > 3000, "{s:?}");
         let mut angle_sum = 0.0;
+        let mut n_kept_deep = 0;
         for (p, v) in out.points.p.iter().zip(&out.field) {
-            assert!(p.length() > radius - 1.0, "kept point {p} deeper than R");
+            n_kept_deep += (p.length() < radius - r) as usize;
             angle_sum += angle_deg(*p, *v);
         }
+        // Noise (|V| / W ≈ 0.06 rms with 400 neighbours) could let a few deep points through.
+        assert!(n_kept_deep * 100 < n_deep, "{n_kept_deep} of {n_deep} points deeper than R kept");
+        assert!(n_kept_deep * 50 < out.points.len(), "{n_kept_deep} of {} kept are deeper than R", out.points.len());
         let mean = angle_sum / out.points.len() as f32;
         assert!(mean < 12.0, "mean angle to the outward normal {mean}°");
         // The area of the interior points is dropped, not moved; the rest is kept exactly.
@@ -1239,19 +1269,22 @@ mod tests {
     #[test]
     fn uniform_slab_keeps_its_faces() {
         let mut rng = Rng::new(8);
-        let ps: Vec<Vec3> = (0..9000)
-            .map(|_| (Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()) * 2.0 - 1.0) * Vec3::new(5.0, 5.0, 2.0))
+        // ~280 neighbours per point within R = 1.5.
+        let ps: Vec<Vec3> = (0..12000)
+            .map(|_| (Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()) * 2.0 - 1.0) * Vec3::new(5.0, 5.0, 3.0))
             .collect();
-        let out = filter(cloud(ps), &exact(1.0)).unwrap();
+        let out = filter(cloud(ps), &exact(1.5)).unwrap();
         let mut angles = Vec::new();
+        let mut n_deep = 0;
         for (p, v) in out.points.p.iter().zip(&out.field) {
             if p.x.abs() < 3.5 && p.y.abs() < 3.5 {
-                assert!(p.z.abs() > 1.0, "kept point {p} deeper than R below a face");
+                n_deep += (p.z.abs() < 3.0 - 1.5) as usize;
                 angles.push(angle_deg(Vec3::Z * p.z.signum(), *v));
             }
         }
         let mean = angles.iter().sum::<f32>() / angles.len() as f32;
         assert!(angles.len() > 300 && mean < 12.0, "{} points, mean angle {mean}°", angles.len());
+        assert!(n_deep * 50 < angles.len(), "{n_deep} of {} kept are deeper than R", angles.len());
     }
 
     #[test]
@@ -1278,7 +1311,7 @@ mod tests {
     fn offset_and_scale_give_the_same_result() {
         // Coordinates on a 1/64 grid: exact in f32 at 1e5 + x too.
         let ps: Vec<Vec3> = small_groom().p.iter().map(|p| (*p * 64.0).round() / 64.0).collect();
-        let params = FilterParams { radius: Some(1.0), ..Default::default() };
+        let params = FilterParams { radius: Some(0.5), ..Default::default() };
         let base = filter(cloud(ps.clone()), &params).unwrap();
         assert!(base.stats.n_interior > 0 && base.stats.n_out > 0);
 
@@ -1288,8 +1321,11 @@ mod tests {
         assert_eq!(shifted.field, base.field);
         assert_eq!(shifted.points.area, base.points.area);
 
-        let scale = 1e-4;
-        let scaled_params = FilterParams { radius: Some(scale), ..params };
+        // Scaled: the speed-ups' greedy choices can flip on rounding, so compare
+        // exact runs for the tolerance on the field.
+        let (params, scale) = (params.exact(), 1e-4);
+        let base = filter(cloud(ps.clone()), &params).unwrap();
+        let scaled_params = FilterParams { radius: Some(0.5 * scale), ..params };
         let scaled = filter(cloud(ps.iter().map(|p| *p * scale).collect()), &scaled_params).unwrap();
         // Decisions may differ only for points within rounding of a threshold.
         let base_rows: std::collections::HashSet<u32> = base.points.curve.iter().copied().collect();
@@ -1325,16 +1361,47 @@ mod tests {
         }
     }
 
+    /// A layer of hair clumps side by side: 6 × 4 bundles of radius 0.5 (0.2
+    /// apart), 25 straight strands each, along x, points 0.1 apart.
+    fn clump_layer() -> Vec<Vec3> {
+        let mut rng = Rng::new(12);
+        let mut ps = Vec::new();
+        for iy in 0..6 {
+            for iz in 0..4 {
+                let centre = Vec3::new(0.0, iy as f32 * 1.2, iz as f32 * 1.2);
+                for _ in 0..25 {
+                    let o = loop {
+                        let o = rng.in_ball() * Vec3::new(0.0, 0.5, 0.5);
+                        if o.length() > 0.0 {
+                            break o;
+                        }
+                    };
+                    let phase = rng.next_f32() * 0.1;
+                    ps.extend((0..30).map(|k| centre + o + Vec3::X * (k as f32 * 0.1 + phase)));
+                }
+            }
+        }
+        ps
+    }
+
     #[test]
     fn smaller_radius_keeps_more_of_a_clumped_groom() {
-        // Figure 3 of the poster.
-        let groom = small_groom();
+        // Figure 3 of the poster: a radius smaller than a clump keeps the grooves
+        // between clumps; a larger one sees one mass and keeps its outside only.
+        let ps = clump_layer();
         let mut kept = Vec::new();
-        for r in [0.4, 1.0, 3.0] {
-            let params = FilterParams { radius: Some(r), thin_spacing: 0.0, ..Default::default() };
-            kept.push(filter(groom.clone(), &params).unwrap().stats.n_out);
+        for r in [0.4, 1.0] {
+            let params = FilterParams { radius: Some(r), thin_spacing: 0.0, ..FilterParams::default().exact() };
+            let out = filter(cloud(ps.clone()), &params).unwrap();
+            assert!(out.stats.mean_neighbours > 60.0, "{:?}", out.stats);
+            kept.push(out);
         }
-        assert!(kept[0] > kept[1] && kept[1] > kept[2], "{kept:?}");
+        assert!(kept[0].stats.n_out > kept[1].stats.n_out * 3 / 2, "{} vs {}", kept[0].stats.n_out, kept[1].stats.n_out);
+        // An inner groove (between the clumps' centres y = 2.4, 3.6, z = 1.2, 2.4)
+        // is kept with the small radius only.
+        let in_groove = |p: &Vec3| (p.y - 3.0).abs() < 0.25 && (p.z - 1.8).abs() < 0.6;
+        let grooves: Vec<usize> = kept.iter().map(|o| o.points.p.iter().filter(|p| in_groove(p)).count()).collect();
+        assert!(grooves[0] > 4 * grooves[1].max(1), "{grooves:?}");
     }
 
     #[test]
@@ -1367,7 +1434,7 @@ mod tests {
     #[test]
     fn speed_ups_off_are_exact() {
         let groom = small_groom();
-        let params = FilterParams { radius: Some(1.0), ..FilterParams::default() };
+        let params = FilterParams { radius: Some(0.5), ..FilterParams::default() };
         let exact = filter(groom.clone(), &params.exact()).unwrap();
         assert_eq!(exact.stats.n_evaluated, groom.len());
         // An eval spacing below every point distance evaluates every point: the
@@ -1389,7 +1456,7 @@ mod tests {
             }
         }
         let mean = angles.iter().sum::<f32>() / angles.len() as f32;
-        assert!(mean < 10.0, "mean normal angle {mean}°");
+        assert!(mean < 5.0, "mean normal angle {mean}°");
     }
 
     #[test]
@@ -1398,12 +1465,14 @@ mod tests {
         let points = cloud(ball(6000, 2.0, 11));
         let base = FilterParams { interior_threshold: 0.0, thin_spacing: 0.0, ..exact(1.0) };
         let e = filter(points.clone(), &base).unwrap();
-        let h = filter(points, &FilterParams { neighbour_fraction: 0.3, ..base }).unwrap();
+        let h = filter(points, &FilterParams { neighbour_fraction: 0.5, ..base }).unwrap();
         assert_eq!(e.stats.n_out, h.stats.n_out);
         let mean_len = |f: &[Vec3]| f.iter().map(|v| v.length()).sum::<f32>() / f.len() as f32;
-        let mean_angle = e.field.iter().zip(&h.field).map(|(a, b)| angle_deg(*a, *b)).sum::<f32>() / e.field.len() as f32;
         assert!((mean_len(&e.field) - mean_len(&h.field)).abs() < 0.05);
-        assert!(mean_angle < 20.0, "{mean_angle}");
+        // Where the exact field has a direction, the sampled one keeps it.
+        let angles: Vec<f32> = e.field.iter().zip(&h.field).filter(|(a, _)| a.length() > 0.2).map(|(a, b)| angle_deg(*a, *b)).collect();
+        let mean_angle = angles.iter().sum::<f32>() / angles.len() as f32;
+        assert!(angles.len() > 500 && mean_angle < 10.0, "{} points, {mean_angle}°", angles.len());
         assert_ne!(e.field, h.field);
     }
 

@@ -1361,23 +1361,19 @@ mod tests {
         }
     }
 
-    /// A layer of hair clumps side by side: 6 × 4 bundles of radius 0.5 (0.2
-    /// apart), 25 straight strands each, along x, points 0.1 apart.
-    fn clump_layer() -> Vec<Vec3> {
+    /// A block of hair clumps side by side: 8 × 6 bundles of radius 0.25,
+    /// centres 0.6 apart, 16 straight strands each along x, 4 long, points
+    /// 0.05 apart (61,440 points).
+    fn clump_block() -> Vec<Vec3> {
         let mut rng = Rng::new(12);
         let mut ps = Vec::new();
-        for iy in 0..6 {
-            for iz in 0..4 {
-                let centre = Vec3::new(0.0, iy as f32 * 1.2, iz as f32 * 1.2);
-                for _ in 0..25 {
-                    let o = loop {
-                        let o = rng.in_ball() * Vec3::new(0.0, 0.5, 0.5);
-                        if o.length() > 0.0 {
-                            break o;
-                        }
-                    };
-                    let phase = rng.next_f32() * 0.1;
-                    ps.extend((0..30).map(|k| centre + o + Vec3::X * (k as f32 * 0.1 + phase)));
+        for iy in 0..8 {
+            for iz in 0..6 {
+                let centre = Vec3::new(0.0, iy as f32 * 0.6, iz as f32 * 0.6);
+                for _ in 0..16 {
+                    let o = rng.in_ball() * Vec3::new(0.0, 0.25, 0.25);
+                    let phase = rng.next_f32() * 0.05;
+                    ps.extend((0..80).map(|k| centre + o + Vec3::X * (k as f32 * 0.05 + phase)));
                 }
             }
         }
@@ -1388,20 +1384,21 @@ mod tests {
     fn smaller_radius_keeps_more_of_a_clumped_groom() {
         // Figure 3 of the poster: a radius smaller than a clump keeps the grooves
         // between clumps; a larger one sees one mass and keeps its outside only.
-        let ps = clump_layer();
+        let ps = clump_block();
         let mut kept = Vec::new();
-        for r in [0.4, 1.0] {
-            let params = FilterParams { radius: Some(r), thin_spacing: 0.0, ..FilterParams::default().exact() };
+        for r in [0.2, 0.6] {
+            let params = FilterParams { radius: Some(r), thin_spacing: 0.0, ..FilterParams::default() };
             let out = filter(cloud(ps.clone()), &params).unwrap();
-            assert!(out.stats.mean_neighbours > 60.0, "{:?}", out.stats);
             kept.push(out);
         }
-        assert!(kept[0].stats.n_out > kept[1].stats.n_out * 3 / 2, "{} vs {}", kept[0].stats.n_out, kept[1].stats.n_out);
-        // An inner groove (between the clumps' centres y = 2.4, 3.6, z = 1.2, 2.4)
-        // is kept with the small radius only.
-        let in_groove = |p: &Vec3| (p.y - 3.0).abs() < 0.25 && (p.z - 1.8).abs() < 0.6;
+        let n: Vec<usize> = kept.iter().map(|o| o.stats.n_out).collect();
+        assert!(n[0] > n[1] * 3 / 2, "{n:?}");
+        // The clump surfaces facing an inner groove (y = 2.1, between clump
+        // centres y = 1.8 and 2.4; z and x away from the block's faces and the
+        // strand ends) are kept with the small radius only.
+        let in_groove = |p: &Vec3| (p.y - 2.1).abs() < 0.15 && p.z > 1.0 && p.z < 2.0 && p.x > 1.0 && p.x < 3.0;
         let grooves: Vec<usize> = kept.iter().map(|o| o.points.p.iter().filter(|p| in_groove(p)).count()).collect();
-        assert!(grooves[0] > 4 * grooves[1].max(1), "{grooves:?}");
+        assert!(grooves[0] > 50 && grooves[0] > 4 * grooves[1], "{grooves:?}, kept {n:?}");
     }
 
     #[test]

@@ -49,7 +49,7 @@ fn main() {
     println!("| eval_spacing | neighbour_fraction | evaluated | time (s) | speed-up | mean angle (°) | p95 angle (°) | mean angle, \\|V\\|/W ≥ threshold (°) | p95 angle, same (°) | decisions changed |");
     println!("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     println!("| 0 (exact) | 1 (exact) | {} | {:.2} | 1.0 | 0 | 0 | 0 | 0 | 0 |", s.n_evaluated, t_exact);
-    for eval_spacing in [0.25f32, 0.5, 0.75, 1.0] {
+    for eval_spacing in [0.125f32, 0.25, 0.5, 1.0] {
         for neighbour_fraction in [1.0f32, 0.5, 0.25] {
             let params = FilterParams { eval_spacing, neighbour_fraction, ..base.clone() };
             let (out, t) = run(&params);

@@ -1413,6 +1413,8 @@ mod tests {
     #[test]
     fn thread_count_does_not_change_the_output() {
         let groom = small_groom();
+        // An explicit radius (~200 neighbours) keeps the debug-build test short.
+        let radius = Some(0.3);
         let run = |threads: usize, params: &FilterParams| {
             rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
@@ -1420,7 +1422,8 @@ mod tests {
                 .unwrap()
                 .install(|| filter(groom.clone(), params).unwrap())
         };
-        for params in [FilterParams::default(), FilterParams::default().exact()] {
+        let fast = FilterParams { radius, neighbour_fraction: 0.5, ..FilterParams::default() };
+        for params in [fast.clone(), fast.exact()] {
             let one = run(1, &params);
             let two = run(2, &params);
             assert!(one.stats.n_out > 0);

@@ -9,11 +9,28 @@ fn bench_filter(c: &mut Criterion) {
     group.sample_size(10);
     for n_points in [25_000usize, 100_000] {
         let groom = Groom::default();
-        let points = clumped_groom(&Groom { n_hairs: n_points / groom.points_per_hair, ..groom });
+        let n_hairs = n_points / groom.points_per_hair;
+        let points = clumped_groom(&Groom {
+            n_hairs,
+            n_clumps: (n_hairs / 20).max(1),
+            ..groom
+        });
         for radius in [0.25f32, 0.5] {
             for (mode, params) in [
-                ("exact", FilterParams { radius: Some(radius), ..FilterParams::default().exact() }),
-                ("default", FilterParams { radius: Some(radius), ..FilterParams::default() }),
+                (
+                    "exact",
+                    FilterParams {
+                        radius: Some(radius),
+                        ..FilterParams::default().exact()
+                    },
+                ),
+                (
+                    "default",
+                    FilterParams {
+                        radius: Some(radius),
+                        ..FilterParams::default()
+                    },
+                ),
             ] {
                 let id = BenchmarkId::new(mode, format!("n{n_points}_r{radius}"));
                 group.bench_with_input(id, &params, |b, params| {

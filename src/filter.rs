@@ -96,6 +96,9 @@
 //! random choices come from a seeded hash of row indices. The output does not
 //! depend on the number of threads.
 
+// `!(x > y)` comparisons are deliberate: they also reject NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use crate::spatial::PointIndex;
 use crate::types::HairPoints;
 use glam::{DVec3, Vec3};
@@ -199,7 +202,11 @@ impl Default for FilterParams {
 impl FilterParams {
     /// The parameters with both speed-ups off.
     pub fn exact(&self) -> Self {
-        Self { eval_spacing: 0.0, neighbour_fraction: 1.0, ..self.clone() }
+        Self {
+            eval_spacing: 0.0,
+            neighbour_fraction: 1.0,
+            ..self.clone()
+        }
     }
 }
 
@@ -248,9 +255,17 @@ pub enum FilterError {
     /// `radius` was zero, negative, NaN or infinite.
     InvalidRadius(f32),
     /// Another parameter out of its range.
-    InvalidParam { name: &'static str, value: f32, expected: &'static str },
+    InvalidParam {
+        name: &'static str,
+        value: f32,
+        expected: &'static str,
+    },
     /// A column's length differs from the number of points.
-    ColumnLength { column: &'static str, found: usize, expected: usize },
+    ColumnLength {
+        column: &'static str,
+        found: usize,
+        expected: usize,
+    },
     /// An `area` that is negative or not finite.
     InvalidArea { row: usize, value: f32 },
 }
@@ -336,17 +351,30 @@ pub fn soft_object(r_sq: f64) -> f64 {
 pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOutput, FilterError> {
     validate(&points, params)?;
     let n_in = points.len();
-    let mut stats = FilterStats { n_in, ..Default::default() };
+    let mut stats = FilterStats {
+        n_in,
+        ..Default::default()
+    };
     stats.area_in = points.area.iter().map(|&a| a as f64).sum();
 
     // Compact, normalised positions of the finite rows.
-    let rows: Vec<u32> = (0..n_in as u32).filter(|&i| points.p[i as usize].is_finite()).collect();
+    let rows: Vec<u32> = (0..n_in as u32)
+        .filter(|&i| points.p[i as usize].is_finite())
+        .collect();
     stats.n_non_finite = n_in - rows.len();
     let finite: Vec<bool> = points.p.iter().map(|p| p.is_finite()).collect();
-    stats.area_non_finite =
-        points.area.iter().zip(&finite).filter(|(_, &f)| !f).map(|(&a, _)| a as f64).sum();
+    stats.area_non_finite = points
+        .area
+        .iter()
+        .zip(&finite)
+        .filter(|(_, &f)| !f)
+        .map(|(&a, _)| a as f64)
+        .sum();
     let frame = NormalisedFrame::of(rows.iter().map(|&i| points.p[i as usize]));
-    let xs: Vec<Vec3> = rows.iter().map(|&i| frame.to_unit(points.p[i as usize])).collect();
+    let xs: Vec<Vec3> = rows
+        .iter()
+        .map(|&i| frame.to_unit(points.p[i as usize]))
+        .collect();
     let index = PointIndex::new(&xs);
     debug_assert_eq!(index.len(), xs.len());
 
@@ -389,8 +417,11 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     let samples: Vec<Sample> = if params.eval_spacing > 0.0 && xs.len() > 1 {
         let all: Vec<u32> = (0..xs.len() as u32).collect();
         let survivor = greedy_merge(&xs, &all, eval_spacing);
-        let evaluated: Vec<u32> =
-            all.iter().copied().filter(|&c| survivor[c as usize] == c).collect();
+        let evaluated: Vec<u32> = all
+            .iter()
+            .copied()
+            .filter(|&c| survivor[c as usize] == c)
+            .collect();
         ctx.gradients = true;
         let ctx = &ctx;
         let evaluated_samples: Vec<Sample> = evaluated
@@ -398,7 +429,7 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
             .map_init(Vec::new, |buf, &c| ctx.field_at(c, buf))
             .collect();
         stats.n_evaluated = evaluated.len();
-            stats.mean_neighbours = mean_neighbours(&evaluated_samples);
+        stats.mean_neighbours = mean_neighbours(&evaluated_samples);
         let mut slot = vec![u32::MAX; xs.len()];
         for (k, &c) in evaluated.iter().enumerate() {
             slot[c as usize] = k as u32;
@@ -462,7 +493,12 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     // Interior points.
     let interior: Vec<bool> = samples
         .iter()
-        .map(|s| s.is_interior(params.interior_threshold as f64, params.volume_threshold as f64))
+        .map(|s| {
+            s.is_interior(
+                params.interior_threshold as f64,
+                params.volume_threshold as f64,
+            )
+        })
         .collect();
     stats.n_interior = interior.iter().filter(|&&b| b).count();
     stats.area_interior = interior
@@ -473,7 +509,9 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         .sum();
 
     // Thinning of the surface points, area moved to the survivors.
-    let surface: Vec<u32> = (0..xs.len() as u32).filter(|&c| !interior[c as usize]).collect();
+    let surface: Vec<u32> = (0..xs.len() as u32)
+        .filter(|&c| !interior[c as usize])
+        .collect();
     let survivor = if params.thin_spacing > 0.0 {
         greedy_merge(&xs, &surface, params.thin_spacing as f64 * spacing_unit)
     } else {
@@ -497,7 +535,11 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     stats.n_thinned = surface.len() - stats.n_out;
     points.retain_rows(&keep);
     stats.area_out = points.area.iter().map(|&a| a as f64).sum();
-    Ok(FilterOutput { points, field, stats })
+    Ok(FilterOutput {
+        points,
+        field,
+        stats,
+    })
 }
 
 fn validate(points: &HairPoints, params: &FilterParams) -> Result<(), FilterError> {
@@ -507,18 +549,51 @@ fn validate(points: &HairPoints, params: &FilterParams) -> Result<(), FilterErro
         }
     }
     let check = |name, value: f32, ok: bool, expected| {
-        if ok { Ok(()) } else { Err(FilterError::InvalidParam { name, value, expected }) }
+        if ok {
+            Ok(())
+        } else {
+            Err(FilterError::InvalidParam {
+                name,
+                value,
+                expected,
+            })
+        }
     };
     let t = params.interior_threshold;
-    check("interior_threshold", t, (0.0..=1.0).contains(&t), "a value in [0, 1]")?;
+    check(
+        "interior_threshold",
+        t,
+        (0.0..=1.0).contains(&t),
+        "a value in [0, 1]",
+    )?;
     let t = params.volume_threshold;
-    check("volume_threshold", t, (0.0..=1.0).contains(&t), "a value in [0, 1/3]")?;
+    check(
+        "volume_threshold",
+        t,
+        (0.0..=1.0).contains(&t),
+        "a value in [0, 1/3]",
+    )?;
     let t = params.thin_spacing;
-    check("thin_spacing", t, t.is_finite() && t >= 0.0, "a finite fraction of R >= 0")?;
+    check(
+        "thin_spacing",
+        t,
+        t.is_finite() && t >= 0.0,
+        "a finite fraction of R >= 0",
+    )?;
     let t = params.eval_spacing;
-    check("eval_spacing", t, t.is_finite() && t >= 0.0, "a finite fraction of R >= 0 (0 = exact)")?;
+    check(
+        "eval_spacing",
+        t,
+        t.is_finite() && t >= 0.0,
+        "a finite fraction of R >= 0 (0 = exact)",
+    )?;
     let t = params.neighbour_fraction;
-    check("neighbour_fraction", t, t > 0.0 && t <= 1.0, "a fraction in (0, 1] (1 = exact)")?;
+    check(
+        "neighbour_fraction",
+        t,
+        t > 0.0 && t <= 1.0,
+        "a fraction in (0, 1] (1 = exact)",
+    )?;
 
     let n = points.len();
     let columns: [(&'static str, usize, bool); 8] = [
@@ -533,10 +608,19 @@ fn validate(points: &HairPoints, params: &FilterParams) -> Result<(), FilterErro
     ];
     for (column, found, may_be_empty) in columns {
         if found != n && !(may_be_empty && found == 0) {
-            return Err(FilterError::ColumnLength { column, found, expected: n });
+            return Err(FilterError::ColumnLength {
+                column,
+                found,
+                expected: n,
+            });
         }
     }
-    if let Some((row, &value)) = points.area.iter().enumerate().find(|(_, a)| !(a.is_finite() && **a >= 0.0)) {
+    if let Some((row, &value)) = points
+        .area
+        .iter()
+        .enumerate()
+        .find(|(_, a)| !(a.is_finite() && **a >= 0.0))
+    {
         return Err(FilterError::InvalidArea { row, value });
     }
     Ok(())
@@ -559,13 +643,21 @@ impl NormalisedFrame {
             hi = hi.max(p.as_dvec3());
         }
         if !(lo.x <= hi.x) {
-            return Self { centre: DVec3::ZERO, scale: 1.0, half_extent: DVec3::ZERO };
+            return Self {
+                centre: DVec3::ZERO,
+                scale: 1.0,
+                half_extent: DVec3::ZERO,
+            };
         }
         let centre = (lo + hi) * 0.5;
         let half_extent = (hi - lo) * 0.5;
         let scale = half_extent.max_element();
         let scale = if scale > 0.0 { scale } else { 1.0 };
-        Self { centre, scale, half_extent }
+        Self {
+            centre,
+            scale,
+            half_extent,
+        }
     }
 
     fn to_unit(&self, p: Vec3) -> Vec3 {
@@ -579,14 +671,25 @@ impl NormalisedFrame {
 }
 
 /// R from the cloud, scene units: see [`FilterParams::radius`].
-fn default_radius(points: &HairPoints, rows: &[u32], xs: &[Vec3], index: &PointIndex, scale: f64) -> f64 {
+fn default_radius(
+    points: &HairPoints,
+    rows: &[u32],
+    xs: &[Vec3],
+    index: &PointIndex,
+    scale: f64,
+) -> f64 {
     let stride = xs.len().div_ceil(DEFAULT_RADIUS_SAMPLES).max(1);
     let k = DEFAULT_RADIUS_NEIGHBOURS.min(xs.len().saturating_sub(1));
     let spacing = if k > 0 {
         let sample: Vec<usize> = (0..xs.len()).step_by(stride).collect();
         let mut d: Vec<f64> = sample
             .par_iter()
-            .map(|&c| index.nearest_n(xs[c], k + 1).last().map_or(0.0, |&(_, d_sq)| (d_sq as f64).sqrt()))
+            .map(|&c| {
+                index
+                    .nearest_n(xs[c], k + 1)
+                    .last()
+                    .map_or(0.0, |&(_, d_sq)| (d_sq as f64).sqrt())
+            })
             .collect();
         median(&mut d) * scale
     } else {
@@ -599,7 +702,11 @@ fn default_radius(points: &HairPoints, rows: &[u32], xs: &[Vec3], index: &PointI
         .filter(|w| w.is_finite() && **w > 0.0)
         .map(|&w| w as f64)
         .collect();
-    let width_floor = if widths.is_empty() { 0.0 } else { DEFAULT_RADIUS_MIN_WIDTHS * median(&mut widths) };
+    let width_floor = if widths.is_empty() {
+        0.0
+    } else {
+        DEFAULT_RADIUS_MIN_WIDTHS * median(&mut widths)
+    };
     let r = spacing.max(width_floor);
     if r > 0.0 && r.is_finite() {
         r
@@ -683,7 +790,12 @@ impl Sample {
             j[3] * dx.x + j[1] * dx.y + j[5] * dx.z,
             j[4] * dx.x + j[5] * dx.y + j[2] * dx.z,
         );
-        Sample { v: self.v + jdx, w: self.w + self.gw.dot(dx), m: self.m, ..Default::default() }
+        Sample {
+            v: self.v + jdx,
+            w: self.w + self.gw.dot(dx),
+            m: self.m,
+            ..Default::default()
+        }
     }
 
     /// V / W, of length at most 1 (an extrapolated W may fall short of |V|);
@@ -749,7 +861,8 @@ impl FieldContext<'_> {
     fn field_at(&self, c: u32, buf: &mut Vec<(u32, f32)>) -> Sample {
         buf.clear();
         let x = self.xs[c as usize];
-        self.index.within_unsorted_into(x, self.query_radius_sq, buf);
+        self.index
+            .within_unsorted_into(x, self.query_radius_sq, buf);
         let x = x.as_dvec3();
         if self.fraction >= 1.0 {
             let mut s = Sample::default();
@@ -798,7 +911,11 @@ impl FieldContext<'_> {
         }
         let mut s = Sample::default();
         for (k, shell) in shells.iter().enumerate() {
-            let used = if n_drawn[k] == 0 { n_shell[k] } else { n_drawn[k] };
+            let used = if n_drawn[k] == 0 {
+                n_shell[k]
+            } else {
+                n_drawn[k]
+            };
             if used > 0 {
                 s.add_scaled(shell, n_shell[k] as f64 / used as f64);
             }
@@ -860,7 +977,9 @@ fn greedy_merge(xs: &[Vec3], order: &[u32], spacing: f64) -> Vec<u32> {
         for dx in -1..=1 {
             for dy in -1..=1 {
                 for dz in -1..=1 {
-                    let Some(cell) = grid.get(&[key[0] + dx, key[1] + dy, key[2] + dz]) else { continue };
+                    let Some(cell) = grid.get(&[key[0] + dx, key[1] + dy, key[2] + dz]) else {
+                        continue;
+                    };
                     for &s in cell {
                         let d_sq = (xs[s as usize].as_dvec3() - x.as_dvec3()).length_squared();
                         if d_sq < spacing_sq && best.map_or(true, |b| (d_sq, s) < b) {
@@ -1003,7 +1122,8 @@ pub mod synthetic {
                 let s = k as f32 / (g.points_per_hair.max(2) - 1) as f32;
                 let guide = dir * (g.head_radius + 0.5 * g.hair_length * s)
                     - Vec3::Y * (0.5 * g.hair_length * s * s);
-                let guide = guide.normalize() * guide.length().max(g.head_radius * (1.0 + 0.05 * s));
+                let guide =
+                    guide.normalize() * guide.length().max(g.head_radius * (1.0 + 0.05 * s));
                 let p = guide + offset * (1.0 - 0.7 * s) + rng.in_ball() * (0.02 * g.clump_radius);
                 out.p.push(p);
                 out.width.push(g.width);
@@ -1020,8 +1140,8 @@ pub mod synthetic {
 
 #[cfg(test)]
 mod tests {
-    use super::*;
     use super::synthetic::{clumped_groom, Groom, Rng};
+    use super::*;
     use crate::normals::{normals, DEGENERATE_FIELD_LENGTH};
 
     /// Area of each test point: a power of two, so sums of a few thousand are exact in f32.
@@ -1039,7 +1159,10 @@ mod tests {
     }
 
     fn exact(radius: f32) -> FilterParams {
-        FilterParams { radius: Some(radius), ..FilterParams::default().exact() }
+        FilterParams {
+            radius: Some(radius),
+            ..FilterParams::default().exact()
+        }
     }
 
     fn ball(n: usize, radius: f32, seed: u64) -> Vec<Vec3> {
@@ -1048,7 +1171,11 @@ mod tests {
     }
 
     fn angle_deg(a: Vec3, b: Vec3) -> f32 {
-        a.normalize().dot(b.normalize()).clamp(-1.0, 1.0).acos().to_degrees()
+        a.normalize()
+            .dot(b.normalize())
+            .clamp(-1.0, 1.0)
+            .acos()
+            .to_degrees()
     }
 
     /// 12,000 points: 400 hairs of 30 points in 20 clumps on a head of radius 3.
@@ -1111,31 +1238,66 @@ mod tests {
     #[test]
     fn invalid_params_and_columns_are_errors() {
         let bad = [
-            FilterParams { neighbour_fraction: 0.0, ..Default::default() },
-            FilterParams { neighbour_fraction: 1.5, ..Default::default() },
-            FilterParams { eval_spacing: -0.1, ..Default::default() },
-            FilterParams { thin_spacing: f32::NAN, ..Default::default() },
-            FilterParams { interior_threshold: 2.0, ..Default::default() },
+            FilterParams {
+                neighbour_fraction: 0.0,
+                ..Default::default()
+            },
+            FilterParams {
+                neighbour_fraction: 1.5,
+                ..Default::default()
+            },
+            FilterParams {
+                eval_spacing: -0.1,
+                ..Default::default()
+            },
+            FilterParams {
+                thin_spacing: f32::NAN,
+                ..Default::default()
+            },
+            FilterParams {
+                interior_threshold: 2.0,
+                ..Default::default()
+            },
         ];
         for p in bad {
-            assert!(matches!(filter(cloud(ball(10, 1.0, 1)), &p), Err(FilterError::InvalidParam { .. })));
+            assert!(matches!(
+                filter(cloud(ball(10, 1.0, 1)), &p),
+                Err(FilterError::InvalidParam { .. })
+            ));
         }
         let mut points = cloud(ball(10, 1.0, 1));
         points.area.pop();
         let err = filter(points, &FilterParams::default()).unwrap_err();
-        assert_eq!(err, FilterError::ColumnLength { column: "area", found: 9, expected: 10 });
+        assert_eq!(
+            err,
+            FilterError::ColumnLength {
+                column: "area",
+                found: 9,
+                expected: 10
+            }
+        );
         let mut points = cloud(ball(10, 1.0, 1));
         points.area[4] = -1.0;
         assert_eq!(
             filter(points, &FilterParams::default()).unwrap_err(),
-            FilterError::InvalidArea { row: 4, value: -1.0 }
+            FilterError::InvalidArea {
+                row: 4,
+                value: -1.0
+            }
         );
     }
 
     #[test]
     fn params_from_json() {
         let p: FilterParams = serde_json::from_str(r#"{"radius": 0.5, "seed": 3}"#).unwrap();
-        assert_eq!(p, FilterParams { radius: Some(0.5), seed: 3, ..Default::default() });
+        assert_eq!(
+            p,
+            FilterParams {
+                radius: Some(0.5),
+                seed: 3,
+                ..Default::default()
+            }
+        );
         assert!(serde_json::from_str::<FilterParams>(r#"{"radious": 0.5}"#).is_err());
         let p: FilterParams = serde_json::from_str("{}").unwrap();
         assert_eq!(p, FilterParams::default());
@@ -1149,7 +1311,11 @@ mod tests {
 
     #[test]
     fn isolated_point_is_kept_with_no_direction() {
-        let out = filter(cloud(vec![Vec3::new(3.0, 4.0, 5.0)]), &FilterParams::default()).unwrap();
+        let out = filter(
+            cloud(vec![Vec3::new(3.0, 4.0, 5.0)]),
+            &FilterParams::default(),
+        )
+        .unwrap();
         assert_eq!(out.stats.n_out, 1);
         assert_eq!(out.field, vec![Vec3::ZERO]);
         assert!((out.stats.radius - 0.1).abs() < 1e-6); // 10 widths of 0.01
@@ -1168,22 +1334,42 @@ mod tests {
     fn coincident_points_never_nan() {
         // 500 coincident points inside a ball of points, and 500 more on their own.
         let mut ps = vec![Vec3::new(1.0, 2.0, 3.0); 500];
-        ps.extend(ball(2000, 0.6, 4).into_iter().map(|p| p + Vec3::new(1.0, 2.0, 3.0)));
+        ps.extend(
+            ball(2000, 0.6, 4)
+                .into_iter()
+                .map(|p| p + Vec3::new(1.0, 2.0, 3.0)),
+        );
         ps.extend(vec![Vec3::new(5.0, 2.0, 3.0); 500]);
         for eval_spacing in [0.0, 0.25] {
-            let params = FilterParams { radius: Some(0.5), eval_spacing, ..Default::default() };
+            let params = FilterParams {
+                radius: Some(0.5),
+                eval_spacing,
+                ..Default::default()
+            };
             let out = filter(cloud(ps.clone()), &params).unwrap();
             assert!(out.field.iter().all(|v| v.is_finite()));
             // The lone coincident points have no direction and no volume: kept,
             // merged into one survivor (row 2500) that carries their area.
-            let k = out.points.curve.iter().position(|&c| c == 2500).expect("row 2500 kept");
+            let k = out
+                .points
+                .curve
+                .iter()
+                .position(|&c| c == 2500)
+                .expect("row 2500 kept");
             assert_eq!(out.points.area[k], 500.0 * AREA);
             assert_eq!(out.field[k], Vec3::ZERO);
             assert!(!out.points.curve.contains(&2501));
         }
 
         // Only coincident points: weight without direction, not a volume: all kept.
-        let out = filter(cloud(vec![Vec3::ONE; 3]), &FilterParams { thin_spacing: 0.0, ..exact(1.0) }).unwrap();
+        let out = filter(
+            cloud(vec![Vec3::ONE; 3]),
+            &FilterParams {
+                thin_spacing: 0.0,
+                ..exact(1.0)
+            },
+        )
+        .unwrap();
         assert_eq!(out.stats.n_out, 3);
         assert!(out.field.iter().all(|&v| v == Vec3::ZERO));
     }
@@ -1197,10 +1383,18 @@ mod tests {
             ps.push(*p);
             ps.push(-*p);
         }
-        let params = FilterParams { interior_threshold: 0.0, thin_spacing: 0.0, ..exact(2.0) };
+        let params = FilterParams {
+            interior_threshold: 0.0,
+            thin_spacing: 0.0,
+            ..exact(2.0)
+        };
         let out = filter(cloud(ps), &params).unwrap();
         assert_eq!(out.points.curve[0], 0);
-        assert!((out.field[0].length() as f64) < SYMMETRIC_TOLERANCE, "{}", out.field[0].length());
+        assert!(
+            (out.field[0].length() as f64) < SYMMETRIC_TOLERANCE,
+            "{}",
+            out.field[0].length()
+        );
         assert!(out.stats.mean_neighbours > 7000.0);
     }
 
@@ -1208,8 +1402,21 @@ mod tests {
     fn thousands_in_one_radius_huge_radius() {
         let ps = ball(3000, 1.0, 6);
         for r in [10.0, 1e30] {
-            let out = filter(cloud(ps.clone()), &FilterParams { radius: Some(r), ..Default::default() }).unwrap();
-            assert!(out.stats.warnings.iter().any(|w| w.contains("bounding-box diagonal")), "{r}");
+            let out = filter(
+                cloud(ps.clone()),
+                &FilterParams {
+                    radius: Some(r),
+                    ..Default::default()
+                },
+            )
+            .unwrap();
+            assert!(
+                out.stats
+                    .warnings
+                    .iter()
+                    .any(|w| w.contains("bounding-box diagonal")),
+                "{r}"
+            );
             assert!(out.field.iter().all(|v| v.is_finite()));
             // Every point sees (almost) every other with w ≈ 1: each pushes away from the centroid,
             // |V| / W ≈ |p| · 3/4 for a uniform ball, so the core is interior and the rim kept.
@@ -1224,8 +1431,13 @@ mod tests {
 
     #[test]
     fn single_strand_is_kept_and_its_inner_points_are_degenerate() {
-        let ps: Vec<Vec3> = (0..100).map(|i| Vec3::new(0.3, i as f32 * 0.05 - 2.0, 0.7)).collect();
-        let params = FilterParams { thin_spacing: 0.0, ..exact(0.5) };
+        let ps: Vec<Vec3> = (0..100)
+            .map(|i| Vec3::new(0.3, i as f32 * 0.05 - 2.0, 0.7))
+            .collect();
+        let params = FilterParams {
+            thin_spacing: 0.0,
+            ..exact(0.5)
+        };
         let out = filter(cloud(ps), &params).unwrap();
         assert_eq!(out.stats.n_out, 100, "a strand is a line, not a volume");
         let (n, n_degenerate) = normals(&out.field);
@@ -1237,8 +1449,13 @@ mod tests {
         }
         assert!(n[0].dot(-Vec3::Y) > 0.999 && n[99].dot(Vec3::Y) > 0.999);
         // With the plain |V| test (volume_threshold 0) the strand's inside is dropped.
-        let plain = FilterParams { volume_threshold: 0.0, ..params };
-        let ps: Vec<Vec3> = (0..100).map(|i| Vec3::new(0.3, i as f32 * 0.05 - 2.0, 0.7)).collect();
+        let plain = FilterParams {
+            volume_threshold: 0.0,
+            ..params
+        };
+        let ps: Vec<Vec3> = (0..100)
+            .map(|i| Vec3::new(0.3, i as f32 * 0.05 - 2.0, 0.7))
+            .collect();
         assert!(filter(cloud(ps), &plain).unwrap().stats.n_out < 40);
     }
 
@@ -1257,8 +1474,15 @@ mod tests {
             angle_sum += angle_deg(*p, *v);
         }
         // Noise (|V| / W ≈ 0.06 rms with 400 neighbours) could let a few deep points through.
-        assert!(n_kept_deep * 100 < n_deep, "{n_kept_deep} of {n_deep} points deeper than R kept");
-        assert!(n_kept_deep * 50 < out.points.len(), "{n_kept_deep} of {} kept are deeper than R", out.points.len());
+        assert!(
+            n_kept_deep * 100 < n_deep,
+            "{n_kept_deep} of {n_deep} points deeper than R kept"
+        );
+        assert!(
+            n_kept_deep * 50 < out.points.len(),
+            "{n_kept_deep} of {} kept are deeper than R",
+            out.points.len()
+        );
         let mean = angle_sum / out.points.len() as f32;
         assert!(mean < 12.0, "mean angle to the outward normal {mean}°");
         // The area of the interior points is dropped, not moved; the rest is kept exactly.
@@ -1271,7 +1495,10 @@ mod tests {
         let mut rng = Rng::new(8);
         // ~280 neighbours per point within R = 1.5.
         let ps: Vec<Vec3> = (0..12000)
-            .map(|_| (Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()) * 2.0 - 1.0) * Vec3::new(5.0, 5.0, 3.0))
+            .map(|_| {
+                (Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()) * 2.0 - 1.0)
+                    * Vec3::new(5.0, 5.0, 3.0)
+            })
             .collect();
         let out = filter(cloud(ps), &exact(1.5)).unwrap();
         let mut angles = Vec::new();
@@ -1283,14 +1510,25 @@ mod tests {
             }
         }
         let mean = angles.iter().sum::<f32>() / angles.len() as f32;
-        assert!(angles.len() > 300 && mean < 12.0, "{} points, mean angle {mean}°", angles.len());
-        assert!(n_deep * 50 < angles.len(), "{n_deep} of {} kept are deeper than R", angles.len());
+        assert!(
+            angles.len() > 300 && mean < 12.0,
+            "{} points, mean angle {mean}°",
+            angles.len()
+        );
+        assert!(
+            n_deep * 50 < angles.len(),
+            "{n_deep} of {} kept are deeper than R",
+            angles.len()
+        );
     }
 
     #[test]
     fn thinning_moves_area_exactly() {
         let points = cloud(ball(3000, 2.0, 9));
-        let params = FilterParams { thin_spacing: 0.3, ..exact(1.0) };
+        let params = FilterParams {
+            thin_spacing: 0.3,
+            ..exact(1.0)
+        };
         let out = filter(points.clone(), &params).unwrap();
         let s = &out.stats;
         assert!(s.n_thinned > 100, "{s:?}");
@@ -1303,15 +1541,29 @@ mod tests {
             assert_eq!(index.within(*p, 0.3 * 0.3 * 0.999).len(), 1);
         }
         // Without thinning, the same points are kept or dropped.
-        let unthinned = filter(points, &FilterParams { thin_spacing: 0.0, ..params }).unwrap();
+        let unthinned = filter(
+            points,
+            &FilterParams {
+                thin_spacing: 0.0,
+                ..params
+            },
+        )
+        .unwrap();
         assert_eq!(unthinned.stats.n_out, s.n_out + s.n_thinned);
     }
 
     #[test]
     fn offset_and_scale_give_the_same_result() {
         // Coordinates on a 1/64 grid: exact in f32 at 1e5 + x too.
-        let ps: Vec<Vec3> = small_groom().p.iter().map(|p| (*p * 64.0).round() / 64.0).collect();
-        let params = FilterParams { radius: Some(0.5), ..Default::default() };
+        let ps: Vec<Vec3> = small_groom()
+            .p
+            .iter()
+            .map(|p| (*p * 64.0).round() / 64.0)
+            .collect();
+        let params = FilterParams {
+            radius: Some(0.5),
+            ..Default::default()
+        };
         let base = filter(cloud(ps.clone()), &params).unwrap();
         assert!(base.stats.n_interior > 0 && base.stats.n_out > 0);
 
@@ -1325,14 +1577,36 @@ mod tests {
         // exact runs for the tolerance on the field.
         let (params, scale) = (params.exact(), 1e-4);
         let base = filter(cloud(ps.clone()), &params).unwrap();
-        let scaled_params = FilterParams { radius: Some(0.5 * scale), ..params };
-        let scaled = filter(cloud(ps.iter().map(|p| *p * scale).collect()), &scaled_params).unwrap();
+        let scaled_params = FilterParams {
+            radius: Some(0.5 * scale),
+            ..params
+        };
+        let scaled = filter(
+            cloud(ps.iter().map(|p| *p * scale).collect()),
+            &scaled_params,
+        )
+        .unwrap();
         // Decisions may differ only for points within rounding of a threshold.
         let base_rows: std::collections::HashSet<u32> = base.points.curve.iter().copied().collect();
-        let same = scaled.points.curve.iter().filter(|c| base_rows.contains(c)).count();
+        let same = scaled
+            .points
+            .curve
+            .iter()
+            .filter(|c| base_rows.contains(c))
+            .count();
         let differ = base.points.len() + scaled.points.len() - 2 * same;
-        assert!(differ * 1000 <= base.points.len(), "{differ} of {} decisions differ", base.points.len());
-        let base_field: HashMap<u32, Vec3> = base.points.curve.iter().copied().zip(base.field.iter().copied()).collect();
+        assert!(
+            differ * 1000 <= base.points.len(),
+            "{differ} of {} decisions differ",
+            base.points.len()
+        );
+        let base_field: HashMap<u32, Vec3> = base
+            .points
+            .curve
+            .iter()
+            .copied()
+            .zip(base.field.iter().copied())
+            .collect();
         for (c, v) in scaled.points.curve.iter().zip(&scaled.field) {
             if let Some(b) = base_field.get(c) {
                 assert!((*v - *b).length() < 1e-4, "row {c}: {v} vs {b}");
@@ -1344,13 +1618,26 @@ mod tests {
     fn non_finite_rows_are_dropped_and_change_nothing_else() {
         let base_points = cloud(ball(2000, 2.0, 10));
         let mut points = base_points.clone();
-        for (k, bad) in [Vec3::NAN, Vec3::new(0.0, f32::INFINITY, 0.0), Vec3::splat(f32::NEG_INFINITY)].into_iter().enumerate() {
+        for (k, bad) in [
+            Vec3::NAN,
+            Vec3::new(0.0, f32::INFINITY, 0.0),
+            Vec3::splat(f32::NEG_INFINITY),
+        ]
+        .into_iter()
+        .enumerate()
+        {
             points.p.insert(k * 500, bad);
             points.width.insert(k * 500, 0.01);
             points.area.insert(k * 500, 0.5);
             points.curve.insert(k * 500, u32::MAX);
         }
-        for params in [exact(1.0), FilterParams { radius: None, ..FilterParams::default().exact() }] {
+        for params in [
+            exact(1.0),
+            FilterParams {
+                radius: None,
+                ..FilterParams::default().exact()
+            },
+        ] {
             let with_nan = filter(points.clone(), &params).unwrap();
             let base = filter(base_points.clone(), &params).unwrap();
             assert_eq!(with_nan.stats.n_non_finite, 3);
@@ -1387,7 +1674,11 @@ mod tests {
         let ps = clump_block();
         let mut kept = Vec::new();
         for r in [0.2, 0.6] {
-            let params = FilterParams { radius: Some(r), thin_spacing: 0.0, ..FilterParams::default() };
+            let params = FilterParams {
+                radius: Some(r),
+                thin_spacing: 0.0,
+                ..FilterParams::default()
+            };
             let out = filter(cloud(ps.clone()), &params).unwrap();
             kept.push(out);
         }
@@ -1396,9 +1687,16 @@ mod tests {
         // The clump surfaces facing an inner groove (y = 2.1, between clump
         // centres y = 1.8 and 2.4; z and x away from the block's faces and the
         // strand ends) are kept with the small radius only.
-        let in_groove = |p: &Vec3| (p.y - 2.1).abs() < 0.15 && p.z > 1.0 && p.z < 2.0 && p.x > 1.0 && p.x < 3.0;
-        let grooves: Vec<usize> = kept.iter().map(|o| o.points.p.iter().filter(|p| in_groove(p)).count()).collect();
-        assert!(grooves[0] > 50 && grooves[0] > 4 * grooves[1], "{grooves:?}, kept {n:?}");
+        let in_groove =
+            |p: &Vec3| (p.y - 2.1).abs() < 0.15 && p.z > 1.0 && p.z < 2.0 && p.x > 1.0 && p.x < 3.0;
+        let grooves: Vec<usize> = kept
+            .iter()
+            .map(|o| o.points.p.iter().filter(|p| in_groove(p)).count())
+            .collect();
+        assert!(
+            grooves[0] > 50 && grooves[0] > 4 * grooves[1],
+            "{grooves:?}, kept {n:?}"
+        );
     }
 
     #[test]
@@ -1422,7 +1720,11 @@ mod tests {
                 .unwrap()
                 .install(|| filter(groom.clone(), params).unwrap())
         };
-        let fast = FilterParams { radius, neighbour_fraction: 0.5, ..FilterParams::default() };
+        let fast = FilterParams {
+            radius,
+            neighbour_fraction: 0.5,
+            ..FilterParams::default()
+        };
         for params in [fast.clone(), fast.exact()] {
             let one = run(1, &params);
             let two = run(2, &params);
@@ -1434,23 +1736,47 @@ mod tests {
     #[test]
     fn speed_ups_off_are_exact() {
         let groom = small_groom();
-        let params = FilterParams { radius: Some(0.5), ..FilterParams::default() };
+        let params = FilterParams {
+            radius: Some(0.5),
+            ..FilterParams::default()
+        };
         let exact = filter(groom.clone(), &params.exact()).unwrap();
         assert_eq!(exact.stats.n_evaluated, groom.len());
         // An eval spacing below every point distance evaluates every point: the
         // interpolation path must hand back the exact samples.
-        let tiny = FilterParams { eval_spacing: 1e-7, ..params.exact() };
+        let tiny = FilterParams {
+            eval_spacing: 1e-7,
+            ..params.exact()
+        };
         let out = filter(groom.clone(), &tiny).unwrap();
         assert_eq!(out.stats.n_evaluated, groom.len());
-        assert_eq!((out.points, out.field), (exact.points.clone(), exact.field.clone()));
+        assert_eq!(
+            (out.points, out.field),
+            (exact.points.clone(), exact.field.clone())
+        );
         // With the speed-ups on, fewer points are evaluated and normals stay close.
         let fast = filter(groom, &params).unwrap();
-        assert!(fast.stats.n_evaluated * 3 < exact.stats.n_evaluated, "{:?}", fast.stats);
+        assert!(
+            fast.stats.n_evaluated * 3 < exact.stats.n_evaluated,
+            "{:?}",
+            fast.stats
+        );
         let exact_field: HashMap<(u32, u32), Vec3> = exact
-            .points.curve.iter().zip(&exact.points.u).map(|(c, u)| (*c, u.to_bits()))
-            .zip(exact.field.iter().copied()).collect();
+            .points
+            .curve
+            .iter()
+            .zip(&exact.points.u)
+            .map(|(c, u)| (*c, u.to_bits()))
+            .zip(exact.field.iter().copied())
+            .collect();
         let mut angles = Vec::new();
-        for ((c, u), v) in fast.points.curve.iter().zip(&fast.points.u).zip(&fast.field) {
+        for ((c, u), v) in fast
+            .points
+            .curve
+            .iter()
+            .zip(&fast.points.u)
+            .zip(&fast.field)
+        {
             if let Some(e) = exact_field.get(&(*c, u.to_bits())) {
                 angles.push(angle_deg(*e, *v));
             }
@@ -1463,16 +1789,37 @@ mod tests {
     fn neighbour_sampling_is_unbiased_in_weight() {
         // Per-shell reweighting keeps W close to the exact W.
         let points = cloud(ball(6000, 2.0, 11));
-        let base = FilterParams { interior_threshold: 0.0, thin_spacing: 0.0, ..exact(1.0) };
+        let base = FilterParams {
+            interior_threshold: 0.0,
+            thin_spacing: 0.0,
+            ..exact(1.0)
+        };
         let e = filter(points.clone(), &base).unwrap();
-        let h = filter(points, &FilterParams { neighbour_fraction: 0.5, ..base }).unwrap();
+        let h = filter(
+            points,
+            &FilterParams {
+                neighbour_fraction: 0.5,
+                ..base
+            },
+        )
+        .unwrap();
         assert_eq!(e.stats.n_out, h.stats.n_out);
         let mean_len = |f: &[Vec3]| f.iter().map(|v| v.length()).sum::<f32>() / f.len() as f32;
         assert!((mean_len(&e.field) - mean_len(&h.field)).abs() < 0.05);
         // Where the exact field has a direction, the sampled one keeps it.
-        let angles: Vec<f32> = e.field.iter().zip(&h.field).filter(|(a, _)| a.length() > 0.2).map(|(a, b)| angle_deg(*a, *b)).collect();
+        let angles: Vec<f32> = e
+            .field
+            .iter()
+            .zip(&h.field)
+            .filter(|(a, _)| a.length() > 0.2)
+            .map(|(a, b)| angle_deg(*a, *b))
+            .collect();
         let mean_angle = angles.iter().sum::<f32>() / angles.len() as f32;
-        assert!(angles.len() > 500 && mean_angle < 10.0, "{} points, {mean_angle}°", angles.len());
+        assert!(
+            angles.len() > 500 && mean_angle < 10.0,
+            "{} points, {mean_angle}°",
+            angles.len()
+        );
         assert_ne!(e.field, h.field);
     }
 

@@ -21,6 +21,9 @@
 //!   "interior"; see `filter::FilterParams::volume_threshold`.)
 //! - a point whose neighbours are all coincident with it.
 
+// `!(x > y)` comparisons are deliberate: they also reject NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use glam::Vec3;
 
 /// Field length (normalised field, dimensionless) below which a point has no
@@ -78,7 +81,11 @@ mod tests {
 
     #[test]
     fn unit_length_and_direction() {
-        let field = [Vec3::new(3.0, 4.0, 0.0) * 0.1, Vec3::new(-1e-3, 0.0, 0.0), Vec3::new(0.2, -0.2, 0.2)];
+        let field = [
+            Vec3::new(3.0, 4.0, 0.0) * 0.1,
+            Vec3::new(-1e-3, 0.0, 0.0),
+            Vec3::new(0.2, -0.2, 0.2),
+        ];
         let (n, n_degenerate) = normals(&field);
         assert_eq!(n_degenerate, 0);
         for (n, v) in n.iter().zip(field) {

@@ -9,6 +9,9 @@
 //! Distances are squared Euclidean, in f32, as kiddo's [`SquaredEuclidean`];
 //! radii are passed squared (`radius_sq`), as kiddo does.
 
+// `!(x > y)` comparisons are deliberate: they also reject NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use glam::Vec3;
 use kiddo::immutable::float::kdtree::ImmutableKdTree;
 use kiddo::SquaredEuclidean;
@@ -32,7 +35,10 @@ impl PointIndex {
     /// # Panics
     /// If `points` has more than `u32::MAX` entries.
     pub fn new(points: &[Vec3]) -> Self {
-        assert!(points.len() <= u32::MAX as usize, "PointIndex holds at most u32::MAX points");
+        assert!(
+            points.len() <= u32::MAX as usize,
+            "PointIndex holds at most u32::MAX points"
+        );
         let mut coords = Vec::with_capacity(points.len());
         let mut source_index = Vec::with_capacity(points.len());
         for (i, p) in points.iter().enumerate() {
@@ -43,7 +49,11 @@ impl PointIndex {
         }
         let n_non_finite = points.len() - coords.len();
         let tree = (!coords.is_empty()).then(|| ImmutableKdTree::new_from_slice(&coords));
-        Self { tree, source_index, n_non_finite }
+        Self {
+            tree,
+            source_index,
+            n_non_finite,
+        }
     }
 
     /// Number of points in the tree (the finite ones).
@@ -72,7 +82,11 @@ impl PointIndex {
             return;
         }
         let found = tree.within_unsorted::<SquaredEuclidean>(&query.to_array(), radius_sq);
-        out.extend(found.into_iter().map(|nn| (self.source_index[nn.item as usize], nn.distance)));
+        out.extend(
+            found
+                .into_iter()
+                .map(|nn| (self.source_index[nn.item as usize], nn.distance)),
+        );
     }
 
     /// Every point with squared distance to `query` at most `radius_sq`, as
@@ -186,8 +200,13 @@ mod tests {
         assert_eq!(index.n_non_finite(), 3);
         let everything = index.within(Vec3::ZERO, f32::INFINITY);
         assert_eq!(everything.len(), 197);
-        assert!(everything.iter().all(|&(i, d)| i != 3 && i != 50 && i != 199 && d.is_finite()));
-        assert_eq!(everything, linear_within(&points, Vec3::ZERO, f32::INFINITY));
+        assert!(everything
+            .iter()
+            .all(|&(i, d)| i != 3 && i != 50 && i != 199 && d.is_finite()));
+        assert_eq!(
+            everything,
+            linear_within(&points, Vec3::ZERO, f32::INFINITY)
+        );
         // A non-finite query finds nothing rather than garbage.
         assert!(index.within(Vec3::NAN, 1.0).is_empty());
     }
@@ -211,6 +230,9 @@ mod tests {
         let index = PointIndex::new(&points);
         let found = index.within(Vec3::new(0.5, 0.5, 0.5), 0.0);
         assert!(found.len() >= 1000);
-        assert!(found[..1000].iter().enumerate().all(|(k, &(i, d))| i == k as u32 && d == 0.0));
+        assert!(found[..1000]
+            .iter()
+            .enumerate()
+            .all(|(k, &(i, d))| i == k as u32 && d == 0.0));
     }
 }

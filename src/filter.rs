@@ -173,7 +173,7 @@ pub struct FilterParams {
     /// default 0.1; 0: no thinning).
     pub thin_spacing: f32,
     /// Evaluate V only on points at least `eval_spacing · R` apart and
-    /// interpolate the rest (fraction of R, ≥ 0; 0 = exact; default 0.25,
+    /// interpolate the rest (fraction of R, in [0, 1]; 0 = exact; default 0.25,
     /// chosen from the sweep in `docs/filter.md`).
     pub eval_spacing: f32,
     /// Fraction of the neighbours summed per distance shell, reweighted
@@ -355,7 +355,11 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         n_in,
         ..Default::default()
     };
-    stats.area_in = points.area.iter().map(|&a| a as f64).sum();
+    stats.area_in = points
+        .area
+        .iter()
+        .map(|&a| a as f64)
+        .fold(0.0, |t, a| t + a);
 
     // Compact, normalised positions of the finite rows.
     let rows: Vec<u32> = (0..n_in as u32)
@@ -369,7 +373,7 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         .zip(&finite)
         .filter(|(_, &f)| !f)
         .map(|(&a, _)| a as f64)
-        .sum();
+        .fold(0.0, |t, a| t + a);
     let frame = NormalisedFrame::of(rows.iter().map(|&i| points.p[i as usize]));
     let xs: Vec<Vec3> = rows
         .iter()
@@ -506,7 +510,7 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         .zip(&rows)
         .filter(|(&b, _)| b)
         .map(|(_, &r)| points.area[r as usize] as f64)
-        .sum();
+        .fold(0.0, |t, a| t + a);
 
     // Thinning of the surface points, area moved to the survivors.
     let surface: Vec<u32> = (0..xs.len() as u32)
@@ -534,7 +538,11 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     stats.n_out = field.len();
     stats.n_thinned = surface.len() - stats.n_out;
     points.retain_rows(&keep);
-    stats.area_out = points.area.iter().map(|&a| a as f64).sum();
+    stats.area_out = points
+        .area
+        .iter()
+        .map(|&a| a as f64)
+        .fold(0.0, |t, a| t + a);
     Ok(FilterOutput {
         points,
         field,
@@ -584,8 +592,8 @@ fn validate(points: &HairPoints, params: &FilterParams) -> Result<(), FilterErro
     check(
         "eval_spacing",
         t,
-        t.is_finite() && t >= 0.0,
-        "a finite fraction of R >= 0 (0 = exact)",
+        (0.0..=1.0).contains(&t),
+        "a fraction of R in [0, 1] (0 = exact; beyond R the interpolation has nothing to follow)",
     )?;
     let t = params.neighbour_fraction;
     check(
@@ -1251,6 +1259,10 @@ mod tests {
                 ..Default::default()
             },
             FilterParams {
+                eval_spacing: 1.5,
+                ..Default::default()
+            },
+            FilterParams {
                 thin_spacing: f32::NAN,
                 ..Default::default()
             },
@@ -1306,6 +1318,8 @@ mod tests {
     #[test]
     fn empty_cloud() {
         let out = filter(HairPoints::default(), &FilterParams::default()).unwrap();
+        // Areas are +0, not the -0 of an empty f64 `sum()`, in the JSON report.
+        assert!(out.stats.area_in.is_sign_positive() && out.stats.area_out.is_sign_positive());
         assert_eq!((out.stats.n_out, out.field.len()), (0, 0));
     }
 
@@ -1484,10 +1498,37 @@ mod tests {
             out.points.len()
         );
         let mean = angle_sum / out.points.len() as f32;
-        assert!(mean < 12.0, "mean angle to the outward normal {mean}°");
+        // Measured: 8.8°, no point deeper than R kept.
+        assert!(mean < 10.0, "mean angle to the outward normal {mean}°");
         // The area of the interior points is dropped, not moved; the rest is kept exactly.
         assert!(s.area_interior > 0.0);
         assert_eq!(s.area_out, s.area_in - s.area_interior);
+
+        // With the default speed-ups the shell and its normals hold too.
+        let params = FilterParams {
+            radius: Some(r),
+            ..FilterParams::default()
+        };
+        let fast = filter(cloud(ball(8000, radius, 7)), &params).unwrap();
+        assert!(fast.stats.n_evaluated * 3 < 8000, "{:?}", fast.stats);
+        let n_fast_deep = fast
+            .points
+            .p
+            .iter()
+            .filter(|p| p.length() < radius - r)
+            .count();
+        let mean_fast = fast
+            .points
+            .p
+            .iter()
+            .zip(&fast.field)
+            .map(|(p, v)| angle_deg(*p, *v))
+            .sum::<f32>()
+            / fast.points.len() as f32;
+        assert!(
+            n_fast_deep * 50 < fast.points.len() && mean_fast < 10.0,
+            "{n_fast_deep} deep, {mean_fast}°"
+        );
     }
 
     #[test]
@@ -1510,6 +1551,7 @@ mod tests {
             }
         }
         let mean = angles.iter().sum::<f32>() / angles.len() as f32;
+        // Measured: 10.6° over 598 points, none deeper than R.
         assert!(
             angles.len() > 300 && mean < 12.0,
             "{} points, mean angle {mean}°",

@@ -1,1 +1,409 @@
-//! In progress.
+//! Point-based ambient occlusion and colour bleeding over hair and mesh
+//! surfels, after Christensen, "Point-Based Approximate Color Bleeding"
+//! (Pixar Technical Memo 08-01, 2008): the role RenderMan's `ptfilter` played
+//! on *Tangled*.
+//!
+//! 1. [`mesh_surfels`] turns triangle meshes into discs; the pipeline adds the
+//!    hair points as two-sided discs.
+//! 2. [`direct_lighting`] fills each surfel's `radiosity` from the lights, with
+//!    shadow rays through the octree against all discs.
+//! 3. [`gi`] builds an octree over all surfels (area, centroid, order-2
+//!    spherical harmonics of projected area and power per node) and, per
+//!    receiver, rasterises clusters (solid angle below
+//!    [`GiParams::max_solid_angle`]) or single discs into a micro-buffer, a
+//!    world-aligned cube of `resolution²` pixels per face. Nearer occluders
+//!    hide farther ones; occlusion and colour are integrated against the
+//!    cosine to the receiver normal.
+//!
+//! Units: lengths in scene units, angles in degrees in [`GiParams`], colours
+//! linear RGB. See `docs/gi.md` for the design, the benchmark and where we
+//! differ from Christensen 2008.
+//!
+//! ```
+//! use glam::Vec3;
+//! use hairgi::gi::{gi, GiParams, Receivers, Surfels};
+//! use hairgi::types::NoProgress;
+//! // One disc of radius 1 at height 1 above a receiver looking up.
+//! let mut s = Surfels::default();
+//! s.push(Vec3::Z, -Vec3::Z, std::f32::consts::PI, Vec3::ONE, false);
+//! let r = Receivers { p: vec![Vec3::ZERO], n: vec![Vec3::Z] };
+//! let out = gi(&s, &r, &[], &GiParams::default(), &NoProgress);
+//! assert!((out.ao[0] - 0.5).abs() < 0.05); // a²/(a²+h²)
+//! assert!(out.indirect.is_none()); // no lights
+//! ```
+
+mod direct;
+mod env;
+mod gather;
+mod microbuffer;
+mod octree;
+mod sh;
+mod surfels;
+#[cfg(test)]
+mod tests;
+
+use crate::types::{Light, Progress, TriMesh};
+use gather::{gather, GatherCfg, GatherOut, Scratch};
+use glam::Vec3;
+use microbuffer::CubeLayout;
+use octree::Octree;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+pub use direct::irradiance_at;
+pub use surfels::{derived_spacing, DEFAULT_ALBEDO};
+
+/// The discs that occlude and bleed colour: hair points and mesh pieces.
+/// All columns have the same length.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Surfels {
+    /// Disc centres, local space.
+    pub p: Vec<Vec3>,
+    /// Unit disc normals. For hair, the filter normal.
+    pub n: Vec<Vec3>,
+    /// Disc area, scene units squared (radius `sqrt(area / π)`). Surfels with a
+    /// non-positive area are ignored.
+    pub area: Vec<f32>,
+    /// Diffuse albedo, linear RGB.
+    pub albedo: Vec<Vec3>,
+    /// Outgoing diffuse radiance from direct light (set by
+    /// [`direct_lighting`]), linear RGB; the same on both sides of a
+    /// two-sided surfel.
+    pub radiosity: Vec<Vec3>,
+    /// Two-sided surfels occlude (and emit) on both sides: hair. One-sided
+    /// surfels (meshes, from [`mesh_surfels`]) occlude only receivers in
+    /// front of them, so that a closed mesh's cluster has the projected area
+    /// of its silhouette, not twice it.
+    pub two_sided: Vec<bool>,
+}
+
+impl Surfels {
+    pub fn len(&self) -> usize {
+        self.p.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.p.is_empty()
+    }
+
+    /// Appends one surfel with zero radiosity.
+    pub fn push(&mut self, p: Vec3, n: Vec3, area: f32, albedo: Vec3, two_sided: bool) {
+        self.p.push(p);
+        self.n.push(n);
+        self.area.push(area);
+        self.albedo.push(albedo);
+        self.radiosity.push(Vec3::ZERO);
+        self.two_sided.push(two_sided);
+    }
+
+    /// Appends all of `other`.
+    pub fn extend(&mut self, other: &Surfels) {
+        self.p.extend_from_slice(&other.p);
+        self.n.extend_from_slice(&other.n);
+        self.area.extend_from_slice(&other.area);
+        self.albedo.extend_from_slice(&other.albedo);
+        self.radiosity.extend_from_slice(&other.radiosity);
+        self.two_sided.extend_from_slice(&other.two_sided);
+    }
+}
+
+/// Splits each triangle into k² similar sub-triangles, k = ⌈√area / spacing⌉,
+/// and places a one-sided surfel at each sub-triangle's centroid: face normal,
+/// area of the sub-triangle, albedo interpolated from `vertex_albedo`
+/// ([`DEFAULT_ALBEDO`] where missing). Returns the surfels and, per surfel,
+/// (mesh index, triangle index). `spacing <= 0` gives one surfel per triangle.
+///
+/// See also [`GiParams::mesh_spacing`] and [`derived_spacing`].
+pub fn mesh_surfels(meshes: &[TriMesh], spacing: f32) -> (Surfels, Vec<(u32 /*mesh*/, u32 /*triangle*/)>) {
+    surfels::mesh_surfels(meshes, spacing)
+}
+
+/// The points where occlusion and colour are gathered: hair points (normal =
+/// the hair filter normal) and mesh vertices. A zero normal gathers over the
+/// whole sphere with uniform weight.
+#[derive(Clone, Debug, Default)]
+pub struct Receivers {
+    pub p: Vec<Vec3>,
+    pub n: Vec<Vec3>,
+}
+
+/// How occlusion is computed.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum GiMode {
+    /// Clusters of small solid angle are rasterised as one blob (Christensen).
+    #[default]
+    Approx,
+    /// No clusters: every disc is rasterised on its own with exact visibility
+    /// (brute force, O(surfels) per receiver). The reference for `approx`.
+    Exact,
+}
+
+/// How an occluder's weight decays with distance d.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Falloff {
+    /// Weight 1 up to `max_distance`.
+    #[default]
+    None,
+    /// `exp(-falloff_power · d)`, `falloff_power` in 1/scene units.
+    Exponential,
+    /// `(1 - d / max_distance)^falloff_power`; no effect without `max_distance`.
+    Polynomial,
+}
+
+/// The knobs of the GI stage (ptfilter's, under our names).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct GiParams {
+    /// `approx` (default) or `exact`.
+    pub mode: GiMode,
+    /// Octree nodes seen under a solid angle (total area / distance²) below
+    /// this are rasterised as one cluster, steradians. Default 0.05. Smaller
+    /// is slower and more accurate. ptfilter's `-maxsolidangle`.
+    pub max_solid_angle: f32,
+    /// Micro-buffer pixels per cube-face side (6 faces). Default 16. Discs
+    /// wider than two pixels are ray-cast per pixel, smaller ones splatted.
+    pub resolution: u32,
+    /// Receivers are moved this far along their normal before gathering, and
+    /// surfels this far before casting shadow rays, scene units. Default 0.001.
+    pub bias: f32,
+    /// Occluders farther than this are ignored, scene units; `None`
+    /// (default): no limit. ptfilter's `-maxdist`.
+    pub max_distance: Option<f32>,
+    /// Default `none`. ptfilter's `-falloffmode`.
+    pub falloff: Falloff,
+    /// Exponent or rate of `falloff`. Default 1. ptfilter's `-falloff`.
+    pub falloff_power: f32,
+    /// Half-angle of the cone of gathered directions about the normal,
+    /// degrees, in (0, 90]. Default 90 (the hemisphere).
+    pub cone_angle: f32,
+    /// Coverage in a micro-buffer pixel adds up to at most 1, nearer
+    /// occluders hiding farther ones. Default true. `false` sums overlapping
+    /// occluders (ptfilter's fast `-clamp 0`): faster, over-darkens dense hair.
+    pub clamp: bool,
+    /// Composite colour bleeding front to back by depth in each pixel (with
+    /// `clamp`). Default true. `false` averages the colours of the partial
+    /// occluders of a pixel by coverage. ptfilter's `-sortbleeding`.
+    pub sort_bleeding: bool,
+    /// Light bounces in colour bleeding. Default 1 (direct light reflected
+    /// once). Each extra bounce gathers once at every surfel.
+    pub bounces: u32,
+    /// Also return the mean unoccluded direction per receiver. Default false.
+    pub bent_normals: bool,
+    /// Surfel spacing for meshes, scene units; `None` (default): derived, see
+    /// [`GiParams::mesh_spacing_for`].
+    pub mesh_spacing: Option<f32>,
+    /// Shadow rays per light and surfel for soft distant lights (angle > 0),
+    /// sphere lights and dome lights. Default 16.
+    pub light_samples: u32,
+}
+
+impl Default for GiParams {
+    fn default() -> Self {
+        GiParams {
+            mode: GiMode::Approx,
+            max_solid_angle: 0.05,
+            resolution: 16,
+            bias: 0.001,
+            max_distance: None,
+            falloff: Falloff::None,
+            falloff_power: 1.0,
+            cone_angle: 90.0,
+            clamp: true,
+            sort_bleeding: true,
+            bounces: 1,
+            bent_normals: false,
+            mesh_spacing: None,
+            light_samples: 16,
+        }
+    }
+}
+
+impl GiParams {
+    /// `mesh_spacing`, or when `None` the square root of the meshes' mean
+    /// triangle area (about one surfel per triangle).
+    pub fn mesh_spacing_for(&self, meshes: &[TriMesh]) -> f32 {
+        self.mesh_spacing.unwrap_or_else(|| derived_spacing(meshes))
+    }
+}
+
+/// Counts and timings of one [`gi`] call.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct GiStats {
+    pub mode: GiMode,
+    pub n_surfels: usize,
+    /// Surfels in the octree (finite position, positive area).
+    pub n_surfels_used: usize,
+    pub n_receivers: usize,
+    pub n_nodes: usize,
+    pub octree_depth: u32,
+    /// Micro-buffer pixels per receiver (6 · resolution²).
+    pub n_pixels: usize,
+    pub has_environment: bool,
+    pub bounces: u32,
+    /// Mean per receiver of clusters splatted, discs ray-cast, discs splatted.
+    pub mean_clusters: f64,
+    pub mean_discs_raster: f64,
+    pub mean_discs_splat: f64,
+    pub build_seconds: f64,
+    /// Extra bounces (gathers at the surfels).
+    pub bounce_seconds: f64,
+    pub gather_seconds: f64,
+}
+
+/// What [`gi`] returns, one entry per receiver.
+#[derive(Clone, Debug, Default)]
+pub struct GiOutput {
+    /// Cosine-weighted occluded fraction of the cone: 0 open, 1 fully occluded.
+    pub ao: Vec<f32>,
+    /// Cosine-weighted incoming radiance (irradiance / π): the surfels'
+    /// radiosity where they cover the micro-buffer plus the dome lights'
+    /// radiance where nothing does. Multiply by the receiver's albedo for
+    /// its outgoing radiance. `None` when there are no lights.
+    pub indirect: Option<Vec<Vec3>>,
+    /// Unit mean unoccluded direction (the normal when fully occluded);
+    /// `Some` when [`GiParams::bent_normals`].
+    pub bent_normal: Option<Vec<Vec3>>,
+    pub stats: GiStats,
+}
+
+/// Fills `surfels.radiosity` with the outgoing diffuse radiance from direct
+/// light, `albedo / π · E`, E the irradiance from `lights` over the front
+/// hemisphere of each surfel (also for two-sided ones: hair normals point out
+/// of the hair), shadowed by all surfels.
+///
+/// Light units: `color` of a distant light is the irradiance on a surface
+/// facing it; of sphere and dome lights the emitted radiance. Shadows: rays
+/// through the octree against every disc (both sides block), the surfel's
+/// own disc skipped, origin moved by `bias` along the normal. A sharp distant
+/// light takes one ray; soft distant (angle > 0), sphere and dome lights
+/// `light_samples` deterministic stratified rays (Vogel spiral, rotated per
+/// surfel by a hash of its index).
+pub fn direct_lighting(surfels: &mut Surfels, lights: &[Light], params: &GiParams) {
+    direct::direct_lighting(surfels, lights, params)
+}
+
+fn gather_cfg<'a>(params: &GiParams, layout: &'a CubeLayout, env: Option<&'a [Vec3]>, want_color: bool) -> GatherCfg<'a> {
+    GatherCfg {
+        layout,
+        exact: params.mode == GiMode::Exact,
+        max_solid_angle: params.max_solid_angle.max(0.0),
+        bias: params.bias.max(0.0),
+        max_distance: params.max_distance.filter(|d| *d > 0.0).unwrap_or(f32::INFINITY),
+        falloff: params.falloff,
+        falloff_power: params.falloff_power,
+        cos_cone: params.cone_angle.clamp(0.0, 90.0).to_radians().cos(),
+        clamp: params.clamp,
+        sort_bleeding: params.sort_bleeding,
+        env,
+        want_color,
+        want_bent: params.bent_normals,
+    }
+}
+
+/// Gathers at every point, in parallel, results in input order.
+fn gather_all(tree: &Octree, cfg: &GatherCfg, p: &[Vec3], n: &[Vec3], progress: Option<&dyn Progress>) -> Vec<GatherOut> {
+    let total = p.len();
+    let chunk = (total / 100).max(1024);
+    let mut out = Vec::with_capacity(total);
+    let mut start = 0;
+    while start < total {
+        let end = (start + chunk).min(total);
+        let part: Vec<GatherOut> = (start..end)
+            .into_par_iter()
+            .map_init(|| Scratch::new(cfg.layout), |s, i| gather(tree, cfg, p[i], n[i], s))
+            .collect();
+        out.extend(part);
+        start = end;
+        if let Some(pr) = progress {
+            pr.update("gi", start, total);
+        }
+    }
+    out
+}
+
+/// Ambient occlusion, colour bleeding and (optionally) bent normals at every
+/// receiver. `surfels.radiosity` must already hold the direct light
+/// ([`direct_lighting`]); `lights` are used for the dome lights' radiance in
+/// unoccluded directions and to decide whether colour is wanted at all.
+///
+/// A receiver is not occluded by the surfel it sits on: it is moved `bias`
+/// along its normal, and a disc through the receiver with the receiver's
+/// normal lies wholly below its horizon.
+///
+/// Deterministic whatever the thread count. Calls
+/// `progress.update("gi", done, total)` about a hundred times.
+///
+/// # Panics
+/// If `receivers.n` and `receivers.p`, or the columns of `surfels`, differ in
+/// length.
+pub fn gi(surfels: &Surfels, receivers: &Receivers, lights: &[Light], params: &GiParams, progress: &dyn Progress) -> GiOutput {
+    let ns = surfels.p.len();
+    assert!(
+        surfels.n.len() == ns && surfels.area.len() == ns && surfels.albedo.len() == ns && surfels.radiosity.len() == ns && surfels.two_sided.len() == ns,
+        "gi: surfel columns differ in length (p {}, n {}, area {}, albedo {}, radiosity {}, two_sided {})",
+        ns,
+        surfels.n.len(),
+        surfels.area.len(),
+        surfels.albedo.len(),
+        surfels.radiosity.len(),
+        surfels.two_sided.len()
+    );
+    assert_eq!(receivers.p.len(), receivers.n.len(), "gi: receivers have {} positions but {} normals", receivers.p.len(), receivers.n.len());
+    let want_color = !lights.is_empty();
+    let layout = CubeLayout::new(params.resolution.clamp(1, 256) as usize);
+    let env = env::env_per_pixel(lights, &layout);
+
+    let t0 = Instant::now();
+    let mut tree = Octree::build(surfels);
+    let build_seconds = t0.elapsed().as_secs_f64();
+
+    // Extra bounces: gather at the surfels (no dome: direct lighting already
+    // holds it) and add the reflected part to the direct radiosity.
+    let t1 = Instant::now();
+    let bounces = params.bounces.max(1);
+    if want_color && bounces > 1 && ns > 0 {
+        let cfg = gather_cfg(params, &layout, None, true);
+        let mut radiosity = surfels.radiosity.clone();
+        for _ in 1..bounces {
+            let g = gather_all(&tree, &cfg, &surfels.p, &surfels.n, None);
+            for i in 0..ns {
+                radiosity[i] = surfels.radiosity[i] + surfels.albedo[i] * g[i].indirect;
+            }
+            tree.set_radiosity(&radiosity);
+        }
+    }
+    let bounce_seconds = t1.elapsed().as_secs_f64();
+
+    let t2 = Instant::now();
+    let cfg = gather_cfg(params, &layout, env.as_deref(), want_color);
+    let g = gather_all(&tree, &cfg, &receivers.p, &receivers.n, Some(progress));
+    let gather_seconds = t2.elapsed().as_secs_f64();
+
+    let nr = g.len().max(1) as f64;
+    let stats = GiStats {
+        mode: params.mode,
+        n_surfels: ns,
+        n_surfels_used: tree.p.len(),
+        n_receivers: receivers.p.len(),
+        n_nodes: tree.nodes.len(),
+        octree_depth: tree.depth,
+        n_pixels: layout.n_pixels(),
+        has_environment: env.is_some(),
+        bounces,
+        mean_clusters: g.iter().map(|o| o.n_clusters as f64).sum::<f64>() / nr,
+        mean_discs_raster: g.iter().map(|o| o.n_discs_raster as f64).sum::<f64>() / nr,
+        mean_discs_splat: g.iter().map(|o| o.n_discs_splat as f64).sum::<f64>() / nr,
+        build_seconds,
+        bounce_seconds,
+        gather_seconds,
+    };
+    GiOutput {
+        ao: g.iter().map(|o| o.ao).collect(),
+        indirect: want_color.then(|| g.iter().map(|o| o.indirect).collect()),
+        bent_normal: params.bent_normals.then(|| g.iter().map(|o| o.bent).collect()),
+        stats,
+    }
+}

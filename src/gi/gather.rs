@@ -1,0 +1,419 @@
+//! The per-receiver gather: traverse the octree, rasterise clusters and discs
+//! into the micro-buffer, composite, and integrate against the cosine.
+
+use super::microbuffer::CubeLayout;
+use super::octree::Octree;
+use super::sh;
+use super::Falloff;
+use glam::Vec3;
+
+/// Everything a gather needs besides the tree and the receiver.
+pub struct GatherCfg<'a> {
+    pub layout: &'a CubeLayout,
+    /// No clusters: every disc is rasterised on its own.
+    pub exact: bool,
+    pub max_solid_angle: f32,
+    pub bias: f32,
+    /// `f32::INFINITY` when unlimited.
+    pub max_distance: f32,
+    pub falloff: Falloff,
+    pub falloff_power: f32,
+    /// Cosine of the cone half-angle about the receiver normal.
+    pub cos_cone: f32,
+    pub clamp: bool,
+    pub sort_bleeding: bool,
+    /// Radiance per micro-buffer pixel of the dome lights, if any.
+    pub env: Option<&'a [Vec3]>,
+    pub want_color: bool,
+    pub want_bent: bool,
+}
+
+/// What one gather returns.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct GatherOut {
+    pub ao: f32,
+    pub indirect: Vec3,
+    pub bent: Vec3,
+    pub n_clusters: u32,
+    pub n_discs_raster: u32,
+    pub n_discs_splat: u32,
+}
+
+/// A partial-coverage fragment in one pixel.
+#[derive(Clone, Copy)]
+struct Frag {
+    pix: u32,
+    depth: f32,
+    cov: f32,
+    col: Vec3,
+}
+
+/// Per-thread buffers, cleared after each receiver.
+pub struct Scratch {
+    w: Vec<f32>,
+    odepth: Vec<f32>,
+    ocol: Vec<Vec3>,
+    ofall: Vec<f32>,
+    otouched: Vec<u32>,
+    frags: Vec<Frag>,
+    stack: Vec<u32>,
+    hits: Vec<u32>,
+    pcov: Vec<f32>,
+    pcol: Vec<Vec3>,
+    pmark: Vec<bool>,
+    ptouched: Vec<u32>,
+}
+
+impl Scratch {
+    pub fn new(layout: &CubeLayout) -> Scratch {
+        let n = layout.n_pixels();
+        Scratch {
+            w: vec![0.0; n],
+            odepth: vec![f32::INFINITY; n],
+            ocol: vec![Vec3::ZERO; n],
+            ofall: vec![0.0; n],
+            otouched: Vec::new(),
+            frags: Vec::new(),
+            stack: Vec::new(),
+            hits: Vec::new(),
+            pcov: vec![0.0; n],
+            pcol: vec![Vec3::ZERO; n],
+            pmark: vec![false; n],
+            ptouched: Vec::new(),
+        }
+    }
+}
+
+#[inline]
+fn falloff_weight(cfg: &GatherCfg, d: f32) -> f32 {
+    match cfg.falloff {
+        Falloff::None => 1.0,
+        Falloff::Exponential => (-cfg.falloff_power * d).exp(),
+        Falloff::Polynomial => {
+            if cfg.max_distance.is_finite() {
+                (1.0 - d / cfg.max_distance).max(0.0).powf(cfg.falloff_power)
+            } else {
+                1.0
+            }
+        }
+    }
+}
+
+/// Adds a blob of solid angle `omega` around unit direction `dir` as fragments.
+fn splat(cfg: &GatherCfg, s: &mut Scratch, dir: Vec3, omega: f32, depth: f32, col: Vec3, fall: f32) {
+    let l = cfg.layout;
+    let p0 = l.pixel_of(dir);
+    let d0 = l.domega[p0];
+    if omega <= d0 {
+        if s.w[p0] > 0.0 {
+            s.frags.push(Frag { pix: p0 as u32, depth, cov: fall * omega / d0, col });
+        }
+        return;
+    }
+    let cos_a = (1.0 - omega / std::f32::consts::TAU).max(-1.0);
+    let half_angle = cos_a.acos();
+    s.hits.clear();
+    let mut sum = 0.0;
+    {
+        let hits = &mut s.hits;
+        l.for_candidates(dir, half_angle, |p| {
+            if l.dir[p].dot(dir) >= cos_a {
+                hits.push(p as u32);
+                sum += l.domega[p];
+            }
+        });
+    }
+    if s.hits.is_empty() {
+        if s.w[p0] > 0.0 {
+            s.frags.push(Frag { pix: p0 as u32, depth, cov: fall * omega / d0, col });
+        }
+        return;
+    }
+    // Spread the blob's solid angle over the pixels whose centres it covers.
+    let cov = fall * omega / sum;
+    for k in 0..s.hits.len() {
+        let p = s.hits[k];
+        if s.w[p as usize] > 0.0 {
+            s.frags.push(Frag { pix: p, depth, cov, col });
+        }
+    }
+}
+
+/// Ray-casts every candidate pixel against one disc: exact visibility.
+fn raster_disc(cfg: &GatherCfg, s: &mut Scratch, x: Vec3, c: Vec3, n: Vec3, r: f32, axis: Vec3, half_angle: f32, col: Vec3) {
+    let l = cfg.layout;
+    let vn = (c - x).dot(n);
+    let r2 = r * r;
+    l.for_candidates(axis, half_angle, |p| {
+        if s.w[p] <= 0.0 {
+            return;
+        }
+        let d = l.dir[p];
+        let denom = d.dot(n);
+        if denom.abs() < 1e-12 {
+            return;
+        }
+        let t = vn / denom;
+        if !(t > 0.0) || t > cfg.max_distance || t >= s.odepth[p] {
+            return;
+        }
+        if (x + d * t - c).length_squared() <= r2 {
+            if s.odepth[p] == f32::INFINITY {
+                s.otouched.push(p as u32);
+            }
+            s.odepth[p] = t;
+            s.ocol[p] = col;
+            s.ofall[p] = falloff_weight(cfg, t);
+        }
+    });
+}
+
+/// Gathers occlusion (and colour) at receiver `p` with normal `n`.
+///
+/// `n` is normalised here; a zero normal means "all directions, uniform
+/// weight" (a point with no normal).
+pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, s: &mut Scratch) -> GatherOut {
+    let l = cfg.layout;
+    let n = n.normalize_or_zero();
+    let omni = n == Vec3::ZERO;
+    let x = p + n * cfg.bias;
+    let mut out = GatherOut::default();
+
+    // Cosine weights over the cone.
+    let mut wsum = 0.0f32;
+    let mut env_all = Vec3::ZERO;
+    let mut dir_all = Vec3::ZERO;
+    for k in 0..l.n_pixels() {
+        let c = if omni { 1.0 } else { n.dot(l.dir[k]) };
+        let w = if omni {
+            l.domega[k]
+        } else if c > 0.0 && c >= cfg.cos_cone {
+            c * l.domega[k]
+        } else {
+            0.0
+        };
+        s.w[k] = w;
+        if w > 0.0 {
+            wsum += w;
+            if let Some(env) = cfg.env {
+                env_all += env[k] * w;
+            }
+            if cfg.want_bent {
+                dir_all += l.dir[k] * w;
+            }
+        }
+    }
+    if !(wsum > 0.0) || tree.nodes.is_empty() {
+        out.ao = 0.0;
+        out.bent = if cfg.want_bent { n } else { Vec3::ZERO };
+        if wsum > 0.0 {
+            out.indirect = env_all / wsum;
+        }
+        return out;
+    }
+
+    // Discs wider than about two pixels are ray-cast, smaller ones splatted.
+    let pixel_angle = 2.0 / l.res as f32;
+
+    s.stack.clear();
+    s.stack.push(0);
+    while let Some(ni) = s.stack.pop() {
+        let node = &tree.nodes[ni as usize];
+        let half = (node.bmax - node.bmin) * 0.5;
+        let centre = (node.bmax + node.bmin) * 0.5;
+        if !omni && (centre - x).dot(n) + half.dot(n.abs()) <= 0.0 {
+            continue; // wholly below the receiver's horizon
+        }
+        if cfg.max_distance.is_finite() {
+            let gap = (node.bmin - x).max(x - node.bmax).max(Vec3::ZERO);
+            if gap.length() > cfg.max_distance {
+                continue;
+            }
+        }
+        let v = node.centroid - x;
+        let dist2 = v.length_squared();
+        let dist = dist2.sqrt();
+        if !cfg.exact && dist > node.radius && node.area < cfg.max_solid_angle * dist2 {
+            if dist > cfg.max_distance {
+                continue;
+            }
+            // One cluster: its projected area and power towards the receiver.
+            let dir = v / dist;
+            let y = sh::basis(-dir);
+            let a_proj = sh::eval(&tree.sh_area[ni as usize], &y);
+            if a_proj > 0.0 {
+                let col = if cfg.want_color {
+                    (sh::eval3(&tree.sh_power[ni as usize], &y) / a_proj).max(Vec3::ZERO)
+                } else {
+                    Vec3::ZERO
+                };
+                out.n_clusters += 1;
+                splat(cfg, s, dir, a_proj / dist2, dist, col, falloff_weight(cfg, dist));
+            }
+            continue;
+        }
+        if node.n_children > 0 {
+            for c in node.first_child..node.first_child + node.n_children {
+                s.stack.push(c);
+            }
+            continue;
+        }
+        for k in node.start as usize..node.end as usize {
+            let c = tree.p[k];
+            let r = tree.radius[k];
+            let nk = tree.n[k];
+            let v = c - x;
+            let dist = v.length();
+            if !(dist > 1e-12) || dist - r > cfg.max_distance {
+                continue;
+            }
+            let dir = v / dist;
+            let facing = -dir.dot(nk); // > 0: the receiver sees the disc's front
+            if !tree.two_sided[k] && facing <= 0.0 {
+                continue;
+            }
+            let half_angle = if dist > r { (r / dist).asin() } else { std::f32::consts::PI };
+            let col = tree.radiosity[k];
+            if half_angle > pixel_angle {
+                out.n_discs_raster += 1;
+                raster_disc(cfg, s, x, c, nk, r, dir, half_angle, col);
+            } else {
+                if dist > cfg.max_distance {
+                    continue;
+                }
+                out.n_discs_splat += 1;
+                let omega = tree.area[k] * facing.abs() / (dist * dist);
+                splat(cfg, s, dir, omega, dist, col, falloff_weight(cfg, dist));
+            }
+        }
+    }
+
+    composite(cfg, s);
+
+    // Integrate.
+    let mut occ = 0.0f32;
+    let mut col = Vec3::ZERO;
+    let mut env_blocked = Vec3::ZERO;
+    let mut dir_blocked = Vec3::ZERO;
+    for &p in &s.ptouched {
+        let p = p as usize;
+        let w = s.w[p];
+        let cov = s.pcov[p];
+        occ += w * cov;
+        col += s.pcol[p] * w;
+        let cov1 = cov.min(1.0);
+        if let Some(env) = cfg.env {
+            env_blocked += env[p] * (w * cov1);
+        }
+        if cfg.want_bent {
+            dir_blocked += l.dir[p] * (w * cov1);
+        }
+        s.pcov[p] = 0.0;
+        s.pcol[p] = Vec3::ZERO;
+        s.pmark[p] = false;
+    }
+    s.ptouched.clear();
+    out.ao = (occ / wsum).clamp(0.0, 1.0);
+    if cfg.want_color || cfg.env.is_some() {
+        let free_env = (env_all - env_blocked).max(Vec3::ZERO);
+        out.indirect = (col + free_env) / wsum;
+    }
+    if cfg.want_bent {
+        out.bent = (dir_all - dir_blocked).try_normalize().unwrap_or(if omni { Vec3::ZERO } else { n });
+    }
+    out
+}
+
+/// Turns fragments and ray-cast hits into per-pixel coverage and colour
+/// (`pcov`, `pcol`, listed in `ptouched`), and resets the hit buffers.
+fn composite(cfg: &GatherCfg, s: &mut Scratch) {
+    let Scratch { frags, odepth, ocol, ofall, otouched, pcov, pcol, ptouched, pmark, .. } = s;
+    let mut add_touched = |p: usize, ptouched: &mut Vec<u32>| {
+        if !pmark[p] {
+            pmark[p] = true;
+            ptouched.push(p as u32);
+        }
+    };
+    if !cfg.clamp {
+        // Overlapping occluders simply add up (fast, can over-darken).
+        for f in frags.iter() {
+            add_touched(f.pix as usize, ptouched);
+            pcov[f.pix as usize] += f.cov;
+            pcol[f.pix as usize] += f.col * f.cov;
+        }
+        for &p in otouched.iter() {
+            let p = p as usize;
+            add_touched(p, ptouched);
+            pcov[p] += ofall[p];
+            pcol[p] += ocol[p] * ofall[p];
+        }
+    } else if cfg.sort_bleeding {
+        // Front to back per pixel; coverage adds up to 1, nearer hides farther.
+        frags.sort_unstable_by(|a, b| a.pix.cmp(&b.pix).then(a.depth.total_cmp(&b.depth)));
+        let mut i = 0;
+        while i < frags.len() {
+            let p = frags[i].pix as usize;
+            let mut cov = 0.0f32;
+            let mut col = Vec3::ZERO;
+            while i < frags.len() && frags[i].pix as usize == p {
+                let f = frags[i];
+                i += 1;
+                if f.depth >= odepth[p] || cov >= 1.0 {
+                    continue;
+                }
+                let c = f.cov.min(1.0 - cov);
+                cov += c;
+                col += f.col * c;
+            }
+            if odepth[p] < f32::INFINITY {
+                let c = ofall[p].min(1.0 - cov).max(0.0);
+                cov += c;
+                col += ocol[p] * c;
+                odepth[p] = -1.0; // done; reset below
+            }
+            add_touched(p, ptouched);
+            pcov[p] = cov;
+            pcol[p] = col;
+        }
+        for &p in otouched.iter() {
+            let p = p as usize;
+            if odepth[p] >= 0.0 {
+                add_touched(p, ptouched);
+                pcov[p] = ofall[p];
+                pcol[p] = ocol[p] * ofall[p];
+            }
+        }
+    } else {
+        // Clamped but unsorted: the colours of the fragments in front of the
+        // nearest ray-cast hit are averaged by coverage.
+        for f in frags.iter() {
+            let p = f.pix as usize;
+            if f.depth >= odepth[p] {
+                continue;
+            }
+            add_touched(p, ptouched);
+            pcov[p] += f.cov;
+            pcol[p] += f.col * f.cov;
+        }
+        for &p in ptouched.iter() {
+            let p = p as usize;
+            let sum = pcov[p];
+            if sum > 1.0 {
+                pcol[p] *= 1.0 / sum;
+                pcov[p] = 1.0;
+            }
+        }
+        for &p in otouched.iter() {
+            let p = p as usize;
+            add_touched(p, ptouched);
+            let c = ofall[p].min(1.0 - pcov[p]).max(0.0);
+            pcov[p] += c;
+            pcol[p] += ocol[p] * c;
+        }
+    }
+    for &p in otouched.iter() {
+        odepth[p as usize] = f32::INFINITY;
+    }
+    otouched.clear();
+    frags.clear();
+}

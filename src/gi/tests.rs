@@ -1,1 +1,404 @@
+//! Closed-form scenes, approx against exact, determinism.
 
+use super::*;
+use crate::types::{EnvMap, LightKind, NoProgress};
+use glam::Mat3;
+use std::f32::consts::PI;
+
+/// A deterministic generator for test scenes (SplitMix64).
+struct Rng(u64);
+impl Rng {
+    fn next_f32(&mut self) -> f32 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        (z >> 40) as f32 / (1u64 << 24) as f32
+    }
+    fn unit(&mut self) -> Vec3 {
+        loop {
+            let v = Vec3::new(self.next_f32(), self.next_f32(), self.next_f32()) * 2.0 - Vec3::ONE;
+            let l = v.length_squared();
+            if l > 1e-4 && l <= 1.0 {
+                return v / l.sqrt();
+            }
+        }
+    }
+}
+
+/// A square grid of one-sided discs in the plane z = `z`, normal `n`, `k × k`
+/// discs of spacing `h` centred on the z axis; disc area `overlap · h²`.
+fn plane(z: f32, h: f32, k: usize, n: Vec3, overlap: f32, albedo: Vec3) -> Surfels {
+    let mut s = Surfels::default();
+    let off = 0.5 * (k as f32 - 1.0) * h;
+    for i in 0..k {
+        for j in 0..k {
+            s.push(Vec3::new(i as f32 * h - off, j as f32 * h - off, z), n, overlap * h * h, albedo, false);
+        }
+    }
+    s
+}
+
+/// Discs of spacing `h` filling the disc of radius `a` at height `z`, facing -Z.
+fn tiled_disc(a: f32, z: f32, h: f32) -> Surfels {
+    let mut s = Surfels::default();
+    let k = (2.0 * a / h).ceil() as i32 + 1;
+    for i in -k..=k {
+        for j in -k..=k {
+            let (x, y) = (i as f32 * h, j as f32 * h);
+            if x * x + y * y <= a * a {
+                s.push(Vec3::new(x, y, z), -Vec3::Z, h * h, Vec3::ONE, false);
+            }
+        }
+    }
+    // Rescale the areas so that their sum is exactly πa².
+    let total: f32 = s.area.iter().sum();
+    let f = PI * a * a / total;
+    s.area.iter_mut().for_each(|x| *x *= f);
+    s
+}
+
+fn one(p: Vec3, n: Vec3) -> Receivers {
+    Receivers { p: vec![p], n: vec![n] }
+}
+
+fn exact(res: u32) -> GiParams {
+    GiParams { mode: GiMode::Exact, resolution: res, ..GiParams::default() }
+}
+
+fn ao1(s: &Surfels, p: Vec3, n: Vec3, params: &GiParams) -> f32 {
+    gi(s, &one(p, n), &[], params, &NoProgress).ao[0]
+}
+
+#[test]
+fn disc_on_axis_matches_closed_form() {
+    for (a, h) in [(0.5f32, 1.0f32), (1.0, 1.0), (2.0, 1.0), (1.0, 3.0)] {
+        let want = a * a / (a * a + h * h);
+        // One disc, exact mode, fine micro-buffer: within 0.01.
+        let mut s = Surfels::default();
+        s.push(Vec3::new(0.0, 0.0, h), -Vec3::Z, PI * a * a, Vec3::ONE, false);
+        let got = ao1(&s, Vec3::ZERO, Vec3::Z, &exact(64));
+        assert!((got - want).abs() < 0.01, "a {a} h {h}: exact single disc {got}, want {want}");
+        // The same disc tiled into small surfels: exact within 0.02, approx within 0.04.
+        let t = tiled_disc(a, h, a / 12.0);
+        let got_e = ao1(&t, Vec3::ZERO, Vec3::Z, &exact(32));
+        let got_a = ao1(&t, Vec3::ZERO, Vec3::Z, &GiParams::default());
+        assert!((got_e - want).abs() < 0.02, "a {a} h {h}: exact tiled {got_e}, want {want}");
+        assert!((got_a - want).abs() < 0.04, "a {a} h {h}: approx tiled {got_a}, want {want}");
+    }
+}
+
+#[test]
+fn infinite_plane_facing_and_edge_on() {
+    // 200 × 200 discs of spacing 0.1: a 20 × 20 plane, receiver 0.5 above.
+    let s = plane(0.0, 0.1, 200, Vec3::Z, 1.6, Vec3::ONE);
+    let p = Vec3::new(0.0, 0.0, 0.5);
+    // Finite size: a disc of radius 10 at height 0.5 already gives 0.9975.
+    for params in [GiParams::default(), exact(16)] {
+        let facing = ao1(&s, p, -Vec3::Z, &params);
+        assert!(facing > 0.97 && facing <= 1.0, "{:?} facing: {facing}", params.mode);
+        let edge = ao1(&s, p, Vec3::X, &params);
+        assert!((edge - 0.5).abs() < 0.04, "{:?} edge-on: {edge}", params.mode);
+        let away = ao1(&s, p, Vec3::Z, &params);
+        assert!(away < 1e-6, "{:?} facing away: {away}", params.mode);
+    }
+}
+
+#[test]
+fn inside_closed_sphere_is_fully_occluded() {
+    // Fibonacci sphere of radius 1, inward normals, 4000 discs of 1.5× the area share.
+    let n_pts = 4000;
+    for two_sided in [false, true] {
+        let mut s = Surfels::default();
+        for i in 0..n_pts {
+            let z = 1.0 - 2.0 * (i as f32 + 0.5) / n_pts as f32;
+            let r = (1.0 - z * z).sqrt();
+            let phi = i as f32 * 2.399_963_2;
+            let p = Vec3::new(r * phi.cos(), r * phi.sin(), z);
+            s.push(p, -p, 1.5 * 4.0 * PI / n_pts as f32, Vec3::ONE, two_sided);
+        }
+        for params in [GiParams::default(), exact(16)] {
+            for (p, n) in [(Vec3::ZERO, Vec3::Z), (Vec3::new(0.3, -0.2, 0.4), Vec3::new(1.0, 1.0, 0.0)), (Vec3::new(0.0, 0.0, -0.7), -Vec3::Z)] {
+                let got = ao1(&s, p, n, &params);
+                assert!(got > 0.97, "two-sided {two_sided} {:?} at {p}: {got}", params.mode);
+            }
+        }
+    }
+}
+
+#[test]
+fn lone_receiver_sees_nothing() {
+    let empty = Surfels::default();
+    assert_eq!(ao1(&empty, Vec3::ZERO, Vec3::Z, &GiParams::default()), 0.0);
+    // A plane wholly below the horizon of a receiver looking up, and a
+    // one-sided disc seen from behind, do not occlude.
+    let s = plane(-1.0, 0.2, 20, Vec3::Z, 1.0, Vec3::ONE);
+    assert_eq!(ao1(&s, Vec3::ZERO, Vec3::Z, &GiParams::default()), 0.0);
+    let mut back = Surfels::default();
+    back.push(Vec3::Z, Vec3::Z, PI, Vec3::ONE, false);
+    assert_eq!(ao1(&back, Vec3::ZERO, Vec3::Z, &exact(16)), 0.0);
+    back.two_sided[0] = true;
+    assert!(ao1(&back, Vec3::ZERO, Vec3::Z, &exact(16)) > 0.4);
+}
+
+#[test]
+fn receiver_is_not_occluded_by_its_own_surfel() {
+    // Receivers on a flat plane of surfels, looking up: nothing above.
+    let s = plane(0.0, 0.1, 40, Vec3::Z, 1.6, Vec3::ONE);
+    let r = Receivers { p: s.p[..200].to_vec(), n: vec![Vec3::Z; 200] };
+    for params in [GiParams::default(), exact(16)] {
+        let out = gi(&s, &r, &[], &params, &NoProgress);
+        assert!(out.ao.iter().all(|&a| a < 1e-6), "{:?}: max {}", params.mode, out.ao.iter().cloned().fold(0.0, f32::max));
+    }
+}
+
+/// A clumpy hair-like cloud: strands of two-sided discs in a few clumps over a
+/// one-sided ground plane.
+fn clumpy_cloud(n_strands: usize, per_strand: usize, seed: u64) -> Surfels {
+    let mut rng = Rng(seed);
+    let mut s = plane(0.0, 0.25, 24, Vec3::Z, 1.6, Vec3::splat(0.5));
+    let clumps: Vec<Vec3> = (0..6).map(|_| Vec3::new(rng.next_f32() * 4.0 - 2.0, rng.next_f32() * 4.0 - 2.0, 0.3)).collect();
+    for i in 0..n_strands {
+        let c = clumps[i % clumps.len()];
+        let mut p = c + Vec3::new(rng.next_f32() - 0.5, rng.next_f32() - 0.5, rng.next_f32() * 0.2) * 0.6;
+        let mut dir = (Vec3::Z + rng.unit() * 0.3).normalize();
+        for _ in 0..per_strand {
+            let n = (p - c - Vec3::Z * (p.z - c.z)).normalize_or_zero();
+            let n = if n == Vec3::ZERO { Vec3::X } else { n };
+            s.push(p, n, 0.0025, Vec3::new(0.6, 0.4, 0.2), true);
+            dir = (dir + rng.unit() * 0.15).normalize();
+            p += dir * 0.04;
+        }
+    }
+    s
+}
+
+#[test]
+fn approx_tracks_exact_on_a_clumpy_cloud() {
+    let s = clumpy_cloud(400, 25, 7);
+    // 2000 receivers: hair points (with their normals) and ground points.
+    let mut rng = Rng(11);
+    let mut r = Receivers::default();
+    for k in 0..1500 {
+        let i = 576 + (k * 6) % (s.len() - 576);
+        r.p.push(s.p[i]);
+        r.n.push(s.n[i]);
+    }
+    for _ in 0..500 {
+        r.p.push(Vec3::new(rng.next_f32() * 5.0 - 2.5, rng.next_f32() * 5.0 - 2.5, 0.0));
+        r.n.push(Vec3::Z);
+    }
+    let a = gi(&s, &r, &[], &GiParams::default(), &NoProgress);
+    let e = gi(&s, &r, &[], &exact(16), &NoProgress);
+    let mae: f64 = a.ao.iter().zip(&e.ao).map(|(x, y)| (x - y).abs() as f64).sum::<f64>() / r.p.len() as f64;
+    let mean: f64 = e.ao.iter().map(|&x| x as f64).sum::<f64>() / r.p.len() as f64;
+    eprintln!("approx vs exact: {} receivers, {} surfels, mean exact AO {mean:.3}, mean abs error {mae:.4}", r.p.len(), s.len());
+    assert!(mean > 0.1, "the scene should occlude: mean exact AO {mean}");
+    assert!(mae < 0.02, "mean abs error {mae}");
+}
+
+#[test]
+fn colour_bleeding_from_a_lit_red_plane() {
+    // A red plane lit straight down by a distant light of irradiance 2.
+    let albedo = Vec3::new(0.8, 0.1, 0.1);
+    let mut s = plane(0.0, 0.1, 200, Vec3::Z, 1.6, albedo);
+    let sun = Light { name: "/Sun".into(), kind: LightKind::Distant { direction: -Vec3::Z, angle_deg: 0.0 }, color: Vec3::splat(2.0) };
+    direct_lighting(&mut s, std::slice::from_ref(&sun), &GiParams::default());
+    let want_rad = albedo * 2.0 / PI;
+    assert!(s.radiosity.iter().all(|r| (*r - want_rad).abs().max_element() < 1e-5), "radiosity {:?}, want {want_rad}", s.radiosity[0]);
+    // A receiver 0.5 above, facing the plane: indirect = radiosity × occlusion.
+    let out = gi(&s, &one(Vec3::new(0.0, 0.0, 0.5), -Vec3::Z), &[sun], &GiParams::default(), &NoProgress);
+    let ind = out.indirect.unwrap()[0];
+    let want = want_rad * out.ao[0];
+    let rel = ((ind - want).length() / want.length()) as f64;
+    eprintln!("colour bleeding: indirect {ind}, radiosity × ao {want}, relative error {rel:.4}");
+    assert!(rel < 0.02, "indirect {ind}, want {want}");
+    assert!(out.ao[0] > 0.97);
+}
+
+#[test]
+fn shadows_from_an_occluder() {
+    // A plane with an opaque two-sided square 1 above its middle; sun from above.
+    let mut s = plane(0.0, 0.1, 40, Vec3::Z, 1.6, Vec3::ONE);
+    let n_ground = s.len();
+    let roof = plane(1.0, 0.05, 20, Vec3::Z, 1.6, Vec3::ONE);
+    s.extend(&roof);
+    let sun = Light { name: "/Sun".into(), kind: LightKind::Distant { direction: -Vec3::Z, angle_deg: 0.0 }, color: Vec3::ONE };
+    direct_lighting(&mut s, &[sun], &GiParams::default());
+    for i in 0..n_ground {
+        let p = s.p[i];
+        let under = p.x.abs() < 0.4 && p.y.abs() < 0.4;
+        let open = p.x.abs() > 0.6 || p.y.abs() > 0.6;
+        if under {
+            assert_eq!(s.radiosity[i], Vec3::ZERO, "ground surfel {i} at {p} should be in shadow");
+        } else if open {
+            assert!((s.radiosity[i].x - 1.0 / PI).abs() < 1e-5, "ground surfel {i} at {p} should be lit");
+        }
+    }
+    // The roof itself is lit (it does not shadow itself).
+    assert!((s.radiosity[n_ground].x - 1.0 / PI).abs() < 1e-5);
+}
+
+#[test]
+fn sphere_and_dome_irradiance_match_closed_forms() {
+    let empty = Surfels::default();
+    let params = GiParams { light_samples: 64, ..GiParams::default() };
+    // Sphere light of radiance 3, radius 0.5, at distance 4, facing it: E = L π sin²α.
+    let sphere = Light { name: "/S".into(), kind: LightKind::Sphere { position: Vec3::new(0.0, 0.0, 4.0), radius: 0.5 }, color: Vec3::splat(3.0) };
+    let e = irradiance_at(&empty, &[sphere], &params, &[Vec3::ZERO], &[Vec3::Z])[0];
+    let want = 3.0 * PI * (0.5f32 / 4.0).powi(2);
+    assert!((e.x - want).abs() < 0.01 * want, "sphere: {e} want {want}");
+    // Constant dome of radiance 0.7: E = π L.
+    let dome = Light { name: "/D".into(), kind: LightKind::Dome { texture: None, local_from_dome: Mat3::IDENTITY }, color: Vec3::splat(0.7) };
+    let e = irradiance_at(&empty, std::slice::from_ref(&dome), &params, &[Vec3::ZERO], &[Vec3::Y])[0];
+    assert!((e.x - 0.7 * PI).abs() < 1e-4, "dome: {e}");
+    // gi: an open receiver under a constant dome sees its radiance; with a
+    // plane filling its view it sees the plane's (zero) radiosity instead.
+    let out = gi(&empty, &one(Vec3::ZERO, Vec3::Z), std::slice::from_ref(&dome), &GiParams::default(), &NoProgress);
+    assert!((out.indirect.unwrap()[0] - Vec3::splat(0.7)).abs().max_element() < 1e-5);
+    let s = plane(0.0, 0.1, 200, Vec3::Z, 1.6, Vec3::ONE);
+    let out = gi(&s, &one(Vec3::new(0.0, 0.0, 0.5), -Vec3::Z), &[dome], &GiParams::default(), &NoProgress);
+    let ind = out.indirect.unwrap()[0];
+    assert!((ind.x - 0.7 * (1.0 - out.ao[0])).abs() < 1e-4, "indirect {ind} ao {}", out.ao[0]);
+}
+
+#[test]
+fn latlong_dome_is_oriented() {
+    // Upper half bright (1), lower half dark: a receiver looking up (+Y) sees ≈1.
+    let (w, h) = (64, 32);
+    let texels = (0..w * h).map(|i| if i / w < h / 2 { Vec3::ONE } else { Vec3::ZERO }).collect();
+    let env = EnvMap { width: w, height: h, texels };
+    let mk = |m: Mat3| Light { name: "/D".into(), kind: LightKind::Dome { texture: Some(env.clone()), local_from_dome: m }, color: Vec3::ONE };
+    let empty = Surfels::default();
+    let up = gi(&empty, &one(Vec3::ZERO, Vec3::Y), &[mk(Mat3::IDENTITY)], &GiParams::default(), &NoProgress).indirect.unwrap()[0];
+    let down = gi(&empty, &one(Vec3::ZERO, -Vec3::Y), &[mk(Mat3::IDENTITY)], &GiParams::default(), &NoProgress).indirect.unwrap()[0];
+    assert!(up.x > 0.98 && down.x < 0.02, "up {up} down {down}");
+    // Dome rotated so that its +Y is local +Z (a Z-up stage).
+    let z_up = Mat3::from_rotation_x(PI / 2.0);
+    let up_z = gi(&empty, &one(Vec3::ZERO, Vec3::Z), &[mk(z_up)], &GiParams::default(), &NoProgress).indirect.unwrap()[0];
+    assert!(up_z.x > 0.98, "rotated: {up_z}");
+}
+
+#[test]
+fn second_bounce_adds_light() {
+    // Two facing lit planes: more bounces, more indirect light.
+    let mut s = plane(0.0, 0.1, 30, Vec3::Z, 1.6, Vec3::splat(0.8));
+    s.extend(&plane(1.0, 0.1, 30, -Vec3::Z, 1.6, Vec3::splat(0.8)));
+    s.radiosity.iter_mut().for_each(|r| *r = Vec3::splat(1.0));
+    let light = [Light { name: "/Sun".into(), kind: LightKind::Distant { direction: -Vec3::Z, angle_deg: 0.0 }, color: Vec3::ONE }];
+    let r = one(Vec3::new(0.0, 0.0, 0.5), Vec3::Z);
+    let b1 = gi(&s, &r, &light, &GiParams::default(), &NoProgress).indirect.unwrap()[0];
+    let b2 = gi(&s, &r, &light, &GiParams { bounces: 2, ..GiParams::default() }, &NoProgress).indirect.unwrap()[0];
+    // One bounce: radiosity 1 over ≈ the covered fraction; the second adds about
+    // 0.8 × (what a plane point sees of the other, ≈0.9).
+    assert!(b1.x > 0.8 && b1.x <= 1.0, "one bounce {b1}");
+    assert!(b2.x > b1.x + 0.5, "two bounces {b2} vs {b1}");
+}
+
+#[test]
+fn max_distance_and_falloff() {
+    let mut s = Surfels::default();
+    s.push(Vec3::new(0.0, 0.0, 2.0), -Vec3::Z, PI, Vec3::ONE, false);
+    let base = exact(32);
+    let full = ao1(&s, Vec3::ZERO, Vec3::Z, &base);
+    assert!((full - 0.2).abs() < 0.01);
+    assert_eq!(ao1(&s, Vec3::ZERO, Vec3::Z, &GiParams { max_distance: Some(1.5), ..base.clone() }), 0.0);
+    let poly = ao1(&s, Vec3::ZERO, Vec3::Z, &GiParams { max_distance: Some(4.0), falloff: Falloff::Polynomial, ..base.clone() });
+    // Hits at distance ≈ 2 … 2.24 weigh (1 - d/4) ≈ 0.5 … 0.44.
+    assert!(poly > 0.4 * full && poly < 0.5 * full, "polynomial {poly} vs {full}");
+    let expo = ao1(&s, Vec3::ZERO, Vec3::Z, &GiParams { falloff: Falloff::Exponential, falloff_power: 0.5, ..base.clone() });
+    assert!(expo > 0.32 * full && expo < 0.37 * full, "exponential {expo} vs {full}");
+}
+
+#[test]
+fn cone_angle_narrows_the_gather() {
+    // A disc of half-angle 45° on the axis: a 30° cone is fully covered.
+    let mut s = Surfels::default();
+    s.push(Vec3::Z, -Vec3::Z, PI, Vec3::ONE, false);
+    let got = ao1(&s, Vec3::ZERO, Vec3::Z, &GiParams { cone_angle: 30.0, ..exact(32) });
+    assert!(got > 0.99, "{got}");
+}
+
+#[test]
+fn clamp_off_over_darkens_dense_hair() {
+    let s = clumpy_cloud(300, 25, 3);
+    let r = Receivers { p: s.p[600..1600].to_vec(), n: s.n[600..1600].to_vec() };
+    let on = gi(&s, &r, &[], &GiParams::default(), &NoProgress);
+    let off = gi(&s, &r, &[], &GiParams { clamp: false, ..GiParams::default() }, &NoProgress);
+    let m = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
+    assert!(m(&off.ao) > m(&on.ao) + 0.02, "clamp off {} on {}", m(&off.ao), m(&on.ao));
+}
+
+#[test]
+fn bent_normal_leans_away_from_a_wall() {
+    // A wall at x = 0.3 (facing -X), receiver looking up.
+    let mut s = Surfels::default();
+    for i in 0..40 {
+        for j in 0..40 {
+            s.push(Vec3::new(0.3, i as f32 * 0.05 - 1.0, j as f32 * 0.05 - 1.0), -Vec3::X, 0.004, Vec3::ONE, false);
+        }
+    }
+    let out = gi(&s, &one(Vec3::ZERO, Vec3::Z), &[], &GiParams { bent_normals: true, ..GiParams::default() }, &NoProgress);
+    let b = out.bent_normal.unwrap()[0];
+    assert!((b.length() - 1.0).abs() < 1e-4 && b.x < -0.2 && b.z > 0.5, "bent normal {b}");
+}
+
+#[test]
+fn deterministic_across_thread_counts() {
+    let mut s = clumpy_cloud(200, 20, 5);
+    let lights = [
+        Light { name: "/Sun".into(), kind: LightKind::Distant { direction: Vec3::new(0.3, 0.2, -1.0).normalize(), angle_deg: 2.0 }, color: Vec3::ONE },
+        Light { name: "/Dome".into(), kind: LightKind::Dome { texture: None, local_from_dome: Mat3::IDENTITY }, color: Vec3::splat(0.3) },
+    ];
+    let r = Receivers { p: s.p.iter().step_by(3).copied().collect(), n: s.n.iter().step_by(3).copied().collect() };
+    let params = GiParams { bent_normals: true, bounces: 2, ..GiParams::default() };
+    let run = |n: usize, s: &mut Surfels| {
+        rayon::ThreadPoolBuilder::new().num_threads(n).build().unwrap().install(|| {
+            direct_lighting(s, &lights, &params);
+            let out = gi(s, &r, &lights, &params, &NoProgress);
+            (s.radiosity.clone(), out.ao, out.indirect.unwrap(), out.bent_normal.unwrap())
+        })
+    };
+    let a = run(1, &mut s);
+    let b = run(2, &mut s);
+    assert!(a.0 == b.0 && a.1 == b.1 && a.2 == b.2 && a.3 == b.3);
+    assert!(a.2.iter().any(|c| c.x > 0.0));
+}
+
+#[test]
+fn ao_in_unit_interval_and_finite() {
+    let mut rng = Rng(99);
+    for trial in 0..4 {
+        let mut s = Surfels::default();
+        for _ in 0..3000 {
+            let p = Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()) * 2.0;
+            s.push(p, rng.unit(), 0.003 + 0.01 * rng.next_f32(), Vec3::ONE, rng.next_f32() < 0.5);
+        }
+        // Some degenerate surfels: zero area, coincident points.
+        s.push(Vec3::ONE, Vec3::Z, 0.0, Vec3::ONE, true);
+        for _ in 0..20 {
+            s.push(Vec3::splat(0.5), Vec3::X, 0.01, Vec3::ONE, true);
+        }
+        s.radiosity.iter_mut().for_each(|r| *r = Vec3::splat(0.5));
+        let r = Receivers { p: (0..300).map(|_| Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()) * 2.4 - Vec3::splat(0.2)).collect(), n: (0..300).map(|i| if i % 7 == 0 { Vec3::ZERO } else { rng.unit() }).collect() };
+        let params = GiParams { clamp: trial % 2 == 0, sort_bleeding: trial < 2, mode: if trial == 3 { GiMode::Exact } else { GiMode::Approx }, ..GiParams::default() };
+        let light = [Light { name: "/Sun".into(), kind: LightKind::Distant { direction: -Vec3::Z, angle_deg: 0.0 }, color: Vec3::ONE }];
+        let out = gi(&s, &r, &light, &params, &NoProgress);
+        assert!(out.ao.iter().all(|a| (0.0..=1.0).contains(a)), "trial {trial}");
+        assert!(out.indirect.unwrap().iter().all(|c| c.is_finite() && c.min_element() >= 0.0), "trial {trial}");
+        assert!(out.ao.iter().any(|&a| a > 0.2), "trial {trial}: the cloud should occlude");
+    }
+}
+
+#[test]
+fn params_json_roundtrip_and_unknown_fields() {
+    let p = GiParams { mode: GiMode::Exact, max_distance: Some(3.0), falloff: Falloff::Polynomial, ..GiParams::default() };
+    let j = serde_json::to_string(&p).unwrap();
+    assert!(j.contains("\"mode\":\"exact\"") && j.contains("\"falloff\":\"polynomial\""), "{j}");
+    let back: GiParams = serde_json::from_str(&j).unwrap();
+    assert_eq!(back, p);
+    let d: GiParams = serde_json::from_str("{}").unwrap();
+    assert_eq!(d, GiParams::default());
+    assert!(serde_json::from_str::<GiParams>("{\"maxsolidangle\": 0.1}").is_err());
+}

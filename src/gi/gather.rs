@@ -7,6 +7,9 @@ use super::sh;
 use super::Falloff;
 use glam::Vec3;
 
+/// Smallest splat footprint, pixels across.
+const MIN_FOOTPRINT: f32 = 1.5;
+
 /// Everything a gather needs besides the tree and the receiver.
 pub struct GatherCfg<'a> {
     pub layout: &'a CubeLayout,
@@ -57,7 +60,7 @@ pub struct Scratch {
     otouched: Vec<u32>,
     frags: Vec<Frag>,
     stack: Vec<u32>,
-    hits: Vec<u32>,
+    hits: Vec<(u32, f32)>,
     pcov: Vec<f32>,
     pcol: Vec<Vec3>,
     pmark: Vec<bool>,
@@ -99,42 +102,46 @@ fn falloff_weight(cfg: &GatherCfg, d: f32) -> f32 {
     }
 }
 
-/// Adds a blob of solid angle `omega` around unit direction `dir` as fragments.
+/// Adds a blob of solid angle `omega` around unit direction `dir` as
+/// fragments: a disc of angular radius α (ω = 2π(1 - cos α)), at least
+/// [`MIN_FOOTPRINT`] pixels wide, with edges ramped over one pixel, its
+/// coverage scaled so that the covered solid angle is exactly `omega`.
+///
+/// The ramp and the minimum width matter: binning sub-pixel discs by their
+/// centre alone makes the count per pixel fluctuate, and clamping then loses
+/// coverage (about 15% on a finely tiled disc).
 fn splat(cfg: &GatherCfg, s: &mut Scratch, dir: Vec3, omega: f32, depth: f32, col: Vec3, fall: f32) {
     let l = cfg.layout;
     let p0 = l.pixel_of(dir);
     let d0 = l.domega[p0];
-    if omega <= d0 {
-        if s.w[p0] > 0.0 {
-            s.frags.push(Frag { pix: p0 as u32, depth, cov: fall * omega / d0, col });
-        }
-        return;
-    }
+    let pa = d0.sqrt(); // angular size of a pixel here
     let cos_a = (1.0 - omega / std::f32::consts::TAU).max(-1.0);
-    let half_angle = cos_a.acos();
+    let alpha = cos_a.acos().max(0.5 * MIN_FOOTPRINT * pa);
     s.hits.clear();
     let mut sum = 0.0;
     {
         let hits = &mut s.hits;
-        l.for_candidates(dir, half_angle, |p| {
-            if l.dir[p].dot(dir) >= cos_a {
-                hits.push(p as u32);
-                sum += l.domega[p];
+        l.for_candidates(dir, alpha + pa, |p| {
+            // Chord length ≈ angle for the small angles that matter here.
+            let ang = (l.dir[p] - dir).length();
+            let ramp = ((alpha - ang) / pa + 0.5).clamp(0.0, 1.0);
+            if ramp > 0.0 {
+                hits.push((p as u32, ramp));
+                sum += ramp * l.domega[p];
             }
         });
     }
-    if s.hits.is_empty() {
+    if !(sum > 0.0) {
         if s.w[p0] > 0.0 {
             s.frags.push(Frag { pix: p0 as u32, depth, cov: fall * omega / d0, col });
         }
         return;
     }
-    // Spread the blob's solid angle over the pixels whose centres it covers.
-    let cov = fall * omega / sum;
+    let scale = fall * omega / sum;
     for k in 0..s.hits.len() {
-        let p = s.hits[k];
+        let (p, ramp) = s.hits[k];
         if s.w[p as usize] > 0.0 {
-            s.frags.push(Frag { pix: p, depth, cov, col });
+            s.frags.push(Frag { pix: p, depth, cov: ramp * scale, col });
         }
     }
 }
@@ -278,7 +285,9 @@ pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, s: &mut Scratch)
                 out.n_discs_raster += 1;
                 raster_disc(cfg, s, x, c, nk, r, dir, half_angle, col);
             } else {
-                if dist > cfg.max_distance {
+                // A splat is blurred over a pixel or two: one centred below the
+                // horizon (a coplanar neighbour) would leak above it.
+                if dist > cfg.max_distance || (!omni && dir.dot(n) <= 0.0) {
                     continue;
                 }
                 out.n_discs_splat += 1;

@@ -38,6 +38,7 @@ pub struct Octree {
     pub sh_power: Vec<[Vec3; N_COEFFS]>,
     pub p: Vec<Vec3>,
     pub n: Vec<Vec3>,
+    /// Radius for exact intersection: see [`TILE_RADIUS_SCALE`].
     pub radius: Vec<f32>,
     pub area: Vec<f32>,
     pub radiosity: Vec<Vec3>,
@@ -46,6 +47,13 @@ pub struct Octree {
     pub order: Vec<u32>,
     pub depth: u32,
 }
+
+/// One-sided (mesh) surfels tile a surface, and round discs of the tiles'
+/// area leave gaps between them (about 9% of a square tiling). Where a disc
+/// is intersected exactly (ray-cast pixels, shadow rays) a one-sided surfel's
+/// radius is scaled by √(π/2), so that it circumscribes a square of its area;
+/// its area in the cluster harmonics and splats stays the true area.
+pub const TILE_RADIUS_SCALE: f32 = 1.253_314_1;
 
 /// Disc radius of a surfel of area `area`.
 #[inline]
@@ -146,8 +154,8 @@ impl Octree {
         let n: Vec<Vec3> = idx.iter().map(|&i| s.n[i as usize].normalize_or_zero()).collect();
         let radiosity = gather(&s.radiosity);
         let area: Vec<f32> = idx.iter().map(|&i| s.area[i as usize]).collect();
-        let radius = area.iter().map(|&a| disc_radius(a)).collect();
-        let two_sided = idx.iter().map(|&i| s.two_sided[i as usize]).collect();
+        let two_sided: Vec<bool> = idx.iter().map(|&i| s.two_sided[i as usize]).collect();
+        let radius = area.iter().zip(&two_sided).map(|(&a, &two)| disc_radius(a) * if two { 1.0 } else { TILE_RADIUS_SCALE }).collect();
         let mut tree = Octree {
             sh_area: vec![[0.0; N_COEFFS]; nodes.len()],
             sh_power: vec![[Vec3::ZERO; N_COEFFS]; nodes.len()],

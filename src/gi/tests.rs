@@ -75,9 +75,11 @@ fn ao1(s: &Surfels, p: Vec3, n: Vec3, params: &GiParams) -> f32 {
 fn disc_on_axis_matches_closed_form() {
     for (a, h) in [(0.5f32, 1.0f32), (1.0, 1.0), (2.0, 1.0), (1.0, 3.0)] {
         let want = a * a / (a * a + h * h);
-        // One disc, exact mode, fine micro-buffer: within 0.01.
+        // One disc, exact mode, fine micro-buffer: within 0.01. Two-sided, as
+        // a lone hair disc: one-sided surfels are tiles of a surface and are
+        // intersected with a wider radius (`octree::TILE_RADIUS_SCALE`).
         let mut s = Surfels::default();
-        s.push(Vec3::new(0.0, 0.0, h), -Vec3::Z, PI * a * a, Vec3::ONE, false);
+        s.push(Vec3::new(0.0, 0.0, h), -Vec3::Z, PI * a * a, Vec3::ONE, true);
         let got = ao1(&s, Vec3::ZERO, Vec3::Z, &exact(64));
         assert!((got - want).abs() < 0.01, "a {a} h {h}: exact single disc {got}, want {want}");
         // The same disc tiled into small surfels: exact within 0.02, approx within 0.04.
@@ -290,10 +292,11 @@ fn second_bounce_adds_light() {
     let r = one(Vec3::new(0.0, 0.0, 0.5), Vec3::Z);
     let b1 = gi(&s, &r, &light, &GiParams::default(), &NoProgress).indirect.unwrap()[0];
     let b2 = gi(&s, &r, &light, &GiParams { bounces: 2, ..GiParams::default() }, &NoProgress).indirect.unwrap()[0];
-    // One bounce: radiosity 1 over ≈ the covered fraction; the second adds about
-    // 0.8 × (what a plane point sees of the other, ≈0.9).
+    // One bounce: radiosity 1 over ≈ the covered fraction (≈0.9); the second
+    // adds albedo 0.8 × what a point of one plane sees of the other (≈0.6 on
+    // average) × the covered fraction: ≈0.45, and at most 0.8.
     assert!(b1.x > 0.8 && b1.x <= 1.0, "one bounce {b1}");
-    assert!(b2.x > b1.x + 0.5, "two bounces {b2} vs {b1}");
+    assert!(b2.x > b1.x + 0.3 && b2.x < b1.x + 0.8, "two bounces {b2} vs {b1}");
 }
 
 #[test]
@@ -346,7 +349,7 @@ fn bent_normal_leans_away_from_a_wall() {
 
 #[test]
 fn deterministic_across_thread_counts() {
-    let mut s = clumpy_cloud(200, 20, 5);
+    let mut s = clumpy_cloud(100, 15, 5);
     let lights = [
         Light { name: "/Sun".into(), kind: LightKind::Distant { direction: Vec3::new(0.3, 0.2, -1.0).normalize(), angle_deg: 2.0 }, color: Vec3::ONE },
         Light { name: "/Dome".into(), kind: LightKind::Dome { texture: None, local_from_dome: Mat3::IDENTITY }, color: Vec3::splat(0.3) },

@@ -1,0 +1,160 @@
+//! GI benchmark: a clumpy hair-like cloud over a ground plane.
+//!
+//! ```text
+//! cargo run --release --example gi_bench -- [n_surfels (1000000)] [n_receivers (250000)] [n_exact (2000)]
+//! /usr/bin/time -v target/release/examples/gi_bench 1000000 250000 2000
+//! ```
+//! Prints the timings, receivers per second, and the AO and colour error of
+//! `approx` against `exact` on an evenly strided subset of the receivers.
+
+use glam::{Mat3, Vec3};
+use hairgi::gi::{direct_lighting, gi, GiMode, GiParams, Receivers, Surfels};
+use hairgi::types::{Light, LightKind, NoProgress};
+use std::time::Instant;
+
+/// SplitMix64: a deterministic scene whatever the platform.
+struct Rng(u64);
+impl Rng {
+    fn f(&mut self) -> f32 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        (z >> 40) as f32 / (1u64 << 24) as f32
+    }
+    fn unit(&mut self) -> Vec3 {
+        loop {
+            let v = Vec3::new(self.f(), self.f(), self.f()) * 2.0 - Vec3::ONE;
+            let l = v.length_squared();
+            if l > 1e-4 && l <= 1.0 {
+                return v / l.sqrt();
+            }
+        }
+    }
+}
+
+/// 20% of the surfels tile a 20 × 20 ground plane; the rest are strands of 40
+/// two-sided discs (width 0.01, step 0.02), 50 strands per clump, clumps
+/// rooted on a unit half-sphere "head" 1 above the ground and falling down.
+fn scene(n_surfels: usize) -> Surfels {
+    let mut rng = Rng(2010);
+    let mut s = Surfels::default();
+    let n_plane = n_surfels / 5;
+    let k = (n_plane as f32).sqrt().floor() as usize;
+    let h = 20.0 / k as f32;
+    for i in 0..k {
+        for j in 0..k {
+            let p = Vec3::new(i as f32 * h - 10.0 + 0.5 * h, j as f32 * h - 10.0 + 0.5 * h, 0.0);
+            s.push(p, Vec3::Z, h * h, Vec3::new(0.2, 0.5, 0.2), false);
+        }
+    }
+    let per_strand = 40;
+    let n_strands = (n_surfels - s.len()) / per_strand;
+    let head = Vec3::new(0.0, 0.0, 2.0);
+    let mut clump_root = Vec3::ZERO;
+    let mut clump_dir = Vec3::ZERO;
+    for i in 0..n_strands {
+        if i % 50 == 0 {
+            let mut d = rng.unit();
+            d.z = d.z.abs();
+            clump_root = head + d;
+            clump_dir = (d + Vec3::new(0.0, 0.0, -1.5)).normalize();
+        }
+        let mut p = clump_root + rng.unit() * 0.06;
+        let mut dir = clump_dir;
+        let mut axis = clump_root;
+        for _ in 0..per_strand {
+            let out = (p - axis) - clump_dir * (p - axis).dot(clump_dir);
+            let n = out.try_normalize().unwrap_or_else(|| clump_dir.any_orthonormal_vector());
+            s.push(p, n, 0.01 * 0.02, Vec3::new(0.55, 0.35, 0.15), true);
+            dir = (dir + rng.unit() * 0.05).normalize();
+            p += dir * 0.02;
+            axis += clump_dir * 0.02;
+        }
+    }
+    s
+}
+
+fn main() {
+    let args: Vec<usize> = std::env::args().skip(1).map(|a| a.parse().expect("numbers: n_surfels n_receivers n_exact")).collect();
+    let n_surfels = args.first().copied().unwrap_or(1_000_000);
+    let n_receivers = args.get(1).copied().unwrap_or(250_000);
+    let n_exact = args.get(2).copied().unwrap_or(2000);
+    let params = GiParams::default();
+
+    let t = Instant::now();
+    let mut s = scene(n_surfels);
+    println!("scene: {} surfels in {:.2}s", s.len(), t.elapsed().as_secs_f64());
+
+    let lights = vec![
+        Light { name: "/Sun".into(), kind: LightKind::Distant { direction: Vec3::new(0.4, 0.3, -1.0).normalize(), angle_deg: 0.0 }, color: Vec3::splat(3.0) },
+        Light { name: "/Sky".into(), kind: LightKind::Dome { texture: None, local_from_dome: Mat3::IDENTITY }, color: Vec3::new(0.3, 0.4, 0.6) },
+    ];
+    // Direct lighting from the sun only (one shadow ray per surfel); the dome
+    // reaches the receivers through the gather's unoccluded directions.
+    let t = Instant::now();
+    direct_lighting(&mut s, &lights[..1], &params);
+    let direct_s = t.elapsed().as_secs_f64();
+    println!("direct lighting (sun, 1 shadow ray/surfel): {direct_s:.2}s");
+
+    // Receivers: 80% hair points (evenly strided), 20% ground points.
+    let n_plane = n_surfels / 5;
+    let n_hair_r = n_receivers * 4 / 5;
+    let mut r = Receivers::default();
+    let hair = n_plane..s.len();
+    let stride = (hair.len() / n_hair_r.max(1)).max(1);
+    for i in hair.step_by(stride).take(n_hair_r) {
+        r.p.push(s.p[i]);
+        r.n.push(s.n[i]);
+    }
+    let mut rng = Rng(7);
+    while r.p.len() < n_receivers {
+        r.p.push(Vec3::new(rng.f() * 8.0 - 4.0, rng.f() * 8.0 - 4.0, 0.0));
+        r.n.push(Vec3::Z);
+    }
+
+    let out = gi(&s, &r, &lights, &params, &NoProgress);
+    let st = &out.stats;
+    println!(
+        "gi approx: {} receivers, build {:.2}s, gather {:.2}s, {:.0} receivers/s, {} nodes, depth {}, per receiver: {:.1} clusters, {:.1} discs ray-cast, {:.1} discs splatted",
+        r.p.len(),
+        st.build_seconds,
+        st.gather_seconds,
+        r.p.len() as f64 / st.gather_seconds,
+        st.n_nodes,
+        st.octree_depth,
+        st.mean_clusters,
+        st.mean_discs_raster,
+        st.mean_discs_splat
+    );
+    let mean_ao = out.ao.iter().map(|&a| a as f64).sum::<f64>() / out.ao.len() as f64;
+    println!("mean AO {mean_ao:.4}");
+
+    // Exact on an evenly strided subset.
+    let step = (r.p.len() / n_exact.max(1)).max(1);
+    let idx: Vec<usize> = (0..r.p.len()).step_by(step).take(n_exact).collect();
+    let sub = Receivers { p: idx.iter().map(|&i| r.p[i]).collect(), n: idx.iter().map(|&i| r.n[i]).collect() };
+    let ex = gi(&s, &sub, &lights, &GiParams { mode: GiMode::Exact, ..params.clone() }, &NoProgress);
+    let ind_a = out.indirect.as_ref().unwrap();
+    let ind_e = ex.indirect.as_ref().unwrap();
+    let (mut ae, mut amax, mut ce, mut cmean) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    for (k, &i) in idx.iter().enumerate() {
+        let d = (out.ao[i] - ex.ao[k]).abs() as f64;
+        ae += d;
+        amax = amax.max(d);
+        ce += (ind_a[i] - ind_e[k]).abs().max_element() as f64;
+        cmean += ind_e[k].max_element() as f64;
+    }
+    let n = idx.len() as f64;
+    println!(
+        "exact on {} receivers: {:.2}s ({:.1} receivers/s); AO mean abs error {:.4}, max {:.4}; indirect mean abs error {:.4} (mean exact indirect max channel {:.4})",
+        idx.len(),
+        ex.stats.gather_seconds,
+        n / ex.stats.gather_seconds,
+        ae / n,
+        amax,
+        ce / n,
+        cmean / n
+    );
+}

@@ -9,6 +9,8 @@ use glam::Vec3;
 
 /// Smallest splat footprint, pixels across.
 const MIN_FOOTPRINT: f32 = 1.5;
+/// Width of a splat's soft edge, pixels.
+const RAMP: f32 = 2.0;
 
 /// Everything a gather needs besides the tree and the receiver.
 pub struct GatherCfg<'a> {
@@ -121,10 +123,10 @@ fn splat(cfg: &GatherCfg, s: &mut Scratch, dir: Vec3, omega: f32, depth: f32, co
     let mut sum = 0.0;
     {
         let hits = &mut s.hits;
-        l.for_candidates(dir, alpha + pa, |p| {
+        l.for_candidates(dir, alpha + RAMP * pa, |p| {
             // Chord length ≈ angle for the small angles that matter here.
             let ang = (l.dir[p] - dir).length();
-            let ramp = ((alpha - ang) / pa + 0.5).clamp(0.0, 1.0);
+            let ramp = ((alpha - ang) / (RAMP * pa) + 0.5).clamp(0.0, 1.0);
             if ramp > 0.0 {
                 hits.push((p as u32, ramp));
                 sum += ramp * l.domega[p];
@@ -246,6 +248,10 @@ pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, s: &mut Scratch)
             }
             // One cluster: its projected area and power towards the receiver.
             let dir = v / dist;
+            // As for splatted discs: a centroid below the horizon would leak.
+            if !omni && dir.dot(n) <= 0.0 {
+                continue;
+            }
             let y = sh::basis(-dir);
             let a_proj = sh::eval(&tree.sh_area[ni as usize], &y);
             if a_proj > 0.0 {

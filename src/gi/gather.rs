@@ -61,6 +61,8 @@ pub struct Scratch {
     ofall: Vec<f32>,
     otouched: Vec<u32>,
     frags: Vec<Frag>,
+    sorted: Vec<Frag>,
+    counts: Vec<u32>,
     stack: Vec<u32>,
     hits: Vec<(u32, f32)>,
     pcov: Vec<f32>,
@@ -79,6 +81,8 @@ impl Scratch {
             ofall: vec![0.0; n],
             otouched: Vec::new(),
             frags: Vec::new(),
+            sorted: Vec::new(),
+            counts: vec![0; n],
             stack: Vec::new(),
             hits: Vec::new(),
             pcov: vec![0.0; n],
@@ -342,7 +346,7 @@ pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, s: &mut Scratch)
 /// Turns fragments and ray-cast hits into per-pixel coverage and colour
 /// (`pcov`, `pcol`, listed in `ptouched`), and resets the hit buffers.
 fn composite(cfg: &GatherCfg, s: &mut Scratch) {
-    let Scratch { frags, odepth, ocol, ofall, otouched, pcov, pcol, ptouched, pmark, .. } = s;
+    let Scratch { frags, sorted, counts, odepth, ocol, ofall, otouched, pcov, pcol, ptouched, pmark, .. } = s;
     let mut add_touched = |p: usize, ptouched: &mut Vec<u32>| {
         if !pmark[p] {
             pmark[p] = true;
@@ -364,7 +368,42 @@ fn composite(cfg: &GatherCfg, s: &mut Scratch) {
         }
     } else if cfg.sort_bleeding {
         // Front to back per pixel; coverage adds up to 1, nearer hides farther.
-        frags.sort_unstable_by(|a, b| a.pix.cmp(&b.pix).then(a.depth.total_cmp(&b.depth)));
+        // Counting sort by pixel (stable), then insertion sort by depth within
+        // each pixel's few fragments.
+        counts.iter_mut().for_each(|c| *c = 0);
+        for f in frags.iter() {
+            counts[f.pix as usize] += 1;
+        }
+        let mut acc = 0u32;
+        for c in counts.iter_mut() {
+            let n = *c;
+            *c = acc;
+            acc += n;
+        }
+        sorted.clear();
+        sorted.resize(frags.len(), Frag { pix: 0, depth: 0.0, cov: 0.0, col: Vec3::ZERO });
+        for f in frags.iter() {
+            let c = &mut counts[f.pix as usize];
+            sorted[*c as usize] = *f;
+            *c += 1;
+        }
+        std::mem::swap(frags, sorted);
+        let mut i = 0;
+        while i < frags.len() {
+            let p = frags[i].pix;
+            let mut j = i + 1;
+            while j < frags.len() && frags[j].pix == p {
+                let f = frags[j];
+                let mut k = j;
+                while k > i && frags[k - 1].depth > f.depth {
+                    frags[k] = frags[k - 1];
+                    k -= 1;
+                }
+                frags[k] = f;
+                j += 1;
+            }
+            i = j;
+        }
         let mut i = 0;
         while i < frags.len() {
             let p = frags[i].pix as usize;

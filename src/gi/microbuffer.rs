@@ -4,6 +4,26 @@
 
 use glam::Vec3;
 
+/// cos and sin of 16 angles evenly spaced around the circle.
+const CIRCLE_16: [(f32, f32); 16] = [
+    (1.0, 0.0),
+    (0.923_879_5, 0.382_683_43),
+    (0.707_106_77, 0.707_106_77),
+    (0.382_683_43, 0.923_879_5),
+    (0.0, 1.0),
+    (-0.382_683_43, 0.923_879_5),
+    (-0.707_106_77, 0.707_106_77),
+    (-0.923_879_5, 0.382_683_43),
+    (-1.0, 0.0),
+    (-0.923_879_5, -0.382_683_43),
+    (-0.707_106_77, -0.707_106_77),
+    (-0.382_683_43, -0.923_879_5),
+    (0.0, -1.0),
+    (0.382_683_43, -0.923_879_5),
+    (0.707_106_77, -0.707_106_77),
+    (0.923_879_5, -0.382_683_43),
+];
+
 /// The geometry of the raster cube, shared by all receivers.
 pub struct CubeLayout {
     pub res: usize,
@@ -89,25 +109,30 @@ impl CubeLayout {
         }
         // A face's pyramid reaches at most acos(1/√3) from its axis.
         const FACE_REACH: f32 = 0.955_316_6;
+        // Beyond this angle from the face axis the outline is not projected.
+        const PROJECT_LIMIT: f32 = 1.3;
         let (sin_a, cos_a) = half_angle.sin_cos();
+        // Angles compared through cosines: cos(x + α) = cos x cos α - sin x sin α.
+        let reach = FACE_REACH + half_angle + 1e-3;
+        let cos_reach = if reach >= std::f32::consts::PI { -1.0 } else { reach.cos() };
+        let proj = PROJECT_LIMIT - half_angle;
+        let cos_proj = if proj <= 0.0 { 2.0 } else { proj.cos() };
         // Two unit vectors perpendicular to the axis.
         let t1 = axis.any_orthonormal_vector();
         let t2 = axis.cross(t1);
         for face in 0..6 {
             let (k, s, a, b) = face_axes(face);
             let along = axis[k] * s;
-            let ang = along.clamp(-1.0, 1.0).acos();
-            if ang > FACE_REACH + half_angle + 1e-3 {
+            if along < cos_reach {
                 continue;
             }
             let (mut c0, mut c1, mut r0, mut r1) = (0usize, r - 1, 0usize, r - 1);
             // Bound by projecting boundary samples when the whole cone is in
             // front of the face plane with a margin.
-            if ang + half_angle < 1.3 {
+            if along > cos_proj {
                 let (mut ulo, mut uhi, mut vlo, mut vhi) = (f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::NEG_INFINITY);
-                for j in 0..16 {
-                    let phi = j as f32 * (std::f32::consts::TAU / 16.0);
-                    let d = axis * cos_a + (t1 * phi.cos() + t2 * phi.sin()) * sin_a;
+                for &(c, sn) in CIRCLE_16.iter() {
+                    let d = axis * cos_a + (t1 * c + t2 * sn) * sin_a;
                     let dk = d[k] * s;
                     let (u, v) = (d[a] / dk, d[b] / dk);
                     ulo = ulo.min(u);

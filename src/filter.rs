@@ -30,8 +30,9 @@
 //!   direction that flips as p passes q). V is then a true low-pass filter of
 //!   the points, which the `eval_spacing` interpolation relies on, and the
 //!   nearest neighbours along a strand, which say nothing about the volume,
-//!   weigh least; with K as the strength the measured normals of the
-//!   interpolated field were off by 30°–70° on a clumped groom;
+//!   weigh least (a first version with K as the strength, plain averaging
+//!   for the interpolation and ~150 neighbours had interpolated normals off
+//!   by 30°–70° on average on a clumped groom);
 //! - it vanishes at R with zero slope (points entering or leaving the
 //!   neighbourhood between frames change V continuously: no flicker);
 //! - a coincident point pushes with w(0) = 0: no direction, no NaN;
@@ -152,7 +153,8 @@ pub struct FilterParams {
     /// ([`DEFAULT_RADIUS_MIN_WIDTHS`]); 1 scene unit for a cloud of one point
     /// without width. On the synthetic groom of `docs/filter.md` (4000 hairs
     /// of 250 points on a head of radius 10, clumps of radius 1) this gives
-    /// R ≈ 0.5, half a clump; set R smaller to keep finer detail.
+    /// R ≈ 0.8 (~1300 neighbours), just under a clump's radius; set R smaller
+    /// to keep finer detail.
     /// Must be finite and > 0. A radius larger than the cloud is allowed but
     /// makes every point a neighbour of every other: cost grows as n², and
     /// the stats carry a warning; `thin_spacing` and `eval_spacing` are then
@@ -160,8 +162,8 @@ pub struct FilterParams {
     pub radius: Option<f32>,
     /// |V| / W below which a point is interior (dimensionless, in [0, 1];
     /// default 0.3). At a flat surface of a uniform volume |V| / W ≈ 0.5,
-    /// falling to 0 about R deep; random noise deep inside is ≈ 0.15 with 128
-    /// neighbours. 0 keeps every point.
+    /// falling to 0 about R deep; random noise deep inside is ≈ 1.28 / √N
+    /// for N neighbours (0.04 for 1000, 0.11 for 128). 0 keeps every point.
     pub interior_threshold: f32,
     /// Smallest eigenvalue of the neighbour directions' second moment (in
     /// [0, 1/3]; default 0.1) that a neighbourhood needs to count as a volume.

@@ -1318,6 +1318,30 @@ mod tests {
     }
 
     #[test]
+    fn stats_serialise_for_the_report() {
+        let out = filter(cloud(ball(500, 1.0, 13)), &FilterParams::default()).unwrap();
+        let json = serde_json::to_value(&out.stats).unwrap();
+        for key in [
+            "radius",
+            "n_in",
+            "n_interior",
+            "n_thinned",
+            "n_out",
+            "n_evaluated",
+            "area_in",
+            "area_out",
+        ] {
+            assert!(json.get(key).is_some(), "missing {key}");
+        }
+        assert_eq!(json["n_in"], 500);
+        let s = &out.stats;
+        assert_eq!(
+            s.n_in,
+            s.n_non_finite + s.n_interior + s.n_thinned + s.n_out
+        );
+    }
+
+    #[test]
     fn empty_cloud() {
         let out = filter(HairPoints::default(), &FilterParams::default()).unwrap();
         // Areas are +0, not the -0 of an empty f64 `sum()`, in the JSON report.

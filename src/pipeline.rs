@@ -14,7 +14,7 @@ use crate::bvh::TriangleBvh;
 use crate::curves::{self, CurveSet};
 use crate::fade::{self, FadeParams};
 use crate::filter::{self, FilterParams};
-use crate::gi::{self, GiParams, Receivers, Surfels};
+use crate::gi::{self, GiParams, Receivers};
 use crate::mesh;
 use crate::normals;
 use crate::report::{stats_json, FrameReport, HairPrimSummary, SkippedPrim, MAX_LISTED};
@@ -307,7 +307,7 @@ fn run_gi(
     result: &mut FrameResult,
 ) {
     let t0 = Instant::now();
-    let spacing = params.gi.mesh_spacing.unwrap_or_else(|| gi::default_mesh_spacing(tris, points));
+    let spacing = params.gi.mesh_spacing_for(tris);
     let (mut surfels, _origin) = gi::mesh_surfels(tris, spacing);
     let n_mesh_surfels = surfels.p.len();
     let n_hair = points.len();

@@ -57,7 +57,9 @@ def test_bad_prims_are_skipped_and_reported_by_name(fixtures_dir, tmp_path):
     assert read["/Bad/NaNCV"]["curves"] == 3 and read["/Bad/NaNCV"]["valid_curves"] == 1
     assert len(nan) == 2
     assert read["/Bad/TooFewCVs"]["valid_curves"] == 1
-    assert read["/Bad/NegativeCount"]["valid_curves"] < read["/Bad/NegativeCount"]["curves"]
+    # A negative count owns no CVs, so [6, -2, 4] claims 10 CVs of 8: the prim is unusable.
+    assert skipped["/Bad/NegativeCount"]["attribute"] == "curveVertexCounts"
+    assert "/Bad/NegativeCount" not in read
 
 
 def test_named_bad_prim_is_an_error_and_writes_nothing(fixtures_dir, tmp_path):

@@ -24,8 +24,21 @@ def test_file_goes_through_and_curves_are_read(rel, tmp_path):
     read = {p["prim"]: p for p in frame["hair_prims"]}
     skipped = {p["prim"]: p for p in frame["skipped_prims"]}
     warned_prims = {w["prim"]: w for w in frame["warnings"]}
+    left_out = {p["prim"]: p["reason"] for p in rep["left_out"]}
     for curves in entry["basisCurves"]:
         path = curves["path"]
+        inactive_root = next((p for p, why in left_out.items() if why.startswith("inactive") and (path + "/").startswith(p + "/")), None)
+        if inactive_root is not None:
+            assert path not in read  # deactivated in the file: a renderer leaves it out too
+            continue
+        if path in skipped:
+            # Counts that do not add up to the points (negative counts own no
+            # CVs), at the frame read: unusable, skipped by name.
+            assert skipped[path]["attribute"] == "curveVertexCounts", skipped[path]
+            assert (curves["sumCurveVertexCounts"] != curves["numPoints"] or curves["minMaxCount"][0] < 0
+                    or curves["curveVertexCountsTimeSampled"]), skipped[path]
+            assert path not in read
+            continue
         if curves["basis"] not in ("bezier", "bspline", "catmullRom") and curves["type"] == "cubic":
             # Unknown basis (e.g. 'hermite'): the prim is left out and says why.
             assert path in warned_prims and "basis" in warned_prims[path]["message"], frame["warnings"]

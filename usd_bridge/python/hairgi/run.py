@@ -176,6 +176,7 @@ def bake(
     if strict and (warnings or any(f.get("skipped_prims") for f in frame_reports)):
         first = (warnings or [f["skipped_prims"][0] for f in frame_reports if f.get("skipped_prims")])[0]
         raise StrictError(f"{label}: --strict and the input has problems, first: {_warning_text(first)}")
+    out_layer.finish()
     run_report["seconds"] = _time.perf_counter() - t_run
     if out:
         out_layer.save()

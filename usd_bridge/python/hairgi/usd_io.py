@@ -94,8 +94,18 @@ def index_stage(stage, selection: Selection, time) -> SceneIndex:
     collide_roots = [_prim_at(stage, p, "--collide").GetPath() for p in selection.collide]
     hair, meshes, cameras, lights, left_out = [], [], [], [], []
     settings = []
-    it = iter(Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)))
+    # Inactive and unloaded prims are visited only to be listed as left out.
+    predicate = Usd.TraverseInstanceProxies(Usd.PrimIsDefined & ~Usd.PrimIsAbstract)
+    it = iter(Usd.PrimRange.Stage(stage, predicate))
     for prim in it:
+        if not prim.IsActive():
+            left_out.append({"prim": str(prim.GetPath()), "reason": "inactive (and all below it)"})
+            it.PruneChildren()
+            continue
+        if not prim.IsLoaded():
+            left_out.append({"prim": str(prim.GetPath()), "reason": "payload not loaded (and all below it)"})
+            it.PruneChildren()
+            continue
         type_name = prim.GetTypeName()
         if prim.IsA(UsdGeom.Imageable):
             img = UsdGeom.Imageable(prim)
@@ -461,11 +471,9 @@ class OutputLayer:
         self.out_path = out_path
         self.layer = Sdf.Layer.CreateAnonymous(".usda")
         self.stage = Usd.Stage.Open(self.layer)
-        out_dir = os.path.dirname(os.path.abspath(out_path))
-        if input_path and Sdf.Layer.IsAnonymousLayerIdentifier(input_path):
-            self.layer.subLayerPaths.append(input_path)  # a live in-memory stage
-        elif input_path:
-            self.layer.subLayerPaths.append(_rel_path(os.path.abspath(input_path), out_dir))
+        # The input is sublayered only when the layer is finished (`finish`):
+        # authoring then does not compose, or re-compose, the whole scene.
+        self.input_path = input_path
         for key in ("framesPerSecond", "timeCodesPerSecond", "startTimeCode", "endTimeCode"):
             if stage.HasAuthoredMetadata(key):
                 self.stage.SetMetadata(key, stage.GetMetadata(key))
@@ -536,6 +544,20 @@ class OutputLayer:
             _set_primvar(api, "ao", Sdf.ValueTypeNames.FloatArray, Vt.FloatArray.FromNumpy(ao), time)
         if indirect is not None:
             _set_primvar(api, "indirect", Sdf.ValueTypeNames.Color3fArray, Vt.Vec3fArray.FromNumpy(indirect), time)
+
+    def finish(self):
+        """Adds the input as a sublayer: relative to the output's folder when
+        saving, the input's own identifier for an in-memory result."""
+        self.stage = None  # authoring is over: adding the sublayer must not recompose
+        path = self.input_path
+        if not path:
+            return
+        if Sdf.Layer.IsAnonymousLayerIdentifier(path):
+            self.layer.subLayerPaths.append(path)  # a live in-memory stage
+        elif self.out_path:
+            self.layer.subLayerPaths.append(_rel_path(os.path.abspath(path), os.path.dirname(os.path.abspath(self.out_path))))
+        else:
+            self.layer.subLayerPaths.append(os.path.abspath(path))
 
     def save(self):
         """Writes the layer to a temporary file beside the target, then renames it."""

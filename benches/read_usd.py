@@ -5,8 +5,9 @@
 Writes a usdc stage with one BasisCurves prim of N CVs (bspline, vertex widths),
 then times, in one run: opening the stage, `usd_io.read_frame` (USD → numpy, no
 per-element Python), and the hand-over to Rust (`Session.plan`, which converts
-the arrays into the core's types and moves them to local space in f64, then
-plans the bake). Prints one JSON line.
+the arrays into the core's types, moves them to local space in f64 and
+validates every curve; then again with the default plan of 15% of the curves at
+a 0.05 spacing). Prints one JSON line.
 """
 
 import argparse
@@ -55,13 +56,19 @@ def main():
         t0 = time.perf_counter()
         frame = usd_io.read_frame(stage, index, Usd.TimeCode.Default(), (1920, 1080), [])
         t_read = time.perf_counter() - t0
+        # Hand-over alone: a plan that chooses almost nothing costs only the
+        # conversion to local space and the validation of every curve.
+        session = _core.Session(json.dumps({"bake": {"spacing": 0.05, "curve_fraction": 1e-4}}), 0, False)
+        t0 = time.perf_counter()
+        session.plan(frame)
+        t_to_core = time.perf_counter() - t0
         session = _core.Session(json.dumps({"bake": {"spacing": 0.05}}), 0, False)
         t0 = time.perf_counter()
         session.plan(frame)
         t_plan = time.perf_counter() - t0
     print(json.dumps({
         "cvs": n_cvs, "curves": n_curves, "open_s": round(t_open, 3), "read_s": round(t_read, 3),
-        "read_cvs_per_s": round(n_cvs / t_read), "to_core_and_plan_s": round(t_plan, 3), "version": hairgi.__version__,
+        "read_cvs_per_s": round(n_cvs / t_read), "to_core_s": round(t_to_core, 3), "to_core_and_plan_s": round(t_plan, 3), "version": hairgi.__version__,
     }))
 
 

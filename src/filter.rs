@@ -552,59 +552,71 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     })
 }
 
-fn validate(points: &HairPoints, params: &FilterParams) -> Result<(), FilterError> {
-    if let Some(r) = params.radius {
-        if !(r.is_finite() && r > 0.0) {
-            return Err(FilterError::InvalidRadius(r));
-        }
-    }
-    let check = |name, value: f32, ok: bool, expected| {
-        if ok {
-            Ok(())
-        } else {
-            Err(FilterError::InvalidParam {
-                name,
-                value,
-                expected,
-            })
-        }
-    };
-    let t = params.interior_threshold;
-    check(
-        "interior_threshold",
-        t,
-        (0.0..=1.0).contains(&t),
-        "a value in [0, 1]",
-    )?;
-    let t = params.volume_threshold;
-    check(
-        "volume_threshold",
-        t,
-        (0.0..=1.0).contains(&t),
-        "a value in [0, 1/3]",
-    )?;
-    let t = params.thin_spacing;
-    check(
-        "thin_spacing",
-        t,
-        t.is_finite() && t >= 0.0,
-        "a finite fraction of R >= 0",
-    )?;
-    let t = params.eval_spacing;
-    check(
-        "eval_spacing",
-        t,
-        (0.0..=1.0).contains(&t),
-        "a fraction of R in [0, 1] (0 = exact; beyond R the interpolation has nothing to follow)",
-    )?;
-    let t = params.neighbour_fraction;
-    check(
-        "neighbour_fraction",
-        t,
-        t > 0.0 && t <= 1.0,
-        "a fraction in (0, 1] (1 = exact)",
-    )?;
+impl FilterParams {
+    /// Checks every parameter against its documented range.
+    ///
+    /// # Errors
+    /// [`FilterError::InvalidRadius`] or [`FilterError::InvalidParam`], naming the parameter.
+    pub fn validate(&self) -> Result<(), FilterError> {
+        let params = self;
 
+        if let Some(r) = params.radius {
+            if !(r.is_finite() && r > 0.0) {
+                return Err(FilterError::InvalidRadius(r));
+            }
+        }
+        let check = |name, value: f32, ok: bool, expected| {
+            if ok {
+                Ok(())
+            } else {
+                Err(FilterError::InvalidParam {
+                    name,
+                    value,
+                    expected,
+                })
+            }
+        };
+        let t = params.interior_threshold;
+        check(
+            "interior_threshold",
+            t,
+            (0.0..=1.0).contains(&t),
+            "a value in [0, 1]",
+        )?;
+        let t = params.volume_threshold;
+        check(
+            "volume_threshold",
+            t,
+            (0.0..=1.0).contains(&t),
+            "a value in [0, 1] (above 1/3 no neighbourhood is a volume)",
+        )?;
+        let t = params.thin_spacing;
+        check(
+            "thin_spacing",
+            t,
+            t.is_finite() && t >= 0.0,
+            "a finite fraction of R >= 0",
+        )?;
+        let t = params.eval_spacing;
+        check(
+            "eval_spacing",
+            t,
+            (0.0..=1.0).contains(&t),
+            "a fraction of R in [0, 1] (0 = exact; beyond R the interpolation has nothing to follow)",
+        )?;
+        let t = params.neighbour_fraction;
+        check(
+            "neighbour_fraction",
+            t,
+            t > 0.0 && t <= 1.0,
+            "a fraction in (0, 1] (1 = exact)",
+        )?;
+        Ok(())
+    }
+}
+
+fn validate(points: &HairPoints, params: &FilterParams) -> Result<(), FilterError> {
+    params.validate()?;
     let n = points.len();
     let columns: [(&'static str, usize, bool); 8] = [
         ("width", points.width.len(), true),

@@ -77,6 +77,21 @@ impl Params {
             check(d.is_finite() && d >= 0.0, "fade.distance", d, ">= 0")?;
         }
         check((0.0..1.0).contains(&self.fade.min_weight), "fade.min_weight", self.fade.min_weight, "in [0, 1)")?;
+        self.filter.validate().map_err(|e| format!("filter: {e}"))?;
+        let g = &self.gi;
+        check(g.max_solid_angle.is_finite() && g.max_solid_angle > 0.0, "gi.max_solid_angle", g.max_solid_angle, "> 0")?;
+        check((1..=256).contains(&g.resolution), "gi.resolution", g.resolution, "in [1, 256]")?;
+        check(g.bias.is_finite() && g.bias >= 0.0, "gi.bias", g.bias, ">= 0")?;
+        if let Some(d) = g.max_distance {
+            check(d.is_finite() && d > 0.0, "gi.max_distance", d, "> 0")?;
+        }
+        check(g.falloff_power.is_finite() && g.falloff_power >= 0.0, "gi.falloff_power", g.falloff_power, ">= 0")?;
+        check(g.cone_angle > 0.0 && g.cone_angle <= 90.0, "gi.cone_angle", g.cone_angle, "in (0, 90] degrees")?;
+        check(g.bounces >= 1 && g.bounces <= 16, "gi.bounces", g.bounces, "in [1, 16]")?;
+        if let Some(s) = g.mesh_spacing {
+            check(s.is_finite() && s > 0.0, "gi.mesh_spacing", s, "> 0")?;
+        }
+        check(g.light_samples >= 1, "gi.light_samples", g.light_samples, ">= 1")?;
         Ok(())
     }
 }

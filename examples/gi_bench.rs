@@ -9,7 +9,7 @@
 
 use glam::{Mat3, Vec3};
 use hairgi::gi::{direct_lighting, gi, GiMode, GiParams, Receivers, Surfels};
-use hairgi::types::{Light, LightKind, NoProgress};
+use hairgi::types::{Light, LightKind, NoProgress, Progress};
 use std::time::Instant;
 
 /// SplitMix64: a deterministic scene whatever the platform.
@@ -76,6 +76,17 @@ fn scene(n_surfels: usize) -> Surfels {
     s
 }
 
+/// Prints every tenth of the way, with the elapsed time.
+struct Tenths(Instant, std::sync::atomic::AtomicUsize);
+impl Progress for Tenths {
+    fn update(&self, stage: &str, done: usize, total: usize) {
+        let tenth = done * 10 / total.max(1);
+        if self.1.fetch_max(tenth, std::sync::atomic::Ordering::Relaxed) < tenth {
+            eprintln!("  {stage}: {done}/{total} after {:.1}s", self.0.elapsed().as_secs_f64());
+        }
+    }
+}
+
 fn main() {
     let args: Vec<usize> = std::env::args().skip(1).map(|a| a.parse().expect("numbers: n_surfels n_receivers n_exact")).collect();
     let n_surfels = args.first().copied().unwrap_or(1_000_000);
@@ -114,7 +125,7 @@ fn main() {
         r.n.push(Vec3::Z);
     }
 
-    let out = gi(&s, &r, &lights, &params, &NoProgress);
+    let out = gi(&s, &r, &lights, &params, &Tenths(Instant::now(), 0.into()));
     let st = &out.stats;
     println!(
         "gi approx: {} receivers, build {:.2}s, gather {:.2}s, {:.0} receivers/s, {} nodes, depth {}, per receiver: {:.1} clusters, {:.1} discs ray-cast, {:.1} discs splatted",

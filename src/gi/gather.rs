@@ -246,7 +246,10 @@ pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, s: &mut Scratch)
         let v = node.centroid - x;
         let dist2 = v.length_squared();
         let dist = dist2.sqrt();
-        if !cfg.exact && dist > node.radius && node.area < cfg.max_solid_angle * dist2 {
+        // A cluster covers at most its bounding sphere's silhouette: in dense
+        // hair the summed area of overlapping discs overstates it.
+        let silhouette = std::f32::consts::PI * node.radius * node.radius;
+        if !cfg.exact && dist > node.radius && node.area.min(silhouette) < cfg.max_solid_angle * dist2 {
             if dist > cfg.max_distance {
                 continue;
             }
@@ -265,7 +268,7 @@ pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, s: &mut Scratch)
                     Vec3::ZERO
                 };
                 out.n_clusters += 1;
-                splat(cfg, s, dir, a_proj / dist2, dist, col, falloff_weight(cfg, dist));
+                splat(cfg, s, dir, a_proj.min(silhouette) / dist2, dist, col, falloff_weight(cfg, dist));
             }
             continue;
         }

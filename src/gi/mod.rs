@@ -23,9 +23,10 @@
 //! use glam::Vec3;
 //! use hairgi::gi::{gi, GiParams, Receivers, Surfels};
 //! use hairgi::types::NoProgress;
-//! // One disc of radius 1 at height 1 above a receiver looking up.
+//! // One (two-sided, hair-like) disc of radius 1 at height 1 above a
+//! // receiver looking up.
 //! let mut s = Surfels::default();
-//! s.push(Vec3::Z, -Vec3::Z, std::f32::consts::PI, Vec3::ONE, false);
+//! s.push(Vec3::Z, -Vec3::Z, std::f32::consts::PI, Vec3::ONE, true);
 //! let r = Receivers { p: vec![Vec3::ZERO], n: vec![Vec3::Z] };
 //! let out = gi(&s, &r, &[], &GiParams::default(), &NoProgress);
 //! assert!((out.ao[0] - 0.5).abs() < 0.05); // a²/(a²+h²)
@@ -74,7 +75,9 @@ pub struct Surfels {
     /// Two-sided surfels occlude (and emit) on both sides: hair. One-sided
     /// surfels (meshes, from [`mesh_surfels`]) occlude only receivers in
     /// front of them, so that a closed mesh's cluster has the projected area
-    /// of its silhouette, not twice it.
+    /// of its silhouette, not twice it. One-sided surfels are taken to tile a
+    /// surface: where intersected exactly (near discs, shadow rays) their
+    /// radius is √(π/2) times `sqrt(area / π)` so that the tiling has no gaps.
     pub two_sided: Vec<bool>,
 }
 

@@ -81,11 +81,13 @@ fn disc_on_axis_matches_closed_form() {
         let mut s = Surfels::default();
         s.push(Vec3::new(0.0, 0.0, h), -Vec3::Z, PI * a * a, Vec3::ONE, true);
         let got = ao1(&s, Vec3::ZERO, Vec3::Z, &exact(64));
+        eprintln!("disc a {a} h {h}: want {want:.4}, exact single {got:.4}");
         assert!((got - want).abs() < 0.01, "a {a} h {h}: exact single disc {got}, want {want}");
         // The same disc tiled into small surfels: exact within 0.02, approx within 0.04.
         let t = tiled_disc(a, h, a / 12.0);
         let got_e = ao1(&t, Vec3::ZERO, Vec3::Z, &exact(32));
         let got_a = ao1(&t, Vec3::ZERO, Vec3::Z, &GiParams::default());
+        eprintln!("tiled a {a} h {h}: want {want:.4}, exact {got_e:.4}, approx {got_a:.4} ({} surfels)", t.len());
         assert!((got_e - want).abs() < 0.02, "a {a} h {h}: exact tiled {got_e}, want {want}");
         assert!((got_a - want).abs() < 0.04, "a {a} h {h}: approx tiled {got_a}, want {want}");
     }

@@ -408,17 +408,3 @@ fn params_json_roundtrip_and_unknown_fields() {
     assert!(serde_json::from_str::<GiParams>("{\"maxsolidangle\": 0.1}").is_err());
 }
 
-#[test]
-#[ignore = "experiment: prints the tiled-disc error for several settings"]
-fn experiment_tiled_disc() {
-    for (a, h) in [(0.5f32, 1.0f32), (1.0, 1.0), (2.0, 1.0), (1.0, 3.0)] {
-        let want = a * a / (a * a + h * h);
-        let t = tiled_disc(a, h, a / 12.0);
-        let e16 = ao1(&t, Vec3::ZERO, Vec3::Z, &exact(16));
-        let e32 = ao1(&t, Vec3::ZERO, Vec3::Z, &exact(32));
-        let a16 = ao1(&t, Vec3::ZERO, Vec3::Z, &GiParams::default());
-        let a32 = ao1(&t, Vec3::ZERO, Vec3::Z, &GiParams { resolution: 32, ..GiParams::default() });
-        let a16s = ao1(&t, Vec3::ZERO, Vec3::Z, &GiParams { max_solid_angle: 0.01, ..GiParams::default() });
-        eprintln!("a {a} h {h} want {want:.4}: exact16 {e16:.4} exact32 {e32:.4} approx16 {a16:.4} approx32 {a32:.4} approx16/0.01 {a16s:.4}");
-    }
-}

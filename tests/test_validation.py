@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import hairgi  # noqa: F401  (registers the schemas: AttributeTypeMismatch checks ours)
+import hairgi  # registers the schemas (AttributeTypeMismatch then checks ours) before any stage opens
 from pxr import Sdf, Usd, UsdGeom, UsdValidation
 
 from conftest import ROOT, bake_cli
@@ -25,8 +25,9 @@ CLEAN = {"all_bases", "single_curve", "curves_only", "no_lights", "groom_small",
 
 @pytest.fixture(scope="module")
 def outputs(groom, fixtures_dir, tmp_path_factory):
-    """(input, output) of real CLI runs: the example groom (600 curves, 3 frames)
-    and every fixture that bakes with exit 0, each as .usda and .usdc."""
+    """(input, output) of real runs: the example groom (600 curves, 3 frames) by
+    the CLI, and every fixture that bakes cleanly by ``hairgi.bake`` (the same
+    writer, without a Python start per run), each as .usda and .usdc."""
     out_dir = tmp_path_factory.mktemp("validation_runs")
     runs = []
     for ext in (".usda", ".usdc"):
@@ -35,10 +36,13 @@ def outputs(groom, fixtures_dir, tmp_path_factory):
     baked = set()
     for src in sorted(Path(fixtures_dir).glob("*.usda")):
         for ext in (".usda", ".usdc"):
-            out, _, proc = bake_cli(src, out_dir, name=src.stem + "_gi" + ext, check=None)
-            if proc.returncode == 0:
-                runs.append((src, out))
-                baked.add(src.stem)
+            out = out_dir / (src.stem + "_gi" + ext)
+            try:
+                hairgi.bake(Usd.Stage.Open(str(src)), str(out), input_path=str(src))
+            except hairgi.HairGIError:
+                continue
+            runs.append((src, out))
+            baked.add(src.stem)
     assert CLEAN <= baked, f"fixtures that should bake cleanly did not: {sorted(CLEAN - baked)}"
     return runs
 
@@ -83,9 +87,9 @@ def test_the_validators_can_fail(outputs):
     _, out = outputs[0]
     layer = Sdf.Layer.CreateAnonymous(".usda")
     layer.TransferContent(Sdf.Layer.FindOrOpen(str(out)))
-    layer.subLayerPaths.clear()
+    del layer.subLayerPaths[:]
     for key in ("upAxis", "metersPerUnit", "defaultPrim"):
-        layer.ClearInfo(key)
+        layer.pseudoRoot.ClearInfo(key)
     names = {e.GetName() for e in _validate(ctx, Usd.Stage.Open(layer))}
     assert {"MissingUpAxisMetadata", "MissingMetersPerUnitMetadata", "MissingDefaultPrim"} <= names, names
 
@@ -153,8 +157,7 @@ def test_points_prims_have_what_usdview_needs(outputs):
             for pv in authored:
                 # Interpolation in the file: a reader without our schema falls back to constant.
                 prop = spec.properties[pv.GetAttr().GetName()]
-                assert prop.GetInfo("interpolation") in ("vertex", "varying", "constant"), \
-                    f"{where}.{pv.GetName()}: interpolation not authored"
+                assert prop.HasInfo("interpolation"), f"{where}.{pv.GetName()}: interpolation not authored"
                 # Sampled at exactly the frames the points are, so no frame shows another's values.
                 assert _times(pv.GetAttr()) == times, f"{where}.{pv.GetName()}"
             for attr in (pts.GetWidthsAttr(), pts.GetExtentAttr(), pts.GetNormalsAttr()):

@@ -74,7 +74,7 @@ impl Params {
         check(b.default_width.is_finite() && b.default_width >= 0.0, "bake.default_width", b.default_width, ">= 0")?;
         check(b.default_color.is_finite() && b.default_color.min_element() >= 0.0, "bake.default_color", b.default_color, "finite and >= 0")?;
         if let Some(d) = self.fade.distance {
-            check(d.is_finite() && d >= 0.0, "fade.distance", d, ">= 0")?;
+            check(d.is_finite() && d > 0.0, "fade.distance", d, "> 0")?;
         }
         check((0.0..1.0).contains(&self.fade.min_weight), "fade.min_weight", self.fade.min_weight, "in [0, 1)")?;
         self.filter.validate().map_err(|e| format!("filter: {e}"))?;

@@ -229,39 +229,3 @@ def test_stage_metadata_is_the_inputs(outputs):
         for key in ("startTimeCode", "endTimeCode", "timeCodesPerSecond", "framesPerSecond"):
             if scene.HasAuthoredMetadata(key):
                 assert stage.GetMetadata(key) == scene.GetMetadata(key), (where, key)
-
-
-# ------------------------------------------------------------------ timing (measured, not asserted)
-
-
-def test_time_to_open_the_full_example_and_read_one_frame(tmp_path, capsys):
-    """The full example (3000 curves, 4 frames): `make demo`'s out/groom_gi.usdc
-    when it is there, else baked here."""
-    out = ROOT / "out" / "groom_gi.usdc"
-    if not out.exists():
-        src = tmp_path / "groom.usdc"
-        subprocess.run([sys.executable, str(ROOT / "examples" / "make_groom.py"), str(src)], check=True,
-                       capture_output=True)
-        out, _, _ = bake_cli(src, tmp_path, name="groom_gi.usdc")
-    code = """
-import sys, time
-t0 = time.perf_counter()
-from pxr import Usd, UsdGeom
-import numpy as np
-t1 = time.perf_counter()
-stage = Usd.Stage.Open(sys.argv[1])
-t2 = time.perf_counter()
-frame = Usd.TimeCode(stage.GetStartTimeCode())
-n = 0
-for prim in Usd.PrimRange(stage.GetPrimAtPath("/HairGI")):
-    if prim.IsA(UsdGeom.Points):
-        n += len(np.asarray(UsdGeom.Points(prim).GetPointsAttr().Get(frame)))
-t3 = time.perf_counter()
-print(f"{t1 - t0:.3f} {t2 - t1:.3f} {t3 - t2:.3f} {n}")
-"""
-    proc = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True, timeout=600, check=True)
-    t_import, t_open, t_read, n = proc.stdout.split()
-    assert int(n) > 0
-    with capsys.disabled():
-        print(f"\n[timing] {out}: import pxr {t_import} s, open stage {t_open} s, "
-              f"read {n} points of one frame {t_read} s")

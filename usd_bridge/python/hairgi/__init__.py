@@ -5,8 +5,12 @@
 The numeric core is the Rust extension ``hairgi._core``.
 """
 
-from ._core import __version__, core_version
-from .errors import HairGIError, InputError, StrictError
-from .run import BakeResult, bake
+from . import schema as _schema
+
+_schema.register()  # before any stage is opened: see hairgi.schema.register
+
+from ._core import __version__, core_version  # noqa: E402
+from .errors import HairGIError, InputError, StrictError  # noqa: E402
+from .run import BakeResult, bake  # noqa: E402
 
 __all__ = ["bake", "BakeResult", "HairGIError", "InputError", "StrictError", "__version__", "core_version"]

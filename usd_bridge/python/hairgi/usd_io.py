@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, Vt
 
+from . import schema
 from .errors import InputError
 
 # Per-curve identity primvars we accept, in order of preference (uniform ints).
@@ -489,7 +490,7 @@ class OutputLayer:
     def _points_prim(self, hair_path):
         prim_path = Sdf.Path("/HairGI").AppendPath(Sdf.Path(hair_path).MakeRelativePath(Sdf.Path.absoluteRootPath))
         if prim_path not in self.points:
-            for ancestor in reversed(prim_path.GetParentPath().GetPrefixes()):
+            for ancestor in prim_path.GetParentPath().GetPrefixes():
                 if not self.stage.GetPrimAtPath(ancestor):
                     UsdGeom.Scope.Define(self.stage, ancestor)
             pts = UsdGeom.Points.Define(self.stage, prim_path)
@@ -532,18 +533,22 @@ class OutputLayer:
         if rows.get("bent_normal") is not None:
             _set_primvar(api, "hairgi:bentNormal", Sdf.ValueTypeNames.Normal3fArray, Vt.Vec3fArray.FromNumpy(rows["bent_normal"]), tc)
         prim = pts.GetPrim()
+        schema.apply_points_api(prim)  # after the primvars: see schema.apply_points_api
         prim.SetCustomDataByKey("hairgi:source", hair_path)
         for key, value in run_info.items():
             prim.SetCustomDataByKey(f"hairgi:{key}", value)
 
     def write_mesh(self, mesh_path, time, ao, indirect):
         """An ``over`` of a receiving mesh with per-vertex ``ao`` and ``indirect``."""
+        if ao is None and indirect is None:
+            return  # nothing received (GI did not run): no empty over
         prim = self.stage.OverridePrim(mesh_path)
         api = UsdGeom.PrimvarsAPI(prim)
         if ao is not None:
             _set_primvar(api, "ao", Sdf.ValueTypeNames.FloatArray, Vt.FloatArray.FromNumpy(ao), time)
         if indirect is not None:
             _set_primvar(api, "indirect", Sdf.ValueTypeNames.Color3fArray, Vt.Vec3fArray.FromNumpy(indirect), time)
+        schema.apply_mesh_api(prim)
 
     def finish(self):
         """Adds the input as a sublayer: relative to the output's folder when
@@ -575,6 +580,9 @@ class OutputLayer:
 
 def _set_primvar(api, name, type_name, value, time):
     pv = api.GetPrimvar(name)
-    if not pv:
+    # A primvar the prim's schemas declare (displayColor on every Gprim, ours
+    # once HairGIPointsAPI is applied) exists before it is authored: author the
+    # interpolation all the same, or it reads as constant.
+    if not pv or not pv.HasAuthoredInterpolation():
         pv = api.CreatePrimvar(name, type_name, UsdGeom.Tokens.vertex)
     pv.Set(value, time)

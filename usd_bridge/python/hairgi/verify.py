@@ -1,0 +1,357 @@
+"""``hairgi verify``: hairgi's baked AO against ray-traced ground truth (Embree).
+
+For N random points of each ``/HairGI/...`` Points prim and N random vertices of
+each mesh with ``primvars:ao`` in the output, at every frame (time sample) of
+the output, the AO is recomputed with K cosine-distributed rays against every
+hair curve (as tubes of its width) and every mesh of the input
+(:mod:`hairgi.groundtruth`), at the same positions and about the same normals
+as ours. Per prim and frame: mean absolute error, RMS, 95th percentile of
+|error|, bias (mean of ours − truth) and the ray-noise floor (RMS of the
+per-point standard errors). Between consecutive frames, for the same points
+(same ``curveIndex`` and ``u``; same vertex index): mean |Δao| of ours and of
+the truth (flicker ratio = ours / truth). A point's rays depend only on (seed,
+its identity, ray index), so the truth's Δ between frames is not inflated by
+independent ray noise.
+
+Ray origins: the point moved along its normal by ``bias`` (default 1e-5 of the
+scene's bounding-box diagonal). A hair point lies on its strand's axis; its own
+strand within ``OWN_STRAND_WINDOW_WIDTHS`` hair widths of arc length is not an
+occluder (the point stands for the strand's surface), farther along it is.
+See ``docs/verify.md``.
+
+    hairgi verify INPUT OUTPUT [--samples N] [--rays K] [--seed S] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time as _time
+
+import numpy as np
+from pxr import Usd, UsdGeom
+
+from . import groundtruth as gt
+
+FORMAT = "hairgi.verify/1"
+DEFAULT_SAMPLES = 256
+DEFAULT_RAYS = 256
+
+
+def _times(attrs):
+    """Sorted time codes authored on any of ``attrs``; [Default] when none."""
+    ts = set()
+    for a in attrs:
+        if a:
+            ts.update(a.GetTimeSamples())
+    return [Usd.TimeCode(t) for t in sorted(ts)] or [Usd.TimeCode.Default()]
+
+
+def _time_value(tc):
+    return None if tc.IsDefault() else float(tc.GetValue())
+
+
+def _stats(ours, truth, stderr):
+    err = ours - truth
+    a = np.abs(err)
+    return {
+        "n": int(len(err)),
+        "mae": float(a.mean()),
+        "rms": float(np.sqrt(np.mean(err * err))),
+        "p95": float(np.percentile(a, 95)),
+        "bias": float(err.mean()),
+        "noise_rms": float(np.sqrt(np.mean(stderr * stderr))),
+        "ours_mean": float(ours.mean()),
+        "truth_mean": float(truth.mean()),
+    }
+
+
+def _hash_text(text):
+    h = 1469598103934665603
+    for ch in text.encode():
+        h = ((h ^ ch) * 1099511628211) & 0xFFFFFFFFFFFFFFFF
+    return h
+
+
+def hair_targets(output_stage):
+    """``(points prim, source hair path)`` for each Points prim under /HairGI with ao."""
+    root = output_stage.GetPrimAtPath("/HairGI")
+    out = []
+    if not root:
+        return out
+    for prim in Usd.PrimRange(root):
+        if not prim.IsA(UsdGeom.Points):
+            continue
+        if not UsdGeom.PrimvarsAPI(prim).GetPrimvar("ao"):
+            continue
+        src = prim.GetCustomDataByKey("hairgi:source")
+        if not src:
+            src = "/" + str(prim.GetPath().MakeRelativePath("/HairGI"))
+        out.append((prim, str(src)))
+    return out
+
+
+def mesh_targets(output_stage):
+    out = []
+    for prim in output_stage.Traverse():
+        if prim.IsA(UsdGeom.Mesh):
+            pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("ao")
+            if pv and pv.HasAuthoredValue():
+                out.append(prim)
+    return out
+
+
+def _read_hair_frame(prim, tc):
+    pts = UsdGeom.Points(prim)
+    api = UsdGeom.PrimvarsAPI(prim)
+    p = np.asarray(pts.GetPointsAttr().Get(tc) or [], dtype=np.float64).reshape(-1, 3)
+    n = np.asarray(pts.GetNormalsAttr().Get(tc) or [], dtype=np.float64).reshape(-1, 3)
+    ao = np.asarray(api.GetPrimvar("ao").Get(tc) or [], dtype=np.float64)
+    ci = np.asarray(api.GetPrimvar("hairgi:curveIndex").Get(tc) or [], dtype=np.int64)
+    u = np.asarray(api.GetPrimvar("hairgi:u").Get(tc) or [], dtype=np.float32)
+    m = len(p)
+    if not (len(n) == len(ao) == len(ci) == len(u) == m):
+        raise ValueError(f"{prim.GetPath()} at {_time_value(tc)}: points {m}, normals {len(n)}, ao {len(ao)}, "
+                         f"curveIndex {len(ci)}, u {len(u)}: sizes differ")
+    return p, n, ao, ci, u
+
+
+def _pick(keys_by_frame, n_samples, rng):
+    """Per frame, indices of up to ``n_samples`` rows: the same identities
+    where they persist (chosen on the first frame), topped up at random."""
+    chosen = None
+    picks = []
+    for keys in keys_by_frame:
+        n = len(keys)
+        pos = {k: i for i, k in enumerate(keys)}
+        if chosen is None:
+            idx = rng.permutation(n)[:n_samples]
+            chosen = [keys[i] for i in idx]
+        idx = [pos[k] for k in chosen if k in pos]
+        if len(idx) < min(n_samples, n):
+            taken = set(idx)
+            rest = [i for i in rng.permutation(n) if i not in taken]
+            idx += rest[:min(n_samples, n) - len(idx)]
+            chosen = [keys[i] for i in idx]
+        picks.append(np.asarray(sorted(idx), dtype=np.int64))
+    return picks
+
+
+def _temporal(frames, keyed):
+    """Mean |Δao| of ours and truth between consecutive frames over shared identities."""
+    out = []
+    for (t0, d0), (t1, d1) in zip(list(zip(frames, keyed))[:-1], list(zip(frames, keyed))[1:]):
+        shared = sorted(set(d0) & set(d1))
+        if not shared:
+            out.append({"from": t0, "to": t1, "n": 0})
+            continue
+        o = np.array([[d0[k][0], d1[k][0]] for k in shared])
+        t = np.array([[d0[k][1], d1[k][1]] for k in shared])
+        do, dt = np.abs(o[:, 1] - o[:, 0]).mean(), np.abs(t[:, 1] - t[:, 0]).mean()
+        out.append({"from": t0, "to": t1, "n": len(shared), "ours_mean_abs_delta": float(do),
+                    "truth_mean_abs_delta": float(dt),
+                    "flicker_ratio": float(do / dt) if dt > 0 else (None if do > 0 else 1.0)})
+    return out
+
+
+def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS, seed=0, bias=None,
+           max_distance=None, progress=None):
+    """Compares the output's AO with Embree ground truth. Returns a JSON-able dict.
+
+    ``input_stage``: the scene that was baked; ``output_stage``: the baked layer
+    opened as a stage (it sublayers the input, so its meshes compose). ``bias``
+    default: 1e-5 of the scene diagonal per frame. ``max_distance``: occluders
+    beyond are ignored (use the bake's ``gi.max_distance`` if it set one).
+    """
+    t_start = _time.perf_counter()
+    rng = np.random.default_rng(seed)
+    hair = hair_targets(output_stage)
+    meshes = mesh_targets(output_stage)
+    attrs = [UsdGeom.Points(p).GetPointsAttr() for p, _ in hair]
+    attrs += [UsdGeom.PrimvarsAPI(m).GetPrimvar("ao").GetAttr() for m in meshes]
+    frames = _times(attrs)
+    # Rows to sample, chosen up front so that identities persist over frames.
+    hair_rows = {}
+    for prim, src in hair:
+        data = [_read_hair_frame(prim, tc) for tc in frames]
+        keys = [list(zip(d[3].tolist(), d[4].view(np.uint32).tolist())) for d in data]
+        hair_rows[str(prim.GetPath())] = (data, _pick(keys, samples, rng), keys)
+    mesh_rows = {}
+    for m in meshes:
+        pv = UsdGeom.PrimvarsAPI(m).GetPrimvar("ao")
+        n_v = max((len(pv.Get(tc) or []) for tc in frames), default=0)
+        mesh_rows[str(m.GetPath())] = np.sort(rng.permutation(n_v)[:samples])
+    results = {str(p.GetPath()): {"prim": str(p.GetPath()), "kind": "hair", "source": src, "frames": []} for p, src in hair}
+    results.update({str(m.GetPath()): {"prim": str(m.GetPath()), "kind": "mesh", "frames": []} for m in meshes})
+    keyed = {k: [] for k in results}
+    scene_info = []
+    for fi, tc in enumerate(frames):
+        t0 = _time.perf_counter()
+        scene = gt.GroundTruthScene(input_stage, tc)
+        t_build = _time.perf_counter() - t0
+        b = scene.default_bias if bias is None else float(bias)
+        t0 = _time.perf_counter()
+        for prim, src in hair:
+            path = str(prim.GetPath())
+            data, picks, keys = hair_rows[path]
+            p, n, ao, ci, u = data[fi]
+            idx = picks[fi]
+            if src not in scene.hair:
+                results[path]["frames"].append({"time": _time_value(tc), "n": 0,
+                                                "error": f"{src} is not a visible, readable BasisCurves prim of the input"})
+                keyed[path].append({})
+                continue
+            ph = _hash_text(src)
+            sid = np.array([int(gt.stream_id(ph, int(c), int(uu))) for c, uu in
+                            zip(ci[idx], u[idx].view(np.uint32))], dtype=np.uint64)
+            ex = scene.own_strand(src, ci[idx], u[idx].astype(np.float64))
+            truth, se = scene.ambient_occlusion(p[idx], n[idx], rays, seed=seed, bias=b, max_distance=max_distance,
+                                                stream_ids=sid, exclude=ex)
+            ok = np.isfinite(truth) & np.isfinite(ao[idx])
+            st = _stats(ao[idx][ok], truth[ok], se[ok]) if ok.any() else {"n": 0}
+            st["time"] = _time_value(tc)
+            st["n_points"] = int(len(p))
+            results[path]["frames"].append(st)
+            keyed[path].append({keys[fi][i]: (float(ao[i]), float(tv)) for i, tv, good in zip(idx, truth, ok) if good})
+        for m in meshes:
+            path = str(m.GetPath())
+            ours = np.asarray(UsdGeom.PrimvarsAPI(m).GetPrimvar("ao").Get(tc) or [], dtype=np.float64)
+            if path not in scene.meshes:
+                results[path]["frames"].append({"time": _time_value(tc), "n": 0,
+                                                "error": f"{path} is not a visible Mesh of the input"})
+                keyed[path].append({})
+                continue
+            pw, tris, nrm, _ = scene.meshes[path]
+            idx = mesh_rows[path]
+            idx = idx[(idx < len(ours)) & (idx < len(pw))]
+            idx = idx[np.linalg.norm(nrm[idx], axis=1) > 0] if len(idx) else idx
+            sid = np.array([int(gt.stream_id(_hash_text(path), int(i))) for i in idx], dtype=np.uint64)
+            truth, se = scene.ambient_occlusion(pw[idx], nrm[idx], rays, seed=seed, bias=b,
+                                                max_distance=max_distance, stream_ids=sid)
+            ok = np.isfinite(truth) & np.isfinite(ours[idx])
+            st = _stats(ours[idx][ok], truth[ok], se[ok]) if ok.any() else {"n": 0}
+            st["time"] = _time_value(tc)
+            st["n_points"] = int(len(ours))
+            results[path]["frames"].append(st)
+            keyed[path].append({int(i): (float(ours[i]), float(tv)) for i, tv, good in zip(idx, truth, ok) if good})
+        scene_info.append({"time": _time_value(tc), "triangles": int(scene.n_triangles), "bias": b,
+                           "build_seconds": t_build, "trace_seconds": _time.perf_counter() - t0})
+        if progress:
+            progress(fi + 1, len(frames))
+    tvals = [_time_value(tc) for tc in frames]
+    for k, r in results.items():
+        r["temporal"] = _temporal(tvals, keyed[k]) if len(frames) > 1 else []
+    prims = list(results.values())
+    overall = {}
+    for kind in ("hair", "mesh"):
+        rows = [f for r in prims if r["kind"] == kind for f in r["frames"] if f.get("n", 0) > 0]
+        if rows:
+            w = np.array([f["n"] for f in rows], dtype=np.float64)
+            overall[kind] = {
+                "n": int(w.sum()),
+                "mae": float(np.average([f["mae"] for f in rows], weights=w)),
+                "rms": float(np.sqrt(np.average([f["rms"] ** 2 for f in rows], weights=w))),
+                "p95_max": float(max(f["p95"] for f in rows)),
+                "bias": float(np.average([f["bias"] for f in rows], weights=w)),
+                "noise_rms": float(np.sqrt(np.average([f["noise_rms"] ** 2 for f in rows], weights=w))),
+            }
+            temps = [t for r in prims if r["kind"] == kind for t in r["temporal"] if t.get("n", 0) > 0]
+            if temps:
+                tw = np.array([t["n"] for t in temps], dtype=np.float64)
+                do = float(np.average([t["ours_mean_abs_delta"] for t in temps], weights=tw))
+                dt = float(np.average([t["truth_mean_abs_delta"] for t in temps], weights=tw))
+                overall[kind].update({"ours_mean_abs_delta": do, "truth_mean_abs_delta": dt,
+                                      "flicker_ratio": do / dt if dt > 0 else None})
+    return {
+        "format": FORMAT,
+        "samples": int(samples),
+        "rays": int(rays),
+        "seed": int(seed),
+        "max_distance": max_distance,
+        "own_strand_window_widths": gt.OWN_STRAND_WINDOW_WIDTHS,
+        "frames": tvals,
+        "scenes": scene_info,
+        "prims": prims,
+        "overall": overall,
+        "seconds": _time.perf_counter() - t_start,
+    }
+
+
+def format_table(result) -> str:
+    """The result as a plain-text table, one row per prim and frame."""
+    lines = [f"hairgi verify: {result['samples']} samples/prim/frame, {result['rays']} rays/sample, seed {result['seed']}"]
+    head = f"{'prim':<36} {'frame':>8} {'n':>5} {'ours':>6} {'truth':>6} {'MAE':>6} {'RMS':>6} {'p95':>6} {'bias':>7} {'noise':>6}"
+    lines += [head, "-" * len(head)]
+    for r in result["prims"]:
+        for f in r["frames"]:
+            t = "default" if f.get("time") is None else f"{f['time']:g}"
+            if f.get("n", 0) == 0:
+                lines.append(f"{r['prim']:<36} {t:>8} {0:>5}  {f.get('error', 'no samples')}")
+                continue
+            lines.append(f"{r['prim']:<36} {t:>8} {f['n']:>5} {f['ours_mean']:6.3f} {f['truth_mean']:6.3f} "
+                         f"{f['mae']:6.3f} {f['rms']:6.3f} {f['p95']:6.3f} {f['bias']:+7.3f} {f['noise_rms']:6.3f}")
+    temps = [(r["prim"], t) for r in result["prims"] for t in r["temporal"] if t.get("n", 0) > 0]
+    if temps:
+        lines += ["", f"{'temporal stability':<36} {'frames':>13} {'n':>5} {'|Δ| ours':>9} {'|Δ| truth':>9} {'ratio':>6}"]
+        for prim, t in temps:
+            ratio = t["flicker_ratio"] if t["flicker_ratio"] is not None else float("inf")
+            lines.append(f"{prim:<36} {t['from']:>6g}→{t['to']:<6g} {t['n']:>5} {t['ours_mean_abs_delta']:9.4f} "
+                         f"{t['truth_mean_abs_delta']:9.4f} {ratio:6.2f}")
+    for kind, o in result["overall"].items():
+        extra = f", flicker ratio {o['flicker_ratio']:.2f}" if o.get("flicker_ratio") is not None else ""
+        lines.append(f"overall {kind}: n {o['n']}, MAE {o['mae']:.4f}, RMS {o['rms']:.4f}, bias {o['bias']:+.4f}, "
+                     f"noise {o['noise_rms']:.4f}{extra}")
+    lines.append(f"({result['seconds']:.1f} s)")
+    return "\n".join(lines)
+
+
+def build_parser():
+    p = argparse.ArgumentParser(prog="hairgi verify", description="Compare a bake's AO with Embree ray-traced ground truth.")
+    p.add_argument("input", help="the USD scene that was baked")
+    p.add_argument("output", help="the layer hairgi bake wrote")
+    p.add_argument("--samples", type=int, default=DEFAULT_SAMPLES, help=f"points per prim and frame (default: {DEFAULT_SAMPLES})")
+    p.add_argument("--rays", type=int, default=DEFAULT_RAYS, help=f"rays per point (default: {DEFAULT_RAYS})")
+    p.add_argument("--seed", type=int, default=0, help="seed of the point choice and the rays (default: 0)")
+    p.add_argument("--bias", type=float, help="ray origin offset along the normal, scene units (default: 1e-5 of the scene diagonal)")
+    p.add_argument("--max-distance", type=float, help="occluders farther than this are ignored, scene units (default: none; "
+                                                      "set it to the bake's --max-distance if it used one)")
+    p.add_argument("--json", metavar="PATH", help="also write the result as JSON here")
+    return p
+
+
+def _open(path):
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path}: no such file")
+    stage = Usd.Stage.Open(path)
+    if stage is None:
+        raise ValueError(f"{path}: not a USD file that usd-core can open")
+    return stage
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.samples <= 0 or args.rays <= 0:
+        print("hairgi verify: error: --samples and --rays must be positive", file=sys.stderr)
+        return 2
+    try:
+        inp, out = _open(args.input), _open(args.output)
+        result = verify(inp, out, samples=args.samples, rays=args.rays, seed=args.seed, bias=args.bias,
+                        max_distance=args.max_distance)
+    except (OSError, ValueError, ImportError) as exc:
+        print(f"hairgi verify: error: {exc}", file=sys.stderr)
+        return 2
+    result["input"], result["output"] = args.input, args.output
+    print(format_table(result))
+    if args.json:
+        tmp = args.json + ".tmp"
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(result, f, indent=1, allow_nan=False, default=lambda x: None)
+        os.replace(tmp, args.json)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -38,9 +38,10 @@ DEFAULT_RINGS_PER_SEGMENT = 4
 #: ``bake.default_width``).
 DEFAULT_WIDTH = 0.01
 #: A receiver's own strand does not occlude it within this many local hair
-#: widths of arc length either side (plus the ring interval containing it):
-#: the receiver stands for a point on the strand's surface, and a ray leaving
-#: the strand there meets the strand only again where it curls back.
+#: widths of arc length either side (plus the ring interval containing it),
+#: and a ray leaving the own strand (it starts on the axis) never counts: the
+#: receiver stands for a point on the strand's surface, and a ray from there
+#: meets the strand only again where it curls back.
 OWN_STRAND_WINDOW_WIDTHS = 4.0
 #: Rays are re-cast past an ignored own-strand hit at most this many times.
 MAX_RECASTS = 8
@@ -78,6 +79,22 @@ def cubic_weights(basis: str, t: np.ndarray) -> np.ndarray:
         w = (s * s * s / 6, (3 * t3 - 6 * t2 + 4) / 6, (-3 * t3 + 3 * t2 + 3 * t + 1) / 6, t3 / 6)
     elif basis == "catmullRom":
         w = (0.5 * (-t3 + 2 * t2 - t), 0.5 * (3 * t3 - 5 * t2 + 2), 0.5 * (-3 * t3 + 4 * t2 + t), 0.5 * (t3 - t2))
+    else:
+        raise ValueError(f"unknown basis {basis!r}")
+    return np.stack(w, axis=-1)
+
+
+def cubic_weight_derivs(basis: str, t: np.ndarray) -> np.ndarray:
+    """d/dt of :func:`cubic_weights`."""
+    t = np.asarray(t, dtype=np.float64)
+    t2 = t * t
+    s = 1.0 - t
+    if basis == "bezier":
+        w = (-3 * s * s, 3 * s * s - 6 * t * s, 6 * t * s - 3 * t2, 3 * t2)
+    elif basis == "bspline":
+        w = (-s * s / 2, (9 * t2 - 12 * t) / 6, (-9 * t2 + 6 * t + 3) / 6, t2 / 2)
+    elif basis == "catmullRom":
+        w = (0.5 * (-3 * t2 + 4 * t - 1), 0.5 * (9 * t2 - 10 * t), 0.5 * (-9 * t2 + 8 * t + 1), 0.5 * (3 * t2 - 2 * t))
     else:
         raise ValueError(f"unknown basis {basis!r}")
     return np.stack(w, axis=-1)
@@ -147,8 +164,7 @@ def evaluate_curve(ctype, basis, wrap, cvs, u):
         der = (v[:, 1] - v[:, 0]) * segs
         return pos, der
     w = cubic_weights(basis, t)
-    h = 1e-4
-    wd = (cubic_weights(basis, t + h) - cubic_weights(basis, t - h)) / (2 * h)  # exact for cubics
+    wd = cubic_weight_derivs(basis, t)
     pos = np.einsum("mj,mjd->md", w, v)
     der = np.einsum("mj,mjd->md", wd, v) * segs
     return pos, der
@@ -375,6 +391,7 @@ class Tube:
     tri_curve: np.ndarray  # (T,) curve index within the prim
     tri_s0: np.ndarray  # (T,) arc length at the triangle's first ring
     tri_s1: np.ndarray  # (T,) arc length at its second ring
+    tri_out: np.ndarray  # (T, 3) float32 outward direction (from the axis)
     ring_u: list = field(default_factory=list)  # per curve: u of each ring (None when invalid)
     ring_s: list = field(default_factory=list)  # per curve: arc length of each ring
     ring_w: list = field(default_factory=list)  # per curve: diameter at each ring
@@ -401,7 +418,7 @@ def build_tubes(hair: HairCurvesWorld, sides=DEFAULT_SIDES, rings_per_segment=DE
     for i, cv in enumerate(hair.cvs_world):
         if cv is not None:
             groups.setdefault(len(cv), []).append(i)
-    verts, tris, tri_curve, tri_s0, tri_s1 = [], [], [], [], []
+    verts, tris, tri_curve, tri_s0, tri_s1, tri_out = [], [], [], [], [], []
     n_curves = len(hair.cvs_world)
     ring_u, ring_s, ring_w = [None] * n_curves, [None] * n_curves, [None] * n_curves
     v_base = 0
@@ -459,6 +476,11 @@ def build_tubes(hair: HairCurvesWorld, sides=DEFAULT_SIDES, rings_per_segment=DE
         cur = np.broadcast_to(np.asarray(idx)[:, None, None], shape).reshape(-1)
         s0 = np.broadcast_to(s[:, :-1, None], shape).reshape(-1)
         s1 = np.broadcast_to(s[:, 1:, None], shape).reshape(-1)
+        # Outward: from the axis to the middle of the quad's edge on ring k.
+        mid = 0.5 * (np.cos(ang) + np.cos(ang + 2 * np.pi / m))[None, None, :, None] * frame_n[:, :-1, None, :] \
+            + 0.5 * (np.sin(ang) + np.sin(ang + 2 * np.pi / m))[None, None, :, None] * frame_b[:, :-1, None, :]
+        out = mid.reshape(-1, 3).astype(np.float32)
+        tri_out += [out, out]
         tris += [t1, t2]
         tri_curve += [cur, cur]
         tri_s0 += [s0, s0]
@@ -468,9 +490,10 @@ def build_tubes(hair: HairCurvesWorld, sides=DEFAULT_SIDES, rings_per_segment=DE
         v_base += len(idx) * n_rings * m
     if not verts:
         z = np.zeros(0)
-        return Tube(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), z.astype(np.int64), z, z, ring_u, ring_s, ring_w)
+        return Tube(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), z.astype(np.int64), z, z,
+                    np.zeros((0, 3), dtype=np.float32), ring_u, ring_s, ring_w)
     return Tube(np.concatenate(verts), np.concatenate(tris), np.concatenate(tri_curve),
-                np.concatenate(tri_s0), np.concatenate(tri_s1), ring_u, ring_s, ring_w)
+                np.concatenate(tri_s0), np.concatenate(tri_s1), np.concatenate(tri_out), ring_u, ring_s, ring_w)
 
 
 # ---------------------------------------------------------------- sampling
@@ -645,8 +668,11 @@ class GroundTruthScene:
                     tb = self._tube_of_geom[int(gval)]
                     sel = np.nonzero((g == gval) & (geom[a] == gval))[0]
                     aa, pp = a[sel], p[sel]
-                    own = ((tb.tri_curve[pp] == curve[aa]) & (tb.tri_s1[pp] >= s[aa] - win[aa])
-                           & (tb.tri_s0[pp] <= s[aa] + win[aa]))
+                    # Leaving the strand (a ray from inside it) never counts;
+                    # entering it counts beyond the window (a curl coming back).
+                    leaving = np.einsum("ij,ij->i", tb.tri_out[pp], dirs[aa]) > 0
+                    near = (tb.tri_s1[pp] >= s[aa] - win[aa]) & (tb.tri_s0[pp] <= s[aa] + win[aa])
+                    own = (tb.tri_curve[pp] == curve[aa]) & (leaving | near)
                     ignore[hit_idx[sel[own]]] = True
             real = hit & ~ignore
             occluded[active[real]] = True

@@ -279,13 +279,13 @@ def test_own_strand_is_not_its_own_occluder_but_other_strands_are():
     # Facing away from strand 1: open, although every ray starts inside strand 0's tube.
     ao, _ = scene.ambient_occlusion(p, np.tile([0, -1.0, 0], (n_pts, 1)), 256, seed=1, bias=1e-4, exclude=ex)
     assert np.all(ao == 0.0)
-    # Without the exclusion, the own tube blocks every ray.
-    ao, _ = scene.ambient_occlusion(p, np.tile([0, -1.0, 0], (n_pts, 1)), 64, seed=1, bias=1e-4)
-    assert np.all(ao == 1.0)
+    # That is the pass-through at work: a bare Embree ray from the axis meets the own tube at w/2.
+    r = scene.scene.run((p - scene.origin).astype(np.float32), np.tile([0, -1.0, 0], (n_pts, 1)).astype(np.float32),
+                        query="INTERSECT", output=1)
+    assert np.all(r["geomID"] >= 0) and np.all(np.abs(r["tfar"] - w / 2) < 0.06 * w / 2)
     # Facing strand 1: an infinite cylinder of diameter w at distance d subtends
     # cosine-weighted occlusion (1/2)(sin β₂ − sin β₁) in the plane ⟂ its axis, β = ±asin(r/d):
     # occlusion = r / d = 0.05 / 0.3 for a long cylinder (here ±3 units, nearly infinite).
-    mean, sigma, _, _ = _mean_ao(scene, n_points=1, rays=1, normal=(0, 1, 0))  # warm-up, not checked
     ao, se = scene.ambient_occlusion(p, np.tile([0, 1.0, 0], (n_pts, 1)), 2048, seed=2, bias=1e-4, exclude=ex)
     expected = (w / 2) / 0.3
     sigma = math.sqrt(expected * (1 - expected) / (n_pts * 2048))
@@ -307,3 +307,20 @@ def small_bake(fixtures_dir, tmp_path_factory):
     out_dir = tmp_path_factory.mktemp("verify_bake")
     out, rep, _ = bake_cli(fixtures_dir / "groom_small.usda", out_dir, name="groom_small_gi.usda")
     return fixtures_dir / "groom_small.usda", out, rep
+
+
+def test_own_strand_counts_where_it_curls_back():
+    w = 0.1
+    stage = Usd.Stage.CreateInMemory()
+    # A hairpin: out along +x at y = 0, back along -x at y = 0.3 (arc length >= 10 away).
+    _curves(stage, "/Hair", [(-5, 0, 0), (5, 0, 0), (5, 0.3, 0), (-5, 0.3, 0)], [4], "linear", "bezier",
+            "nonperiodic", [w], "constant")
+    scene = gt.GroundTruthScene(stage)
+    n_pts = 32
+    p = np.stack([np.linspace(-2, 2, n_pts), np.zeros(n_pts), np.zeros(n_pts)], 1)
+    u = (p[:, 0] + 5) / 10 / 3  # on the first of the 3 segments
+    ex = scene.own_strand("/Hair", np.zeros(n_pts, int), u)
+    ao, _ = scene.ambient_occlusion(p, np.tile([0, 1.0, 0], (n_pts, 1)), 2048, seed=3, bias=1e-4, exclude=ex)
+    expected = (w / 2) / 0.3
+    sigma = math.sqrt(expected * (1 - expected) / (n_pts * 2048))
+    assert abs(ao.mean() - expected) < N_SIGMA * sigma + 0.005, (ao.mean(), expected)

@@ -44,7 +44,7 @@ DEFAULT_WIDTH = 0.01
 #: meets the strand only again where it curls back.
 OWN_STRAND_WINDOW_WIDTHS = 4.0
 #: Rays are re-cast past an ignored own-strand hit at most this many times.
-MAX_RECASTS = 8
+MAX_RECASTS = 16
 #: Default ray-origin offset along the normal, as a fraction of the scene's
 #: bounding-box diagonal (float32 positions near the origin resolve ~1e-7 of it).
 DEFAULT_BIAS_FRACTION = 1e-5
@@ -617,6 +617,8 @@ class GroundTruthScene:
             self.geom_kind.append(part[0])
             self.n_triangles += len(t)
         self._tube_of_geom = {gid: tube for (_, tube, gid) in self.hair.values()}
+        #: Rays still passing through hair from inside after MAX_RECASTS (counted open).
+        self.n_unresolved = 0
 
     @property
     def default_bias(self):
@@ -640,50 +642,60 @@ class GroundTruthScene:
         return np.full(len(u), gid), curve_index, s, win
 
     def _trace(self, org, dirs, tmax, exclude):
-        """Occluded flags for rays; ``exclude`` = per-ray (geom, curve, s, window) or None."""
+        """Occluded flags for rays (float32 (n, 3) origins relative to
+        :attr:`origin`, unit directions).
+
+        A hit on a hair tube from inside it (the ray leaves the tube: it
+        started inside a strand, its own or one that interpenetrates it) is
+        passed through. ``exclude`` = per-ray (geom, curve, s, window) from
+        :meth:`own_strand`: the own strand near the receiver is passed through
+        too. Rays are re-cast past such hits up to :data:`MAX_RECASTS` times;
+        those still unresolved count as open (:attr:`n_unresolved`).
+        """
         n = len(org)
-        if exclude is None:
+        if not self._tube_of_geom:
             dists = None if tmax is None else np.full(n, tmax, dtype=np.float32)
             hit = self.scene.run(org.astype(np.float32), dirs.astype(np.float32), dists=dists, query="OCCLUDED")
             return hit >= 0
-        geom, curve, s, win = exclude
+        if exclude is not None:
+            geom, curve, s, win = exclude
         occluded = np.zeros(n, dtype=bool)
         active = np.arange(n)
         o = org.astype(np.float64)
         remaining = np.full(n, np.inf if tmax is None else float(tmax))
+        eps = 1e-6 * self.diagonal
         for _ in range(MAX_RECASTS + 1):
             if len(active) == 0:
                 break
-            d32 = dirs[active].astype(np.float32)
             dist = np.minimum(remaining[active], 3.0e37).astype(np.float32)
-            r = self.scene.run(o[active].astype(np.float32), d32, dists=dist, query="INTERSECT", output=1)
+            r = self.scene.run(o[active].astype(np.float32), dirs[active].astype(np.float32), dists=dist,
+                               query="INTERSECT", output=1)
             gid, pid, tfar = r["geomID"], r["primID"], r["tfar"].astype(np.float64)
             hit = gid >= 0
             ignore = np.zeros(len(active), dtype=bool)
-            if np.any(hit):
-                hit_idx = np.nonzero(hit)[0]
+            hit_idx = np.nonzero(hit)[0]
+            if len(hit_idx):
                 a = active[hit_idx]
                 g, p = gid[hit_idx], pid[hit_idx]
-                for gval in np.unique(g[g == geom[a]]):
-                    tb = self._tube_of_geom[int(gval)]
-                    sel = np.nonzero((g == gval) & (geom[a] == gval))[0]
+                for gval in np.unique(g):
+                    tb = self._tube_of_geom.get(int(gval))
+                    if tb is None:
+                        continue  # a mesh: always an occluder
+                    sel = np.nonzero(g == gval)[0]
                     aa, pp = a[sel], p[sel]
-                    # Leaving the strand (a ray from inside it) never counts;
-                    # entering it counts beyond the window (a curl coming back).
-                    leaving = np.einsum("ij,ij->i", tb.tri_out[pp], dirs[aa]) > 0
-                    near = (tb.tri_s1[pp] >= s[aa] - win[aa]) & (tb.tri_s0[pp] <= s[aa] + win[aa])
-                    own = (tb.tri_curve[pp] == curve[aa]) & (leaving | near)
-                    ignore[hit_idx[sel[own]]] = True
-            real = hit & ~ignore
-            occluded[active[real]] = True
-            # Re-cast the ignored ones from just past their hit.
+                    drop = np.einsum("ij,ij->i", tb.tri_out[pp], dirs[aa]) > 0  # leaving the tube
+                    if exclude is not None:
+                        near = ((geom[aa] == gval) & (tb.tri_curve[pp] == curve[aa])
+                                & (tb.tri_s1[pp] >= s[aa] - win[aa]) & (tb.tri_s0[pp] <= s[aa] + win[aa]))
+                        drop |= near
+                    ignore[hit_idx[sel[drop]]] = True
+            occluded[active[hit & ~ignore]] = True
             nxt = active[ignore]
-            step = tfar[ignore]
-            eps = 1e-6 * self.diagonal
-            o[nxt] = o[nxt] + dirs[nxt] * (step + eps)[:, None]
-            remaining[nxt] = remaining[nxt] - step - eps
-            keep = remaining[nxt] > 0
-            active = nxt[keep]
+            step = tfar[ignore] + eps
+            o[nxt] = o[nxt] + dirs[nxt] * step[:, None]
+            remaining[nxt] = remaining[nxt] - step
+            active = nxt[remaining[nxt] > 0]
+        self.n_unresolved += len(active)
         return occluded
 
     def ambient_occlusion(self, points, normals, n_rays, seed=0, bias=None, max_distance=None,

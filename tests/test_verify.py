@@ -293,20 +293,6 @@ def test_own_strand_is_not_its_own_occluder_but_other_strands_are():
     assert abs(ao.mean() - expected) < N_SIGMA * sigma + 0.005, (ao.mean(), expected)
 
 
-# ------------------------------------------------------------------ (c) verify on a real bake
-
-# Measured on groom_small.usda (default bake, 128 samples x 256 rays, seed 0):
-# see docs/verify.md. The bound sits above the measured error with headroom for
-# ray noise; ao all zeros or uniform random values give errors far above it.
-HAIR_MAE_BOUND = None  # set from the measurement below
-MESH_MAE_BOUND = None
-
-
-@pytest.fixture(scope="module")
-def small_bake(fixtures_dir, tmp_path_factory):
-    out_dir = tmp_path_factory.mktemp("verify_bake")
-    out, rep, _ = bake_cli(fixtures_dir / "groom_small.usda", out_dir, name="groom_small_gi.usda")
-    return fixtures_dir / "groom_small.usda", out, rep
 
 
 def test_own_strand_counts_where_it_curls_back():
@@ -324,3 +310,113 @@ def test_own_strand_counts_where_it_curls_back():
     expected = (w / 2) / 0.3
     sigma = math.sqrt(expected * (1 - expected) / (n_pts * 2048))
     assert abs(ao.mean() - expected) < N_SIGMA * sigma + 0.005, (ao.mean(), expected)
+
+
+
+# ------------------------------------------------------------------ (c) verify on a real bake
+
+# Measured on groom_small.usda, default bake, 256 samples x 256 rays, seed 0
+# (docs/verify.md): hair MAE 0.047 (noise floor 0.020 RMS), sphere MAE 0.022
+# (noise 0.012). The bounds leave ~1.7x / 1.5x headroom for platform float
+# differences; ao = 0 everywhere gives MAE = the truth's mean (0.139 hair,
+# 0.041 sphere), uniform random ao ~0.4: both fail them.
+HAIR_MAE_BOUND = 0.08
+MESH_MAE_BOUND = 0.033
+SAMPLES, RAYS = 256, 256
+
+
+@pytest.fixture(scope="module")
+def small_bake(fixtures_dir, tmp_path_factory):
+    out_dir = tmp_path_factory.mktemp("verify_bake")
+    src = out_dir / "groom_small.usda"
+    shutil.copy(fixtures_dir / "groom_small.usda", src)
+    out, _, _ = bake_cli(src, out_dir, name="groom_small_gi.usda")
+    return src, out
+
+
+def _verify(src, out, **kw):
+    return hv.verify(Usd.Stage.Open(str(src)), Usd.Stage.Open(str(out)), samples=SAMPLES, rays=RAYS, seed=0, **kw)
+
+
+def _corrupt(out, path, fn):
+    """A copy of the bake beside it with every ao replaced by fn(ao, rng)."""
+    layer = Sdf.Layer.FindOrOpen(str(out))
+    copy_path = out.parent / path
+    layer.Export(str(copy_path))
+    stage = Usd.Stage.Open(str(copy_path))
+    rng = np.random.default_rng(1)
+    stage.SetEditTarget(stage.GetRootLayer())
+    for prim in stage.Traverse():
+        pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("ao")
+        if not pv or not pv.HasAuthoredValue():
+            continue
+        attr = pv.GetAttr()
+        times = attr.GetTimeSamples() or [Usd.TimeCode.Default()]
+        for t in times:
+            v = np.asarray(attr.Get(t), dtype=np.float32)
+            attr.Set(Vt.FloatArray.FromNumpy(fn(v, rng).astype(np.float32)), t)
+    stage.GetRootLayer().Save()
+    return copy_path
+
+
+def test_verify_on_groom_small_is_finite_and_within_the_bound(small_bake):
+    src, out = small_bake
+    res = _verify(src, out)
+    assert res["format"] == "hairgi.verify/1"
+    kinds = {r["prim"]: r["kind"] for r in res["prims"]}
+    assert kinds == {"/HairGI/World/Rig/Hair": "hair", "/World/Rig/Sphere": "mesh"}
+    for r in res["prims"]:
+        assert len(r["frames"]) == 1
+        for f in r["frames"]:
+            assert f["n"] > 100
+            for key in ("mae", "rms", "p95", "bias", "noise_rms", "ours_mean", "truth_mean"):
+                assert math.isfinite(f[key]), (r["prim"], key)
+            assert 0 <= f["mae"] <= f["rms"] <= 1 and f["p95"] <= 1
+    assert res["overall"]["hair"]["mae"] < HAIR_MAE_BOUND, res["overall"]
+    assert res["overall"]["mesh"]["mae"] < MESH_MAE_BOUND, res["overall"]
+    json.dumps(res, allow_nan=False)
+    table = hv.format_table(res)
+    assert "/HairGI/World/Rig/Hair" in table and "overall hair" in table
+
+
+def test_verify_catches_a_broken_ao(small_bake):
+    src, out = small_bake
+    good = _verify(src, out)
+    zeros = _verify(src, _corrupt(out, "zeros.usda", lambda v, rng: np.zeros_like(v)))
+    noise = _verify(src, _corrupt(out, "random.usda", lambda v, rng: rng.uniform(0, 1, v.shape)))
+    for kind, bound in (("hair", HAIR_MAE_BOUND), ("mesh", MESH_MAE_BOUND)):
+        g, z, n = good["overall"][kind], zeros["overall"][kind], noise["overall"][kind]
+        assert z["mae"] > bound and n["mae"] > bound, (kind, z["mae"], n["mae"])
+        assert n["mae"] > 0.25
+        # With ao = 0 the error is exactly minus the truth, point by point.
+        assert z["bias"] == pytest.approx(-z["mae"])
+        assert z["mae"] > 1.5 * g["mae"]
+
+
+def test_verify_temporal_stability_on_the_animated_groom(groom, tmp_path):
+    out, _, _ = bake_cli(groom, tmp_path, name="groom_gi.usda")
+    res = hv.verify(Usd.Stage.Open(str(groom)), Usd.Stage.Open(str(out)), samples=128, rays=128, seed=2)
+    assert res["frames"] == [1.0, 2.0, 3.0]
+    hair = [r for r in res["prims"] if r["kind"] == "hair"]
+    assert [r["prim"] for r in hair] == ["/HairGI/World/Character/Hair"]
+    for r in res["prims"]:
+        assert [f["time"] for f in r["frames"]] == [1.0, 2.0, 3.0]
+        assert all(f["n"] > 50 and math.isfinite(f["mae"]) for f in r["frames"])
+        assert [(t["from"], t["to"]) for t in r["temporal"]] == [(1.0, 2.0), (2.0, 3.0)]
+        for t in r["temporal"]:
+            # Sampled identities persist over frames (the filter may drop a few).
+            assert t["n"] > 0.5 * r["frames"][0]["n"]
+            assert math.isfinite(t["ours_mean_abs_delta"]) and t["truth_mean_abs_delta"] > 0
+            assert math.isfinite(t["flicker_ratio"])
+    assert res["overall"]["hair"]["mae"] < 0.2
+    json.dumps(res, allow_nan=False)
+
+
+def test_verify_cli_writes_json_and_exits_0(small_bake, tmp_path, capsys):
+    src, out = small_bake
+    js = tmp_path / "v.json"
+    assert hv.main([str(src), str(out), "--samples", "32", "--rays", "32", "--json", str(js)]) == 0
+    data = json.loads(js.read_text())
+    assert data["samples"] == 32 and data["rays"] == 32 and data["input"] == str(src)
+    assert "overall hair" in capsys.readouterr().out
+    assert hv.main([str(src), str(tmp_path / "missing.usda")]) == 2

@@ -57,6 +57,11 @@ def bake(scene, out, report, threads):
                        "total_seconds": float(sum(s["seconds"] for s in f["stages"])),
                        "n_points": int(stages.get("write", stages.get("gi", {})).get("n_out", 0)),
                        "stages": {k: v["seconds"] for k, v in stages.items()}})
+    # The report has wall seconds per stage; the bake's CPU seconds (one
+    # number, from rusage) are shared out over frames in proportion to them.
+    tot = sum(f["total_seconds"] for f in frames) or 1.0
+    for f in frames:
+        f["cpu_seconds_share"] = cpu * f["total_seconds"] / tot
     return {"wall_seconds": wall, "cpu_seconds": cpu, "report_seconds": rep.get("seconds"), "frames": frames}
 
 
@@ -157,27 +162,28 @@ def main(argv=None):
                      "embree_build_cpu_seconds": build_cpu,
                      "embree_cpu_seconds_all_points": [build_cpu + trace_cpu[k] * scale for k in ks],
                      "hairgi_gi_seconds": bf["gi_seconds"],
-                     "hairgi_total_seconds": bf["total_seconds"], "unresolved_rays": sc.n_unresolved,
+                     "hairgi_total_seconds": bf["total_seconds"], "hairgi_cpu_seconds_share": bf["cpu_seconds_share"], "unresolved_rays": sc.n_unresolved,
                      "ours_mean": float(ours[ok].mean()), "reference_mean": float(ref[ok].mean())})
         print(f"frame {rows[-1]['time']}: {n_total} points ({n_traced} traced), {sc.n_triangles} triangles, "
               f"hairgi error {err_h:.4f}, K at equal error {k_eq}", flush=True)
 
     print()
-    print(f"{'frame':>6} {'points':>7} {'hairgi MAE':>10} {'K=':>6} {'hairgi GI s':>11} {'hairgi tot s':>12} "
-          f"{'Embree build s':>14} {'Embree s @K':>11} {'speed-up':>8}")
+    print("seconds per frame, all hair points; 'wall' is elapsed, 'CPU' all threads (the machine may be shared)")
+    print(f"{'frame':>6} {'points':>7} {'hairgi MAE':>10} {'K equal':>7} {'hairgi GI wall':>14} {'hairgi wall':>11} "
+          f"{'hairgi CPU':>10} {'Embree wall':>11} {'Embree CPU':>10}")
     for r in rows:
         k = "n/a" if r["k_at_equal_error"] is None else f"{r['k_at_equal_error']:.1f}"
-        e = r["embree_seconds_at_equal_error"]
-        sp = "n/a" if e is None else f"{e / r['hairgi_total_seconds']:.2f}x"
-        es = "n/a" if e is None else f"{e:.2f}"
-        print(f"{r['time']!s:>6} {r['n_points']:>7} {r['hairgi_error']:10.4f} {k:>6} {r['hairgi_gi_seconds']:11.2f} "
-              f"{r['hairgi_total_seconds']:12.2f} {r['embree_build_seconds']:14.2f} {es:>11} {sp:>8}")
+        fmt = lambda x: "n/a" if x is None else f"{x:.2f}"
+        print(f"{r['time']!s:>6} {r['n_points']:>7} {r['hairgi_error']:10.4f} {k:>7} {r['hairgi_gi_seconds']:14.2f} "
+              f"{r['hairgi_total_seconds']:11.2f} {r['hairgi_cpu_seconds_share']:10.2f} "
+              f"{fmt(r['embree_seconds_at_equal_error']):>11} {fmt(r['embree_cpu_seconds_at_equal_error']):>10}")
     print(f"hairgi bake: {baked['wall_seconds']:.1f} s wall, {baked['cpu_seconds']:.1f} s CPU (all frames, incl. USD I/O); "
           f"Embree: {sum(r['embree_cpu_seconds_at_equal_error'] or float('nan') for r in rows):.1f} s CPU at equal error (all frames)")
     print()
     print("Embree error (MAE vs the %d-ray reference) and time for all points of frame %s:" % (args.reference_rays, rows[0]["time"]))
-    for k, e, s in zip(rows[0]["ks"], rows[0]["embree_error"], rows[0]["embree_seconds_all_points"]):
-        print(f"  K={k:>4}  MAE {e:.4f}  {s:8.2f} s")
+    for k, e, s, c in zip(rows[0]["ks"], rows[0]["embree_error"], rows[0]["embree_seconds_all_points"],
+                          rows[0]["embree_cpu_seconds_all_points"]):
+        print(f"  K={k:>4}  MAE {e:.4f}  {s:8.2f} s wall  {c:8.2f} s CPU")
     res = {"scene": str(scene), "bake": baked, "frames": rows, "reference_rays": args.reference_rays,
            "points_per_frame": args.points, "seed": args.seed, "threads": args.threads}
     if args.json:

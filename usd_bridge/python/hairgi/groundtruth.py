@@ -341,6 +341,19 @@ def read_mesh_world(prim, time):
     return pw, tris, vertex_normals(pw, tris)
 
 
+def vertex_edge(points, tris):
+    """Per vertex, the direction to the next vertex of the first triangle that
+    uses it (zero for unused vertices): a tangent that moves with the mesh."""
+    out = np.zeros_like(points)
+    if len(tris) == 0:
+        return out
+    flat = tris.reshape(-1)
+    nxt = tris[:, [1, 2, 0]].reshape(-1)
+    v, first = np.unique(flat, return_index=True)
+    out[v] = points[nxt[first]] - points[v]
+    return out
+
+
 def fan_triangles(counts, indices, n_points, holes=()):
     """Fan triangulation ``(v0, vk, vk+1)`` of each face; faces that are holes,
     have fewer than 3 vertices or out-of-range indices are skipped."""
@@ -395,6 +408,7 @@ class Tube:
     ring_u: list = field(default_factory=list)  # per curve: u of each ring (None when invalid)
     ring_s: list = field(default_factory=list)  # per curve: arc length of each ring
     ring_w: list = field(default_factory=list)  # per curve: diameter at each ring
+    ring_t: list = field(default_factory=list)  # per curve: unit tangent at each ring
 
 
 def _perpendicular(t):
@@ -420,7 +434,7 @@ def build_tubes(hair: HairCurvesWorld, sides=DEFAULT_SIDES, rings_per_segment=DE
             groups.setdefault(len(cv), []).append(i)
     verts, tris, tri_curve, tri_s0, tri_s1, tri_out = [], [], [], [], [], []
     n_curves = len(hair.cvs_world)
-    ring_u, ring_s, ring_w = [None] * n_curves, [None] * n_curves, [None] * n_curves
+    ring_u, ring_s, ring_w, ring_t = [None] * n_curves, [None] * n_curves, [None] * n_curves, [None] * n_curves
     v_base = 0
     for n_cv, idx in sorted(groups.items()):
         segs = n_segments(hair.ctype, hair.basis, hair.wrap, n_cv)
@@ -486,14 +500,14 @@ def build_tubes(hair: HairCurvesWorld, sides=DEFAULT_SIDES, rings_per_segment=DE
         tri_s0 += [s0, s0]
         tri_s1 += [s1, s1]
         for j, i in enumerate(idx):
-            ring_u[i], ring_s[i], ring_w[i] = u, s[j], wid[j]
+            ring_u[i], ring_s[i], ring_w[i], ring_t[i] = u, s[j], wid[j], tan[j]
         v_base += len(idx) * n_rings * m
     if not verts:
         z = np.zeros(0)
         return Tube(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), z.astype(np.int64), z, z,
-                    np.zeros((0, 3), dtype=np.float32), ring_u, ring_s, ring_w)
+                    np.zeros((0, 3), dtype=np.float32), ring_u, ring_s, ring_w, ring_t)
     return Tube(np.concatenate(verts), np.concatenate(tris), np.concatenate(tri_curve),
-                np.concatenate(tri_s0), np.concatenate(tri_s1), np.concatenate(tri_out), ring_u, ring_s, ring_w)
+                np.concatenate(tri_s0), np.concatenate(tri_s1), np.concatenate(tri_out), ring_u, ring_s, ring_w, ring_t)
 
 
 # ---------------------------------------------------------------- sampling
@@ -545,14 +559,30 @@ def orthonormal_basis(n):
     return t, s
 
 
-def cosine_directions(normals, u1, u2):
+def tangent_frame(normals, reference=None):
+    """Two unit tangents per unit normal: the first along ``reference`` projected
+    onto the tangent plane (so a frame that moves with the geometry keeps its
+    azimuth), else, where that is degenerate, a branchless ONB."""
+    t, s = orthonormal_basis(normals)
+    if reference is None:
+        return t, s
+    r = np.asarray(reference, dtype=np.float64).reshape(-1, 3)
+    r = r - np.sum(r * normals, axis=1, keepdims=True) * normals
+    length = np.linalg.norm(r, axis=1, keepdims=True)
+    ok = length[:, 0] > 1e-9
+    t = np.where(ok[:, None], r / np.where(ok[:, None], length, 1), t)
+    s = np.where(ok[:, None], np.cross(normals, t), s)
+    return t, s
+
+
+def cosine_directions(normals, u1, u2, reference=None):
     """Cosine-distributed directions about ``normals`` (N, 3) from uniforms (N, K);
-    returns (N, K, 3) float32."""
+    azimuth 0 along ``reference`` (see :func:`tangent_frame`). Returns (N, K, 3) float32."""
     r = np.sqrt(u1).astype(np.float32)
     phi = (2 * np.pi * u2).astype(np.float32)
     z = np.sqrt(np.maximum(0.0, 1 - u1)).astype(np.float32)
     x, y = r * np.cos(phi), r * np.sin(phi)
-    t, s = (a.astype(np.float32) for a in orthonormal_basis(normals))
+    t, s = (a.astype(np.float32) for a in tangent_frame(normals, reference))
     n = normals.astype(np.float32)
     out = np.empty(u1.shape + (3,), dtype=np.float32)
     for c in range(3):
@@ -641,6 +671,20 @@ class GroundTruthScene:
             win[sel] = OWN_STRAND_WINDOW_WIDTHS * np.interp(u[sel], tube.ring_u[c], tube.ring_w[c])
         return np.full(len(u), gid), curve_index, s, win
 
+    def strand_tangent(self, hair_path, curve_index, u):
+        """Unit tangents of the strands of ``hair_path`` at (curve, u), from the tube's rings."""
+        _, tube, _ = self.hair[hair_path]
+        curve_index = np.asarray(curve_index, dtype=np.int64)
+        u = np.asarray(u, dtype=np.float64)
+        out = np.zeros((len(u), 3))
+        for c in np.unique(curve_index):
+            if c < 0 or c >= len(tube.ring_u) or tube.ring_u[c] is None:
+                continue
+            sel = curve_index == c
+            for j in range(3):
+                out[sel, j] = np.interp(u[sel], tube.ring_u[c], tube.ring_t[c][:, j])
+        return out
+
     def _trace(self, org, dirs, tmax, exclude):
         """Occluded flags for rays (float32 (n, 3) origins relative to
         :attr:`origin`, unit directions).
@@ -699,7 +743,7 @@ class GroundTruthScene:
         return occluded
 
     def ambient_occlusion(self, points, normals, n_rays, seed=0, bias=None, max_distance=None,
-                          stream_ids=None, exclude=None):
+                          stream_ids=None, exclude=None, reference=None):
         """Cosine-weighted AO at ``points`` (world, (N, 3)) about unit ``normals``.
 
         Rays start at ``point + bias · normal`` (``bias`` default
@@ -707,6 +751,9 @@ class GroundTruthScene:
         (seed, stream id, ray index) (``stream_ids`` default 0..N-1), and
         reach ``max_distance`` (default: unlimited). ``exclude``: from
         :meth:`own_strand`, the receivers' own strand near them is ignored.
+        ``reference``: (N, 3) directions that fix each point's azimuth (e.g. the
+        strand tangent, :meth:`strand_tangent`; a mesh edge, :func:`vertex_edge`),
+        so the same point gets the same rays relative to the geometry on every frame.
 
         Returns ``(ao, stderr)``: occluded fraction in [0, 1] and its standard
         error ``sqrt(ao (1 - ao) / n_rays)``. A zero normal gives NaN.
@@ -727,7 +774,8 @@ class GroundTruthScene:
         for a in range(0, n_pts, per_batch):
             b = min(n_pts, a + per_batch)
             u1, u2 = uniform_pairs(sid[a:b], k, seed)
-            d = cosine_directions(nrm[a:b], u1, u2).reshape(-1, 3)
+            ref = None if reference is None else np.asarray(reference, dtype=np.float64).reshape(-1, 3)[a:b]
+            d = cosine_directions(nrm[a:b], u1, u2, ref).reshape(-1, 3)
             o = np.repeat(p[a:b] - self.origin + bias * nrm[a:b], k, axis=0)
             ex = None
             if exclude is not None:

@@ -150,9 +150,14 @@ def _temporal(frames, keyed):
             continue
         o = np.array([[d0[k][0], d1[k][0]] for k in shared])
         t = np.array([[d0[k][1], d1[k][1]] for k in shared])
+        e = np.array([[d0[k][2], d1[k][2]] for k in shared])
         do, dt = np.abs(o[:, 1] - o[:, 0]).mean(), np.abs(t[:, 1] - t[:, 0]).mean()
+        # What |Δ| of the truth would be from ray noise alone, were the two
+        # frames' rays independent (they are not: same rays relative to the
+        # strand / mesh, so this is an upper bound of the noise part).
+        noise = float(np.mean(np.sqrt(2 / np.pi) * np.sqrt(e[:, 0] ** 2 + e[:, 1] ** 2)))
         out.append({"from": t0, "to": t1, "n": len(shared), "ours_mean_abs_delta": float(do),
-                    "truth_mean_abs_delta": float(dt),
+                    "truth_mean_abs_delta": float(dt), "truth_delta_noise_bound": noise,
                     "flicker_ratio": float(do / dt) if dt > 0 else (None if do > 0 else 1.0)})
     return out
 
@@ -208,14 +213,15 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
             sid = np.array([int(gt.stream_id(ph, int(c), int(uu))) for c, uu in
                             zip(ci[idx], u[idx].view(np.uint32))], dtype=np.uint64)
             ex = scene.own_strand(src, ci[idx], u[idx].astype(np.float64))
+            tan = scene.strand_tangent(src, ci[idx], u[idx].astype(np.float64))
             truth, se = scene.ambient_occlusion(p[idx], n[idx], rays, seed=seed, bias=b, max_distance=max_distance,
-                                                stream_ids=sid, exclude=ex)
+                                                stream_ids=sid, exclude=ex, reference=tan)
             ok = np.isfinite(truth) & np.isfinite(ao[idx])
             st = _stats(ao[idx][ok], truth[ok], se[ok]) if ok.any() else {"n": 0}
             st["time"] = _time_value(tc)
             st["n_points"] = int(len(p))
             results[path]["frames"].append(st)
-            keyed[path].append({keys[fi][i]: (float(ao[i]), float(tv)) for i, tv, good in zip(idx, truth, ok) if good})
+            keyed[path].append({keys[fi][i]: (float(ao[i]), float(tv), float(e)) for i, tv, e, good in zip(idx, truth, se, ok) if good})
         for m in meshes:
             path = str(m.GetPath())
             ours = np.asarray(UsdGeom.PrimvarsAPI(m).GetPrimvar("ao").Get(tc) or [], dtype=np.float64)
@@ -229,14 +235,15 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
             idx = idx[(idx < len(ours)) & (idx < len(pw))]
             idx = idx[np.linalg.norm(nrm[idx], axis=1) > 0] if len(idx) else idx
             sid = np.array([int(gt.stream_id(_hash_text(path), int(i))) for i in idx], dtype=np.uint64)
+            edge = gt.vertex_edge(pw, tris)[idx]
             truth, se = scene.ambient_occlusion(pw[idx], nrm[idx], rays, seed=seed, bias=b,
-                                                max_distance=max_distance, stream_ids=sid)
+                                                max_distance=max_distance, stream_ids=sid, reference=edge)
             ok = np.isfinite(truth) & np.isfinite(ours[idx])
             st = _stats(ours[idx][ok], truth[ok], se[ok]) if ok.any() else {"n": 0}
             st["time"] = _time_value(tc)
             st["n_points"] = int(len(ours))
             results[path]["frames"].append(st)
-            keyed[path].append({int(i): (float(ours[i]), float(tv)) for i, tv, good in zip(idx, truth, ok) if good})
+            keyed[path].append({int(i): (float(ours[i]), float(tv), float(e)) for i, tv, e, good in zip(idx, truth, se, ok) if good})
         scene_info.append({"time": _time_value(tc), "triangles": int(scene.n_triangles), "bias": b,
                            "build_seconds": t_build, "trace_seconds": _time.perf_counter() - t0})
         if progress:
@@ -295,11 +302,11 @@ def format_table(result) -> str:
                          f"{f['mae']:6.3f} {f['rms']:6.3f} {f['p95']:6.3f} {f['bias']:+7.3f} {f['noise_rms']:6.3f}")
     temps = [(r["prim"], t) for r in result["prims"] for t in r["temporal"] if t.get("n", 0) > 0]
     if temps:
-        lines += ["", f"{'temporal stability':<36} {'frames':>13} {'n':>5} {'|Δ| ours':>9} {'|Δ| truth':>9} {'ratio':>6}"]
+        lines += ["", f"{'temporal stability':<36} {'frames':>13} {'n':>5} {'|Δ| ours':>9} {'|Δ| truth':>9} {'ratio':>6} {'noise≤':>7}"]
         for prim, t in temps:
             ratio = t["flicker_ratio"] if t["flicker_ratio"] is not None else float("inf")
             lines.append(f"{prim:<36} {t['from']:>6g}→{t['to']:<6g} {t['n']:>5} {t['ours_mean_abs_delta']:9.4f} "
-                         f"{t['truth_mean_abs_delta']:9.4f} {ratio:6.2f}")
+                         f"{t['truth_mean_abs_delta']:9.4f} {ratio:6.2f} {t['truth_delta_noise_bound']:7.4f}")
     for kind, o in result["overall"].items():
         extra = f", flicker ratio {o['flicker_ratio']:.2f}" if o.get("flicker_ratio") is not None else ""
         lines.append(f"overall {kind}: n {o['n']}, MAE {o['mae']:.4f}, RMS {o['rms']:.4f}, bias {o['bias']:+.4f}, "

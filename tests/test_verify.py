@@ -420,3 +420,21 @@ def test_verify_cli_writes_json_and_exits_0(small_bake, tmp_path, capsys):
     assert data["samples"] == 32 and data["rays"] == 32 and data["input"] == str(src)
     assert "overall hair" in capsys.readouterr().out
     assert hv.main([str(src), str(tmp_path / "missing.usda")]) == 2
+
+
+def test_rays_follow_the_geometry_when_a_reference_tangent_is_given():
+    # Rotating normal and reference rotates every direction with them: the
+    # same point gets the same rays relative to its strand on every frame.
+    rng = np.random.default_rng(4)
+    n = rng.normal(size=(20, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    ref = rng.normal(size=(20, 3))
+    u1, u2 = gt.uniform_pairs(np.arange(20), 64, seed=9)
+    d = gt.cosine_directions(n, u1, u2, ref).astype(np.float64)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    rot = q * np.sign(np.linalg.det(q))  # a proper rotation
+    d_rot = gt.cosine_directions(n @ rot.T, u1, u2, ref @ rot.T).astype(np.float64)
+    assert np.allclose(d @ rot.T, d_rot, atol=1e-5)
+    assert np.all(np.einsum("nkj,nj->nk", d, n) >= -1e-6)
+    edge = gt.vertex_edge(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [5, 5, 5.0]]), np.array([[0, 1, 2]]))
+    assert np.allclose(edge, [[1, 0, 0], [-1, 1, 0], [0, -1, 0], [0, 0, 0]])

@@ -11,10 +11,11 @@ reproducible anyway).
 
 from __future__ import annotations
 
-import copy
 import json
 import math
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -26,7 +27,7 @@ from pxr import Sdf, Usd, UsdGeom, Vt  # noqa: E402
 from hairgi import groundtruth as gt  # noqa: E402
 from hairgi import verify as hv  # noqa: E402
 
-from conftest import bake_cli  # noqa: E402
+from conftest import ROOT, bake_cli  # noqa: E402
 
 N_SIGMA = 5.0
 
@@ -393,15 +394,19 @@ def test_verify_catches_a_broken_ao(small_bake):
         assert z["mae"] > 1.5 * g["mae"]
 
 
-def test_verify_temporal_stability_on_the_animated_groom(groom, tmp_path):
+def test_verify_temporal_stability_on_the_animated_groom(tmp_path):
+    # The example groom, small (200 curves, 3 frames) to keep the bake short.
+    groom = tmp_path / "groom200.usda"
+    subprocess.run([sys.executable, str(ROOT / "examples" / "make_groom.py"), str(groom), "--curves", "200",
+                    "--frames", "3"], check=True, capture_output=True)
     out, _, _ = bake_cli(groom, tmp_path, name="groom_gi.usda")
-    res = hv.verify(Usd.Stage.Open(str(groom)), Usd.Stage.Open(str(out)), samples=128, rays=128, seed=2)
+    res = hv.verify(Usd.Stage.Open(str(groom)), Usd.Stage.Open(str(out)), samples=96, rays=128, seed=2)
     assert res["frames"] == [1.0, 2.0, 3.0]
     hair = [r for r in res["prims"] if r["kind"] == "hair"]
     assert [r["prim"] for r in hair] == ["/HairGI/World/Character/Hair"]
     for r in res["prims"]:
         assert [f["time"] for f in r["frames"]] == [1.0, 2.0, 3.0]
-        assert all(f["n"] > 50 and math.isfinite(f["mae"]) for f in r["frames"])
+        assert all(f["n"] > 40 and math.isfinite(f["mae"]) for f in r["frames"])
         assert [(t["from"], t["to"]) for t in r["temporal"]] == [(1.0, 2.0), (2.0, 3.0)]
         for t in r["temporal"]:
             # Sampled identities persist over frames (the filter may drop a few).

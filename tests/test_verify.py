@@ -317,10 +317,10 @@ def test_own_strand_counts_where_it_curls_back():
 # ------------------------------------------------------------------ (c) verify on a real bake
 
 # Measured on groom_small.usda, default bake, 256 samples x 256 rays, seed 0
-# (docs/verify.md): hair MAE 0.047 (noise floor 0.020 RMS), sphere MAE 0.022
-# (noise 0.012). The bounds leave ~1.7x / 1.5x headroom for platform float
-# differences; ao = 0 everywhere gives MAE = the truth's mean (0.139 hair,
-# 0.041 sphere), uniform random ao ~0.4: both fail them.
+# (docs/verify.md): hair MAE 0.046 (noise floor 0.020 RMS), sphere MAE 0.021
+# (noise 0.012). The bounds leave ~1.7x / 1.6x headroom for platform float
+# differences; ao = 0 everywhere gives MAE = the truth's mean (0.140 hair,
+# 0.039 sphere), uniform random ao ~0.4: both fail them.
 HAIR_MAE_BOUND = 0.08
 MESH_MAE_BOUND = 0.033
 SAMPLES, RAYS = 256, 256

@@ -38,10 +38,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def bake(scene, out, report, threads):
+def bake(scene, out, report, threads, extra=()):
     cmd = [sys.executable, "-m", "hairgi", "bake", str(scene), "--out", str(out), "--report", str(report), "--no-progress"]
     if threads:
         cmd += ["--threads", str(threads)]
+    cmd += list(extra)
     t0 = time.perf_counter()
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     subprocess.run(cmd, check=True)
@@ -91,6 +92,10 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=0, help="hairgi bake --threads (default: 0 = all cores)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", help="write the results here")
+    ap.add_argument("--first-frame-only", action="store_true", help="bake and compare only the stage's start frame")
+    ap.add_argument("--sweep", action="append", default=[], metavar="FLAGS",
+                    help="also bake the first frame with these extra hairgi bake flags (e.g. '--max-solid-angle 0.01') "
+                         "and measure its error against the same reference; repeatable")
     args = ap.parse_args(argv)
 
     from pxr import Usd, UsdGeom
@@ -105,7 +110,12 @@ def main(argv=None):
         subprocess.run([sys.executable, str(ROOT / "examples" / "make_groom.py"), str(scene), "--curves",
                         str(args.curves), "--frames", str(args.frames)], check=True)
     out, report = work / "groom_gi.usdc", work / "groom_gi.report.json"
-    baked = bake(scene, out, report, args.threads)
+    first = []
+    if args.first_frame_only:
+        st0 = Usd.Stage.Open(str(scene))
+        if st0.HasAuthoredTimeCodeRange():
+            first = ["--frames", f"{st0.GetStartTimeCode():g}"]
+    baked = bake(scene, out, report, args.threads, first)
 
     inp, outs = Usd.Stage.Open(str(scene)), Usd.Stage.Open(str(out))
     targets = hv.hair_targets(outs)
@@ -113,6 +123,7 @@ def main(argv=None):
     ks = [2 ** i for i in range(int(math.log2(args.max_rays)) + 1)]
     rng = np.random.default_rng(args.seed)
     rows = []
+    ref_by_id = {}  # first frame's reference by (hair prim, curveIndex, u bits), for --sweep
     for fi, tc in enumerate(frames):
         t0, c0 = time.perf_counter(), time.process_time()
         sc = gt.GroundTruthScene(inp, tc)
@@ -140,6 +151,9 @@ def main(argv=None):
                 est[k].append(a)
             ours_all.append(ao[idx])
             truth_ref.append(ref)
+            if fi == 0:
+                for c, uu, rv in zip(ci[idx], u[idx].view(np.uint32), ref):
+                    ref_by_id[(src, int(c), int(uu))] = float(rv)
         ours, ref = np.concatenate(ours_all), np.concatenate(truth_ref)
         ok = np.isfinite(ref) & np.isfinite(ours)
         err_h = float(np.mean(np.abs(ours[ok] - ref[ok])))
@@ -183,7 +197,37 @@ def main(argv=None):
     for k, e, s, c in zip(rows[0]["ks"], rows[0]["embree_error"], rows[0]["embree_seconds_all_points"],
                           rows[0]["embree_cpu_seconds_all_points"]):
         print(f"  K={k:>4}  MAE {e:.4f}  {s:8.2f} s wall  {c:8.2f} s CPU")
-    res = {"scene": str(scene), "bake": baked, "frames": rows, "reference_rays": args.reference_rays,
+    sweep = []
+    for flags in args.sweep:
+        extra = flags.split() + ["--frames", f"{rows[0]['time']:g}"] if rows[0]["time"] is not None else flags.split()
+        name = "sweep%d" % len(sweep)
+        b = bake(scene, work / f"{name}.usdc", work / f"{name}.report.json", args.threads, extra)
+        st = Usd.Stage.Open(str(work / f"{name}.usdc"))
+        ours, ref = [], []
+        for prim, src in hv.hair_targets(st):
+            p, n, ao, ci, u = hv._read_hair_frame(prim, frames[0])
+            for a, c, uu in zip(ao, ci, u.view(np.uint32)):
+                key = (src, int(c), int(uu))
+                if key in ref_by_id:
+                    ours.append(a)
+                    ref.append(ref_by_id[key])
+        err = float(np.mean(np.abs(np.array(ours) - np.array(ref)))) if ours else None
+        f0 = b["frames"][0]
+        sweep.append({"flags": flags, "n_matched": len(ours), "hairgi_error": err, "gi_seconds": f0["gi_seconds"],
+                      "total_seconds": f0["total_seconds"], "cpu_seconds": b["cpu_seconds"],
+                      "k_at_equal_error": None if err is None else k_at_error(ks, rows[0]["embree_error"], err)})
+    if sweep:
+        print()
+        print(f"hairgi settings on frame {rows[0]['time']} (error vs the same reference, same points by identity):")
+        print(f"  {'flags':<28} {'n':>5} {'MAE':>7} {'K equal':>7} {'GI wall s':>9} {'bake CPU s':>10}")
+        print(f"  {'(default)':<28} {rows[0]['n_traced']:>5} {rows[0]['hairgi_error']:7.4f} "
+              f"{rows[0]['k_at_equal_error'] or float('nan'):7.1f} {rows[0]['hairgi_gi_seconds']:9.2f} "
+              f"{rows[0]['hairgi_cpu_seconds_share']:10.2f}")
+        for sw in sweep:
+            k = sw["k_at_equal_error"]
+            print(f"  {sw['flags']:<28} {sw['n_matched']:>5} {sw['hairgi_error'] or float('nan'):7.4f} "
+                  f"{k if k is not None else float('nan'):7.1f} {sw['gi_seconds']:9.2f} {sw['cpu_seconds']:10.2f}")
+    res = {"scene": str(scene), "bake": baked, "frames": rows, "sweep": sweep, "reference_rays": args.reference_rays,
            "points_per_frame": args.points, "seed": args.seed, "threads": args.threads}
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))

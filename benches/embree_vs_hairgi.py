@@ -38,7 +38,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def bake(scene, out, report, threads, extra=()):
+def bake(scene, out, report, threads, extra=(), reuse=False):
+    """Runs hairgi bake; with ``reuse`` and an existing output and report, reads
+    those instead (its CPU seconds are then unknown: None)."""
+    if reuse and Path(out).exists() and Path(report).exists():
+        return _bake_result(report, None, None)
     cmd = [sys.executable, "-m", "hairgi", "bake", str(scene), "--out", str(out), "--report", str(report), "--no-progress"]
     if threads:
         cmd += ["--threads", str(threads)]
@@ -49,6 +53,10 @@ def bake(scene, out, report, threads, extra=()):
     r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     wall = time.perf_counter() - t0
     cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    return _bake_result(report, wall, cpu)
+
+
+def _bake_result(report, wall, cpu):
     rep = json.loads(Path(report).read_text())
     frames = []
     for f in rep["frame_reports"]:
@@ -61,7 +69,7 @@ def bake(scene, out, report, threads, extra=()):
     # number, from rusage) are shared out over frames in proportion to them.
     tot = sum(f["total_seconds"] for f in frames) or 1.0
     for f in frames:
-        f["cpu_seconds_share"] = cpu * f["total_seconds"] / tot
+        f["cpu_seconds_share"] = None if cpu is None else cpu * f["total_seconds"] / tot
     return {"wall_seconds": wall, "cpu_seconds": cpu, "report_seconds": rep.get("seconds"), "frames": frames}
 
 
@@ -92,6 +100,7 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=0, help="hairgi bake --threads (default: 0 = all cores)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", help="write the results here")
+    ap.add_argument("--reuse", action="store_true", help="reuse bakes already in --workdir (their CPU seconds are not known)")
     ap.add_argument("--first-frame-only", action="store_true", help="bake and compare only the stage's start frame")
     ap.add_argument("--sweep", action="append", default=[], metavar="FLAGS",
                     help="also bake the first frame with these extra hairgi bake flags (e.g. '--max-solid-angle 0.01') "
@@ -115,7 +124,7 @@ def main(argv=None):
         st0 = Usd.Stage.Open(str(scene))
         if st0.HasAuthoredTimeCodeRange():
             first = ["--frames", f"{st0.GetStartTimeCode():g}"]
-    baked = bake(scene, out, report, args.threads, first)
+    baked = bake(scene, out, report, args.threads, first, args.reuse)
 
     inp, outs = Usd.Stage.Open(str(scene)), Usd.Stage.Open(str(out))
     targets = hv.hair_targets(outs)
@@ -188,10 +197,11 @@ def main(argv=None):
         k = "n/a" if r["k_at_equal_error"] is None else f"{r['k_at_equal_error']:.1f}"
         fmt = lambda x: "n/a" if x is None else f"{x:.2f}"
         print(f"{r['time']!s:>6} {r['n_points']:>7} {r['hairgi_error']:10.4f} {k:>7} {r['hairgi_gi_seconds']:14.2f} "
-              f"{r['hairgi_total_seconds']:11.2f} {r['hairgi_cpu_seconds_share']:10.2f} "
+              f"{r['hairgi_total_seconds']:11.2f} {fmt(r['hairgi_cpu_seconds_share']):>10} "
               f"{fmt(r['embree_seconds_at_equal_error']):>11} {fmt(r['embree_cpu_seconds_at_equal_error']):>10}")
-    print(f"hairgi bake: {baked['wall_seconds']:.1f} s wall, {baked['cpu_seconds']:.1f} s CPU (all frames, incl. USD I/O); "
-          f"Embree: {sum(r['embree_cpu_seconds_at_equal_error'] or float('nan') for r in rows):.1f} s CPU at equal error (all frames)")
+    if baked["cpu_seconds"] is not None:
+        print(f"hairgi bake: {baked['wall_seconds']:.1f} s wall, {baked['cpu_seconds']:.1f} s CPU (all frames, incl. USD I/O); "
+              f"Embree: {sum(r['embree_cpu_seconds_at_equal_error'] or float('nan') for r in rows):.1f} s CPU at equal error (all frames)")
     print()
     print("Embree error (MAE vs the %d-ray reference) and time for all points of frame %s:" % (args.reference_rays, rows[0]["time"]))
     for k, e, s, c in zip(rows[0]["ks"], rows[0]["embree_error"], rows[0]["embree_seconds_all_points"],
@@ -201,7 +211,11 @@ def main(argv=None):
     for flags in args.sweep:
         extra = flags.split() + ["--frames", f"{rows[0]['time']:g}"] if rows[0]["time"] is not None else flags.split()
         name = "sweep%d" % len(sweep)
-        b = bake(scene, work / f"{name}.usdc", work / f"{name}.report.json", args.threads, extra)
+        try:
+            b = bake(scene, work / f"{name}.usdc", work / f"{name}.report.json", args.threads, extra, args.reuse)
+        except subprocess.CalledProcessError as exc:
+            sweep.append({"flags": flags, "failed": f"hairgi bake exited {exc.returncode}"})
+            continue
         st = Usd.Stage.Open(str(work / f"{name}.usdc"))
         ours, ref = [], []
         for prim, src in hv.hair_targets(st):
@@ -220,13 +234,16 @@ def main(argv=None):
         print()
         print(f"hairgi settings on frame {rows[0]['time']} (error vs the same reference, same points by identity):")
         print(f"  {'flags':<28} {'n':>5} {'MAE':>7} {'K equal':>7} {'GI wall s':>9} {'bake CPU s':>10}")
-        print(f"  {'(default)':<28} {rows[0]['n_traced']:>5} {rows[0]['hairgi_error']:7.4f} "
-              f"{rows[0]['k_at_equal_error'] or float('nan'):7.1f} {rows[0]['hairgi_gi_seconds']:9.2f} "
-              f"{rows[0]['hairgi_cpu_seconds_share']:10.2f}")
+        num = lambda x, f: "n/a" if x is None else format(x, f)
+        print(f"  {'(default)':<28} {rows[0]['n_traced']:>5} {num(rows[0]['hairgi_error'], '.4f'):>7} "
+              f"{num(rows[0]['k_at_equal_error'], '.1f'):>7} {rows[0]['hairgi_gi_seconds']:9.2f} "
+              f"{num(rows[0]['hairgi_cpu_seconds_share'], '.2f'):>10}")
         for sw in sweep:
-            k = sw["k_at_equal_error"]
-            print(f"  {sw['flags']:<28} {sw['n_matched']:>5} {sw['hairgi_error'] or float('nan'):7.4f} "
-                  f"{k if k is not None else float('nan'):7.1f} {sw['gi_seconds']:9.2f} {sw['cpu_seconds']:10.2f}")
+            if "failed" in sw:
+                print(f"  {sw['flags']:<28} {sw['failed']}")
+                continue
+            print(f"  {sw['flags']:<28} {sw['n_matched']:>5} {num(sw['hairgi_error'], '.4f'):>7} "
+                  f"{num(sw['k_at_equal_error'], '.1f'):>7} {sw['gi_seconds']:9.2f} {num(sw['cpu_seconds'], '.2f'):>10}")
     res = {"scene": str(scene), "bake": baked, "frames": rows, "sweep": sweep, "reference_rays": args.reference_rays,
            "points_per_frame": args.points, "seed": args.seed, "threads": args.threads}
     if args.json:

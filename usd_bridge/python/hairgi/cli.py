@@ -165,10 +165,17 @@ def build_parser():
     parser.add_argument("--version", action="version", version=f"hairgi {_core.__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_bake_args(sub.add_parser("bake", help="bake hair points with ao / indirect into a USD layer"))
+    sub.add_parser("verify", add_help=False,
+                   help="compare a bake's ao with Embree ray-traced ground truth (hairgi verify --help)")
     return parser
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["verify"]:
+        from .verify import main as verify_main
+
+        return verify_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -1,4 +1,5 @@
-"""USD reading and writing: the only module of hairgi that imports ``pxr``.
+"""USD reading and writing for a run (``schema.py`` holds our API schemas,
+``groundtruth.py``/``verify.py`` the Embree reference).
 
 Reading turns a ``Usd.Stage`` at one time code into a plain ``dict`` of numpy
 arrays (the shape ``hairgi._core`` expects, see ``_core.pyi``). Writing turns the

@@ -128,7 +128,7 @@ fn main() {
     let out = gi(&s, &r, &lights, &params, &Tenths(Instant::now(), 0.into()));
     let st = &out.stats;
     println!(
-        "gi approx: {} receivers, build {:.2}s, gather {:.2}s, {:.0} receivers/s, {} nodes, depth {}, per receiver: {:.1} clusters, {:.1} discs ray-cast, {:.1} discs splatted",
+        "gi approx: {} receivers, build {:.2}s, gather {:.2}s, {:.0} receivers/s, {} nodes, depth {}, per receiver: {:.1} clusters, {:.1} discs ray-cast, {:.1} discs splatted, {:.1} nodes culled",
         r.p.len(),
         st.build_seconds,
         st.gather_seconds,
@@ -137,7 +137,8 @@ fn main() {
         st.octree_depth,
         st.mean_clusters,
         st.mean_discs_raster,
-        st.mean_discs_splat
+        st.mean_discs_splat,
+        st.mean_culled
     );
     let mean_ao = out.ao.iter().map(|&a| a as f64).sum::<f64>() / out.ao.len() as f64;
     println!("mean AO {mean_ao:.4}");

@@ -37,12 +37,21 @@ pub struct GatherCfg<'a> {
 #[derive(Clone, Copy, Debug, Default)]
 pub struct GatherOut {
     pub ao: f32,
+    /// Surfel radiosity through the micro-buffer (colour bleeding), / π.
     pub indirect: Vec3,
+    /// Dome radiance through the unoccluded directions, / π.
+    pub environment: Vec3,
     pub bent: Vec3,
     pub n_clusters: u32,
     pub n_discs_raster: u32,
     pub n_discs_splat: u32,
+    /// Nodes skipped by occlusion culling.
+    pub n_culled: u32,
 }
+
+/// A pixel is taken as fully covered by fragments once their coverage sums
+/// to this (a margin over 1 for the rounding of a different summation order).
+const FULL: f32 = 1.0 + 1e-4;
 
 /// A partial-coverage fragment in one pixel.
 #[derive(Clone, Copy)]
@@ -69,6 +78,18 @@ pub struct Scratch {
     pcol: Vec<Vec3>,
     pmark: Vec<bool>,
     ptouched: Vec<u32>,
+    /// Occlusion culling, per pixel: running sum of fragment coverage, the
+    /// largest depth among those fragments (-1: none yet), and the depth
+    /// beyond which nothing shows through (infinite: not known to be full).
+    rcov: Vec<f32>,
+    rdep: Vec<f32>,
+    full: Vec<f32>,
+    ctouched: Vec<u32>,
+    n_full: u32,
+    /// Culling on for this gather; `track_frags`: also from summed fragments
+    /// (with sorted compositing), not only from ray-cast hits.
+    track_rays: bool,
+    track_frags: bool,
 }
 
 impl Scratch {
@@ -89,6 +110,13 @@ impl Scratch {
             pcol: vec![Vec3::ZERO; n],
             pmark: vec![false; n],
             ptouched: Vec::new(),
+            rcov: vec![0.0; n],
+            rdep: vec![-1.0; n],
+            full: vec![f32::INFINITY; n],
+            ctouched: Vec::new(),
+            n_full: 0,
+            track_rays: false,
+            track_frags: false,
         }
     }
 }
@@ -104,6 +132,26 @@ fn falloff_weight(cfg: &GatherCfg, d: f32) -> f32 {
             } else {
                 1.0
             }
+        }
+    }
+}
+
+/// Appends a fragment and, with culling, updates the pixel's running coverage.
+#[inline]
+fn push_frag(s: &mut Scratch, pix: u32, depth: f32, cov: f32, col: Vec3) {
+    s.frags.push(Frag { pix, depth, cov, col });
+    if s.track_frags {
+        let p = pix as usize;
+        if s.rdep[p] < 0.0 {
+            s.ctouched.push(pix);
+        }
+        s.rdep[p] = s.rdep[p].max(depth);
+        s.rcov[p] += cov;
+        if s.rcov[p] >= FULL && s.rdep[p] < s.full[p] {
+            if s.full[p] == f32::INFINITY {
+                s.n_full += 1;
+            }
+            s.full[p] = s.rdep[p];
         }
     }
 }
@@ -139,7 +187,7 @@ fn splat(cfg: &GatherCfg, s: &mut Scratch, dir: Vec3, omega: f32, depth: f32, co
     }
     if !(sum > 0.0) {
         if s.w[p0] > 0.0 {
-            s.frags.push(Frag { pix: p0 as u32, depth, cov: fall * omega / d0, col });
+            push_frag(s, p0 as u32, depth, fall * omega / d0, col);
         }
         return;
     }
@@ -147,7 +195,7 @@ fn splat(cfg: &GatherCfg, s: &mut Scratch, dir: Vec3, omega: f32, depth: f32, co
     for k in 0..s.hits.len() {
         let (p, ramp) = s.hits[k];
         if s.w[p as usize] > 0.0 {
-            s.frags.push(Frag { pix: p, depth, cov: ramp * scale, col });
+            push_frag(s, p, depth, ramp * scale, col);
         }
     }
 }
@@ -177,6 +225,13 @@ fn raster_disc(cfg: &GatherCfg, s: &mut Scratch, x: Vec3, c: Vec3, n: Vec3, r: f
             s.odepth[p] = t;
             s.ocol[p] = col;
             s.ofall[p] = falloff_weight(cfg, t);
+            // A ray-cast hit hides everything behind it.
+            if s.track_rays && t < s.full[p] {
+                if s.full[p] == f32::INFINITY {
+                    s.n_full += 1;
+                }
+                s.full[p] = t;
+            }
         }
     });
 }
@@ -220,13 +275,25 @@ pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, s: &mut Scratch)
         out.ao = 0.0;
         out.bent = if cfg.want_bent { n } else { Vec3::ZERO };
         if wsum > 0.0 {
-            out.indirect = env_all / wsum;
+            out.environment = env_all / wsum;
         }
         return out;
     }
 
     // Discs wider than about two pixels are ray-cast, smaller ones splatted.
     let pixel_angle = 2.0 / l.res as f32;
+
+    // Occlusion culling (approx mode, clamped coverage): traverse near to far
+    // and skip a node when every pixel its fragments could reach is already
+    // fully covered by fragments or ray-cast hits nearer than the node. The
+    // composite would give such a node's fragments zero weight, so culling
+    // changes results only by rounding. Fragments land in pixels whose centre
+    // lies within the node's reach cone widened by a splat's minimum radius
+    // and ramp (< 2 pixels; the margin is 3 of the widest pixels).
+    let cull = cfg.clamp && !cfg.exact;
+    s.track_rays = cull;
+    s.track_frags = cull && cfg.sort_bleeding;
+    let cull_margin = 3.0 * pixel_angle + 1e-3;
 
     s.stack.clear();
     s.stack.push(0);
@@ -237,10 +304,25 @@ pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, s: &mut Scratch)
         if !omni && (centre - x).dot(n) + half.dot(n.abs()) <= 0.0 {
             continue; // wholly below the receiver's horizon
         }
-        if cfg.max_distance.is_finite() {
-            let gap = (node.bmin - x).max(x - node.bmax).max(Vec3::ZERO);
-            if gap.length() > cfg.max_distance {
+        if cfg.max_distance.is_finite() || (cull && s.n_full > 0) {
+            let gap = (node.bmin - x).max(x - node.bmax).max(Vec3::ZERO).length();
+            if gap > cfg.max_distance {
                 continue;
+            }
+            if cull && s.n_full > 0 && gap > 0.0 {
+                let cv = centre - x;
+                let cd = cv.length();
+                if cd > node.reach {
+                    let axis = cv / cd;
+                    let theta = (node.reach / cd).asin() + cull_margin;
+                    let cos_t = theta.min(std::f32::consts::PI).cos();
+                    let (w, dirs, full) = (&s.w, &l.dir, &s.full);
+                    let hidden = l.all_candidates(axis, theta, |p| w[p] <= 0.0 || dirs[p].dot(axis) < cos_t || full[p] < gap);
+                    if hidden {
+                        out.n_culled += 1;
+                        continue;
+                    }
+                }
             }
         }
         let v = node.centroid - x;
@@ -273,8 +355,27 @@ pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, s: &mut Scratch)
             continue;
         }
         if node.n_children > 0 {
-            for c in node.first_child..node.first_child + node.n_children {
-                s.stack.push(c);
+            if cull {
+                // Nearest child on top of the stack (ties: octant order).
+                let mut ch = [(0.0f32, 0u32); 8];
+                let m = node.n_children as usize;
+                for (j, c) in (node.first_child..node.first_child + node.n_children).enumerate() {
+                    let cn = &tree.nodes[c as usize];
+                    let key = ((cn.bmin + cn.bmax) * 0.5 - x).length_squared();
+                    let mut k = j;
+                    while k > 0 && ch[k - 1].0 > key {
+                        ch[k] = ch[k - 1];
+                        k -= 1;
+                    }
+                    ch[k] = (key, c);
+                }
+                for j in (0..m).rev() {
+                    s.stack.push(ch[j].1);
+                }
+            } else {
+                for c in node.first_child..node.first_child + node.n_children {
+                    s.stack.push(c);
+                }
             }
             continue;
         }
@@ -310,6 +411,19 @@ pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, s: &mut Scratch)
         }
     }
 
+    // Reset the culling state (before `composite` clears `otouched`).
+    for &p in &s.ctouched {
+        let p = p as usize;
+        s.rcov[p] = 0.0;
+        s.rdep[p] = -1.0;
+        s.full[p] = f32::INFINITY;
+    }
+    for &p in &s.otouched {
+        s.full[p as usize] = f32::INFINITY;
+    }
+    s.ctouched.clear();
+    s.n_full = 0;
+
     composite(cfg, s);
 
     // Integrate.
@@ -336,9 +450,11 @@ pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, s: &mut Scratch)
     }
     s.ptouched.clear();
     out.ao = (occ / wsum).clamp(0.0, 1.0);
-    if cfg.want_color || cfg.env.is_some() {
-        let free_env = (env_all - env_blocked).max(Vec3::ZERO);
-        out.indirect = (col + free_env) / wsum;
+    if cfg.want_color {
+        out.indirect = col / wsum;
+    }
+    if cfg.env.is_some() {
+        out.environment = (env_all - env_blocked).max(Vec3::ZERO) / wsum;
     }
     if cfg.want_bent {
         out.bent = (dir_all - dir_blocked).try_normalize().unwrap_or(if omni { Vec3::ZERO } else { n });

@@ -100,12 +100,23 @@ impl CubeLayout {
     /// unit axis `axis` and half-angle `half_angle` (radians). Conservative:
     /// callers test the pixel direction themselves.
     pub fn for_candidates(&self, axis: Vec3, half_angle: f32, mut f: impl FnMut(usize)) {
+        self.all_candidates(axis, half_angle, |p| {
+            f(p);
+            true
+        });
+    }
+
+    /// As [`CubeLayout::for_candidates`], stopping at the first pixel for
+    /// which `f` returns false; returns whether `f` held for all.
+    pub fn all_candidates(&self, axis: Vec3, half_angle: f32, mut f: impl FnMut(usize) -> bool) -> bool {
         let r = self.res;
         if half_angle >= 0.5 * std::f32::consts::PI {
             for p in 0..self.n_pixels() {
-                f(p);
+                if !f(p) {
+                    return false;
+                }
             }
-            return;
+            return true;
         }
         // A face's pyramid reaches at most acos(1/√3) from its axis.
         const FACE_REACH: f32 = 0.955_316_6;
@@ -158,10 +169,13 @@ impl CubeLayout {
             }
             for row in r0..=r1 {
                 for col in c0..=c1 {
-                    f(face * r * r + row * r + col);
+                    if !f(face * r * r + row * r + col) {
+                        return false;
+                    }
                 }
             }
         }
+        true
     }
 }
 

@@ -250,6 +250,9 @@ pub struct GiStats {
     pub mean_clusters: f64,
     pub mean_discs_raster: f64,
     pub mean_discs_splat: f64,
+    /// Mean per receiver of octree nodes skipped by occlusion culling.
+    #[serde(default)]
+    pub mean_culled: f64,
     pub build_seconds: f64,
     /// Extra bounces (gathers at the surfels).
     pub bounce_seconds: f64,
@@ -261,11 +264,17 @@ pub struct GiStats {
 pub struct GiOutput {
     /// Cosine-weighted occluded fraction of the cone: 0 open, 1 fully occluded.
     pub ao: Vec<f32>,
-    /// Cosine-weighted incoming radiance (irradiance / π): the surfels'
-    /// radiosity where they cover the micro-buffer plus the dome lights'
-    /// radiance where nothing does. Multiply by the receiver's albedo for
-    /// its outgoing radiance. `None` when there are no lights.
+    /// Colour bleeding: cosine-weighted incoming radiance (irradiance / π)
+    /// from the surfels' radiosity where they cover the micro-buffer. The
+    /// dome lights are not in it (see `environment`). Multiply by the
+    /// receiver's albedo for its outgoing radiance. `None` when there are no
+    /// lights.
     pub indirect: Option<Vec<Vec3>>,
+    /// The dome lights' radiance through the unoccluded directions,
+    /// cosine-weighted, irradiance / π like `indirect` (for a constant dome
+    /// of radiance L: L·(1 − AO)). `Some` only when there is a DomeLight.
+    /// A renderer that lights the hair with the dome itself does not need it.
+    pub environment: Option<Vec<Vec3>>,
     /// Unit mean unoccluded direction (the normal when fully occluded);
     /// `Some` when [`GiParams::bent_normals`].
     pub bent_normal: Option<Vec<Vec3>>,
@@ -330,7 +339,8 @@ fn gather_all(tree: &Octree, cfg: &GatherCfg, p: &[Vec3], n: &[Vec3], progress: 
 /// Ambient occlusion, colour bleeding and (optionally) bent normals at every
 /// receiver. `surfels.radiosity` must already hold the direct light
 /// ([`direct_lighting`]); `lights` are used for the dome lights' radiance in
-/// unoccluded directions and to decide whether colour is wanted at all.
+/// unoccluded directions (`environment`) and to decide whether colour is
+/// wanted at all.
 ///
 /// A receiver is not occluded by the surfel it sits on: it is moved `bias`
 /// along its normal, and a disc through the receiver with the receiver's
@@ -399,6 +409,7 @@ pub fn gi(surfels: &Surfels, receivers: &Receivers, lights: &[Light], params: &G
         mean_clusters: g.iter().map(|o| o.n_clusters as f64).sum::<f64>() / nr,
         mean_discs_raster: g.iter().map(|o| o.n_discs_raster as f64).sum::<f64>() / nr,
         mean_discs_splat: g.iter().map(|o| o.n_discs_splat as f64).sum::<f64>() / nr,
+        mean_culled: g.iter().map(|o| o.n_culled as f64).sum::<f64>() / nr,
         build_seconds,
         bounce_seconds,
         gather_seconds,
@@ -406,6 +417,7 @@ pub fn gi(surfels: &Surfels, receivers: &Receivers, lights: &[Light], params: &G
     GiOutput {
         ao: g.iter().map(|o| o.ao).collect(),
         indirect: want_color.then(|| g.iter().map(|o| o.indirect).collect()),
+        environment: env.is_some().then(|| g.iter().map(|o| o.environment).collect()),
         bent_normal: params.bent_normals.then(|| g.iter().map(|o| o.bent).collect()),
         stats,
     }

@@ -22,6 +22,12 @@ pub struct Node {
     pub area: f32,
     /// Half the diagonal of the bounds.
     pub radius: f32,
+    /// Radius of a ball about the centre of the bounds that holds every
+    /// ball whose cone a gather may rasterise for this subtree: each disc's
+    /// (centre, radius) and each node's (centroid, `radius`) — a cluster's
+    /// splat is never wider than its bounding sphere's silhouette seen from
+    /// the centroid. Occlusion culling tests this cone.
+    pub reach: f32,
     /// Index of the first child; children are contiguous.
     pub first_child: u32,
     /// 0 for a leaf.
@@ -80,6 +86,7 @@ impl Octree {
                 centroid: Vec3::ZERO,
                 area: 0.0,
                 radius: 0.0,
+                reach: 0.0,
                 first_child: 0,
                 n_children: 0,
                 start: 0,
@@ -135,6 +142,7 @@ impl Octree {
                         centroid: Vec3::ZERO,
                         area: 0.0,
                         radius: 0.0,
+                        reach: 0.0,
                         first_child: 0,
                         n_children: 0,
                         start: (start + offs[o]) as u32,
@@ -218,12 +226,28 @@ impl Octree {
                     }
                 }
             }
+            let centre = (bmin + bmax) * 0.5;
+            let radius = 0.5 * (bmax - bmin).length();
+            let centroid = if area > 0.0 { wp / area } else { centre };
+            let mut reach = (centroid - centre).length() + radius;
+            if node.n_children == 0 {
+                for k in node.start as usize..node.end as usize {
+                    reach = reach.max((self.p[k] - centre).length() + self.radius[k]);
+                }
+            } else {
+                for c in node.first_child as usize..(node.first_child + node.n_children) as usize {
+                    let ch = &self.nodes[c];
+                    reach = reach.max(((ch.bmin + ch.bmax) * 0.5 - centre).length() + ch.reach);
+                }
+            }
             let n = &mut self.nodes[ni];
             n.bmin = bmin;
             n.bmax = bmax;
             n.area = area;
-            n.centroid = if area > 0.0 { wp / area } else { (bmin + bmax) * 0.5 };
-            n.radius = 0.5 * (bmax - bmin).length();
+            n.centroid = centroid;
+            n.radius = radius;
+            // Rounding: a little slack.
+            n.reach = reach * (1.0 + 1e-5);
             self.sh_area[ni] = sa;
             self.sh_power[ni] = sp;
         }

@@ -257,14 +257,21 @@ fn sphere_and_dome_irradiance_match_closed_forms() {
     let dome = Light { name: "/D".into(), kind: LightKind::Dome { texture: None, local_from_dome: Mat3::IDENTITY }, color: Vec3::splat(0.7) };
     let e = irradiance_at(&empty, std::slice::from_ref(&dome), &params, &[Vec3::ZERO], &[Vec3::Y])[0];
     assert!((e.x - 0.7 * PI).abs() < 1e-4, "dome: {e}");
-    // gi: an open receiver under a constant dome sees its radiance; with a
-    // plane filling its view it sees the plane's (zero) radiosity instead.
+    // gi: an open receiver under a constant dome sees its radiance in
+    // `environment` and no colour bleeding; with a plane filling most of its
+    // view, environment = L·(1 − AO) and the plane's (zero) radiosity gives
+    // no indirect light.
     let out = gi(&empty, &one(Vec3::ZERO, Vec3::Z), std::slice::from_ref(&dome), &GiParams::default(), &NoProgress);
-    assert!((out.indirect.unwrap()[0] - Vec3::splat(0.7)).abs().max_element() < 1e-5);
+    assert!((out.environment.unwrap()[0] - Vec3::splat(0.7)).abs().max_element() < 1e-5);
+    assert_eq!(out.indirect.unwrap()[0], Vec3::ZERO);
     let s = plane(0.0, 0.1, 200, Vec3::Z, 1.6, Vec3::ONE);
     let out = gi(&s, &one(Vec3::new(0.0, 0.0, 0.5), -Vec3::Z), &[dome], &GiParams::default(), &NoProgress);
-    let ind = out.indirect.unwrap()[0];
-    assert!((ind.x - 0.7 * (1.0 - out.ao[0])).abs() < 1e-4, "indirect {ind} ao {}", out.ao[0]);
+    let env = out.environment.unwrap()[0];
+    assert!((env.x - 0.7 * (1.0 - out.ao[0])).abs() < 1e-4, "environment {env} ao {}", out.ao[0]);
+    assert!(out.indirect.unwrap()[0].max_element() < 1e-6);
+    // No dome: no environment.
+    let sun = Light { name: "/Sun".into(), kind: LightKind::Distant { direction: -Vec3::Z, angle_deg: 0.0 }, color: Vec3::ONE };
+    assert!(gi(&s, &one(Vec3::new(0.0, 0.0, 0.5), -Vec3::Z), &[sun], &GiParams::default(), &NoProgress).environment.is_none());
 }
 
 #[test]
@@ -275,12 +282,12 @@ fn latlong_dome_is_oriented() {
     let env = EnvMap { width: w, height: h, texels };
     let mk = |m: Mat3| Light { name: "/D".into(), kind: LightKind::Dome { texture: Some(env.clone()), local_from_dome: m }, color: Vec3::ONE };
     let empty = Surfels::default();
-    let up = gi(&empty, &one(Vec3::ZERO, Vec3::Y), &[mk(Mat3::IDENTITY)], &GiParams::default(), &NoProgress).indirect.unwrap()[0];
-    let down = gi(&empty, &one(Vec3::ZERO, -Vec3::Y), &[mk(Mat3::IDENTITY)], &GiParams::default(), &NoProgress).indirect.unwrap()[0];
+    let up = gi(&empty, &one(Vec3::ZERO, Vec3::Y), &[mk(Mat3::IDENTITY)], &GiParams::default(), &NoProgress).environment.unwrap()[0];
+    let down = gi(&empty, &one(Vec3::ZERO, -Vec3::Y), &[mk(Mat3::IDENTITY)], &GiParams::default(), &NoProgress).environment.unwrap()[0];
     assert!(up.x > 0.98 && down.x < 0.02, "up {up} down {down}");
     // Dome rotated so that its +Y is local +Z (a Z-up stage).
     let z_up = Mat3::from_rotation_x(PI / 2.0);
-    let up_z = gi(&empty, &one(Vec3::ZERO, Vec3::Z), &[mk(z_up)], &GiParams::default(), &NoProgress).indirect.unwrap()[0];
+    let up_z = gi(&empty, &one(Vec3::ZERO, Vec3::Z), &[mk(z_up)], &GiParams::default(), &NoProgress).environment.unwrap()[0];
     assert!(up_z.x > 0.98, "rotated: {up_z}");
 }
 
@@ -362,12 +369,12 @@ fn deterministic_across_thread_counts() {
         rayon::ThreadPoolBuilder::new().num_threads(n).build().unwrap().install(|| {
             direct_lighting(s, &lights, &params);
             let out = gi(s, &r, &lights, &params, &NoProgress);
-            (s.radiosity.clone(), out.ao, out.indirect.unwrap(), out.bent_normal.unwrap())
+            (s.radiosity.clone(), out.ao, out.indirect.unwrap(), out.bent_normal.unwrap(), out.environment.unwrap())
         })
     };
     let a = run(1, &mut s);
     let b = run(2, &mut s);
-    assert!(a.0 == b.0 && a.1 == b.1 && a.2 == b.2 && a.3 == b.3);
+    assert!(a.0 == b.0 && a.1 == b.1 && a.2 == b.2 && a.3 == b.3 && a.4 == b.4);
     assert!(a.2.iter().any(|c| c.x > 0.0));
 }
 

@@ -113,6 +113,9 @@ pub struct FrameResult {
     pub ao: Option<Vec<f32>>,
     /// Per hair row: one-bounce indirect diffuse (linear RGB).
     pub indirect: Option<Vec<Vec3>>,
+    /// Per hair row: DomeLight radiance through unoccluded directions
+    /// (irradiance / π), only with a DomeLight; not part of `indirect`.
+    pub environment: Option<Vec<Vec3>>,
     /// Per hair row: the unoccluded (bent normal) direction.
     pub bent_normal: Option<Vec<Vec3>>,
     /// Per mesh of `Frame::meshes`, in order.
@@ -128,6 +131,7 @@ pub struct MeshResult {
     pub name: String,
     pub ao: Option<Vec<f32>>,
     pub indirect: Option<Vec<Vec3>>,
+    pub environment: Option<Vec<Vec3>>,
 }
 
 /// Validates the hair prims of a frame; prims that cannot be used are reported.
@@ -361,6 +365,9 @@ fn run_gi(
     if let Some(ind) = &out.indirect {
         result.indirect = Some(ind[..n_hair].to_vec());
     }
+    if let Some(env) = &out.environment {
+        result.environment = Some(env[..n_hair].to_vec());
+    }
     if let Some(bent) = &out.bent_normal {
         result.bent_normal = Some(bent[..n_hair].to_vec());
     }
@@ -368,5 +375,6 @@ fn run_gi(
         let (a, b) = (offsets[k], offsets[k] + t.positions.len());
         result.meshes[k].ao = Some(split(&out.ao, a, b));
         result.meshes[k].indirect = out.indirect.as_ref().map(|ind| ind[a..b].to_vec());
+        result.meshes[k].environment = out.environment.as_ref().map(|env| env[a..b].to_vec());
     }
 }

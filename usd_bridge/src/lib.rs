@@ -361,6 +361,9 @@ impl Session {
             if let Some(ind) = &result.indirect {
                 d.set_item("indirect", numpy_dirs(py, &pick3(ind))?)?;
             }
+            if let Some(env) = &result.environment {
+                d.set_item("environment", numpy_dirs(py, &pick3(env))?)?;
+            }
             if let Some(bent) = &result.bent_normal {
                 d.set_item("bent_normal", numpy_dirs(py, &pick3(bent))?)?;
             }
@@ -376,6 +379,9 @@ impl Session {
             }
             if let Some(ind) = &m.indirect {
                 d.set_item("indirect", numpy_dirs(py, ind)?)?;
+            }
+            if let Some(env) = &m.environment {
+                d.set_item("environment", numpy_dirs(py, env)?)?;
             }
             meshes.append(d)?;
         }

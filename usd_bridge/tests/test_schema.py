@@ -27,9 +27,10 @@ POINTS_PROPERTIES = {
     "primvars:hairgi:u": "float[]",
     "primvars:hairgi:area": "float[]",
     "primvars:hairgi:fade": "float[]",
+    "primvars:hairgi:environment": "color3f[]",
     "primvars:hairgi:bentNormal": "normal3f[]",
 }
-MESH_PROPERTIES = {"primvars:ao": "float[]", "primvars:indirect": "color3f[]"}
+MESH_PROPERTIES = {"primvars:ao": "float[]", "primvars:indirect": "color3f[]", "primvars:hairgi:environment": "color3f[]"}
 EXPECTED = {schema.POINTS_API: POINTS_PROPERTIES, schema.MESH_API: MESH_PROPERTIES}
 # What each property's doc must say, beside the interpolation.
 DOC_WORDS = {
@@ -40,6 +41,7 @@ DOC_WORDS = {
     "primvars:hairgi:area": ("scene units squared",),
     "primvars:hairgi:fade": ("[0, 1]",),
     "primvars:hairgi:bentNormal": ("world space",),
+    "primvars:hairgi:environment": ("DomeLight", "not part of primvars:indirect"),
 }
 
 

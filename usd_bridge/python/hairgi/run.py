@@ -143,7 +143,7 @@ def bake(
         for h in result["hair"]:
             out_layer.write_hair(h["name"], tc, h, run_info)
         for m in result["meshes"]:
-            out_layer.write_mesh(m["name"], tc, m.get("ao"), m.get("indirect"))
+            out_layer.write_mesh(m["name"], tc, m.get("ao"), m.get("indirect"), m.get("environment"))
         t_write = _time.perf_counter() - t0
         rep["time"] = frame["time"]
         rep["stages"].insert(0, {"stage": "read", "seconds": t_read,

@@ -531,6 +531,8 @@ class OutputLayer:
         _set_primvar(api, "displayColor", Sdf.ValueTypeNames.Color3fArray, Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(shown)), tc)
         if rows.get("indirect") is not None:
             _set_primvar(api, "indirect", Sdf.ValueTypeNames.Color3fArray, Vt.Vec3fArray.FromNumpy(rows["indirect"]), tc)
+        if rows.get("environment") is not None:
+            _set_primvar(api, "hairgi:environment", Sdf.ValueTypeNames.Color3fArray, Vt.Vec3fArray.FromNumpy(rows["environment"]), tc)
         if rows.get("bent_normal") is not None:
             _set_primvar(api, "hairgi:bentNormal", Sdf.ValueTypeNames.Normal3fArray, Vt.Vec3fArray.FromNumpy(rows["bent_normal"]), tc)
         prim = pts.GetPrim()
@@ -539,8 +541,9 @@ class OutputLayer:
         for key, value in run_info.items():
             prim.SetCustomDataByKey(f"hairgi:{key}", value)
 
-    def write_mesh(self, mesh_path, time, ao, indirect):
-        """An ``over`` of a receiving mesh with per-vertex ``ao`` and ``indirect``."""
+    def write_mesh(self, mesh_path, time, ao, indirect, environment=None):
+        """An ``over`` of a receiving mesh with per-vertex ``ao``, ``indirect``
+        and (with a DomeLight) ``hairgi:environment``."""
         if ao is None and indirect is None:
             return  # nothing received (GI did not run): no empty over
         prim = self.stage.OverridePrim(mesh_path)
@@ -549,6 +552,8 @@ class OutputLayer:
             _set_primvar(api, "ao", Sdf.ValueTypeNames.FloatArray, Vt.FloatArray.FromNumpy(ao), time)
         if indirect is not None:
             _set_primvar(api, "indirect", Sdf.ValueTypeNames.Color3fArray, Vt.Vec3fArray.FromNumpy(indirect), time)
+        if environment is not None:
+            _set_primvar(api, "hairgi:environment", Sdf.ValueTypeNames.Color3fArray, Vt.Vec3fArray.FromNumpy(environment), time)
         schema.apply_mesh_api(prim)
 
     def finish(self):

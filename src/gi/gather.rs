@@ -312,12 +312,19 @@ pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, s: &mut Scratch)
             if cull && s.n_full > 0 && gap > 0.0 {
                 let cv = centre - x;
                 let cd = cv.length();
+                let mut cull_fail = false;
                 if cd > node.reach {
                     let axis = cv / cd;
+                    // Cheap early out: the pixel on the axis (always inside
+                    // the tested cone) not full in front of the node.
+                    let pc = l.pixel_of(axis);
+                    if s.w[pc] > 0.0 && !(s.full[pc] < gap) {
+                        cull_fail = true;
+                    }
                     let theta = (node.reach / cd).asin() + cull_margin;
                     let cos_t = theta.min(std::f32::consts::PI).cos();
                     let (w, dirs, full) = (&s.w, &l.dir, &s.full);
-                    let hidden = l.all_candidates(axis, theta, |p| w[p] <= 0.0 || dirs[p].dot(axis) < cos_t || full[p] < gap);
+                    let hidden = !cull_fail && l.all_candidates(axis, theta, |p| w[p] <= 0.0 || dirs[p].dot(axis) < cos_t || full[p] < gap);
                     if hidden {
                         out.n_culled += 1;
                         continue;

@@ -558,60 +558,38 @@ impl FilterParams {
     /// # Errors
     /// [`FilterError::InvalidRadius`] or [`FilterError::InvalidParam`], naming the parameter.
     pub fn validate(&self) -> Result<(), FilterError> {
-        let params = self;
-
-        if let Some(r) = params.radius {
+        if let Some(r) = self.radius {
             if !(r.is_finite() && r > 0.0) {
                 return Err(FilterError::InvalidRadius(r));
             }
         }
-        let check = |name, value: f32, ok: bool, expected| {
-            if ok {
-                Ok(())
-            } else {
-                Err(FilterError::InvalidParam {
-                    name,
-                    value,
-                    expected,
-                })
-            }
-        };
-        let t = params.interior_threshold;
-        check(
-            "interior_threshold",
-            t,
-            (0.0..=1.0).contains(&t),
-            "a value in [0, 1]",
-        )?;
-        let t = params.volume_threshold;
-        check(
-            "volume_threshold",
-            t,
-            (0.0..=1.0).contains(&t),
-            "a value in [0, 1] (above 1/3 no neighbourhood is a volume)",
-        )?;
-        let t = params.thin_spacing;
-        check(
-            "thin_spacing",
-            t,
-            t.is_finite() && t >= 0.0,
-            "a finite fraction of R >= 0",
-        )?;
-        let t = params.eval_spacing;
-        check(
-            "eval_spacing",
-            t,
-            (0.0..=1.0).contains(&t),
-            "a fraction of R in [0, 1] (0 = exact; beyond R the interpolation has nothing to follow)",
-        )?;
-        let t = params.neighbour_fraction;
-        check(
-            "neighbour_fraction",
-            t,
-            t > 0.0 && t <= 1.0,
-            "a fraction in (0, 1] (1 = exact)",
-        )?;
-        Ok(())
+        let unit = |t: f32| (0.0..=1.0).contains(&t);
+        let ranges: [(&'static str, f32, bool, &'static str); 5] = [
+            ("interior_threshold", self.interior_threshold, unit(self.interior_threshold), "a value in [0, 1]"),
+            (
+                "volume_threshold",
+                self.volume_threshold,
+                unit(self.volume_threshold),
+                "a value in [0, 1] (above 1/3 no neighbourhood is a volume)",
+            ),
+            ("thin_spacing", self.thin_spacing, self.thin_spacing.is_finite() && self.thin_spacing >= 0.0, "a finite fraction of R >= 0"),
+            (
+                "eval_spacing",
+                self.eval_spacing,
+                unit(self.eval_spacing),
+                "a fraction of R in [0, 1] (0 = exact; beyond R the interpolation has nothing to follow)",
+            ),
+            (
+                "neighbour_fraction",
+                self.neighbour_fraction,
+                self.neighbour_fraction > 0.0 && self.neighbour_fraction <= 1.0,
+                "a fraction in (0, 1] (1 = exact)",
+            ),
+        ];
+        match ranges.into_iter().find(|&(_, _, ok, _)| !ok) {
+            Some((name, value, _, expected)) => Err(FilterError::InvalidParam { name, value, expected }),
+            None => Ok(()),
+        }
     }
 }
 

@@ -221,13 +221,10 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
         match result {
             Ok(out) => {
                 points = out.points;
-                let field = out.field;
-                let n = points.len();
-                let (normals, n_degenerate) =
-                    report.time("normals", n, || normals::normals(&field), |(n, d)| {
-                        (n.len(), Some(serde_json::json!({ "degenerate": d })))
-                    });
-                let _ = n_degenerate;
+                // The degenerate count goes to the report; the normals to the points.
+                let (normals, _) = report.time("normals", points.len(), || normals::normals(&out.field), |(n, d)| {
+                    (n.len(), Some(serde_json::json!({ "degenerate": d })))
+                });
                 points.normal = normals;
                 have_normals = true;
             }

@@ -43,6 +43,7 @@ FEW_INVALID = {"/World/Linear": [1], "/World/Cubic": [0, 1, 2], "/World/Pinned":
 NAN_N = 30
 NAN_BAD = 14                     # the one curve with a NaN and an +inf CV (mid-grid, short)
 NAN_IDS = [1000 + 7 * i for i in range(NAN_N)]   # primvars:id, uniform: curve identity
+NAN_FAR_CV = (1e30, 1e30, 1e30)  # a finite but far CV of the bad curve
 
 # ---------------------------------------------------------------- offset / scale
 OFFSET = (1e5, 1e5, 1e5)
@@ -154,10 +155,10 @@ def write_empty(folder):
 
 
 def write_meshes_only(folder):
-    st = mf.new_stage("hairgi stiff scene: a sphere /World/Sphere (radius 5) over a ground quad, "
-                      "no curves.")
+    st = mf.new_stage("hairgi stiff scene: a sphere /World/Sphere (radius 5, centre at the origin) "
+                      "0.5 above a 40 x 40 ground quad (y = -5.5); no curves.")
     mf.sphere_mesh(st, "/World/Sphere", (0, 0, 0), 5.0, 4)
-    mf.ground_mesh(st, "/World/Ground", 40.0, -5.0)
+    mf.ground_mesh(st, "/World/Ground", 40.0, -5.5)
     return _save(st, folder, "meshes_only.usda")
 
 
@@ -172,24 +173,21 @@ def _write_nan(folder, with_bad):
     keep = [i for i in range(NAN_N) if with_bad or i != NAN_BAD]
     st = mf.new_stage(
         "hairgi stiff scene: /World/Hair, cubic bspline curves of 6 CVs on a 6 x 5 grid with "
-        "uniform primvars:id %s. %s The bad curve's finite CVs lie inside the bounding box of "
-        "the others, so the local origin (centre of the finite CVs) is the same with and "
-        "without it. Ground quad below." % (
+        "uniform primvars:id %s. %s Ground quad below." % (
             "1000 + 7 i",
-            "Curve %d has CV 1 = NaN and CV 4.x = +inf." % NAN_BAD if with_bad
+            "Curve %d has CV 1 = NaN, CV 4.x = +inf and CV 2 = %s (finite, far)." % (NAN_BAD, NAN_FAR_CV)
+            if with_bad
             else "Curve %d of the scene with the bad curve is absent." % NAN_BAD))
     rng = np.random.default_rng(31)
     pts = []
     for i in range(NAN_N):
         org = (1.2 * (i % 6) + rng.uniform(-0.2, 0.2), 0.0, 1.2 * (i // 6) + rng.uniform(-0.2, 0.2))
-        length = 4.0 * rng.uniform(0.8, 1.0)
-        if i == NAN_BAD:
-            length = 2.0  # short: its finite CVs stay inside the others' bounding box
-        pts.append(mf.open_curve(6, org, length, 0.3, rng.uniform(0, 6.3)))
+        pts.append(mf.open_curve(6, org, 4.0 * rng.uniform(0.8, 1.0), 0.3, rng.uniform(0, 6.3)))
     pts = mf.rnd(np.stack(pts))
     if with_bad:
         pts[NAN_BAD, 1] = np.nan
         pts[NAN_BAD, 4, 0] = np.inf
+        pts[NAN_BAD, 2] = NAN_FAR_CV
     c = mf.curves(st, "/World/Hair", [6] * len(keep), pts[keep].reshape(-1, 3),
                   widths=np.tile(mf.rnd(mf.taper(6), 0.0001), len(keep)), extent=False)
     UsdGeom.PrimvarsAPI(c.GetPrim()).CreatePrimvar(

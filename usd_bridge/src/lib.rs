@@ -217,6 +217,12 @@ fn frame_from_py(d: &Bound<'_, PyDict>, origin: DVec3) -> PyResult<Frame> {
 /// The local origin: the centre of the hair's world bounding box at the
 /// reference frame (else the meshes'), in f64, so that the core's f32 positions
 /// are small numbers even for a scene far from the world origin.
+///
+/// Only hair the core can use counts: a curve with a NaN or infinite CV (which
+/// validation drops) adds none of its CVs, and a prim whose counts do not add
+/// up to its points (which validation rejects) adds nothing; else one far
+/// finite CV of a dropped curve would move the origin away from every other
+/// curve and round them all away in f32.
 fn choose_origin(d: &Bound<'_, PyDict>) -> PyResult<DVec3> {
     let mut lo = DVec3::splat(f64::INFINITY);
     let mut hi = DVec3::splat(f64::NEG_INFINITY);
@@ -224,11 +230,32 @@ fn choose_origin(d: &Bound<'_, PyDict>) -> PyResult<DVec3> {
         for prim in req(d, key)?.downcast_into::<PyList>()?.iter() {
             let prim = prim.downcast_into::<PyDict>()?;
             let m = mat4(&req(&prim, "world_from_object")?, "world_from_object")?;
-            for p in vec3s(&req(&prim, "points")?, "points")? {
-                let w = m.transform_point3(DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64));
+            let world: Vec<DVec3> = vec3s(&req(&prim, "points")?, "points")?
+                .iter()
+                .map(|p| m.transform_point3(DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64)))
+                .collect();
+            let mut curves: Vec<&[DVec3]> = vec![&world];
+            if key == "hair" {
+                let counts: PyReadonlyArray1<i32> = req(&prim, "curve_vertex_counts")?.extract()?;
+                let counts = counts.as_array();
+                if counts.iter().map(|&c| c.max(0) as usize).sum::<usize>() != world.len() {
+                    continue;
+                }
+                let mut rest = world.as_slice();
+                curves = counts
+                    .iter()
+                    .map(|&c| {
+                        let (curve, tail) = rest.split_at(c.max(0) as usize);
+                        rest = tail;
+                        curve
+                    })
+                    .filter(|curve| curve.iter().all(|w| w.is_finite()))
+                    .collect();
+            }
+            for w in curves.into_iter().flatten() {
                 if w.is_finite() {
-                    lo = lo.min(w);
-                    hi = hi.max(w);
+                    lo = lo.min(*w);
+                    hi = hi.max(*w);
                 }
             }
         }

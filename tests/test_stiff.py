@@ -12,9 +12,18 @@ import pytest
 from pxr import Usd, UsdGeom
 
 import stiff_scenes as ss
-from conftest import ROOT, bake_cli
+from conftest import ROOT
+from conftest import bake_cli as _bake_cli
+from test_report_schema import REPORT, _errors
 
 FAST = ("--threads", "2", "--no-progress")
+
+
+def bake_cli(src, out_dir, *extra, **kw):
+    """conftest.bake_cli, and the report must match schemas/report.schema.json."""
+    out, rep, proc = _bake_cli(src, out_dir, *extra, **kw)
+    assert rep is not None and _errors(REPORT, rep) == [], _errors(REPORT, rep)
+    return out, rep, proc
 
 
 @pytest.fixture(scope="module")
@@ -356,13 +365,16 @@ def test_scaled_by_1e_4_matches(scenes, tmp_path, groom_base):
 def test_curves_inside_and_touching_a_closed_mesh(scenes, tmp_path):
     """Inside a closed mesh: fade 0, the points leave the cloud. Touching: fade rises from
     0 at the surface to 1 at the fade distance; finite, in range."""
+    # R = 0.3: thinning (0.1 R) keeps the 0.1 spacing, and lone strands are never interior.
     out, rep, _ = bake_cli(scenes / "inside_mesh.usda", tmp_path, *FAST, "--curve-fraction", "1",
-                           "--spacing", "0.1", "--fade-distance", "1")
-    fade = stage_stats(rep, "fade")
-    assert fade["points_inside"] > 0 and fade["faded_fully"] >= fade["points_inside"], fade
+                           "--spacing", "0.1", "--fade-distance", "1", "--radius", "0.3")
+    filt, fade = stage_stats(rep, "filter"), stage_stats(rep, "fade")
+    assert filt["n_interior"] == 0 and filt["n_thinned"] == 0, filt
+    assert fade["points_inside"] >= 50 and fade["faded_fully"] >= fade["points_inside"], fade
     inside = read_points(out, "/World/Inside")
     assert inside is not None and len(inside["p"]) == 0
     touch = read_points(out, "/World/Touching")
+    assert len(touch["p"]) >= 100
     assert_shaded(touch)
     f = touch["fade"]
     assert np.all(np.isfinite(f)) and np.all((f > 0) & (f <= 1))
@@ -380,11 +392,14 @@ def test_curves_inside_and_touching_a_closed_mesh(scenes, tmp_path):
 def test_dense_clump_in_one_radius(scenes, tmp_path):
     """10,000 CVs inside one filter radius: a volume, so its interior is dropped (the
     volume rule, docs/filter.md); the kept shell has finite unit normals pointing out."""
-    out, rep, _ = bake_cli(scenes / "dense_clump.usda", tmp_path, *FAST, "--curve-fraction", "1",
-                           "--spacing", "0.05", "--radius", str(ss.CLUMP_R))
+    args = (*FAST, "--curve-fraction", "1", "--spacing", "0.05", "--radius", str(ss.CLUMP_R))
+    raw_out, _, _ = bake_cli(scenes / "dense_clump.usda", tmp_path, *args, "--no-filter", "--no-gi", name="raw.usda")
+    out, rep, _ = bake_cli(scenes / "dense_clump.usda", tmp_path, *args)
     assert summary(rep, "/World/Clump")["cvs"] == ss.CLUMP_CURVES * ss.CLUMP_CVS
     filt = stage_stats(rep, "filter")
     assert filt["n_in"] >= 5000, filt
+    # Every point has every other within R (evaluated points see all n - 1).
+    assert filt["mean_neighbours"] == filt["n_in"] - 1, filt
     assert filt["n_interior"] > 0 and filt["n_out"] > 0, filt
     assert abs(filt["area_out"] - (filt["area_in"] - filt["area_interior"])) <= 1e-6 * filt["area_in"]
     d = read_points(out, "/World/Clump")
@@ -396,6 +411,12 @@ def test_dense_clump_in_one_radius(scenes, tmp_path):
     outer = dist > 0.5 * ss.CLUMP_BALL_R
     outward = np.einsum("ij,ij->i", d["normal"][outer], r[outer] / dist[outer, None]) > 0
     assert outer.sum() > 10 and outward.mean() > 0.9, outward.mean()
+    # The interior dropped is the core: baked points there, none kept.
+    raw = read_points(raw_out, "/World/Clump")
+    assert len(raw["p"]) == filt["n_in"]
+    core = 0.05
+    assert (np.linalg.norm(raw["p"] - np.array(ss.CLUMP_CENTRE), axis=1) < core).sum() >= 10
+    assert dist.min() > core, dist.min()
 
 
 def test_zero_widths(scenes, tmp_path):

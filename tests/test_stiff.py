@@ -564,3 +564,14 @@ def test_every_widths_interpolation(scenes, tmp_path):
             assert mine and mine[0]["attribute"] == "widths" and "faceVarying" in mine[0]["message"], mine
         else:
             assert mine == [], mine
+
+
+def test_the_scene_script_is_deterministic(scenes, tmp_path):
+    """The generator writes the same bytes every run (fixed seeds), one file per writer."""
+    subprocess.run([sys.executable, str(ROOT / "tests" / "stiff_scenes.py"), str(tmp_path)], check=True,
+                   capture_output=True, timeout=300)
+    names = sorted(p.name for p in scenes.glob("*.usda"))
+    assert len(names) == len(ss.SCENES)
+    assert names == sorted(p.name for p in tmp_path.glob("*.usda"))
+    for name in names:
+        assert (scenes / name).read_bytes() == (tmp_path / name).read_bytes(), name

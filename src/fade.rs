@@ -246,6 +246,19 @@ pub fn fade(points: &mut HairPoints, colliders: &TriangleBvh, params: &FadeParam
     points.fade = per_point.iter().map(|&(w, _)| w).collect();
     points.retain_rows(&keep);
     let points_out = points.len();
+    if points_in > 0 && points_out == 0 && points_inside < points_in {
+        // Legitimate only when the hair really lies on the meshes; a derived
+        // distance larger than the groom (huge widths) does this silently.
+        warnings.push(Warning {
+            prim: String::new(),
+            attribute: Some("distance".into()),
+            curve: None,
+            message: format!(
+                "every hair point faded out ({} inside a mesh, the rest within the fade distance {distance} ({distance_source:?})); set fade.distance if that is not meant",
+                points_inside
+            ),
+        });
+    }
 
     FadeStats {
         distance,
@@ -606,6 +619,22 @@ mod tests {
         let bad = FadeParams { min_weight: 1.0, ..explicit(d) };
         let stats = fade(&mut cloud(vec![Vec3::Z]), &bvh, &bad);
         assert_eq!(stats.warnings.len(), 1);
+    }
+
+    #[test]
+    fn all_faded_is_a_warning() {
+        let ground = plane(5.0);
+        let bvh = TriangleBvh::build(&[&ground]);
+        let mut points = cloud((1..=10).map(|k| Vec3::new(0.0, 0.0, k as f32 * 0.1)).collect());
+        let stats = fade(&mut points, &bvh, &explicit(0.5));
+        assert!(stats.points_out > 0 && stats.warnings.is_empty());
+        // Huge widths make the derived distance far larger than the groom.
+        let mut points = cloud((1..=10).map(|k| Vec3::new(0.0, 0.0, k as f32 * 0.1)).collect());
+        points.width = vec![1000.0; points.len()];
+        let stats = fade(&mut points, &bvh, &FadeParams::default());
+        assert_eq!(stats.points_out, 0);
+        assert_eq!(stats.warnings.len(), 1);
+        assert!(stats.warnings[0].message.contains("every hair point faded out"));
     }
 
     #[test]

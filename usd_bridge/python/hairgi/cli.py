@@ -160,6 +160,22 @@ def _cmd_bake(args):
     return 0
 
 
+def _add_stitch_args(p):
+    p.add_argument("out", help="merged layer, .usda or .usdc/.usd (written atomically)")
+    p.add_argument("chunks", nargs="+", metavar="CHUNK", help="layers written by hairgi bake --frames ..., in any order")
+    p.add_argument("--frames", help="A:B[:step] or f1,f2,...: the chunks together must hold exactly these frames")
+    return p
+
+
+def _cmd_stitch(args):
+    from .stitch import stitch
+
+    result = stitch(args.out, args.chunks, frames=args.frames)
+    print(f"hairgi: wrote {result.out_path} ({len(result.frames)} frame(s) from {len(result.chunks)} chunk(s), "
+          f"{result.seconds:.2f} s)")
+    return 0
+
+
 def build_parser():
     parser = argparse.ArgumentParser(prog="hairgi", description="Point-based ambient occlusion and colour bleeding for hair in USD scenes.")
     parser.add_argument("--version", action="version", version=f"hairgi {_core.__version__}")
@@ -167,6 +183,7 @@ def build_parser():
     _add_bake_args(sub.add_parser("bake", help="bake hair points with ao / indirect into a USD layer"))
     sub.add_parser("verify", add_help=False,
                    help="compare a bake's ao with Embree ray-traced ground truth (hairgi verify --help)")
+    _add_stitch_args(sub.add_parser("stitch", help="merge layers baked from chunks of a shot's frames into one layer"))
     return parser
 
 
@@ -181,6 +198,8 @@ def main(argv=None) -> int:
     try:
         if args.command == "bake":
             return _cmd_bake(args)
+        if args.command == "stitch":
+            return _cmd_stitch(args)
     except StrictError as exc:
         print(f"hairgi: error: {exc}", file=sys.stderr)
         return 1

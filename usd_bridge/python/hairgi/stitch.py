@@ -1,0 +1,245 @@
+"""Merging the layers of a shot baked in chunks of frames (``hairgi stitch``).
+
+Frames are computed independently and the sample choice is fixed at the
+reference frame (the stage's startTimeCode), so a shot can be baked on a farm
+one chunk of frames per task (``hairgi bake --frames A:B``), each task writing
+its own layer. :func:`stitch` merges those layers into one that equals a
+single-process bake of the same frames: the same prims, the same time samples
+and values, the same customData and layer metadata, and the input sublayered
+relative to the output's folder.
+
+The layers are merged with ``UsdUtils.StitchLayers``, which copies every spec
+and unions time samples. Value clips would leave the chunks as separate files
+held together by clip metadata: the result would compose the same values, but
+would not be the same layer as a single-process run, and it would keep every
+chunk file alive. Stitching makes one ordinary layer and is exact.
+
+Before anything is written the chunks are checked to belong together: each must
+be a hairgi bake (customData ``hairgi:version``/``hairgi:params``/
+``hairgi:referenceFrame`` on its points prims), all must agree on those, on the
+layer metadata and on the input they sublayer, and no frame may be in two
+chunks. Any mismatch raises :class:`~hairgi.errors.InputError` naming the files.
+"""
+
+from __future__ import annotations
+
+import os
+import time as _time
+from dataclasses import dataclass
+
+from pxr import Sdf, UsdUtils
+
+from . import usd_io
+from .errors import InputError
+
+# Layer metadata every chunk writes from the input stage; all must agree.
+_LAYER_METADATA = ("upAxis", "metersPerUnit", "startTimeCode", "endTimeCode", "framesPerSecond",
+                   "timeCodesPerSecond", "defaultPrim")
+# customData keys (under "hairgi") that say how a layer was computed.
+_RUN_KEYS = ("version", "params", "referenceFrame")
+
+
+@dataclass
+class StitchResult:
+    """What :func:`stitch` returns.
+
+    ``layer`` is the merged ``Sdf.Layer`` (saved to ``out_path``), ``frames``
+    the sorted time codes it holds, ``chunks`` the chunk paths in frame order,
+    ``seconds`` the wall time of the whole call.
+    """
+
+    layer: object
+    out_path: str
+    frames: list
+    chunks: list
+    seconds: float
+
+
+@dataclass
+class _Chunk:
+    path: str
+    layer: object
+    run: dict
+    metadata: dict
+    inputs: list
+    times: list
+
+
+def _open_chunk(path):
+    if not os.path.isfile(path):
+        raise InputError(f"{path}: no such file")
+    try:
+        # Opened as anonymous: never a stale copy from the layer registry.
+        layer = Sdf.Layer.OpenAsAnonymous(path)
+    except Exception as exc:  # pxr raises Tf.ErrorException
+        raise InputError(f"{path}: not a USD layer that usd-core can open ({str(exc).strip().splitlines()[-1]})") from None
+    if layer is None:
+        raise InputError(f"{path}: not a USD layer that usd-core can open")
+    return layer
+
+
+def _run_info(path, layer):
+    """The ``hairgi:*`` customData of the chunk's points prims (one value set per layer)."""
+    found = {}
+    root = layer.GetPrimAtPath("/HairGI")
+    if root is None:
+        raise InputError(f"{path}: has no /HairGI prim: not a layer written by hairgi bake")
+
+    def visit(spec):
+        data = spec.customData.get("hairgi")
+        if isinstance(data, dict) and all(k in data for k in _RUN_KEYS):
+            key = tuple(str(data[k]) for k in _RUN_KEYS)
+            found.setdefault(key, str(spec.path))
+        for child in spec.nameChildren:
+            visit(child)
+
+    visit(root)
+    if not found:
+        raise InputError(f"{path}: no prim under /HairGI has customData hairgi:version/params/referenceFrame: "
+                         "not a layer written by hairgi bake")
+    if len(found) > 1:
+        (_, p1), (_, p2) = list(found.items())[:2]
+        raise InputError(f"{path}: prims {p1} and {p2} were baked with different hairgi:params/version/referenceFrame")
+    return dict(zip(_RUN_KEYS, next(iter(found))))
+
+
+def _inputs(path, layer):
+    """The chunk's sublayers as absolute paths (relative ones are relative to the chunk's folder)."""
+    out = []
+    for sub in layer.subLayerPaths:
+        if Sdf.Layer.IsAnonymousLayerIdentifier(sub):
+            raise InputError(f"{path}: sublayers the in-memory layer {sub}: bake chunks to files from a file")
+        if not os.path.isabs(sub):
+            sub = os.path.join(os.path.dirname(os.path.abspath(path)), sub)
+        out.append(os.path.normpath(sub))
+    return out
+
+
+def _chunk(path):
+    layer = _open_chunk(path)
+    pseudo = layer.pseudoRoot
+    metadata = {k: pseudo.GetInfo(k) for k in _LAYER_METADATA if pseudo.HasInfo(k)}
+    times = sorted(layer.ListAllTimeSamples())
+    if not times:
+        raise InputError(f"{path}: has no time samples (baked at the default time): there are no frames to stitch")
+    return _Chunk(path, layer, _run_info(path, layer), metadata, _inputs(path, layer), times)
+
+
+def _frame_list(times, limit=6):
+    shown = ", ".join(f"{t:g}" for t in times[:limit])
+    return shown + (f", ... ({len(times)} frames)" if len(times) > limit else "")
+
+
+def _check_together(chunks):
+    first = chunks[0]
+    for c in chunks[1:]:
+        for key in _RUN_KEYS:
+            if c.run[key] != first.run[key]:
+                raise InputError(f"{c.path}: hairgi:{key} differs from {first.path} "
+                                 f"({c.run[key]!r} vs {first.run[key]!r}): chunks of one shot must be baked "
+                                 "with the same parameters, version and reference frame")
+        if c.inputs != first.inputs:
+            raise InputError(f"{c.path}: sublayers {c.inputs or 'nothing'}, {first.path} sublayers "
+                             f"{first.inputs or 'nothing'}: chunks of one shot must be baked from the same input")
+        for key in sorted(set(c.metadata) | set(first.metadata)):
+            if c.metadata.get(key) != first.metadata.get(key):
+                raise InputError(f"{c.path}: layer metadata {key} = {c.metadata.get(key)!r}, "
+                                 f"{first.path} has {first.metadata.get(key)!r}: not chunks of one shot")
+    seen = {}
+    for c in chunks:
+        real = os.path.realpath(c.path)
+        if any(os.path.realpath(p) == real for p in seen):
+            raise InputError(f"{c.path}: given twice")
+        seen[c.path] = set(c.times)
+    ordered = sorted(chunks, key=lambda c: c.times[0])
+    for i, a in enumerate(ordered):
+        for b in ordered[i + 1:]:
+            both = sorted(seen[a.path] & seen[b.path])
+            if both:
+                raise InputError(f"{a.path} and {b.path} overlap: both hold frame(s) {_frame_list(both)}")
+    return ordered
+
+
+def _check_out(out, chunks):
+    ext = os.path.splitext(out)[1].lower()
+    if ext not in (".usda", ".usdc", ".usd"):
+        raise InputError(f"{out}: the output must end in .usda, .usdc or .usd")
+    out_dir = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(out_dir):
+        raise InputError(f"{out}: folder {out_dir} does not exist")
+    if os.path.exists(out):
+        for c in chunks:
+            if os.path.samefile(out, c):
+                raise InputError(f"{out}: is one of the chunks; stitch never overwrites its input")
+    return ext
+
+
+def stitch(out: str, chunks, *, frames: str | None = None) -> StitchResult:
+    """Merges layers baked from chunks of one shot's frames into ``out``.
+
+    Arguments:
+        out: the merged layer (``.usda`` or ``.usdc``/``.usd``), written
+            atomically (a temporary file beside it, then a rename).
+        chunks: paths of the layers ``hairgi bake --frames ...`` wrote, in any
+            order.
+        frames: when given (``A:B[:step]`` or ``f1,f2,...``, as ``--frames``),
+            the chunks together must hold exactly these frames: a missing or
+            an extra chunk is an error.
+
+    Returns:
+        A :class:`StitchResult`.
+
+    Raises:
+        InputError: a chunk is missing or unreadable, is not a hairgi bake,
+            was baked with other parameters, version, reference frame or
+            input than the others, or shares a frame with another; or the
+            frames are not the ones asked for. Nothing is written then.
+    """
+    t0 = _time.perf_counter()
+    chunks = [str(c) for c in chunks]
+    out = str(out)
+    if not chunks:
+        raise InputError("stitch: no chunk layers given")
+    ext = _check_out(out, chunks)
+    ordered = _check_together([_chunk(c) for c in chunks])
+    all_times = sorted(t for c in ordered for t in c.times)
+    if frames is not None:
+        wanted = [float(t) for t in usd_io.parse_frames(frames)]
+        missing = sorted(set(wanted) - set(all_times))
+        extra = sorted(set(all_times) - set(wanted))
+        if missing:
+            raise InputError(f"stitch: --frames {frames}: no chunk holds frame(s) {_frame_list(missing)}")
+        if extra:
+            raise InputError(f"stitch: --frames {frames}: the chunks also hold frame(s) {_frame_list(extra)}")
+
+    layer = Sdf.Layer.CreateAnonymous(ext)
+    layer.TransferContent(ordered[0].layer)
+    for c in ordered[1:]:
+        UsdUtils.StitchLayers(layer, c.layer)
+    # The input, relative to the output's folder (as a single-process bake writes it).
+    out_dir = os.path.dirname(os.path.abspath(out))
+    layer.subLayerPaths.clear()
+    for sub in ordered[0].inputs:
+        layer.subLayerPaths.append(_rel_path(sub, out_dir))
+    _save_atomic(layer, out)
+    return StitchResult(layer, os.path.abspath(out), all_times, [c.path for c in ordered], _time.perf_counter() - t0)
+
+
+def _rel_path(target, start_dir):
+    try:
+        return os.path.relpath(target, start_dir)
+    except ValueError:  # another drive
+        return target
+
+
+def _save_atomic(layer, out_path):
+    out = os.path.abspath(out_path)
+    base, ext = os.path.splitext(out)
+    tmp = f"{base}.tmp-{os.getpid()}{ext}"
+    try:
+        if not layer.Export(tmp):
+            raise OSError(f"{out}: usd-core could not write the layer")
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)

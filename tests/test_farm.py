@@ -163,11 +163,15 @@ def test_stitch_does_not_depend_on_chunk_order(farm, tmp_path):
 # ---------------------------------------------------------------- stitch errors
 
 
+# Chunks for the error cases, cheap: no filter, fade or GI (they are stitched with each other).
+CHEAP = ["--curve-fraction", "0.05", "--no-filter", "--no-fade", "--no-gi"]
+
+
 def _bake_chunk(farm, name, frames, *extra):
     out = farm["base"] / "extra" / name
     out.parent.mkdir(exist_ok=True)
     if not out.exists():
-        run_cli("bake", farm["groom"], "--out", out, "--frames", frames, "--no-progress", *FAST, *extra, check=0)
+        run_cli("bake", farm["groom"], "--out", out, "--frames", frames, "--no-progress", *CHEAP, *extra, check=0)
     return out
 
 
@@ -182,19 +186,21 @@ def _assert_refused(tmp_path, *args, words):
 
 
 def test_stitch_refuses_overlapping_chunks(farm, tmp_path):
+    first = _bake_chunk(farm, "frames_1_2.usdc", "1:2")
     overlap = _bake_chunk(farm, "frames_2_3.usdc", "2:3")
-    first = farm["chunks"] / "frames_1_2.usdc"
     _assert_refused(tmp_path, first, overlap, words=["overlap", "frames_1_2.usdc", "frames_2_3.usdc", "frame(s) 2"])
+    # The same two without the overlap stitch: the refusal is the overlap, nothing else.
+    run_cli("stitch", tmp_path / "ok.usdc", first, _bake_chunk(farm, "frames_3_3.usdc", "3:3"), check=0)
 
 
 def test_stitch_refuses_chunks_baked_with_other_parameters(farm, tmp_path):
     other = _bake_chunk(farm, "frames_3_3_other.usdc", "3:3", "--seed", "5")
-    _assert_refused(tmp_path, farm["chunks"] / "frames_1_2.usdc", other, words=["hairgi:params differs", "frames_3_3_other.usdc"])
+    _assert_refused(tmp_path, _bake_chunk(farm, "frames_1_2.usdc", "1:2"), other, words=["hairgi:params differs", "frames_3_3_other.usdc"])
 
 
 def test_stitch_refuses_chunks_with_another_reference_frame(farm, tmp_path):
     other = _bake_chunk(farm, "frames_3_3_ref3.usdc", "3:3", "--reference-frame", "3")
-    _assert_refused(tmp_path, farm["chunks"] / "frames_1_2.usdc", other, words=["hairgi:referenceFrame differs"])
+    _assert_refused(tmp_path, _bake_chunk(farm, "frames_1_2.usdc", "1:2"), other, words=["hairgi:referenceFrame differs"])
 
 
 def test_stitch_refuses_missing_or_extra_frames(farm, tmp_path):
@@ -225,4 +231,5 @@ def test_stitch_python_api(farm, tmp_path):
     assert [Path(c).name for c in result.chunks] == ["frames_1_2.usdc", "frames_3_3.usdc"]
     assert_same_layer(tmp_path / "api.usdc", farm["single"])
     with pytest.raises(hairgi.InputError, match="overlap"):
-        hairgi.stitch(str(tmp_path / "x.usdc"), [farm["chunks"] / "frames_1_2.usdc"] * 1 + [_bake_chunk(farm, "frames_2_3.usdc", "2:3")])
+        hairgi.stitch(str(tmp_path / "x.usdc"), [_bake_chunk(farm, "frames_1_2.usdc", "1:2"), _bake_chunk(farm, "frames_2_3.usdc", "2:3")])
+    assert not (tmp_path / "x.usdc").exists()

@@ -233,3 +233,11 @@ def test_stitch_python_api(farm, tmp_path):
     with pytest.raises(hairgi.InputError, match="overlap"):
         hairgi.stitch(str(tmp_path / "x.usdc"), [_bake_chunk(farm, "frames_1_2.usdc", "1:2"), _bake_chunk(farm, "frames_2_3.usdc", "2:3")])
     assert not (tmp_path / "x.usdc").exists()
+
+
+def test_stitch_over_an_existing_output_with_a_missing_chunk(farm, tmp_path):
+    out = tmp_path / "old.usdc"
+    out.write_bytes(b"previous")
+    proc = run_cli("stitch", out, farm["chunks"] / "frames_1_2.usdc", tmp_path / "gone.usdc", check=2)
+    assert "gone.usdc: no such file" in proc.stderr
+    assert out.read_bytes() == b"previous"  # untouched

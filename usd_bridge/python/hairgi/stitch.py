@@ -169,7 +169,7 @@ def _check_out(out, chunks):
         raise InputError(f"{out}: folder {out_dir} does not exist")
     if os.path.exists(out):
         for c in chunks:
-            if os.path.samefile(out, c):
+            if os.path.exists(c) and os.path.samefile(out, c):
                 raise InputError(f"{out}: is one of the chunks; stitch never overwrites its input")
     return ext
 

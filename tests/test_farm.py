@@ -16,7 +16,9 @@ import numpy as np
 import openjd.model as openjd_model
 import pytest
 import yaml
+from jsonschema import Draft202012Validator
 from pxr import Sdf
+from referencing import Registry, Resource
 
 from conftest import ROOT, run_cli
 
@@ -76,7 +78,8 @@ def farm(groom, tmp_path_factory):
     base = tmp_path_factory.mktemp("farm")
     single = base / "single"
     single.mkdir()
-    run_cli("bake", groom, "--out", single / "hairgi.usdc", "--no-progress", *FAST, check=0)
+    run_cli("bake", groom, "--out", single / "hairgi.usdc", "--report", single / "hairgi.usdc.report.json", "--no-progress",
+            *FAST, check=0)
     outdir = base / "job"
     params = ["-p", f"Scene={groom}", "-p", f"OutDir={outdir}", "-p", "Frames=1-3", "-p", "ChunkSize=2",
               "-p", f"Python={sys.executable}", "-p", "BakeArgs=" + " ".join(FAST)]
@@ -136,6 +139,36 @@ def test_stitched_farm_run_equals_single_process_run(farm):
     assert sorted(samples) == [1.0, 2.0, 3.0]
     assert all(len(v) > 100 for v in samples.values())
     assert samples[1.0] != samples[3.0]
+
+
+def test_stitch_step_merges_the_chunk_reports(farm):
+    """The job's merged report is a valid run report whose frames, per-stage point counts and
+    plan are those of the single run."""
+    schemas = {n: json.loads((ROOT / "schemas" / n).read_text()) for n in ("report.schema.json", "params.schema.json")}
+    registry = Registry().with_resources([(v["$id"], Resource.from_contents(v)) for v in schemas.values()])
+    validator = Draft202012Validator(schemas["report.schema.json"], registry=registry)
+    merged = json.loads((farm["outdir"] / "hairgi.usdc.report.json").read_text())
+    single = json.loads((farm["single"].parent / "hairgi.usdc.report.json").read_text())
+    assert [e.message for e in validator.iter_errors(merged)] == []
+    assert merged["frames"] == single["frames"] == [1.0, 2.0, 3.0]
+    assert merged["output"] == str(farm["stitched"])
+    counts = lambda rep: [[(s["stage"], s["n_in"], s["n_out"]) for s in f["stages"]] for f in rep["frame_reports"]]
+    assert counts(merged) == counts(single)
+    assert merged["plan"]["n_points"] == single["plan"]["n_points"] and merged["plan"]["reference_frame"] == 1.0
+    assert merged["params"] == single["params"]
+    chunk_seconds = [json.loads((farm["chunks"] / f"{n}.report.json").read_text())["seconds"] for n in ("frames_1_2", "frames_3_3")]
+    assert merged["seconds"] >= sum(chunk_seconds)
+
+
+def test_stitch_refuses_a_report_of_another_chunk(farm, tmp_path):
+    chunks = [farm["chunks"] / "frames_1_2.usdc", farm["chunks"] / "frames_3_3.usdc"]
+    one = farm["chunks"] / "frames_1_2.report.json"
+    _assert_refused(tmp_path, *chunks, "--chunk-report", one, "--report", tmp_path / "r.json",
+                    words=["no report for chunk(s)", "frames_3_3.usdc"])
+    _assert_refused(tmp_path, *chunks, "--chunk-report", one, "--chunk-report", farm["single"].parent / "hairgi.usdc.report.json",
+                    words=["are not the frames of any chunk"])
+    _assert_refused(tmp_path, *chunks, "--report", tmp_path / "r.json", words=["--chunk-report"])
+    assert not (tmp_path / "r.json").exists()
 
 
 def test_chunks_fix_samples_at_the_stage_start(farm):

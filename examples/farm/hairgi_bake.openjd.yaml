@@ -107,7 +107,8 @@ steps:
           type: TEXT
           filename: hairgi_stitch.py
           data: |
-            # Stitches every chunk layer; --frames makes a missing, stale or extra chunk an error.
+            # Stitches every chunk layer and merges their reports; --frames makes a missing,
+            # stale or extra chunk an error.
             import glob, os, subprocess, sys
 
             def frames(expr):
@@ -127,7 +128,12 @@ steps:
             # ---- main
             outdir, outname, expr = sys.argv[1:4]
             chunks = sorted(glob.glob(os.path.join(outdir, "chunks", "frames_*.usdc")))
-            cmd = [sys.executable, "-m", "hairgi", "stitch", os.path.join(outdir, outname)] + chunks
+            out = os.path.join(outdir, outname)
+            cmd = [sys.executable, "-m", "hairgi", "stitch", out] + chunks
+            # The chunks' run reports, merged into one beside the result.
+            for c in chunks:
+                cmd += ["--chunk-report", os.path.splitext(c)[0] + ".report.json"]
+            cmd += ["--report", out + ".report.json"]
             cmd += ["--frames=" + ",".join(str(f) for f in frames(expr))]  # "=": frames may be negative
             print("hairgi stitch: %d chunk(s)" % len(chunks), flush=True)
             sys.exit(subprocess.call(cmd))

@@ -164,15 +164,20 @@ def _add_stitch_args(p):
     p.add_argument("out", help="merged layer, .usda or .usdc/.usd (written atomically)")
     p.add_argument("chunks", nargs="+", metavar="CHUNK", help="layers written by hairgi bake --frames ..., in any order")
     p.add_argument("--frames", help="A:B[:step] or f1,f2,...: the chunks together must hold exactly these frames")
+    p.add_argument("--chunk-report", action="append", default=[], metavar="JSON",
+                   help="a chunk's run report (hairgi bake --report); repeatable, one per chunk")
+    p.add_argument("--report", help="merge the --chunk-report files into one run report here (written atomically)")
     return p
 
 
 def _cmd_stitch(args):
     from .stitch import stitch
 
-    result = stitch(args.out, args.chunks, frames=args.frames)
+    result = stitch(args.out, args.chunks, frames=args.frames, chunk_reports=args.chunk_report, report=args.report)
     print(f"hairgi: wrote {result.out_path} ({len(result.frames)} frame(s) from {len(result.chunks)} chunk(s), "
           f"{result.seconds:.2f} s)")
+    if args.report:
+        print(f"hairgi: report {args.report}")
     return 0
 
 

@@ -23,6 +23,7 @@ chunks. Any mismatch raises :class:`~hairgi.errors.InputError` naming the files.
 
 from __future__ import annotations
 
+import json
 import os
 import time as _time
 from dataclasses import dataclass
@@ -31,6 +32,7 @@ from pxr import Sdf, UsdUtils
 
 from . import usd_io
 from .errors import InputError
+from .run import REPORT_FORMAT, write_json_atomic
 
 # Layer metadata every chunk writes from the input stage; all must agree.
 _LAYER_METADATA = ("upAxis", "metersPerUnit", "startTimeCode", "endTimeCode", "framesPerSecond",
@@ -45,7 +47,8 @@ class StitchResult:
 
     ``layer`` is the merged ``Sdf.Layer`` (saved to ``out_path``), ``frames``
     the sorted time codes it holds, ``chunks`` the chunk paths in frame order,
-    ``seconds`` the wall time of the whole call.
+    ``seconds`` the wall time of the whole call, ``report`` the merged run
+    report (a dict) when the chunks' reports were given, else ``None``.
     """
 
     layer: object
@@ -53,6 +56,7 @@ class StitchResult:
     frames: list
     chunks: list
     seconds: float
+    report: dict | None = None
 
 
 @dataclass
@@ -174,7 +178,49 @@ def _check_out(out, chunks):
     return ext
 
 
-def stitch(out: str, chunks, *, frames: str | None = None) -> StitchResult:
+def _load_reports(reports, ordered):
+    """The chunks' run reports (``hairgi bake --report``), in chunk order; each matched to
+    the chunk whose frames it lists, and checked against that chunk's parameters."""
+    by_frames = {tuple(c.times): c for c in ordered}
+    found = {}
+    for path in reports:
+        try:
+            with open(path, encoding="utf-8") as f:
+                rep = json.load(f)
+        except (OSError, json.JSONDecodeError) as exc:
+            raise InputError(f"--chunk-report {path}: {exc}") from None
+        if not isinstance(rep, dict) or rep.get("format") != REPORT_FORMAT:
+            raise InputError(f"--chunk-report {path}: not a hairgi run report (format {REPORT_FORMAT})")
+        frames = tuple(float(t) for t in rep.get("frames", []) if t is not None)
+        chunk = by_frames.get(frames)
+        if chunk is None:
+            raise InputError(f"--chunk-report {path}: frames {_frame_list(list(frames))} are not the frames of any chunk")
+        if chunk.path in found:
+            raise InputError(f"--chunk-report {path} and {found[chunk.path][0]}: both report {chunk.path}")
+        if rep.get("params") != json.loads(chunk.run["params"]) or rep.get("version") != chunk.run["version"]:
+            raise InputError(f"--chunk-report {path}: its params/version are not those of {chunk.path}")
+        found[chunk.path] = (path, rep)
+    missing = [c.path for c in ordered if c.path not in found]
+    if missing:
+        raise InputError(f"--chunk-report: no report for chunk(s) {', '.join(missing)}")
+    return [found[c.path][1] for c in ordered]
+
+
+def merge_reports(reports, out_path, seconds):
+    """One run report for the stitched layer: the chunks' frame reports in frame order
+    (the plan, left-out prims and camera are the first chunk's: every chunk planned at the
+    same reference frame); ``seconds`` adds up the chunks' runs and the stitch."""
+    first = reports[0]
+    merged = {k: first[k] for k in first}
+    merged["output"] = os.path.abspath(out_path)
+    merged["frames"] = [t for r in reports for t in r["frames"]]
+    merged["frame_reports"] = [f for r in reports for f in r["frame_reports"]]
+    merged["n_warnings"] = sum(r["n_warnings"] for r in reports)
+    merged["seconds"] = sum(r["seconds"] for r in reports) + seconds
+    return merged
+
+
+def stitch(out: str, chunks, *, frames: str | None = None, chunk_reports=(), report: str | None = None) -> StitchResult:
     """Merges layers baked from chunks of one shot's frames into ``out``.
 
     Arguments:
@@ -185,6 +231,11 @@ def stitch(out: str, chunks, *, frames: str | None = None) -> StitchResult:
         frames: when given (``A:B[:step]`` or ``f1,f2,...``, as ``--frames``),
             the chunks together must hold exactly these frames: a missing or
             an extra chunk is an error.
+        chunk_reports: the chunks' ``--report`` files, one per chunk, in any
+            order (each is matched to the chunk with its frames).
+        report: with ``chunk_reports``, where to write their merge: one run
+            report (``schemas/report.schema.json``) for the stitched layer,
+            written atomically after the layer.
 
     Returns:
         A :class:`StitchResult`.
@@ -193,7 +244,8 @@ def stitch(out: str, chunks, *, frames: str | None = None) -> StitchResult:
         InputError: a chunk is missing or unreadable, is not a hairgi bake,
             was baked with other parameters, version, reference frame or
             input than the others, or shares a frame with another; or the
-            frames are not the ones asked for. Nothing is written then.
+            frames are not the ones asked for; or a chunk report is unreadable,
+            missing, or not the report of a chunk. Nothing is written then.
     """
     t0 = _time.perf_counter()
     chunks = [str(c) for c in chunks]
@@ -212,6 +264,10 @@ def stitch(out: str, chunks, *, frames: str | None = None) -> StitchResult:
         if extra:
             raise InputError(f"stitch: --frames {frames}: the chunks also hold frame(s) {_frame_list(extra)}")
 
+    if report and not chunk_reports:
+        raise InputError(f"--report {report}: merging reports needs the chunks' reports (--chunk-report)")
+    reports = _load_reports([str(r) for r in chunk_reports], ordered) if chunk_reports else None
+
     layer = Sdf.Layer.CreateAnonymous(ext)
     layer.TransferContent(ordered[0].layer)
     for c in ordered[1:]:
@@ -222,7 +278,11 @@ def stitch(out: str, chunks, *, frames: str | None = None) -> StitchResult:
     for sub in ordered[0].inputs:
         layer.subLayerPaths.append(_rel_path(sub, out_dir))
     _save_atomic(layer, out)
-    return StitchResult(layer, os.path.abspath(out), all_times, [c.path for c in ordered], _time.perf_counter() - t0)
+    seconds = _time.perf_counter() - t0
+    merged = merge_reports(reports, out, seconds) if reports else None
+    if report and merged is not None:
+        write_json_atomic(report, merged)
+    return StitchResult(layer, os.path.abspath(out), all_times, [c.path for c in ordered], seconds, merged)
 
 
 def _rel_path(target, start_dir):

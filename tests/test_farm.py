@@ -24,7 +24,8 @@ from conftest import ROOT, run_cli
 
 TEMPLATE = ROOT / "examples" / "farm" / "hairgi_bake.openjd.yaml"
 # Cheap settings so that the test runs in seconds; GI still runs (ao on every point).
-FAST = ["--curve-fraction", "0.05", "--microbuffer", "8", "--light-samples", "2"]
+FAST = ["--curve-fraction", "0.05", "--microbuffer", "4", "--light-samples", "2", "--max-solid-angle", "0.5",
+        "--mesh-spacing", "3"]
 
 
 def _openjd(*args):

@@ -14,8 +14,10 @@ from pxr import Sdf, Usd
 from conftest import ROOT, run_cli
 
 STEP = ROOT / "examples" / "pipeline_step.py"
-PARAMS = {"bake": {"curve_fraction": 0.05}, "gi": {"resolution": 8, "light_samples": 2}}
-SAME_FLAGS = ["--curve-fraction", "0.05", "--microbuffer", "8", "--light-samples", "2"]
+# Cheap settings (GI still runs); SAME_FLAGS say the same on the command line.
+PARAMS = {"bake": {"curve_fraction": 0.05}, "gi": {"resolution": 4, "light_samples": 2, "max_solid_angle": 0.5, "mesh_spacing": 3.0}}
+SAME_FLAGS = ["--curve-fraction", "0.05", "--microbuffer", "4", "--light-samples", "2", "--max-solid-angle", "0.5",
+              "--mesh-spacing", "3"]
 HAIR_POINTS = "/HairGI/World/Character/Hair"
 
 

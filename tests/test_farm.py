@@ -232,6 +232,12 @@ def test_stitch_refuses_chunks_baked_with_other_parameters(farm, tmp_path):
     _assert_refused(tmp_path, _bake_chunk(farm, "frames_1_2.usdc", "1:2"), other, words=["hairgi:params differs", "frames_3_3_other.usdc"])
 
 
+def test_stitch_refuses_chunks_baked_with_another_selection(farm, tmp_path):
+    other = _bake_chunk(farm, "frames_3_3_res.usdc", "3:3", "--resolution", "320x240")
+    _assert_refused(tmp_path, _bake_chunk(farm, "frames_1_2.usdc", "1:2"), other,
+                    words=["hairgi:selection differs", "frames_3_3_res.usdc", "320, 240"])
+
+
 def test_stitch_refuses_chunks_with_another_reference_frame(farm, tmp_path):
     other = _bake_chunk(farm, "frames_3_3_ref3.usdc", "3:3", "--reference-frame", "3")
     _assert_refused(tmp_path, _bake_chunk(farm, "frames_1_2.usdc", "1:2"), other, words=["hairgi:referenceFrame differs"])

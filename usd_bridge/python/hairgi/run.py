@@ -122,6 +122,13 @@ def bake(
         "version": _core.__version__,
         "referenceFrame": "default" if ref_frame["time"] is None else ref_frame["time"],
         "params": session.params_json(),
+        # What was baked and from where: chunks of one shot must agree (hairgi stitch).
+        "selection": json.dumps({
+            "hair": sorted(str(p) for p in selection.hair),
+            "collide": sorted(str(p) for p in selection.collide),
+            "camera": str(index.camera.GetPath()) if index.camera is not None else None,
+            "resolution": [width, height],
+        }, sort_keys=True),
     }
     explicit = {str(p) for p in selection.hair}
     frame_reports = []

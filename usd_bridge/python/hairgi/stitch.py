@@ -39,6 +39,8 @@ _LAYER_METADATA = ("upAxis", "metersPerUnit", "startTimeCode", "endTimeCode", "f
                    "timeCodesPerSecond", "defaultPrim")
 # customData keys (under "hairgi") that say how a layer was computed.
 _RUN_KEYS = ("version", "params", "referenceFrame")
+# Compared too when present (the prim selection, camera and image size).
+_OPTIONAL_RUN_KEYS = ("selection",)
 
 
 @dataclass
@@ -92,7 +94,7 @@ def _run_info(path, layer):
     def visit(spec):
         data = spec.customData.get("hairgi")
         if isinstance(data, dict) and all(k in data for k in _RUN_KEYS):
-            key = tuple(str(data[k]) for k in _RUN_KEYS)
+            key = tuple(str(data[k]) for k in _RUN_KEYS) + tuple(str(data.get(k)) for k in _OPTIONAL_RUN_KEYS)
             found.setdefault(key, str(spec.path))
         for child in spec.nameChildren:
             visit(child)
@@ -103,8 +105,8 @@ def _run_info(path, layer):
                          "not a layer written by hairgi bake")
     if len(found) > 1:
         (_, p1), (_, p2) = list(found.items())[:2]
-        raise InputError(f"{path}: prims {p1} and {p2} were baked with different hairgi:params/version/referenceFrame")
-    return dict(zip(_RUN_KEYS, next(iter(found))))
+        raise InputError(f"{path}: prims {p1} and {p2} were baked with different hairgi:params/version/referenceFrame/selection")
+    return dict(zip(_RUN_KEYS + _OPTIONAL_RUN_KEYS, next(iter(found))))
 
 
 def _inputs(path, layer):
@@ -137,11 +139,11 @@ def _frame_list(times, limit=6):
 def _check_together(chunks):
     first = chunks[0]
     for c in chunks[1:]:
-        for key in _RUN_KEYS:
+        for key in _RUN_KEYS + _OPTIONAL_RUN_KEYS:
             if c.run[key] != first.run[key]:
                 raise InputError(f"{c.path}: hairgi:{key} differs from {first.path} "
                                  f"({c.run[key]!r} vs {first.run[key]!r}): chunks of one shot must be baked "
-                                 "with the same parameters, version and reference frame")
+                                 "with the same parameters, version, reference frame, prims, camera and image size")
         if c.inputs != first.inputs:
             raise InputError(f"{c.path}: sublayers {c.inputs or 'nothing'}, {first.path} sublayers "
                              f"{first.inputs or 'nothing'}: chunks of one shot must be baked from the same input")

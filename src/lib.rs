@@ -20,7 +20,8 @@
 //!
 //! Supporting modules: [`mesh`] (triangulation), [`bvh`] (triangle distance and
 //! ray queries), [`spatial`] (the kd-tree over points), [`report`] (per-stage
-//! timings and counts, serialised with serde_json).
+//! timings and counts, serialised with serde_json), [`preview`] (an image of
+//! the result from the scene camera).
 
 pub mod bake;
 pub mod bvh;
@@ -32,6 +33,7 @@ pub mod io;
 pub mod mesh;
 pub mod normals;
 pub mod pipeline;
+pub mod preview;
 pub mod report;
 pub mod spatial;
 pub mod types;

@@ -391,6 +391,124 @@ impl Session {
     }
 }
 
+// ---- Preview image (`hairgi bake --preview`) -------------------------------
+
+/// `render_preview(session, frame, result, format, width, up_axis, resolution, indirect_scale=None)`:
+/// draws the hair rows and meshes of `result` (what `Session.run_frame` returned
+/// for `frame`) from the frame's camera, else from `hairgi::preview::fallback_camera`
+/// (`up_axis` "Y" or "Z", image aspect of `resolution`), `width` pixels across.
+/// `format` is "png" or "exr". Returns `{"bytes", "width", "height", "covered",
+/// "n_points", "n_triangles", "camera", "indirect_scale"}`.
+#[pyfunction]
+#[pyo3(signature = (session, frame, result, format, width, up_axis, resolution, indirect_scale=None))]
+#[allow(clippy::too_many_arguments)]
+fn render_preview<'py>(
+    py: Python<'py>,
+    session: PyRef<'_, Session>,
+    frame: &Bound<'py, PyDict>,
+    result: &Bound<'py, PyDict>,
+    format: &str,
+    width: u32,
+    up_axis: &str,
+    resolution: [u32; 2],
+    indirect_scale: Option<f32>,
+) -> PyResult<Bound<'py, PyDict>> {
+    use hairgi::preview::{self, HairLayer, PngOptions, ShadedMesh, UpAxis};
+    if format != "png" && format != "exr" {
+        return Err(err(format!("preview format {format:?}: expected \"png\" or \"exr\"")));
+    }
+    let (_, origin) = session.plan.as_ref().ok_or_else(|| err("Session.plan must run before render_preview"))?;
+    let origin = *origin;
+    let frame = frame_from_py(frame, origin)?;
+    let mut hair = HairLayer { indirect: None, ..Default::default() };
+    let mut hair_indirect: Vec<Vec3> = Vec::new();
+    let mut any_indirect = false;
+    for h in req(result, "hair")?.downcast_into::<PyList>()?.iter() {
+        let h = h.downcast_into::<PyDict>()?;
+        let name: String = req(&h, "name")?.extract()?;
+        let p = vec3s(&req(&h, "p")?, &format!("{name} p"))?;
+        let n = p.len();
+        hair.p.extend(p.iter().map(|q| (DVec3::new(q[0] as f64, q[1] as f64, q[2] as f64) - origin).as_vec3()));
+        hair.width.extend(floats(&req(&h, "width")?, &format!("{name} width"))?);
+        match item(&h, "ao")? {
+            Some(ao) => hair.ao.extend(floats(&ao, &format!("{name} ao"))?),
+            None if n == 0 => {}
+            None => return Err(err(format!("{name}: no ao to preview (the GI stage did not run)"))),
+        }
+        match item(&h, "indirect")? {
+            Some(ind) => {
+                any_indirect = true;
+                hair_indirect.extend(vec3s(&ind, &format!("{name} indirect"))?.into_iter().map(Vec3::from));
+            }
+            None => hair_indirect.extend(std::iter::repeat(Vec3::ZERO).take(n)),
+        }
+    }
+    if any_indirect {
+        hair.indirect = Some(hair_indirect);
+    }
+    let mut shading = std::collections::HashMap::new();
+    for m in req(result, "meshes")?.downcast_into::<PyList>()?.iter() {
+        let m = m.downcast_into::<PyDict>()?;
+        let name: String = req(&m, "name")?.extract()?;
+        if let Some(ao) = item(&m, "ao")? {
+            let ao = floats(&ao, &format!("{name} ao"))?;
+            let ind = match item(&m, "indirect")? {
+                Some(i) => Some(vec3s(&i, &format!("{name} indirect"))?.into_iter().map(Vec3::from).collect::<Vec<_>>()),
+                None => None,
+            };
+            shading.insert(name, (ao, ind));
+        }
+    }
+    let mut meshes = Vec::new();
+    for m in &frame.meshes {
+        let Some((ao, indirect)) = shading.remove(&m.name) else { continue };
+        let Ok((tri, _, _)) = hairgi::mesh::triangulate(m, pipeline::DEFAULT_MESH_ALBEDO) else { continue };
+        meshes.push(ShadedMesh { positions: tri.positions, triangles: tri.triangles, ao, indirect });
+    }
+    let camera = match &frame.camera {
+        Some(c) => c.clone(),
+        None => {
+            let up = match up_axis {
+                "Y" => UpAxis::Y,
+                "Z" => UpAxis::Z,
+                a => return Err(err(format!("up axis {a:?}: expected \"Y\" or \"Z\""))),
+            };
+            let bounds = |pts: &mut dyn Iterator<Item = Vec3>| {
+                pts.filter(|p| p.is_finite()).fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), p| (lo.min(p), hi.max(p)))
+            };
+            let (hlo, hhi) = bounds(&mut hair.p.iter().copied());
+            let (slo, shi) = bounds(&mut hair.p.iter().copied().chain(meshes.iter().flat_map(|m| m.positions.iter().copied())));
+            preview::fallback_camera(hlo, hhi, slo, shi, up, resolution)
+        }
+    };
+    let camera = preview::resized(&camera, width);
+    let n_triangles: usize = meshes.iter().map(|m| m.triangles.len()).sum();
+    let n_points = hair.p.len();
+    let (bytes, scale, covered) = py
+        .allow_threads(|| -> Result<_, preview::PreviewError> {
+            let buf = preview::render(&camera, &hair, &meshes)?;
+            let covered = buf.covered();
+            match format {
+                "png" => {
+                    let (bytes, scale) = preview::encode_png(&buf, PngOptions { indirect_scale })?;
+                    Ok((bytes, Some(scale), covered))
+                }
+                _ => Ok((preview::encode_exr(&buf)?, None, covered)),
+            }
+        })
+        .map_err(|e| err(e.to_string()))?;
+    let out = PyDict::new(py);
+    out.set_item("bytes", pyo3::types::PyBytes::new(py, &bytes))?;
+    out.set_item("width", camera.resolution[0])?;
+    out.set_item("height", camera.resolution[1])?;
+    out.set_item("covered", covered)?;
+    out.set_item("n_points", n_points)?;
+    out.set_item("n_triangles", n_triangles)?;
+    out.set_item("camera", &camera.name)?;
+    out.set_item("indirect_scale", scale)?;
+    Ok(out)
+}
+
 #[pyfunction]
 fn core_version() -> &'static str {
     env!("CARGO_PKG_VERSION")
@@ -401,5 +519,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add_class::<Session>()?;
     m.add_function(wrap_pyfunction!(core_version, m)?)?;
+    m.add_function(wrap_pyfunction!(render_preview, m)?)?;
     Ok(())
 }

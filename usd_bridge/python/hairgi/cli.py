@@ -46,6 +46,10 @@ def _add_bake_args(p):
     p.add_argument("--strict", action="store_true", help="fail (exit 1, write nothing) if anything in the input had to be skipped")
     p.add_argument("--params", metavar="JSON", help="core parameters as a JSON file or string (see schemas/params.schema.json); flags override it")
     p.add_argument("--no-progress", action="store_true", help="no progress display on stderr")
+    p.add_argument("--preview", metavar="PATH", help="also write an image of the result from the scene camera: .png (ao | indirect "
+                   "side by side) or .exr (ao, indirect.R/G/B, R/G/B, A, Z, hair); a run of # (preview.####.png) gives one "
+                   "per frame, else the first frame only")
+    p.add_argument("--preview-width", type=int, default=960, metavar="PX", help="width of the preview (of each PNG panel), pixels (default: 960)")
     g = p.add_argument_group("bake")
     g.add_argument("--curve-fraction", type=float, help="fraction of curves baked, chosen by a seeded hash of their identity (default: 0.15)")
     g.add_argument("--pixels-per-point", type=float, help="screen pixels of curve length per point (default: 3)")
@@ -147,6 +151,8 @@ def _cmd_bake(args):
         progress=False if args.no_progress else None,
         strict=args.strict,
         input_path=args.input,
+        preview=args.preview,
+        preview_width=args.preview_width,
     )
     rep = result.report
     n_points = [sum(s["n_out"] for s in f["stages"] if s["stage"] == "write") for f in rep["frame_reports"]]
@@ -155,6 +161,8 @@ def _cmd_bake(args):
     for f in rep["frame_reports"][:1]:
         for s in f.get("skipped_stages", []):
             print(f"hairgi: skipped {s['stage']}: {s['reason']}")
+    for image in rep.get("preview", []):
+        print(f"hairgi: preview {image['path']} ({image['width']} x {image['height']} per panel, camera {image['camera']})")
     if args.report:
         print(f"hairgi: report {args.report}")
     return 0

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _core, usd_io
+from . import preview as _preview
 from .errors import InputError, StrictError
 
 REPORT_FORMAT = "hairgi.report/1"
@@ -53,6 +54,8 @@ def bake(
     progress: bool | None = None,
     strict: bool = False,
     input_path: str | None = None,
+    preview: str | None = None,
+    preview_width: int = 960,
 ) -> BakeResult:
     """Bakes hair points with AO and colour bleeding for an open ``Usd.Stage``.
 
@@ -77,6 +80,10 @@ def bake(
         strict: raise ``StrictError`` (and write nothing) if anything in the
             input had to be skipped.
         input_path: the file the output sublayers (default: the stage's root layer).
+        preview: path of a preview image, ``.png`` or ``.exr`` (``hairgi.preview``);
+            a run of ``#`` in the name gives one image per frame, else the first
+            frame only. Written atomically after the layer.
+        preview_width: width of the preview image (of each PNG panel), pixels.
 
     Returns:
         A :class:`BakeResult`.
@@ -101,6 +108,7 @@ def bake(
     if width <= 0 or height <= 0:
         raise InputError(f"resolution {resolution!r}: expected two positive integers")
     params = dict(params or {})
+    previewer = _preview.Preview(preview, params, stage, (width, height), preview_width) if preview else None
     try:
         session = _core.Session(json.dumps(params), int(threads), bool(progress))
     except ValueError as exc:
@@ -152,6 +160,8 @@ def bake(
         rep["stages"].append({"stage": "write", "seconds": t_write,
                               "n_in": sum(len(h["p"]) for h in result["hair"]),
                               "n_out": sum(len(h["p"]) for h in result["hair"])})
+        if previewer is not None and previewer.wants(i_frame):
+            rep["stages"].append(previewer.render(session, frame, result))
         rep["warnings"] = frame_warnings + rep.get("warnings", [])
         warnings.extend(rep["warnings"])
         frame_reports.append(rep)
@@ -180,6 +190,9 @@ def bake(
     run_report["seconds"] = _time.perf_counter() - t_run
     if out:
         out_layer.save()
+    if previewer is not None:
+        previewer.write()
+        run_report["preview"] = previewer.records
     if report:
         write_json_atomic(report, run_report)
     return BakeResult(out_layer.layer, run_report, os.path.abspath(out) if out else None)

@@ -1,0 +1,276 @@
+"""``hairgi bake --preview``: the image exists, decodes, shows the hair where it
+projects, with the AO of the output layer, and is darker where the occlusion is."""
+
+from __future__ import annotations
+
+import json
+import struct
+import zlib
+
+import numpy as np
+import pytest
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, Vt
+
+from conftest import bake_cli, run_cli
+
+BACKGROUND = (46, 50, 58)  # hairgi.preview / src/preview.rs BACKGROUND_SRGB
+PANEL_W = 320
+
+
+# -- a minimal PNG reader (8-bit RGB, non-interlaced: what the preview writes) --
+
+def read_png(path):
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n", "not a PNG"
+    pos, idat, ihdr = 8, b"", None
+    while pos < len(data):
+        (length,) = struct.unpack(">I", data[pos:pos + 4])
+        kind, body = data[pos + 4:pos + 8], data[pos + 8:pos + 8 + length]
+        (crc,) = struct.unpack(">I", data[pos + 8 + length:pos + 12 + length])
+        assert zlib.crc32(kind + body) == crc, f"bad CRC in {kind!r}"
+        if kind == b"IHDR":
+            ihdr = struct.unpack(">IIBBBBB", body)
+        elif kind == b"IDAT":
+            idat += body
+        pos += 12 + length
+    w, h, depth, color, _, _, interlace = ihdr
+    assert (depth, color, interlace) == (8, 2, 0), ihdr
+    raw = np.frombuffer(zlib.decompress(idat), dtype=np.uint8).reshape(h, 1 + 3 * w)
+    out = np.zeros((h, 3 * w), dtype=np.int32)
+    for y in range(h):
+        f, line = raw[y, 0], raw[y, 1:].astype(np.int32)
+        prev = out[y - 1] if y > 0 else np.zeros(3 * w, dtype=np.int32)
+        if f == 0:
+            row = line
+        elif f == 1:
+            row = np.cumsum(line.reshape(w, 3), axis=0).reshape(-1) % 256
+        elif f == 2:
+            row = (line + prev) % 256
+        else:
+            row = np.zeros(3 * w, dtype=np.int32)
+            for i in range(3 * w):
+                a = row[i - 3] if i >= 3 else 0
+                b = prev[i]
+                c = prev[i - 3] if i >= 3 else 0
+                if f == 3:
+                    pred = (a + b) // 2
+                else:
+                    p = a + b - c
+                    pa, pb, pc = abs(p - a), abs(p - b), abs(p - c)
+                    pred = a if pa <= pb and pa <= pc else (b if pb <= pc else c)
+                row[i] = (line[i] + pred) % 256
+        out[y] = row
+    return out.reshape(h, w, 3)
+
+
+def srgb8(linear):
+    c = np.clip(np.asarray(linear, dtype=np.float64), 0.0, 1.0)
+    s = np.where(c <= 0.0031308, 12.92 * c, 1.055 * c ** (1 / 2.4) - 0.055)
+    return np.floor(s * 255 + 0.5).astype(np.int32)
+
+
+# -- the scene: a clump of hair standing on a plane, seen from above at an angle --
+
+def _look_at(eye, target):
+    view = Gf.Matrix4d().SetLookAt(Gf.Vec3d(*eye), Gf.Vec3d(*target), Gf.Vec3d(0, 1, 0))
+    return view.GetInverse()
+
+
+def write_scene(path, camera=True, frames=(1, 2)):
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    stage.SetStartTimeCode(frames[0])
+    stage.SetEndTimeCode(frames[-1])
+    world = UsdGeom.Xform.Define(stage, "/World")
+    stage.SetDefaultPrim(world.GetPrim())
+    n = 41  # plane grid, 24 x 24 units
+    xs = np.linspace(-12, 12, n)
+    pts = [Gf.Vec3f(float(x), 0.0, float(z)) for z in xs for x in xs]
+    idx = []
+    for j in range(n - 1):
+        for i in range(n - 1):
+            a = j * n + i
+            idx += [a, a + n, a + n + 1, a + 1]  # counter-clockwise seen from +Y
+    plane = UsdGeom.Mesh.Define(stage, "/World/Ground")
+    plane.CreatePointsAttr(Vt.Vec3fArray(pts))
+    plane.CreateFaceVertexCountsAttr(Vt.IntArray([4] * ((n - 1) ** 2)))
+    plane.CreateFaceVertexIndicesAttr(Vt.IntArray(idx))
+    plane.CreateDisplayColorAttr(Vt.Vec3fArray([Gf.Vec3f(0.6, 0.5, 0.4)]))
+    rng = np.random.default_rng(3)
+    n_curves, n_cvs = 300, 8
+    curves = UsdGeom.BasisCurves.Define(stage, "/World/Hair")
+    curves.CreateTypeAttr(UsdGeom.Tokens.linear)
+    curves.CreateCurveVertexCountsAttr(Vt.IntArray([n_cvs] * n_curves))
+    roots = rng.uniform(-1, 1, (n_curves, 2)) * 1.2
+    for k, t in enumerate(frames):
+        cv = []
+        for r in roots:
+            for s in np.linspace(0, 1, n_cvs):
+                sway = 0.2 * k * s
+                cv.append(Gf.Vec3f(float(r[0] * (1 + 0.3 * s) + sway), float(0.05 + 4.0 * s), float(r[1] * (1 + 0.3 * s))))
+        curves.GetPointsAttr().Set(Vt.Vec3fArray(cv), t)
+    curves.CreateWidthsAttr(Vt.FloatArray([0.04]))
+    curves.SetWidthsInterpolation(UsdGeom.Tokens.constant)
+    curves.CreateDisplayColorAttr(Vt.Vec3fArray([Gf.Vec3f(0.4, 0.3, 0.2)]))
+    key = UsdLux.DistantLight.Define(stage, "/World/Key")
+    key.CreateIntensityAttr(2.0)
+    key.AddRotateXYZOp().Set(Gf.Vec3f(-60.0, 20.0, 0.0))
+    if camera:
+        cam = UsdGeom.Camera.Define(stage, "/World/Camera")
+        cam.CreateFocalLengthAttr(35.0)
+        cam.CreateHorizontalApertureAttr(36.0)
+        cam.CreateVerticalApertureAttr(20.25)
+        cam.CreateClippingRangeAttr(Gf.Vec2f(0.1, 1000.0))
+        cam.AddTransformOp().Set(_look_at((0.0, 11.0, 15.0), (0.0, 1.5, 0.0)))
+    stage.GetRootLayer().Save()
+    return path
+
+
+@pytest.fixture(scope="module")
+def clump(tmp_path_factory):
+    return write_scene(tmp_path_factory.mktemp("clump") / "clump.usda")
+
+
+@pytest.fixture(scope="module")
+def baked(clump, tmp_path_factory):
+    d = tmp_path_factory.mktemp("clump_out")
+    out, rep, proc = bake_cli(clump, d, "--frames", "1", "--preview", d / "p.png", "--preview-width", PANEL_W)
+    return out, rep, read_png(d / "p.png"), proc
+
+
+def _clip_from_world(src, time, resolution):
+    from hairgi import usd_io  # the projection the bake itself uses
+
+    cam = usd_io.read_camera(src.GetPrimAtPath("/World/Camera"), Usd.TimeCode(time), resolution)
+    return np.asarray(cam["clip_from_world"], dtype=np.float64).reshape(4, 4)
+
+
+def _project(points, m, w, h):
+    p = np.c_[np.asarray(points, dtype=np.float64), np.ones(len(points))] @ m  # USD: row vectors
+    ndc = p[:, :3] / p[:, 3:4]
+    return (ndc[:, 0] * 0.5 + 0.5) * w, (0.5 - ndc[:, 1] * 0.5) * h
+
+
+def test_preview_is_written_and_decodes(baked):
+    out, rep, img, proc = baked
+    assert out.exists()
+    # The scene has a light: two panels, ao | indirect, at the camera's aspect (1920 x 1080 default).
+    assert img.shape == (PANEL_W * 9 // 16, 2 * PANEL_W, 3)
+    assert "hairgi: preview" in proc.stdout
+    (entry,) = rep["preview"]
+    assert entry["camera"] == "/World/Camera" and entry["width"] == PANEL_W and entry["time"] == 1.0
+    (stage,) = [s for s in rep["frame_reports"][0]["stages"] if s["stage"] == "preview"]
+    assert stage["n_out"] == int((img[:, :PANEL_W] != BACKGROUND).any(axis=2).sum())
+    # The AO panel is grey, the background slate; the indirect panel has colour.
+    ao_panel = img[:, :PANEL_W]
+    fg = (ao_panel != BACKGROUND).any(axis=2)
+    assert fg.mean() > 0.2
+    assert (ao_panel[fg][:, 0] == ao_panel[fg][:, 2]).all()
+    ind = img[:, PANEL_W:][fg]
+    assert (ind[:, 0] != ind[:, 2]).mean() > 0.5
+
+
+def test_hair_pixels_show_the_hair_ao_of_the_layer(baked, clump):
+    out, rep, img, _ = baked
+    h, w = img.shape[0], PANEL_W
+    stage = Usd.Stage.Open(str(out))
+    prim = stage.GetPrimAtPath("/HairGI/World/Hair")
+    p = np.asarray(UsdGeom.Points(prim).GetPointsAttr().Get(1.0))
+    ao = np.asarray(prim.GetAttribute("primvars:ao").Get(1.0))
+    assert len(p) > 200 and ao.max() > ao.min()
+    x, y = _project(p, _clip_from_world(Usd.Stage.Open(str(clump)), 1.0, (1920, 1080)), w, h)
+    inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+    assert inside.mean() > 0.99  # the clump is in view
+    px = img[y[inside].astype(int), x[inside].astype(int)]
+    # Where a hair point projects, the pixel is not background and shows 1 - ao of that
+    # point or of another hair point in front of it (a point's own grey within 1 level).
+    assert (px != BACKGROUND).any(axis=1).all()
+    expected = srgb8(1.0 - ao[inside])
+    own = np.abs(px[:, 0] - expected) <= 1
+    assert own.mean() > 0.5, own.mean()
+    hair_greys = set(srgb8(1.0 - ao).tolist())
+    shown = np.array([any(abs(int(g) - e) <= 1 for e in hair_greys) for g in px[:, 0]])
+    assert shown.mean() > 0.95, shown.mean()
+
+
+def test_plane_is_darker_where_the_clump_occludes_it(baked, clump):
+    out, rep, img, _ = baked
+    h, w = img.shape[0], PANEL_W
+    stage = Usd.Stage.Open(str(out))
+    ground = stage.GetPrimAtPath("/World/Ground")
+    verts = np.asarray(UsdGeom.Mesh(ground).GetPointsAttr().Get(1.0))
+    ao = np.asarray(ground.GetAttribute("primvars:ao").Get(1.0))
+    x, y = _project(verts, _clip_from_world(Usd.Stage.Open(str(clump)), 1.0, (1920, 1080)), w, h)
+    r = np.hypot(verts[:, 0], verts[:, 2])
+    ok = (x >= 1) & (x < w - 1) & (y >= 1) & (y < h - 1)
+    # Pixel under the vertex, where the hair does not cover it: the plane's interpolated AO.
+    xi, yi = np.floor(x).astype(int), np.floor(y).astype(int)
+    grey = np.where(ok, img[np.clip(yi, 0, h - 1), np.clip(xi, 0, w - 1), 0], -1)
+    near = ok & (r > 1.9) & (r < 2.6)
+    far = ok & (r > 7.0)
+    # The layer says so...
+    assert ao[near].mean() > ao[far].mean() + 0.05, (ao[near].mean(), ao[far].mean())
+    # ...and so does the picture.
+    plane_near = near & (np.abs(grey - srgb8(1.0 - ao)) <= 8)
+    plane_far = far & (np.abs(grey - srgb8(1.0 - ao)) <= 8)
+    assert plane_near.sum() > 0.5 * near.sum() and plane_far.sum() > 0.8 * far.sum()
+    assert grey[plane_near].mean() < grey[plane_far].mean() - 10, (grey[plane_near].mean(), grey[plane_far].mean())
+
+
+def test_preview_is_deterministic_and_per_frame_with_a_pattern(clump, tmp_path):
+    a = tmp_path / "a"
+    b = tmp_path / "b"
+    a.mkdir(), b.mkdir()
+    bake_cli(clump, a, "--threads", "1", "--preview", a / "p.####.png", "--preview-width", "160")
+    _, rep, _ = bake_cli(clump, b, "--threads", "2", "--preview", b / "p.####.png", "--preview-width", "160")
+    assert sorted(f.name for f in a.glob("*.png")) == ["p.0001.png", "p.0002.png"]
+    for name in ("p.0001.png", "p.0002.png"):
+        assert (a / name).read_bytes() == (b / name).read_bytes()
+    # The hair sways between the frames: the pictures differ; one indirect scale for both.
+    assert (a / "p.0001.png").read_bytes() != (a / "p.0002.png").read_bytes()
+    scales = {e["indirect_scale"] for e in rep["preview"]}
+    assert len(scales) == 1 and scales.pop() > 0
+    # Without a pattern: the first frame only.
+    c = tmp_path / "c"
+    c.mkdir()
+    bake_cli(clump, c, "--preview", c / "one.png", "--preview-width", "160")
+    assert [f.name for f in c.glob("*.png")] == ["one.png"]
+    assert read_png(c / "one.png").tolist() == read_png(a / "p.0001.png").tolist()
+
+
+def test_without_a_camera_the_hair_is_framed_from_the_front(tmp_path):
+    src = write_scene(tmp_path / "nocam.usda", camera=False, frames=(1,))
+    _, rep, _ = bake_cli(src, tmp_path, "--preview", tmp_path / "p.png", "--preview-width", "200",
+                         "--resolution", "400x300")
+    img = read_png(tmp_path / "p.png")
+    assert img.shape == (150, 400, 3)
+    assert rep["preview"][0]["camera"].startswith("(fallback")
+    fg = (img[:, :200] != BACKGROUND).any(axis=2)
+    # The hair box fills the frame (with its margin): the clump is in the middle, wide.
+    cols = np.nonzero(fg[75])[0]
+    assert fg[75, 100] and cols.size > 0
+    assert (fg.mean(axis=0) > 0).sum() > 150  # the plane under it spans the width
+
+
+def test_exr_preview_has_the_layers(clump, tmp_path):
+    _, rep, _ = bake_cli(clump, tmp_path, "--frames", "1", "--preview", tmp_path / "p.exr", "--preview-width", "64")
+    data = (tmp_path / "p.exr").read_bytes()
+    assert struct.unpack("<I", data[:4])[0] == 20000630  # OpenEXR magic
+    header = data[8:4096]
+    for name in (b"ao\0", b"indirect.R\0", b"indirect.G\0", b"indirect.B\0", b"R\0", b"A\0", b"Z\0", b"hair\0"):
+        assert name in header, name
+    assert rep["preview"][0]["indirect_scale"] is None
+
+
+@pytest.mark.parametrize("args, message", [
+    (("--preview", "{d}/p.jpg"), "must end in .png or .exr"),
+    (("--preview", "{d}/missing/p.png"), "does not exist"),
+    (("--preview", "{d}/p.png", "--no-gi"), "stages.gi"),
+    (("--preview", "{d}/p.png", "--preview-width", "0"), "--preview-width"),
+])
+def test_bad_preview_arguments_exit_2_before_any_work(clump, tmp_path, args, message):
+    args = [a.format(d=tmp_path) for a in args]
+    proc = run_cli("bake", clump, "--out", tmp_path / "o.usda", "--report", tmp_path / "r.json", "--no-progress", *args,
+                   check=2)
+    assert message in proc.stderr and "--preview" in proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == []

@@ -160,6 +160,13 @@ def test_preview_is_written_and_decodes(baked):
     (entry,) = rep["preview"]
     assert entry["camera"] == "/World/Camera" and entry["width"] == PANEL_W and entry["time"] == 1.0
     (stage,) = [s for s in rep["frame_reports"][0]["stages"] if s["stage"] == "preview"]
+    # The report, with its preview entries, passes the report schema; the schema does check them.
+    from test_report_schema import REPORT, _errors
+
+    assert _errors(REPORT, rep) == []
+    broken = json.loads(json.dumps(rep))
+    del broken["preview"][0]["path"]
+    assert any("path" in e for e in _errors(REPORT, broken))
     assert stage["n_out"] == int((img[:, :PANEL_W] != BACKGROUND).any(axis=2).sum())
     # The AO panel is grey, the background slate; the indirect panel has colour.
     ao_panel = img[:, :PANEL_W]

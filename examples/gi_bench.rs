@@ -9,36 +9,16 @@
 
 use glam::{Mat3, Vec3};
 use hairgi::gi::{direct_lighting, gi, GiMode, GiParams, Receivers, Surfels};
+// SplitMix64: a deterministic scene whatever the platform.
+use hairgi::rng::SplitMix64 as Rng;
 use hairgi::types::{Light, LightKind, NoProgress, Progress};
 use std::time::Instant;
-
-/// SplitMix64: a deterministic scene whatever the platform.
-struct Rng(u64);
-impl Rng {
-    fn f(&mut self) -> f32 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^= z >> 31;
-        (z >> 40) as f32 / (1u64 << 24) as f32
-    }
-    fn unit(&mut self) -> Vec3 {
-        loop {
-            let v = Vec3::new(self.f(), self.f(), self.f()) * 2.0 - Vec3::ONE;
-            let l = v.length_squared();
-            if l > 1e-4 && l <= 1.0 {
-                return v / l.sqrt();
-            }
-        }
-    }
-}
 
 /// 20% of the surfels tile a 20 × 20 ground plane; the rest are strands of 40
 /// two-sided discs (width 0.01, step 0.02), 50 strands per clump, clumps
 /// rooted on a unit half-sphere "head" 1 above the ground and falling down.
 fn scene(n_surfels: usize) -> Surfels {
-    let mut rng = Rng(2010);
+    let mut rng = Rng::new(2010);
     let mut s = Surfels::default();
     let n_plane = n_surfels / 5;
     let k = (n_plane as f32).sqrt().floor() as usize;
@@ -56,19 +36,19 @@ fn scene(n_surfels: usize) -> Surfels {
     let mut clump_dir = Vec3::ZERO;
     for i in 0..n_strands {
         if i % 50 == 0 {
-            let mut d = rng.unit();
+            let mut d = rng.unit_vector();
             d.z = d.z.abs();
             clump_root = head + d;
             clump_dir = (d + Vec3::new(0.0, 0.0, -1.5)).normalize();
         }
-        let mut p = clump_root + rng.unit() * 0.06;
+        let mut p = clump_root + rng.unit_vector() * 0.06;
         let mut dir = clump_dir;
         let mut axis = clump_root;
         for _ in 0..per_strand {
             let out = (p - axis) - clump_dir * (p - axis).dot(clump_dir);
             let n = out.try_normalize().unwrap_or_else(|| clump_dir.any_orthonormal_vector());
             s.push(p, n, 0.01 * 0.02, Vec3::new(0.55, 0.35, 0.15), true);
-            dir = (dir + rng.unit() * 0.05).normalize();
+            dir = (dir + rng.unit_vector() * 0.05).normalize();
             p += dir * 0.02;
             axis += clump_dir * 0.02;
         }
@@ -119,9 +99,9 @@ fn main() {
         r.p.push(s.p[i]);
         r.n.push(s.n[i]);
     }
-    let mut rng = Rng(7);
+    let mut rng = Rng::new(7);
     while r.p.len() < n_receivers {
-        r.p.push(Vec3::new(rng.f() * 8.0 - 4.0, rng.f() * 8.0 - 4.0, 0.0));
+        r.p.push(Vec3::new(rng.next_f32() * 8.0 - 4.0, rng.next_f32() * 8.0 - 4.0, 0.0));
         r.n.push(Vec3::Z);
     }
 

@@ -59,6 +59,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::curves::CurveSet;
+use crate::rng::{splitmix64, unit_f64};
 use crate::types::{Camera, HairPoints, Warning};
 
 /// Chords per curve segment when measuring screen length in [`plan`].
@@ -164,14 +165,6 @@ impl BakeParams {
     }
 }
 
-/// splitmix64's finaliser: a bijective 64-bit mix.
-fn splitmix64(mut x: u64) -> u64 {
-    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    x ^ (x >> 31)
-}
-
 /// 64-bit FNV-1a of a byte string.
 fn fnv1a64(bytes: &[u8]) -> u64 {
     bytes.iter().fold(0xCBF2_9CE4_8422_2325, |h, &b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01B3))
@@ -186,14 +179,9 @@ pub fn selection_hash(seed: u64, prim: &str, identity: u64) -> u64 {
     splitmix64(h ^ identity)
 }
 
-/// The selection hash mapped to [0, 1) (top 53 bits).
+/// The selection hash mapped to [0, 1) (top 53 bits, [`unit_f64`]).
 pub fn selection_value(seed: u64, prim: &str, identity: u64) -> f64 {
-    unit_interval(selection_hash(seed, prim, identity))
-}
-
-/// A 64-bit hash to [0, 1) through its top 53 bits (exact in f64).
-fn unit_interval(h: u64) -> f64 {
-    (h >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+    unit_f64(selection_hash(seed, prim, identity))
 }
 
 /// One chosen curve and where its points go.
@@ -478,7 +466,7 @@ pub fn plan(sets: &[CurveSet], camera: Option<&Camera>, params: &BakeParams) -> 
             let mut best: Option<(u64, usize)> = None;
             for i in (0..set.n_curves()).filter(|&i| set.is_valid(i)) {
                 let h = selection_hash(params.seed, name, set.identity(i));
-                if unit_interval(h) < fraction {
+                if unit_f64(h) < fraction {
                     chosen.push(i);
                 }
                 if best.map_or(true, |(bh, _)| h < bh) {
@@ -949,6 +937,18 @@ mod tests {
         let bad = prim("/bad", CurveType::Cubic, CurveBasis::Bezier, vec![3], vec![Vec3::ZERO; 3]);
         let plan = super::plan(&sets(vec![bad]), None, &params);
         assert!(plan.prims[0].curves.is_empty() && plan.prims[0].forced.is_none());
+    }
+
+    // The curve choice is part of the output contract: these values, computed
+    // independently from the published splitmix64 and FNV-1a definitions,
+    // must never change.
+    #[test]
+    fn selection_hash_values_are_pinned() {
+        assert_eq!(selection_hash(0, "/few", 0), 12_523_197_162_883_609_277);
+        assert_eq!(selection_hash(0, "/few", 4), 14_764_154_363_661_028_516);
+        assert_eq!(selection_hash(7, "/World/Hair", 123_456_789), 7_270_774_304_454_408_178);
+        assert_eq!(selection_hash(u64::MAX, "", 1 << 63), 11_040_685_275_189_672_761);
+        assert_eq!(selection_value(0, "/few", 0), (12_523_197_162_883_609_277u64 >> 11) as f64 / (1u64 << 53) as f64);
     }
 
     #[test]

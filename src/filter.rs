@@ -1042,20 +1042,21 @@ fn splitmix64(x: u64) -> u64 {
 
 /// Synthetic clouds for tests, benchmarks and parameter sweeps.
 pub mod synthetic {
-    use super::splitmix64;
+    use crate::rng::{splitmix64, SplitMix64};
     use crate::types::HairPoints;
     use glam::Vec3;
 
-    /// A seeded stream of uniform numbers in [0, 1).
-    pub struct Rng(u64);
+    /// A seeded stream of uniform numbers in [0, 1): SplitMix64 with
+    /// increment 1 from the hashed seed (the values `splitmix64(splitmix64(seed) + k)`,
+    /// k = 1, 2, …).
+    pub struct Rng(SplitMix64);
 
     impl Rng {
         pub fn new(seed: u64) -> Self {
-            Self(splitmix64(seed))
+            Self(SplitMix64::with_gamma(splitmix64(seed).wrapping_add(1), 1))
         }
         pub fn next_f32(&mut self) -> f32 {
-            self.0 = self.0.wrapping_add(1);
-            (splitmix64(self.0) >> 40) as f32 / (1u64 << 24) as f32
+            self.0.next_f32()
         }
         /// Uniform in the unit ball.
         pub fn in_ball(&mut self) -> Vec3 {
@@ -1065,6 +1066,18 @@ pub mod synthetic {
                     return v;
                 }
             }
+        }
+    }
+
+    #[cfg(test)]
+    mod tests {
+        // The synthetic clouds of the tests and of `docs/filter.md` depend on
+        // these values (computed independently from the splitmix64 definition).
+        #[test]
+        fn the_stream_is_pinned() {
+            let mut r = super::Rng::new(1);
+            let v: Vec<u32> = (0..3).map(|_| (r.next_f32() * (1u32 << 24) as f32) as u32).collect();
+            assert_eq!(v, [8_836_861, 12_376_539, 11_617_309]);
         }
     }
 

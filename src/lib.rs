@@ -20,7 +20,8 @@
 //!
 //! Supporting modules: [`mesh`] (triangulation), [`bvh`] (triangle distance and
 //! ray queries), [`spatial`] (the kd-tree over points), [`report`] (per-stage
-//! timings and counts, serialised with serde_json).
+//! timings and counts, serialised with serde_json), [`rng`] (the SplitMix64
+//! hash and seeded stream).
 
 pub mod bake;
 pub mod bvh;
@@ -33,5 +34,6 @@ pub mod mesh;
 pub mod normals;
 pub mod pipeline;
 pub mod report;
+pub mod rng;
 pub mod spatial;
 pub mod types;

@@ -1,31 +1,11 @@
 //! Closed-form scenes, approx against exact, determinism.
 
 use super::*;
+use crate::rng::SplitMix64 as Rng;
 use crate::types::{EnvMap, LightKind, NoProgress};
 use glam::Mat3;
 use std::f32::consts::PI;
 
-/// A deterministic generator for test scenes (SplitMix64).
-struct Rng(u64);
-impl Rng {
-    fn next_f32(&mut self) -> f32 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^= z >> 31;
-        (z >> 40) as f32 / (1u64 << 24) as f32
-    }
-    fn unit(&mut self) -> Vec3 {
-        loop {
-            let v = Vec3::new(self.next_f32(), self.next_f32(), self.next_f32()) * 2.0 - Vec3::ONE;
-            let l = v.length_squared();
-            if l > 1e-4 && l <= 1.0 {
-                return v / l.sqrt();
-            }
-        }
-    }
-}
 
 /// A square grid of one-sided discs in the plane z = `z`, normal `n`, `k × k`
 /// discs of spacing `h` centred on the z axis; disc area `overlap · h²`.
@@ -160,18 +140,18 @@ fn receiver_is_not_occluded_by_its_own_surfel() {
 /// A clumpy hair-like cloud: strands of two-sided discs in a few clumps over a
 /// one-sided ground plane.
 fn clumpy_cloud(n_strands: usize, per_strand: usize, seed: u64) -> Surfels {
-    let mut rng = Rng(seed);
+    let mut rng = Rng::new(seed);
     let mut s = plane(0.0, 0.25, 24, Vec3::Z, 1.6, Vec3::splat(0.5));
     let clumps: Vec<Vec3> = (0..6).map(|_| Vec3::new(rng.next_f32() * 4.0 - 2.0, rng.next_f32() * 4.0 - 2.0, 0.3)).collect();
     for i in 0..n_strands {
         let c = clumps[i % clumps.len()];
         let mut p = c + Vec3::new(rng.next_f32() - 0.5, rng.next_f32() - 0.5, rng.next_f32() * 0.2) * 0.6;
-        let mut dir = (Vec3::Z + rng.unit() * 0.3).normalize();
+        let mut dir = (Vec3::Z + rng.unit_vector() * 0.3).normalize();
         for _ in 0..per_strand {
             let n = (p - c - Vec3::Z * (p.z - c.z)).normalize_or_zero();
             let n = if n == Vec3::ZERO { Vec3::X } else { n };
             s.push(p, n, 0.0025, Vec3::new(0.6, 0.4, 0.2), true);
-            dir = (dir + rng.unit() * 0.15).normalize();
+            dir = (dir + rng.unit_vector() * 0.15).normalize();
             p += dir * 0.04;
         }
     }
@@ -182,7 +162,7 @@ fn clumpy_cloud(n_strands: usize, per_strand: usize, seed: u64) -> Surfels {
 fn approx_tracks_exact_on_a_clumpy_cloud() {
     let s = clumpy_cloud(400, 25, 7);
     // 2000 receivers: hair points (with their normals) and ground points.
-    let mut rng = Rng(11);
+    let mut rng = Rng::new(11);
     let mut r = Receivers::default();
     for k in 0..1500 {
         let i = 576 + (k * 6) % (s.len() - 576);
@@ -380,12 +360,12 @@ fn deterministic_across_thread_counts() {
 
 #[test]
 fn ao_in_unit_interval_and_finite() {
-    let mut rng = Rng(99);
+    let mut rng = Rng::new(99);
     for trial in 0..4 {
         let mut s = Surfels::default();
         for _ in 0..3000 {
             let p = Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()) * 2.0;
-            s.push(p, rng.unit(), 0.003 + 0.01 * rng.next_f32(), Vec3::ONE, rng.next_f32() < 0.5);
+            s.push(p, rng.unit_vector(), 0.003 + 0.01 * rng.next_f32(), Vec3::ONE, rng.next_f32() < 0.5);
         }
         // Some degenerate surfels: zero area, coincident points.
         s.push(Vec3::ONE, Vec3::Z, 0.0, Vec3::ONE, true);
@@ -393,7 +373,7 @@ fn ao_in_unit_interval_and_finite() {
             s.push(Vec3::splat(0.5), Vec3::X, 0.01, Vec3::ONE, true);
         }
         s.radiosity.iter_mut().for_each(|r| *r = Vec3::splat(0.5));
-        let r = Receivers { p: (0..300).map(|_| Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()) * 2.4 - Vec3::splat(0.2)).collect(), n: (0..300).map(|i| if i % 7 == 0 { Vec3::ZERO } else { rng.unit() }).collect() };
+        let r = Receivers { p: (0..300).map(|_| Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()) * 2.4 - Vec3::splat(0.2)).collect(), n: (0..300).map(|i| if i % 7 == 0 { Vec3::ZERO } else { rng.unit_vector() }).collect() };
         let params = GiParams { clamp: trial % 2 == 0, sort_bleeding: trial < 2, mode: if trial == 3 { GiMode::Exact } else { GiMode::Approx }, ..GiParams::default() };
         let light = [Light { name: "/Sun".into(), kind: LightKind::Distant { direction: -Vec3::Z, angle_deg: 0.0 }, color: Vec3::ONE }];
         let out = gi(&s, &r, &light, &params, &NoProgress);

@@ -28,6 +28,11 @@ use proptest::prelude::*;
 // ---------------------------------------------------------------------------
 // Helpers
 
+/// `n` cases, or `PROPTEST_CASES` when set (for longer hunts).
+fn cases(n: u32) -> ProptestConfig {
+    ProptestConfig::with_cases(std::env::var("PROPTEST_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(n))
+}
+
 /// Runs `f` on a fresh pool of `n` rayon threads.
 fn on_threads<T: Send>(n: usize, f: impl FnOnce() -> T + Send) -> T {
     rayon::ThreadPoolBuilder::new().num_threads(n).build().unwrap().install(f)
@@ -313,7 +318,25 @@ fn gi_params(scale: f32) -> impl Strategy<Value = GiParams> {
 // ---------------------------------------------------------------------------
 // Normals
 
+/// An f32 that is often one of the edge cases.
+fn special() -> impl Strategy<Value = f32> {
+    prop_oneof![
+        Just(f32::NAN),
+        Just(f32::INFINITY),
+        Just(f32::NEG_INFINITY),
+        Just(f32::MAX),
+        Just(-f32::MAX),
+        Just(f32::MIN_POSITIVE),
+        Just(1e-45f32),
+        Just(0.0f32),
+        Just(-0.0f32),
+        -1.0f32..=1.0,
+    ]
+}
+
 proptest! {
+    #![proptest_config(cases(256))]
+
     /// Any field value, NaN, infinite, subnormal or huge, gives a unit normal:
     /// its direction, or DEGENERATE_NORMAL (counted) when it has none.
     #[test]
@@ -321,6 +344,7 @@ proptest! {
         prop_oneof![
             (any::<u32>(), any::<u32>(), any::<u32>()).prop_map(|(x, y, z)| Vec3::new(f32::from_bits(x), f32::from_bits(y), f32::from_bits(z))),
             (v3(-1.0..=1.0), -40i32..=38).prop_map(|(v, e)| v * 10f32.powi(e)),
+            (special(), special(), special()).prop_map(|(x, y, z)| Vec3::new(x, y, z)),
         ],
         0..64,
     )) {
@@ -346,7 +370,7 @@ proptest! {
 // Filter and normals
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(64))]
+    #![proptest_config(cases(64))]
 
     /// The filter on any cloud: kept rows in order with consistent columns,
     /// a finite field of length <= 1, unit normals, the area accounted for,
@@ -405,6 +429,8 @@ proptest! {
 // Fade
 
 proptest! {
+    #![proptest_config(cases(256))]
+
     /// The falloff of any x, NaN and infinities included, is in [0, 1], and
     /// it never decreases.
     #[test]
@@ -423,7 +449,7 @@ proptest! {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(64))]
+    #![proptest_config(cases(64))]
 
     /// Fade near any mesh: weights in (min_weight, 1] on the kept rows,
     /// counts that add up, and the same bits on 1 and 2 threads.
@@ -543,7 +569,7 @@ fn run_gi(scene: &GiScene, threads: usize) -> GiRun {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(32))]
+    #![proptest_config(cases(32))]
 
     /// Direct light and GI on any surfels: radiosity, colour bleeding and
     /// environment finite and >= 0, AO in [0, 1], bent normals unit (or the
@@ -667,22 +693,33 @@ fn pipeline_case() -> impl Strategy<Value = PipelineCase> {
                 lights(scale),
                 0.2f32..=1.0,
                 0.01f32..=0.1,
+                prop::option::of((v3(-4.0..=4.0), 10.0f32..=120.0, 1.0f32..=20.0)),
             )
         })
-        .prop_map(|(scale, mut hair, mesh, lights, curve_fraction, spacing)| {
+        .prop_map(|(scale, mut hair, mesh, lights, curve_fraction, spacing, camera)| {
             for (i, h) in hair.iter_mut().enumerate() {
                 h.name = format!("/Hair{i}");
             }
             let mut params = Params::default();
             params.bake = BakeParams { curve_fraction, spacing: Some(spacing * scale), ..Default::default() };
             params.gi.resolution = 6;
-            let frame = Frame { time: 1.0, origin: glam::DVec3::ZERO, hair, meshes: mesh.into_iter().collect(), camera: None, lights };
+            // A perspective camera anywhere, the hair's centre in view or not
+            // (possibly from inside the hair: curves cross the near plane).
+            let camera = camera.map(|(eye, fov_deg, pixels_per_point)| {
+                params.bake.pixels_per_point = pixels_per_point;
+                let eye = eye * scale;
+                let up = if eye.cross(Vec3::Y).length_squared() > 1e-6 * scale * scale { Vec3::Y } else { Vec3::X };
+                let view = glam::Mat4::look_at_rh(eye, Vec3::ZERO, up);
+                let projection = glam::Mat4::perspective_rh_gl(fov_deg.to_radians(), 16.0 / 9.0, 1e-3 * scale, 1e3 * scale);
+                hairgi::types::Camera { name: "/Cam".into(), clip_from_local: projection * view, resolution: [320, 180] }
+            });
+            let frame = Frame { time: 1.0, origin: glam::DVec3::ZERO, hair, meshes: mesh.into_iter().collect(), camera, lights };
             PipelineCase { frame, params }
         })
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(24))]
+    #![proptest_config(cases(24))]
 
     /// plan + run_frame on any curves: unit normals on every row, fade in
     /// [0, 1], AO in [0, 1], colour bleeding finite and >= 0 (hair and mesh

@@ -9,7 +9,7 @@
 //! environment finite and >= 0; and the same bits on 1 and 2 rayon threads.
 //!
 //! Case counts are kept small (GI ones especially) so that the file runs in
-//! well under a minute in `--release`; `PROPTEST_CASES` raises them all.
+//! well under a minute in `--release`; `PROPTEST_CASES=n` runs n cases of each.
 
 use glam::{Mat3, Vec3};
 use hairgi::bake::BakeParams;

@@ -21,7 +21,8 @@
 //! Supporting modules: [`mesh`] (triangulation), [`bvh`] (triangle distance and
 //! ray queries), [`spatial`] (the kd-tree over points), [`report`] (per-stage
 //! timings and counts, serialised with serde_json), [`preview`] (an image of
-//! the result from the scene camera).
+//! the result from the scene camera), [`rng`] (the SplitMix64 hash and seeded
+//! stream).
 
 pub mod bake;
 pub mod bvh;
@@ -35,5 +36,6 @@ pub mod normals;
 pub mod pipeline;
 pub mod preview;
 pub mod report;
+pub mod rng;
 pub mod spatial;
 pub mod types;

@@ -46,19 +46,10 @@ fn bits3(v: &[Vec3]) -> Vec<[u32; 3]> {
     v.iter().map(|x| x.to_array().map(f32::to_bits)).collect()
 }
 
-/// Every column of a point cloud, as bits.
-fn point_bits(p: &HairPoints) -> (Vec<[u32; 3]>, Vec<u32>, Vec<u32>, Vec<[u32; 3]>, Vec<u32>, Vec<u32>, Vec<u32>, Vec<[u32; 3]>, Vec<u32>) {
-    (
-        bits3(&p.p),
-        bits(&p.width),
-        bits(&p.area),
-        bits3(&p.color),
-        p.prim.clone(),
-        p.curve.clone(),
-        bits(&p.u),
-        bits3(&p.normal),
-        bits(&p.fade),
-    )
+/// Every column of a point cloud, as bits (vector columns flattened).
+fn point_bits(p: &HairPoints) -> Vec<Vec<u32>> {
+    let flat = |v: &[Vec3]| bits3(v).concat();
+    vec![flat(&p.p), bits(&p.width), bits(&p.area), flat(&p.color), p.prim.clone(), p.curve.clone(), bits(&p.u), flat(&p.normal), bits(&p.fade)]
 }
 
 fn is_unit(n: Vec3) -> bool {
@@ -700,9 +691,11 @@ fn pipeline_case() -> impl Strategy<Value = PipelineCase> {
             for (i, h) in hair.iter_mut().enumerate() {
                 h.name = format!("/Hair{i}");
             }
-            let mut params = Params::default();
-            params.bake = BakeParams { curve_fraction, spacing: Some(spacing * scale), ..Default::default() };
-            params.gi.resolution = 6;
+            let mut params = Params {
+                bake: BakeParams { curve_fraction, spacing: Some(spacing * scale), ..Default::default() },
+                gi: GiParams { resolution: 6, ..Default::default() },
+                ..Default::default()
+            };
             // A perspective camera anywhere, the hair's centre in view or not
             // (possibly from inside the hair: curves cross the near plane).
             let camera = camera.map(|(eye, fov_deg, pixels_per_point)| {

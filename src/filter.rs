@@ -1028,16 +1028,8 @@ impl Hasher for CellHasher {
 /// as `row_p << 32 | row_q` (splitmix64).
 #[inline]
 fn unit_hash(seed: u64, pair: u64) -> f64 {
-    let h = splitmix64(pair ^ seed.wrapping_mul(0xD1B5_4A32_D192_ED03));
+    let h = crate::rng::splitmix64(pair ^ seed.wrapping_mul(0xD1B5_4A32_D192_ED03));
     (h >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
-}
-
-#[inline]
-fn splitmix64(x: u64) -> u64 {
-    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
 }
 
 /// Synthetic clouds for tests, benchmarks and parameter sweeps.

@@ -173,3 +173,33 @@ def test_parameters_the_core_rejects_fail_the_schema(params):
     assert _errors(PARAMS, params), params
     with pytest.raises(ValueError):
         _core.Session(json.dumps(params), 1, False)
+
+
+# ------------------------------------------------------------------ bake --verify
+
+
+def test_a_report_with_verify_is_valid(fixtures_dir, tmp_path):
+    pytest.importorskip("embreex", reason="hairgi bake --verify needs embreex")
+    _, rep, _ = bake_cli(fixtures_dir / "groom_small.usda", tmp_path, "--verify", "24", "--verify-rays", "16",
+                         name="groom_small_verified.usda")
+    assert _errors(REPORT, rep) == []
+    v = rep["verify"]
+    assert {p["kind"] for p in v["prims"]} == {"hair", "mesh"} and set(v["overall"]) == {"hair", "mesh"}
+    assert all(f["n"] > 0 for p in v["prims"] for f in p["frames"])
+
+    def broken(edit):
+        r = copy.deepcopy(rep)
+        edit(r["verify"])
+        return _errors(REPORT, r)
+
+    assert broken(lambda v: v.pop("overall"))
+    assert broken(lambda v: v.update(format="hairgi.verify/2"))
+    assert broken(lambda v: v.update(rays=0))
+    assert broken(lambda v: v["prims"][0]["frames"][0].pop("rms"))
+    assert broken(lambda v: v["prims"][0]["frames"][0].update(mae=-0.1))
+    assert broken(lambda v: v["prims"][0].update(kind="curves"))
+    assert broken(lambda v: v["overall"]["hair"].pop("mae"))
+    assert broken(lambda v: v["prims"][0]["temporal"].append({"from": 1.0, "to": 2.0}))
+    assert broken(lambda v: v.update(extra=1))
+    # A frame where nothing could be compared: n 0 and the reason, no numbers.
+    assert not broken(lambda v: v["prims"][0]["frames"].append({"time": None, "n": 0, "error": "why"}))

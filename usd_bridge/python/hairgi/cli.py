@@ -46,6 +46,9 @@ def _add_bake_args(p):
     p.add_argument("--strict", action="store_true", help="fail (exit 1, write nothing) if anything in the input had to be skipped")
     p.add_argument("--params", metavar="JSON", help="core parameters as a JSON file or string (see schemas/params.schema.json); flags override it")
     p.add_argument("--no-progress", action="store_true", help="no progress display on stderr")
+    p.add_argument("--verify", type=int, metavar="N", help="after the bake, compare N random points per output prim and "
+                   "frame with Embree ground truth (as hairgi verify) and add it to the report under 'verify'")
+    p.add_argument("--verify-rays", type=int, metavar="K", help="rays per point of --verify (default: 256)")
     g = p.add_argument_group("bake")
     g.add_argument("--curve-fraction", type=float, help="fraction of curves baked, chosen by a seeded hash of their identity (default: 0.15)")
     g.add_argument("--pixels-per-point", type=float, help="screen pixels of curve length per point (default: 3)")
@@ -147,6 +150,8 @@ def _cmd_bake(args):
         progress=False if args.no_progress else None,
         strict=args.strict,
         input_path=args.input,
+        verify_samples=args.verify,
+        verify_rays=args.verify_rays,
     )
     rep = result.report
     n_points = [sum(s["n_out"] for s in f["stages"] if s["stage"] == "write") for f in rep["frame_reports"]]
@@ -155,6 +160,10 @@ def _cmd_bake(args):
     for f in rep["frame_reports"][:1]:
         for s in f.get("skipped_stages", []):
             print(f"hairgi: skipped {s['stage']}: {s['reason']}")
+    if "verify" in rep:
+        from .verify import summary_line
+
+        print(summary_line(rep["verify"]))
     if args.report:
         print(f"hairgi: report {args.report}")
     return 0

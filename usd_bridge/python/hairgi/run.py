@@ -53,6 +53,8 @@ def bake(
     progress: bool | None = None,
     strict: bool = False,
     input_path: str | None = None,
+    verify_samples: int | None = None,
+    verify_rays: int | None = None,
 ) -> BakeResult:
     """Bakes hair points with AO and colour bleeding for an open ``Usd.Stage``.
 
@@ -77,6 +79,10 @@ def bake(
         strict: raise ``StrictError`` (and write nothing) if anything in the
             input had to be skipped.
         input_path: the file the output sublayers (default: the stage's root layer).
+        verify_samples: after the bake, compare ``verify_samples`` random points
+            per output prim and frame with Embree ground truth
+            (:func:`hairgi.verify.after_bake`, ``verify_rays`` rays each) and
+            add the result to the report under ``verify``.
 
     Returns:
         A :class:`BakeResult`.
@@ -101,6 +107,8 @@ def bake(
     if width <= 0 or height <= 0:
         raise InputError(f"resolution {resolution!r}: expected two positive integers")
     params = dict(params or {})
+    if verify_samples is not None or verify_rays is not None:
+        _check_verify(verify_samples, verify_rays)
     try:
         session = _core.Session(json.dumps(params), int(threads), bool(progress))
     except ValueError as exc:
@@ -180,9 +188,30 @@ def bake(
     run_report["seconds"] = _time.perf_counter() - t_run
     if out:
         out_layer.save()
+    if verify_samples is not None:
+        from . import verify as _verify
+
+        run_report["verify"] = _verify.after_bake(
+            stage, os.path.abspath(out) if out else out_layer.layer, int(verify_samples), int(verify_rays or _verify.DEFAULT_RAYS),
+            max_distance=run_report["params"]["gi"]["max_distance"])
     if report:
         write_json_atomic(report, run_report)
     return BakeResult(out_layer.layer, run_report, os.path.abspath(out) if out else None)
+
+
+def _check_verify(samples, rays):
+    """Before any work: ``verify_samples`` / ``verify_rays`` usable and embreex importable."""
+    if samples is None:
+        raise InputError("--verify-rays: needs --verify N")
+    for name, value in (("--verify", samples), ("--verify-rays", rays)):
+        if value is not None and (not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value <= 0):
+            raise InputError(f"{name} {value!r}: expected a positive integer")
+    from . import verify as _verify
+
+    try:
+        _verify.check_available()
+    except ImportError as exc:
+        raise InputError(f"--verify: {exc}") from None
 
 
 def _warning_text(w):

@@ -31,7 +31,7 @@ import sys
 import time as _time
 
 import numpy as np
-from pxr import Usd, UsdGeom
+from pxr import Sdf, Usd, UsdGeom
 
 from . import groundtruth as gt
 
@@ -312,6 +312,51 @@ def format_table(result) -> str:
                      f"noise {o['noise_rms']:.4f}{extra}")
     lines.append(f"({result['seconds']:.1f} s)")
     return "\n".join(lines)
+
+
+def check_available():
+    """Raises ImportError (naming the package) when the ground truth cannot run."""
+    gt._embree()
+
+
+def for_report(result):
+    """A :func:`verify` result trimmed for the run report's ``verify`` key: per
+    prim and frame MAE, RMS, p95, bias, noise; the temporal section; overall;
+    verify's own seconds."""
+    keep = ("time", "n", "n_points", "mae", "rms", "p95", "bias", "noise_rms", "ours_mean", "truth_mean", "error")
+    prims = [{"prim": r["prim"], "kind": r["kind"], **({"source": r["source"]} if "source" in r else {}),
+              "frames": [{k: f[k] for k in keep if k in f} for f in r["frames"]], "temporal": r["temporal"]}
+             for r in result["prims"]]
+    return {"format": result["format"], "samples": result["samples"], "rays": result["rays"], "seed": result["seed"],
+            "max_distance": result["max_distance"], "prims": prims, "overall": result["overall"],
+            "seconds": result["seconds"]}
+
+
+def after_bake(input_stage, output, samples, rays=DEFAULT_RAYS, seed=0, max_distance=None):
+    """``hairgi bake --verify``: :func:`verify` on the output just baked (the
+    saved file's path, or the in-memory ``Sdf.Layer``; it sublayers the input)
+    against ``input_stage``; returns :func:`for_report` of it."""
+    if isinstance(output, str):
+        cached = Sdf.Layer.Find(output)
+        if cached:
+            cached.Reload()  # an earlier bake's layer of the same path, still open in this process
+        output_stage = Usd.Stage.Open(output)
+    else:
+        output_stage = Usd.Stage.Open(output)
+    return for_report(verify(input_stage, output_stage, samples=samples, rays=rays, seed=seed,
+                             max_distance=max_distance))
+
+
+def summary_line(section) -> str:
+    """One line: overall MAE / RMS / bias per kind, flicker ratio, seconds."""
+    parts = []
+    for kind, o in section["overall"].items():
+        text = f"{kind} MAE {o['mae']:.4f} RMS {o['rms']:.4f} bias {o['bias']:+.4f} (n {o['n']})"
+        if o.get("flicker_ratio") is not None:
+            text += f" flicker {o['flicker_ratio']:.2f}"
+        parts.append(text)
+    return (f"hairgi: verify ({section['samples']} samples, {section['rays']} rays, seed {section['seed']}): "
+            + ("; ".join(parts) or "nothing to compare") + f" ({section['seconds']:.1f} s)")
 
 
 def build_parser():

@@ -176,6 +176,9 @@ def lookup(points, queries):
 
 
 def error_stats(ours, ref, halves, ref_default_err=None):
+    """MAE, RMS, p95, bias, the MAE's standard error over points (``mae_se``), the
+    MAE against either half of the reference; with the default's per-point
+    errors, the paired difference of MAE to the default and its standard error."""
     ok = np.isfinite(ours) & np.isfinite(ref)
     if ref_default_err is not None:
         ok &= np.isfinite(ref_default_err)
@@ -183,7 +186,8 @@ def error_stats(ours, ref, halves, ref_default_err=None):
     out = {"n": int(ok.sum()), "mae": float(np.abs(e).mean()), "rms": float(np.sqrt((e * e).mean())),
            "p95": float(np.percentile(np.abs(e), 95)), "bias": float(e.mean()), "ours_mean": float(ours[ok].mean()),
            "mae_half_a": float(np.abs(ours[ok] - halves[0][ok]).mean()),
-           "mae_half_b": float(np.abs(ours[ok] - halves[1][ok]).mean())}
+           "mae_half_b": float(np.abs(ours[ok] - halves[1][ok]).mean()),
+           "mae_se": float(np.abs(e).std(ddof=1) / math.sqrt(len(e)))}
     if ref_default_err is not None:
         # Paired standard error of (this MAE - the default's MAE) over the query points.
         d = np.abs(e) - np.abs(ref_default_err[ok])
@@ -192,12 +196,16 @@ def error_stats(ours, ref, halves, ref_default_err=None):
     return out, e
 
 
+#: The error the plot, the Pareto front and the defaults' choice use.
+METRIC = "hairwide_error"
+
+
 def pareto(rows):
-    """Indices of the rows no other row beats on both CPU seconds and MAE."""
+    """Indices of the rows no other row beats on both CPU seconds and hair-wide MAE."""
     front = []
     for i, r in enumerate(rows):
-        dominated = any((o["cpu_seconds"] <= r["cpu_seconds"] and o["error"]["mae"] <= r["error"]["mae"]
-                         and (o["cpu_seconds"] < r["cpu_seconds"] or o["error"]["mae"] < r["error"]["mae"]))
+        dominated = any((o["cpu_seconds"] <= r["cpu_seconds"] and o[METRIC]["mae"] <= r[METRIC]["mae"]
+                         and (o["cpu_seconds"] < r["cpu_seconds"] or o[METRIC]["mae"] < r[METRIC]["mae"]))
                         for j, o in enumerate(rows) if j != i)
         if not dominated:
             front.append(i)
@@ -213,8 +221,9 @@ def _esc(s):
 
 def write_svg(path, rows, front, embree, title):
     W, H, L, R, T, B = 960, 640, 80, 30, 50, 70
+    embree = [{"k": e["k"], "cpu_seconds": e["cpu_seconds_hairwide"], "mae": e["mae_hairwide"]} for e in embree]
     xs = [r["cpu_seconds"] for r in rows] + [e["cpu_seconds"] for e in embree]
-    ys = [r["error"]["mae"] for r in rows] + [e["mae"] for e in embree]
+    ys = [r[METRIC]["mae"] for r in rows] + [e["mae"] for e in embree]
     x0, x1 = math.log10(min(xs) / 1.2), math.log10(max(xs) * 1.2)
     y0, y1 = 0.0, max(ys) * 1.08
 
@@ -249,7 +258,7 @@ def write_svg(path, rows, front, embree, title):
     o.append(f'<text x="{(L + W - R) / 2}" y="{H - 30}" text-anchor="middle" font-size="12">'
              f'CPU seconds for the frame (all threads, log scale)</text>')
     o.append(f'<text x="18" y="{(T + H - B) / 2}" text-anchor="middle" font-size="12" '
-             f'transform="rotate(-90 18 {(T + H - B) / 2})">AO mean absolute error vs Embree reference</text>')
+             f'transform="rotate(-90 18 {(T + H - B) / 2})">hair-wide AO mean absolute error vs Embree reference</text>')
     # Embree's K curve.
     pts = " ".join(f"{px(e['cpu_seconds']):.1f},{py(e['mae']):.1f}" for e in embree)
     o.append(f'<polyline points="{pts}" fill="none" stroke="#c33" stroke-width="1.5"/>')
@@ -258,10 +267,10 @@ def write_svg(path, rows, front, embree, title):
         o.append(f'<rect x="{X - 3:.1f}" y="{Y - 3:.1f}" width="6" height="6" fill="#c33"/>')
         o.append(f'<text x="{X + 5:.1f}" y="{Y - 5:.1f}" fill="#c33">K={e["k"]}</text>')
     # hairgi: Pareto front, points, labels.
-    pts = " ".join(f"{px(rows[i]['cpu_seconds']):.1f},{py(rows[i]['error']['mae']):.1f}" for i in front)
+    pts = " ".join(f"{px(rows[i]['cpu_seconds']):.1f},{py(rows[i][METRIC]['mae']):.1f}" for i in front)
     o.append(f'<polyline points="{pts}" fill="none" stroke="#2a6" stroke-width="2" stroke-dasharray="6,3"/>')
     for i, r in enumerate(rows):
-        X, Y = px(r["cpu_seconds"]), py(r["error"]["mae"])
+        X, Y = px(r["cpu_seconds"]), py(r[METRIC]["mae"])
         if r["name"] == "default":
             o.append(f'<circle cx="{X:.1f}" cy="{Y:.1f}" r="7" fill="none" stroke="black" stroke-width="2"/>')
             o.append(f'<circle cx="{X:.1f}" cy="{Y:.1f}" r="3" fill="black"/>')
@@ -269,19 +278,45 @@ def write_svg(path, rows, front, embree, title):
             o.append(f'<circle cx="{X:.1f}" cy="{Y:.1f}" r="3.5" fill="{"#2a6" if i in front else "#36c"}"/>')
         o.append(f'<text x="{X + 6:.1f}" y="{Y + 12:.1f}" fill="#333" font-size="9">{_esc(r["name"])}</text>')
     # Legend.
-    lx, ly = W - R - 250, T + 10
-    o += [f'<rect x="{lx - 8}" y="{ly - 12}" width="250" height="74" fill="white" stroke="#999"/>',
+    lx, ly = W - R - 270, T + 10
+    o += [f'<rect x="{lx - 8}" y="{ly - 12}" width="270" height="74" fill="white" stroke="#999"/>',
           f'<circle cx="{lx}" cy="{ly}" r="3.5" fill="#36c"/><text x="{lx + 10}" y="{ly + 4}">hairgi setting</text>',
           f'<circle cx="{lx}" cy="{ly + 16}" r="7" fill="none" stroke="black" stroke-width="2"/>'
           f'<text x="{lx + 10}" y="{ly + 20}">hairgi defaults</text>',
           f'<line x1="{lx - 6}" y1="{ly + 32}" x2="{lx + 6}" y2="{ly + 32}" stroke="#2a6" stroke-width="2" '
           f'stroke-dasharray="6,3"/><text x="{lx + 10}" y="{ly + 36}">Pareto front of the hairgi settings</text>',
           f'<rect x="{lx - 3}" y="{ly + 45}" width="6" height="6" fill="#c33"/>'
-          f'<text x="{lx + 10}" y="{ly + 52}">Embree AO, K rays per point</text>']
+          f'<text x="{lx + 10}" y="{ly + 52}">Embree AO at the default bake points, K rays</text>']
     o.append("</svg>")
     tmp = f"{path}.tmp-{os.getpid()}"
     Path(tmp).write_text("\n".join(o) + "\n")
     os.replace(tmp, path)
+
+
+def markdown_table(res):
+    """The settings as a markdown table (docs/error-vs-time.md)."""
+    head = ("| setting | hair points | hair-wide MAE (Δ to default ± SE) | own-point MAE ± SE | own-point bias | CPU s | wall s | bake "
+            "| filter+normals | fade | gi | Embree K at equal hair-wide MAE (CPU s) | Embree K at equal own-point MAE (CPU s) "
+            "| Pareto |")
+    out = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in res["settings"]:
+        if "failed" in r:
+            out.append(f"| {r['name']} | failed: {r['failed']} |" + " |" * (head.count("|") - 3))
+            continue
+        st, e, hw = r["stage_seconds"], r["error"], r[METRIC]
+
+        def keq(k, c):
+            return "—" if k is None else f"{k:.1f} ({c:.2f})"
+
+        delta = (f" ({hw['mae_minus_default']:+.4f} ± {hw['mae_minus_default_se']:.4f})"
+                 if "mae_minus_default" in hw else "")
+        out.append(f"| {r['name']} | {r['n_points']} | {hw['mae']:.4f}{delta} | {e['mae']:.4f} ± {e['mae_se']:.4f} | "
+                   f"{e['bias']:+.4f} | {r['cpu_seconds']:.1f} | {r['wall_seconds']:.1f} | "
+                   f"{st.get('bake', 0):.2f} | {st.get('filter', 0) + st.get('normals', 0):.2f} | {st.get('fade', 0):.2f} | "
+                   f"{st.get('gi', 0):.1f} | {keq(hw['embree_k_at_equal_error'], hw['embree_cpu_seconds_at_equal_error'])} | "
+                   f"{keq(r['embree_k_at_equal_error'], r['embree_cpu_seconds_at_equal_error'])} | "
+                   f"{'yes' if r.get('on_pareto_front') else ''} |")
+    return "\n".join(out)
 
 
 # ------------------------------------------------------------------ main
@@ -300,7 +335,11 @@ def main(argv=None):
     ap.add_argument("--svg", default=str(ROOT / "docs" / "error-vs-time.svg"))
     ap.add_argument("--reuse", action="store_true", help="reuse bakes (and their timings) already in --workdir")
     ap.add_argument("--only", nargs="*", help="run only these settings (the default always runs)")
+    ap.add_argument("--table-from", metavar="JSON", help="only print the markdown table of an earlier run's JSON")
     args = ap.parse_args(argv)
+    if args.table_from:
+        print(markdown_table(json.loads(Path(args.table_from).read_text())))
+        return 0
 
     import hairgi
     from hairgi import groundtruth as gt
@@ -386,6 +425,82 @@ def main(argv=None):
                        "trace_cpu_seconds_queries": cpu})
         print(f"  Embree K={k}: MAE {embree[-1]['mae']:.4f}, {embree[-1]['cpu_seconds']:.2f} CPU s", flush=True)
         k *= 2
+    # Hair-wide queries: fixed positions on ALL curves of the input (uniform
+    # curve, uniform u), the same for every setting. A setting's AO there is its
+    # nearest point's (same prim) and so is the normal the truth is traced
+    # about; the rays per query are fixed (stream id from its curve and u).
+    rng3 = np.random.default_rng(args.seed + 2)
+    valid = {src: [c for c, cv in enumerate(sc.hair[src][0].cvs_world) if cv is not None] for src in sorted(pts0)}
+    n_valid = sum(len(v) for v in valid.values())
+    hw = {"src": [], "ci": [], "u": [], "p": []}
+    for src, cs in valid.items():
+        h = sc.hair[src][0]
+        m = max(1, round(args.points * len(cs) / n_valid))
+        for c, u in zip(rng3.choice(cs, m), rng3.uniform(0, 1, m).astype(np.float32)):
+            pos, _ = gt.evaluate_curve(h.ctype, h.basis, h.wrap, h.cvs_world[c], [float(u)])
+            hw["src"].append(src), hw["ci"].append(int(c)), hw["u"].append(u), hw["p"].append(pos[0])
+    hw = {k: np.array(v) for k, v in hw.items()}
+    hw["u"] = hw["u"].astype(np.float32)
+    hw["ubits"] = hw["u"].view(np.uint32)
+    hw_cache = {}
+
+    def nearest(pts):
+        ao, nrm, idx = np.full(len(hw["ci"]), np.nan), np.zeros((len(hw["ci"]), 3)), np.full(len(hw["ci"]), -1)
+        for src in np.unique(hw["src"]):
+            sel = np.nonzero(hw["src"] == src)[0]
+            v = pts.get(str(src))
+            if v is None or len(v["p"]) == 0:
+                continue
+            for a in range(0, len(sel), 256):
+                m = sel[a:a + 256]
+                i = ((hw["p"][m, None, :] - v["p"][None, :, :]) ** 2).sum(axis=2).argmin(axis=1)
+                ao[m], nrm[m], idx[m] = v["ao"][i], v["n"][i], i
+        return ao, nrm, idx
+
+    def hairwide(pts):
+        ao, nrm, idx = nearest(pts)
+        h = np.full((2, len(ao)), np.nan)
+        todo_idx = []
+        for j in range(len(ao)):
+            hit = hw_cache.get((j, nrm[j].tobytes()))
+            if hit is None:
+                todo_idx.append(j)
+            else:
+                h[:, j] = hit
+        if todo_idx:
+            sub = {k: v[todo_idx] for k, v in hw.items()}
+            sub["n"] = nrm[todo_idx]
+            for side in (0, 1):
+                h[side, todo_idx] = trace(half, seeds[side], sub)
+            for j in todo_idx:
+                hw_cache[(j, nrm[j].tobytes())] = (h[0, j], h[1, j])
+        return ao, (h[0], h[1]), idx
+
+    # Embree in hairgi's place: K rays at the default's points, looked up the same way.
+    hw_def_ao, hw_def_halves, hw_def_idx = hairwide(pts0)
+    hw_def_ref = 0.5 * (hw_def_halves[0] + hw_def_halves[1])
+    for e in embree:
+        ao_k = np.full(len(hw_def_idx), np.nan)
+        n_traced_hw = 0
+        for src in np.unique(hw["src"]):
+            sel = np.nonzero(hw["src"] == src)[0]
+            v = pts0[str(src)]
+            uniq = np.unique(hw_def_idx[sel])
+            at = {"src": np.array([src] * len(uniq)), "ci": v["ci"][uniq], "u": v["u"][uniq], "p": v["p"][uniq],
+                  "n": v["n"][uniq]}
+            at["ubits"] = at["u"].view(np.uint32)
+            c0 = time.process_time()
+            a = trace(e["k"], args.seed, at)
+            e.setdefault("trace_cpu_seconds_hairwide", 0.0)
+            e["trace_cpu_seconds_hairwide"] += time.process_time() - c0
+            n_traced_hw += len(uniq)
+            ao_k[sel] = a[np.searchsorted(uniq, hw_def_idx[sel])]
+        ok = np.isfinite(ao_k) & np.isfinite(hw_def_ref)
+        e["mae_hairwide"] = float(np.abs(ao_k[ok] - hw_def_ref[ok]).mean())
+        e["cpu_seconds_hairwide"] = build_cpu + e["trace_cpu_seconds_hairwide"] * n_total / n_traced_hw
+        print(f"  Embree K={e['k']} at the default's points, looked up: hair-wide MAE {e['mae_hairwide']:.4f}, "
+              f"{e['cpu_seconds_hairwide']:.2f} CPU s", flush=True)
+
     ks = [e["k"] for e in embree]
     e_mae = [e["mae"] for e in embree]
 
@@ -436,7 +551,7 @@ def main(argv=None):
         return at["ao"], (h[0], h[1]), len(chosen) - len(todo_idx)
 
     rows = []
-    err_default = None
+    err_default = hw_err_default = None
     for name, knobs in todo:
         if name == "default":
             b = default
@@ -457,13 +572,22 @@ def main(argv=None):
         st["mae_se"] = float(np.abs(e).std(ddof=1) / math.sqrt(len(e)))
         st["n_same_as_default_queries"] = int(n_paired)
         kk, ecpu, ewall = embree_at(st["mae"])
-        row = {"name": name, "knobs": knobs, **b, "error": st, "lookup_error": lk, "exact_matches": int(exact.sum()),
+        hw_ao, hw_halves, _ = hairwide(pts)
+        hw_ref = 0.5 * (hw_halves[0] + hw_halves[1])
+        hwst, _ = error_stats(hw_ao, hw_ref, hw_halves, hw_err_default)
+        if name == "default":
+            hw_err_default = hw_ao - hw_ref
+        kk_hw = k_at_error(ks, [e["mae_hairwide"] for e in embree], hwst["mae"])
+        hwst["embree_k_at_equal_error"] = kk_hw
+        hwst["embree_cpu_seconds_at_equal_error"] = None if kk_hw is None else build_cpu + float(np.interp(
+            math.log2(kk_hw), np.log2(ks), [e["trace_cpu_seconds_hairwide"] for e in embree])) * n_total / len(np.unique(hw_def_idx))
+        row = {"name": name, "knobs": knobs, **b, "error": st, "hairwide_error": hwst, "lookup_error": lk, "exact_matches": int(exact.sum()),
                "mean_lookup_distance": float(dist[~exact].mean()) if (~exact).any() else 0.0,
                "embree_k_at_equal_error": kk, "embree_cpu_seconds_at_equal_error": ecpu,
                "embree_wall_seconds_at_equal_error": ewall}
         rows.append(row)
         print(f"  {name}: MAE {st['mae']:.4f} ± {st['mae_se']:.4f} (halves {st['mae_half_a']:.4f}/{st['mae_half_b']:.4f}, "
-              f"{n_paired} paired), lookup MAE {lk['mae']:.4f}, "
+              f"{n_paired} paired), hair-wide MAE {hwst['mae']:.4f}, lookup MAE {lk['mae']:.4f}, "
               f"{b['cpu_seconds']:.1f} CPU s, {b['wall_seconds']:.1f} wall s, {b['n_points']} points, "
               f"exact {int(exact.sum())}/{n_q}, Embree K={kk}", flush=True)
         del pts
@@ -487,6 +611,7 @@ def main(argv=None):
     write_svg(args.svg, good, front, embree,
               f"AO error vs time, example groom ({args.curves} curves, 1 frame), {n_q} points, "
               f"{2 * half}-ray reference")
+    print(markdown_table(res))
     print(f"wrote {args.json}, {args.svg} ({res['bench_wall_seconds']:.0f} s)")
     return 0
 

@@ -50,6 +50,9 @@ def _add_bake_args(p):
                    "side by side) or .exr (ao, indirect.R/G/B, R/G/B, A, Z, hair); a run of # (preview.####.png) gives one "
                    "per frame, else the first frame only")
     p.add_argument("--preview-width", type=int, default=960, metavar="PX", help="width of the preview (of each PNG panel), pixels (default: 960)")
+    p.add_argument("--verify", type=int, metavar="N", help="after the bake, compare N random points per output prim and "
+                   "frame with Embree ground truth (as hairgi verify) and add it to the report under 'verify'")
+    p.add_argument("--verify-rays", type=int, metavar="K", help="rays per point of --verify (default: 256)")
     g = p.add_argument_group("bake")
     g.add_argument("--curve-fraction", type=float, help="fraction of curves baked, chosen by a seeded hash of their identity (default: 0.15)")
     g.add_argument("--pixels-per-point", type=float, help="screen pixels of curve length per point (default: 3)")
@@ -153,6 +156,8 @@ def _cmd_bake(args):
         input_path=args.input,
         preview=args.preview,
         preview_width=args.preview_width,
+        verify_samples=args.verify,
+        verify_rays=args.verify_rays,
     )
     rep = result.report
     n_points = [sum(s["n_out"] for s in f["stages"] if s["stage"] == "write") for f in rep["frame_reports"]]
@@ -163,6 +168,10 @@ def _cmd_bake(args):
             print(f"hairgi: skipped {s['stage']}: {s['reason']}")
     for image in rep.get("preview", []):
         print(f"hairgi: preview {image['path']} ({image['width']} x {image['height']} per panel, camera {image['camera']})")
+    if "verify" in rep:
+        from .verify import summary_line
+
+        print(summary_line(rep["verify"]))
     if args.report:
         print(f"hairgi: report {args.report}")
     return 0

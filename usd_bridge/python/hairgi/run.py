@@ -56,6 +56,8 @@ def bake(
     input_path: str | None = None,
     preview: str | None = None,
     preview_width: int = 960,
+    verify_samples: int | None = None,
+    verify_rays: int | None = None,
 ) -> BakeResult:
     """Bakes hair points with AO and colour bleeding for an open ``Usd.Stage``.
 
@@ -84,6 +86,10 @@ def bake(
             a run of ``#`` in the name gives one image per frame, else the first
             frame only. Written atomically after the layer.
         preview_width: width of the preview image (of each PNG panel), pixels.
+        verify_samples: after the bake, compare ``verify_samples`` random points
+            per output prim and frame with Embree ground truth
+            (:func:`hairgi.verify.after_bake`, ``verify_rays`` rays each) and
+            add the result to the report under ``verify``.
 
     Returns:
         A :class:`BakeResult`.
@@ -109,6 +115,8 @@ def bake(
         raise InputError(f"resolution {resolution!r}: expected two positive integers")
     params = dict(params or {})
     previewer = _preview.Preview(preview, params, stage, (width, height), preview_width) if preview else None
+    if verify_samples is not None or verify_rays is not None:
+        _check_verify(verify_samples, verify_rays)
     try:
         session = _core.Session(json.dumps(params), int(threads), bool(progress))
     except ValueError as exc:
@@ -200,9 +208,30 @@ def bake(
     if previewer is not None:
         previewer.write()
         run_report["preview"] = previewer.records
+    if verify_samples is not None:
+        from . import verify as _verify
+
+        run_report["verify"] = _verify.after_bake(
+            stage, os.path.abspath(out) if out else out_layer.layer, int(verify_samples), int(verify_rays or _verify.DEFAULT_RAYS),
+            max_distance=run_report["params"]["gi"]["max_distance"])
     if report:
         write_json_atomic(report, run_report)
     return BakeResult(out_layer.layer, run_report, os.path.abspath(out) if out else None)
+
+
+def _check_verify(samples, rays):
+    """Before any work: ``verify_samples`` / ``verify_rays`` usable and embreex importable."""
+    if samples is None:
+        raise InputError("--verify-rays: needs --verify N")
+    for name, value in (("--verify", samples), ("--verify-rays", rays)):
+        if value is not None and (not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value <= 0):
+            raise InputError(f"{name} {value!r}: expected a positive integer")
+    from . import verify as _verify
+
+    try:
+        _verify.check_available()
+    except ImportError as exc:
+        raise InputError(f"--verify: {exc}") from None
 
 
 def _warning_text(w):

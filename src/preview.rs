@@ -3,9 +3,16 @@
 //! A small, single-threaded (hence deterministic) rasterizer: from a
 //! [`Camera`], it draws the meshes as z-buffered triangles with their
 //! per-vertex `ao` / `indirect` interpolated (perspective-correct), and the hair
-//! points as screen-space discs of their projected width (at least the pixel
-//! under the point), depth-tested against the meshes and one another, over a
-//! neutral background. Everything is in the frame's local space.
+//! points as discs (at least the pixel under the point), depth-tested against
+//! the meshes and one another, over a neutral background. Everything is in the
+//! frame's local space.
+//!
+//! A hair point's disc is, with [`HairLayer::area`], the disc the GI stage
+//! gives it (radius `sqrt(area / π)`) facing its [`HairLayer::normal`] (so seen
+//! as an ellipse; facing the camera where the normal is missing), together with
+//! the screen-aligned disc of its width: the union of the two, so the diameter
+//! is `max(width, 2 sqrt(area / π))` where the surfel faces the camera. Without
+//! `area`, only the screen-aligned disc of the projected width.
 //!
 //! Two encodings of the same buffers ([`Buffers`]):
 //! - [`encode_png`]: the picture for a lighter, 8-bit sRGB: the left panel is
@@ -51,6 +58,12 @@ pub struct HairLayer {
     pub ao: Vec<f32>,
     /// Indirect diffuse, linear RGB; `None` when the frame has none.
     pub indirect: Option<Vec<Vec3>>,
+    /// Area each point stands for, scene units squared: `Some` draws the GI's
+    /// disc (radius `sqrt(area / π)`) with the width disc; `None`, the width disc only.
+    pub area: Option<Vec<f32>>,
+    /// Unit normals the surfel discs face (a zero or non-finite one faces the
+    /// camera); `None`: every disc faces the camera. Used only with `area`.
+    pub normal: Option<Vec<Vec3>>,
 }
 
 /// A triangulated mesh with its per-vertex results.
@@ -109,6 +122,11 @@ impl Buffers {
     /// Pixels where something was drawn.
     pub fn covered(&self) -> usize {
         self.cover.iter().filter(|c| **c != Cover::Background).count()
+    }
+
+    /// Pixels where a hair point is in front.
+    pub fn hair_covered(&self) -> usize {
+        self.cover.iter().filter(|c| **c == Cover::Hair).count()
     }
 
     fn write(&mut self, i: usize, depth: f32, z: f32, cover: Cover, ao: f32, indirect: Vec3) {
@@ -348,33 +366,118 @@ fn pixels_per_unit(camera: &Camera, w: f32) -> f32 {
     0.5 * camera.resolution[0] as f32 * row0.length() / w
 }
 
-fn raster_disc(buf: &mut Buffers, camera: &Camera, p: Vec3, width: f32, ao: f32, indirect: Vec3, ortho: bool) {
+/// A surfel disc seen through the camera: the ellipse `centre + a U + b V`,
+/// `a² + b² <= 1` (the projection's Jacobian at the centre applied to two
+/// orthogonal radii of the disc), with the NDC depth and `Z` varying along it.
+#[derive(Clone, Copy, Debug)]
+struct ScreenEllipse {
+    u: Vec2,
+    v: Vec2,
+    /// 1 / det[U V].
+    inv_det: f32,
+    depth_uv: Vec2,
+    z_uv: Vec2,
+}
+
+impl ScreenEllipse {
+    /// `(a, b)` of a pixel offset from the centre.
+    fn coords(&self, d: Vec2) -> Vec2 {
+        Vec2::new(d.x * self.v.y - d.y * self.v.x, self.u.x * d.y - self.u.y * d.x) * self.inv_det
+    }
+
+    /// Half extents of the ellipse's bounding box, pixels.
+    fn half_extent(&self) -> Vec2 {
+        Vec2::new(self.u.x.hypot(self.v.x), self.u.y.hypot(self.v.y))
+    }
+}
+
+/// The ellipse of a disc of `radius` at `p` facing `normal`; `Some(None)` when
+/// it is seen edge-on (it covers no area), `None` when the disc crosses the
+/// near or far plane (drawn facing the camera instead).
+fn surfel_ellipse(camera: &Camera, p: Vec3, normal: Vec3, radius: f32, size: Vec2, ortho: bool) -> Option<Option<ScreenEllipse>> {
+    let (a, b) = normal.any_orthonormal_pair();
+    let project = |q: Vec3| -> Option<(Vec2, f32, f32)> {
+        let clip = camera.clip_from_local * q.extend(1.0);
+        if !in_front(clip) || !clip.is_finite() || clip.z > clip.w {
+            return None;
+        }
+        let s = to_screen(&ClipVertex { clip, ao: 0.0, indirect: Vec3::ZERO }, size);
+        Some((s.xy, s.depth, if ortho { s.depth } else { clip.w }))
+    };
+    let half = |axis: Vec3| -> Option<(Vec2, f32, f32)> {
+        let (p0, d0, z0) = project(p - axis * radius)?;
+        let (p1, d1, z1) = project(p + axis * radius)?;
+        Some(((p1 - p0) * 0.5, (d1 - d0) * 0.5, (z1 - z0) * 0.5))
+    };
+    let (u, du, zu) = half(a)?;
+    let (v, dv, zv) = half(b)?;
+    let det = u.x * v.y - u.y * v.x;
+    // Thinner than 1e-3 px² of area: edge-on.
+    if !(det.abs() > 1e-3) || !det.is_finite() {
+        return Some(None);
+    }
+    Some(Some(ScreenEllipse { u, v, inv_det: 1.0 / det, depth_uv: Vec2::new(du, dv), z_uv: Vec2::new(zu, zv) }))
+}
+
+/// One hair point's disc: see the module doc.
+#[allow(clippy::too_many_arguments)]
+fn raster_disc(buf: &mut Buffers, camera: &Camera, p: Vec3, width: f32, surfel: Option<(f32, Vec3)>, ao: f32, indirect: Vec3, ortho: bool) {
     let clip = camera.clip_from_local * p.extend(1.0);
     if !in_front(clip) || !clip.is_finite() {
         return;
     }
-    let sv = to_screen(&ClipVertex { clip, ao, indirect }, Vec2::new(buf.width as f32, buf.height as f32));
-    let radius = 0.5 * width.max(0.0) * pixels_per_unit(camera, clip.w);
-    let r = if radius.is_finite() { radius } else { 0.0 };
+    let size = Vec2::new(buf.width as f32, buf.height as f32);
+    let sv = to_screen(&ClipVertex { clip, ao, indirect }, size);
+    let ppu = pixels_per_unit(camera, clip.w);
+    let radius = 0.5 * width.max(0.0) * ppu;
+    let mut r = if radius.is_finite() { radius } else { 0.0 };
+    // The surfel: an ellipse when it has a normal, else a screen-aligned disc of its radius.
+    let mut ellipse = None;
+    if let Some((surfel_radius, normal)) = surfel {
+        if surfel_radius > 0.0 && surfel_radius.is_finite() {
+            let facing = normal.is_finite() && normal.length_squared() > 0.0;
+            match facing.then(|| surfel_ellipse(camera, p, normal.normalize(), surfel_radius, size, ortho)).flatten() {
+                Some(e) => ellipse = e,
+                None => {
+                    let s = surfel_radius * ppu;
+                    if s.is_finite() {
+                        r = r.max(s);
+                    }
+                }
+            }
+        }
+    }
     let c = sv.xy;
-    // The pixel under the centre is always covered (at least 1 px), then every pixel centre within r.
+    let mut half = Vec2::splat(r);
+    if let Some(e) = &ellipse {
+        half = half.max(e.half_extent());
+    }
+    // The pixel under the centre is always covered (at least 1 px), then every pixel centre within the discs.
     let cx = c.x.floor();
     let cy = c.y.floor();
-    let x0 = (c.x - r - 0.5).ceil().min(cx).max(0.0) as i64;
-    let y0 = (c.y - r - 0.5).ceil().min(cy).max(0.0) as i64;
-    let x1 = ((c.x + r - 0.5).floor().max(cx) as i64).min(buf.width as i64 - 1);
-    let y1 = ((c.y + r - 0.5).floor().max(cy) as i64).min(buf.height as i64 - 1);
+    let x0 = (c.x - half.x - 0.5).ceil().min(cx).max(0.0) as i64;
+    let y0 = (c.y - half.y - 0.5).ceil().min(cy).max(0.0) as i64;
+    let x1 = ((c.x + half.x - 0.5).floor().max(cx) as i64).min(buf.width as i64 - 1);
+    let y1 = ((c.y + half.y - 0.5).floor().max(cy) as i64).min(buf.height as i64 - 1);
     let z = if ortho { sv.depth } else { clip.w };
     for y in y0..=y1 {
         for x in x0..=x1 {
             let centre = Vec2::new(x as f32 + 0.5, y as f32 + 0.5);
-            let under = x as f32 == cx && y as f32 == cy;
-            if !under && centre.distance_squared(c) > r * r {
-                continue;
-            }
+            let d = centre - c;
+            // Inside the ellipse: its depth there; else inside the width disc (or under the centre): the centre's.
+            let (depth, zz) = match ellipse.map(|e| (e, e.coords(d))) {
+                Some((e, ab)) if ab.length_squared() <= 1.0 => (sv.depth + e.depth_uv.dot(ab), z + e.z_uv.dot(ab)),
+                _ => {
+                    let under = x as f32 == cx && y as f32 == cy;
+                    if !under && d.length_squared() > r * r {
+                        continue;
+                    }
+                    (sv.depth, z)
+                }
+            };
             let i = y as usize * buf.width + x as usize;
-            if sv.depth < buf.depth[i] {
-                buf.write(i, sv.depth, z, Cover::Hair, ao, indirect);
+            if depth < buf.depth[i] {
+                buf.write(i, depth, zz, Cover::Hair, ao, indirect);
             }
         }
     }
@@ -395,6 +498,12 @@ pub fn render(camera: &Camera, hair: &HairLayer, meshes: &[ShadedMesh]) -> Resul
     check_len("hair ao", n, hair.ao.len())?;
     if let Some(ind) = &hair.indirect {
         check_len("hair indirect", n, ind.len())?;
+    }
+    if let Some(area) = &hair.area {
+        check_len("hair area", n, area.len())?;
+    }
+    if let Some(normal) = &hair.normal {
+        check_len("hair normals", n, normal.len())?;
     }
     for (k, m) in meshes.iter().enumerate() {
         check_len(format!("mesh {k} ao"), m.positions.len(), m.ao.len())?;
@@ -437,7 +546,10 @@ pub fn render(camera: &Camera, hair: &HairLayer, meshes: &[ShadedMesh]) -> Resul
     }
     for i in 0..n {
         let ind = hair.indirect.as_ref().map_or(Vec3::ZERO, |v| v[i]);
-        raster_disc(&mut buf, camera, hair.p[i], hair.width[i], hair.ao[i], ind, ortho);
+        let surfel = hair.area.as_ref().map(|a| {
+            ((a[i].max(0.0) / std::f32::consts::PI).sqrt(), hair.normal.as_ref().map_or(Vec3::ZERO, |nrm| nrm[i]))
+        });
+        raster_disc(&mut buf, camera, hair.p[i], hair.width[i], surfel, hair.ao[i], ind, ortho);
     }
     Ok(buf)
 }
@@ -564,6 +676,13 @@ mod tests {
         Camera { name: "test".into(), clip_from_local: Mat4::from_cols(rows[0], rows[1], rows[2], rows[3]).transpose(), resolution: [size, size] }
     }
 
+    /// [`ortho`] with NDC z = -local z / 100, so discs tilted out of the image plane stay between near and far.
+    fn ortho_deep(size: u32) -> Camera {
+        let mut cam = ortho(size);
+        cam.clip_from_local = Mat4::from_scale(Vec3::new(1.0, 1.0, 0.01)) * cam.clip_from_local;
+        cam
+    }
+
     fn tri(a: Vec3, b: Vec3, c: Vec3, ao: [f32; 3]) -> ShadedMesh {
         ShadedMesh { positions: vec![a, b, c], triangles: vec![[0, 1, 2]], ao: ao.to_vec(), indirect: None }
     }
@@ -663,7 +782,7 @@ mod tests {
     fn a_disc_covers_its_projected_width_and_at_least_one_pixel() {
         let cam = ortho(40);
         // Diameter 10 px: pixel centres within 5 px of (20, 20).
-        let hair = HairLayer { p: vec![Vec3::new(20.0, 20.0, 0.0)], width: vec![10.0], ao: vec![0.4], indirect: None };
+        let hair = HairLayer { p: vec![Vec3::new(20.0, 20.0, 0.0)], width: vec![10.0], ao: vec![0.4], indirect: None, ..Default::default() };
         let buf = render(&cam, &hair, &[]).unwrap();
         let expected = (0..40 * 40)
             .filter(|i| Vec2::new((i % 40) as f32 + 0.5, (i / 40) as f32 + 0.5).distance_squared(Vec2::splat(20.0)) <= 25.0)
@@ -672,7 +791,7 @@ mod tests {
         assert!((76..=82).contains(&expected), "{expected}");
         assert!(buf.cover.iter().all(|c| *c != Cover::Mesh));
         // A far thinner hair still covers the pixel under it, only that one.
-        let hair = HairLayer { p: vec![Vec3::new(7.3, 9.9, 0.0)], width: vec![0.01], ao: vec![0.4], indirect: None };
+        let hair = HairLayer { p: vec![Vec3::new(7.3, 9.9, 0.0)], width: vec![0.01], ao: vec![0.4], indirect: None, ..Default::default() };
         let buf = render(&cam, &hair, &[]).unwrap();
         assert_eq!(buf.covered(), 1);
         assert_eq!(buf.cover[9 * 40 + 7], Cover::Hair);
@@ -680,11 +799,83 @@ mod tests {
     }
 
     #[test]
+    fn a_surfel_disc_is_the_gi_disc_facing_its_normal() {
+        let cam = ortho_deep(60);
+        let pi = std::f32::consts::PI;
+        let inside = |f: &dyn Fn(Vec2) -> bool| (0..60 * 60).filter(|i| f(Vec2::new((i % 60) as f32 + 0.5, (i / 60) as f32 + 0.5))).count();
+        let c = Vec2::splat(30.0);
+        // Radius 10 (area 100π) facing the camera (local +z is towards the eye), width 1: a 10 px disc.
+        let one = |normal: Option<Vec<Vec3>>, width: f32| HairLayer {
+            p: vec![Vec3::new(30.0, 30.0, 0.0)],
+            width: vec![width],
+            ao: vec![0.3],
+            indirect: None,
+            area: Some(vec![100.0 * pi]),
+            normal,
+        };
+        let facing = render(&cam, &one(Some(vec![Vec3::Z]), 1.0), &[]).unwrap();
+        assert_eq!(facing.hair_covered(), inside(&|q| q.distance_squared(c) <= 100.0));
+        assert!(facing.ao.iter().zip(&facing.cover).all(|(a, k)| (*k == Cover::Hair) == (*a == 0.3)));
+        // Without normals it faces the camera: the same disc.
+        assert_eq!(render(&cam, &one(None, 1.0), &[]).unwrap().cover, facing.cover);
+        // Tilted 60° about the x axis: an ellipse, half as tall (semi-axes 10 and 5 px).
+        let t = 60f32.to_radians();
+        let tilted = render(&cam, &one(Some(vec![Vec3::new(0.0, t.sin(), t.cos())]), 1.0), &[]).unwrap();
+        let ellipse = |q: Vec2| ((q.x - 30.0) / 10.0).powi(2) + ((q.y - 30.0) / 5.0).powi(2) <= 1.0;
+        let expected = inside(&ellipse);
+        let hits = (0..60 * 60).filter(|&i| tilted.cover[i] == Cover::Hair).collect::<Vec<_>>();
+        let agree = hits.iter().filter(|&&i| ellipse(Vec2::new((i % 60) as f32 + 0.5, (i / 60) as f32 + 0.5))).count();
+        assert!(hits.len().abs_diff(expected) <= 2 && agree + 2 >= expected, "{} {expected} {agree}", hits.len());
+        // Its depth tilts with it: the far edge (+y in local, up the image) is deeper than the near one.
+        assert!(tilted.depth[26 * 60 + 30] != tilted.depth[34 * 60 + 30]);
+        // Edge-on: only the width disc (diameter 4 px) is left.
+        let edge = render(&cam, &one(Some(vec![Vec3::Y]), 4.0), &[]).unwrap();
+        assert_eq!(edge.hair_covered(), inside(&|q| q.distance_squared(c) <= 4.0));
+        // A width wider than the surfel wins: diameter max(width, 2 sqrt(area / π)).
+        let wide = render(&cam, &one(Some(vec![Vec3::Z]), 30.0), &[]).unwrap();
+        assert_eq!(wide.hair_covered(), inside(&|q| q.distance_squared(c) <= 225.0));
+        // A zero area: the width disc as without area.
+        let mut none = one(Some(vec![Vec3::Z]), 4.0);
+        none.area = Some(vec![0.0]);
+        assert_eq!(render(&cam, &none, &[]).unwrap().hair_covered(), edge.hair_covered());
+        // Tilted out past the far plane (of the shallow camera): drawn facing the camera, not lost.
+        let clipped = render(&ortho(60), &one(Some(vec![Vec3::new(0.0, t.sin(), t.cos())]), 1.0), &[]).unwrap();
+        assert_eq!(clipped.hair_covered(), facing.hair_covered());
+    }
+
+    #[test]
+    fn a_tilted_surfel_is_depth_tested_across_its_extent() {
+        // A disc tilted 45° through a mesh plane at z = 0: half of it is in front, half hidden.
+        let cam = ortho_deep(40);
+        let m = ShadedMesh {
+            positions: vec![Vec3::new(0.0, 0.0, 0.0), Vec3::new(40.0, 0.0, 0.0), Vec3::new(40.0, 40.0, 0.0), Vec3::new(0.0, 40.0, 0.0)],
+            triangles: vec![[0, 1, 2], [0, 2, 3]],
+            ao: vec![0.1; 4],
+            indirect: None,
+        };
+        let n = Vec3::new(0.0, 1.0, 1.0).normalize();
+        let hair = HairLayer {
+            p: vec![Vec3::new(20.0, 20.0, 0.01)],
+            width: vec![0.1],
+            ao: vec![0.9],
+            indirect: None,
+            area: Some(vec![std::f32::consts::PI * 100.0]),
+            normal: Some(vec![n]),
+        };
+        let buf = render(&cam, &hair, &[m]).unwrap();
+        // n = (0, 1, 1)/√2: local z = -(y - 20) on the disc, so pixel rows above the centre (y < 20) are nearer.
+        assert_eq!(buf.cover[15 * 40 + 20], Cover::Hair);
+        assert_eq!(buf.cover[25 * 40 + 20], Cover::Mesh);
+        let hair_px = buf.hair_covered();
+        assert!((100..=130).contains(&hair_px), "{hair_px}");
+    }
+
+    #[test]
     fn a_disc_shrinks_with_distance_in_perspective() {
         let proj = Mat4::perspective_rh_gl(60f32.to_radians(), 1.0, 0.1, 100.0);
         let cam = Camera { name: "p".into(), clip_from_local: proj, resolution: [200, 200] };
         let count = |z: f32| {
-            let hair = HairLayer { p: vec![Vec3::new(0.0, 0.0, z)], width: vec![0.5], ao: vec![0.0], indirect: None };
+            let hair = HairLayer { p: vec![Vec3::new(0.0, 0.0, z)], width: vec![0.5], ao: vec![0.0], indirect: None, ..Default::default() };
             render(&cam, &hair, &[]).unwrap().covered() as f32
         };
         // Diameter in px = 0.5 * 100 / tan(30°) / d: area ∝ 1/d².
@@ -708,6 +899,7 @@ mod tests {
             width: vec![4.0, 4.0],
             ao: vec![0.9, 0.8],
             indirect: None,
+            ..Default::default()
         };
         let buf = render(&cam, &hair, &[m]).unwrap();
         assert_eq!(buf.cover[5 * 20 + 5], Cover::Mesh);
@@ -719,7 +911,7 @@ mod tests {
     #[test]
     fn bad_columns_and_indices_are_errors() {
         let cam = ortho(4);
-        let hair = HairLayer { p: vec![Vec3::ZERO], width: vec![], ao: vec![0.0], indirect: None };
+        let hair = HairLayer { p: vec![Vec3::ZERO], width: vec![], ao: vec![0.0], indirect: None, ..Default::default() };
         assert!(matches!(render(&cam, &hair, &[]), Err(PreviewError::Length { .. })));
         let mut m = tri(Vec3::ZERO, Vec3::X, Vec3::Y, [0.0; 3]);
         m.triangles[0][2] = 3;
@@ -817,6 +1009,7 @@ mod tests {
             width: vec![0.05; 500],
             ao: (0..500).map(|i| (i % 7) as f32 / 7.0).collect(),
             indirect: Some(vec![Vec3::splat(0.1); 500]),
+            ..Default::default()
         };
         let a = encode_png(&render(&cam, &hair, &[]).unwrap(), PngOptions::default()).unwrap();
         let b = encode_png(&render(&cam, &hair, &[]).unwrap(), PngOptions::default()).unwrap();

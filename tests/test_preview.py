@@ -133,9 +133,24 @@ def clump(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def baked(clump, tmp_path_factory):
+    """The default preview: hair points as the GI's surfel discs."""
     d = tmp_path_factory.mktemp("clump_out")
     out, rep, proc = bake_cli(clump, d, "--frames", "1", "--preview", d / "p.png", "--preview-width", PANEL_W)
     return out, rep, read_png(d / "p.png"), proc
+
+
+@pytest.fixture(scope="module")
+def baked_width(clump, tmp_path_factory):
+    """Hair points as discs of their width: the pixel under each point is that point's (or a nearer one's)."""
+    d = tmp_path_factory.mktemp("clump_out_width")
+    out, rep, proc = bake_cli(clump, d, "--frames", "1", "--preview", d / "p.png", "--preview-width", PANEL_W,
+                              "--preview-discs", "width")
+    return out, rep, read_png(d / "p.png"), proc
+
+
+def _preview_stage(rep):
+    (stage,) = [s for s in rep["frame_reports"][0]["stages"] if s["stage"] == "preview"]
+    return stage
 
 
 def _clip_from_world(src, time, resolution):
@@ -177,8 +192,9 @@ def test_preview_is_written_and_decodes(baked):
     assert (ind[:, 0] != ind[:, 2]).mean() > 0.5
 
 
-def test_hair_pixels_show_the_hair_ao_of_the_layer(baked, clump):
-    out, rep, img, _ = baked
+def test_hair_pixels_show_the_hair_ao_of_the_layer(baked_width, clump):
+    out, rep, img, _ = baked_width
+    assert rep["preview"][0]["discs"] == "width"
     h, w = img.shape[0], PANEL_W
     stage = Usd.Stage.Open(str(out))
     prim = stage.GetPrimAtPath("/HairGI/World/Hair")
@@ -198,6 +214,51 @@ def test_hair_pixels_show_the_hair_ao_of_the_layer(baked, clump):
     hair_greys = set(srgb8(1.0 - ao).tolist())
     shown = np.array([any(abs(int(g) - e) <= 1 for e in hair_greys) for g in px[:, 0]])
     assert shown.mean() > 0.95, shown.mean()
+
+
+def _srgb_to_linear(g):
+    s = np.asarray(g, dtype=np.float64) / 255.0
+    return np.where(s <= 0.04045, s / 12.92, ((s + 0.055) / 1.055) ** 2.4)
+
+
+def test_surfel_discs_cover_the_hair_and_show_its_ao(baked, baked_width, clump):
+    (out, rep, img, _), (_, rep_w, img_w, _) = baked, baked_width
+    assert rep["preview"][0]["discs"] == "surfel"
+    surfel, width = _preview_stage(rep)["stats"], _preview_stage(rep_w)["stats"]
+    # The same points and triangles, drawn bigger: the hair covers many more pixels.
+    assert surfel["points"] == width["points"] and surfel["triangles"] == width["triangles"]
+    assert 0 < width["hair_pixels"] and surfel["hair_pixels"] > 3 * width["hair_pixels"], (surfel, width)
+    assert surfel["hair_pixels"] <= surfel["covered_pixels"]
+    # The layer's area: the GI's discs are wider than the hair, else surfel discs would add nothing.
+    stage = Usd.Stage.Open(str(out))
+    prim = stage.GetPrimAtPath("/HairGI/World/Hair")
+    p = np.asarray(UsdGeom.Points(prim).GetPointsAttr().Get(1.0), dtype=np.float64)
+    ao = np.asarray(prim.GetAttribute("primvars:ao").Get(1.0), dtype=np.float64)
+    area = np.asarray(prim.GetAttribute("primvars:hairgi:area").Get(1.0), dtype=np.float64)
+    assert np.median(2 * np.sqrt(area / np.pi)) > 2 * 0.04
+    # The hair region of the surfel picture: where it differs from the width picture, and under the points.
+    h, w = img.shape[0], PANEL_W
+    x, y = _project(p, _clip_from_world(Usd.Stage.Open(str(clump)), 1.0, (1920, 1080)), w, h)
+    assert ((x >= 0) & (x < w) & (y >= 0) & (y < h)).all()
+    xi, yi = np.floor(x).astype(int), np.floor(y).astype(int)
+    region = (img[:, :PANEL_W] != img_w[:, :PANEL_W]).any(axis=2)
+    region[yi, xi] = True
+    # It is the hair the report counts (a pixel may by chance show the same grey in both)...
+    assert 0.95 * surfel["hair_pixels"] <= region.sum() <= surfel["hair_pixels"], (region.sum(), surfel)
+    grey = img[:, :PANEL_W][region]
+    assert (grey[:, 0] == grey[:, 2]).all()
+    shown = 1.0 - _srgb_to_linear(grey[:, 0])
+    # ...its mean grey is the layer's mean hair ao (the outermost, more open hair is in front: a little lighter)...
+    assert abs(shown.mean() - ao.mean()) < 0.08, (shown.mean(), ao.mean())
+    # ...and tracks it across the picture: per 8 px tile, shown ao against the mean ao of the points there.
+    ys, xs = np.nonzero(region)
+    tile_px, tile_pt = (ys // 8) * 1000 + xs // 8, (yi // 8) * 1000 + xi // 8
+    tiles = np.intersect1d(tile_px, tile_pt)
+    a = np.array([shown[tile_px == t].mean() for t in tiles])
+    b = np.array([ao[tile_pt == t].mean() for t in tiles])
+    assert len(tiles) > 30 and b.std() > 0.05
+    assert np.corrcoef(a, b)[0, 1] > 0.9, np.corrcoef(a, b)[0, 1]
+    assert np.abs(a - b).mean() < 0.08, np.abs(a - b).mean()
 
 
 def test_plane_is_darker_where_the_clump_occludes_it(baked, clump):
@@ -274,10 +335,20 @@ def test_exr_preview_has_the_layers(clump, tmp_path):
     (("--preview", "{d}/missing/p.png"), "does not exist"),
     (("--preview", "{d}/p.png", "--no-gi"), "stages.gi"),
     (("--preview", "{d}/p.png", "--preview-width", "0"), "--preview-width"),
+    (("--preview", "{d}/p.png", "--preview-discs", "sphere"), "--preview-discs"),
 ])
 def test_bad_preview_arguments_exit_2_before_any_work(clump, tmp_path, args, message):
     args = [a.format(d=tmp_path) for a in args]
     proc = run_cli("bake", clump, "--out", tmp_path / "o.usda", "--report", tmp_path / "r.json", "--no-progress", *args,
                    check=2)
     assert message in proc.stderr and "--preview" in proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_bake_api_checks_preview_discs_before_any_work(clump, tmp_path):
+    from hairgi import run
+    from hairgi.errors import InputError
+
+    with pytest.raises(InputError, match="--preview-discs 'disc'"):
+        run.bake(Usd.Stage.Open(str(clump)), str(tmp_path / "o.usda"), preview=str(tmp_path / "p.png"), preview_discs="disc")
     assert sorted(p.name for p in tmp_path.iterdir()) == []

@@ -420,14 +420,16 @@ impl Session {
 
 // ---- Preview image (`hairgi bake --preview`) -------------------------------
 
-/// `render_preview(session, frame, result, format, width, up_axis, resolution, indirect_scale=None)`:
+/// `render_preview(session, frame, result, format, width, up_axis, resolution, indirect_scale=None, discs="surfel")`:
 /// draws the hair rows and meshes of `result` (what `Session.run_frame` returned
 /// for `frame`) from the frame's camera, else from `hairgi::preview::fallback_camera`
 /// (`up_axis` "Y" or "Z", image aspect of `resolution`), `width` pixels across.
-/// `format` is "png" or "exr". Returns `{"bytes", "width", "height", "covered",
-/// "n_points", "n_triangles", "camera", "indirect_scale"}`.
+/// `format` is "png" or "exr". `discs`: "surfel" draws each hair point as the
+/// GI's disc (its `area`, facing its `normal`) with its width disc, "width" as
+/// the disc of its width only. Returns `{"bytes", "width", "height", "covered",
+/// "hair_pixels", "n_points", "n_triangles", "camera", "indirect_scale"}`.
 #[pyfunction]
-#[pyo3(signature = (session, frame, result, format, width, up_axis, resolution, indirect_scale=None))]
+#[pyo3(signature = (session, frame, result, format, width, up_axis, resolution, indirect_scale=None, discs="surfel"))]
 #[allow(clippy::too_many_arguments)]
 fn render_preview<'py>(
     py: Python<'py>,
@@ -439,11 +441,18 @@ fn render_preview<'py>(
     up_axis: &str,
     resolution: [u32; 2],
     indirect_scale: Option<f32>,
+    discs: &str,
 ) -> PyResult<Bound<'py, PyDict>> {
     use hairgi::preview::{self, HairLayer, PngOptions, ShadedMesh, UpAxis};
     if format != "png" && format != "exr" {
         return Err(err(format!("preview format {format:?}: expected \"png\" or \"exr\"")));
     }
+    let surfels = match discs {
+        "surfel" => true,
+        "width" => false,
+        d => return Err(err(format!("preview discs {d:?}: expected \"surfel\" or \"width\""))),
+    };
+    let (mut hair_area, mut hair_normal): (Vec<f32>, Vec<Vec3>) = (Vec::new(), Vec::new());
     let (_, origin) = session.plan.as_ref().ok_or_else(|| err("Session.plan must run before render_preview"))?;
     let origin = *origin;
     let frame = frame_from_py(frame, origin)?;
@@ -457,6 +466,14 @@ fn render_preview<'py>(
         let n = p.len();
         hair.p.extend(p.iter().map(|q| (DVec3::new(q[0] as f64, q[1] as f64, q[2] as f64) - origin).as_vec3()));
         hair.width.extend(floats(&req(&h, "width")?, &format!("{name} width"))?);
+        if surfels {
+            hair_area.extend(floats(&req(&h, "area")?, &format!("{name} area"))?);
+            // No normals (filter off): zero, which the preview draws facing the camera.
+            match item(&h, "normal")? {
+                Some(nrm) => hair_normal.extend(vec3s(&nrm, &format!("{name} normal"))?.into_iter().map(Vec3::from)),
+                None => hair_normal.extend(std::iter::repeat(Vec3::ZERO).take(n)),
+            }
+        }
         match item(&h, "ao")? {
             Some(ao) => hair.ao.extend(floats(&ao, &format!("{name} ao"))?),
             None if n == 0 => {}
@@ -472,6 +489,10 @@ fn render_preview<'py>(
     }
     if any_indirect {
         hair.indirect = Some(hair_indirect);
+    }
+    if surfels {
+        hair.area = Some(hair_area);
+        hair.normal = Some(hair_normal);
     }
     let mut shading = std::collections::HashMap::new();
     for m in req(result, "meshes")?.downcast_into::<PyList>()?.iter() {
@@ -511,16 +532,16 @@ fn render_preview<'py>(
     let camera = preview::resized(&camera, width);
     let n_triangles: usize = meshes.iter().map(|m| m.triangles.len()).sum();
     let n_points = hair.p.len();
-    let (bytes, scale, covered) = py
+    let (bytes, scale, covered, hair_pixels) = py
         .allow_threads(|| -> Result<_, preview::PreviewError> {
             let buf = preview::render(&camera, &hair, &meshes)?;
-            let covered = buf.covered();
+            let (covered, hair_pixels) = (buf.covered(), buf.hair_covered());
             match format {
                 "png" => {
                     let (bytes, scale) = preview::encode_png(&buf, PngOptions { indirect_scale })?;
-                    Ok((bytes, Some(scale), covered))
+                    Ok((bytes, Some(scale), covered, hair_pixels))
                 }
-                _ => Ok((preview::encode_exr(&buf)?, None, covered)),
+                _ => Ok((preview::encode_exr(&buf)?, None, covered, hair_pixels)),
             }
         })
         .map_err(|e| err(e.to_string()))?;
@@ -529,6 +550,7 @@ fn render_preview<'py>(
     out.set_item("width", camera.resolution[0])?;
     out.set_item("height", camera.resolution[1])?;
     out.set_item("covered", covered)?;
+    out.set_item("hair_pixels", hair_pixels)?;
     out.set_item("n_points", n_points)?;
     out.set_item("n_triangles", n_triangles)?;
     out.set_item("camera", &camera.name)?;

@@ -50,6 +50,9 @@ def _add_bake_args(p):
                    "side by side) or .exr (ao, indirect.R/G/B, R/G/B, A, Z, hair); a run of # (preview.####.png) gives one "
                    "per frame, else the first frame only")
     p.add_argument("--preview-width", type=int, default=960, metavar="PX", help="width of the preview (of each PNG panel), pixels (default: 960)")
+    p.add_argument("--preview-discs", choices=("surfel", "width"), default="surfel",
+                   help="hair points in the preview: surfel = the GI's disc (diameter max(width, 2 sqrt(area/pi)), facing the "
+                   "point's normal); width = the disc of the hair width (default: surfel)")
     g = p.add_argument_group("bake")
     g.add_argument("--curve-fraction", type=float, help="fraction of curves baked, chosen by a seeded hash of their identity (default: 0.15)")
     g.add_argument("--pixels-per-point", type=float, help="screen pixels of curve length per point (default: 3)")
@@ -153,6 +156,7 @@ def _cmd_bake(args):
         input_path=args.input,
         preview=args.preview,
         preview_width=args.preview_width,
+        preview_discs=args.preview_discs,
     )
     rep = result.report
     n_points = [sum(s["n_out"] for s in f["stages"] if s["stage"] == "write") for f in rep["frame_reports"]]

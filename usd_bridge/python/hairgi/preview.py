@@ -13,6 +13,11 @@ atomically once the run has succeeded.
   frame computed.
 - The view is the scene camera's; without one, an orthographic view of the hair's
   bounding box from the front (+Z with Y up, -Y with Z up), 30 degrees above.
+- ``discs="surfel"`` (default) draws each hair point as the disc the GI stage
+  sees: radius ``sqrt(area / pi)``, facing the point's normal (an ellipse on
+  screen), together with the disc of its width, so its diameter is
+  ``max(width, 2 sqrt(area / pi))`` where it faces the camera; ``"width"`` draws
+  only the disc of its projected width (at least one pixel), thin strands.
 """
 
 from __future__ import annotations
@@ -26,10 +31,12 @@ from .errors import InputError
 
 FORMATS = {".png": "png", ".exr": "exr"}
 DEFAULT_WIDTH = 960
+DISCS = ("surfel", "width")
+DEFAULT_DISCS = "surfel"
 _RUN = re.compile(r"#+")
 
 
-def check_path(path, params, width):
+def check_path(path, params, width, discs=DEFAULT_DISCS):
     """The format ("png" / "exr"); raises InputError before any work for a bad path or a run that has no AO."""
     ext = os.path.splitext(path)[1].lower()
     if ext not in FORMATS:
@@ -45,6 +52,8 @@ def check_path(path, params, width):
             raise InputError(f"--preview {path}: shows the ao of the GI stage, which needs stages.{stage} (drop --no-{stage})")
     if not isinstance(width, int) or not 1 <= width <= 16384:
         raise InputError(f"--preview-width {width!r}: expected an integer in 1..16384")
+    if discs not in DISCS:
+        raise InputError(f"--preview-discs {discs!r}: expected one of {', '.join(DISCS)}")
     return FORMATS[ext]
 
 
@@ -62,9 +71,10 @@ def frame_path(path, time):
 class Preview:
     """Renders the frames a ``--preview`` path asks for and writes them at the end."""
 
-    def __init__(self, path, params, stage, resolution, width=DEFAULT_WIDTH):
+    def __init__(self, path, params, stage, resolution, width=DEFAULT_WIDTH, discs=DEFAULT_DISCS):
         self.path = path
-        self.format = check_path(path, params, width)
+        self.format = check_path(path, params, width, discs)
+        self.discs = discs
         self.per_frame = _RUN.search(os.path.basename(path)) is not None
         self.width = width
         up = stage.GetMetadata("upAxis") if stage is not None else "Y"
@@ -81,18 +91,19 @@ class Preview:
         """Renders one frame; returns the report's stage entry."""
         t0 = _time.perf_counter()
         out = _core.render_preview(session, frame, result, self.format, self.width, self.up_axis,
-                                   self.resolution, self.indirect_scale)
+                                   self.resolution, self.indirect_scale, self.discs)
         # Every frame of a sequence uses the first frame's indirect exposure, so they compare.
         if self.indirect_scale is None and out["indirect_scale"] is not None:
             self.indirect_scale = float(out["indirect_scale"])
         path = os.path.abspath(frame_path(self.path, frame["time"]))
         self.images.append((path, bytes(out["bytes"])))
         self.records.append({"path": path, "time": frame["time"], "width": out["width"], "height": out["height"],
-                             "camera": out["camera"], "indirect_scale": out["indirect_scale"]})
+                             "camera": out["camera"], "indirect_scale": out["indirect_scale"], "discs": self.discs})
         return {"stage": "preview", "seconds": _time.perf_counter() - t0,
                 "n_in": out["n_points"] + out["n_triangles"], "n_out": out["covered"],
                 "stats": {"points": out["n_points"], "triangles": out["n_triangles"],
-                          "covered_pixels": out["covered"], "width": out["width"], "height": out["height"],
+                          "covered_pixels": out["covered"], "hair_pixels": out["hair_pixels"], "discs": self.discs,
+                          "width": out["width"], "height": out["height"],
                           "camera": out["camera"]}}
 
     def write(self):

@@ -56,6 +56,7 @@ def bake(
     input_path: str | None = None,
     preview: str | None = None,
     preview_width: int = 960,
+    preview_discs: str = "surfel",
 ) -> BakeResult:
     """Bakes hair points with AO and colour bleeding for an open ``Usd.Stage``.
 
@@ -84,6 +85,9 @@ def bake(
             a run of ``#`` in the name gives one image per frame, else the first
             frame only. Written atomically after the layer.
         preview_width: width of the preview image (of each PNG panel), pixels.
+        preview_discs: ``"surfel"``: each hair point drawn as the GI's disc
+            (diameter ``max(width, 2 sqrt(area / pi))``, facing its normal);
+            ``"width"``: as the disc of its projected width only.
 
     Returns:
         A :class:`BakeResult`.
@@ -108,7 +112,7 @@ def bake(
     if width <= 0 or height <= 0:
         raise InputError(f"resolution {resolution!r}: expected two positive integers")
     params = dict(params or {})
-    previewer = _preview.Preview(preview, params, stage, (width, height), preview_width) if preview else None
+    previewer = _preview.Preview(preview, params, stage, (width, height), preview_width, preview_discs) if preview else None
     try:
         session = _core.Session(json.dumps(params), int(threads), bool(progress))
     except ValueError as exc:

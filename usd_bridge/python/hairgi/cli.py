@@ -53,6 +53,9 @@ def _add_bake_args(p):
     p.add_argument("--verify", type=int, metavar="N", help="after the bake, compare N random points per output prim and "
                    "frame with Embree ground truth (as hairgi verify) and add it to the report under 'verify'")
     p.add_argument("--verify-rays", type=int, metavar="K", help="rays per point of --verify (default: 256)")
+    p.add_argument("--preview-discs", choices=("surfel", "width"), default="surfel",
+                   help="hair points in the preview: surfel = the GI's disc (diameter max(width, 2 sqrt(area/pi)), facing the "
+                   "point's normal); width = the disc of the hair width (default: surfel)")
     g = p.add_argument_group("bake")
     g.add_argument("--curve-fraction", type=float, help="fraction of curves baked, chosen by a seeded hash of their identity (default: 0.15)")
     g.add_argument("--pixels-per-point", type=float, help="screen pixels of curve length per point (default: 3)")
@@ -158,6 +161,7 @@ def _cmd_bake(args):
         preview_width=args.preview_width,
         verify_samples=args.verify,
         verify_rays=args.verify_rays,
+        preview_discs=args.preview_discs,
     )
     rep = result.report
     n_points = [sum(s["n_out"] for s in f["stages"] if s["stage"] == "write") for f in rep["frame_reports"]]

@@ -58,6 +58,7 @@ def bake(
     preview_width: int = 960,
     verify_samples: int | None = None,
     verify_rays: int | None = None,
+    preview_discs: str = "surfel",
 ) -> BakeResult:
     """Bakes hair points with AO and colour bleeding for an open ``Usd.Stage``.
 
@@ -90,6 +91,9 @@ def bake(
             per output prim and frame with Embree ground truth
             (:func:`hairgi.verify.after_bake`, ``verify_rays`` rays each) and
             add the result to the report under ``verify``.
+        preview_discs: ``"surfel"``: each hair point drawn as the GI's disc
+            (diameter ``max(width, 2 sqrt(area / pi))``, facing its normal);
+            ``"width"``: as the disc of its projected width only.
 
     Returns:
         A :class:`BakeResult`.
@@ -114,7 +118,7 @@ def bake(
     if width <= 0 or height <= 0:
         raise InputError(f"resolution {resolution!r}: expected two positive integers")
     params = dict(params or {})
-    previewer = _preview.Preview(preview, params, stage, (width, height), preview_width) if preview else None
+    previewer = _preview.Preview(preview, params, stage, (width, height), preview_width, preview_discs) if preview else None
     if verify_samples is not None or verify_rays is not None:
         _check_verify(verify_samples, verify_rays)
     try:

@@ -17,6 +17,8 @@
 //! 5. [`fade`]: hair points fade away as they approach a collision mesh.
 //! 6. [`gi`]: point-based ambient occlusion and one-bounce colour bleeding over
 //!    hair and mesh surfels together (octree, cluster approximation, micro-buffer).
+//! 7. [`transfer`]: `ao` and `indirect` interpolated from the cloud onto every
+//!    CV of every hair curve, for shaders that read primvars only.
 //!
 //! Supporting modules: [`mesh`] (triangulation), [`bvh`] (triangle distance and
 //! ray queries), [`spatial`] (the kd-tree over points), [`report`] (per-stage
@@ -34,4 +36,5 @@ pub mod normals;
 pub mod pipeline;
 pub mod report;
 pub mod spatial;
+pub mod transfer;
 pub mod types;

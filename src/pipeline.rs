@@ -17,6 +17,7 @@ use crate::filter::{self, FilterParams};
 use crate::gi::{self, GiParams, Receivers};
 use crate::mesh;
 use crate::normals;
+use crate::transfer::{self, TransferParams};
 use crate::report::{stats_json, FrameReport, HairPrimSummary, SkippedPrim, MAX_LISTED};
 use crate::types::{Frame, HairPoints, Progress, TriMesh, Warning};
 
@@ -34,11 +35,13 @@ pub struct Stages {
     pub fade: bool,
     /// Ambient occlusion and colour bleeding (true).
     pub gi: bool,
+    /// `ao` / `indirect` interpolated onto every CV of the hair prims (true).
+    pub transfer: bool,
 }
 
 impl Default for Stages {
     fn default() -> Self {
-        Self { filter: true, fade: true, gi: true }
+        Self { filter: true, fade: true, gi: true, transfer: true }
     }
 }
 
@@ -51,6 +54,7 @@ pub struct Params {
     pub filter: FilterParams,
     pub fade: FadeParams,
     pub gi: GiParams,
+    pub transfer: TransferParams,
 }
 
 impl Params {
@@ -92,6 +96,7 @@ impl Params {
             check(s.is_finite() && s > 0.0, "gi.mesh_spacing", s, "> 0")?;
         }
         check(g.light_samples >= 1, "gi.light_samples", g.light_samples, ">= 1")?;
+        self.transfer.validate()?;
         Ok(())
     }
 }
@@ -120,6 +125,10 @@ pub struct FrameResult {
     pub bent_normal: Option<Vec<Vec3>>,
     /// Per mesh of `Frame::meshes`, in order.
     pub meshes: Vec<MeshResult>,
+    /// Per hair prim used (index into `Frame::hair`, as `hair_names`): `ao` and
+    /// `indirect` at each of its CVs, in the order of its `points` (the
+    /// transfer stage); empty when that stage did not run.
+    pub cvs: Vec<(u32, transfer::CvValues)>,
     /// Names of the hair prims that were used (`Frame::hair` order); a prim that
     /// had to be skipped is absent.
     pub hair_names: Vec<(u32, String)>,
@@ -301,6 +310,15 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
     if frame.lights.is_empty() && params.stages.gi {
         report.skip("colour bleeding", "no lights in the scene: ao only, no indirect primvar");
     }
+    if !params.stages.transfer {
+        report.skip("transfer", "turned off (stages.transfer = false)");
+    } else if result.ao.is_none() {
+        report.skip("transfer", "needs the ao of the GI stage, which did not run");
+    } else if points.is_empty() {
+        report.skip("transfer", "no hair points to interpolate from");
+    } else {
+        run_transfer(&points, &sets, &source, frame, params, &mut report, &mut result);
+    }
     let prefilter = report.seconds_of(&["filter", "normals"]);
     let gi_seconds = report.seconds_of(&["gi"]);
     if prefilter > 0.0 && gi_seconds > 0.0 {
@@ -309,6 +327,48 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
     result.points = points;
     result.report = report;
     result
+}
+
+/// Interpolates the hair points' ao / indirect onto every CV of every hair prim.
+fn run_transfer(
+    points: &HairPoints,
+    sets: &[CurveSet],
+    source: &[u32],
+    frame: &Frame,
+    params: &Params,
+    report: &mut FrameReport,
+    result: &mut FrameResult,
+) {
+    let t0 = Instant::now();
+    let ao = result.ao.as_deref().expect("checked by the caller");
+    let cloud = transfer::Cloud { p: &points.p, ao, indirect: result.indirect.as_deref() };
+    // Per CV: does its curve pass validation? The counts (negative as 0) sum to
+    // the number of points, or validation would have rejected the prim.
+    let valid: Vec<Vec<bool>> = sets
+        .iter()
+        .zip(source)
+        .map(|(set, &i)| {
+            let hair = &frame.hair[i as usize];
+            let mut v = Vec::with_capacity(hair.points.len());
+            for (c, &n) in hair.curve_vertex_counts.iter().enumerate() {
+                v.extend(std::iter::repeat(set.is_valid(c)).take(n.max(0) as usize));
+            }
+            v
+        })
+        .collect();
+    let prims: Vec<(u32, transfer::Cvs<'_>)> = source
+        .iter()
+        .zip(&valid)
+        .map(|(&i, v)| (i, transfer::Cvs { p: &frame.hair[i as usize].points, valid: v }))
+        .collect();
+    let n_in: usize = prims.iter().map(|(_, c)| c.p.len()).sum();
+    if let Some((values, stats)) = transfer::transfer(&cloud, &points.prim, &prims, &params.transfer) {
+        let n_out = values.iter().map(|v| v.ao.len()).sum();
+        result.cvs = source.iter().copied().zip(values).collect();
+        report.record("transfer", t0, n_in, n_out, stats_json(&stats));
+    } else {
+        report.skip("transfer", "no hair point with a finite position to interpolate from");
+    }
 }
 
 /// Builds the surfel cloud (hair + meshes) and the receivers, runs GI and

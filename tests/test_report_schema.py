@@ -145,7 +145,8 @@ def test_params_json_of_the_core_is_valid_and_matches_the_schema():
     {"fade": {"distance": 0.2, "falloff": "linear", "min_weight": 0.0}},
     {"gi": {"mode": "exact", "falloff": "polynomial", "max_distance": 2.0, "bent_normals": True, "bounces": 2,
             "mesh_spacing": 0.3, "cone_angle": 45.0}},
-    {"stages": {"filter": False, "fade": False, "gi": False}},
+    {"stages": {"filter": False, "fade": False, "gi": False, "transfer": False}},
+    {"transfer": {"k": 1, "kernel": "smooth", "same_prim": False}},
 ])
 def test_params_json_is_valid_for_non_default_parameters(params):
     assert _errors(PARAMS, params) == []
@@ -168,6 +169,9 @@ def test_params_json_is_valid_for_non_default_parameters(params):
     {"fade": {"falloff": "cubic"}},
     {"gi": {"mode": "fast"}},
     {"stages": {"gi": "yes"}},
+    {"transfer": {"k": 0}},
+    {"transfer": {"k": 65}},
+    {"transfer": {"kernel": "gaussian"}},
 ])
 def test_parameters_the_core_rejects_fail_the_schema(params):
     assert _errors(PARAMS, params), params

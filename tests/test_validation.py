@@ -202,10 +202,11 @@ def test_receiving_meshes_have_one_value_per_vertex(outputs):
             if path.name not in ("primvars:ao", "primvars:indirect") or str(path).startswith("/HairGI"):
                 continue
             prim = stage.GetPrimAtPath(path.GetPrimPath())
-            assert prim.IsA(UsdGeom.Mesh), f"{out.name}: {path} is on a {prim.GetTypeName()}"
+            # Receiving meshes, and the hair prims themselves (the transfer stage: one value per CV).
+            assert prim.IsA(UsdGeom.Mesh) or prim.IsA(UsdGeom.BasisCurves), f"{out.name}: {path} is on a {prim.GetTypeName()}"
             pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar(path.name.split(":", 1)[1])
             assert layer.GetPropertyAtPath(path).GetInfo("interpolation") == "vertex", f"{out.name}: {path}"
-            mesh_points = UsdGeom.Mesh(prim).GetPointsAttr()
+            mesh_points = UsdGeom.PointBased(prim).GetPointsAttr()
             for t in _times(pv.GetAttr()):
                 value = pv.Get(t)
                 assert len(value) == len(mesh_points.Get(t)), f"{out.name}: {path} at {t}"

@@ -367,6 +367,13 @@ impl Session {
             if let Some(bent) = &result.bent_normal {
                 d.set_item("bent_normal", numpy_dirs(py, &pick3(bent))?)?;
             }
+            // The transfer stage: per CV of the hair prim, in `points` order.
+            if let Some((_, cv)) = result.cvs.iter().find(|(i, _)| i == i_prim) {
+                d.set_item("cv_ao", cv.ao.clone().into_pyarray(py))?;
+                if let Some(ind) = &cv.indirect {
+                    d.set_item("cv_indirect", numpy_dirs(py, ind)?)?;
+                }
+            }
             hair.append(d)?;
         }
         out.set_item("hair", hair)?;

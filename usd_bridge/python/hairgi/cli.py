@@ -78,6 +78,10 @@ def _add_bake_args(p):
     g.add_argument("--mesh-spacing", type=float, help="surfel spacing on meshes, scene units (default: derived from the triangles)")
     g.add_argument("--light-samples", type=int, help="shadow rays per light and surfel for soft lights (default: 16)")
     g.add_argument("--bent-normals", action="store_true", default=None, help="write the unoccluded direction as primvars:hairgi:bentNormal")
+    g = p.add_argument_group("transfer")
+    g.add_argument("--no-transfer", action="store_true", help="do not write ao / indirect onto the hair CVs (primvars of an over of each BasisCurves prim)")
+    g.add_argument("--transfer-k", type=int, help="cloud points interpolated per CV (default: 8)")
+    g.add_argument("--transfer-kernel", choices=["shepard", "smooth"], help="shepard: interpolating; smooth: averaging (default: shepard)")
     return p
 
 
@@ -120,7 +124,9 @@ def _params_from_args(args):
     _set(params, "gi", "mesh_spacing", args.mesh_spacing)
     _set(params, "gi", "light_samples", args.light_samples)
     _set(params, "gi", "bent_normals", args.bent_normals)
-    for flag, stage in (("no_filter", "filter"), ("no_fade", "fade"), ("no_gi", "gi")):
+    _set(params, "transfer", "k", args.transfer_k)
+    _set(params, "transfer", "kernel", args.transfer_kernel)
+    for flag, stage in (("no_filter", "filter"), ("no_fade", "fade"), ("no_gi", "gi"), ("no_transfer", "transfer")):
         if getattr(args, flag):
             params.setdefault("stages", {})[stage] = False
     return params

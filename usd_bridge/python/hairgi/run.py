@@ -142,6 +142,7 @@ def bake(
         t0 = _time.perf_counter()
         for h in result["hair"]:
             out_layer.write_hair(h["name"], tc, h, run_info)
+            out_layer.write_hair_cvs(h["name"], tc, h.get("cv_ao"), h.get("cv_indirect"))
         for m in result["meshes"]:
             out_layer.write_mesh(m["name"], tc, m.get("ao"), m.get("indirect"), m.get("environment"))
         t_write = _time.perf_counter() - t0

@@ -556,6 +556,19 @@ class OutputLayer:
             _set_primvar(api, "hairgi:environment", Sdf.ValueTypeNames.Color3fArray, Vt.Vec3fArray.FromNumpy(environment), time)
         schema.apply_mesh_api(prim)
 
+    def write_hair_cvs(self, hair_path, time, ao, indirect=None):
+        """An ``over`` of a hair ``BasisCurves`` prim at its input path with
+        ``primvars:ao`` (float[]) and ``primvars:indirect`` (color3f[], only
+        when given), one value per CV (vertex interpolation): the transfer
+        stage's values, for shaders that read primvars rather than the cloud."""
+        if ao is None:
+            return  # the transfer stage did not run: no empty over
+        prim = self.stage.OverridePrim(hair_path)
+        api = UsdGeom.PrimvarsAPI(prim)
+        _set_primvar(api, "ao", Sdf.ValueTypeNames.FloatArray, Vt.FloatArray.FromNumpy(ao), time)
+        if indirect is not None:
+            _set_primvar(api, "indirect", Sdf.ValueTypeNames.Color3fArray, Vt.Vec3fArray.FromNumpy(indirect), time)
+
     def finish(self):
         """Adds the input as a sublayer: relative to the output's folder when
         saving, the input's own identifier for an in-memory result."""

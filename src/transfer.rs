@@ -473,6 +473,24 @@ mod tests {
         assert_eq!(a.indirect, b.indirect);
     }
 
+    /// Time per million CVs (`cargo test --release -p hairgi --lib -- --ignored
+    /// transfer_timing --nocapture`): 150 000 cloud points, 1 000 000 CVs in the
+    /// same unit cube, one prim, default parameters.
+    #[test]
+    #[ignore]
+    fn transfer_timing() {
+        let cloud = random_points(150_000, 10);
+        let ao: Vec<f32> = cloud.iter().map(|p| p.x * 0.5 + 0.5).collect();
+        let ind: Vec<Vec3> = cloud.iter().map(|p| p.abs()).collect();
+        let cvs = random_points(1_000_000, 11);
+        for threads in [1, 2] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let t0 = std::time::Instant::now();
+            let (v, _) = pool.install(|| run(&cloud, &ao, Some(&ind), &cvs, &TransferParams::default()));
+            println!("transfer: {} CVs from {} points, {threads} thread(s): {:.3} s", v.ao.len(), cloud.len(), t0.elapsed().as_secs_f64());
+        }
+    }
+
     #[test]
     fn k_is_validated() {
         assert!(TransferParams { k: 0, ..Default::default() }.validate().is_err());

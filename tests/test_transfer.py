@@ -225,3 +225,25 @@ def test_transferred_ao_error_against_ground_truth(groom, tmp_path):
     print("transfer error:", json.dumps(numbers))
     assert numbers["unbaked_cvs_mae"] < 2.0 * numbers["baked_points_mae"], numbers
     assert numbers["unbaked_cvs_mae"] < 0.6 * numbers["best_constant_mae"], numbers
+
+
+def test_instanced_hair_gets_no_over_and_is_reported(fixtures_dir, tmp_path):
+    """/World/Instances/A and /B hold curves inside instances: an over cannot
+    reach there; every other hair prim gets its primvars."""
+    src = fixtures_dir / "all_bases.usda"
+    out, rep, _ = bake_cli(src, tmp_path, name="bases.usda")
+    layer = Sdf.Layer.FindOrOpen(str(out))
+    stage = Usd.Stage.Open(str(out))
+    frame = rep["frame_reports"][0]
+    reasons = [s["reason"] for s in frame["skipped_stages"] if s["stage"] == "transfer"]
+    written = 0
+    for hp in frame["hair_prims"]:
+        prim = stage.GetPrimAtPath(hp["prim"])
+        if prim.IsInstanceProxy():
+            assert layer.GetPrimAtPath(hp["prim"]) is None
+            assert any(r.startswith(hp["prim"] + ": inside an instance") for r in reasons), reasons
+        else:
+            ao = np.asarray(UsdGeom.PrimvarsAPI(prim).GetPrimvar("ao").Get())
+            assert len(ao) == hp["cvs"], hp["prim"]
+            written += 1
+    assert len(reasons) == 2 and written >= 10

@@ -142,7 +142,9 @@ def bake(
         t0 = _time.perf_counter()
         for h in result["hair"]:
             out_layer.write_hair(h["name"], tc, h, run_info)
-            out_layer.write_hair_cvs(h["name"], tc, h.get("cv_ao"), h.get("cv_indirect"))
+            not_written = out_layer.write_hair_cvs(h["name"], tc, h.get("cv_ao"), h.get("cv_indirect"))
+            if not_written:
+                rep["skipped_stages"].append({"stage": "transfer", "reason": not_written})
         for m in result["meshes"]:
             out_layer.write_mesh(m["name"], tc, m.get("ao"), m.get("indirect"), m.get("environment"))
         t_write = _time.perf_counter() - t0

@@ -472,6 +472,7 @@ class OutputLayer:
     def __init__(self, stage, out_path, input_path):
         self.out_path = out_path
         self.layer = Sdf.Layer.CreateAnonymous(".usda")
+        self.source = stage  # the input, read only (write_hair_cvs asks it about instancing)
         self.stage = Usd.Stage.Open(self.layer)
         # The input is sublayered only when the layer is finished (`finish`):
         # authoring then does not compose, or re-compose, the whole scene.
@@ -560,14 +561,23 @@ class OutputLayer:
         """An ``over`` of a hair ``BasisCurves`` prim at its input path with
         ``primvars:ao`` (float[]) and ``primvars:indirect`` (color3f[], only
         when given), one value per CV (vertex interpolation): the transfer
-        stage's values, for shaders that read primvars rather than the cloud."""
+        stage's values, for shaders that read primvars rather than the cloud.
+
+        Returns ``None`` when written (or nothing to write), else why not: a
+        hair prim inside an instance (an instance proxy) cannot take an over;
+        USD composes a prototype's descendants from the prototype alone."""
         if ao is None:
-            return  # the transfer stage did not run: no empty over
+            return None  # the transfer stage did not run: no empty over
+        src = self.source.GetPrimAtPath(hair_path)
+        if src and src.IsInstanceProxy():
+            return (f"{hair_path}: inside an instance (an instance proxy), where an over cannot reach; "
+                    "its CVs get no primvars:ao / primvars:indirect (its /HairGI points have the results)")
         prim = self.stage.OverridePrim(hair_path)
         api = UsdGeom.PrimvarsAPI(prim)
         _set_primvar(api, "ao", Sdf.ValueTypeNames.FloatArray, Vt.FloatArray.FromNumpy(ao), time)
         if indirect is not None:
             _set_primvar(api, "indirect", Sdf.ValueTypeNames.Color3fArray, Vt.Vec3fArray.FromNumpy(indirect), time)
+        return None
 
     def finish(self):
         """Adds the input as a sublayer: relative to the output's folder when

@@ -222,6 +222,9 @@ fn the_pipeline_gives_the_same_result_on_one_and_two_threads() {
     assert_eq!(a.points, b.points);
     assert_eq!(a.ao, b.ao);
     assert_eq!(a.indirect, b.indirect);
+    // The transfer stage: values on every CV.
+    assert!(!a.cvs.is_empty() && a.cvs.iter().all(|(_, v)| !v.ao.is_empty()));
+    assert_eq!(a.cvs, b.cvs);
     assert_eq!(a.meshes.len(), b.meshes.len());
     for (ma, mb) in a.meshes.iter().zip(&b.meshes) {
         assert_eq!(ma.ao, mb.ao);
@@ -237,6 +240,7 @@ fn bad_parameters_are_refused_by_name() {
         (r#"{"gi": {"cone_angle": 120}}"#, "gi.cone_angle"),
         (r#"{"fade": {"distance": -2}}"#, "fade.distance"),
         (r#"{"gi": {"nope": 1}}"#, "nope"),
+        (r#"{"transfer": {"k": 0}}"#, "transfer.k"),
     ] {
         let e = Params::from_json(json).unwrap_err();
         assert!(e.contains(name), "{json}: {e}");

@@ -182,6 +182,10 @@ def test_bake_applies_the_schemas(fixtures, tmp_path, name):
         assert receivers, "these scenes have meshes that receive AO"
     for path in receivers:
         prim = stage.GetPrimAtPath(path)
+        if prim.IsA(UsdGeom.BasisCurves) and path in {Sdf.Path(h) for h in hair}:
+            # The transfer stage's over of a hair prim: primvars only, no schema of ours.
+            assert not layer.GetPrimAtPath(path).HasInfo("apiSchemas"), path
+            continue
         assert prim.IsA(UsdGeom.Mesh), path
         assert schema.MESH_API in prim.GetAppliedSchemas(), path
         assert schema.MESH_API in layer.GetPrimAtPath(path).GetInfo("apiSchemas").GetAddedOrExplicitItems()

@@ -445,6 +445,8 @@ def test_huge_widths(scenes, tmp_path):
     assert fade["distance"] == pytest.approx(20 * ss.HUGE_WIDTH) and fade["distance_source"] == "meanWidth", fade
     assert fade["points_in"] > 0 and fade["points_out"] == 0 and fade["faded_fully"] == fade["points_in"], fade
     assert len(read_points(out, "/World/Hair")["p"]) == 0
+    faded = [w for f in rep["frame_reports"] for w in f["warnings"] if "every hair point faded out" in w["message"]]
+    assert faded and faded[0]["attribute"] == "distance", rep["frame_reports"][0]["warnings"]
     out, rep, _ = bake_cli(scenes / "widths_huge.usda", tmp_path, *args, "--fade-distance", "1")
     d = read_points(out, "/World/Hair")
     assert len(d["p"]) > 0

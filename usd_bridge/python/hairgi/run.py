@@ -173,7 +173,9 @@ def bake(
             if not_written:
                 rep["skipped_stages"].append({"stage": "transfer", "reason": not_written})
         for m in result["meshes"]:
-            out_layer.write_mesh(m["name"], tc, m.get("ao"), m.get("indirect"), m.get("environment"))
+            not_written = out_layer.write_mesh(m["name"], tc, m.get("ao"), m.get("indirect"), m.get("environment"))
+            if not_written:
+                rep["skipped_stages"].append({"stage": "mesh results", "reason": not_written})
         t_write = _time.perf_counter() - t0
         rep["time"] = frame["time"]
         rep["stages"].insert(0, {"stage": "read", "seconds": t_read,

@@ -544,9 +544,16 @@ class OutputLayer:
 
     def write_mesh(self, mesh_path, time, ao, indirect, environment=None):
         """An ``over`` of a receiving mesh with per-vertex ``ao``, ``indirect``
-        and (with a DomeLight) ``hairgi:environment``."""
+        and (with a DomeLight) ``hairgi:environment``.
+
+        Returns ``None`` when written (or nothing to write), else why not: a
+        mesh inside an instance (an instance proxy) cannot take an over."""
         if ao is None and indirect is None:
-            return  # nothing received (GI did not run): no empty over
+            return None  # nothing received (GI did not run): no empty over
+        src = self.source.GetPrimAtPath(mesh_path)
+        if src and src.IsInstanceProxy():
+            return (f"{mesh_path}: inside an instance (an instance proxy), where an over cannot reach; "
+                    "it occluded and received in the GI, but its per-vertex ao / indirect are not written")
         prim = self.stage.OverridePrim(mesh_path)
         api = UsdGeom.PrimvarsAPI(prim)
         if ao is not None:
@@ -556,6 +563,7 @@ class OutputLayer:
         if environment is not None:
             _set_primvar(api, "hairgi:environment", Sdf.ValueTypeNames.Color3fArray, Vt.Vec3fArray.FromNumpy(environment), time)
         schema.apply_mesh_api(prim)
+        return None
 
     def write_hair_cvs(self, hair_path, time, ao, indirect=None):
         """An ``over`` of a hair ``BasisCurves`` prim at its input path with

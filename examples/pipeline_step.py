@@ -26,20 +26,7 @@ import sys
 from pxr import Sdf, Usd, UsdGeom
 
 import hairgi
-
-
-def save_atomic(layer, path):
-    """Exports ``layer`` to a temporary file beside ``path``, then renames it over ``path``."""
-    path = os.path.abspath(path)
-    base, ext = os.path.splitext(path)
-    tmp = f"{base}.tmp-{os.getpid()}{ext}"
-    try:
-        if not layer.Export(tmp):
-            raise OSError(f"{path}: usd-core could not write the layer")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+from hairgi.usd_io import save_layer_atomic
 
 
 def shot_layer(stage, gi_path, input_path, out_path):
@@ -83,8 +70,8 @@ def run(input_path, out_path, frames=None, params=None, strict=False):
     stage.GetSessionLayer().subLayerPaths.insert(0, gi.identifier)
 
     gi_path = os.path.splitext(os.path.abspath(out_path))[0] + ".hairgi.usdc"
-    save_atomic(gi, gi_path)
-    save_atomic(shot_layer(stage, gi_path, input_path, out_path), out_path)
+    save_layer_atomic(gi, gi_path)
+    save_layer_atomic(shot_layer(stage, gi_path, input_path, out_path), out_path)
     n_points = sum(h["n_out"] for f in result.report["frame_reports"] for h in f["stages"] if h["stage"] == "write")
     return stage, result, gi_path, n_points
 

@@ -745,15 +745,13 @@ pub(crate) mod tests {
 
     impl Rng {
         pub fn next_u64(&mut self) -> u64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^ (z >> 31)
+            let z = crate::rng::splitmix64(self.0);
+            self.0 = self.0.wrapping_add(crate::rng::GOLDEN_GAMMA);
+            z
         }
         /// Uniform in [lo, hi).
         pub fn range(&mut self, lo: f32, hi: f32) -> f32 {
-            lo + (hi - lo) * ((self.next_u64() >> 40) as f32 / (1u64 << 24) as f32)
+            lo + (hi - lo) * crate::rng::unit_f32(self.next_u64())
         }
         pub fn vec3(&mut self, lo: f32, hi: f32) -> Vec3 {
             Vec3::new(self.range(lo, hi), self.range(lo, hi), self.range(lo, hi))

@@ -135,17 +135,10 @@ pub fn distance_sq(a: Vec3, b: Vec3) -> f32 {
 mod tests {
     use super::*;
 
-    /// splitmix64: a small seeded generator for test clouds.
+    /// A seeded test cloud in [-1, 1)³ (`crate::rng`).
     fn random_points(n: usize, seed: u64) -> Vec<Vec3> {
-        let mut state = seed;
-        let mut next = || {
-            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = state;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^= z >> 31;
-            (z >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
-        };
+        let mut rng = crate::rng::SplitMix64::new(seed);
+        let mut next = || rng.next_f32() * 2.0 - 1.0;
         (0..n).map(|_| Vec3::new(next(), next(), next())).collect()
     }
 

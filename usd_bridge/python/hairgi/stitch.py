@@ -278,30 +278,11 @@ def stitch(out: str, chunks, *, frames: str | None = None, chunk_reports=(), rep
     out_dir = os.path.dirname(os.path.abspath(out))
     layer.subLayerPaths.clear()
     for sub in ordered[0].inputs:
-        layer.subLayerPaths.append(_rel_path(sub, out_dir))
-    _save_atomic(layer, out)
+        layer.subLayerPaths.append(usd_io._rel_path(sub, out_dir))
+    usd_io.save_layer_atomic(layer, out)
     seconds = _time.perf_counter() - t0
     merged = merge_reports(reports, out, seconds) if reports else None
     if report and merged is not None:
         write_json_atomic(report, merged)
     return StitchResult(layer, os.path.abspath(out), all_times, [c.path for c in ordered], seconds, merged)
 
-
-def _rel_path(target, start_dir):
-    try:
-        return os.path.relpath(target, start_dir)
-    except ValueError:  # another drive
-        return target
-
-
-def _save_atomic(layer, out_path):
-    out = os.path.abspath(out_path)
-    base, ext = os.path.splitext(out)
-    tmp = f"{base}.tmp-{os.getpid()}{ext}"
-    try:
-        if not layer.Export(tmp):
-            raise OSError(f"{out}: usd-core could not write the layer")
-        os.replace(tmp, out)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)

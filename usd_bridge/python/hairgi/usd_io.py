@@ -602,17 +602,24 @@ class OutputLayer:
             self.layer.subLayerPaths.append(os.path.abspath(path))
 
     def save(self):
-        """Writes the layer to a temporary file beside the target, then renames it."""
-        out = os.path.abspath(self.out_path)
-        base, ext = os.path.splitext(out)
-        tmp = f"{base}.tmp-{os.getpid()}{ext}"
-        try:
-            if not self.layer.Export(tmp):
-                raise OSError(f"{out}: usd-core could not write the layer")
-            os.replace(tmp, out)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        """Writes the layer atomically (:func:`save_layer_atomic`)."""
+        save_layer_atomic(self.layer, self.out_path)
+
+
+def save_layer_atomic(layer, path):
+    """Exports ``layer`` to a temporary file beside ``path`` (same extension, so
+    the same format), then renames it over ``path``: a reader never sees a
+    half-written file, and a failure leaves none behind."""
+    out = os.path.abspath(path)
+    base, ext = os.path.splitext(out)
+    tmp = f"{base}.tmp-{os.getpid()}{ext}"
+    try:
+        if not layer.Export(tmp):
+            raise OSError(f"{out}: usd-core could not write the layer")
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 def _set_primvar(api, name, type_name, value, time):

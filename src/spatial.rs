@@ -132,11 +132,11 @@ pub fn distance_sq(a: Vec3, b: Vec3) -> f32 {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     /// A seeded test cloud in [-1, 1)³ (`crate::rng`).
-    fn random_points(n: usize, seed: u64) -> Vec<Vec3> {
+    pub(crate) fn random_points(n: usize, seed: u64) -> Vec<Vec3> {
         let mut rng = crate::rng::SplitMix64::new(seed);
         let mut next = || rng.next_f32() * 2.0 - 1.0;
         (0..n).map(|_| Vec3::new(next(), next(), next())).collect()

@@ -303,12 +303,7 @@ pub fn transfer(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn random_points(n: usize, seed: u64) -> Vec<Vec3> {
-        let mut rng = crate::rng::SplitMix64::new(seed);
-        let mut next = || rng.next_f32() * 2.0 - 1.0;
-        (0..n).map(|_| Vec3::new(next(), next(), next())).collect()
-    }
+    use crate::spatial::tests::random_points;
 
     fn run(cloud_p: &[Vec3], ao: &[f32], ind: Option<&[Vec3]>, cvs: &[Vec3], params: &TransferParams) -> (CvValues, TransferStats) {
         let cloud = Cloud { p: cloud_p, ao, indirect: ind };

@@ -550,16 +550,12 @@ class OutputLayer:
         mesh inside an instance (an instance proxy) cannot take an over."""
         if ao is None and indirect is None:
             return None  # nothing received (GI did not run): no empty over
-        src = self.source.GetPrimAtPath(mesh_path)
-        if src and src.IsInstanceProxy():
+        prim = self._override(mesh_path)
+        if prim is None:
             return (f"{mesh_path}: inside an instance (an instance proxy), where an over cannot reach; "
                     "it occluded and received in the GI, but its per-vertex ao / indirect are not written")
-        prim = self.stage.OverridePrim(mesh_path)
         api = UsdGeom.PrimvarsAPI(prim)
-        if ao is not None:
-            _set_primvar(api, "ao", Sdf.ValueTypeNames.FloatArray, Vt.FloatArray.FromNumpy(ao), time)
-        if indirect is not None:
-            _set_primvar(api, "indirect", Sdf.ValueTypeNames.Color3fArray, Vt.Vec3fArray.FromNumpy(indirect), time)
+        _set_results(api, ao, indirect, time)
         if environment is not None:
             _set_primvar(api, "hairgi:environment", Sdf.ValueTypeNames.Color3fArray, Vt.Vec3fArray.FromNumpy(environment), time)
         schema.apply_mesh_api(prim)
@@ -576,16 +572,21 @@ class OutputLayer:
         USD composes a prototype's descendants from the prototype alone."""
         if ao is None:
             return None  # the transfer stage did not run: no empty over
-        src = self.source.GetPrimAtPath(hair_path)
-        if src and src.IsInstanceProxy():
+        prim = self._override(hair_path)
+        if prim is None:
             return (f"{hair_path}: inside an instance (an instance proxy), where an over cannot reach; "
                     "its CVs get no primvars:ao / primvars:indirect (its /HairGI points have the results)")
-        prim = self.stage.OverridePrim(hair_path)
-        api = UsdGeom.PrimvarsAPI(prim)
-        _set_primvar(api, "ao", Sdf.ValueTypeNames.FloatArray, Vt.FloatArray.FromNumpy(ao), time)
-        if indirect is not None:
-            _set_primvar(api, "indirect", Sdf.ValueTypeNames.Color3fArray, Vt.Vec3fArray.FromNumpy(indirect), time)
+        _set_results(UsdGeom.PrimvarsAPI(prim), ao, indirect, time)
         return None
+
+    def _override(self, path):
+        """An ``over`` of the input prim at ``path``, or ``None`` where one cannot
+        reach: inside an instance, USD composes a prototype's descendants from
+        the prototype alone (and editing the prototype would change every instance)."""
+        src = self.source.GetPrimAtPath(path)
+        if src and src.IsInstanceProxy():
+            return None
+        return self.stage.OverridePrim(path)
 
     def finish(self):
         """Adds the input as a sublayer: relative to the output's folder when
@@ -620,6 +621,14 @@ def save_layer_atomic(layer, path):
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def _set_results(api, ao, indirect, time):
+    """``primvars:ao`` (float[]) and ``primvars:indirect`` (color3f[]), each when given."""
+    if ao is not None:
+        _set_primvar(api, "ao", Sdf.ValueTypeNames.FloatArray, Vt.FloatArray.FromNumpy(ao), time)
+    if indirect is not None:
+        _set_primvar(api, "indirect", Sdf.ValueTypeNames.Color3fArray, Vt.Vec3fArray.FromNumpy(indirect), time)
 
 
 def _set_primvar(api, name, type_name, value, time):

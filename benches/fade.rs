@@ -79,7 +79,7 @@ fn points() -> HairPoints {
         curve: (0..n as u32).collect(),
         u: vec![0.5; n],
         normal: vec![Vec3::Z; n],
-        fade: vec![],
+        ..Default::default()
     }
 }
 

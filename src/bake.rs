@@ -637,6 +637,8 @@ pub fn bake(sets: &[CurveSet], plan: &BakePlan, params: &BakeParams) -> (HairPoi
                 points.prim.extend(p.prim);
                 points.curve.extend(p.curve);
                 points.u.extend(p.u);
+                points.tangent.extend(p.tangent);
+                points.length.extend(p.length);
             }
         }
     }
@@ -667,7 +669,9 @@ fn bake_curve(set: &CurveSet, job: &Job, params: &BakeParams) -> CurveOut {
         let width = set.width(i, u).unwrap_or(params.default_width);
         let color = set.color(i, u).unwrap_or(params.default_color);
         let area = (width as f64 * lengths[j] / job.fraction) as f32;
-        if !(p.is_finite() && width.is_finite() && area.is_finite() && color.is_finite() && u.is_finite()) {
+        let tangent = set.tangent(i, u).normalize_or_zero();
+        let length = lengths[j] as f32;
+        if !(p.is_finite() && width.is_finite() && area.is_finite() && color.is_finite() && u.is_finite() && length.is_finite()) {
             dropped += 1;
             continue;
         }
@@ -678,6 +682,8 @@ fn bake_curve(set: &CurveSet, job: &Job, params: &BakeParams) -> CurveOut {
         out.prim.push(job.prim as u32);
         out.curve.push(i as u32);
         out.u.push(u);
+        out.tangent.push(if tangent.is_finite() { tangent } else { Vec3::ZERO });
+        out.length.push(length);
     }
     Some((out, dropped))
 }

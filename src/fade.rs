@@ -386,6 +386,8 @@ mod tests {
             curve: (0..n as u32).collect(),
             u: vec![0.5; n],
             normal: vec![Vec3::Z; n],
+            tangent: vec![Vec3::X; n],
+            length: vec![0.1; n],
             fade: vec![],
             p,
         }

@@ -221,6 +221,10 @@ pub struct FilterOutput {
     /// Normalised field V / W per kept row (dimensionless, length in [0, 1];
     /// zero for a point without neighbours). Its direction is the normal.
     pub field: Vec<Vec3>,
+    /// The interior rows, in input order, with their own area: not receivers
+    /// (the poster drops them before the GI), but their hair still occludes
+    /// what lies beyond it (the scalp under the hair, inner density changes).
+    pub interior: HairPoints,
     pub stats: FilterStats,
 }
 
@@ -527,6 +531,11 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     for (&c, &s) in surface.iter().zip(&survivor) {
         area_sum[s as usize] += points.area[rows[c as usize] as usize] as f64;
     }
+    let mut is_interior_row = vec![false; n_in];
+    for (c, &b) in interior.iter().enumerate() {
+        is_interior_row[rows[c] as usize] = b;
+    }
+    let interior_points = points.select_rows(&is_interior_row);
     let mut keep = vec![false; n_in];
     let mut field = Vec::new();
     for (&c, &s) in surface.iter().zip(&survivor) {
@@ -548,6 +557,7 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     Ok(FilterOutput {
         points,
         field,
+        interior: interior_points,
         stats,
     })
 }

@@ -214,6 +214,8 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
 
     // Filter and normals.
     let mut have_normals = false;
+    // Rows the filter found inside the hair: occluders only in the GI.
+    let mut interior = HairPoints::default();
     if !params.stages.filter {
         report.skip("filter", "turned off (stages.filter = false)");
         report.skip("normals", "needs the field of the filter stage");
@@ -230,6 +232,7 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
         match result {
             Ok(out) => {
                 points = out.points;
+                interior = out.interior;
                 // The degenerate count goes to the report; the normals to the points.
                 let (normals, _) = report.time("normals", points.len(), || normals::normals(&out.field), |(n, d)| {
                     (n.len(), Some(serde_json::json!({ "degenerate": d })))
@@ -289,7 +292,18 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
         let bvh = TriangleBvh::build(&colliders);
         let stats = fade::fade(&mut points, &bvh, &params.fade);
         report.warnings.extend(stats.warnings.iter().cloned());
-        report.record("fade", t0, n_in, points.len(), stats_json(&stats));
+        let mut json = stats_json(&stats);
+        if !interior.is_empty() && params.gi.interior_occluders {
+            // The interior occluders fade with the same distance (their own
+            // warnings would repeat the surface's).
+            let same = FadeParams { distance: Some(stats.distance), ..params.fade.clone() };
+            let n = interior.len();
+            let inner = fade::fade(&mut interior, &bvh, &same);
+            if let Some(serde_json::Value::Object(m)) = json.as_mut() {
+                m.insert("interior".into(), serde_json::json!({ "n_in": n, "n_out": inner.points_out, "mean_weight": inner.mean_weight }));
+            }
+        }
+        report.record("fade", t0, n_in, points.len(), json);
     }
 
     // GI.
@@ -305,7 +319,8 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
     } else if points.is_empty() && tris.is_empty() {
         report.skip("gi", "nothing to shade: no hair points and no meshes");
     } else {
-        run_gi(&points, &tris, frame, params, progress, &mut report, &mut result);
+        let occluders = if params.gi.interior_occluders { &interior } else { &HairPoints::default() };
+        run_gi(&points, occluders, &tris, frame, params, progress, &mut report, &mut result);
     }
     if frame.lights.is_empty() && params.stages.gi {
         report.skip("colour bleeding", "no lights in the scene: ao only, no indirect primvar");
@@ -371,10 +386,30 @@ fn run_transfer(
     }
 }
 
-/// Builds the surfel cloud (hair + meshes) and the receivers, runs GI and
-/// splits its output back onto hair rows and mesh vertices.
+/// Appends hair rows as surfels: strand pieces (tangent, piece length) when
+/// `strands` and the rows have them, else two-sided discs facing the filter
+/// normal. Area × fade. Rows without a normal (interior points) get a zero
+/// normal, so direct light reaches them from no side: they occlude, deep in
+/// the hair, and do not bleed colour.
+fn push_hair_surfels(surfels: &mut gi::Surfels, points: &HairPoints, strands: bool) {
+    for i in 0..points.len() {
+        let fade = points.fade.get(i).copied().unwrap_or(1.0);
+        let n = points.normal.get(i).copied().unwrap_or(Vec3::ZERO);
+        let area = points.area[i] * fade;
+        match (strands, points.tangent.get(i), points.length.get(i)) {
+            (true, Some(&t), Some(&l)) => surfels.push_strand(points.p[i], n, t, l, area, points.color[i]),
+            _ => surfels.push(points.p[i], n, area, points.color[i], true),
+        }
+    }
+}
+
+/// Builds the surfel cloud (hair, interior occluders, meshes) and the
+/// receivers (hair rows and mesh vertices), runs GI and splits its output
+/// back onto them.
+#[allow(clippy::too_many_arguments)]
 fn run_gi(
     points: &HairPoints,
+    interior: &HairPoints,
     tris: &[TriMesh],
     frame: &Frame,
     params: &Params,
@@ -387,17 +422,12 @@ fn run_gi(
     let (mut surfels, _origin) = gi::mesh_surfels(tris, spacing);
     let n_mesh_surfels = surfels.p.len();
     let n_hair = points.len();
-    for i in 0..n_hair {
-        let fade = points.fade.get(i).copied().unwrap_or(1.0);
-        surfels.p.push(points.p[i]);
-        surfels.n.push(points.normal[i]);
-        surfels.area.push(points.area[i] * fade);
-        surfels.albedo.push(points.color[i]);
-        surfels.radiosity.push(Vec3::ZERO);
-        surfels.two_sided.push(true);
-    }
-    report.record("surfels", t0, n_hair + tris.len(), surfels.p.len(), Some(serde_json::json!({
-        "mesh_surfels": n_mesh_surfels, "hair_surfels": n_hair, "mesh_spacing": spacing,
+    let strands = params.gi.hair == gi::HairModel::Strands;
+    push_hair_surfels(&mut surfels, points, strands);
+    push_hair_surfels(&mut surfels, interior, strands);
+    report.record("surfels", t0, n_hair + interior.len() + tris.len(), surfels.p.len(), Some(serde_json::json!({
+        "mesh_surfels": n_mesh_surfels, "hair_surfels": n_hair, "interior_occluders": interior.len(),
+        "mesh_spacing": spacing, "hair_model": params.gi.hair,
     })));
 
     if !frame.lights.is_empty() {

@@ -233,6 +233,15 @@ pub struct HairPoints {
     pub curve: Vec<u32>,
     /// Curve parameter in [0, 1] over the whole curve.
     pub u: Vec<f32>,
+    /// Unit strand direction at the point (the curve's derivative, normalised;
+    /// zero where it vanishes), local space. The GI occludes with the strand
+    /// piece it describes: projected area `area · √(1 − (d·tangent)²)`.
+    /// Empty for clouds made without one (they then occlude as discs).
+    pub tangent: Vec<Vec3>,
+    /// Arc length of the piece of curve the point stands for at this frame,
+    /// scene units (the piece between the midpoints to its neighbours).
+    /// Empty with `tangent`.
+    pub length: Vec<f32>,
     /// Unit normals; empty until the normals stage runs.
     pub normal: Vec<Vec3>,
     /// Fade weight in [0, 1] (1: untouched); empty until the fade stage runs.
@@ -246,6 +255,13 @@ impl HairPoints {
 
     pub fn is_empty(&self) -> bool {
         self.p.is_empty()
+    }
+
+    /// A copy of the rows where `keep[i]` is true, in order.
+    pub fn select_rows(&self, keep: &[bool]) -> HairPoints {
+        let mut out = self.clone();
+        out.retain_rows(keep);
+        out
     }
 
     /// Keeps the rows where `keep[i]` is true, in order, in every column.
@@ -269,6 +285,8 @@ impl HairPoints {
         filter(&mut self.prim, keep);
         filter(&mut self.curve, keep);
         filter(&mut self.u, keep);
+        filter(&mut self.tangent, keep);
+        filter(&mut self.length, keep);
         filter(&mut self.normal, keep);
         filter(&mut self.fade, keep);
     }

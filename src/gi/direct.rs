@@ -65,15 +65,15 @@ fn irradiance(tree: &Octree, lights: &[Light], domes: &[Mat3], p: Vec3, n: Vec3,
                 let half = 0.5 * angle_deg.to_radians();
                 if half <= 0.0 {
                     let c = n.dot(l);
-                    if c > 0.0 && !tree.occluded(o, l, 0.0, f32::INFINITY, skip, stack) {
-                        e += light.color * c;
+                    if c > 0.0 {
+                        e += light.color * (c * tree.transmittance(o, l, 0.0, f32::INFINITY, skip, stack));
                     }
                 } else {
                     let mut acc = 0.0;
                     cone_samples(l, half.min(0.5 * PI).cos(), ns, rot, |d| {
                         let c = n.dot(d);
-                        if c > 0.0 && !tree.occluded(o, d, 0.0, f32::INFINITY, skip, stack) {
-                            acc += c;
+                        if c > 0.0 {
+                            acc += c * tree.transmittance(o, d, 0.0, f32::INFINITY, skip, stack);
                         }
                     });
                     e += light.color * (acc / ns as f32);
@@ -97,8 +97,8 @@ fn irradiance(tree: &Octree, lights: &[Light], domes: &[Mat3], p: Vec3, n: Vec3,
                 let mut acc = 0.0;
                 cone_samples(axis, cos_max, ns, rot, |d| {
                     let c = n.dot(d);
-                    if c > 0.0 && !tree.occluded(o, d, 0.0, dist - r, skip, stack) {
-                        acc += c;
+                    if c > 0.0 {
+                        acc += c * tree.transmittance(o, d, 0.0, dist - r, skip, stack);
                     }
                 });
                 e += light.color * (omega * acc / ns as f32);
@@ -106,9 +106,7 @@ fn irradiance(tree: &Octree, lights: &[Light], domes: &[Mat3], p: Vec3, n: Vec3,
             LightKind::Dome { .. } => {
                 let mut acc = Vec3::ZERO;
                 cosine_samples(n, ns, rot, |d| {
-                    if !tree.occluded(o, d, 0.0, f32::INFINITY, skip, stack) {
-                        acc += dome_radiance(light, dome_inv, d);
-                    }
+                    acc += dome_radiance(light, dome_inv, d) * tree.transmittance(o, d, 0.0, f32::INFINITY, skip, stack);
                 });
                 e += acc * (PI / ns as f32);
             }

@@ -33,13 +33,18 @@
 //! assert!(out.indirect.is_none()); // no lights
 //! ```
 
+mod buffer;
+mod composite;
 mod direct;
 mod env;
 mod gather;
+mod integrate;
 mod microbuffer;
 mod octree;
 mod sh;
+mod splat;
 mod surfels;
+mod traverse;
 #[cfg(test)]
 mod tests;
 
@@ -79,6 +84,17 @@ pub struct Surfels {
     /// surface: where intersected exactly (near discs, shadow rays) their
     /// radius is √(π/2) times `sqrt(area / π)` so that the tiling has no gaps.
     pub two_sided: Vec<bool>,
+    /// Strand direction of a hair surfel (unit), zero for a disc. A strand
+    /// surfel stands for `area / width` of strand length spread over pieces of
+    /// `length`: it occludes with the projected area of strands,
+    /// `area · √(1 − (d·tangent)²)` seen from direction d (zero along the
+    /// strand; π/4 · area on average, Cauchy), and its coverage composites as
+    /// an optical depth (random overlapping strands, transmittance
+    /// `exp(−τ)`), not as an opaque patch. Always two-sided.
+    pub tangent: Vec<Vec3>,
+    /// Length of the strand piece of a strand surfel, scene units (its
+    /// extent along `tangent`); 0 for a disc.
+    pub length: Vec<f32>,
 }
 
 impl Surfels {
@@ -90,7 +106,7 @@ impl Surfels {
         self.p.is_empty()
     }
 
-    /// Appends one surfel with zero radiosity.
+    /// Appends one disc with zero radiosity.
     pub fn push(&mut self, p: Vec3, n: Vec3, area: f32, albedo: Vec3, two_sided: bool) {
         self.p.push(p);
         self.n.push(n);
@@ -98,6 +114,27 @@ impl Surfels {
         self.albedo.push(albedo);
         self.radiosity.push(Vec3::ZERO);
         self.two_sided.push(two_sided);
+        self.tangent.push(Vec3::ZERO);
+        self.length.push(0.0);
+    }
+
+    /// Appends one strand piece (hair) with zero radiosity: centre `p`, filter
+    /// normal `n` (the side it is lit from), unit `tangent`, piece `length`
+    /// and the strand `area` it stands for (width × length × strands
+    /// represented). A zero tangent or length appends a two-sided disc.
+    pub fn push_strand(&mut self, p: Vec3, n: Vec3, tangent: Vec3, length: f32, area: f32, albedo: Vec3) {
+        let t = tangent.normalize_or_zero();
+        let ok = t != Vec3::ZERO && length > 0.0 && length.is_finite();
+        self.push(p, n, area, albedo, true);
+        if ok {
+            *self.tangent.last_mut().expect("just pushed") = t;
+            *self.length.last_mut().expect("just pushed") = length;
+        }
+    }
+
+    /// Whether surfel `i` is a strand piece (else a disc).
+    pub fn is_strand(&self, i: usize) -> bool {
+        self.tangent[i] != Vec3::ZERO
     }
 
     /// Appends all of `other`.
@@ -108,6 +145,8 @@ impl Surfels {
         self.albedo.extend_from_slice(&other.albedo);
         self.radiosity.extend_from_slice(&other.radiosity);
         self.two_sided.extend_from_slice(&other.two_sided);
+        self.tangent.extend_from_slice(&other.tangent);
+        self.length.extend_from_slice(&other.length);
     }
 }
 
@@ -156,6 +195,18 @@ pub enum Falloff {
     Polynomial,
 }
 
+/// How hair points occlude.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum HairModel {
+    /// As the strand pieces they stand for: projected area by the tangent,
+    /// coverage composited as optical depth (see [`Surfels::tangent`]).
+    #[default]
+    Strands,
+    /// As opaque two-sided discs facing the filter normal (before 0.2).
+    Discs,
+}
+
 /// The knobs of the GI stage (ptfilter's, under our names).
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
@@ -201,6 +252,11 @@ pub struct GiParams {
     /// Shadow rays per light and surfel for soft distant lights (angle > 0),
     /// sphere lights and dome lights. Default 16.
     pub light_samples: u32,
+    /// How hair points occlude: `strands` (default) or `discs`.
+    pub hair: HairModel,
+    /// The points the filter finds inside the hair still occlude (they are
+    /// not receivers). Default true; false drops their area, as before 0.2.
+    pub interior_occluders: bool,
 }
 
 impl Default for GiParams {
@@ -220,6 +276,8 @@ impl Default for GiParams {
             bent_normals: false,
             mesh_spacing: None,
             light_samples: 16,
+            hair: HairModel::Strands,
+            interior_occluders: true,
         }
     }
 }

@@ -1,6 +1,7 @@
 //! The octree over all surfels: per node the total area, the area-weighted
-//! centroid, bounds of the discs it holds, and order-2 spherical harmonics of
-//! its projected area and emitted power (Christensen 2008 §4).
+//! centroid, bounds of the surfels it holds, order-2 spherical harmonics of
+//! its discs' projected area and emitted power (Christensen 2008 §4), and the
+//! strand moments of its hair ([`StrandSum`]: area, orientation tensor, power).
 
 use super::sh::{self, N_COEFFS};
 use super::Surfels;
@@ -37,14 +38,166 @@ pub struct Node {
     pub end: u32,
 }
 
+/// The strand surfels below a node, summed: what a cluster of hair shows.
+///
+/// The projected area of strands seen along unit d is Σ Aᵢ·sinθᵢ, sinθᵢ =
+/// √(1 − (d·tᵢ)²). The node keeps a = Σ Aᵢ and the orientation tensor
+/// M = Σ Aᵢ tᵢtᵢᵀ, so Σ Aᵢ sin²θᵢ = a − dᵀMd exactly, and estimates the sum
+/// as κ·√(a · (a − dᵀMd)). Without κ that is exact when the strands share a
+/// direction and 4% over for isotropic hair (Cauchy–Schwarz: √(2/3) against
+/// π/4); κ (`kappa`) makes its mean over all directions equal Cauchy's π/4 · a
+/// for every node, so it is ≈ 1 for aligned hair and corrects the rest.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StrandSum {
+    pub area: f32,
+    /// xx, yy, zz, xy, xz, yz of Σ A t tᵀ.
+    pub m: [f32; 6],
+    /// Σ A · radiosity.
+    pub power: Vec3,
+    /// Area-weighted centroid of the strands.
+    pub centroid: Vec3,
+    /// Σ A · |p − centroid|²: their spread about it.
+    pub m2: f32,
+    /// Scale of the √ estimate (see the type's doc); set by [`StrandSum::merge`].
+    pub kappa: f32,
+}
+
+impl StrandSum {
+    #[inline]
+    /// Adds a strand's area, orientation and power (not its position: see
+    /// [`StrandSum::merge`]).
+    pub fn add_strand(&mut self, a: f32, t: Vec3, radiosity: Vec3) {
+        self.area += a;
+        self.m[0] += a * t.x * t.x;
+        self.m[1] += a * t.y * t.y;
+        self.m[2] += a * t.z * t.z;
+        self.m[3] += a * t.x * t.y;
+        self.m[4] += a * t.x * t.z;
+        self.m[5] += a * t.y * t.z;
+        self.power += radiosity * a;
+    }
+
+    #[inline]
+    pub fn add(&mut self, o: &StrandSum) {
+        self.area += o.area;
+        for j in 0..6 {
+            self.m[j] += o.m[j];
+        }
+        self.power += o.power;
+    }
+
+    /// Sums `parts` (each with its centroid and spread) into one, the spread
+    /// about the common centroid by the parallel-axis rule (no cancellation
+    /// far from the origin).
+    pub fn merge(parts: impl Iterator<Item = StrandSum> + Clone) -> StrandSum {
+        let mut out = StrandSum::default();
+        let mut wp = Vec3::ZERO;
+        for q in parts.clone() {
+            out.add(&q);
+            wp += q.centroid * q.area;
+        }
+        if out.area > 0.0 {
+            out.centroid = wp / out.area;
+            out.m2 = parts.map(|q| q.m2 + q.area * (q.centroid - out.centroid).length_squared()).sum();
+        }
+        out.calibrate();
+        out
+    }
+
+    /// Radius of the ball of uniform density with the strands' spread about
+    /// their centroid (E|p − c|² = 3/5 R²): the silhouette a cluster of hair
+    /// spreads its optical depth over.
+    #[inline]
+    pub fn spread_radius(&self) -> f32 {
+        if self.area > 0.0 {
+            (self.m2 / self.area * (5.0 / 3.0)).max(0.0).sqrt()
+        } else {
+            0.0
+        }
+    }
+
+    /// Estimated projected area of the strands seen along unit `d`.
+    #[inline]
+    pub fn projected_area(&self, d: Vec3) -> f32 {
+        let m = &self.m;
+        let dmd = m[0] * d.x * d.x + m[1] * d.y * d.y + m[2] * d.z * d.z + 2.0 * (m[3] * d.x * d.y + m[4] * d.x * d.z + m[5] * d.y * d.z);
+        self.kappa * (self.area * (self.area - dmd).max(0.0)).sqrt()
+    }
+
+    /// κ such that the estimate's mean over the sphere is π/4 · area.
+    fn calibrate(&mut self) {
+        self.kappa = 1.0;
+        if !(self.area > 0.0) {
+            return;
+        }
+        let dirs = calibration_dirs();
+        let mean = dirs.iter().map(|&d| self.projected_area(d)).sum::<f32>() / dirs.len() as f32;
+        if mean > 0.0 {
+            self.kappa = std::f32::consts::FRAC_PI_4 * self.area / mean;
+        }
+    }
+
+    /// Mean outgoing radiance of the strands (area-weighted).
+    #[inline]
+    pub fn radiance(&self) -> Vec3 {
+        if self.area > 0.0 {
+            self.power / self.area
+        } else {
+            Vec3::ZERO
+        }
+    }
+}
+
+/// Directions over which [`StrandSum::calibrate`] averages: a Fibonacci
+/// sphere (its mean of √(1 − (d·t)²) is π/4 within 0.15% for any t).
+const N_CALIBRATION: usize = 128;
+
+fn calibration_dirs() -> &'static [Vec3] {
+    static DIRS: std::sync::OnceLock<Vec<Vec3>> = std::sync::OnceLock::new();
+    DIRS.get_or_init(|| {
+        (0..N_CALIBRATION)
+            .map(|i| {
+                let z = 1.0 - (2.0 * i as f32 + 1.0) / N_CALIBRATION as f32;
+                let r = (1.0 - z * z).max(0.0).sqrt();
+                let phi = i as f32 * 2.399_963_2;
+                Vec3::new(r * phi.cos(), r * phi.sin(), z)
+            })
+            .collect()
+    })
+}
+
+/// Half-width of the bundle a strand surfel stands for: half its effective
+/// width `area / length` (the strands it represents side by side), at most
+/// half its length. Shadow rays see the piece as a capsule of this radius;
+/// gathers soften its distance by it (a receiver inside the bundle sees it as
+/// a volume, not as a singular line).
+#[inline]
+pub fn bundle_radius(area: f32, length: f32) -> f32 {
+    if length > 0.0 {
+        0.5 * (area / length).min(length)
+    } else {
+        0.0
+    }
+}
+
 /// Surfels reordered so that every node covers a contiguous range.
 pub struct Octree {
     pub nodes: Vec<Node>,
+    /// Harmonics of the discs only; strands are in `strands`.
     pub sh_area: Vec<[f32; N_COEFFS]>,
     pub sh_power: Vec<[Vec3; N_COEFFS]>,
+    pub strands: Vec<StrandSum>,
     pub p: Vec<Vec3>,
     pub n: Vec<Vec3>,
-    /// Radius for exact intersection: see [`TILE_RADIUS_SCALE`].
+    /// Unit strand direction; zero for a disc.
+    pub tangent: Vec<Vec3>,
+    /// Strand piece length; 0 for a disc.
+    pub length: Vec<f32>,
+    /// [`bundle_radius`] of a strand; 0 for a disc.
+    pub rho: Vec<f32>,
+    /// Extent about the centre: for a disc the radius for exact intersection
+    /// (see [`TILE_RADIUS_SCALE`]); for a strand half its length plus its
+    /// bundle radius.
     pub radius: Vec<f32>,
     pub area: Vec<f32>,
     pub radiosity: Vec<Vec3>,
@@ -60,6 +213,27 @@ pub struct Octree {
 /// radius is scaled by √(π/2), so that it circumscribes a square of its area;
 /// its area in the cluster harmonics and splats stays the true area.
 pub const TILE_RADIUS_SCALE: f32 = 1.253_314_1;
+
+/// Optical depth past which a shadow ray counts as blocked (transmittance
+/// below 1e-4).
+const OPAQUE_DEPTH: f32 = 9.210_34;
+
+/// Where the ray `o + t d` (unit `d`) passes closest to the segment
+/// `c ± h t` (unit `t`), if it comes within `rho` of it: the ray parameter
+/// at the closest approach.
+#[inline]
+pub fn ray_capsule(o: Vec3, d: Vec3, c: Vec3, t: Vec3, h: f32, rho: f32) -> Option<f32> {
+    // Closest points of two lines o + s d and c + u t, u clamped to [-h, h].
+    let w = o - c;
+    let b = d.dot(t);
+    let (dd, e) = (d.dot(w), t.dot(w));
+    let den = 1.0 - b * b;
+    let u = if den > 1e-8 { ((e - b * dd) / den).clamp(-h, h) } else { e.clamp(-h, h) };
+    let q = c + t * u;
+    let s = (q - o).dot(d);
+    let dist2 = (o + d * s - q).length_squared();
+    (dist2 <= rho * rho).then_some(s)
+}
 
 /// Disc radius of a surfel of area `area`.
 #[inline]
@@ -163,13 +337,32 @@ impl Octree {
         let radiosity = gather(&s.radiosity);
         let area: Vec<f32> = idx.iter().map(|&i| s.area[i as usize]).collect();
         let two_sided: Vec<bool> = idx.iter().map(|&i| s.two_sided[i as usize]).collect();
-        let radius = area.iter().zip(&two_sided).map(|(&a, &two)| disc_radius(a) * if two { 1.0 } else { TILE_RADIUS_SCALE }).collect();
+        let tangent: Vec<Vec3> = idx.iter().map(|&i| s.tangent.get(i as usize).copied().unwrap_or(Vec3::ZERO)).collect();
+        let length: Vec<f32> = idx
+            .iter()
+            .zip(&tangent)
+            .map(|(&i, t)| if *t == Vec3::ZERO { 0.0 } else { s.length[i as usize] })
+            .collect();
+        let rho: Vec<f32> = area.iter().zip(&length).map(|(&a, &l)| bundle_radius(a, l)).collect();
+        let radius = (0..area.len())
+            .map(|k| {
+                if length[k] > 0.0 {
+                    0.5 * length[k] + rho[k]
+                } else {
+                    disc_radius(area[k]) * if two_sided[k] { 1.0 } else { TILE_RADIUS_SCALE }
+                }
+            })
+            .collect();
         let mut tree = Octree {
             sh_area: vec![[0.0; N_COEFFS]; nodes.len()],
             sh_power: vec![[Vec3::ZERO; N_COEFFS]; nodes.len()],
+            strands: vec![StrandSum::default(); nodes.len()],
             nodes,
             p,
             n,
+            tangent,
+            length,
+            rho,
             radius,
             area,
             radiosity,
@@ -200,6 +393,7 @@ impl Octree {
             let mut wp = Vec3::ZERO;
             let mut sa = [0.0f32; N_COEFFS];
             let mut sp = [Vec3::ZERO; N_COEFFS];
+            let st;
             if node.n_children == 0 {
                 for k in node.start as usize..node.end as usize {
                     let r = self.radius[k];
@@ -207,12 +401,22 @@ impl Octree {
                     bmax = bmax.max(self.p[k] + Vec3::splat(r));
                     area += self.area[k];
                     wp += self.p[k] * self.area[k];
+                    if self.length[k] > 0.0 {
+                        continue;
+                    }
                     let c = sh::projected_area(self.n[k], self.area[k], self.two_sided[k]);
                     for j in 0..N_COEFFS {
                         sa[j] += c[j];
                         sp[j] += self.radiosity[k] * c[j];
                     }
                 }
+                let strand = |k: usize| {
+                    let mut q = StrandSum { centroid: self.p[k], kappa: 1.0, ..Default::default() };
+                    q.add_strand(self.area[k], self.tangent[k], self.radiosity[k]);
+                    q
+                };
+                let len = &self.length;
+                st = StrandSum::merge((node.start as usize..node.end as usize).filter(|&k| len[k] > 0.0).map(strand));
             } else {
                 for c in node.first_child as usize..(node.first_child + node.n_children) as usize {
                     let ch = &self.nodes[c];
@@ -225,6 +429,8 @@ impl Octree {
                         sp[j] += self.sh_power[c][j];
                     }
                 }
+                let kids = node.first_child as usize..(node.first_child + node.n_children) as usize;
+                st = StrandSum::merge(kids.map(|c| self.strands[c]));
             }
             let centre = (bmin + bmax) * 0.5;
             let radius = 0.5 * (bmax - bmin).length();
@@ -250,16 +456,23 @@ impl Octree {
             n.reach = reach * (1.0 + 1e-5);
             self.sh_area[ni] = sa;
             self.sh_power[ni] = sp;
+            self.strands[ni] = st;
         }
     }
 
-    /// Any disc hit by the ray `o + t d`, `t_min < t < t_max`, other than the
-    /// surfel `skip` (octree order). Discs block from both sides.
-    pub fn occluded(&self, o: Vec3, d: Vec3, t_min: f32, t_max: f32, skip: u32, stack: &mut Vec<u32>) -> bool {
+    /// Transmittance along the ray `o + t d` (unit `d`), `t_min < t < t_max`,
+    /// skipping surfel `skip` (octree order): 0 when a disc is hit (discs
+    /// block from both sides), else the product of `exp(−τ)` over the strand
+    /// bundles it crosses. A strand piece is a capsule of its
+    /// [`bundle_radius`] ρ about its segment, and a ray through it meets the
+    /// optical depth τ = area / (2ρ · length) (its projected area over its
+    /// silhouette's). Stops early once the transmittance is below 1e-4.
+    pub fn transmittance(&self, o: Vec3, d: Vec3, t_min: f32, t_max: f32, skip: u32, stack: &mut Vec<u32>) -> f32 {
         if self.nodes.is_empty() {
-            return false;
+            return 1.0;
         }
         let inv = Vec3::ONE / d;
+        let mut tau = 0.0f32;
         stack.clear();
         stack.push(0);
         while let Some(ni) = stack.pop() {
@@ -278,6 +491,17 @@ impl Octree {
                         continue;
                     }
                     let k = k as usize;
+                    if self.length[k] > 0.0 {
+                        if let Some(t) = ray_capsule(o, d, self.p[k], self.tangent[k], 0.5 * self.length[k], self.rho[k]) {
+                            if t > t_min && t < t_max {
+                                tau += self.area[k] / (2.0 * self.rho[k] * self.length[k]);
+                                if tau > OPAQUE_DEPTH {
+                                    return 0.0;
+                                }
+                            }
+                        }
+                        continue;
+                    }
                     let nk = self.n[k];
                     let denom = d.dot(nk);
                     if denom.abs() < 1e-12 {
@@ -289,7 +513,7 @@ impl Octree {
                     }
                     let hit = o + d * t;
                     if (hit - self.p[k]).length_squared() <= self.radius[k] * self.radius[k] {
-                        return true;
+                        return 0.0;
                     }
                 }
             } else {
@@ -298,6 +522,6 @@ impl Octree {
                 }
             }
         }
-        false
+        (-tau).exp()
     }
 }

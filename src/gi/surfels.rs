@@ -39,12 +39,7 @@ pub fn mesh_surfels(meshes: &[TriMesh], spacing: f32) -> (Surfels, Vec<(u32, u32
             // (i+1, j), (i+1, j+1), (i, j+1), in barycentric steps of 1/k.
             let mut emit = |u: f32, v: f32| {
                 let w = 1.0 - u - v;
-                s.p.push(a * w + b * u + c * v);
-                s.n.push(normal);
-                s.area.push(sub_area);
-                s.albedo.push(ca * w + cb * u + cc * v);
-                s.radiosity.push(Vec3::ZERO);
-                s.two_sided.push(false);
+                s.push(a * w + b * u + c * v, normal, sub_area, ca * w + cb * u + cc * v, false);
                 origin.push((i_mesh as u32, i_tri as u32));
             };
             for i in 0..k {

@@ -395,3 +395,109 @@ fn params_json_roundtrip_and_unknown_fields() {
     assert!(serde_json::from_str::<GiParams>("{\"maxsolidangle\": 0.1}").is_err());
 }
 
+
+/// One strand piece seen from a receiver at the origin looking up: the AO of
+/// a small piece is its solid angle `area · sin(θ_t) / d²` times the cosine
+/// to the normal, over π — zero when the receiver looks along the strand.
+#[test]
+fn strand_piece_projected_area_is_exact_for_every_direction() {
+    let h = 2.0f32;
+    let (length, area) = (0.02f32, 4e-4f32); // ρ = 0.5 · min(area/length, length) = 0.01
+    for (centre, tangent) in [
+        (Vec3::new(0.0, 0.0, h), Vec3::X),
+        (Vec3::new(0.0, 0.0, h), Vec3::new(1.0, 0.0, 1.0).normalize()),
+        (Vec3::new(0.0, 0.0, h), Vec3::new(0.2, 0.5, 1.0).normalize()),
+        (Vec3::new(1.0, 0.5, h), Vec3::Y),
+        (Vec3::new(-1.5, 0.0, 1.0), Vec3::new(0.3, 0.9, -0.2).normalize()),
+    ] {
+        let mut s = Surfels::default();
+        s.push_strand(centre, Vec3::Z, tangent, length, area, Vec3::ONE);
+        let d = centre.normalize();
+        let rho = 0.01f32;
+        let sin_t = (1.0 - d.dot(tangent).powi(2)).max(0.0).sqrt();
+        let want = area * sin_t / (centre.length_squared() + rho * rho) * d.dot(Vec3::Z) / PI;
+        for res in [16, 32] {
+            let got = ao1(&s, Vec3::ZERO, Vec3::Z, &exact(res));
+            assert!((got - want).abs() <= 0.01 * want, "res {res} centre {centre} tangent {tangent}: {got} vs {want}");
+        }
+    }
+    // Along the tangent: nothing, exactly, in exact and approx mode.
+    let mut s = Surfels::default();
+    for k in 0..50 {
+        s.push_strand(Vec3::new(0.0, 0.0, 1.0 + 0.02 * k as f32), Vec3::X, Vec3::Z, 0.02, 0.01, Vec3::ONE);
+    }
+    assert_eq!(ao1(&s, Vec3::ZERO, Vec3::Z, &exact(16)), 0.0);
+    assert_eq!(ao1(&s, Vec3::ZERO, Vec3::Z, &GiParams::default()), 0.0);
+}
+
+/// Cosine-weighted transmittance from `x` (looking up +Z) through the box
+/// [−half, half]² × [z0, z0 + l] of extinction `sigma`: stratified over the
+/// cosine-weighted hemisphere (μ² and φ uniform).
+fn box_transmittance(x: Vec3, half: f32, z0: f32, l: f32, sigma: f64) -> f64 {
+    let n = 400;
+    let mut sum = 0.0f64;
+    for i in 0..n {
+        for j in 0..n {
+            let mu = (((i as f64) + 0.5) / n as f64).sqrt();
+            let phi = ((j as f64) + 0.5) / n as f64 * std::f64::consts::TAU;
+            let s = (1.0 - mu * mu).sqrt();
+            let d = [s * phi.cos(), s * phi.sin(), mu];
+            let o = [x.x as f64, x.y as f64, x.z as f64];
+            let (lo, hi) = ([-half as f64, -half as f64, z0 as f64], [half as f64, half as f64, (z0 + l) as f64]);
+            let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
+            for k in 0..3 {
+                if d[k].abs() < 1e-12 {
+                    if o[k] < lo[k] || o[k] > hi[k] {
+                        t1 = -1.0;
+                    }
+                    continue;
+                }
+                let (a, b) = ((lo[k] - o[k]) / d[k], (hi[k] - o[k]) / d[k]);
+                t0 = t0.max(a.min(b));
+                t1 = t1.min(a.max(b));
+            }
+            let path = (t1 - t0).max(0.0);
+            sum += (-sigma * path).exp();
+        }
+    }
+    sum / (n * n) as f64
+}
+
+/// A box of random, isotropically oriented thin strand pieces over a
+/// receiver: the strands' projected area per volume is σ = (N · A · π/4) / V
+/// (Cauchy), a ray through path s is blocked with probability 1 − exp(−σs)
+/// (random cylinders), so AO = 1 − the cosine-weighted mean of exp(−σs).
+/// The strands composite as transmittance, not as summed and clamped
+/// coverage, in exact and approx mode.
+#[test]
+fn random_strand_slab_has_the_transmittance_of_random_cylinders() {
+    let mut rng = Rng::new(11);
+    let (half, z0, l) = (3.0f32, 0.5f32, 1.0f32);
+    let volume = (2.0 * half) * (2.0 * half) * l;
+    // Pieces as wide as long (area = length²), a tenth of the slab's thickness.
+    let length = 0.1f32;
+    let area = length * length;
+    let receivers = Receivers { p: (0..5).map(|i| Vec3::new(0.3 * i as f32 - 0.6, 0.1 * i as f32, 0.0)).collect(), n: vec![Vec3::Z; 5] };
+    for sigma in [0.5f32, 1.0, 2.0] {
+        let n = (sigma * volume / (area * PI / 4.0)).round() as usize;
+        let mut s = Surfels::default();
+        let mut r = Rng::new(rng.next_u64());
+        for _ in 0..n {
+            let p = Vec3::new((2.0 * r.next_f32() - 1.0) * half, (2.0 * r.next_f32() - 1.0) * half, z0 + r.next_f32() * l);
+            let t = loop {
+                let v = Vec3::new(2.0 * r.next_f32() - 1.0, 2.0 * r.next_f32() - 1.0, 2.0 * r.next_f32() - 1.0);
+                if v.length_squared() <= 1.0 && v.length_squared() > 1e-4 {
+                    break v.normalize();
+                }
+            };
+            s.push_strand(p, Vec3::Z, t, length, area, Vec3::ONE);
+        }
+        let want: Vec<f64> = receivers.p.iter().map(|&x| 1.0 - box_transmittance(x, half, z0, l, sigma as f64)).collect();
+        for params in [exact(16), GiParams::default()] {
+            let out = gi(&s, &receivers, &[], &params, &NoProgress);
+            for (got, want) in out.ao.iter().zip(&want) {
+                assert!((*got as f64 - want).abs() < 0.02, "σ {sigma} ({n} strands) mode {:?}: {got} vs {want}", params.mode);
+            }
+        }
+    }
+}

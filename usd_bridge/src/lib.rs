@@ -379,6 +379,9 @@ impl Session {
             if !pts.normal.is_empty() {
                 d.set_item("normal", numpy_dirs(py, &pick3(&pts.normal))?)?;
             }
+            if !pts.tangent.is_empty() {
+                d.set_item("tangent", numpy_dirs(py, &pick3(&pts.tangent))?)?;
+            }
             if !pts.fade.is_empty() {
                 d.set_item("fade", pick(&pts.fade).into_pyarray(py))?;
             }

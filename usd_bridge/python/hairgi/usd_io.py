@@ -521,6 +521,8 @@ class OutputLayer:
         if rows.get("normal") is not None:
             pts.GetNormalsAttr().Set(Vt.Vec3fArray.FromNumpy(rows["normal"]), tc)
             pts.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
+        if rows.get("tangent") is not None:
+            _set_primvar(api, "hairgi:tangent", Sdf.ValueTypeNames.Vector3fArray, Vt.Vec3fArray.FromNumpy(rows["tangent"]), tc)
         if rows.get("fade") is not None:
             _set_primvar(api, "hairgi:fade", Sdf.ValueTypeNames.FloatArray, Vt.FloatArray.FromNumpy(rows["fade"]), tc)
         if rows.get("ao") is not None:

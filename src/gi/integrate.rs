@@ -1,0 +1,78 @@
+//! The first and last steps of a gather: the receiver's cosine weights over
+//! the micro-buffer, and the composited pixels integrated against them.
+
+use super::buffer::{GatherCfg, GatherOut, Pixels};
+use glam::Vec3;
+
+/// What the weights give before any occluder: their sum, and the dome light
+/// and mean direction over the whole cone (unoccluded).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Open {
+    pub wsum: f32,
+    pub env: Vec3,
+    pub dir: Vec3,
+}
+
+/// Fills `px.w` with `cos θ · dω` inside the cone about unit `n` (`omni`:
+/// `dω` everywhere) and returns their sum, with the unoccluded dome radiance
+/// and direction.
+pub fn weights(cfg: &GatherCfg, n: Vec3, omni: bool, px: &mut Pixels) -> Open {
+    let l = cfg.layout;
+    let mut open = Open::default();
+    for k in 0..l.n_pixels() {
+        let c = if omni { 1.0 } else { n.dot(l.dir[k]) };
+        let w = if omni {
+            l.domega[k]
+        } else if c > 0.0 && c >= cfg.cos_cone {
+            c * l.domega[k]
+        } else {
+            0.0
+        };
+        px.w[k] = w;
+        if w > 0.0 {
+            open.wsum += w;
+            if let Some(env) = cfg.env {
+                open.env += env[k] * w;
+            }
+            if cfg.want_bent {
+                open.dir += l.dir[k] * w;
+            }
+        }
+    }
+    open
+}
+
+/// AO, colour bleeding, environment and bent normal from the composited
+/// pixels; `out`'s counters are kept.
+pub fn integrate(cfg: &GatherCfg, px: &Pixels, open: &Open, n: Vec3, omni: bool, out: &mut GatherOut) {
+    let l = cfg.layout;
+    let mut occ = 0.0f32;
+    let mut col = Vec3::ZERO;
+    let mut env_blocked = Vec3::ZERO;
+    let mut dir_blocked = Vec3::ZERO;
+    for &p in &px.touched {
+        let p = p as usize;
+        let w = px.w[p];
+        let (o, c) = px.resolve(p);
+        occ += w * o;
+        col += c * w;
+        let o1 = o.min(1.0);
+        if let Some(env) = cfg.env {
+            env_blocked += env[p] * (w * o1);
+        }
+        if cfg.want_bent {
+            dir_blocked += l.dir[p] * (w * o1);
+        }
+    }
+    let wsum = open.wsum;
+    out.ao = (occ / wsum).clamp(0.0, 1.0);
+    if cfg.want_color {
+        out.indirect = col / wsum;
+    }
+    if cfg.env.is_some() {
+        out.environment = (open.env - env_blocked).max(Vec3::ZERO) / wsum;
+    }
+    if cfg.want_bent {
+        out.bent = (open.dir - dir_blocked).try_normalize().unwrap_or(if omni { Vec3::ZERO } else { n });
+    }
+}

@@ -1,0 +1,157 @@
+//! Splats: occluders into micro-buffer pixels.
+//!
+//! - [`splat`]: a blob of given solid angle around a direction (clusters, small
+//!   discs, strand sub-pieces), with soft edges;
+//! - [`raster_disc`]: a near disc ray-cast through every candidate pixel
+//!   (exact visibility);
+//! - [`splat_strand`]: a strand piece, cut into sub-pieces no longer than a
+//!   pixel, each splatted with its own distance and projected area.
+
+use super::buffer::{GatherCfg, GatherOut, Kind, Pixels};
+use glam::Vec3;
+
+/// Smallest splat footprint, pixels across.
+pub const MIN_FOOTPRINT: f32 = 1.5;
+/// Width of a splat's soft edge, pixels.
+pub const RAMP: f32 = 2.0;
+/// A strand piece is cut into at most this many sub-pieces.
+pub const MAX_STRAND_PIECES: usize = 16;
+
+/// One splat's amounts: opaque coverage (`omega_cover` steradians of it, in
+/// colour `col_cover`) and hair (`omega_depth` steradians of projected strand
+/// area, in colour `col_depth`), spread over the same footprint.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Blob {
+    pub omega_cover: f32,
+    pub col_cover: Vec3,
+    pub omega_depth: f32,
+    pub col_depth: Vec3,
+    /// The footprint is at least this angular radius (radians): the
+    /// silhouette a cluster of hair spreads its optical depth over.
+    pub min_radius: f32,
+}
+
+/// Adds a blob around unit direction `dir` at `depth`, weighted by `fall`.
+/// The footprint is a disc of angular radius α, from the larger of the solid
+/// angle (ω = 2π(1 − cos α)) and `blob.min_radius`, at least
+/// [`MIN_FOOTPRINT`] pixels wide, with edges ramped over [`RAMP`] pixels; the
+/// amounts are scaled so that each channel covers exactly its solid angle
+/// (coverage fraction or optical depth × pixel solid angle, summed).
+///
+/// The ramp and the minimum width matter: binning sub-pixel discs by their
+/// centre alone makes the count per pixel fluctuate, and clamping then loses
+/// coverage (about 15% on a finely tiled disc).
+pub fn splat(cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>, dir: Vec3, blob: &Blob, depth: f32, fall: f32) {
+    let l = cfg.layout;
+    let p0 = l.pixel_of(dir);
+    let d0 = l.domega[p0];
+    let pa = d0.sqrt(); // angular size of a pixel here
+    let omega = blob.omega_cover.max(blob.omega_depth);
+    let cos_a = (1.0 - omega / std::f32::consts::TAU).max(-1.0);
+    let alpha = cos_a.acos().max(blob.min_radius).max(0.5 * MIN_FOOTPRINT * pa);
+    hits.clear();
+    let mut sum = 0.0;
+    l.for_candidates(dir, alpha + RAMP * pa, |p| {
+        // Chord length ≈ angle for the small angles that matter here.
+        let ang = (l.dir[p] - dir).length();
+        let ramp = ((alpha - ang) / (RAMP * pa) + 0.5).clamp(0.0, 1.0);
+        if ramp > 0.0 {
+            hits.push((p as u32, ramp));
+            sum += ramp * l.domega[p];
+        }
+    });
+    if !(sum > 0.0) {
+        hits.clear();
+        hits.push((p0 as u32, 1.0));
+        sum = d0;
+    }
+    let (sc, sd) = (fall * blob.omega_cover / sum, fall * blob.omega_depth / sum);
+    for &(p, ramp) in hits.iter() {
+        let p = p as usize;
+        if px.w[p] > 0.0 {
+            if sc > 0.0 {
+                px.add(p, depth, ramp * sc, Kind::Coverage, blob.col_cover);
+            }
+            if sd > 0.0 {
+                px.add(p, depth, ramp * sd, Kind::Depth, blob.col_depth);
+            }
+        }
+    }
+}
+
+/// Ray-casts every candidate pixel of the cone (`axis`, `half_angle`) from
+/// `x` against the disc (`c`, `n`, radius `r`): each pixel whose central ray
+/// hits it is covered, in colour `col`.
+#[allow(clippy::too_many_arguments)]
+pub fn raster_disc(cfg: &GatherCfg, px: &mut Pixels, x: Vec3, c: Vec3, n: Vec3, r: f32, axis: Vec3, half_angle: f32, col: Vec3) {
+    let l = cfg.layout;
+    let vn = (c - x).dot(n);
+    let r2 = r * r;
+    l.for_candidates(axis, half_angle, |p| {
+        if px.w[p] <= 0.0 {
+            return;
+        }
+        let d = l.dir[p];
+        let denom = d.dot(n);
+        if denom.abs() < 1e-12 {
+            return;
+        }
+        let t = vn / denom;
+        if !(t > 0.0) || t > cfg.max_distance {
+            return;
+        }
+        if (x + d * t - c).length_squared() <= r2 {
+            px.add(p, t, cfg.falloff_weight(t), Kind::Coverage, col);
+        }
+    });
+}
+
+/// One strand piece seen from `x`.
+#[derive(Clone, Copy, Debug)]
+pub struct StrandPiece {
+    pub centre: Vec3,
+    /// Unit.
+    pub tangent: Vec3,
+    pub length: f32,
+    pub area: f32,
+    /// Bundle radius: the distance to every sub-piece is softened by it,
+    /// d² → d² + ρ².
+    pub rho: f32,
+    pub col: Vec3,
+}
+
+/// Splats a strand piece as optical depth: cut into sub-pieces of at most
+/// about one pixel of angular length (at most [`MAX_STRAND_PIECES`]), each
+/// with solid angle `area/m · √(1 − (d·t)²) / (d² + ρ²)` about its own
+/// direction d. Sub-pieces below the horizon of normal `n` (unless `omni`)
+/// or beyond `max_distance` are skipped. The projected area is exact for every
+/// direction in the limit of fine sub-pieces and ρ → 0: zero along the
+/// tangent, `area` across it.
+#[allow(clippy::too_many_arguments)]
+pub fn splat_strand(cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>, x: Vec3, n: Vec3, omni: bool, s: &StrandPiece, out: &mut GatherOut) {
+    let v = s.centre - x;
+    let dist = v.length();
+    let pixel_angle = 2.0 / cfg.layout.res as f32;
+    let near = dist.max(s.rho).max(1e-30);
+    let m = ((s.length / (near * pixel_angle)).ceil() as usize).clamp(1, MAX_STRAND_PIECES);
+    let area = s.area / m as f32;
+    let rho2 = s.rho * s.rho;
+    out.n_strands += 1;
+    for j in 0..m {
+        let off = ((j as f32 + 0.5) / m as f32 - 0.5) * s.length;
+        let q = v + s.tangent * off;
+        let d2 = q.length_squared();
+        if !(d2 > 1e-24) {
+            continue;
+        }
+        let d = d2.sqrt();
+        let dir = q / d;
+        if (!omni && dir.dot(n) <= 0.0) || d > cfg.max_distance {
+            continue;
+        }
+        let c = dir.dot(s.tangent);
+        let omega = area * (1.0 - c * c).max(0.0).sqrt() / (d2 + rho2);
+        let blob = Blob { omega_depth: omega, col_depth: s.col, ..Default::default() };
+        splat(cfg, px, hits, dir, &blob, d, cfg.falloff_weight(d));
+    }
+}

@@ -126,7 +126,7 @@ fn main() {
     // Exact on an evenly strided subset.
     let step = (r.p.len() / n_exact.max(1)).max(1);
     let idx: Vec<usize> = (0..r.p.len()).step_by(step).take(n_exact).collect();
-    let sub = Receivers { p: idx.iter().map(|&i| r.p[i]).collect(), n: idx.iter().map(|&i| r.n[i]).collect() };
+    let sub = Receivers { p: idx.iter().map(|&i| r.p[i]).collect(), n: idx.iter().map(|&i| r.n[i]).collect(), ..Default::default() };
     let ex = gi(&s, &sub, &lights, &GiParams { mode: GiMode::Exact, ..params.clone() }, &NoProgress);
     let ind_a = out.indirect.as_ref().unwrap();
     let ind_e = ex.indirect.as_ref().unwrap();

@@ -221,10 +221,14 @@ pub struct FilterOutput {
     /// Normalised field V / W per kept row (dimensionless, length in [0, 1];
     /// zero for a point without neighbours). Its direction is the normal.
     pub field: Vec<Vec3>,
-    /// The interior rows, in input order, with their own area: not receivers
-    /// (the poster drops them before the GI), but their hair still occludes
-    /// what lies beyond it (the scalp under the hair, inner density changes).
-    pub interior: HairPoints,
+    /// The rows dropped as interior or thinned, in input order, each with its
+    /// own area: not receivers (the poster drops them before the GI), but
+    /// their hair still occludes, where it is (the scalp under the hair,
+    /// inner density changes, a receiver's near neighbours).
+    pub occluders: HairPoints,
+    /// Per kept row, its own area (without the area thinned into it): with
+    /// `occluders`, the hair where it is.
+    pub own_area: Vec<f32>,
     pub stats: FilterStats,
 }
 
@@ -531,21 +535,27 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     for (&c, &s) in surface.iter().zip(&survivor) {
         area_sum[s as usize] += points.area[rows[c as usize] as usize] as f64;
     }
-    let mut is_interior_row = vec![false; n_in];
+    let mut dropped = vec![false; n_in];
     for (c, &b) in interior.iter().enumerate() {
-        is_interior_row[rows[c] as usize] = b;
+        dropped[rows[c] as usize] = b;
     }
-    let interior_points = points.select_rows(&is_interior_row);
     let mut keep = vec![false; n_in];
     let mut field = Vec::new();
+    let mut own_area = Vec::new();
     for (&c, &s) in surface.iter().zip(&survivor) {
+        let row = rows[c as usize] as usize;
         if c == s {
-            let row = rows[c as usize] as usize;
             keep[row] = true;
+            own_area.push(points.area[row]);
             points.area[row] = area_sum[c as usize] as f32;
             field.push(samples[c as usize].normalised_field());
+        } else {
+            dropped[row] = true;
         }
     }
+    let mut occluders = points.select_rows(&dropped);
+    // `points.area` was overwritten for survivors only; dropped rows keep theirs.
+    occluders.normal.clear();
     stats.n_out = field.len();
     stats.n_thinned = surface.len() - stats.n_out;
     points.retain_rows(&keep);
@@ -557,7 +567,8 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     Ok(FilterOutput {
         points,
         field,
-        interior: interior_points,
+        occluders,
+        own_area,
         stats,
     })
 }

@@ -214,8 +214,9 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
 
     // Filter and normals.
     let mut have_normals = false;
-    // Rows the filter found inside the hair: occluders only in the GI.
-    let mut interior = HairPoints::default();
+    // Rows the filter dropped (interior, thinned): occluders only in the GI;
+    // the kept rows occlude with their own area.
+    let mut dropped = HairPoints::default();
     if !params.stages.filter {
         report.skip("filter", "turned off (stages.filter = false)");
         report.skip("normals", "needs the field of the filter stage");
@@ -232,7 +233,11 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
         match result {
             Ok(out) => {
                 points = out.points;
-                interior = out.interior;
+                if params.gi.occlude_dropped {
+                    // The thinned area stays with the rows it came from.
+                    dropped = out.occluders;
+                    points.area = out.own_area;
+                }
                 // The degenerate count goes to the report; the normals to the points.
                 let (normals, _) = report.time("normals", points.len(), || normals::normals(&out.field), |(n, d)| {
                     (n.len(), Some(serde_json::json!({ "degenerate": d })))
@@ -293,14 +298,14 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
         let stats = fade::fade(&mut points, &bvh, &params.fade);
         report.warnings.extend(stats.warnings.iter().cloned());
         let mut json = stats_json(&stats);
-        if !interior.is_empty() && params.gi.interior_occluders {
-            // The interior occluders fade with the same distance (their own
+        if !dropped.is_empty() {
+            // The dropped occluders fade with the same distance (their own
             // warnings would repeat the surface's).
             let same = FadeParams { distance: Some(stats.distance), ..params.fade.clone() };
-            let n = interior.len();
-            let inner = fade::fade(&mut interior, &bvh, &same);
+            let n = dropped.len();
+            let inner = fade::fade(&mut dropped, &bvh, &same);
             if let Some(serde_json::Value::Object(m)) = json.as_mut() {
-                m.insert("interior".into(), serde_json::json!({ "n_in": n, "n_out": inner.points_out, "mean_weight": inner.mean_weight }));
+                m.insert("dropped_occluders".into(), serde_json::json!({ "n_in": n, "n_out": inner.points_out, "mean_weight": inner.mean_weight }));
             }
         }
         report.record("fade", t0, n_in, points.len(), json);
@@ -319,8 +324,7 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
     } else if points.is_empty() && tris.is_empty() {
         report.skip("gi", "nothing to shade: no hair points and no meshes");
     } else {
-        let occluders = if params.gi.interior_occluders { &interior } else { &HairPoints::default() };
-        run_gi(&points, occluders, &tris, frame, params, progress, &mut report, &mut result);
+        run_gi(&points, &dropped, &tris, frame, params, progress, &mut report, &mut result);
     }
     if frame.lights.is_empty() && params.stages.gi {
         report.skip("colour bleeding", "no lights in the scene: ao only, no indirect primvar");
@@ -388,22 +392,22 @@ fn run_transfer(
 
 /// Appends hair rows as surfels: strand pieces (tangent, piece length) when
 /// `strands` and the rows have them, else two-sided discs facing the filter
-/// normal. Area × fade. Rows without a normal (interior points) get a zero
+/// normal. Area × fade. Rows without a normal (dropped points) get a zero
 /// normal, so direct light reaches them from no side: they occlude, deep in
 /// the hair, and do not bleed colour.
-fn push_hair_surfels(surfels: &mut gi::Surfels, points: &HairPoints, strands: bool) {
+fn push_hair_surfels(surfels: &mut gi::Surfels, points: &HairPoints, strands: bool, bundle: &[f32]) {
     for i in 0..points.len() {
         let fade = points.fade.get(i).copied().unwrap_or(1.0);
         let n = points.normal.get(i).copied().unwrap_or(Vec3::ZERO);
         let area = points.area[i] * fade;
         match (strands, points.tangent.get(i), points.length.get(i)) {
-            (true, Some(&t), Some(&l)) => surfels.push_strand(points.p[i], n, t, l, area, points.color[i]),
+            (true, Some(&t), Some(&l)) => surfels.push_strand(points.p[i], n, t, l, area, points.color[i], bundle.get(i).copied().unwrap_or(0.0)),
             _ => surfels.push(points.p[i], n, area, points.color[i], true),
         }
     }
 }
 
-/// Builds the surfel cloud (hair, interior occluders, meshes) and the
+/// Builds the surfel cloud (hair, dropped occluders, meshes) and the
 /// receivers (hair rows and mesh vertices), runs GI and splits its output
 /// back onto them.
 #[allow(clippy::too_many_arguments)]
@@ -423,10 +427,21 @@ fn run_gi(
     let n_mesh_surfels = surfels.p.len();
     let n_hair = points.len();
     let strands = params.gi.hair == gi::HairModel::Strands;
-    push_hair_surfels(&mut surfels, points, strands);
-    push_hair_surfels(&mut surfels, interior, strands);
+    // Bundle radii: from the spacing of the baked strands (surface and
+    // interior alike), each decimated point standing for the strands of its cell.
+    let bundle: Vec<f32> = if strands {
+        let all_p: Vec<Vec3> = points.p.iter().chain(&interior.p).copied().collect();
+        let key = |h: &HairPoints, i: usize| ((h.prim[i] as u64) << 32) | h.curve[i] as u64;
+        let all_key: Vec<u64> = (0..points.len()).map(|i| key(points, i)).chain((0..interior.len()).map(|i| key(interior, i))).collect();
+        gi::other_strand_spacing(&all_p, &all_key).into_iter().map(gi::bundle_radius_from_spacing).collect()
+    } else {
+        Vec::new()
+    };
+    let n_mesh_surfels_before_hair = surfels.p.len();
+    push_hair_surfels(&mut surfels, points, strands, bundle.get(..n_hair).unwrap_or(&[]));
+    push_hair_surfels(&mut surfels, interior, strands, bundle.get(n_hair..).unwrap_or(&[]));
     report.record("surfels", t0, n_hair + interior.len() + tris.len(), surfels.p.len(), Some(serde_json::json!({
-        "mesh_surfels": n_mesh_surfels, "hair_surfels": n_hair, "interior_occluders": interior.len(),
+        "mesh_surfels": n_mesh_surfels, "hair_surfels": n_hair, "dropped_occluders": interior.len(),
         "mesh_spacing": spacing, "hair_model": params.gi.hair,
     })));
 
@@ -436,7 +451,16 @@ fn run_gi(
         report.record("direct", t0, surfels.p.len(), surfels.p.len(), None);
     }
 
-    let mut receivers = Receivers { p: points.p.clone(), n: points.normal.clone() };
+    let mut receivers = Receivers { p: points.p.clone(), n: points.normal.clone(), ..Default::default() };
+    if strands && !points.tangent.is_empty() {
+        receivers.self_depth = (0..n_hair)
+            .map(|i| {
+                let fade = points.fade.get(i).copied().unwrap_or(1.0);
+                gi::self_bundle_depth(points.area[i] * fade, points.width[i] * fade, points.length[i], bundle[i])
+            })
+            .collect();
+        receivers.self_radiosity = surfels.radiosity[n_mesh_surfels_before_hair..n_mesh_surfels_before_hair + n_hair].to_vec();
+    }
     let mut offsets = Vec::with_capacity(tris.len());
     for t in tris {
         offsets.push(receivers.p.len());

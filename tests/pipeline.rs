@@ -92,7 +92,7 @@ fn shade(y0: f32, with_fade: bool, distance: f32) -> Shaded {
             (p.x * p.x + p.z * p.z).sqrt() < 0.25
         })
         .collect();
-    let mut receivers = Receivers { p: Vec::new(), n: Vec::new() };
+    let mut receivers = Receivers::default();
     for &i in &roots {
         receivers.p.push(pts.p[i]);
         receivers.n.push(Vec3::Y);

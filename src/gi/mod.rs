@@ -27,7 +27,7 @@
 //! // receiver looking up.
 //! let mut s = Surfels::default();
 //! s.push(Vec3::Z, -Vec3::Z, std::f32::consts::PI, Vec3::ONE, true);
-//! let r = Receivers { p: vec![Vec3::ZERO], n: vec![Vec3::Z] };
+//! let r = Receivers { p: vec![Vec3::ZERO], n: vec![Vec3::Z], ..Default::default(), ..Default::default() };
 //! let out = gi(&s, &r, &[], &GiParams::default(), &NoProgress);
 //! assert!((out.ao[0] - 0.5).abs() < 0.05); // a²/(a²+h²)
 //! assert!(out.indirect.is_none()); // no lights
@@ -58,7 +58,7 @@ use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
 pub use direct::irradiance_at;
-pub use surfels::{derived_spacing, DEFAULT_ALBEDO};
+pub use surfels::{bundle_radius_from_spacing, derived_spacing, other_strand_spacing, self_bundle_depth, DEFAULT_ALBEDO};
 
 /// The discs that occlude and bleed colour: hair points and mesh pieces.
 /// All columns have the same length.
@@ -95,6 +95,11 @@ pub struct Surfels {
     /// Length of the strand piece of a strand surfel, scene units (its
     /// extent along `tangent`); 0 for a disc.
     pub length: Vec<f32>,
+    /// Radius of the bundle of strands a (decimated) strand surfel stands
+    /// for, scene units: near receivers see its projected area spread over
+    /// this radius about it, not concentrated on the one strand (see
+    /// [`bundle_radius_from_spacing`]). 0: no spread (discs, lone strands).
+    pub spread: Vec<f32>,
 }
 
 impl Surfels {
@@ -116,19 +121,22 @@ impl Surfels {
         self.two_sided.push(two_sided);
         self.tangent.push(Vec3::ZERO);
         self.length.push(0.0);
+        self.spread.push(0.0);
     }
 
     /// Appends one strand piece (hair) with zero radiosity: centre `p`, filter
     /// normal `n` (the side it is lit from), unit `tangent`, piece `length`
     /// and the strand `area` it stands for (width × length × strands
     /// represented). A zero tangent or length appends a two-sided disc.
-    pub fn push_strand(&mut self, p: Vec3, n: Vec3, tangent: Vec3, length: f32, area: f32, albedo: Vec3) {
+    #[allow(clippy::too_many_arguments)]
+    pub fn push_strand(&mut self, p: Vec3, n: Vec3, tangent: Vec3, length: f32, area: f32, albedo: Vec3, spread: f32) {
         let t = tangent.normalize_or_zero();
         let ok = t != Vec3::ZERO && length > 0.0 && length.is_finite();
         self.push(p, n, area, albedo, true);
         if ok {
             *self.tangent.last_mut().expect("just pushed") = t;
             *self.length.last_mut().expect("just pushed") = length;
+            *self.spread.last_mut().expect("just pushed") = if spread.is_finite() { spread.max(0.0) } else { 0.0 };
         }
     }
 
@@ -147,6 +155,7 @@ impl Surfels {
         self.two_sided.extend_from_slice(&other.two_sided);
         self.tangent.extend_from_slice(&other.tangent);
         self.length.extend_from_slice(&other.length);
+        self.spread.extend_from_slice(&other.spread);
     }
 }
 
@@ -168,6 +177,15 @@ pub fn mesh_surfels(meshes: &[TriMesh], spacing: f32) -> (Surfels, Vec<(u32 /*me
 pub struct Receivers {
     pub p: Vec<Vec3>,
     pub n: Vec<Vec3>,
+    /// Per receiver (or empty: none), the optical depth of the bundle its own
+    /// hair point stands for: a decimated point stands for k strands, and the
+    /// k − 1 that are not the receiver's own surround it (see
+    /// [`self_bundle_depth`]). It hides everything else by `exp(−τ)` in every
+    /// direction.
+    pub self_depth: Vec<f32>,
+    /// Per receiver with `self_depth`, that bundle's outgoing radiance
+    /// (colour bleeding from it); empty: black.
+    pub self_radiosity: Vec<Vec3>,
 }
 
 /// How occlusion is computed.
@@ -254,9 +272,12 @@ pub struct GiParams {
     pub light_samples: u32,
     /// How hair points occlude: `strands` (default) or `discs`.
     pub hair: HairModel,
-    /// The points the filter finds inside the hair still occlude (they are
-    /// not receivers). Default true; false drops their area, as before 0.2.
-    pub interior_occluders: bool,
+    /// The points the filter drops (inside the hair, or thinned into a
+    /// neighbour) still occlude where they are, as occluders only (not
+    /// receivers), and a kept point occludes with its own area. Default true;
+    /// false: interior area is dropped and thinned area moved to the
+    /// survivor (before 0.2).
+    pub occlude_dropped: bool,
 }
 
 impl Default for GiParams {
@@ -277,7 +298,7 @@ impl Default for GiParams {
             mesh_spacing: None,
             light_samples: 16,
             hair: HairModel::Strands,
-            interior_occluders: true,
+            occlude_dropped: true,
         }
     }
 }
@@ -450,7 +471,18 @@ pub fn gi(surfels: &Surfels, receivers: &Receivers, lights: &[Light], params: &G
 
     let t2 = Instant::now();
     let cfg = gather_cfg(params, &layout, env.as_deref(), want_color);
-    let g = gather_all(&tree, &cfg, &receivers.p, &receivers.n, Some(progress));
+    let mut g = gather_all(&tree, &cfg, &receivers.p, &receivers.n, Some(progress));
+    // The receiver's own bundle is nearest of all: it hides the rest.
+    for (i, &tau) in receivers.self_depth.iter().enumerate().take(g.len()) {
+        if tau > 0.0 {
+            let t = (-tau).exp();
+            let o = &mut g[i];
+            o.ao = 1.0 - t * (1.0 - o.ao);
+            let own = receivers.self_radiosity.get(i).copied().unwrap_or(Vec3::ZERO);
+            o.indirect = o.indirect * t + own * (1.0 - t);
+            o.environment *= t;
+        }
+    }
     let gather_seconds = t2.elapsed().as_secs_f64();
 
     let nr = g.len().max(1) as f64;

@@ -195,6 +195,8 @@ pub struct Octree {
     pub length: Vec<f32>,
     /// [`bundle_radius`] of a strand; 0 for a disc.
     pub rho: Vec<f32>,
+    /// Bundle spread radius of a strand (`Surfels::spread`); 0 for a disc.
+    pub spread: Vec<f32>,
     /// Extent about the centre: for a disc the radius for exact intersection
     /// (see [`TILE_RADIUS_SCALE`]); for a strand half its length plus its
     /// bundle radius.
@@ -344,6 +346,7 @@ impl Octree {
             .map(|(&i, t)| if *t == Vec3::ZERO { 0.0 } else { s.length[i as usize] })
             .collect();
         let rho: Vec<f32> = area.iter().zip(&length).map(|(&a, &l)| bundle_radius(a, l)).collect();
+        let spread: Vec<f32> = idx.iter().zip(&length).map(|(&i, &l)| if l > 0.0 { s.spread[i as usize] } else { 0.0 }).collect();
         let radius = (0..area.len())
             .map(|k| {
                 if length[k] > 0.0 {
@@ -363,6 +366,7 @@ impl Octree {
             tangent,
             length,
             rho,
+            spread,
             radius,
             area,
             radiosity,

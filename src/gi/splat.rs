@@ -117,6 +117,9 @@ pub struct StrandPiece {
     /// Bundle radius: the distance to every sub-piece is softened by it,
     /// d² → d² + ρ².
     pub rho: f32,
+    /// The sub-pieces' footprints are at least this wide (radius, scene
+    /// units): the bundle the piece stands for.
+    pub spread: f32,
     pub col: Vec3,
 }
 
@@ -151,7 +154,7 @@ pub fn splat_strand(cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>
         }
         let c = dir.dot(s.tangent);
         let omega = area * (1.0 - c * c).max(0.0).sqrt() / (d2 + rho2);
-        let blob = Blob { omega_depth: omega, col_depth: s.col, ..Default::default() };
+        let blob = Blob { omega_depth: omega, col_depth: s.col, min_radius: (s.spread / d).min(1.0).asin(), ..Default::default() };
         splat(cfg, px, hits, dir, &blob, d, cfg.falloff_weight(d));
     }
 }

@@ -77,6 +77,61 @@ pub fn derived_spacing(meshes: &[TriMesh]) -> f32 {
     }
 }
 
+/// Neighbours searched for a point of another strand.
+const SPACING_NEIGHBOURS: usize = 32;
+
+/// Per point, the distance to the nearest point that belongs to another
+/// strand (`strand[i]` differs), among its [`SPACING_NEIGHBOURS`] nearest;
+/// infinite when none is (a lone strand, or strands far apart next to the
+/// spacing along them). Non-finite points get infinity.
+pub fn other_strand_spacing(p: &[Vec3], strand: &[u64]) -> Vec<f32> {
+    use rayon::prelude::*;
+    let index = crate::spatial::PointIndex::new(p);
+    (0..p.len())
+        .into_par_iter()
+        .map(|i| {
+            index
+                .nearest_n(p[i], SPACING_NEIGHBOURS)
+                .into_iter()
+                .find(|&(j, _)| strand[j as usize] != strand[i])
+                .map_or(f32::INFINITY, |(_, d2)| d2.sqrt())
+        })
+        .collect()
+}
+
+/// Radius of the bundle a decimated strand stands for, from the spacing to
+/// the nearest other decimated strand: the baked strands cut a cross-section
+/// into cells of area 1/λ, and the mean nearest-neighbour distance of points
+/// of density λ in the plane is 1/(2√λ), so the cell's radius √(1/(πλ)) is
+/// 2/√π times that spacing.
+pub fn bundle_radius_from_spacing(spacing: f32) -> f32 {
+    if spacing.is_finite() && spacing > 0.0 {
+        2.0 / std::f32::consts::PI.sqrt() * spacing
+    } else {
+        0.0
+    }
+}
+
+/// Optical depth, in every direction, of the strands around a receiver that
+/// its own hair point stands for: the point's `area` is `width × length` of
+/// its own strand plus that of k − 1 others, spread over a bundle of radius
+/// `radius` (a cylinder about the strand). From its axis a ray leaves the
+/// cylinder after ρ / sin θ, through a projected area per volume of
+/// (area − width·length)·sin θ / (π ρ² · length): τ = (area − width·length)
+/// / (π ρ · length), the same in every direction. 0 without a bundle.
+pub fn self_bundle_depth(area: f32, width: f32, length: f32, radius: f32) -> f32 {
+    if !(radius > 0.0 && radius.is_finite() && length > 0.0 && length.is_finite()) {
+        return 0.0;
+    }
+    let others = (area - width.max(0.0) * length).max(0.0);
+    let tau = others / (std::f32::consts::PI * radius * length);
+    if tau.is_finite() {
+        tau
+    } else {
+        0.0
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -40,7 +40,7 @@ fn tiled_disc(a: f32, z: f32, h: f32) -> Surfels {
 }
 
 fn one(p: Vec3, n: Vec3) -> Receivers {
-    Receivers { p: vec![p], n: vec![n] }
+    Receivers { p: vec![p], n: vec![n], ..Default::default() }
 }
 
 fn exact(res: u32) -> GiParams {
@@ -76,7 +76,7 @@ fn disc_on_axis_matches_closed_form() {
 #[test]
 fn infinite_plane_facing_and_edge_on() {
     // 200 × 200 discs of spacing 0.1: a 20 × 20 plane, receiver 0.5 above.
-    let s = plane(0.0, 0.1, 200, Vec3::Z, 1.6, Vec3::ONE);
+    let s = plane(0.0, 0.1, 200, Vec3::Z, 1.6, Vec3::ONE, 0.0);
     let p = Vec3::new(0.0, 0.0, 0.5);
     // Finite size: a disc of radius 10 at height 0.5 already gives 0.9975.
     for params in [GiParams::default(), exact(16)] {
@@ -117,7 +117,7 @@ fn lone_receiver_sees_nothing() {
     assert_eq!(ao1(&empty, Vec3::ZERO, Vec3::Z, &GiParams::default()), 0.0);
     // A plane wholly below the horizon of a receiver looking up, and a
     // one-sided disc seen from behind, do not occlude.
-    let s = plane(-1.0, 0.2, 20, Vec3::Z, 1.0, Vec3::ONE);
+    let s = plane(-1.0, 0.2, 20, Vec3::Z, 1.0, Vec3::ONE, 0.0);
     assert_eq!(ao1(&s, Vec3::ZERO, Vec3::Z, &GiParams::default()), 0.0);
     let mut back = Surfels::default();
     back.push(Vec3::Z, Vec3::Z, PI, Vec3::ONE, false);
@@ -129,8 +129,8 @@ fn lone_receiver_sees_nothing() {
 #[test]
 fn receiver_is_not_occluded_by_its_own_surfel() {
     // Receivers on a flat plane of surfels, looking up: nothing above.
-    let s = plane(0.0, 0.1, 40, Vec3::Z, 1.6, Vec3::ONE);
-    let r = Receivers { p: s.p[..200].to_vec(), n: vec![Vec3::Z; 200] };
+    let s = plane(0.0, 0.1, 40, Vec3::Z, 1.6, Vec3::ONE, 0.0);
+    let r = Receivers { p: s.p[..200].to_vec(), n: vec![Vec3::Z; 200], ..Default::default() };
     for params in [GiParams::default(), exact(16)] {
         let out = gi(&s, &r, &[], &params, &NoProgress);
         assert!(out.ao.iter().all(|&a| a < 1e-6), "{:?}: max {}", params.mode, out.ao.iter().cloned().fold(0.0, f32::max));
@@ -204,9 +204,9 @@ fn colour_bleeding_from_a_lit_red_plane() {
 #[test]
 fn shadows_from_an_occluder() {
     // A plane with an opaque two-sided square 1 above its middle; sun from above.
-    let mut s = plane(0.0, 0.1, 40, Vec3::Z, 1.6, Vec3::ONE);
+    let mut s = plane(0.0, 0.1, 40, Vec3::Z, 1.6, Vec3::ONE, 0.0);
     let n_ground = s.len();
-    let roof = plane(1.0, 0.05, 20, Vec3::Z, 1.6, Vec3::ONE);
+    let roof = plane(1.0, 0.05, 20, Vec3::Z, 1.6, Vec3::ONE, 0.0);
     s.extend(&roof);
     let sun = Light { name: "/Sun".into(), kind: LightKind::Distant { direction: -Vec3::Z, angle_deg: 0.0 }, color: Vec3::ONE };
     direct_lighting(&mut s, &[sun], &GiParams::default());
@@ -244,7 +244,7 @@ fn sphere_and_dome_irradiance_match_closed_forms() {
     let out = gi(&empty, &one(Vec3::ZERO, Vec3::Z), std::slice::from_ref(&dome), &GiParams::default(), &NoProgress);
     assert!((out.environment.unwrap()[0] - Vec3::splat(0.7)).abs().max_element() < 1e-5);
     assert_eq!(out.indirect.unwrap()[0], Vec3::ZERO);
-    let s = plane(0.0, 0.1, 200, Vec3::Z, 1.6, Vec3::ONE);
+    let s = plane(0.0, 0.1, 200, Vec3::Z, 1.6, Vec3::ONE, 0.0);
     let out = gi(&s, &one(Vec3::new(0.0, 0.0, 0.5), -Vec3::Z), &[dome], &GiParams::default(), &NoProgress);
     let env = out.environment.unwrap()[0];
     assert!((env.x - 0.7 * (1.0 - out.ao[0])).abs() < 1e-4, "environment {env} ao {}", out.ao[0]);
@@ -315,7 +315,7 @@ fn cone_angle_narrows_the_gather() {
 #[test]
 fn clamp_off_over_darkens_dense_hair() {
     let s = clumpy_cloud(300, 25, 3);
-    let r = Receivers { p: s.p[600..1600].to_vec(), n: s.n[600..1600].to_vec() };
+    let r = Receivers { p: s.p[600..1600].to_vec(), n: s.n[600..1600].to_vec(), ..Default::default() };
     let on = gi(&s, &r, &[], &GiParams::default(), &NoProgress);
     let off = gi(&s, &r, &[], &GiParams { clamp: false, ..GiParams::default() }, &NoProgress);
     let m = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
@@ -343,7 +343,7 @@ fn deterministic_across_thread_counts() {
         Light { name: "/Sun".into(), kind: LightKind::Distant { direction: Vec3::new(0.3, 0.2, -1.0).normalize(), angle_deg: 2.0 }, color: Vec3::ONE },
         Light { name: "/Dome".into(), kind: LightKind::Dome { texture: None, local_from_dome: Mat3::IDENTITY }, color: Vec3::splat(0.3) },
     ];
-    let r = Receivers { p: s.p.iter().step_by(3).copied().collect(), n: s.n.iter().step_by(3).copied().collect() };
+    let r = Receivers { p: s.p.iter().step_by(3).copied().collect(), n: s.n.iter().step_by(3).copied().collect(), ..Default::default() };
     let params = GiParams { bent_normals: true, bounces: 2, ..GiParams::default() };
     let run = |n: usize, s: &mut Surfels| {
         rayon::ThreadPoolBuilder::new().num_threads(n).build().unwrap().install(|| {
@@ -373,7 +373,7 @@ fn ao_in_unit_interval_and_finite() {
             s.push(Vec3::splat(0.5), Vec3::X, 0.01, Vec3::ONE, true);
         }
         s.radiosity.iter_mut().for_each(|r| *r = Vec3::splat(0.5));
-        let r = Receivers { p: (0..300).map(|_| Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()) * 2.4 - Vec3::splat(0.2)).collect(), n: (0..300).map(|i| if i % 7 == 0 { Vec3::ZERO } else { rng.unit_vector() }).collect() };
+        let r = Receivers { p: (0..300).map(|_| Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()) * 2.4 - Vec3::splat(0.2)).collect(), n: (0..300).map(|i| if i % 7 == 0 { Vec3::ZERO } else { rng.unit_vector() }).collect(), ..Default::default() };
         let params = GiParams { clamp: trial % 2 == 0, sort_bleeding: trial < 2, mode: if trial == 3 { GiMode::Exact } else { GiMode::Approx }, ..GiParams::default() };
         let light = [Light { name: "/Sun".into(), kind: LightKind::Distant { direction: -Vec3::Z, angle_deg: 0.0 }, color: Vec3::ONE }];
         let out = gi(&s, &r, &light, &params, &NoProgress);
@@ -411,7 +411,7 @@ fn strand_piece_projected_area_is_exact_for_every_direction() {
         (Vec3::new(-1.5, 0.0, 1.0), Vec3::new(0.3, 0.9, -0.2).normalize()),
     ] {
         let mut s = Surfels::default();
-        s.push_strand(centre, Vec3::Z, tangent, length, area, Vec3::ONE);
+        s.push_strand(centre, Vec3::Z, tangent, length, area, Vec3::ONE, 0.0);
         let d = centre.normalize();
         let rho = 0.01f32;
         let sin_t = (1.0 - d.dot(tangent).powi(2)).max(0.0).sqrt();
@@ -424,7 +424,7 @@ fn strand_piece_projected_area_is_exact_for_every_direction() {
     // Along the tangent: nothing, exactly, in exact and approx mode.
     let mut s = Surfels::default();
     for k in 0..50 {
-        s.push_strand(Vec3::new(0.0, 0.0, 1.0 + 0.02 * k as f32), Vec3::X, Vec3::Z, 0.02, 0.01, Vec3::ONE);
+        s.push_strand(Vec3::new(0.0, 0.0, 1.0 + 0.02 * k as f32), Vec3::X, Vec3::Z, 0.02, 0.01, Vec3::ONE, 0.0);
     }
     assert_eq!(ao1(&s, Vec3::ZERO, Vec3::Z, &exact(16)), 0.0);
     assert_eq!(ao1(&s, Vec3::ZERO, Vec3::Z, &GiParams::default()), 0.0);
@@ -477,7 +477,7 @@ fn random_strand_slab_has_the_transmittance_of_random_cylinders() {
     // Pieces as wide as long (area = length²), a tenth of the slab's thickness.
     let length = 0.1f32;
     let area = length * length;
-    let receivers = Receivers { p: (0..5).map(|i| Vec3::new(0.3 * i as f32 - 0.6, 0.1 * i as f32, 0.0)).collect(), n: vec![Vec3::Z; 5] };
+    let receivers = Receivers { p: (0..5).map(|i| Vec3::new(0.3 * i as f32 - 0.6, 0.1 * i as f32, 0.0)).collect(), n: vec![Vec3::Z; 5], ..Default::default() };
     for sigma in [0.5f32, 1.0, 2.0] {
         let n = (sigma * volume / (area * PI / 4.0)).round() as usize;
         let mut s = Surfels::default();
@@ -490,7 +490,7 @@ fn random_strand_slab_has_the_transmittance_of_random_cylinders() {
                     break v.normalize();
                 }
             };
-            s.push_strand(p, Vec3::Z, t, length, area, Vec3::ONE);
+            s.push_strand(p, Vec3::Z, t, length, area, Vec3::ONE, 0.0);
         }
         let want: Vec<f64> = receivers.p.iter().map(|&x| 1.0 - box_transmittance(x, half, z0, l, sigma as f64)).collect();
         for params in [exact(16), GiParams::default()] {

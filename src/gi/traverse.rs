@@ -172,6 +172,7 @@ fn leaf_surfel(tree: &Octree, cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(
             length: tree.length[k],
             area: tree.area[k],
             rho: tree.rho[k],
+            spread: tree.spread[k],
             col: tree.radiosity[k],
         };
         splat_strand(cfg, px, hits, x, n, omni, &piece, out);

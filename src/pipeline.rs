@@ -324,7 +324,7 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
     } else if points.is_empty() && tris.is_empty() {
         report.skip("gi", "nothing to shade: no hair points and no meshes");
     } else {
-        run_gi(&points, &dropped, &tris, frame, params, progress, &mut report, &mut result);
+        run_gi(&points, &dropped, &sets, &source, &tris, frame, params, progress, &mut report, &mut result);
     }
     if frame.lights.is_empty() && params.stages.gi {
         report.skip("colour bleeding", "no lights in the scene: ao only, no indirect primvar");
@@ -390,6 +390,56 @@ fn run_transfer(
     }
 }
 
+/// Every valid curve of every hair prim cut into pieces of at most half the
+/// near radius (evenly in u, at most [`MAX_NEAR_PIECES`] a curve), each a
+/// strand piece of the curve's width: the GI's near field.
+fn near_hair(sets: &[CurveSet], source: &[u32], radius: f32, default_width: f32) -> gi::NearHair {
+    use rayon::prelude::*;
+    let piece = 0.5 * radius;
+    let jobs: Vec<(usize, usize)> = sets.iter().enumerate().flat_map(|(si, set)| (0..set.n_curves()).filter(move |&i| set.is_valid(i)).map(move |i| (si, i))).collect();
+    let parts: Vec<(gi::Surfels, Vec<u64>)> = jobs
+        .par_iter()
+        .map(|&(si, i)| {
+            let set = &sets[si];
+            let key = ((source[si] as u64) << 32) | i as u64;
+            let m = (set.segment_count(i) * 4).max(1);
+            let mut arc = 0.0f32;
+            let mut prev = set.position(i, 0.0);
+            for j in 1..=m {
+                let q = set.position(i, j as f32 / m as f32);
+                arc += prev.distance(q);
+                prev = q;
+            }
+            let n = if arc.is_finite() && arc > 0.0 { ((arc / piece).ceil() as usize).clamp(1, MAX_NEAR_PIECES) } else { 0 };
+            let mut out = gi::Surfels::default();
+            let mut keys = Vec::new();
+            let mut a = set.position(i, 0.0);
+            for j in 0..n {
+                let u1 = (j + 1) as f32 / n as f32;
+                let b = set.position(i, u1);
+                let d = b - a;
+                let len = d.length();
+                let w = set.width(i, (j as f32 + 0.5) / n as f32).unwrap_or(default_width);
+                if len > 0.0 && len.is_finite() && w.is_finite() && w > 0.0 && a.is_finite() && b.is_finite() {
+                    out.push_strand((a + b) * 0.5, Vec3::ZERO, d / len, len, w * len, Vec3::ZERO, 0.0);
+                    keys.push(key);
+                }
+                a = b;
+            }
+            (out, keys)
+        })
+        .collect();
+    let mut near = gi::NearHair { radius, ..Default::default() };
+    for (s, k) in parts {
+        near.pieces.extend(&s);
+        near.strand.extend(k);
+    }
+    near
+}
+
+/// Most near-field pieces for one curve.
+const MAX_NEAR_PIECES: usize = 4096;
+
 /// Appends hair rows as surfels: strand pieces (tangent, piece length) when
 /// `strands` and the rows have them, else two-sided discs facing the filter
 /// normal. Area × fade. Rows without a normal (dropped points) get a zero
@@ -414,6 +464,8 @@ fn push_hair_surfels(surfels: &mut gi::Surfels, points: &HairPoints, strands: bo
 fn run_gi(
     points: &HairPoints,
     interior: &HairPoints,
+    sets: &[CurveSet],
+    source: &[u32],
     tris: &[TriMesh],
     frame: &Frame,
     params: &Params,
@@ -452,7 +504,22 @@ fn run_gi(
     }
 
     let mut receivers = Receivers { p: points.p.clone(), n: points.normal.clone(), ..Default::default() };
-    if strands && !points.tangent.is_empty() {
+    let near = if strands && params.gi.near_field && !points.tangent.is_empty() {
+        let t0 = Instant::now();
+        let mut radii: Vec<f32> = bundle.iter().copied().filter(|r| *r > 0.0 && r.is_finite()).collect();
+        radii.sort_by(f32::total_cmp);
+        let radius = 2.0 * radii.get(radii.len() / 2).copied().unwrap_or(0.0);
+        let near = (radius > 0.0).then(|| near_hair(sets, source, radius, params.bake.default_width));
+        let n_pieces = near.as_ref().map_or(0, |h| h.pieces.len());
+        report.record("near field", t0, sets.iter().map(|s| s.n_valid()).sum(), n_pieces, Some(serde_json::json!({ "radius": radius })));
+        near
+    } else {
+        None
+    };
+    if near.is_some() {
+        receivers.strand = (0..n_hair).map(|i| ((points.prim[i] as u64) << 32) | points.curve[i] as u64).collect();
+        receivers.self_radiosity = surfels.radiosity[n_mesh_surfels_before_hair..n_mesh_surfels_before_hair + n_hair].to_vec();
+    } else if strands && !points.tangent.is_empty() {
         receivers.self_depth = (0..n_hair)
             .map(|i| {
                 let fade = points.fade.get(i).copied().unwrap_or(1.0);
@@ -468,7 +535,7 @@ fn run_gi(
         receivers.n.extend_from_slice(&t.vertex_normals);
     }
     let t0 = Instant::now();
-    let out = gi::gi(&surfels, &receivers, &frame.lights, &params.gi, progress);
+    let out = gi::gi_near(&surfels, near.as_ref(), &receivers, &frame.lights, &params.gi, progress);
     report.record("gi", t0, receivers.p.len(), out.ao.len(), stats_json(&out.stats));
 
     let split = |v: &[f32], a: usize, b: usize| v[a..b].to_vec();

@@ -30,9 +30,34 @@ pub struct GatherCfg<'a> {
     pub env: Option<&'a [Vec3]>,
     pub want_color: bool,
     pub want_bent: bool,
+    /// The near field of hair receivers, if any.
+    pub near: Option<Near<'a>>,
+}
+
+/// The near field as a gather reads it.
+#[derive(Clone, Copy)]
+pub struct Near<'a> {
+    pub hair: &'a super::NearHair,
+    /// Over the pieces' centres.
+    pub index: &'a crate::spatial::PointIndex,
+}
+
+/// Who a receiver is, for its near field.
+#[derive(Clone, Copy, Debug)]
+pub struct Own {
+    /// Its strand (`NearHair::strand`), left out of its near field;
+    /// `u64::MAX`: not on a strand (a mesh vertex).
+    pub strand: u64,
+    /// Its strand's outgoing radiance: what the near pieces show.
+    pub radiosity: Vec3,
 }
 
 impl GatherCfg<'_> {
+    /// Radius of the near field; 0: none.
+    #[inline]
+    pub fn near_radius(&self) -> f32 {
+        self.near.as_ref().map_or(0.0, |n| n.hair.radius)
+    }
     /// Occluder weight at distance `d` (`falloff`).
     #[inline]
     pub fn falloff_weight(&self, d: f32) -> f32 {

@@ -3,7 +3,8 @@
 //! The types the steps share are in `buffer.rs`.
 
 use super::buffer::Pixels;
-pub use super::buffer::{GatherCfg, GatherOut};
+pub use super::buffer::{GatherCfg, GatherOut, Near, Own};
+use super::splat::{splat_strand, StrandPiece};
 use super::integrate::{integrate, weights};
 use super::microbuffer::CubeLayout;
 use super::octree::Octree;
@@ -15,11 +16,12 @@ pub struct Scratch {
     px: Pixels,
     stack: Vec<u32>,
     hits: Vec<(u32, f32)>,
+    found: Vec<(u32, f32)>,
 }
 
 impl Scratch {
     pub fn new(layout: &CubeLayout) -> Scratch {
-        Scratch { px: Pixels::new(layout), stack: Vec::new(), hits: Vec::new() }
+        Scratch { px: Pixels::new(layout), stack: Vec::new(), hits: Vec::new(), found: Vec::new() }
     }
 }
 
@@ -27,7 +29,7 @@ impl Scratch {
 ///
 /// `n` is normalised here; a zero normal means "all directions, uniform
 /// weight" (a point with no normal).
-pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, s: &mut Scratch) -> GatherOut {
+pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, own: Own, s: &mut Scratch) -> GatherOut {
     let n = n.normalize_or_zero();
     let omni = n == Vec3::ZERO;
     let x = p + n * cfg.bias;
@@ -42,8 +44,41 @@ pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, s: &mut Scratch)
     }
     s.px.clamp = cfg.clamp;
     s.px.sort = cfg.sort_bleeding;
-    traverse(tree, cfg, x, n, omni, &mut s.px, &mut s.stack, &mut s.hits, &mut out);
+    let r_near = cfg.near_radius();
+    // Near strands first: they are the nearest (and hide what is behind).
+    if let (Some(near), true) = (cfg.near, r_near > 0.0) {
+        splat_near(cfg, &near, x, n, omni, own, s, &mut out);
+    }
+    traverse(tree, cfg, x, n, omni, r_near, &mut s.px, &mut s.stack, &mut s.hits, &mut out);
     integrate(cfg, &s.px, &open, n, omni, &mut out);
     s.px.reset();
     out
+}
+
+/// Splats every near piece whose centre lies within the near radius of `x`,
+/// but those of the receiver's own strand, nearest first.
+#[allow(clippy::too_many_arguments)]
+fn splat_near(cfg: &GatherCfg, near: &Near, x: Vec3, n: Vec3, omni: bool, own: Own, s: &mut Scratch, out: &mut GatherOut) {
+    let h = near.hair;
+    let r = h.radius;
+    s.found.clear();
+    near.index.within_unsorted_into(x, r * r, &mut s.found);
+    crate::spatial::sort_by_distance(&mut s.found);
+    let pcs = &h.pieces;
+    for k in 0..s.found.len() {
+        let j = s.found[k].0 as usize;
+        if h.strand[j] == own.strand || pcs.length[j] <= 0.0 {
+            continue;
+        }
+        let piece = StrandPiece {
+            centre: pcs.p[j],
+            tangent: pcs.tangent[j],
+            length: pcs.length[j],
+            area: pcs.area[j],
+            rho: super::octree::bundle_radius(pcs.area[j], pcs.length[j]),
+            spread: 0.0,
+            col: own.radiosity,
+        };
+        splat_strand(cfg, &mut s.px, &mut s.hits, x, n, omni, &piece, out);
+    }
 }

@@ -49,7 +49,7 @@ mod traverse;
 mod tests;
 
 use crate::types::{Light, Progress, TriMesh};
-use gather::{gather, GatherCfg, GatherOut, Scratch};
+use gather::{gather, GatherCfg, GatherOut, Near, Own, Scratch};
 use glam::Vec3;
 use microbuffer::CubeLayout;
 use octree::Octree;
@@ -183,9 +183,29 @@ pub struct Receivers {
     /// [`self_bundle_depth`]). It hides everything else by `exp(−τ)` in every
     /// direction.
     pub self_depth: Vec<f32>,
-    /// Per receiver with `self_depth`, that bundle's outgoing radiance
-    /// (colour bleeding from it); empty: black.
+    /// Per receiver with `self_depth` or a near field, the outgoing radiance
+    /// of its own strand (colour bleeding from its neighbours); empty: black.
     pub self_radiosity: Vec<Vec3>,
+    /// Per receiver (or empty: none), the strand it lies on, as
+    /// `NearHair::strand`: its own strand is not in its near field
+    /// (`u64::MAX`: on no strand).
+    pub strand: Vec<u64>,
+}
+
+/// Every strand of the hair cut into short pieces, for the receivers' near
+/// field: within `radius` of a hair receiver the decimated surfels give way
+/// to these (the strands that are really there, each of its own width), so
+/// that a receiver's nearest neighbours are the real ones, not a bundle
+/// standing in for them.
+#[derive(Clone, Debug, Default)]
+pub struct NearHair {
+    /// Strand pieces (`Surfels::push_strand`, no spread); their radiosity is
+    /// not used: a near piece shows the receiver's own (`Receivers::self_radiosity`).
+    pub pieces: Surfels,
+    /// The strand each piece belongs to (compared with `Receivers::strand`).
+    pub strand: Vec<u64>,
+    /// Near-field radius, scene units.
+    pub radius: f32,
 }
 
 /// How occlusion is computed.
@@ -278,6 +298,10 @@ pub struct GiParams {
     /// false: interior area is dropped and thinned area moved to the
     /// survivor (before 0.2).
     pub occlude_dropped: bool,
+    /// Hair receivers see every strand of the hair (not only the baked
+    /// fraction) within a near radius: twice the median bundle radius of the
+    /// baked strands. Default true.
+    pub near_field: bool,
 }
 
 impl Default for GiParams {
@@ -299,6 +323,7 @@ impl Default for GiParams {
             light_samples: 16,
             hair: HairModel::Strands,
             occlude_dropped: true,
+            near_field: true,
         }
     }
 }
@@ -376,7 +401,7 @@ pub fn direct_lighting(surfels: &mut Surfels, lights: &[Light], params: &GiParam
     direct::direct_lighting(surfels, lights, params)
 }
 
-fn gather_cfg<'a>(params: &GiParams, layout: &'a CubeLayout, env: Option<&'a [Vec3]>, want_color: bool) -> GatherCfg<'a> {
+fn gather_cfg<'a>(params: &GiParams, layout: &'a CubeLayout, env: Option<&'a [Vec3]>, want_color: bool, near: Option<Near<'a>>) -> GatherCfg<'a> {
     GatherCfg {
         layout,
         exact: params.mode == GiMode::Exact,
@@ -391,11 +416,12 @@ fn gather_cfg<'a>(params: &GiParams, layout: &'a CubeLayout, env: Option<&'a [Ve
         env,
         want_color,
         want_bent: params.bent_normals,
+        near,
     }
 }
 
 /// Gathers at every point, in parallel, results in input order.
-fn gather_all(tree: &Octree, cfg: &GatherCfg, p: &[Vec3], n: &[Vec3], progress: Option<&dyn Progress>) -> Vec<GatherOut> {
+fn gather_all(tree: &Octree, cfg: &GatherCfg, p: &[Vec3], n: &[Vec3], own: &(dyn Fn(usize) -> Own + Sync), progress: Option<&dyn Progress>) -> Vec<GatherOut> {
     let total = p.len();
     let chunk = (total / 100).max(1024);
     let mut out = Vec::with_capacity(total);
@@ -404,7 +430,7 @@ fn gather_all(tree: &Octree, cfg: &GatherCfg, p: &[Vec3], n: &[Vec3], progress: 
         let end = (start + chunk).min(total);
         let part: Vec<GatherOut> = (start..end)
             .into_par_iter()
-            .map_init(|| Scratch::new(cfg.layout), |s, i| gather(tree, cfg, p[i], n[i], s))
+            .map_init(|| Scratch::new(cfg.layout), |s, i| gather(tree, cfg, p[i], n[i], own(i), s))
             .collect();
         out.extend(part);
         start = end;
@@ -432,6 +458,13 @@ fn gather_all(tree: &Octree, cfg: &GatherCfg, p: &[Vec3], n: &[Vec3], progress: 
 /// If `receivers.n` and `receivers.p`, or the columns of `surfels`, differ in
 /// length.
 pub fn gi(surfels: &Surfels, receivers: &Receivers, lights: &[Light], params: &GiParams, progress: &dyn Progress) -> GiOutput {
+    gi_near(surfels, None, receivers, lights, params, progress)
+}
+
+/// [`gi`] with a near field: every receiver sees the strands of `near`
+/// within its radius instead of the decimated strand surfels there (a hair
+/// receiver not its own strand, `Receivers::strand`).
+pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers, lights: &[Light], params: &GiParams, progress: &dyn Progress) -> GiOutput {
     let ns = surfels.p.len();
     assert!(
         surfels.n.len() == ns && surfels.area.len() == ns && surfels.albedo.len() == ns && surfels.radiosity.len() == ns && surfels.two_sided.len() == ns,
@@ -457,10 +490,11 @@ pub fn gi(surfels: &Surfels, receivers: &Receivers, lights: &[Light], params: &G
     let t1 = Instant::now();
     let bounces = params.bounces.max(1);
     if want_color && bounces > 1 && ns > 0 {
-        let cfg = gather_cfg(params, &layout, None, true);
+        let cfg = gather_cfg(params, &layout, None, true, None);
         let mut radiosity = surfels.radiosity.clone();
+        let nobody = |_: usize| Own { strand: u64::MAX, radiosity: Vec3::ZERO };
         for _ in 1..bounces {
-            let g = gather_all(&tree, &cfg, &surfels.p, &surfels.n, None);
+            let g = gather_all(&tree, &cfg, &surfels.p, &surfels.n, &nobody, None);
             for i in 0..ns {
                 radiosity[i] = surfels.radiosity[i] + surfels.albedo[i] * g[i].indirect;
             }
@@ -470,8 +504,13 @@ pub fn gi(surfels: &Surfels, receivers: &Receivers, lights: &[Light], params: &G
     let bounce_seconds = t1.elapsed().as_secs_f64();
 
     let t2 = Instant::now();
-    let cfg = gather_cfg(params, &layout, env.as_deref(), want_color);
-    let mut g = gather_all(&tree, &cfg, &receivers.p, &receivers.n, Some(progress));
+    let near_index = near.filter(|h| h.radius > 0.0 && !h.pieces.is_empty()).map(|h| (h, crate::spatial::PointIndex::new(&h.pieces.p)));
+    let cfg = gather_cfg(params, &layout, env.as_deref(), want_color, near_index.as_ref().map(|(hair, index)| Near { hair, index }));
+    let own = |i: usize| Own {
+        strand: receivers.strand.get(i).copied().unwrap_or(u64::MAX),
+        radiosity: receivers.self_radiosity.get(i).copied().unwrap_or(Vec3::ZERO),
+    };
+    let mut g = gather_all(&tree, &cfg, &receivers.p, &receivers.n, &own, Some(progress));
     // The receiver's own bundle is nearest of all: it hides the rest.
     for (i, &tau) in receivers.self_depth.iter().enumerate().take(g.len()) {
         if tau > 0.0 {

@@ -9,7 +9,10 @@ use super::splat::{raster_disc, splat, splat_strand, Blob, StrandPiece};
 use glam::Vec3;
 
 /// Traverses `tree` for the receiver at `x` (already moved by the bias) with
-/// unit normal `n` (`omni`: no normal), compositing into `px`.
+/// unit normal `n` (`omni`: no normal), compositing into `px`. Strand
+/// surfels whose centre lies within `r_near` of `x` are left out (the near
+/// field stands for them), and a node holding strands that reaches into that
+/// ball is not a cluster.
 ///
 /// In `approx` mode with `clamp`, children are visited nearest first (by
 /// distance to their bounds' centre; ties in octant order, so deterministic)
@@ -17,7 +20,7 @@ use glam::Vec3;
 /// already full (open fraction ≤ `OPEN_EPS`) with everything that filled it
 /// nearer than the node.
 #[allow(clippy::too_many_arguments)]
-pub fn traverse(tree: &Octree, cfg: &GatherCfg, x: Vec3, n: Vec3, omni: bool, px: &mut Pixels, stack: &mut Vec<u32>, hits: &mut Vec<(u32, f32)>, out: &mut GatherOut) {
+pub fn traverse(tree: &Octree, cfg: &GatherCfg, x: Vec3, n: Vec3, omni: bool, r_near: f32, px: &mut Pixels, stack: &mut Vec<u32>, hits: &mut Vec<(u32, f32)>, out: &mut GatherOut) {
     let l = cfg.layout;
     // Discs wider than about two pixels are ray-cast, smaller ones splatted.
     let pixel_angle = 2.0 / l.res as f32;
@@ -53,7 +56,8 @@ pub fn traverse(tree: &Octree, cfg: &GatherCfg, x: Vec3, n: Vec3, omni: bool, px
         // A cluster of discs covers at most its bounding sphere's silhouette:
         // in dense hair the summed area of overlapping discs overstates it.
         let silhouette = std::f32::consts::PI * node.radius * node.radius;
-        if !cfg.exact && dist > node.radius && node.area.min(silhouette) < cfg.max_solid_angle * dist2 {
+        let clear_of_near = r_near <= 0.0 || tree.strands[ni as usize].area <= 0.0 || (node.bmin - x).max(x - node.bmax).max(Vec3::ZERO).length() > r_near;
+        if !cfg.exact && clear_of_near && dist > node.radius && node.area.min(silhouette) < cfg.max_solid_angle * dist2 {
             if dist > cfg.max_distance {
                 continue;
             }
@@ -86,6 +90,9 @@ pub fn traverse(tree: &Octree, cfg: &GatherCfg, x: Vec3, n: Vec3, omni: bool, px
             continue;
         }
         for k in node.start as usize..node.end as usize {
+            if r_near > 0.0 && tree.length[k] > 0.0 && (tree.p[k] - x).length_squared() < r_near * r_near {
+                continue;
+            }
             leaf_surfel(tree, cfg, px, hits, k, x, n, omni, pixel_angle, out);
         }
     }

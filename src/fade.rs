@@ -388,6 +388,7 @@ mod tests {
             normal: vec![Vec3::Z; n],
             tangent: vec![Vec3::X; n],
             length: vec![0.1; n],
+            own_area: vec![],
             fade: vec![],
             p,
         }

@@ -216,7 +216,7 @@ impl FilterParams {
 #[derive(Clone, Debug, PartialEq)]
 pub struct FilterOutput {
     /// The kept rows, in input order, every column kept; `area` includes the
-    /// area of the points thinned into each row.
+    /// area of the points thinned into each row, `own_area` does not.
     pub points: HairPoints,
     /// Normalised field V / W per kept row (dimensionless, length in [0, 1];
     /// zero for a point without neighbours). Its direction is the normal.
@@ -226,9 +226,6 @@ pub struct FilterOutput {
     /// their hair still occludes, where it is (the scalp under the hair,
     /// inner density changes, a receiver's near neighbours).
     pub occluders: HairPoints,
-    /// Per kept row, its own area (without the area thinned into it): with
-    /// `occluders`, the hair where it is.
-    pub own_area: Vec<f32>,
     pub stats: FilterStats,
 }
 
@@ -541,12 +538,11 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     }
     let mut keep = vec![false; n_in];
     let mut field = Vec::new();
-    let mut own_area = Vec::new();
+    points.own_area = points.area.clone();
     for (&c, &s) in surface.iter().zip(&survivor) {
         let row = rows[c as usize] as usize;
         if c == s {
             keep[row] = true;
-            own_area.push(points.area[row]);
             points.area[row] = area_sum[c as usize] as f32;
             field.push(samples[c as usize].normalised_field());
         } else {
@@ -556,6 +552,7 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     let mut occluders = points.select_rows(&dropped);
     // `points.area` was overwritten for survivors only; dropped rows keep theirs.
     occluders.normal.clear();
+    occluders.own_area.clear();
     stats.n_out = field.len();
     stats.n_thinned = surface.len() - stats.n_out;
     points.retain_rows(&keep);
@@ -568,7 +565,6 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         points,
         field,
         occluders,
-        own_area,
         stats,
     })
 }

@@ -234,9 +234,8 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
             Ok(out) => {
                 points = out.points;
                 if params.gi.occlude_dropped {
-                    // The thinned area stays with the rows it came from.
+                    // The GI takes the thinned area with the rows it came from.
                     dropped = out.occluders;
-                    points.area = out.own_area;
                 }
                 // The degenerate count goes to the report; the normals to the points.
                 let (normals, _) = report.time("normals", points.len(), || normals::normals(&out.field), |(n, d)| {
@@ -437,6 +436,12 @@ fn near_hair(sets: &[CurveSet], source: &[u32], radius: f32, default_width: f32)
     near
 }
 
+/// The GI's near-field radius, in median bundle radii of the baked strands.
+/// Chosen on the example groom (2: hair MAE 0.028, scalp 0.043; 4: 0.023,
+/// 0.029, at the same GI time), checked on the long and fur grooms
+/// (docs/verify.md).
+const NEAR_RADIUS_BUNDLES: f32 = 4.0;
+
 /// Most near-field pieces for one curve.
 const MAX_NEAR_PIECES: usize = 4096;
 
@@ -445,11 +450,14 @@ const MAX_NEAR_PIECES: usize = 4096;
 /// normal. Area × fade. Rows without a normal (dropped points) get a zero
 /// normal, so direct light reaches them from no side: they occlude, deep in
 /// the hair, and do not bleed colour.
-fn push_hair_surfels(surfels: &mut gi::Surfels, points: &HairPoints, strands: bool, bundle: &[f32]) {
+fn push_hair_surfels(surfels: &mut gi::Surfels, points: &HairPoints, strands: bool, own_area: bool, bundle: &[f32]) {
     for i in 0..points.len() {
         let fade = points.fade.get(i).copied().unwrap_or(1.0);
         let n = points.normal.get(i).copied().unwrap_or(Vec3::ZERO);
-        let area = points.area[i] * fade;
+        // Its own piece when the dropped rows occlude on their own (the
+        // caller passes them), else everything thinned into it.
+        let own = if own_area { points.own_area.get(i).copied().unwrap_or(points.area[i]) } else { points.area[i] };
+        let area = own * fade;
         match (strands, points.tangent.get(i), points.length.get(i)) {
             (true, Some(&t), Some(&l)) => surfels.push_strand(points.p[i], n, t, l, area, points.color[i], bundle.get(i).copied().unwrap_or(0.0)),
             _ => surfels.push(points.p[i], n, area, points.color[i], true),
@@ -490,8 +498,8 @@ fn run_gi(
         Vec::new()
     };
     let n_mesh_surfels_before_hair = surfels.p.len();
-    push_hair_surfels(&mut surfels, points, strands, bundle.get(..n_hair).unwrap_or(&[]));
-    push_hair_surfels(&mut surfels, interior, strands, bundle.get(n_hair..).unwrap_or(&[]));
+    push_hair_surfels(&mut surfels, points, strands, params.gi.occlude_dropped, bundle.get(..n_hair).unwrap_or(&[]));
+    push_hair_surfels(&mut surfels, interior, strands, false, bundle.get(n_hair..).unwrap_or(&[]));
     report.record("surfels", t0, n_hair + interior.len() + tris.len(), surfels.p.len(), Some(serde_json::json!({
         "mesh_surfels": n_mesh_surfels, "hair_surfels": n_hair, "dropped_occluders": interior.len(),
         "mesh_spacing": spacing, "hair_model": params.gi.hair,
@@ -508,7 +516,7 @@ fn run_gi(
         let t0 = Instant::now();
         let mut radii: Vec<f32> = bundle.iter().copied().filter(|r| *r > 0.0 && r.is_finite()).collect();
         radii.sort_by(f32::total_cmp);
-        let radius = 2.0 * radii.get(radii.len() / 2).copied().unwrap_or(0.0);
+        let radius = NEAR_RADIUS_BUNDLES * radii.get(radii.len() / 2).copied().unwrap_or(0.0);
         let near = (radius > 0.0).then(|| near_hair(sets, source, radius, params.bake.default_width));
         let n_pieces = near.as_ref().map_or(0, |h| h.pieces.len());
         report.record("near field", t0, sets.iter().map(|s| s.n_valid()).sum(), n_pieces, Some(serde_json::json!({ "radius": radius })));
@@ -523,7 +531,8 @@ fn run_gi(
         receivers.self_depth = (0..n_hair)
             .map(|i| {
                 let fade = points.fade.get(i).copied().unwrap_or(1.0);
-                gi::self_bundle_depth(points.area[i] * fade, points.width[i] * fade, points.length[i], bundle[i])
+                let own = if params.gi.occlude_dropped { points.own_area.get(i).copied().unwrap_or(points.area[i]) } else { points.area[i] };
+                gi::self_bundle_depth(own * fade, points.width[i] * fade, points.length[i], bundle[i])
             })
             .collect();
         receivers.self_radiosity = surfels.radiosity[n_mesh_surfels_before_hair..n_mesh_surfels_before_hair + n_hair].to_vec();

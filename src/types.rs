@@ -242,6 +242,9 @@ pub struct HairPoints {
     /// scene units (the piece between the midpoints to its neighbours).
     /// Empty with `tangent`.
     pub length: Vec<f32>,
+    /// The area of the point's own piece when the filter has thinned others
+    /// into it (`area` then holds the sum); empty until the filter runs.
+    pub own_area: Vec<f32>,
     /// Unit normals; empty until the normals stage runs.
     pub normal: Vec<Vec3>,
     /// Fade weight in [0, 1] (1: untouched); empty until the fade stage runs.
@@ -287,6 +290,7 @@ impl HairPoints {
         filter(&mut self.u, keep);
         filter(&mut self.tangent, keep);
         filter(&mut self.length, keep);
+        filter(&mut self.own_area, keep);
         filter(&mut self.normal, keep);
         filter(&mut self.fade, keep);
     }

@@ -286,8 +286,9 @@ fn gi_params(scale: f32) -> impl Strategy<Value = GiParams> {
         (prop_oneof![3 => Just(GiMode::Approx), 1 => Just(GiMode::Exact)], 0.005f32..=0.5, 1u32..=12, prop_oneof![Just(0.0f32), Just(1e-3f32)]),
         (prop::option::of(0.1f32..=4.0), prop_oneof![Just(gi::Falloff::None), Just(gi::Falloff::Exponential), Just(gi::Falloff::Polynomial)], 0.0f32..=3.0),
         (1.0f32..=90.0, any::<bool>(), any::<bool>(), 1u32..=3, any::<bool>(), 1u32..=6),
+        (any::<bool>(), any::<bool>(), any::<bool>()),
     )
-        .prop_map(move |((mode, max_solid_angle, resolution, bias), (max_distance, falloff, falloff_power), (cone_angle, clamp, sort_bleeding, bounces, bent_normals, light_samples))| GiParams {
+        .prop_map(move |((mode, max_solid_angle, resolution, bias), (max_distance, falloff, falloff_power), (cone_angle, clamp, sort_bleeding, bounces, bent_normals, light_samples), (discs, occlude_dropped, near_field))| GiParams {
             mode,
             max_solid_angle,
             resolution,
@@ -303,6 +304,9 @@ fn gi_params(scale: f32) -> impl Strategy<Value = GiParams> {
             bent_normals,
             mesh_spacing: None,
             light_samples,
+            hair: if discs { gi::HairModel::Discs } else { gi::HairModel::Strands },
+            occlude_dropped,
+            near_field,
         })
 }
 

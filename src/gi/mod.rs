@@ -27,7 +27,7 @@
 //! // receiver looking up.
 //! let mut s = Surfels::default();
 //! s.push(Vec3::Z, -Vec3::Z, std::f32::consts::PI, Vec3::ONE, true);
-//! let r = Receivers { p: vec![Vec3::ZERO], n: vec![Vec3::Z], ..Default::default(), ..Default::default() };
+//! let r = Receivers { p: vec![Vec3::ZERO], n: vec![Vec3::Z], ..Default::default() };
 //! let out = gi(&s, &r, &[], &GiParams::default(), &NoProgress);
 //! assert!((out.ao[0] - 0.5).abs() < 0.05); // a²/(a²+h²)
 //! assert!(out.indirect.is_none()); // no lights
@@ -298,9 +298,9 @@ pub struct GiParams {
     /// false: interior area is dropped and thinned area moved to the
     /// survivor (before 0.2).
     pub occlude_dropped: bool,
-    /// Hair receivers see every strand of the hair (not only the baked
-    /// fraction) within a near radius: twice the median bundle radius of the
-    /// baked strands. Default true.
+    /// Every receiver sees every strand of the hair (not only the baked
+    /// fraction) within a near radius: four median bundle radii of the baked
+    /// strands (`pipeline::NEAR_RADIUS_BUNDLES`). Default true.
     pub near_field: bool,
 }
 

@@ -76,7 +76,7 @@ fn disc_on_axis_matches_closed_form() {
 #[test]
 fn infinite_plane_facing_and_edge_on() {
     // 200 × 200 discs of spacing 0.1: a 20 × 20 plane, receiver 0.5 above.
-    let s = plane(0.0, 0.1, 200, Vec3::Z, 1.6, Vec3::ONE, 0.0);
+    let s = plane(0.0, 0.1, 200, Vec3::Z, 1.6, Vec3::ONE);
     let p = Vec3::new(0.0, 0.0, 0.5);
     // Finite size: a disc of radius 10 at height 0.5 already gives 0.9975.
     for params in [GiParams::default(), exact(16)] {
@@ -117,7 +117,7 @@ fn lone_receiver_sees_nothing() {
     assert_eq!(ao1(&empty, Vec3::ZERO, Vec3::Z, &GiParams::default()), 0.0);
     // A plane wholly below the horizon of a receiver looking up, and a
     // one-sided disc seen from behind, do not occlude.
-    let s = plane(-1.0, 0.2, 20, Vec3::Z, 1.0, Vec3::ONE, 0.0);
+    let s = plane(-1.0, 0.2, 20, Vec3::Z, 1.0, Vec3::ONE);
     assert_eq!(ao1(&s, Vec3::ZERO, Vec3::Z, &GiParams::default()), 0.0);
     let mut back = Surfels::default();
     back.push(Vec3::Z, Vec3::Z, PI, Vec3::ONE, false);
@@ -129,7 +129,7 @@ fn lone_receiver_sees_nothing() {
 #[test]
 fn receiver_is_not_occluded_by_its_own_surfel() {
     // Receivers on a flat plane of surfels, looking up: nothing above.
-    let s = plane(0.0, 0.1, 40, Vec3::Z, 1.6, Vec3::ONE, 0.0);
+    let s = plane(0.0, 0.1, 40, Vec3::Z, 1.6, Vec3::ONE);
     let r = Receivers { p: s.p[..200].to_vec(), n: vec![Vec3::Z; 200], ..Default::default() };
     for params in [GiParams::default(), exact(16)] {
         let out = gi(&s, &r, &[], &params, &NoProgress);
@@ -204,9 +204,9 @@ fn colour_bleeding_from_a_lit_red_plane() {
 #[test]
 fn shadows_from_an_occluder() {
     // A plane with an opaque two-sided square 1 above its middle; sun from above.
-    let mut s = plane(0.0, 0.1, 40, Vec3::Z, 1.6, Vec3::ONE, 0.0);
+    let mut s = plane(0.0, 0.1, 40, Vec3::Z, 1.6, Vec3::ONE);
     let n_ground = s.len();
-    let roof = plane(1.0, 0.05, 20, Vec3::Z, 1.6, Vec3::ONE, 0.0);
+    let roof = plane(1.0, 0.05, 20, Vec3::Z, 1.6, Vec3::ONE);
     s.extend(&roof);
     let sun = Light { name: "/Sun".into(), kind: LightKind::Distant { direction: -Vec3::Z, angle_deg: 0.0 }, color: Vec3::ONE };
     direct_lighting(&mut s, &[sun], &GiParams::default());
@@ -244,7 +244,7 @@ fn sphere_and_dome_irradiance_match_closed_forms() {
     let out = gi(&empty, &one(Vec3::ZERO, Vec3::Z), std::slice::from_ref(&dome), &GiParams::default(), &NoProgress);
     assert!((out.environment.unwrap()[0] - Vec3::splat(0.7)).abs().max_element() < 1e-5);
     assert_eq!(out.indirect.unwrap()[0], Vec3::ZERO);
-    let s = plane(0.0, 0.1, 200, Vec3::Z, 1.6, Vec3::ONE, 0.0);
+    let s = plane(0.0, 0.1, 200, Vec3::Z, 1.6, Vec3::ONE);
     let out = gi(&s, &one(Vec3::new(0.0, 0.0, 0.5), -Vec3::Z), &[dome], &GiParams::default(), &NoProgress);
     let env = out.environment.unwrap()[0];
     assert!((env.x - 0.7 * (1.0 - out.ao[0])).abs() < 1e-4, "environment {env} ao {}", out.ao[0]);

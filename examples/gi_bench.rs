@@ -15,8 +15,8 @@ use hairgi::types::{Light, LightKind, NoProgress, Progress};
 use std::time::Instant;
 
 /// 20% of the surfels tile a 20 × 20 ground plane; the rest are strands of 40
-/// two-sided discs (width 0.01, step 0.02), 50 strands per clump, clumps
-/// rooted on a unit half-sphere "head" 1 above the ground and falling down.
+/// strand pieces (width 0.01, step 0.02), 50 strands per clump, clumps rooted
+/// on a unit half-sphere "head" 1 above the ground and falling down.
 fn scene(n_surfels: usize) -> Surfels {
     let mut rng = Rng::new(2010);
     let mut s = Surfels::default();
@@ -47,8 +47,9 @@ fn scene(n_surfels: usize) -> Surfels {
         for _ in 0..per_strand {
             let out = (p - axis) - clump_dir * (p - axis).dot(clump_dir);
             let n = out.try_normalize().unwrap_or_else(|| clump_dir.any_orthonormal_vector());
-            s.push(p, n, 0.01 * 0.02, Vec3::new(0.55, 0.35, 0.15), true);
-            dir = (dir + rng.unit_vector() * 0.05).normalize();
+            let next = (dir + rng.unit_vector() * 0.05).normalize();
+            s.push_strand(p, n, dir, 0.02, 0.01 * 0.02, Vec3::new(0.55, 0.35, 0.15), 0.0);
+            dir = next;
             p += dir * 0.02;
             axis += clump_dir * 0.02;
         }

@@ -456,9 +456,11 @@ def test_huge_widths(scenes, tmp_path):
     ext = d["extent"]
     assert np.all(ext[0] <= d["p"].min(axis=0) - ss.HUGE_WIDTH / 2 + 1e-3)
     assert np.all(ext[1] >= d["p"].max(axis=0) + ss.HUGE_WIDTH / 2 - 1e-3)
-    # Discs of radius ~5 around every point: the hair is buried in itself and shades the
-    # whole 20 x 20 ground (with widths 0, test_zero_widths, the same ground stays open).
-    assert d["ao"].min() > 0.9, d["ao"].min()
+    # Strand pieces 1000 wide: each is a strand of area 1000 x its length seen edge-on
+    # along the strand, so the hair occludes itself heavily (not every point: those
+    # that look along their neighbours stay open) and shades the ground (with widths
+    # 0, test_zero_widths, the same ground stays open).
+    assert d["ao"].mean() > 0.5, d["ao"].mean()
     stage = Usd.Stage.Open(str(out))
     ground = np.asarray(UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/World/Ground")).GetPrimvar("ao").Get())
     assert ground.min() > 0.2, ground

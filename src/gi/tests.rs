@@ -501,3 +501,64 @@ fn random_strand_slab_has_the_transmittance_of_random_cylinders() {
         }
     }
 }
+
+/// A decimated groom (one strand in five, with five times the area) against
+/// the whole: with the near field (every strand within its radius), the
+/// receivers' AO is close to that of the whole groom; without it, the
+/// decimated strands stand far from the receivers' real neighbours.
+#[test]
+fn near_field_stands_in_for_the_decimated_neighbours() {
+    let mut r = Rng::new(5);
+    let (n_strands, n_along, length, width) = (400usize, 40usize, 2.0f32, 0.01f32);
+    let piece = length / n_along as f32;
+    let mut roots = Vec::new();
+    for _ in 0..n_strands {
+        roots.push(Vec3::new(r.next_f32() * 0.6 - 0.3, 0.0, r.next_f32() * 0.6 - 0.3));
+    }
+    let mut all = Surfels::default();
+    let mut decimated = Surfels::default();
+    let mut near = NearHair { radius: 0.1, ..Default::default() };
+    for (s, root) in roots.iter().enumerate() {
+        for k in 0..n_along {
+            let p = *root + Vec3::Y * (piece * (k as f32 + 0.5));
+            all.push_strand(p, Vec3::X, Vec3::Y, piece, width * piece, Vec3::ONE, 0.0);
+            near.pieces.push_strand(p, Vec3::ZERO, Vec3::Y, piece, width * piece, Vec3::ZERO, 0.0);
+            near.strand.push(s as u64);
+            if s % 5 == 0 {
+                decimated.push_strand(p, Vec3::X, Vec3::Y, piece, 5.0 * width * piece, Vec3::ONE, 0.0);
+            }
+        }
+    }
+    // Receivers on the baked strands, looking sideways (+x) out of the middle.
+    let mut receivers = Receivers::default();
+    for s in (0..n_strands).step_by(5).take(20) {
+        receivers.p.push(roots[s] + Vec3::Y * 1.0);
+        receivers.n.push(Vec3::X);
+        receivers.strand.push(s as u64);
+    }
+    let params = GiParams::default();
+    let mean = |v: &[f32]| v.iter().map(|&a| a as f64).sum::<f64>() / v.len() as f64;
+    // The whole groom, the receiver's own strand left out as the near field leaves it out.
+    let whole: Vec<f32> = (0..receivers.p.len())
+        .map(|i| {
+            let own = receivers.strand[i] as usize;
+            let mut s = Surfels::default();
+            for k in 0..all.len() {
+                if k / n_along != own {
+                    s.push_strand(all.p[k], all.n[k], all.tangent[k], all.length[k], all.area[k], Vec3::ONE, 0.0);
+                }
+            }
+            ao1(&s, receivers.p[i], receivers.n[i], &params)
+        })
+        .collect();
+    // As the pipeline does: each decimated strand spread over its bundle.
+    let keys: Vec<u64> = (0..decimated.len()).map(|k| (k / n_along) as u64).collect();
+    let spacing = other_strand_spacing(&decimated.p, &keys);
+    decimated.spread = spacing.into_iter().map(bundle_radius_from_spacing).collect();
+    let with_near = gi_near(&decimated, Some(&near), &receivers, &[], &params, &NoProgress).ao;
+    let without = gi(&decimated, &receivers, &[], &params, &NoProgress).ao;
+    let err = |v: &[f32]| v.iter().zip(&whole).map(|(a, b)| (a - b).abs() as f64).sum::<f64>() / v.len() as f64;
+    assert!(mean(&whole) > 0.1, "the scene should occlude: {}", mean(&whole));
+    assert!(err(&with_near) < 0.02, "near field: {} against {} (without: {})", mean(&with_near), mean(&whole), mean(&without));
+    assert!(err(&with_near) < 0.5 * err(&without), "near {} vs without {}", err(&with_near), err(&without));
+}

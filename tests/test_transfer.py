@@ -217,14 +217,17 @@ def measure_error(groom, tmp_path, *extra):
 
 
 def test_transferred_ao_error_against_ground_truth(groom, tmp_path):
-    """ao on CVs of curves that were not baked vs Embree ground truth: within
-    twice the error of the baked points themselves, and far below the error of
-    the best constant guess."""
+    """ao on CVs of curves that were not baked vs Embree ground truth: no worse
+    than the 0.079 measured before the strand model (docs/transfer.md), far below
+    the error of the best constant guess, and above the baked points' own error
+    (the interpolation adds to it; since the strand model the points are within
+    0.03, so the transfer, not the GI, is what limits the CVs)."""
     pytest.importorskip("embreex")
     numbers = measure_error(groom, tmp_path)
     print("transfer error:", json.dumps(numbers))
-    assert numbers["unbaked_cvs_mae"] < 2.0 * numbers["baked_points_mae"], numbers
+    assert numbers["unbaked_cvs_mae"] < 0.079, numbers
     assert numbers["unbaked_cvs_mae"] < 0.6 * numbers["best_constant_mae"], numbers
+    assert numbers["baked_points_mae"] < numbers["unbaked_cvs_mae"], numbers
 
 
 def test_instanced_hair_gets_no_over_and_is_reported(fixtures_dir, tmp_path):

@@ -99,9 +99,13 @@ pub enum Kind {
     /// A fraction of an opaque surface (mesh discs): fractions add up, to at
     /// most 1 (a surface tiled by discs covers its pixels exactly once).
     Coverage,
-    /// Optical depth of hair: strands overlap at random, so the pixel's
-    /// transmittance through hair is `exp(−Σ τ)`.
+    /// Optical depth of hair (a cluster of strands): strands overlap at
+    /// random, so the pixel's transmittance through them is `exp(−τ)`.
     Depth,
+    /// The fraction of the pixel one strand piece covers: placed at random
+    /// with respect to the others, it lets `1 − x` of what shows through
+    /// pass (for many small pieces, `exp(−Σ x)` again).
+    Piece,
 }
 
 /// A pixel counts as full (for occlusion culling) once its open fraction is

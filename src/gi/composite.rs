@@ -1,7 +1,8 @@
 //! Compositing: one fragment into its pixel, as it arrives.
 //!
 //! Opaque coverage (meshes) adds up to at most 1; hair multiplies the
-//! transmittance by `exp(−τ)`. The pixel's open fraction is
+//! transmittance, by `exp(−τ)` for a cluster of strands and by `1 − x` for a
+//! single piece covering `x` of the pixel. The pixel's open fraction is
 //! `(1 − min(1, cover)) · trans`, so the AO does not depend on the order in
 //! which fragments arrive. Colour does: with `sort_bleeding` a fragment takes
 //! the part of the pixel it closes (open before − open after), and the
@@ -43,6 +44,11 @@ impl Pixels {
                 let t = (-amount).exp();
                 self.trans[p] *= t;
                 1.0 - t
+            }
+            Kind::Piece => {
+                let x = amount.min(1.0);
+                self.trans[p] *= 1.0 - x;
+                x
             }
         };
         let after = self.open(p);

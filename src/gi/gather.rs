@@ -1,8 +1,10 @@
-//! The per-receiver gather, a pipeline of four steps: weights → traverse
-//! (which splats and composites each fragment as it arrives) → integrate.
+//! The per-receiver gather, a pipeline of steps: weights → near field →
+//! traverse (which splats and composites each fragment as it arrives, the
+//! wide clusters into the far layer) → resolve the far layer → integrate.
 //! The types the steps share are in `buffer.rs`.
 
 use super::buffer::Pixels;
+use super::far::FarLayer;
 pub use super::buffer::{GatherCfg, GatherOut, Near, Own};
 use super::splat::{splat_strand, StrandPiece};
 use super::integrate::{integrate, weights};
@@ -14,6 +16,7 @@ use glam::Vec3;
 /// Per-thread buffers, cleared after each receiver.
 pub struct Scratch {
     px: Pixels,
+    far: FarLayer,
     stack: Vec<u32>,
     hits: Vec<(u32, f32)>,
     found: Vec<(u32, f32)>,
@@ -21,7 +24,7 @@ pub struct Scratch {
 
 impl Scratch {
     pub fn new(layout: &CubeLayout) -> Scratch {
-        Scratch { px: Pixels::new(layout), stack: Vec::new(), hits: Vec::new(), found: Vec::new() }
+        Scratch { px: Pixels::new(layout), far: FarLayer::new(layout), stack: Vec::new(), hits: Vec::new(), found: Vec::new() }
     }
 }
 
@@ -49,9 +52,11 @@ pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, own: Own, s: &mu
     if let (Some(near), true) = (cfg.near, r_near > 0.0) {
         splat_near(cfg, &near, x, n, omni, own, s, &mut out);
     }
-    traverse(tree, cfg, x, n, omni, r_near, &mut s.px, &mut s.stack, &mut s.hits, &mut out);
-    integrate(cfg, &s.px, &open, n, omni, &mut out);
+    traverse(tree, cfg, x, n, omni, r_near, &mut s.px, &mut s.far, &mut s.stack, &mut s.hits, &mut out);
+    s.far.resolve();
+    integrate(cfg, &s.px, &s.far, &open, n, omni, &mut out);
     s.px.reset();
+    s.far.clear();
     out
 }
 

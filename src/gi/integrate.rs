@@ -2,6 +2,7 @@
 //! the micro-buffer, and the composited pixels integrated against them.
 
 use super::buffer::{GatherCfg, GatherOut, Pixels};
+use super::far::FarLayer;
 use glam::Vec3;
 
 /// What the weights give before any occluder: their sum, and the dome light
@@ -43,17 +44,34 @@ pub fn weights(cfg: &GatherCfg, n: Vec3, omni: bool, px: &mut Pixels) -> Open {
 }
 
 /// AO, colour bleeding, environment and bent normal from the composited
-/// pixels; `out`'s counters are kept.
-pub fn integrate(cfg: &GatherCfg, px: &Pixels, open: &Open, n: Vec3, omni: bool, out: &mut GatherOut) {
+/// pixels, the near layer (`px`) in front of the far one (`far`, resolved);
+/// `out`'s counters are kept.
+pub fn integrate(cfg: &GatherCfg, px: &Pixels, far: &FarLayer, open: &Open, n: Vec3, omni: bool, out: &mut GatherOut) {
     let l = cfg.layout;
     let mut occ = 0.0f32;
     let mut col = Vec3::ZERO;
     let mut env_blocked = Vec3::ZERO;
     let mut dir_blocked = Vec3::ZERO;
-    for &p in &px.touched {
-        let p = p as usize;
+    let mut pixel = |p: usize| {
         let w = px.w[p];
-        let (o, c) = px.resolve(p);
+        if !(w > 0.0) {
+            return;
+        }
+        let (mut o, mut c) = px.resolve(p);
+        if far.used {
+            let f = &far.fine;
+            if f.opacity[p] > 0.0 {
+                if cfg.clamp {
+                    let open_far = (1.0 - f.cover[p].min(1.0)) * (-f.depth[p]).exp();
+                    let shows = (1.0 - o).max(0.0);
+                    c += f.col[p] * (shows * (1.0 - open_far) / f.opacity[p]);
+                    o = 1.0 - shows * open_far;
+                } else {
+                    o += f.cover[p] + f.depth[p];
+                    c += f.col[p];
+                }
+            }
+        }
         occ += w * o;
         col += c * w;
         let o1 = o.min(1.0);
@@ -63,6 +81,11 @@ pub fn integrate(cfg: &GatherCfg, px: &Pixels, open: &Open, n: Vec3, omni: bool,
         if cfg.want_bent {
             dir_blocked += l.dir[p] * (w * o1);
         }
+    };
+    if far.used {
+        (0..l.n_pixels()).for_each(&mut pixel);
+    } else {
+        px.touched.iter().for_each(|&p| pixel(p as usize));
     }
     let wsum = open.wsum;
     out.ao = (occ / wsum).clamp(0.0, 1.0);

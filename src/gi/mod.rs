@@ -37,6 +37,7 @@ mod buffer;
 mod composite;
 mod direct;
 mod env;
+mod far;
 mod gather;
 mod integrate;
 mod microbuffer;

@@ -8,12 +8,19 @@
 //!   pixel, each splatted with its own distance and projected area.
 
 use super::buffer::{GatherCfg, GatherOut, Kind, Pixels};
+use super::microbuffer::CubeLayout;
 use glam::Vec3;
 
 /// Smallest splat footprint, pixels across.
 pub const MIN_FOOTPRINT: f32 = 1.5;
 /// Width of a splat's soft edge, pixels.
 pub const RAMP: f32 = 2.0;
+/// A blob narrower than this many pixels (angular radius) is splatted
+/// bilinearly into the 2 × 2 pixels around its direction: a tent two pixels
+/// wide, continuous in the direction, so that the count per pixel of many
+/// small blobs does not fluctuate.
+pub const BILINEAR_BELOW: f32 = 0.5;
+
 /// A strand piece is cut into at most this many sub-pieces.
 pub const MAX_STRAND_PIECES: usize = 16;
 
@@ -29,6 +36,20 @@ pub struct Blob {
     /// The footprint is at least this angular radius (radians): the
     /// silhouette a cluster of hair spreads its optical depth over.
     pub min_radius: f32,
+    /// The hair channel is one strand piece (`Kind::Piece`), not a cluster
+    /// of strands (`Kind::Depth`).
+    pub piece: bool,
+}
+
+impl Blob {
+    #[inline]
+    fn hair_kind(&self) -> Kind {
+        if self.piece {
+            Kind::Piece
+        } else {
+            Kind::Depth
+        }
+    }
 }
 
 /// Adds a blob around unit direction `dir` at `depth`, weighted by `fall`.
@@ -43,15 +64,26 @@ pub struct Blob {
 /// coverage (about 15% on a finely tiled disc).
 pub fn splat(cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>, dir: Vec3, blob: &Blob, depth: f32, fall: f32) {
     let l = cfg.layout;
-    let p0 = l.pixel_of(dir);
+    let (face, u, v) = CubeLayout::face_uv(dir);
+    let res = l.res;
+    let h = 2.0 / res as f32;
+    let col0 = (((u + 1.0) / h) as usize).min(res - 1);
+    let row0 = (((v + 1.0) / h) as usize).min(res - 1);
+    let p0 = face * res * res + row0 * res + col0;
     let d0 = l.domega[p0];
     let pa = d0.sqrt(); // angular size of a pixel here
     let omega = blob.omega_cover.max(blob.omega_depth);
     let cos_a = (1.0 - omega / std::f32::consts::TAU).max(-1.0);
-    let alpha = cos_a.acos().max(blob.min_radius).max(0.5 * MIN_FOOTPRINT * pa);
+    let alpha_blob = cos_a.acos().max(blob.min_radius);
+    if alpha_blob <= BILINEAR_BELOW * pa {
+        splat_bilinear(px, l, face, u, v, blob, depth, fall);
+        return;
+    }
+    let alpha = alpha_blob.max(0.5 * MIN_FOOTPRINT * pa);
+    let reach = alpha + 0.5 * RAMP * pa; // the ramp reaches 0 there
     hits.clear();
     let mut sum = 0.0;
-    l.for_candidates(dir, alpha + RAMP * pa, |p| {
+    let mut visit = |p: usize, hits: &mut Vec<(u32, f32)>| {
         // Chord length ≈ angle for the small angles that matter here.
         let ang = (l.dir[p] - dir).length();
         let ramp = ((alpha - ang) / (RAMP * pa) + 0.5).clamp(0.0, 1.0);
@@ -59,7 +91,23 @@ pub fn splat(cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>, dir: 
             hits.push((p as u32, ramp));
             sum += ramp * l.domega[p];
         }
-    });
+    };
+    // Within one face, a square of face pixels holds the footprint: an angle
+    // θ near face coordinates (u, v) spans at most θ · (1 + u² + v²) of them
+    // (the gnomonic projection stretches by at most that).
+    let span = reach * (1.0 + u * u + v * v) / h;
+    let (fc, fr) = ((u + 1.0) / h, (v + 1.0) / h);
+    let (c0, c1, r0, r1) = ((fc - span).floor(), (fc + span).floor(), (fr - span).floor(), (fr + span).floor());
+    if reach < 0.5 && c0 >= 0.0 && r0 >= 0.0 && c1 < res as f32 && r1 < res as f32 {
+        let base = face * res * res;
+        for row in r0 as usize..=r1 as usize {
+            for col in c0 as usize..=c1 as usize {
+                visit(base + row * res + col, hits);
+            }
+        }
+    } else {
+        l.for_candidates(dir, reach, |p| visit(p, hits));
+    }
     if !(sum > 0.0) {
         hits.clear();
         hits.push((p0 as u32, 1.0));
@@ -73,7 +121,42 @@ pub fn splat(cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>, dir: 
                 px.add(p, depth, ramp * sc, Kind::Coverage, blob.col_cover);
             }
             if sd > 0.0 {
-                px.add(p, depth, ramp * sd, Kind::Depth, blob.col_depth);
+                px.add(p, depth, ramp * sd, blob.hair_kind(), blob.col_depth);
+            }
+        }
+    }
+}
+
+/// The tent splat of a sub-pixel blob at face coordinates (`u`, `v`) of
+/// `face`: bilinear weights over the four nearest pixel centres of the face
+/// (an index off the face is clamped to its edge), each pixel's amount its
+/// share of the solid angle over its own.
+#[allow(clippy::too_many_arguments)]
+fn splat_bilinear(px: &mut Pixels, l: &CubeLayout, face: usize, u: f32, v: f32, blob: &Blob, depth: f32, fall: f32) {
+    let res = l.res;
+    let x = (u + 1.0) * 0.5 * res as f32 - 0.5;
+    let y = (v + 1.0) * 0.5 * res as f32 - 0.5;
+    let (xf, yf) = (x.floor(), y.floor());
+    let (fx, fy) = (x - xf, y - yf);
+    let last = res as i64 - 1;
+    let (i0, j0) = (xf as i64, yf as i64);
+    let base = face * res * res;
+    for (dj, wy) in [(0i64, 1.0 - fy), (1, fy)] {
+        for (di, wx) in [(0i64, 1.0 - fx), (1, fx)] {
+            let wgt = wx * wy;
+            if !(wgt > 0.0) {
+                continue;
+            }
+            let (i, j) = ((i0 + di).clamp(0, last) as usize, (j0 + dj).clamp(0, last) as usize);
+            let p = base + j * res + i;
+            if px.w[p] > 0.0 {
+                let k = fall * wgt / l.domega[p];
+                if blob.omega_cover > 0.0 {
+                    px.add(p, depth, blob.omega_cover * k, Kind::Coverage, blob.col_cover);
+                }
+                if blob.omega_depth > 0.0 {
+                    px.add(p, depth, blob.omega_depth * k, blob.hair_kind(), blob.col_depth);
+                }
             }
         }
     }
@@ -154,7 +237,7 @@ pub fn splat_strand(cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>
         }
         let c = dir.dot(s.tangent);
         let omega = area * (1.0 - c * c).max(0.0).sqrt() / (d2 + rho2);
-        let blob = Blob { omega_depth: omega, col_depth: s.col, min_radius: (s.spread / d).min(1.0).asin(), ..Default::default() };
+        let blob = Blob { omega_depth: omega, col_depth: s.col, min_radius: (s.spread / d).min(1.0).asin(), piece: true, ..Default::default() };
         splat(cfg, px, hits, dir, &blob, d, cfg.falloff_weight(d));
     }
 }

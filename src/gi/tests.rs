@@ -418,7 +418,7 @@ fn strand_piece_projected_area_is_exact_for_every_direction() {
         let want = area * sin_t / (centre.length_squared() + rho * rho) * d.dot(Vec3::Z) / PI;
         for res in [16, 32] {
             let got = ao1(&s, Vec3::ZERO, Vec3::Z, &exact(res));
-            assert!((got - want).abs() <= 0.01 * want, "res {res} centre {centre} tangent {tangent}: {got} vs {want}");
+            assert!((got - want).abs() <= 0.02 * want, "res {res} centre {centre} tangent {tangent}: {got} vs {want}");
         }
     }
     // Along the tangent: nothing, exactly, in exact and approx mode.

@@ -3,6 +3,8 @@
 //! splatted as one cluster, and which leaves' surfels go to the splats.
 
 use super::buffer::{GatherCfg, GatherOut, Pixels};
+use super::far::FarLayer;
+use super::microbuffer::CubeLayout;
 use super::octree::Octree;
 use super::sh;
 use super::splat::{raster_disc, splat, splat_strand, Blob, StrandPiece};
@@ -20,7 +22,7 @@ use glam::Vec3;
 /// already full (open fraction ≤ `OPEN_EPS`) with everything that filled it
 /// nearer than the node.
 #[allow(clippy::too_many_arguments)]
-pub fn traverse(tree: &Octree, cfg: &GatherCfg, x: Vec3, n: Vec3, omni: bool, r_near: f32, px: &mut Pixels, stack: &mut Vec<u32>, hits: &mut Vec<(u32, f32)>, out: &mut GatherOut) {
+pub fn traverse(tree: &Octree, cfg: &GatherCfg, x: Vec3, n: Vec3, omni: bool, r_near: f32, px: &mut Pixels, far: &mut FarLayer, stack: &mut Vec<u32>, hits: &mut Vec<(u32, f32)>, out: &mut GatherOut) {
     let l = cfg.layout;
     // Discs wider than about two pixels are ray-cast, smaller ones splatted.
     let pixel_angle = 2.0 / l.res as f32;
@@ -61,7 +63,7 @@ pub fn traverse(tree: &Octree, cfg: &GatherCfg, x: Vec3, n: Vec3, omni: bool, r_
             if dist > cfg.max_distance {
                 continue;
             }
-            splat_cluster(tree, cfg, px, hits, ni as usize, x, n, omni, v, dist, silhouette, out);
+            splat_cluster(tree, cfg, px, far, hits, ni as usize, x, n, omni, v, dist, silhouette, out);
             continue;
         }
         if node.n_children > 0 {
@@ -125,7 +127,7 @@ fn hidden(cfg: &GatherCfg, px: &Pixels, reach: f32, cv: Vec3, gap: f32, margin: 
 /// projected area from their orientation tensor, splatted at their own
 /// centroid and spread over their silhouette.
 #[allow(clippy::too_many_arguments)]
-fn splat_cluster(tree: &Octree, cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>, ni: usize, x: Vec3, n: Vec3, omni: bool, v: Vec3, dist: f32, silhouette: f32, out: &mut GatherOut) {
+fn splat_cluster(tree: &Octree, cfg: &GatherCfg, px: &mut Pixels, far: &mut FarLayer, hits: &mut Vec<(u32, f32)>, ni: usize, x: Vec3, n: Vec3, omni: bool, v: Vec3, dist: f32, silhouette: f32, out: &mut GatherOut) {
     // As for splatted discs: a centre below the horizon would leak.
     let above = |dir: Vec3| omni || dir.dot(n) > 0.0;
     let dir = v / dist;
@@ -136,7 +138,7 @@ fn splat_cluster(tree: &Octree, cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec
             let col_cover = if cfg.want_color { (sh::eval3(&tree.sh_power[ni], &y) / a_disc).max(Vec3::ZERO) } else { Vec3::ZERO };
             let blob = Blob { omega_cover: a_disc.min(silhouette) / (dist * dist), col_cover, ..Default::default() };
             out.n_clusters += 1;
-            splat(cfg, px, hits, dir, &blob, dist, cfg.falloff_weight(dist));
+            splat_layered(cfg, px, far, hits, dir, &blob, dist, cfg.falloff_weight(dist));
         }
     }
     let st = &tree.strands[ni];
@@ -156,8 +158,32 @@ fn splat_cluster(tree: &Octree, cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec
                 ..Default::default()
             };
             out.n_clusters += 1;
-            splat(cfg, px, hits, dir, &blob, dh, cfg.falloff_weight(dh));
+            splat_layered(cfg, px, far, hits, dir, &blob, dh, cfg.falloff_weight(dh));
         }
+    }
+}
+
+/// A cluster's blob: a surface's coverage into the far layer at the level
+/// where it is about a pixel wide (or into the micro-buffer when that is no
+/// wider than one of its pixels); hair always into the micro-buffer: its
+/// transmittance is not linear in how its optical depth is spread, and the
+/// coarse levels' tents lightened the random-strand slab test by 0.02.
+#[allow(clippy::too_many_arguments)]
+fn splat_layered(cfg: &GatherCfg, px: &mut Pixels, far: &mut FarLayer, hits: &mut Vec<(u32, f32)>, dir: Vec3, blob: &Blob, depth: f32, fall: f32) {
+    if blob.omega_depth > 0.0 {
+        splat(cfg, px, hits, dir, blob, depth, fall);
+        return;
+    }
+    let omega = blob.omega_cover.max(blob.omega_depth);
+    let alpha = (1.0 - omega / std::f32::consts::TAU).max(-1.0).acos().max(blob.min_radius);
+    let (face, u, v) = CubeLayout::face_uv(dir);
+    // A pixel's angular size at this direction: face pixels shrink by
+    // (1 + u² + v²)^(3/4) away from the face centre.
+    let stretch = (1.0 + u * u + v * v).powf(0.75);
+    let pixel = 2.0 / cfg.layout.res as f32 / stretch;
+    match far.level_for(alpha, pixel) {
+        Some(level) => far.splat(level, face, u, v, blob, fall),
+        None => splat(cfg, px, hits, dir, blob, depth, fall),
     }
 }
 

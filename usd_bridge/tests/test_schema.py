@@ -40,7 +40,7 @@ DOC_WORDS = {
     "primvars:hairgi:curveIndex": ("curveVertexCounts",),
     "primvars:hairgi:u": ("[0, 1]",),
     "primvars:hairgi:area": ("scene units squared",),
-    "primvars:hairgi:tangent": ("world space", "unit"),
+    "primvars:hairgi:tangent": ("world space", "Unit"),
     "primvars:hairgi:fade": ("[0, 1]",),
     "primvars:hairgi:bentNormal": ("world space",),
     "primvars:hairgi:environment": ("DomeLight", "not part of primvars:indirect"),

@@ -8,7 +8,8 @@ One frame of the example groom (examples/make_groom.py --curves C --frames 1)
 is baked once per setting, in this process (``hairgi.bake``): the defaults, then
 one knob at a time around them (curve fraction, pixels per point, filter radius
 R, eval spacing, neighbour fraction, fade distance, max solid angle,
-micro-buffer resolution), then a few combined settings. For each: the report's
+micro-buffer resolution, the hair model, dropped points occluding, the near
+field), then a few combined settings. For each: the report's
 wall seconds per stage, the process CPU seconds of the bake (all threads,
 ``time.process_time``; less sensitive than wall to a shared machine) and the AO
 error at the SAME query points for every setting:
@@ -69,6 +70,9 @@ ONE_AT_A_TIME = [
     ("fade_distance", ["x0.5", "x2"]),
     ("max_solid_angle", [0.02, 0.1, 0.2]),
     ("microbuffer", [8, 12, 32]),
+    ("hair", ["discs"]),
+    ("occlude_dropped", [False]),
+    ("near_field", [False]),
 ]
 COMBINED = [
     ("fast", {"curve_fraction": 0.1, "pixels_per_point": 6.0, "max_solid_angle": 0.1, "microbuffer": 8}),
@@ -85,6 +89,9 @@ KNOB_PATH = {
     "fade_distance": ("fade", "distance"),
     "max_solid_angle": ("gi", "max_solid_angle"),
     "microbuffer": ("gi", "resolution"),
+    "hair": ("gi", "hair"),
+    "occlude_dropped": ("gi", "occlude_dropped"),
+    "near_field": ("gi", "near_field"),
 }
 
 

@@ -9,7 +9,7 @@
 //! clusters of at most a pixel), which hides it.
 
 use super::microbuffer::CubeLayout;
-use super::splat::Blob;
+use super::splat::{bilinear_taps, Blob};
 use glam::Vec3;
 
 /// At most this many coarse levels.
@@ -178,21 +178,9 @@ impl FarLayer {
         self.used = true;
         let layer = &mut self.levels[level];
         let domega = &self.domega[level];
-        let res = layer.res;
-        let x = (u + 1.0) * 0.5 * res as f32 - 0.5;
-        let y = (v + 1.0) * 0.5 * res as f32 - 0.5;
-        let (xf, yf) = (x.floor(), y.floor());
-        let (fx, fy) = (x - xf, y - yf);
-        let last = res as i64 - 1;
-        let (i0, j0) = (xf as i64, yf as i64);
-        let base = face * res * res;
-        for (dj, wy) in [(0i64, 1.0 - fy), (1, fy)] {
-            for (di, wx) in [(0i64, 1.0 - fx), (1, fx)] {
-                let w = wx * wy;
-                if w > 0.0 {
-                    let p = base + (j0 + dj).clamp(0, last) as usize * res + (i0 + di).clamp(0, last) as usize;
-                    layer.add(p, fall * w / domega[p], blob);
-                }
+        for (p, w) in bilinear_taps(layer.res, face, u, v) {
+            if w > 0.0 {
+                layer.add(p, fall * w / domega[p], blob);
             }
         }
     }

@@ -133,7 +133,24 @@ pub fn splat(cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>, dir: 
 /// share of the solid angle over its own.
 #[allow(clippy::too_many_arguments)]
 fn splat_bilinear(px: &mut Pixels, l: &CubeLayout, face: usize, u: f32, v: f32, blob: &Blob, depth: f32, fall: f32) {
-    let res = l.res;
+    for (p, wgt) in bilinear_taps(l.res, face, u, v) {
+        if wgt > 0.0 && px.w[p] > 0.0 {
+            let k = fall * wgt / l.domega[p];
+            if blob.omega_cover > 0.0 {
+                px.add(p, depth, blob.omega_cover * k, Kind::Coverage, blob.col_cover);
+            }
+            if blob.omega_depth > 0.0 {
+                px.add(p, depth, blob.omega_depth * k, blob.hair_kind(), blob.col_depth);
+            }
+        }
+    }
+}
+
+/// The four pixels (index in a cube of `res²` pixels a face) around face
+/// coordinates (`u`, `v`) of `face` and their bilinear weights (summing to
+/// 1); an index off the face is clamped to its edge.
+#[inline]
+pub fn bilinear_taps(res: usize, face: usize, u: f32, v: f32) -> [(usize, f32); 4] {
     let x = (u + 1.0) * 0.5 * res as f32 - 0.5;
     let y = (v + 1.0) * 0.5 * res as f32 - 0.5;
     let (xf, yf) = (x.floor(), y.floor());
@@ -141,25 +158,8 @@ fn splat_bilinear(px: &mut Pixels, l: &CubeLayout, face: usize, u: f32, v: f32, 
     let last = res as i64 - 1;
     let (i0, j0) = (xf as i64, yf as i64);
     let base = face * res * res;
-    for (dj, wy) in [(0i64, 1.0 - fy), (1, fy)] {
-        for (di, wx) in [(0i64, 1.0 - fx), (1, fx)] {
-            let wgt = wx * wy;
-            if !(wgt > 0.0) {
-                continue;
-            }
-            let (i, j) = ((i0 + di).clamp(0, last) as usize, (j0 + dj).clamp(0, last) as usize);
-            let p = base + j * res + i;
-            if px.w[p] > 0.0 {
-                let k = fall * wgt / l.domega[p];
-                if blob.omega_cover > 0.0 {
-                    px.add(p, depth, blob.omega_cover * k, Kind::Coverage, blob.col_cover);
-                }
-                if blob.omega_depth > 0.0 {
-                    px.add(p, depth, blob.omega_depth * k, blob.hair_kind(), blob.col_depth);
-                }
-            }
-        }
-    }
+    let at = |di: i64, dj: i64| base + (j0 + dj).clamp(0, last) as usize * res + (i0 + di).clamp(0, last) as usize;
+    [(at(0, 0), (1.0 - fx) * (1.0 - fy)), (at(1, 0), fx * (1.0 - fy)), (at(0, 1), (1.0 - fx) * fy), (at(1, 1), fx * fy)]
 }
 
 /// Ray-casts every candidate pixel of the cone (`axis`, `half_angle`) from

@@ -69,7 +69,7 @@ ONE_AT_A_TIME = [
     ("neighbour_fraction", [0.25, 0.5]),
     ("fade_distance", ["x0.5", "x2"]),
     ("max_solid_angle", [0.02, 0.1, 0.2]),
-    ("microbuffer", [8, 12, 32]),
+    ("microbuffer", [8, 16, 32]),
     ("hair", ["discs"]),
     ("occlude_dropped", [False]),
     ("near_field", [False]),

@@ -256,7 +256,8 @@ pub struct GiParams {
     /// this are rasterised as one cluster, steradians. Default 0.05. Smaller
     /// is slower and more accurate. ptfilter's `-maxsolidangle`.
     pub max_solid_angle: f32,
-    /// Micro-buffer pixels per cube-face side (6 faces). Default 16. Discs
+    /// Micro-buffer pixels per cube-face side (6 faces). Default 12 (from the
+    /// error-against-time front: docs/error-vs-time.md). Discs
     /// wider than two pixels are ray-cast per pixel, smaller ones splatted.
     pub resolution: u32,
     /// Receivers are moved this far along their normal before gathering, and
@@ -310,7 +311,7 @@ impl Default for GiParams {
         GiParams {
             mode: GiMode::Approx,
             max_solid_angle: 0.05,
-            resolution: 16,
+            resolution: 12,
             bias: 0.001,
             max_distance: None,
             falloff: Falloff::None,

@@ -76,7 +76,7 @@ def _add_bake_args(p):
     g.add_argument("--no-gi", action="store_true", help="skip the GI stage (no ao / indirect)")
     g.add_argument("--gi", choices=["approx", "exact"], help="approx: octree + clusters + micro-buffer; exact: every disc (default: approx)")
     g.add_argument("--max-solid-angle", type=float, help="cluster solid-angle threshold, steradians (default: 0.05)")
-    g.add_argument("--microbuffer", type=int, help="micro-buffer resolution, pixels per cube face side (default: 16)")
+    g.add_argument("--microbuffer", type=int, help="micro-buffer resolution, pixels per cube face side (default: 12)")
     g.add_argument("--bias", type=float, help="receiver offset along its normal, scene units (default: 0.001)")
     g.add_argument("--max-distance", type=float, help="occluders further than this are ignored, scene units (default: no limit)")
     g.add_argument("--falloff", choices=["none", "exponential", "polynomial"], help="distance falloff of occlusion (default: none)")

@@ -73,8 +73,7 @@ pub fn splat(cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>, dir: 
     let d0 = l.domega[p0];
     let pa = d0.sqrt(); // angular size of a pixel here
     let omega = blob.omega_cover.max(blob.omega_depth);
-    let cos_a = (1.0 - omega / std::f32::consts::TAU).max(-1.0);
-    let alpha_blob = cos_a.acos().max(blob.min_radius);
+    let alpha_blob = cap_radius(omega).max(blob.min_radius);
     if alpha_blob <= BILINEAR_BELOW * pa {
         splat_bilinear(px, l, face, u, v, blob, depth, fall);
         return;
@@ -83,10 +82,16 @@ pub fn splat(cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>, dir: 
     let reach = alpha + 0.5 * RAMP * pa; // the ramp reaches 0 there
     hits.clear();
     let mut sum = 0.0;
+    // The ramp is 1 within α − pa and 0 beyond α + pa (chord length ≈ angle
+    // for the small angles that matter here): a square root only between.
+    let (inner, outer) = ((alpha - 0.5 * RAMP * pa).max(0.0), alpha + 0.5 * RAMP * pa);
+    let (inner2, outer2) = (inner * inner, outer * outer);
     let mut visit = |p: usize, hits: &mut Vec<(u32, f32)>| {
-        // Chord length ≈ angle for the small angles that matter here.
-        let ang = (l.dir[p] - dir).length();
-        let ramp = ((alpha - ang) / (RAMP * pa) + 0.5).clamp(0.0, 1.0);
+        let ang2 = (l.dir[p] - dir).length_squared();
+        if ang2 >= outer2 {
+            return;
+        }
+        let ramp = if ang2 <= inner2 { 1.0 } else { ((alpha - ang2.sqrt()) / (RAMP * pa) + 0.5).clamp(0.0, 1.0) };
         if ramp > 0.0 {
             hits.push((p as u32, ramp));
             sum += ramp * l.domega[p];
@@ -97,8 +102,9 @@ pub fn splat(cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>, dir: 
     // (the gnomonic projection stretches by at most that).
     let span = reach * (1.0 + u * u + v * v) / h;
     let (fc, fr) = ((u + 1.0) / h, (v + 1.0) / h);
-    let (c0, c1, r0, r1) = ((fc - span).floor(), (fc + span).floor(), (fr - span).floor(), (fr + span).floor());
-    if reach < 0.5 && c0 >= 0.0 && r0 >= 0.0 && c1 < res as f32 && r1 < res as f32 {
+    let (c0, c1, r0, r1) = (floor_i(fc - span), floor_i(fc + span), floor_i(fr - span), floor_i(fr + span));
+    let last = res as i32 - 1;
+    if reach < 0.5 && c0 >= 0 && r0 >= 0 && c1 <= last && r1 <= last {
         let base = face * res * res;
         for row in r0 as usize..=r1 as usize {
             for col in c0 as usize..=c1 as usize {
@@ -127,6 +133,25 @@ pub fn splat(cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>, dir: 
     }
 }
 
+/// The angular radius of a spherical cap of solid angle `omega`
+/// (ω = 2π(1 − cos α)): 2·asin(√(ω/4π)), by its series below 0.5 sr
+/// (relative error under 2e-4), else exactly.
+#[inline]
+pub fn cap_radius(omega: f32) -> f32 {
+    if omega < 0.5 {
+        (omega / std::f32::consts::PI).max(0.0).sqrt() * (1.0 + omega / (24.0 * std::f32::consts::PI))
+    } else {
+        (1.0 - omega / std::f32::consts::TAU).max(-1.0).acos()
+    }
+}
+
+/// ⌊x⌋ for |x| well inside i32 (no libm call).
+#[inline]
+fn floor_i(x: f32) -> i32 {
+    let i = x as i32;
+    i - (x < i as f32) as i32
+}
+
 /// The tent splat of a sub-pixel blob at face coordinates (`u`, `v`) of
 /// `face`: bilinear weights over the four nearest pixel centres of the face
 /// (an index off the face is clamped to its edge), each pixel's amount its
@@ -153,10 +178,9 @@ fn splat_bilinear(px: &mut Pixels, l: &CubeLayout, face: usize, u: f32, v: f32, 
 pub fn bilinear_taps(res: usize, face: usize, u: f32, v: f32) -> [(usize, f32); 4] {
     let x = (u + 1.0) * 0.5 * res as f32 - 0.5;
     let y = (v + 1.0) * 0.5 * res as f32 - 0.5;
-    let (xf, yf) = (x.floor(), y.floor());
-    let (fx, fy) = (x - xf, y - yf);
+    let (i0, j0) = (floor_i(x) as i64, floor_i(y) as i64);
+    let (fx, fy) = (x - i0 as f32, y - j0 as f32);
     let last = res as i64 - 1;
-    let (i0, j0) = (xf as i64, yf as i64);
     let base = face * res * res;
     let at = |di: i64, dj: i64| base + (j0 + dj).clamp(0, last) as usize * res + (i0 + di).clamp(0, last) as usize;
     [(at(0, 0), (1.0 - fx) * (1.0 - fy)), (at(1, 0), fx * (1.0 - fy)), (at(0, 1), (1.0 - fx) * fy), (at(1, 1), fx * fy)]
@@ -239,5 +263,28 @@ pub fn splat_strand(cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>
         let omega = area * (1.0 - c * c).max(0.0).sqrt() / (d2 + rho2);
         let blob = Blob { omega_depth: omega, col_depth: s.col, min_radius: (s.spread / d).min(1.0).asin(), piece: true, ..Default::default() };
         splat(cfg, px, hits, dir, &blob, d, cfg.falloff_weight(d));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cap_radius_inverts_the_cap_solid_angle() {
+        for k in 0..200 {
+            let alpha = 0.0005 + k as f32 * 0.015;
+            let omega = 4.0 * std::f32::consts::PI * (0.5 * alpha).sin().powi(2); // = 2π(1 − cos α), without the cancellation
+            let got = cap_radius(omega);
+            assert!((got - alpha).abs() <= 2e-4 * alpha + 1e-6, "α {alpha}: {got}");
+        }
+        assert_eq!(cap_radius(0.0), 0.0);
+    }
+
+    #[test]
+    fn floor_i_is_floor() {
+        for x in [-2.5f32, -2.0, -1e-3, 0.0, 1e-3, 0.999, 1.0, 7.5] {
+            assert_eq!(floor_i(x), x.floor() as i32, "{x}");
+        }
     }
 }

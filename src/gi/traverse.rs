@@ -7,7 +7,7 @@ use super::far::FarLayer;
 use super::microbuffer::CubeLayout;
 use super::octree::Octree;
 use super::sh;
-use super::splat::{raster_disc, splat, splat_strand, Blob, StrandPiece};
+use super::splat::{cap_radius, raster_disc, splat, splat_strand, Blob, StrandPiece};
 use glam::Vec3;
 
 /// Traverses `tree` for the receiver at `x` (already moved by the bias) with
@@ -175,7 +175,7 @@ fn splat_layered(cfg: &GatherCfg, px: &mut Pixels, far: &mut FarLayer, hits: &mu
         return;
     }
     let omega = blob.omega_cover.max(blob.omega_depth);
-    let alpha = (1.0 - omega / std::f32::consts::TAU).max(-1.0).acos().max(blob.min_radius);
+    let alpha = cap_radius(omega).max(blob.min_radius);
     let (face, u, v) = CubeLayout::face_uv(dir);
     // A pixel's angular size at this direction: face pixels shrink by
     // (1 + u² + v²)^(3/4) away from the face centre.

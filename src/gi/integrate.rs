@@ -47,6 +47,7 @@ pub fn weights(cfg: &GatherCfg, n: Vec3, omni: bool, px: &mut Pixels) -> Open {
 /// pixels, the near layer (`px`) in front of the far one (`far`, resolved);
 /// `out`'s counters are kept.
 pub fn integrate(cfg: &GatherCfg, px: &Pixels, far: &FarLayer, open: &Open, n: Vec3, omni: bool, out: &mut GatherOut) {
+    let any_far = far.used;
     let l = cfg.layout;
     let mut occ = 0.0f32;
     let mut col = Vec3::ZERO;
@@ -58,17 +59,22 @@ pub fn integrate(cfg: &GatherCfg, px: &Pixels, far: &FarLayer, open: &Open, n: V
             return;
         }
         let (mut o, mut c) = px.resolve(p);
-        if far.used {
+        if any_far {
             let f = &far.fine;
-            if f.opacity[p] > 0.0 {
+            let (cover, depth, fcol, opacity) = (f.cover[p], f.depth[p], f.col[p], f.opacity[p]);
+            if opacity > 0.0 {
                 if cfg.clamp {
-                    let open_far = (1.0 - f.cover[p].min(1.0)) * (-f.depth[p]).exp();
-                    let shows = (1.0 - o).max(0.0);
-                    c += f.col[p] * (shows * (1.0 - open_far) / f.opacity[p]);
-                    o = 1.0 - shows * open_far;
+                    // Coverage adds up across the layers (a surface whose
+                    // tiles fall partly near, partly far still covers its
+                    // pixel once); transmittances multiply. The far layers
+                    // take the colour of what they add.
+                    let open = (1.0 - (px.cover[p] + cover).min(1.0)) * px.trans[p] * (-depth).exp();
+                    let occ = 1.0 - open;
+                    c += fcol * ((occ - o).max(0.0) / opacity);
+                    o = occ;
                 } else {
-                    o += f.cover[p] + f.depth[p];
-                    c += f.col[p];
+                    o += cover + depth;
+                    c += fcol;
                 }
             }
         }
@@ -82,7 +88,7 @@ pub fn integrate(cfg: &GatherCfg, px: &Pixels, far: &FarLayer, open: &Open, n: V
             dir_blocked += l.dir[p] * (w * o1);
         }
     };
-    if far.used {
+    if any_far {
         (0..l.n_pixels()).for_each(&mut pixel);
     } else {
         px.touched.iter().for_each(|&p| pixel(p as usize));

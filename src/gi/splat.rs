@@ -63,6 +63,23 @@ impl Blob {
 /// centre alone makes the count per pixel fluctuate, and clamping then loses
 /// coverage (about 15% on a finely tiled disc).
 pub fn splat(cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>, dir: Vec3, blob: &Blob, depth: f32, fall: f32) {
+    footprint(cfg, hits, dir, blob, fall, |p, k| {
+        if px.w[p] > 0.0 {
+            if blob.omega_cover > 0.0 {
+                px.add(p, depth, blob.omega_cover * k, Kind::Coverage, blob.col_cover);
+            }
+            if blob.omega_depth > 0.0 {
+                px.add(p, depth, blob.omega_depth * k, blob.hair_kind(), blob.col_depth);
+            }
+        }
+    });
+}
+
+/// The pixels a blob around unit `dir` covers and, for each, the factor k
+/// such that its amount there is `ω · k` for either channel (so that the
+/// amounts × pixel solid angles sum to ω · `fall`): [`splat`]'s footprint,
+/// handed to `sink` pixel by pixel.
+pub fn footprint(cfg: &GatherCfg, hits: &mut Vec<(u32, f32)>, dir: Vec3, blob: &Blob, fall: f32, mut sink: impl FnMut(usize, f32)) {
     let l = cfg.layout;
     let (face, u, v) = CubeLayout::face_uv(dir);
     let res = l.res;
@@ -75,7 +92,11 @@ pub fn splat(cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>, dir: 
     let omega = blob.omega_cover.max(blob.omega_depth);
     let alpha_blob = cap_radius(omega).max(blob.min_radius);
     if alpha_blob <= BILINEAR_BELOW * pa {
-        splat_bilinear(px, l, face, u, v, blob, depth, fall);
+        for (p, w) in bilinear_taps(res, face, u, v) {
+            if w > 0.0 {
+                sink(p, fall * w / l.domega[p]);
+            }
+        }
         return;
     }
     let alpha = alpha_blob.max(0.5 * MIN_FOOTPRINT * pa);
@@ -119,17 +140,9 @@ pub fn splat(cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>, dir: 
         hits.push((p0 as u32, 1.0));
         sum = d0;
     }
-    let (sc, sd) = (fall * blob.omega_cover / sum, fall * blob.omega_depth / sum);
+    let k = fall / sum;
     for &(p, ramp) in hits.iter() {
-        let p = p as usize;
-        if px.w[p] > 0.0 {
-            if sc > 0.0 {
-                px.add(p, depth, ramp * sc, Kind::Coverage, blob.col_cover);
-            }
-            if sd > 0.0 {
-                px.add(p, depth, ramp * sd, blob.hair_kind(), blob.col_depth);
-            }
-        }
+        sink(p as usize, ramp * k);
     }
 }
 
@@ -150,25 +163,6 @@ pub fn cap_radius(omega: f32) -> f32 {
 fn floor_i(x: f32) -> i32 {
     let i = x as i32;
     i - (x < i as f32) as i32
-}
-
-/// The tent splat of a sub-pixel blob at face coordinates (`u`, `v`) of
-/// `face`: bilinear weights over the four nearest pixel centres of the face
-/// (an index off the face is clamped to its edge), each pixel's amount its
-/// share of the solid angle over its own.
-#[allow(clippy::too_many_arguments)]
-fn splat_bilinear(px: &mut Pixels, l: &CubeLayout, face: usize, u: f32, v: f32, blob: &Blob, depth: f32, fall: f32) {
-    for (p, wgt) in bilinear_taps(l.res, face, u, v) {
-        if wgt > 0.0 && px.w[p] > 0.0 {
-            let k = fall * wgt / l.domega[p];
-            if blob.omega_cover > 0.0 {
-                px.add(p, depth, blob.omega_cover * k, Kind::Coverage, blob.col_cover);
-            }
-            if blob.omega_depth > 0.0 {
-                px.add(p, depth, blob.omega_depth * k, blob.hair_kind(), blob.col_depth);
-            }
-        }
-    }
 }
 
 /// The four pixels (index in a cube of `res²` pixels a face) around face

@@ -359,6 +359,10 @@ pub struct GiStats {
     /// Mean per receiver of octree nodes skipped by occlusion culling.
     #[serde(default)]
     pub mean_culled: f64,
+    /// Mean per receiver of strand pieces splatted one by one (decimated
+    /// surfels at leaves and near-field pieces).
+    #[serde(default)]
+    pub mean_strands: f64,
     pub build_seconds: f64,
     /// Extra bounces (gathers at the surfels).
     pub bounce_seconds: f64,
@@ -541,6 +545,7 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
         mean_discs_raster: g.iter().map(|o| o.n_discs_raster as f64).sum::<f64>() / nr,
         mean_discs_splat: g.iter().map(|o| o.n_discs_splat as f64).sum::<f64>() / nr,
         mean_culled: g.iter().map(|o| o.n_culled as f64).sum::<f64>() / nr,
+        mean_strands: g.iter().map(|o| o.n_strands as f64).sum::<f64>() / nr,
         build_seconds,
         bounce_seconds,
         gather_seconds,

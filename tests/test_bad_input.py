@@ -120,3 +120,76 @@ def test_existing_output_survives_a_failed_run(fixtures_dir, tmp_path):
     before = _digest(out)
     run_cli("bake", fixtures_dir / "bad_inputs.usda", "--out", out, "--hair", "/Bad/CountsSumMismatch", check=2)
     assert _digest(out) == before
+
+
+def _two_curve_prims(path, bad):
+    """/World/Good and /World/Bad, two cubic B-spline prims of 4 curves; ``bad``
+    sets one of /World/Bad's tokens to a value USD lets one author."""
+    from pxr import Sdf, Usd, UsdGeom, Vt
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.Xform.Define(stage, "/World")
+    for name in ("Good", "Bad"):
+        c = UsdGeom.BasisCurves.Define(stage, f"/World/{name}")
+        c.CreateTypeAttr("cubic")
+        c.CreateBasisAttr("bspline")
+        c.CreateCurveVertexCountsAttr(Vt.IntArray([6] * 4))
+        x0 = 0.0 if name == "Good" else 3.0
+        pts = [(x0 + 0.2 * i, 0.1 * k, 0.0) for i in range(4) for k in range(6)]
+        c.CreatePointsAttr(Vt.Vec3fArray(pts))
+        c.CreateWidthsAttr(Vt.FloatArray([0.01] * 24))
+        c.SetWidthsInterpolation("vertex")
+    bad(stage.GetPrimAtPath("/World/Bad"))
+    stage.GetRootLayer().Save()
+
+
+def _bogus_basis(prim):
+    prim.GetAttribute("basis").Set("bogus")
+
+
+def _bogus_widths_interpolation(prim):
+    prim.GetAttribute("widths").SetMetadata("interpolation", "bogus")
+
+
+def test_bad_tokens_skip_the_prim_with_a_warning(tmp_path):
+    """A BasisCurves prim with basis "bogus" or widths interpolation "bogus" is skipped
+    with a warning naming the prim, the attribute and the value (exit 0; 1 with
+    --strict, nothing written); the other prim is baked as it is alone."""
+    for bad, attribute in ((_bogus_basis, "basis"), (_bogus_widths_interpolation, "widths")):
+        src = tmp_path / f"{bad.__name__}.usda"
+        _two_curve_prims(src, bad)
+        out, rep, proc = bake_cli(src, tmp_path, "--curve-fraction", "1", name=f"{bad.__name__}_out.usda")
+        warned = [w for f in [rep["plan"]] + rep["frame_reports"] for w in f.get("warnings", []) if w.get("prim") == "/World/Bad"]
+        warned += [w for w in rep.get("warnings", []) if w.get("prim") == "/World/Bad"]
+        assert warned and warned[0]["attribute"] == attribute and "'bogus'" in warned[0]["message"], (rep.get("warnings"), warned)
+        assert "Traceback" not in proc.stderr
+        from pxr import Usd, UsdGeom
+        stage = Usd.Stage.Open(str(out))
+        assert stage.GetPrimAtPath("/HairGI/World/Good").IsValid()
+        assert not stage.GetPrimAtPath("/HairGI/World/Bad").IsValid()
+        assert len(UsdGeom.Points(stage.GetPrimAtPath("/HairGI/World/Good")).GetPointsAttr().Get(Usd.TimeCode.Default()) or []) > 0
+        strict_out = tmp_path / f"{bad.__name__}_strict.usda"
+        proc = run_cli("bake", src, "--out", strict_out, "--strict", "--no-progress", check=1)
+        assert "/World/Bad" in proc.stderr and "Traceback" not in proc.stderr
+        assert not strict_out.exists()
+
+
+def test_bogus_basis_on_linear_curves_is_ignored(tmp_path):
+    """USD ignores the basis of linear curves, so a bogus token there changes nothing:
+    both prims are baked, as they would be with a valid basis."""
+    def linear_bogus(prim):
+        prim.GetAttribute("type").Set("linear")
+        prim.GetAttribute("basis").Set("bogus")
+
+    def linear_valid(prim):
+        prim.GetAttribute("type").Set("linear")
+
+    counts = []
+    for bad in (linear_bogus, linear_valid):
+        src = tmp_path / f"{bad.__name__}.usda"
+        _two_curve_prims(src, bad)
+        out, rep, proc = bake_cli(src, tmp_path, "--curve-fraction", "1", "--no-gi", name=f"{bad.__name__}_out.usda")
+        assert "Traceback" not in proc.stderr
+        from pxr import Usd, UsdGeom
+        stage = Usd.Stage.Open(str(out))
+        counts.append(len(UsdGeom.Points(stage.GetPrimAtPath("/HairGI/World/Bad")).GetPointsAttr().Get(Usd.TimeCode.Default()) or []))
+    assert counts[0] == counts[1] > 0, counts

@@ -133,7 +133,10 @@ def bake(
     warnings: list = []
     t0 = _time.perf_counter()
     ref_frame = usd_io.read_frame(stage, index, ref_time, (width, height), [])
-    plan_report = json.loads(session.plan(ref_frame))
+    try:
+        plan_report = json.loads(session.plan(ref_frame))
+    except ValueError as exc:  # a value the reader passed on that the core cannot take
+        raise InputError(f"{label}: {exc}") from None
     plan_report["read_seconds"] = _time.perf_counter() - t0
     plan_report["reference_frame"] = ref_frame["time"]
 
@@ -161,7 +164,10 @@ def bake(
         if progress:
             sys.stderr.write(f"\rhairgi: frame {frame_label} ({i_frame + 1}/{len(times)})          ")
             sys.stderr.flush()
-        result = session.run_frame(frame, frame_label)
+        try:
+            result = session.run_frame(frame, frame_label)
+        except ValueError as exc:
+            raise InputError(f"{label} at {frame_label}: {exc}") from None
         rep = json.loads(result["report"])
         for skipped in rep.get("skipped_prims", []):
             if skipped["prim"] in explicit:

@@ -26,6 +26,7 @@ CURVE_ID_PRIMVARS = ("id", "ids", "curveId", "curve_id", "hairId", "strandId")
 _CURVE_TYPES = ("linear", "cubic")
 _CURVE_BASES = ("bezier", "bspline", "catmullRom")
 _CURVE_WRAPS = ("nonperiodic", "periodic", "pinned")
+_INTERPOLATIONS = ("constant", "uniform", "varying", "vertex", "faceVarying")
 _SKIPPED_CURVE_TYPES = ("NurbsCurves", "HermiteCurves", "NurbsPatch")
 
 
@@ -249,15 +250,20 @@ def read_curves(prim, time, label):
             authored = wattr.GetMetadata("interpolation") is not None
             if len(wvalue) == 1 and not authored:
                 interp = "constant"  # one value, no interpolation authored: constant
+            if str(interp) not in _INTERPOLATIONS:
+                return None, f"{label}: {path}.widths interpolation = {str(interp)!r} is not one of {', '.join(_INTERPOLATIONS)}"
             widths = {"values": _vt(wvalue, np.float32), "interpolation": str(interp)}
     color = _primvar(prim, "displayColor", time, np.float32, (3,))
     if color is not None and len(color["values"]) == 1 and not color["authored_interpolation"]:
         color["interpolation"] = "constant"
+    if color is not None and color["interpolation"] not in _INTERPOLATIONS:
+        return None, f"{label}: {path}.primvars:displayColor interpolation = {color['interpolation']!r} is not one of {', '.join(_INTERPOLATIONS)}"
     ids, id_attr = _curve_ids(prim, time)
     return {
         "name": path,
         "type": str(ctype),
-        "basis": str(basis) if basis else "bezier",
+        # The basis means nothing to linear curves (whatever token it holds).
+        "basis": str(basis) if (ctype == "cubic" and basis) else "bezier",
         "wrap": str(wrap),
         "curve_vertex_counts": _vt(counts, np.int32),
         "points": _vt(points, np.float32, (3,)),
@@ -387,8 +393,8 @@ def read_frame(stage, index: SceneIndex, time, default_resolution, warnings):
     for prim in index.hair:
         data, err = read_curves(prim, time, label)
         if data is None:
-            warnings.append({"prim": str(prim.GetPath()), "attribute": "basis" if "basis" in err else None,
-                             "message": err + "; prim skipped"})
+            attribute = next((a for a in ("widths", "primvars:displayColor", "basis", "type", "wrap") if f".{a}" in err), None)
+            warnings.append({"prim": str(prim.GetPath()), "attribute": attribute, "message": err + "; prim skipped"})
             continue
         hair.append(data)
     meshes = [read_mesh(prim, collide, time) for prim, collide in index.meshes]

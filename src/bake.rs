@@ -621,9 +621,19 @@ pub fn bake(sets: &[CurveSet], plan: &BakePlan, params: &BakeParams) -> (HairPoi
     let outs: Vec<CurveOut> = jobs.par_iter().map(|job| bake_curve(&sets[job.prim], job, &params)).collect();
 
     let mut points = HairPoints::default();
-    for out in outs {
+    for (out, job) in outs.into_iter().zip(&jobs) {
         match out {
-            None => stats.curves_degenerate += 1,
+            None => {
+                stats.curves_degenerate += 1;
+                if stats.curves_degenerate <= crate::report::MAX_LISTED {
+                    warnings.push(Warning {
+                        prim: sets[job.prim].name().to_string(),
+                        attribute: Some("points".into()),
+                        curve: Some(job.curve),
+                        message: "curve of zero length at this frame (its CVs coincide): no points baked".into(),
+                    });
+                }
+            }
             Some((p, dropped)) => {
                 stats.points_non_finite += dropped;
                 if p.is_empty() {
@@ -991,9 +1001,13 @@ mod tests {
         let plan = plan(&s, Some(&camera()), &params);
         assert_eq!(plan.prims[0].degenerate, 1);
         assert_eq!(plan.prims[0].curves[0].u, vec![0.5]);
-        let (pts, stats, _) = bake(&s, &plan, &params);
+        let (pts, stats, warnings) = bake(&s, &plan, &params);
         assert_eq!(stats.curves_degenerate, 1);
         assert_eq!(stats.curves_baked, 1);
+        // The zero-length curve is named, like other skipped curves.
+        let w: Vec<_> = warnings.iter().filter(|w| w.message.contains("zero length")).collect();
+        assert_eq!(w.len(), 1, "{warnings:?}");
+        assert_eq!((w[0].prim.as_str(), w[0].attribute.as_deref(), w[0].curve), ("/dot", Some("points"), Some(0)));
         assert!(pts.curve.iter().all(|&c| c == 1));
         assert_all_finite(&pts);
     }

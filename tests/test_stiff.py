@@ -184,6 +184,9 @@ def test_zero_length_and_coincident_cvs(scenes, tmp_path):
                            "--spacing", "0.1", "--radius", "0.5")
     bake = stage_stats(rep, "bake")
     assert bake["curves_degenerate"] == len(ss.DEGENERATE_ZERO) + ss.ALLZERO_N, bake
+    # Each is named with its prim and curve, like the curves validation skips.
+    zero = [(w["prim"], w["curve"]) for f in rep["frame_reports"] for w in f["warnings"] if "zero length" in w["message"]]
+    assert sorted(zero) == sorted([("/World/Hair", c) for c in ss.DEGENERATE_ZERO] + [("/World/AllZero", c) for c in range(ss.ALLZERO_N)]), zero
     assert summary(rep, "/World/Hair")["curves"] == ss.DEGENERATE_N
     hair = read_points(out, "/World/Hair")
     good = set(range(ss.DEGENERATE_N)) - set(ss.DEGENERATE_ZERO)

@@ -435,7 +435,7 @@ impl Session {
 /// for `frame`) from the frame's camera, else from `hairgi::preview::fallback_camera`
 /// (`up_axis` "Y" or "Z", image aspect of `resolution`), `width` pixels across.
 /// `format` is "png" or "exr". `discs`: "surfel" draws each hair point as the
-/// GI's disc (its `area`, facing its `normal`) with its width disc, "width" as
+/// disc of its `area` (facing its `normal`) with its width disc, "width" as
 /// the disc of its width only. Returns `{"bytes", "width", "height", "covered",
 /// "hair_pixels", "n_points", "n_triangles", "camera", "indirect_scale"}`.
 #[pyfunction]

@@ -54,7 +54,7 @@ def _add_bake_args(p):
                    "frame with Embree ground truth (as hairgi verify) and add it to the report under 'verify'")
     p.add_argument("--verify-rays", type=int, metavar="K", help="rays per point of --verify (default: 256)")
     p.add_argument("--preview-discs", choices=("surfel", "width"), default="surfel",
-                   help="hair points in the preview: surfel = the GI's disc (diameter max(width, 2 sqrt(area/pi)), facing the "
+                   help="hair points in the preview: surfel = a disc of the point's area (diameter max(width, 2 sqrt(area/pi)), facing the "
                    "point's normal); width = the disc of the hair width (default: surfel)")
     g = p.add_argument_group("bake")
     g.add_argument("--curve-fraction", type=float, help="fraction of curves baked, chosen by a seeded hash of their identity (default: 0.15)")

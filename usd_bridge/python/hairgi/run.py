@@ -91,7 +91,7 @@ def bake(
             per output prim and frame with Embree ground truth
             (:func:`hairgi.verify.after_bake`, ``verify_rays`` rays each) and
             add the result to the report under ``verify``.
-        preview_discs: ``"surfel"``: each hair point drawn as the GI's disc
+        preview_discs: ``"surfel"``: each hair point drawn as a disc of its area
             (diameter ``max(width, 2 sqrt(area / pi))``, facing its normal);
             ``"width"``: as the disc of its projected width only.
 

@@ -502,7 +502,7 @@ pub fn plan(sets: &[CurveSet], camera: Option<&Camera>, params: &BakeParams) -> 
 }
 
 /// Arc length of curve `i` between parameters `a <= b`, by chords.
-fn arc_length(set: &CurveSet, i: usize, a: f32, b: f32) -> f64 {
+pub(crate) fn arc_length(set: &CurveSet, i: usize, a: f32, b: f32) -> f64 {
     let n_segs = set.segment_count(i) as f32;
     let mut length = 0.0f64;
     let mut x = a;

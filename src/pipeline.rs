@@ -400,15 +400,8 @@ fn near_hair(sets: &[CurveSet], source: &[u32], radius: f32, default_width: f32)
         .par_iter()
         .map(|&(si, i)| {
             let set = &sets[si];
-            let key = ((source[si] as u64) << 32) | i as u64;
-            let m = (set.segment_count(i) * 4).max(1);
-            let mut arc = 0.0f32;
-            let mut prev = set.position(i, 0.0);
-            for j in 1..=m {
-                let q = set.position(i, j as f32 / m as f32);
-                arc += prev.distance(q);
-                prev = q;
-            }
+            let key = strand_key(source[si], i as u32);
+            let arc = bake::arc_length(set, i, 0.0, 1.0) as f32;
             let n = if arc.is_finite() && arc > 0.0 { ((arc / piece).ceil() as usize).clamp(1, MAX_NEAR_PIECES) } else { 0 };
             let mut out = gi::Surfels::default();
             let mut keys = Vec::new();
@@ -436,6 +429,19 @@ fn near_hair(sets: &[CurveSet], source: &[u32], radius: f32, default_width: f32)
     near
 }
 
+/// The identity of a strand across the GI's inputs: (hair prim, curve).
+fn strand_key(prim: u32, curve: u32) -> u64 {
+    ((prim as u64) << 32) | curve as u64
+}
+
+/// The area row `i` occludes with in the GI: its own piece when the dropped
+/// rows occlude on their own (`gi.occlude_dropped`), else everything thinned
+/// into it; × its fade.
+fn gi_area(points: &HairPoints, i: usize, own_area: bool) -> f32 {
+    let area = if own_area { points.own_area.get(i).copied().unwrap_or(points.area[i]) } else { points.area[i] };
+    area * points.fade.get(i).copied().unwrap_or(1.0)
+}
+
 /// The GI's near-field radius, in median bundle radii of the baked strands.
 /// Chosen on the example groom (2: hair MAE 0.028, scalp 0.043; 4: 0.023,
 /// 0.029, at the same GI time), checked on the long and fur grooms
@@ -447,17 +453,13 @@ const MAX_NEAR_PIECES: usize = 4096;
 
 /// Appends hair rows as surfels: strand pieces (tangent, piece length) when
 /// `strands` and the rows have them, else two-sided discs facing the filter
-/// normal. Area × fade. Rows without a normal (dropped points) get a zero
+/// normal, with [`gi_area`]. Rows without a normal (dropped points) get a zero
 /// normal, so direct light reaches them from no side: they occlude, deep in
 /// the hair, and do not bleed colour.
 fn push_hair_surfels(surfels: &mut gi::Surfels, points: &HairPoints, strands: bool, own_area: bool, bundle: &[f32]) {
     for i in 0..points.len() {
-        let fade = points.fade.get(i).copied().unwrap_or(1.0);
         let n = points.normal.get(i).copied().unwrap_or(Vec3::ZERO);
-        // Its own piece when the dropped rows occlude on their own (the
-        // caller passes them), else everything thinned into it.
-        let own = if own_area { points.own_area.get(i).copied().unwrap_or(points.area[i]) } else { points.area[i] };
-        let area = own * fade;
+        let area = gi_area(points, i, own_area);
         match (strands, points.tangent.get(i), points.length.get(i)) {
             (true, Some(&t), Some(&l)) => surfels.push_strand(points.p[i], n, t, l, area, points.color[i], bundle.get(i).copied().unwrap_or(0.0)),
             _ => surfels.push(points.p[i], n, area, points.color[i], true),
@@ -471,7 +473,7 @@ fn push_hair_surfels(surfels: &mut gi::Surfels, points: &HairPoints, strands: bo
 #[allow(clippy::too_many_arguments)]
 fn run_gi(
     points: &HairPoints,
-    interior: &HairPoints,
+    dropped: &HairPoints,
     sets: &[CurveSet],
     source: &[u32],
     tris: &[TriMesh],
@@ -490,18 +492,17 @@ fn run_gi(
     // Bundle radii: from the spacing of the baked strands (surface and
     // interior alike), each decimated point standing for the strands of its cell.
     let bundle: Vec<f32> = if strands {
-        let all_p: Vec<Vec3> = points.p.iter().chain(&interior.p).copied().collect();
-        let key = |h: &HairPoints, i: usize| ((h.prim[i] as u64) << 32) | h.curve[i] as u64;
-        let all_key: Vec<u64> = (0..points.len()).map(|i| key(points, i)).chain((0..interior.len()).map(|i| key(interior, i))).collect();
+        let all_p: Vec<Vec3> = points.p.iter().chain(&dropped.p).copied().collect();
+        let keys = |h: &HairPoints| (0..h.len()).map(|i| strand_key(h.prim[i], h.curve[i])).collect::<Vec<_>>();
+        let all_key: Vec<u64> = [keys(points), keys(dropped)].concat();
         gi::other_strand_spacing(&all_p, &all_key).into_iter().map(gi::bundle_radius_from_spacing).collect()
     } else {
         Vec::new()
     };
-    let n_mesh_surfels_before_hair = surfels.p.len();
     push_hair_surfels(&mut surfels, points, strands, params.gi.occlude_dropped, bundle.get(..n_hair).unwrap_or(&[]));
-    push_hair_surfels(&mut surfels, interior, strands, false, bundle.get(n_hair..).unwrap_or(&[]));
-    report.record("surfels", t0, n_hair + interior.len() + tris.len(), surfels.p.len(), Some(serde_json::json!({
-        "mesh_surfels": n_mesh_surfels, "hair_surfels": n_hair, "dropped_occluders": interior.len(),
+    push_hair_surfels(&mut surfels, dropped, strands, false, bundle.get(n_hair..).unwrap_or(&[]));
+    report.record("surfels", t0, n_hair + dropped.len() + tris.len(), surfels.p.len(), Some(serde_json::json!({
+        "mesh_surfels": n_mesh_surfels, "hair_surfels": n_hair, "dropped_occluders": dropped.len(),
         "mesh_spacing": spacing, "hair_model": params.gi.hair,
     })));
 
@@ -524,18 +525,18 @@ fn run_gi(
     } else {
         None
     };
+    let own_radiosity = || surfels.radiosity[n_mesh_surfels..n_mesh_surfels + n_hair].to_vec();
     if near.is_some() {
-        receivers.strand = (0..n_hair).map(|i| ((points.prim[i] as u64) << 32) | points.curve[i] as u64).collect();
-        receivers.self_radiosity = surfels.radiosity[n_mesh_surfels_before_hair..n_mesh_surfels_before_hair + n_hair].to_vec();
+        receivers.strand = (0..n_hair).map(|i| strand_key(points.prim[i], points.curve[i])).collect();
+        receivers.self_radiosity = own_radiosity();
     } else if strands && !points.tangent.is_empty() {
         receivers.self_depth = (0..n_hair)
             .map(|i| {
                 let fade = points.fade.get(i).copied().unwrap_or(1.0);
-                let own = if params.gi.occlude_dropped { points.own_area.get(i).copied().unwrap_or(points.area[i]) } else { points.area[i] };
-                gi::self_bundle_depth(own * fade, points.width[i] * fade, points.length[i], bundle[i])
+                gi::self_bundle_depth(gi_area(points, i, params.gi.occlude_dropped), points.width[i] * fade, points.length[i], bundle[i])
             })
             .collect();
-        receivers.self_radiosity = surfels.radiosity[n_mesh_surfels_before_hair..n_mesh_surfels_before_hair + n_hair].to_vec();
+        receivers.self_radiosity = own_radiosity();
     }
     let mut offsets = Vec::with_capacity(tris.len());
     for t in tris {

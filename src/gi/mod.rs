@@ -141,11 +141,6 @@ impl Surfels {
         }
     }
 
-    /// Whether surfel `i` is a strand piece (else a disc).
-    pub fn is_strand(&self, i: usize) -> bool {
-        self.tangent[i] != Vec3::ZERO
-    }
-
     /// Appends all of `other`.
     pub fn extend(&mut self, other: &Surfels) {
         self.p.extend_from_slice(&other.p);

@@ -86,6 +86,23 @@ impl CubeLayout {
         (face, d[(k + 1) % 3] * inv, d[(k + 2) % 3] * inv)
     }
 
+    /// Coordinates (u, v) of direction `d` in the plane of `face`, if `d`
+    /// points to that plane's side (they may lie beyond ±1: off the face).
+    #[inline]
+    pub fn face_uv_on(face: usize, d: Vec3) -> Option<(f32, f32)> {
+        let (k, s, a, b) = face_axes(face);
+        let dk = d[k] * s;
+        (dk > 1e-6).then(|| (d[a] / dk, d[b] / dk))
+    }
+
+    /// The face across the edge u = ±1 (`across_u`) or v = ±1 of `face`
+    /// (`positive`: the +1 edge).
+    #[inline]
+    pub fn neighbour_face(face: usize, across_u: bool, positive: bool) -> usize {
+        let (_, _, a, b) = face_axes(face);
+        2 * if across_u { a } else { b } + (!positive) as usize
+    }
+
     /// Pixel containing direction `d`.
     #[inline]
     pub fn pixel_of(&self, d: Vec3) -> usize {

@@ -79,7 +79,14 @@ pub fn splat(cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>, dir: 
 /// such that its amount there is `ω · k` for either channel (so that the
 /// amounts × pixel solid angles sum to ω · `fall`): [`splat`]'s footprint,
 /// handed to `sink` pixel by pixel.
-pub fn footprint(cfg: &GatherCfg, hits: &mut Vec<(u32, f32)>, dir: Vec3, blob: &Blob, fall: f32, mut sink: impl FnMut(usize, f32)) {
+pub fn footprint(cfg: &GatherCfg, hits: &mut Vec<(u32, f32)>, dir: Vec3, blob: &Blob, fall: f32, sink: impl FnMut(usize, f32)) {
+    footprint_in(cfg, hits, dir, blob, fall, sink, false)
+}
+
+/// [`footprint`]; `generic`: find the pixels by the cube's general cone
+/// search, not by face windows (the reference the windows are tested
+/// against).
+fn footprint_in(cfg: &GatherCfg, hits: &mut Vec<(u32, f32)>, dir: Vec3, blob: &Blob, fall: f32, mut sink: impl FnMut(usize, f32), generic: bool) {
     let l = cfg.layout;
     let (face, u, v) = CubeLayout::face_uv(dir);
     let res = l.res;
@@ -118,18 +125,50 @@ pub fn footprint(cfg: &GatherCfg, hits: &mut Vec<(u32, f32)>, dir: Vec3, blob: &
             sum += ramp * l.domega[p];
         }
     };
-    // Within one face, a square of face pixels holds the footprint: an angle
-    // θ near face coordinates (u, v) spans at most θ · (1 + u² + v²) of them
-    // (the gnomonic projection stretches by at most that).
-    let span = reach * (1.0 + u * u + v * v) / h;
-    let (fc, fr) = ((u + 1.0) / h, (v + 1.0) / h);
-    let (c0, c1, r0, r1) = (floor_i(fc - span), floor_i(fc + span), floor_i(fr - span), floor_i(fr + span));
-    let last = res as i32 - 1;
-    if reach < 0.5 && c0 >= 0 && r0 >= 0 && c1 <= last && r1 <= last {
-        let base = face * res * res;
-        for row in r0 as usize..=r1 as usize {
-            for col in c0 as usize..=c1 as usize {
-                visit(base + row * res + col, hits);
+    if reach < 0.5 && !generic {
+        // A box of face pixels holds the footprint, clipped to the face;
+        // where it crosses an edge, the neighbour face's own box holds the
+        // rest (at a corner, the two neighbours').
+        let last = res as i32 - 1;
+        // The cone's rim towards ±u and ±v of the face (the box of these
+        // four and the axis, padded by a pixel, holds the rim's projection).
+        let fk = face / 2;
+        let (ea, eb) = (Vec3::AXES[(fk + 1) % 3], Vec3::AXES[(fk + 2) % 3]);
+        let t = reach.tan();
+        let rim = |e: Vec3| {
+            let tangent = (e - dir * e.dot(dir)).normalize_or_zero();
+            [dir + tangent * t, dir - tangent * t]
+        };
+        let [p0, p1] = rim(ea);
+        let [p2, p3] = rim(eb);
+        let mut window = |f: usize, hits: &mut Vec<(u32, f32)>| -> (bool, bool, bool, bool) {
+            let (mut ulo, mut uhi, mut vlo, mut vhi) = (f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::NEG_INFINITY);
+            for q in [dir, p0, p1, p2, p3] {
+                match CubeLayout::face_uv_on(f, q) {
+                    Some((qu, qv)) => {
+                        ulo = ulo.min(qu);
+                        uhi = uhi.max(qu);
+                        vlo = vlo.min(qv);
+                        vhi = vhi.max(qv);
+                    }
+                    // Behind the face's plane: the box is unbounded that way.
+                    None => (ulo, uhi, vlo, vhi) = (-2.0, 2.0, -2.0, 2.0),
+                }
+            }
+            let (c0, c1) = (floor_i((ulo + 1.0) / h) - 1, floor_i((uhi + 1.0) / h) + 1);
+            let (r0, r1) = (floor_i((vlo + 1.0) / h) - 1, floor_i((vhi + 1.0) / h) + 1);
+            let base = f * res * res;
+            for row in r0.max(0)..=r1.min(last) {
+                for col in c0.max(0)..=c1.min(last) {
+                    visit(base + row as usize * res + col as usize, hits);
+                }
+            }
+            (c0 < 0, c1 > last, r0 < 0, r1 > last)
+        };
+        let (ulo, uhi, vlo, vhi) = window(face, hits);
+        for (crossed, across_u, positive) in [(ulo, true, false), (uhi, true, true), (vlo, false, false), (vhi, false, true)] {
+            if crossed {
+                window(CubeLayout::neighbour_face(face, across_u, positive), hits);
             }
         }
     } else {
@@ -273,6 +312,39 @@ mod tests {
             assert!((got - alpha).abs() <= 2e-4 * alpha + 1e-6, "α {alpha}: {got}");
         }
         assert_eq!(cap_radius(0.0), 0.0);
+    }
+
+    #[test]
+    fn face_windows_find_the_pixels_the_cone_search_finds() {
+        use super::super::{gather_cfg, GiParams};
+        let layout = CubeLayout::new(12);
+        let cfg = gather_cfg(&GiParams::default(), &layout, None, false, None);
+        let mut rng = crate::rng::SplitMix64::new(11);
+        let mut hits = Vec::new();
+        let (mut crossing, mut n) = (0, 0);
+        for _ in 0..4000 {
+            let dir = rng.unit_vector();
+            // Solid angles from a pixel's to a wide cluster's (α up to ~0.3,
+            // so that the footprint's reach stays under the windows' 0.5).
+            let omega = 0.002 + 0.3 * rng.next_f32().powi(2);
+            let blob = Blob { omega_cover: omega, ..Default::default() };
+            let mut a: Vec<(usize, f32)> = Vec::new();
+            let mut b: Vec<(usize, f32)> = Vec::new();
+            footprint_in(&cfg, &mut hits, dir, &blob, 1.0, |p, k| a.push((p, k)), false);
+            footprint_in(&cfg, &mut hits, dir, &blob, 1.0, |p, k| b.push((p, k)), true);
+            a.sort_by_key(|x| x.0);
+            b.sort_by_key(|x| x.0);
+            assert_eq!(a.len(), b.len(), "dir {dir} ω {omega}: {a:?} vs {b:?}");
+            for (x, y) in a.iter().zip(&b) {
+                assert_eq!(x.0, y.0);
+                assert!((x.1 - y.1).abs() <= 1e-5 * y.1.abs(), "{x:?} vs {y:?}");
+            }
+            let faces: std::collections::BTreeSet<usize> = a.iter().map(|x| x.0 / 144).collect();
+            crossing += (faces.len() > 1) as usize;
+            n += 1;
+        }
+        // The test meant something: many footprints span two or three faces.
+        assert!(crossing > n / 10, "{crossing} of {n}");
     }
 
     #[test]

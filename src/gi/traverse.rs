@@ -18,9 +18,9 @@ use glam::Vec3;
 ///
 /// In `approx` mode with `clamp`, children are visited nearest first (by
 /// distance to their bounds' centre; ties in octant order, so deterministic)
-/// and a node is *culled* when every pixel its fragments could reach is
-/// already full (open fraction ≤ `OPEN_EPS`) with everything that filled it
-/// nearer than the node.
+/// and a node about to be opened (not taken as a cluster) is *culled* when
+/// every pixel its fragments could reach is already full (open fraction ≤
+/// `OPEN_EPS`) with everything that filled it nearer than the node.
 #[allow(clippy::too_many_arguments)]
 pub fn traverse(tree: &Octree, cfg: &GatherCfg, x: Vec3, n: Vec3, omni: bool, r_near: f32, px: &mut Pixels, far: &mut FarLayer, stack: &mut Vec<u32>, hits: &mut Vec<(u32, f32)>, out: &mut GatherOut) {
     let l = cfg.layout;
@@ -42,15 +42,9 @@ pub fn traverse(tree: &Octree, cfg: &GatherCfg, x: Vec3, n: Vec3, omni: bool, r_
         if !omni && (centre - x).dot(n) + half.dot(n.abs()) <= 0.0 {
             continue; // wholly below the receiver's horizon
         }
-        if cfg.max_distance.is_finite() || (cull && px.n_full > 0) {
-            let gap = (node.bmin - x).max(x - node.bmax).max(Vec3::ZERO).length();
-            if gap > cfg.max_distance {
-                continue;
-            }
-            if cull && px.n_full > 0 && gap > 0.0 && hidden(cfg, px, node.reach, centre - x, gap, cull_margin) {
-                out.n_culled += 1;
-                continue;
-            }
+        let gap = (node.bmin - x).max(x - node.bmax).max(Vec3::ZERO).length();
+        if gap > cfg.max_distance {
+            continue;
         }
         let v = node.centroid - x;
         let dist2 = v.length_squared();
@@ -58,12 +52,18 @@ pub fn traverse(tree: &Octree, cfg: &GatherCfg, x: Vec3, n: Vec3, omni: bool, r_
         // A cluster of discs covers at most its bounding sphere's silhouette:
         // in dense hair the summed area of overlapping discs overstates it.
         let silhouette = std::f32::consts::PI * node.radius * node.radius;
-        let clear_of_near = r_near <= 0.0 || tree.strands[ni as usize].area <= 0.0 || (node.bmin - x).max(x - node.bmax).max(Vec3::ZERO).length() > r_near;
+        let clear_of_near = r_near <= 0.0 || tree.strands[ni as usize].area <= 0.0 || gap > r_near;
         if !cfg.exact && clear_of_near && dist > node.radius && node.area.min(silhouette) < cfg.max_solid_angle * dist2 {
             if dist > cfg.max_distance {
                 continue;
             }
             splat_cluster(tree, cfg, px, far, hits, ni as usize, x, n, omni, v, dist, silhouette, out);
+            continue;
+        }
+        // Only a node about to be opened is tested for being hidden: the test
+        // costs about what splatting a cluster does.
+        if cull && px.n_full > 0 && gap > 0.0 && hidden(cfg, px, node.reach, centre - x, gap, cull_margin) {
+            out.n_culled += 1;
             continue;
         }
         if node.n_children > 0 {

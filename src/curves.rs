@@ -670,6 +670,34 @@ impl CurveSet {
         &self.points[self.starts[i]..self.starts[i + 1]]
     }
 
+    /// Index in the prim's `points` of curve `i`'s first CV: curve `i`'s
+    /// vertex primvar values are `values[first_cv(i)..][..cvs(i).len()]`.
+    pub fn first_cv(&self, i: usize) -> usize {
+        self.starts[i]
+    }
+
+    /// A vertex-interpolated scalar on curve `i` at `u`, blended from `values`
+    /// (one per CV of the curve) with the curve's basis, as positions are
+    /// (phantom end points included): what a renderer does with a vertex primvar.
+    ///
+    /// # Panics
+    /// If curve `i` is invalid or out of range, or `values` is not one per CV.
+    pub fn vertex_f32(&self, i: usize, values: &[f32], u: f32) -> f32 {
+        self.check(i);
+        assert_eq!(values.len(), self.cvs(i).len(), "curve {i} of {}: one value per CV", self.name);
+        self.eval_basis(i, values, u)
+    }
+
+    /// [`vertex_f32`](Self::vertex_f32) for a colour or vector.
+    ///
+    /// # Panics
+    /// As [`vertex_f32`](Self::vertex_f32).
+    pub fn vertex_vec3(&self, i: usize, values: &[Vec3], u: f32) -> Vec3 {
+        self.check(i);
+        assert_eq!(values.len(), self.cvs(i).len(), "curve {i} of {}: one value per CV", self.name);
+        self.eval_basis(i, values, u)
+    }
+
     /// Segments of curve `i`; 0 for an invalid curve.
     pub fn segment_count(&self, i: usize) -> usize {
         self.n_segments[i] as usize

@@ -1,5 +1,7 @@
 """``hairgi bake --preview``: the image exists, decodes, shows the hair where it
-projects, with the AO of the output layer, and is darker where the occlusion is."""
+projects, with the AO of the output layer, and is darker where the occlusion is:
+every curve as a ribbon shaded by its per-CV ao (the default), or the baked
+points as discs (``--preview-hair points``)."""
 
 from __future__ import annotations
 
@@ -133,9 +135,10 @@ def clump(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def baked(clump, tmp_path_factory):
-    """The default preview: hair points as the GI's surfel discs."""
+    """The points view: hair points as the GI's surfel discs."""
     d = tmp_path_factory.mktemp("clump_out")
-    out, rep, proc = bake_cli(clump, d, "--frames", "1", "--preview", d / "p.png", "--preview-width", PANEL_W)
+    out, rep, proc = bake_cli(clump, d, "--frames", "1", "--preview", d / "p.png", "--preview-width", PANEL_W,
+                              "--preview-hair", "points")
     return out, rep, read_png(d / "p.png"), proc
 
 
@@ -144,7 +147,7 @@ def baked_width(clump, tmp_path_factory):
     """Hair points as discs of their width: the pixel under each point is that point's (or a nearer one's)."""
     d = tmp_path_factory.mktemp("clump_out_width")
     out, rep, proc = bake_cli(clump, d, "--frames", "1", "--preview", d / "p.png", "--preview-width", PANEL_W,
-                              "--preview-discs", "width")
+                              "--preview-hair", "points", "--preview-discs", "width")
     return out, rep, read_png(d / "p.png"), proc
 
 
@@ -306,7 +309,7 @@ def test_preview_is_deterministic_and_per_frame_with_a_pattern(clump, tmp_path):
     assert read_png(c / "one.png").tolist() == read_png(a / "p.0001.png").tolist()
 
 
-def test_without_a_camera_the_hair_is_framed_from_the_front(tmp_path):
+def test_without_a_camera_the_hair_and_meshes_fill_the_panel(tmp_path):
     src = write_scene(tmp_path / "nocam.usda", camera=False, frames=(1,))
     _, rep, _ = bake_cli(src, tmp_path, "--preview", tmp_path / "p.png", "--preview-width", "200",
                          "--resolution", "400x300")
@@ -314,10 +317,14 @@ def test_without_a_camera_the_hair_is_framed_from_the_front(tmp_path):
     assert img.shape == (150, 400, 3)
     assert rep["preview"][0]["camera"].startswith("(fallback")
     fg = (img[:, :200] != BACKGROUND).any(axis=2)
-    # The hair box fills the frame (with its margin): the clump is in the middle, wide.
-    cols = np.nonzero(fg[75])[0]
-    assert fg[75, 100] and cols.size > 0
-    assert (fg.mean(axis=0) > 0).sum() > 150  # the plane under it spans the width
+    rows, cols = np.nonzero(fg)
+    # What is drawn (the 24-unit plane and the clump on it) fills the panel along one axis, but for the 5 % margin,
+    # and is centred on the other.
+    fill_x, fill_y = (cols.max() - cols.min() + 1) / 200, (rows.max() - rows.min() + 1) / 150
+    assert max(fill_x, fill_y) > 0.93, (fill_x, fill_y)
+    assert abs((cols.max() + cols.min()) / 2 - 100) < 3 and abs((rows.max() + rows.min()) / 2 - 75) < 3
+    # The clump stands on the plane's middle, seen from the front: hair pixels above the plane's centre.
+    assert rep["frame_reports"][0]["stages"][-1]["stats"]["hair_pixels"] > 100
 
 
 def test_exr_preview_has_the_layers(clump, tmp_path):
@@ -336,6 +343,7 @@ def test_exr_preview_has_the_layers(clump, tmp_path):
     (("--preview", "{d}/p.png", "--no-gi"), "stages.gi"),
     (("--preview", "{d}/p.png", "--preview-width", "0"), "--preview-width"),
     (("--preview", "{d}/p.png", "--preview-discs", "sphere"), "--preview-discs"),
+    (("--preview", "{d}/p.png", "--no-transfer"), "stages.transfer"),
 ])
 def test_bad_preview_arguments_exit_2_before_any_work(clump, tmp_path, args, message):
     args = [a.format(d=tmp_path) for a in args]
@@ -352,3 +360,84 @@ def test_bake_api_checks_preview_discs_before_any_work(clump, tmp_path):
     with pytest.raises(InputError, match="--preview-discs 'disc'"):
         run.bake(Usd.Stage.Open(str(clump)), str(tmp_path / "o.usda"), preview=str(tmp_path / "p.png"), preview_discs="disc")
     assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+# -- the default view: every curve as a ribbon shaded by the transfer stage's per-CV ao --
+
+@pytest.fixture(scope="module")
+def baked_curves(clump, tmp_path_factory):
+    d = tmp_path_factory.mktemp("clump_out_curves")
+    out, rep, proc = bake_cli(clump, d, "--frames", "1", "--preview", d / "p.png", "--preview-width", PANEL_W)
+    return out, rep, read_png(d / "p.png"), proc
+
+
+def test_curves_preview_draws_every_curve(baked_curves, baked_width):
+    out, rep, img, _ = baked_curves
+    assert img.shape == (PANEL_W * 9 // 16, 2 * PANEL_W, 3)
+    assert rep["preview"][0]["hair"] == "curves"
+    from test_report_schema import REPORT, _errors
+
+    assert _errors(REPORT, rep) == []
+    stats = _preview_stage(rep)["stats"]
+    # All 300 curves, not the ~15 % baked; their ribbons cover more of the picture than the points' width discs.
+    assert stats["curves"] == 300 and stats["points"] == 0 and stats["ribbon_pieces"] >= 300 * 7
+    assert stats["hair_pixels"] > 2 * _preview_stage(baked_width[1])["stats"]["hair_pixels"], stats
+    assert _preview_stage(rep)["n_out"] == stats["covered_pixels"]
+
+
+def test_curves_preview_grey_follows_the_per_cv_ao(baked_curves, clump):
+    out, rep, img, _ = baked_curves
+    h, w = img.shape[0], PANEL_W
+    stage = Usd.Stage.Open(str(out))
+    hair = stage.GetPrimAtPath("/World/Hair")
+    p = np.asarray(UsdGeom.BasisCurves(hair).GetPointsAttr().Get(1.0), dtype=np.float64)
+    ao = np.asarray(hair.GetAttribute("primvars:ao").Get(1.0), dtype=np.float64)
+    assert len(ao) == len(p) == 300 * 8 and ao.std() > 0.05
+    x, y = _project(p, _clip_from_world(Usd.Stage.Open(str(clump)), 1.0, (1920, 1080)), w, h)
+    xi, yi = np.floor(x).astype(int), np.floor(y).astype(int)
+    ok = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+    grey = img[:, :PANEL_W]
+    # Per 8 px tile: the picture's ao (grey, in linear light) against the mean ao of the CVs that project there.
+    fg = (grey != BACKGROUND).any(axis=2) & (grey[..., 0] == grey[..., 2])
+    shown = 1.0 - _srgb_to_linear(grey[..., 0])
+    tile_pt = (yi[ok] // 8) * 1000 + xi[ok] // 8
+    ys, xs = np.nonzero(fg)
+    tile_px = (ys // 8) * 1000 + xs // 8
+    tiles = [t for t in np.unique(tile_pt) if (tile_pt == t).sum() >= 5 and (tile_px == t).sum() >= 20]
+    a = np.array([shown[ys[tile_px == t], xs[tile_px == t]].mean() for t in tiles])
+    b = np.array([ao[ok][tile_pt == t].mean() for t in tiles])
+    assert len(tiles) > 20 and b.std() > 0.03, (len(tiles), b.std())
+    assert np.corrcoef(a, b)[0, 1] > 0.8, np.corrcoef(a, b)[0, 1]
+    # The hair is grey (AO panel) and the indirect panel has colour.
+    assert (img[:, PANEL_W:][fg][:, 0] != img[:, PANEL_W:][fg][:, 2]).mean() > 0.5
+
+
+def test_a_groom_of_uniform_ao_is_one_grey_within_one_level(clump, tmp_path, monkeypatch):
+    """The bake's results replaced by one ao on every CV and mesh vertex: the picture is that grey."""
+    from hairgi import preview as preview_mod
+    from hairgi import run
+
+    real = preview_mod._core.render_preview
+    level = 0.35
+
+    def uniform(session, frame, result, *args):
+        for h in result["hair"]:
+            h["cv_ao"] = np.full_like(h["cv_ao"], level)
+        for m in result["meshes"]:
+            m["ao"] = np.full_like(m["ao"], level)
+        return real(session, frame, result, *args)
+
+    monkeypatch.setattr(preview_mod._core, "render_preview", uniform)
+    run.bake(Usd.Stage.Open(str(clump)), str(tmp_path / "o.usda"), frames="1", preview=str(tmp_path / "p.png"),
+             preview_width=PANEL_W)
+    img = read_png(tmp_path / "p.png")[:, :PANEL_W].astype(np.int32)
+    fg = (img != BACKGROUND).any(axis=2)
+    grey = int(srgb8(1.0 - level))
+    near = (np.abs(img - grey) <= 1).all(axis=2)
+    # Hair over hair or over the plane, and the plane: that grey, within one level. Only where hair or
+    # plane meets the background is a pixel a mix of the grey and the slate.
+    assert fg.mean() > 0.3
+    assert near[fg].mean() > 0.97, near[fg].mean()
+    mixed = fg & ~near
+    lo, hi = np.minimum(BACKGROUND, grey) - 1, np.maximum(BACKGROUND, grey) + 1
+    assert ((img[mixed] >= lo) & (img[mixed] <= hi)).all()

@@ -430,16 +430,22 @@ impl Session {
 
 // ---- Preview image (`hairgi bake --preview`) -------------------------------
 
-/// `render_preview(session, frame, result, format, width, up_axis, resolution, indirect_scale=None, discs="surfel")`:
-/// draws the hair rows and meshes of `result` (what `Session.run_frame` returned
-/// for `frame`) from the frame's camera, else from `hairgi::preview::fallback_camera`
+/// `render_preview(session, frame, result, format, width, up_axis, resolution, indirect_scale=None, discs="surfel", hair="curves")`:
+/// draws the hair and meshes of `result` (what `Session.run_frame` returned
+/// for `frame`) from the frame's camera, else from
+/// `hairgi::preview::fallback_camera_framing` on the hair and meshes drawn
 /// (`up_axis` "Y" or "Z", image aspect of `resolution`), `width` pixels across.
-/// `format` is "png" or "exr". `discs`: "surfel" draws each hair point as the
-/// disc of its `area` (facing its `normal`) with its width disc, "width" as
-/// the disc of its width only. Returns `{"bytes", "width", "height", "covered",
-/// "hair_pixels", "n_points", "n_triangles", "camera", "indirect_scale"}`.
+/// `format` is "png" or "exr". `hair`: "curves" draws every curve of the
+/// frame's hair prims as a ribbon shaded by the transfer stage's per-CV
+/// `cv_ao` / `cv_indirect` (a prim without them is not drawn); "points" draws
+/// the hair rows, `discs`: "surfel" each as the disc of its `area` (facing its
+/// `normal`) with its width disc, "width" as the disc of its width only.
+/// Returns `{"bytes", "width", "height", "covered", "hair_pixels", "n_points",
+/// "n_curves", "n_pieces", "n_triangles", "camera", "indirect_scale"}` (`n_points`:
+/// hair points drawn, 0 for "curves"; `n_curves`, `n_pieces`: curves and ribbon
+/// pieces drawn, 0 for "points").
 #[pyfunction]
-#[pyo3(signature = (session, frame, result, format, width, up_axis, resolution, indirect_scale=None, discs="surfel"))]
+#[pyo3(signature = (session, frame, result, format, width, up_axis, resolution, indirect_scale=None, discs="surfel", hair="curves"))]
 #[allow(clippy::too_many_arguments)]
 fn render_preview<'py>(
     py: Python<'py>,
@@ -452,11 +458,17 @@ fn render_preview<'py>(
     resolution: [u32; 2],
     indirect_scale: Option<f32>,
     discs: &str,
+    hair: &str,
 ) -> PyResult<Bound<'py, PyDict>> {
-    use hairgi::preview::{self, HairLayer, PngOptions, ShadedMesh, UpAxis};
+    use hairgi::preview::{self, HairLayer, PngOptions, ShadedMesh, StrandPrim, UpAxis};
     if format != "png" && format != "exr" {
         return Err(err(format!("preview format {format:?}: expected \"png\" or \"exr\"")));
     }
+    let curves_mode = match hair {
+        "curves" => true,
+        "points" => false,
+        h => return Err(err(format!("preview hair {h:?}: expected \"curves\" or \"points\""))),
+    };
     let surfels = match discs {
         "surfel" => true,
         "width" => false,
@@ -469,9 +481,22 @@ fn render_preview<'py>(
     let mut hair = HairLayer { indirect: None, ..Default::default() };
     let mut hair_indirect: Vec<Vec3> = Vec::new();
     let mut any_indirect = false;
+    let mut strands: Vec<StrandPrim> = Vec::new();
+    let mut cv_values = std::collections::HashMap::new();
     for h in req(result, "hair")?.downcast_into::<PyList>()?.iter() {
         let h = h.downcast_into::<PyDict>()?;
         let name: String = req(&h, "name")?.extract()?;
+        if curves_mode {
+            if let Some(ao) = item(&h, "cv_ao")? {
+                let ao = floats(&ao, &format!("{name} cv_ao"))?;
+                let ind = match item(&h, "cv_indirect")? {
+                    Some(i) => Some(vec3s(&i, &format!("{name} cv_indirect"))?.into_iter().map(Vec3::from).collect::<Vec<_>>()),
+                    None => None,
+                };
+                cv_values.insert(name, (ao, ind));
+            }
+            continue;
+        }
         let p = vec3s(&req(&h, "p")?, &format!("{name} p"))?;
         let n = p.len();
         hair.p.extend(p.iter().map(|q| (DVec3::new(q[0] as f64, q[1] as f64, q[2] as f64) - origin).as_vec3()));
@@ -517,6 +542,14 @@ fn render_preview<'py>(
             shading.insert(name, (ao, ind));
         }
     }
+    if curves_mode {
+        for h in &frame.hair {
+            let Some((ao, indirect)) = cv_values.remove(&h.name) else { continue };
+            // Validation as in the bake (its warnings were reported there); a prim it rejects is not drawn.
+            let Ok((curves, _)) = hairgi::curves::validate(h.clone()) else { continue };
+            strands.push(StrandPrim { curves, ao, indirect, default_width: session.params.bake.default_width });
+        }
+    }
     let mut meshes = Vec::new();
     for m in &frame.meshes {
         let Some((ao, indirect)) = shading.remove(&m.name) else { continue };
@@ -531,28 +564,34 @@ fn render_preview<'py>(
                 "Z" => UpAxis::Z,
                 a => return Err(err(format!("up axis {a:?}: expected \"Y\" or \"Z\""))),
             };
-            let bounds = |pts: &mut dyn Iterator<Item = Vec3>| {
-                pts.filter(|p| p.is_finite()).fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), p| (lo.min(p), hi.max(p)))
-            };
-            let (hlo, hhi) = bounds(&mut hair.p.iter().copied());
-            let (slo, shi) = bounds(&mut hair.p.iter().copied().chain(meshes.iter().flat_map(|m| m.positions.iter().copied())));
-            preview::fallback_camera(hlo, hhi, slo, shi, up, resolution)
+            // Frame what is drawn: the hair (its points, or every CV of the curves drawn) and the meshes.
+            let mut drawn: Vec<Vec3> = hair.p.clone();
+            for s in &strands {
+                for i in (0..s.curves.n_curves()).filter(|&i| s.curves.is_valid(i)) {
+                    drawn.extend_from_slice(s.curves.cvs(i));
+                }
+            }
+            drawn.extend(meshes.iter().flat_map(|m| m.positions.iter().copied()));
+            preview::fallback_camera_framing(&drawn, up, resolution)
         }
     };
     let camera = preview::resized(&camera, width);
     let n_triangles: usize = meshes.iter().map(|m| m.triangles.len()).sum();
     let n_points = hair.p.len();
-    let (bytes, scale, covered, hair_pixels) = py
-        .allow_threads(|| -> Result<_, preview::PreviewError> {
-            let buf = preview::render(&camera, &hair, &meshes)?;
-            let (covered, hair_pixels) = (buf.covered(), buf.hair_covered());
-            match format {
-                "png" => {
-                    let (bytes, scale) = preview::encode_png(&buf, PngOptions { indirect_scale })?;
-                    Ok((bytes, Some(scale), covered, hair_pixels))
+    let pool = &session.pool;
+    let (bytes, scale, covered, hair_pixels, ribbons) = py
+        .allow_threads(|| {
+            pool.install(|| -> Result<_, preview::PreviewError> {
+                let (buf, ribbons) = preview::render_with_strands(&camera, &hair, &strands, &meshes)?;
+                let (covered, hair_pixels) = (buf.covered(), buf.hair_covered());
+                match format {
+                    "png" => {
+                        let (bytes, scale) = preview::encode_png(&buf, PngOptions { indirect_scale })?;
+                        Ok((bytes, Some(scale), covered, hair_pixels, ribbons))
+                    }
+                    _ => Ok((preview::encode_exr(&buf)?, None, covered, hair_pixels, ribbons)),
                 }
-                _ => Ok((preview::encode_exr(&buf)?, None, covered, hair_pixels)),
-            }
+            })
         })
         .map_err(|e| err(e.to_string()))?;
     let out = PyDict::new(py);
@@ -562,6 +601,8 @@ fn render_preview<'py>(
     out.set_item("covered", covered)?;
     out.set_item("hair_pixels", hair_pixels)?;
     out.set_item("n_points", n_points)?;
+    out.set_item("n_curves", ribbons.curves)?;
+    out.set_item("n_pieces", ribbons.pieces)?;
     out.set_item("n_triangles", n_triangles)?;
     out.set_item("camera", &camera.name)?;
     out.set_item("indirect_scale", scale)?;

@@ -55,7 +55,11 @@ def _add_bake_args(p):
     p.add_argument("--verify-rays", type=int, metavar="K", help="rays per point of --verify (default: 256)")
     p.add_argument("--preview-discs", choices=("surfel", "width"), default="surfel",
                    help="hair points in the preview: surfel = a disc of the point's area (diameter max(width, 2 sqrt(area/pi)), facing the "
-                   "point's normal); width = the disc of the hair width (default: surfel)")
+                   "point's normal); width = the disc of the hair width (default: surfel); used with --preview-hair points")
+    p.add_argument("--preview-hair", choices=("curves", "points"), default="curves",
+                   help="hair in the preview: curves = every hair curve as a camera-facing ribbon of its width (at least a "
+                   "pixel, antialiased by coverage) shaded by the per-CV ao / indirect of the transfer stage; points = the "
+                   "baked hair points as discs (--preview-discs) (default: curves)")
     g = p.add_argument_group("bake")
     g.add_argument("--curve-fraction", type=float, help="fraction of curves baked, chosen by a seeded hash of their identity (default: 0.15)")
     g.add_argument("--pixels-per-point", type=float, help="screen pixels of curve length per point (default: 3)")
@@ -174,6 +178,7 @@ def _cmd_bake(args):
         verify_samples=args.verify,
         verify_rays=args.verify_rays,
         preview_discs=args.preview_discs,
+        preview_hair=args.preview_hair,
     )
     rep = result.report
     n_points = [sum(s["n_out"] for s in f["stages"] if s["stage"] == "write") for f in rep["frame_reports"]]

@@ -59,6 +59,7 @@ def bake(
     verify_samples: int | None = None,
     verify_rays: int | None = None,
     preview_discs: str = "surfel",
+    preview_hair: str = "curves",
 ) -> BakeResult:
     """Bakes hair points with AO and colour bleeding for an open ``Usd.Stage``.
 
@@ -93,7 +94,11 @@ def bake(
             add the result to the report under ``verify``.
         preview_discs: ``"surfel"``: each hair point drawn as a disc of its area
             (diameter ``max(width, 2 sqrt(area / pi))``, facing its normal);
-            ``"width"``: as the disc of its projected width only.
+            ``"width"``: as the disc of its projected width only (with
+            ``preview_hair="points"``).
+        preview_hair: ``"curves"``: every hair curve drawn as a ribbon of its
+            width, shaded by the transfer stage's per-CV ``ao`` / ``indirect``;
+            ``"points"``: the baked hair points as discs (``preview_discs``).
 
     Returns:
         A :class:`BakeResult`.
@@ -118,7 +123,8 @@ def bake(
     if width <= 0 or height <= 0:
         raise InputError(f"resolution {resolution!r}: expected two positive integers")
     params = dict(params or {})
-    previewer = _preview.Preview(preview, params, stage, (width, height), preview_width, preview_discs) if preview else None
+    previewer = _preview.Preview(preview, params, stage, (width, height), preview_width, preview_discs,
+                                  preview_hair) if preview else None
     if verify_samples is not None or verify_rays is not None:
         _check_verify(verify_samples, verify_rays)
     try:

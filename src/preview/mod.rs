@@ -34,6 +34,10 @@ use glam::{Mat4, Vec2, Vec3, Vec4};
 
 use crate::types::Camera;
 
+mod ribbons;
+
+pub use ribbons::{RibbonStats, StrandPrim, MAX_PIECES_PER_SEGMENT, OPAQUE, RIBBON_PIECE_PX, TILE_PX};
+
 /// Background of the PNG, sRGB 8-bit: a dark slate, never equal to a grey AO pixel.
 pub const BACKGROUND_SRGB: [u8; 3] = [46, 50, 58];
 
@@ -41,8 +45,8 @@ pub const BACKGROUND_SRGB: [u8; 3] = [46, 50, 58];
 /// ground plane under the hair is seen, not edge-on.
 pub const FALLBACK_ELEVATION_DEG: f32 = 30.0;
 
-/// Margin around the hair's bounding box in the fallback framing (fraction of its half size).
-pub const FALLBACK_MARGIN: f32 = 0.1;
+/// Margin around what is framed by the fallback camera (fraction of its half size).
+pub const FALLBACK_MARGIN: f32 = 0.05;
 
 /// Below this `w` a clip-space point is behind the eye (and clipped).
 const NEAR_W: f32 = 1e-6;
@@ -86,11 +90,15 @@ pub enum Cover {
     Hair,
 }
 
-/// The rendered buffers, row-major, top row first.
+/// The rendered buffers, row-major, top row first: the opaque layer (meshes
+/// and hair points: `cover`, `ao`, `indirect`, `depth`, `z`) and over it the
+/// ribbons of the hair curves (`strand_*`, premultiplied by their coverage).
+/// [`Buffers::composite`] gives what a pixel shows.
 #[derive(Clone, Debug)]
 pub struct Buffers {
     pub width: usize,
     pub height: usize,
+    /// What is in front in the opaque layer.
     pub cover: Vec<Cover>,
     /// 0 on the background.
     pub ao: Vec<f32>,
@@ -102,6 +110,41 @@ pub struct Buffers {
     pub depth: Vec<f32>,
     /// Depth for the EXR `Z` channel: clip `w` (perspective) or NDC z (orthographic).
     pub z: Vec<f32>,
+    /// Coverage of the hair ribbons in front of the opaque layer, in [0, 1].
+    pub strand_alpha: Vec<f32>,
+    /// Their ao, premultiplied by their coverage.
+    pub strand_ao: Vec<f32>,
+    /// Their indirect, premultiplied by their coverage.
+    pub strand_indirect: Vec<Vec3>,
+    /// The nearest ribbon's `Z` (as [`Buffers::z`]), +inf where none.
+    pub strand_z: Vec<f32>,
+}
+
+/// What a pixel shows: the ribbons composited over the opaque layer.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Composite {
+    /// Coverage, in [0, 1]: 0 on the background, 1 where a mesh or hair point is.
+    pub alpha: f32,
+    /// ao premultiplied by `alpha` (the drawn hair and meshes' ao, mixed by coverage).
+    pub ao: f32,
+    /// indirect premultiplied by `alpha`.
+    pub indirect: Vec3,
+    /// Coverage by hair (ribbons, and hair points in the opaque layer).
+    pub hair: f32,
+    /// Nearest depth drawn (`Z`), +inf on the background.
+    pub z: f32,
+}
+
+impl Composite {
+    /// ao of what covers the pixel (`ao / alpha`), 0 on the background.
+    pub fn ao_value(&self) -> f32 {
+        if self.alpha > 0.0 { self.ao / self.alpha } else { 0.0 }
+    }
+
+    /// indirect of what covers the pixel (`indirect / alpha`), 0 on the background.
+    pub fn indirect_value(&self) -> Vec3 {
+        if self.alpha > 0.0 { self.indirect / self.alpha } else { Vec3::ZERO }
+    }
 }
 
 impl Buffers {
@@ -116,17 +159,36 @@ impl Buffers {
             has_indirect: false,
             depth: vec![f32::INFINITY; n],
             z: vec![f32::INFINITY; n],
+            strand_alpha: vec![0.0; n],
+            strand_ao: vec![0.0; n],
+            strand_indirect: vec![Vec3::ZERO; n],
+            strand_z: vec![f32::INFINITY; n],
         }
     }
 
-    /// Pixels where something was drawn.
-    pub fn covered(&self) -> usize {
-        self.cover.iter().filter(|c| **c != Cover::Background).count()
+    /// Pixel `i` as shown: the ribbons over the opaque layer.
+    pub fn composite(&self, i: usize) -> Composite {
+        let a = self.strand_alpha[i];
+        let keep = 1.0 - a;
+        let base = if self.cover[i] == Cover::Background { 0.0 } else { keep };
+        let hair_base = if self.cover[i] == Cover::Hair { keep } else { 0.0 };
+        Composite {
+            alpha: a + base,
+            ao: self.strand_ao[i] + base * self.ao[i],
+            indirect: self.strand_indirect[i] + self.indirect[i] * base,
+            hair: a + hair_base,
+            z: if a > 0.0 { self.strand_z[i].min(self.z[i]) } else { self.z[i] },
+        }
     }
 
-    /// Pixels where a hair point is in front.
+    /// Pixels where anything was drawn (coverage > 0).
+    pub fn covered(&self) -> usize {
+        (0..self.cover.len()).filter(|&i| self.cover[i] != Cover::Background || self.strand_alpha[i] > 0.0).count()
+    }
+
+    /// Pixels where hair covers anything (a hair point in front, or a ribbon's coverage > 0).
     pub fn hair_covered(&self) -> usize {
-        self.cover.iter().filter(|c| **c == Cover::Hair).count()
+        (0..self.cover.len()).filter(|&i| self.cover[i] == Cover::Hair || self.strand_alpha[i] > 0.0).count()
     }
 
     fn write(&mut self, i: usize, depth: f32, z: f32, cover: Cover, ao: f32, indirect: Vec3) {
@@ -242,6 +304,50 @@ pub fn fallback_camera(frame_lo: Vec3, frame_hi: Vec3, scene_lo: Vec3, scene_hi:
     far += pad;
     // Rows of clip_from_local: x = right·(p - c) / half_w, y = up·(p - c) / half_h,
     // z = 2 (forward·(p - c) - near) / (far - near) - 1, w = 1.
+    let row = |axis: Vec3, scale: f32, offset: f32| Vec4::new(axis.x * scale, axis.y * scale, axis.z * scale, -axis.dot(centre) * scale + offset);
+    let zs = 2.0 / (far - near);
+    let rows = [row(right, 1.0 / half_w, 0.0), row(cam_up, 1.0 / half_h, 0.0), row(forward, zs, -near * zs - 1.0), Vec4::W];
+    let clip_from_local = Mat4::from_cols(rows[0], rows[1], rows[2], rows[3]).transpose();
+    Camera { name: "(fallback: orthographic, front)".to_string(), clip_from_local, resolution }
+}
+
+/// The camera used when the scene has none, framed on `points` (everything
+/// drawn: hair CVs and mesh vertices; non-finite ones ignored): orthographic,
+/// from the front (from +Z with Y up, from -Y with Z up) and
+/// [`FALLBACK_ELEVATION_DEG`] above, centred on the points' extent across the
+/// view, which fills the image along its tighter axis but for a
+/// [`FALLBACK_MARGIN`]; near and far enclose every point. No finite point:
+/// a unit box at the origin.
+pub fn fallback_camera_framing(points: &[Vec3], up: UpAxis, resolution: [u32; 2]) -> Camera {
+    let e = FALLBACK_ELEVATION_DEG.to_radians();
+    let (forward, world_up) = match up {
+        UpAxis::Y => (Vec3::new(0.0, -e.sin(), -e.cos()), Vec3::Y),
+        UpAxis::Z => (Vec3::new(0.0, e.cos(), -e.sin()), Vec3::Z),
+    };
+    let right = forward.cross(world_up).normalize();
+    let cam_up = right.cross(forward);
+    let (mut lo, mut hi) = (Vec3::INFINITY, Vec3::NEG_INFINITY);
+    for p in points.iter().filter(|p| p.is_finite()) {
+        let v = Vec3::new(right.dot(*p), cam_up.dot(*p), forward.dot(*p));
+        lo = lo.min(v);
+        hi = hi.max(v);
+    }
+    if !lo.cmple(hi).all() {
+        (lo, hi) = (Vec3::splat(-0.5), Vec3::splat(0.5));
+    }
+    let mid = (lo + hi) * 0.5;
+    let centre = right * mid.x + cam_up * mid.y + forward * mid.z;
+    let size = (hi - lo).max_element().max(1e-6);
+    let mut half_w = (0.5 * (hi.x - lo.x)).max(size * 1e-3) * (1.0 + FALLBACK_MARGIN);
+    let mut half_h = (0.5 * (hi.y - lo.y)).max(size * 1e-3) * (1.0 + FALLBACK_MARGIN);
+    let aspect = resolution[0].max(1) as f32 / resolution[1].max(1) as f32;
+    if half_w / half_h < aspect {
+        half_w = half_h * aspect;
+    } else {
+        half_h = half_w / aspect;
+    }
+    let pad = size * 0.01;
+    let (near, far) = (lo.z - mid.z - pad, hi.z - mid.z + pad);
     let row = |axis: Vec3, scale: f32, offset: f32| Vec4::new(axis.x * scale, axis.y * scale, axis.z * scale, -axis.dot(centre) * scale + offset);
     let zs = 2.0 / (far - near);
     let rows = [row(right, 1.0 / half_w, 0.0), row(cam_up, 1.0 / half_h, 0.0), row(forward, zs, -near * zs - 1.0), Vec4::W];
@@ -489,6 +595,17 @@ fn raster_disc(buf: &mut Buffers, camera: &Camera, p: Vec3, width: f32, surfel: 
 /// Columns of different lengths, a triangle index out of range, an image size
 /// of zero or more than 16384 on a side.
 pub fn render(camera: &Camera, hair: &HairLayer, meshes: &[ShadedMesh]) -> Result<Buffers, PreviewError> {
+    render_with_strands(camera, hair, &[], meshes).map(|(buf, _)| buf)
+}
+
+/// Draws the meshes and the hair points (the opaque layer), then every curve
+/// of `strands` as a ribbon over them ([`ribbons`](self) module doc: coverage,
+/// back to front, deterministic on any number of rayon threads).
+///
+/// # Errors
+/// As [`render`]; a per-CV column whose length is not the prim's CV count.
+pub fn render_with_strands(camera: &Camera, hair: &HairLayer, strands: &[StrandPrim], meshes: &[ShadedMesh]) -> Result<(Buffers, RibbonStats), PreviewError> {
+    ribbons::check(strands)?;
     let [w, h] = camera.resolution;
     if w == 0 || h == 0 || w > 16384 || h > 16384 {
         return Err(PreviewError::Size { width: w, height: h });
@@ -551,7 +668,20 @@ pub fn render(camera: &Camera, hair: &HairLayer, meshes: &[ShadedMesh]) -> Resul
         });
         raster_disc(&mut buf, camera, hair.p[i], hair.width[i], surfel, hair.ao[i], ind, ortho);
     }
-    Ok(buf)
+    buf.has_indirect |= strands.iter().any(|s| s.indirect.is_some());
+    let stats = if strands.is_empty() { RibbonStats::default() } else { ribbons::draw(&mut buf, camera, strands, ortho) };
+    Ok((buf, stats))
+}
+
+/// sRGB 8-bit to linear.
+pub fn srgb8_to_linear(v: u8) -> f32 {
+    let s = v as f32 / 255.0;
+    if s <= 0.040_45 { s / 12.92 } else { ((s + 0.055) / 1.055).powf(2.4) }
+}
+
+/// [`BACKGROUND_SRGB`] in linear light (what partly covered pixels are mixed with).
+pub fn background_linear() -> Vec3 {
+    Vec3::new(srgb8_to_linear(BACKGROUND_SRGB[0]), srgb8_to_linear(BACKGROUND_SRGB[1]), srgb8_to_linear(BACKGROUND_SRGB[2]))
 }
 
 /// Linear to sRGB, 8 bit, clamped to [0, 1] (NaN gives 0).
@@ -572,8 +702,9 @@ pub struct PngOptions {
 /// covered pixels' indirect to 1 (1 when there is none or it is all zero).
 pub fn auto_indirect_scale(buf: &Buffers) -> f32 {
     let mut v: Vec<f32> = (0..buf.cover.len())
-        .filter(|&i| buf.cover[i] != Cover::Background)
-        .map(|i| buf.indirect[i].max_element())
+        .map(|i| buf.composite(i))
+        .filter(|c| c.alpha > 0.0)
+        .map(|c| c.indirect_value().max_element())
         .filter(|x| x.is_finite())
         .collect();
     if v.is_empty() {
@@ -596,16 +727,24 @@ pub fn encode_png(buf: &Buffers, options: PngOptions) -> Result<(Vec<u8>, f32), 
     for y in 0..buf.height {
         for x in 0..buf.width {
             let i = y * buf.width + x;
+            let c = buf.composite(i);
             for panel in 0..panels {
                 let o = (y * out_w + panel * buf.width + x) * 3;
-                let px = if buf.cover[i] == Cover::Background {
+                // In linear light: what is drawn (premultiplied) over the background.
+                let keep = 1.0 - c.alpha;
+                let px = if c.alpha <= 0.0 {
                     BACKGROUND_SRGB
                 } else if panel == 0 {
-                    let g = srgb8(1.0 - buf.ao[i]);
-                    [g, g, g]
+                    let grey = c.alpha - c.ao;
+                    if keep <= 0.0 {
+                        [srgb8(grey); 3]
+                    } else {
+                        let bg = background_linear();
+                        [srgb8(grey + keep * bg.x), srgb8(grey + keep * bg.y), srgb8(grey + keep * bg.z)]
+                    }
                 } else {
-                    let c = buf.indirect[i] * scale;
-                    [srgb8(c.x), srgb8(c.y), srgb8(c.z)]
+                    let v = c.indirect * scale + background_linear() * keep.max(0.0);
+                    [srgb8(v.x), srgb8(v.y), srgb8(v.z)]
                 };
                 rgb[o..o + 3].copy_from_slice(&px);
             }
@@ -635,22 +774,23 @@ pub fn encode_png(buf: &Buffers, options: PngOptions) -> Result<(Vec<u8>, f32), 
 pub fn encode_exr(buf: &Buffers) -> Result<Vec<u8>, PreviewError> {
     use exr::prelude::*;
     let n = buf.width * buf.height;
-    let cov: Vec<bool> = buf.cover.iter().map(|c| *c != Cover::Background).collect();
-    let chan = |name: &str, f: &dyn Fn(usize) -> f32| AnyChannel::new(name, FlatSamples::F32((0..n).map(f).collect()));
-    let shade = |i: usize| if cov[i] { 1.0 - buf.ao[i] } else { 0.0 };
+    let px: Vec<Composite> = (0..n).map(|i| buf.composite(i)).collect();
+    let chan = |name: &str, f: &dyn Fn(&Composite) -> f32| AnyChannel::new(name, FlatSamples::F32(px.iter().map(f).collect()));
+    // R/G/B premultiplied by A (OpenEXR's convention); ao and indirect are the values (not premultiplied).
+    let shade = |c: &Composite| c.alpha - c.ao;
     let mut list = vec![
-        chan("A", &|i| if cov[i] { 1.0 } else { 0.0 }),
+        chan("A", &|c| c.alpha),
         chan("R", &shade),
         chan("G", &shade),
         chan("B", &shade),
-        chan("Z", &|i| buf.z[i]),
-        chan("ao", &|i| buf.ao[i]),
-        chan("hair", &|i| if buf.cover[i] == Cover::Hair { 1.0 } else { 0.0 }),
+        chan("Z", &|c| c.z),
+        chan("ao", &|c| c.ao_value()),
+        chan("hair", &|c| c.hair),
     ];
     if buf.has_indirect {
-        list.push(chan("indirect.R", &|i| buf.indirect[i].x));
-        list.push(chan("indirect.G", &|i| buf.indirect[i].y));
-        list.push(chan("indirect.B", &|i| buf.indirect[i].z));
+        list.push(chan("indirect.R", &|c| c.indirect_value().x));
+        list.push(chan("indirect.G", &|c| c.indirect_value().y));
+        list.push(chan("indirect.B", &|c| c.indirect_value().z));
     }
     let layer = Layer::new(
         (buf.width, buf.height),

@@ -3,10 +3,12 @@
 
 PYTHON ?= python3
 VENV   := .venv
+# Blender's bpy (examples/render_cycles.py): its own venv, it needs numpy < 2 and Python 3.11.
+BLENDER_VENV := .venv-blender
 PY     := $(VENV)/bin/python
 OUT    := out
 
-.PHONY: demo test build venv rust-test py-test bench clean
+.PHONY: demo test build venv blender rust-test py-test bench clean
 
 $(VENV)/.installed: requirements.txt
 	$(PYTHON) -m venv $(VENV)
@@ -15,6 +17,14 @@ $(VENV)/.installed: requirements.txt
 	touch $@
 
 venv: $(VENV)/.installed
+
+$(BLENDER_VENV)/.installed: requirements-blender.txt
+	$(PYTHON) -m venv $(BLENDER_VENV)
+	$(BLENDER_VENV)/bin/pip install --quiet --upgrade pip
+	$(BLENDER_VENV)/bin/pip install --quiet -r requirements-blender.txt
+	touch $@
+
+blender: $(BLENDER_VENV)/.installed
 
 build: venv
 	VIRTUAL_ENV=$(abspath $(VENV)) PATH=$(abspath $(VENV))/bin:$$PATH \
@@ -34,11 +44,11 @@ test: build rust-test py-test
 rust-test:
 	cargo test --release -p hairgi
 
-py-test: build
+py-test: build blender
 	$(PY) -m pytest -q tests usd_bridge/tests
 
 bench: build
 	cargo bench -p hairgi
 
 clean:
-	rm -rf $(VENV) $(OUT) target
+	rm -rf $(VENV) $(BLENDER_VENV) $(OUT) target

@@ -1,11 +1,14 @@
 //! A preview image of the baked result, for judging it without a viewer.
 //!
-//! A small, single-threaded (hence deterministic) rasterizer: from a
-//! [`Camera`], it draws the meshes as z-buffered triangles with their
-//! per-vertex `ao` / `indirect` interpolated (perspective-correct), and the hair
-//! points as discs (at least the pixel under the point), depth-tested against
-//! the meshes and one another, over a neutral background. Everything is in the
-//! frame's local space.
+//! A small rasterizer, deterministic on any number of threads: from a
+//! [`Camera`], it draws the opaque layer, single-threaded: the meshes as
+//! z-buffered triangles with their per-vertex `ao` / `indirect` interpolated
+//! (perspective-correct), and the hair points as discs (at least the pixel
+//! under the point), depth-tested against the meshes and one another; then,
+//! over it, every hair curve as a camera-facing ribbon of its width shaded by
+//! its per-CV values, composited by coverage ([`ribbons`] module,
+//! [`render_with_strands`], in parallel tiles); all over a neutral background.
+//! Everything is in the frame's local space.
 //!
 //! A hair point's disc is, with [`HairLayer::area`], the disc the GI stage
 //! gives it (radius `sqrt(area / π)`) facing its [`HairLayer::normal`] (so seen
@@ -25,8 +28,10 @@
 //!   view axis for a perspective camera, NDC depth for an orthographic one;
 //!   +inf on the background), `hair` = 1 where a hair point is in front.
 //!
-//! Without a camera, [`fallback_camera`] frames the hair from the front, from
-//! [`FALLBACK_ELEVATION_DEG`] above, orthographically.
+//! Without a camera, [`fallback_camera_framing`] frames what is drawn (the
+//! hair and the meshes) from the front, from [`FALLBACK_ELEVATION_DEG`] above,
+//! orthographically, filling the image but for [`FALLBACK_MARGIN`]
+//! ([`fallback_camera`] frames a box the same way).
 
 use std::io::Cursor;
 
@@ -34,7 +39,7 @@ use glam::{Mat4, Vec2, Vec3, Vec4};
 
 use crate::types::Camera;
 
-mod ribbons;
+pub mod ribbons;
 
 pub use ribbons::{RibbonStats, StrandPrim, MAX_PIECES_PER_SEGMENT, OPAQUE, RIBBON_PIECE_PX, TILE_PX};
 

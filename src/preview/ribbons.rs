@@ -67,7 +67,7 @@ impl StrandPrim {
     }
 }
 
-/// Counts of what [`draw`] did.
+/// Counts of what the ribbons drawing did ([`super::render_with_strands`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct RibbonStats {
     /// Valid curves tessellated.

@@ -404,11 +404,14 @@ def main(argv=None):
     write_png(os.path.abspath(args.out), _linear_to_srgb8(side))
     if args.passes:
         os.makedirs(args.passes, exist_ok=True)
-        np.save(os.path.join(args.passes, "without.npy"), renders["without"][..., :3])
-        np.save(os.path.join(args.passes, "with.npy"), renders["with"][..., :3])
         # A pixel fully on hair has G = 1 (its alpha 1); R is then the ao there.
-        np.save(os.path.join(args.passes, "hair.npy"), ((ao_pass[..., 1] > 0.999) & (ao_pass[..., 3] > 0.999)).astype(np.float32))
-        np.save(os.path.join(args.passes, "ao.npy"), ao_pass[..., 0])
+        arrays = {"without": renders["without"][..., :3], "with": renders["with"][..., :3],
+                  "hair": ((ao_pass[..., 1] > 0.999) & (ao_pass[..., 3] > 0.999)).astype(np.float32), "ao": ao_pass[..., 0]}
+        for name, array in arrays.items():
+            path = os.path.join(args.passes, f"{name}.npy")
+            tmp = f"{path}.tmp-{os.getpid()}.npy"
+            np.save(tmp, array)
+            os.replace(tmp, path)
     summary = {"out": os.path.abspath(args.out), "frame": frame, "width": res.resolution_x, "height": res.resolution_y,
                "samples": args.samples, "indirect": not args.no_indirect, "panels": ["without", "with"] + (["ao"] if args.ao_panel else []),
                "seconds": round(time.perf_counter() - t0, 2), "attributes": report,

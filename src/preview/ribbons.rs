@@ -160,6 +160,8 @@ fn tessellate(camera: &Camera, prim: &StrandPrim, i: usize, size: Vec2, ortho: b
 
 /// What one tile accumulates, premultiplied, `TILE_PX`² pixels.
 struct TileAccum {
+    /// Pixels of the tile whose coverage reached [`OPAQUE`].
+    opaque: usize,
     alpha: Vec<f32>,
     ao: Vec<f32>,
     indirect: Vec<Vec3>,
@@ -213,8 +215,13 @@ pub(super) fn draw(buf: &mut Buffers, camera: &Camera, strands: &[StrandPrim], o
             let (x0, y0) = ((t % tiles_x) * TILE_PX, (t / tiles_x) * TILE_PX);
             let (x_end, y_end) = ((x0 + TILE_PX).min(width), (y0 + TILE_PX).min(height));
             let n = TILE_PX * TILE_PX;
-            let mut acc = TileAccum { alpha: vec![0.0; n], ao: vec![0.0; n], indirect: vec![Vec3::ZERO; n], z: vec![f32::INFINITY; n] };
+            let mut acc = TileAccum { opaque: 0, alpha: vec![0.0; n], ao: vec![0.0; n], indirect: vec![Vec3::ZERO; n], z: vec![f32::INFINITY; n] };
+            let n_pixels = (x_end - x0) * (y_end - y0);
             for &k in list {
+                // Every pixel of the tile is opaque: no later piece can change it.
+                if acc.opaque == n_pixels {
+                    break;
+                }
                 let [va, vb] = &sorted[k as usize];
                 raster_piece(&mut acc, va, vb, (x0, y0, x_end, y_end), base_depth, width);
             }
@@ -309,6 +316,9 @@ fn raster_piece(acc: &mut TileAccum, a: &RibbonVertex, b: &RibbonVertex, tile: (
             // Front to back: this piece shows through what is in front of it.
             let w = alpha * (1.0 - acc.alpha[j]);
             acc.alpha[j] += w;
+            if acc.alpha[j] >= OPAQUE {
+                acc.opaque += 1;
+            }
             acc.ao[j] += w * (a.ao + (b.ao - a.ao) * t);
             acc.indirect[j] += (a.indirect + (b.indirect - a.indirect) * t) * w;
             acc.z[j] = acc.z[j].min(a.z + (b.z - a.z) * t);

@@ -523,16 +523,24 @@ mod tests {
         strands[0].indirect = Some(vec![Vec3::new(0.1, 0.05, 0.02); n * m]);
         let proj = Mat4::perspective_rh_gl(35f32.to_radians(), 16.0 / 9.0, 0.1, 100.0) * Mat4::look_at_rh(Vec3::new(0.0, 0.0, 4.0), Vec3::new(0.0, -0.2, 0.0), Vec3::Y);
         let cam = Camera { name: "p".into(), clip_from_local: proj, resolution: [960, 540] };
+        // CPU seconds of this process (user + system), from /proc (Linux; clock ticks of 1/100 s).
+        let cpu = || -> f64 {
+            let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+            let fields: Vec<&str> = stat.rsplit(')').next().unwrap_or("").split_whitespace().collect();
+            let tick = |i: usize| fields.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+            (tick(11) + tick(12)) / 100.0
+        };
         for threads in [1, 2] {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
             for _ in 0..3 {
-                let t = std::time::Instant::now();
+                let (t, c) = (std::time::Instant::now(), cpu());
                 let (buf, stats) = pool.install(|| render_with_strands(&cam, &HairLayer::default(), &strands, &[]).unwrap());
                 let t_render = t.elapsed().as_secs_f64();
                 let (png, _) = encode_png(&buf, PngOptions::default()).unwrap();
                 println!(
-                    "{threads} thread(s): render {t_render:.2} s, with PNG {:.2} s; {} pieces, {} hair pixels, {} bytes",
+                    "{threads} thread(s): render {t_render:.2} s, with PNG {:.2} s wall, {:.2} CPU s; {} pieces, {} hair pixels, {} bytes",
                     t.elapsed().as_secs_f64(),
+                    cpu() - c,
                     stats.pieces,
                     buf.hair_covered(),
                     png.len()

@@ -106,7 +106,7 @@ class Preview:
 
     def render(self, session, frame, result):
         """Renders one frame; returns the report's stage entry."""
-        t0 = _time.perf_counter()
+        t0, cpu0 = _time.perf_counter(), _time.process_time()
         out = _core.render_preview(session, frame, result, self.format, self.width, self.up_axis,
                                    self.resolution, self.indirect_scale, self.discs, self.hair)
         # Every frame of a sequence uses the first frame's indirect exposure, so they compare.
@@ -119,7 +119,7 @@ class Preview:
                              "hair": self.hair})
         return {"stage": "preview", "seconds": _time.perf_counter() - t0,
                 "n_in": out["n_points"] + out["n_curves"] + out["n_triangles"], "n_out": out["covered"],
-                "stats": {"hair": self.hair, "points": out["n_points"], "curves": out["n_curves"],
+                "stats": {"hair": self.hair, "cpu_seconds": _time.process_time() - cpu0, "points": out["n_points"], "curves": out["n_curves"],
                           "ribbon_pieces": out["n_pieces"], "triangles": out["n_triangles"],
                           "covered_pixels": out["covered"], "hair_pixels": out["hair_pixels"], "discs": self.discs,
                           "width": out["width"], "height": out["height"],

@@ -24,6 +24,10 @@
 //!    reached [`OPAQUE`] takes no more pieces (dense hair is drawn only as
 //!    deep as it shows). Each pixel sees the pieces in the same order whatever
 //!    the thread count: deterministic.
+//!
+//! Cost: `cargo test --release -p hairgi --lib -- --ignored preview_timing --nocapture`
+//! (30,000 B-spline curves × 32 CVs, 960 × 540): 1.3–1.7 CPU s with the PNG,
+//! measured on the 2-core development machine under a load average of 11.
 
 use glam::{Vec2, Vec3};
 use rayon::prelude::*;

@@ -215,6 +215,25 @@ pub struct PrimPlan {
 }
 
 impl PrimPlan {
+    /// The ids of the prim's samples: the first id of each planned curve.
+    ///
+    /// Samples are numbered 0, 1, … in plan order (planned curves by
+    /// ascending curve index at the reference frame, then ascending `u`), so
+    /// sample `j` of `curves[k]` has id `first_ids()[k] + j`. The plan is fixed
+    /// at the reference frame, so an id names the same (curve identity, `u`)
+    /// on every frame and in every run with that plan.
+    pub fn first_ids(&self) -> Vec<u64> {
+        let mut next = 0u64;
+        self.curves
+            .iter()
+            .map(|c| {
+                let first = next;
+                next += c.u.len() as u64;
+                first
+            })
+            .collect()
+    }
+
     /// `n_chosen / n_valid` at the reference frame (0 for no valid curve).
     pub fn chosen_fraction(&self) -> f64 {
         if self.n_valid == 0 {
@@ -531,6 +550,8 @@ struct Job<'a> {
     curve: usize,
     u: &'a [f32],
     fraction: f64,
+    /// Id of the curve's first sample ([`PrimPlan::first_ids`]).
+    first_id: u64,
 }
 
 /// Evaluates the plan at one frame: a point per planned `(curve, u)`.
@@ -571,11 +592,11 @@ pub fn bake(sets: &[CurveSet], plan: &BakePlan, params: &BakeParams) -> (HairPoi
             continue;
         };
         let fraction = pp.chosen_fraction();
-        let mut found: Vec<(usize, &[f32])> = Vec::with_capacity(pp.curves.len());
+        let mut found: Vec<(usize, &[f32], u64)> = Vec::with_capacity(pp.curves.len());
         let mut missing: Vec<u64> = Vec::new();
-        for c in &pp.curves {
+        for (c, first_id) in pp.curves.iter().zip(pp.first_ids()) {
             match set.curve_index(c.identity) {
-                Some(i) if set.is_valid(i) => found.push((i, c.u.as_slice())),
+                Some(i) if set.is_valid(i) => found.push((i, c.u.as_slice(), first_id)),
                 _ => missing.push(c.identity),
             }
         }
@@ -602,8 +623,8 @@ pub fn bake(sets: &[CurveSet], plan: &BakePlan, params: &BakeParams) -> (HairPoi
                 stats.prims_default_color += 1;
             }
         }
-        found.sort_by_key(|&(i, _)| i);
-        jobs.extend(found.into_iter().map(|(curve, u)| Job { prim: si, curve, u, fraction }));
+        found.sort_by_key(|&(i, _, _)| i);
+        jobs.extend(found.into_iter().map(|(curve, u, first_id)| Job { prim: si, curve, u, fraction, first_id }));
     }
     for pp in &plan.prims {
         if !present.contains_key(pp.name.as_str()) {
@@ -649,6 +670,7 @@ pub fn bake(sets: &[CurveSet], plan: &BakePlan, params: &BakeParams) -> (HairPoi
                 points.u.extend(p.u);
                 points.tangent.extend(p.tangent);
                 points.length.extend(p.length);
+                points.id.extend(p.id);
             }
         }
     }
@@ -694,6 +716,7 @@ fn bake_curve(set: &CurveSet, job: &Job, params: &BakeParams) -> CurveOut {
         out.u.push(u);
         out.tangent.push(if tangent.is_finite() { tangent } else { Vec3::ZERO });
         out.length.push(length);
+        out.id.push(job.first_id + j as u64);
     }
     Some((out, dropped))
 }
@@ -989,6 +1012,31 @@ mod tests {
         assert!(pts.prim.iter().all(|&p| p == 1));
         assert!(pts.curve.windows(2).all(|w| w[0] <= w[1]));
         assert_eq!(pts.curve.first(), Some(&0));
+    }
+
+    #[test]
+    fn sample_ids_name_the_same_curve_and_u_on_every_frame() {
+        let mut h = straight_lines("/ids", 4, 1.0);
+        h.curve_ids = Some(vec![10, 11, 12, 13]);
+        let params = BakeParams { curve_fraction: 1.0, spacing: Some(0.25), ..Default::default() };
+        let plan = plan(&sets(vec![h.clone()]), None, &params);
+        let (p0, _, _) = bake(&sets(vec![h.clone()]), &plan, &params);
+        // Ids are 0..n in plan order at the reference frame.
+        assert_eq!(p0.id, (0..p0.len() as u64).collect::<Vec<_>>());
+        let ident = |pts: &HairPoints, ids: &[i64], k: usize| (ids[pts.curve[k] as usize], pts.u[k].to_bits());
+        let by_id0: HashMap<u64, (i64, u32)> = (0..p0.len()).map(|k| (p0.id[k], ident(&p0, &[10, 11, 12, 13], k))).collect();
+        // Next frame: curve 11 is gone and the others are reordered; ids keep
+        // naming the same (identity, u), and 11's ids are absent.
+        let mut h1 = straight_lines("/ids", 3, 2.0);
+        h1.curve_ids = Some(vec![13, 10, 12]);
+        let (p1, _, _) = bake(&sets(vec![h1]), &plan, &params);
+        assert_eq!(p1.id.len(), p1.len());
+        assert!(!p1.is_empty());
+        for k in 0..p1.len() {
+            assert_eq!(by_id0[&p1.id[k]], ident(&p1, &[13, 10, 12], k), "row {k}");
+        }
+        let n11 = by_id0.values().filter(|v| v.0 == 11).count();
+        assert_eq!(p1.len() + n11, p0.len());
     }
 
     #[test]

@@ -390,6 +390,7 @@ mod tests {
             length: vec![0.1; n],
             own_area: vec![],
             fade: vec![],
+            id: vec![],
             p,
         }
     }

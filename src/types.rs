@@ -216,7 +216,7 @@ pub struct Frame {
 ///
 /// Made by the bake stage; the filter stage drops rows, the normals stage fills
 /// `normal`, the fade stage fills `fade`. A row's identity is
-/// (`prim`, `curve`, `u`).
+/// (`prim`, `curve`, `u`), numbered by `id`.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct HairPoints {
     /// Positions, local space.
@@ -249,6 +249,10 @@ pub struct HairPoints {
     pub normal: Vec<Vec3>,
     /// Fade weight in [0, 1] (1: untouched); empty until the fade stage runs.
     pub fade: Vec<f32>,
+    /// The sample's number within its prim's plan (`bake::PrimPlan::first_ids`):
+    /// the same (curve identity, `u`) has the same id on every frame. Empty for
+    /// clouds made without a plan.
+    pub id: Vec<u64>,
 }
 
 impl HairPoints {
@@ -293,6 +297,7 @@ impl HairPoints {
         filter(&mut self.own_area, keep);
         filter(&mut self.normal, keep);
         filter(&mut self.fade, keep);
+        filter(&mut self.id, keep);
     }
 }
 

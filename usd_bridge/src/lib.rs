@@ -376,6 +376,7 @@ impl Session {
             d.set_item("color", numpy_dirs(py, &pick3(&pts.color))?)?;
             d.set_item("curve", rows.iter().map(|&r| pts.curve[r] as i32).collect::<Vec<i32>>().into_pyarray(py))?;
             d.set_item("u", pick(&pts.u).into_pyarray(py))?;
+            d.set_item("id", rows.iter().map(|&r| pts.id[r] as i64).collect::<Vec<i64>>().into_pyarray(py))?;
             if !pts.normal.is_empty() {
                 d.set_item("normal", numpy_dirs(py, &pick3(&pts.normal))?)?;
             }

@@ -17,8 +17,9 @@ chunk file alive. Stitching makes one ordinary layer and is exact.
 Before anything is written the chunks are checked to belong together: each must
 be a hairgi bake (customData ``hairgi:version``/``hairgi:params``/
 ``hairgi:referenceFrame`` on its points prims), all must agree on those, on the
-layer metadata and on the input they sublayer, and no frame may be in two
-chunks. Any mismatch raises :class:`~hairgi.errors.InputError` naming the files.
+layer metadata and on the input they sublayer, no frame may be in two
+chunks, and each sample id (``ids`` of the points prims) must name the same
+curve parameter ``u`` in every chunk and frame. Any mismatch raises :class:`~hairgi.errors.InputError` naming the files.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import os
 import time as _time
 from dataclasses import dataclass
 
+import numpy as np
 from pxr import Sdf, UsdUtils
 
 from . import usd_io
@@ -166,6 +168,66 @@ def _check_together(chunks):
     return ordered
 
 
+def _points_specs(layer):
+    out = []
+
+    def visit(spec):
+        if spec.typeName == "Points":
+            out.append(spec.path)
+        for child in spec.nameChildren:
+            visit(child)
+
+    root = layer.GetPrimAtPath("/HairGI")
+    if root is not None:
+        visit(root)
+    return out
+
+
+def _check_ids(ordered):
+    """Every sample id names the same ``u`` in every chunk and frame (``ids`` and
+    ``primvars:hairgi:u`` of each points prim): chunks planned alike agree, chunks
+    baked from a changed input or an older hairgi do not."""
+    seen = {}  # prim path -> (sorted ids, their u as float32 bits, where first seen)
+    for c in ordered:
+        for prim in _points_specs(c.layer):
+            ids_path, u_path = prim.AppendProperty("ids"), prim.AppendProperty("primvars:hairgi:u")
+            p_path = prim.AppendProperty("points")
+            for t in c.layer.ListTimeSamplesForPath(p_path):
+                n_points = len(c.layer.QueryTimeSample(p_path, t))
+                ids = c.layer.QueryTimeSample(ids_path, t) if c.layer.GetAttributeAtPath(ids_path) else None
+                if ids is None:
+                    raise InputError(f"{c.path}: {prim}.ids has no value at frame {t:g}: baked by an older hairgi "
+                                     "(without sample ids); rebake the chunk")
+                ids = np.asarray(ids, dtype=np.int64)
+                u = np.asarray(c.layer.QueryTimeSample(u_path, t), dtype=np.float32)
+                if len(ids) != n_points or len(u) != n_points:
+                    raise InputError(f"{c.path}: {prim} at frame {t:g}: {len(ids)} ids and {len(u)} u for {n_points} points")
+                order = np.argsort(ids, kind="stable")
+                ids, bits = ids[order], u[order].view(np.uint32)
+                if len(ids) > 1 and np.any(ids[1:] == ids[:-1]):
+                    dup = int(ids[1:][ids[1:] == ids[:-1]][0])
+                    raise InputError(f"{c.path}: {prim}.ids at frame {t:g}: id {dup} is given to two points")
+                if str(prim) not in seen:
+                    seen[str(prim)] = (ids, bits, f"{c.path} frame {t:g}")
+                    continue
+                ref_ids, ref_bits, where = seen[str(prim)]
+                k = np.searchsorted(ref_ids, ids)
+                known = k < len(ref_ids)
+                known[known] = ref_ids[k[known]] == ids[known]
+                differ = np.flatnonzero(known & (ref_bits[np.minimum(k, len(ref_ids) - 1)] != bits))
+                if len(differ):
+                    i = differ[0]
+                    u_ref = ref_bits[k[i]:k[i] + 1].view(np.float32)[0]
+                    raise InputError(f"{c.path}: {prim}.ids at frame {t:g}: id {int(ids[i])} is the sample at u = "
+                                     f"{float(bits[i:i + 1].view(np.float32)[0]):.9g}, in {where} at u = {float(u_ref):.9g}: "
+                                     f"the chunks were planned differently (was the input changed between the bakes?)")
+                if not known.all():
+                    merged = np.concatenate([ref_ids, ids[~known]])
+                    merged_bits = np.concatenate([ref_bits, bits[~known]])
+                    o = np.argsort(merged, kind="stable")
+                    seen[str(prim)] = (merged[o], merged_bits[o], where)
+
+
 def _check_out(out, chunks):
     ext = os.path.splitext(out)[1].lower()
     if ext not in (".usda", ".usdc", ".usd"):
@@ -256,6 +318,7 @@ def stitch(out: str, chunks, *, frames: str | None = None, chunk_reports=(), rep
         raise InputError("stitch: no chunk layers given")
     ext = _check_out(out, chunks)
     ordered = _check_together([_chunk(c) for c in chunks])
+    _check_ids(ordered)
     all_times = sorted(t for c in ordered for t in c.times)
     if frames is not None:
         wanted = [float(t) for t in usd_io.parse_frames(frames)]

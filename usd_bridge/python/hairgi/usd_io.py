@@ -520,6 +520,9 @@ class OutputLayer:
         else:
             extent = Vt.Vec3fArray(0)
         pts.GetExtentAttr().Set(extent, tc)
+        # A stable id per baked sample (its number in the plan): the same id
+        # names the same (curve, u) on every frame and in every farm chunk.
+        pts.GetIdsAttr().Set(Vt.Int64Array.FromNumpy(np.ascontiguousarray(rows["id"], dtype=np.int64)), tc)
         api = UsdGeom.PrimvarsAPI(pts)
         _set_primvar(api, "hairgi:curveIndex", Sdf.ValueTypeNames.IntArray, Vt.IntArray.FromNumpy(rows["curve"].astype(np.int32)), tc)
         _set_primvar(api, "hairgi:u", Sdf.ValueTypeNames.FloatArray, Vt.FloatArray.FromNumpy(rows["u"]), tc)

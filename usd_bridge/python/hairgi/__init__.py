@@ -10,8 +10,8 @@ from . import schema as _schema
 _schema.register()  # before any stage is opened: see hairgi.schema.register
 
 from ._core import __version__, core_version  # noqa: E402
-from .errors import HairGIError, InputError, StrictError  # noqa: E402
+from .errors import HairGIError, InputError, Interrupted, StrictError  # noqa: E402
 from .run import BakeResult, bake  # noqa: E402
 from .stitch import StitchResult, stitch  # noqa: E402  (the function; the module stays hairgi.stitch in sys.modules)
 
-__all__ = ["bake", "BakeResult", "stitch", "StitchResult", "HairGIError", "InputError", "StrictError", "__version__", "core_version"]
+__all__ = ["bake", "BakeResult", "stitch", "StitchResult", "HairGIError", "InputError", "Interrupted", "StrictError", "__version__", "core_version"]

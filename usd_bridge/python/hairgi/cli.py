@@ -1,17 +1,20 @@
 """The ``hairgi`` command line. ``main()`` returns the exit code.
 
 Exit codes: 0 success; 1 ``--strict`` found problems in the input; 2 an error
-(bad arguments, unreadable input, input that cannot be used safely).
+(bad arguments, unreadable input, input that cannot be used safely); 130 / 143
+interrupted by SIGINT / SIGTERM (temporary files removed, nothing written).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
+import threading
 
 from . import _core
-from .errors import HairGIError, InputError, StrictError
+from .errors import HairGIError, InputError, Interrupted, StrictError
 
 
 def _resolution(text):
@@ -225,8 +228,30 @@ def build_parser():
     return parser
 
 
+def _raise_interrupted(signum, frame):
+    raise Interrupted(signum)
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    # SIGINT and SIGTERM unwind the run as an exception, so that every
+    # temporary file is removed on the way out; exit 128 + the signal number.
+    handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            handlers[signum] = signal.signal(signum, _raise_interrupted)
+    try:
+        return _main(argv)
+    except KeyboardInterrupt as exc:
+        signum = getattr(exc, "signum", signal.SIGINT)
+        print(f"hairgi: interrupted ({signal.Signals(signum).name}); nothing written", file=sys.stderr)
+        return 128 + int(signum)
+    finally:
+        for signum, handler in handlers.items():
+            signal.signal(signum, handler)
+
+
+def _main(argv):
     if argv[:1] == ["verify"]:
         from .verify import main as verify_main
 
@@ -244,8 +269,5 @@ def main(argv=None) -> int:
     except HairGIError as exc:
         print(f"hairgi: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("hairgi: interrupted; nothing written", file=sys.stderr)
-        return 130
     parser.error(f"unknown command {args.command}")
     return 2

@@ -11,3 +11,15 @@ class InputError(HairGIError):
 
 class StrictError(HairGIError):
     """``strict=True`` and the input had problems that were otherwise skipped (exit code 1)."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM arrived during a command-line run (``signum``).
+
+    A ``KeyboardInterrupt`` (not a ``HairGIError``: the input is not at fault),
+    so that the same ``finally`` clauses that remove temporary files run for
+    both. The command line exits ``128 + signum`` (130, 143)."""
+
+    def __init__(self, signum):
+        super().__init__(signum)
+        self.signum = signum

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import threading
 import time as _time
 from dataclasses import dataclass
 
@@ -134,7 +135,7 @@ def bake(
     t0 = _time.perf_counter()
     ref_frame = usd_io.read_frame(stage, index, ref_time, (width, height), [])
     try:
-        plan_report = json.loads(session.plan(ref_frame))
+        plan_report = json.loads(_in_worker(session.plan, ref_frame))
     except ValueError as exc:  # a value the reader passed on that the core cannot take
         raise InputError(f"{label}: {exc}") from None
     plan_report["read_seconds"] = _time.perf_counter() - t0
@@ -165,7 +166,7 @@ def bake(
             sys.stderr.write(f"\rhairgi: frame {frame_label} ({i_frame + 1}/{len(times)})          ")
             sys.stderr.flush()
         try:
-            result = session.run_frame(frame, frame_label)
+            result = _in_worker(session.run_frame, frame, frame_label)
         except ValueError as exc:
             raise InputError(f"{label} at {frame_label}: {exc}") from None
         rep = json.loads(result["report"])
@@ -218,20 +219,53 @@ def bake(
         raise StrictError(f"{label}: --strict and the input has problems, first: {_warning_text(first)}")
     out_layer.finish()
     run_report["seconds"] = _time.perf_counter() - t_run
-    if out:
-        out_layer.save()
-    if previewer is not None:
-        previewer.write()
-        run_report["preview"] = previewer.records
-    if verify_samples is not None:
-        from . import verify as _verify
+    # The layer and the report go to temporary files beside their paths and are
+    # renamed together at the end: an error or an interrupt (SIGINT, SIGTERM)
+    # before that leaves nothing at either path, and removes the temporary files.
+    temps = []
+    try:
+        if out:
+            temps.append((usd_io.export_layer_temp(out_layer.layer, out), os.path.abspath(out)))
+        if previewer is not None:
+            previewer.write()
+            run_report["preview"] = previewer.records
+        if verify_samples is not None:
+            from . import verify as _verify
 
-        run_report["verify"] = _verify.after_bake(
-            stage, os.path.abspath(out) if out else out_layer.layer, int(verify_samples), int(verify_rays or _verify.DEFAULT_RAYS),
-            max_distance=run_report["params"]["gi"]["max_distance"])
-    if report:
-        write_json_atomic(report, run_report)
+            # The saved layer (beside OUT, so its relative sublayer resolves as OUT's will).
+            run_report["verify"] = _verify.after_bake(
+                stage, temps[0][0] if out else out_layer.layer, int(verify_samples), int(verify_rays or _verify.DEFAULT_RAYS),
+                max_distance=run_report["params"]["gi"]["max_distance"])
+        if report:
+            temps.append((write_json_temp(report, run_report), os.path.abspath(report)))
+        usd_io.commit_files(temps)
+    finally:
+        for tmp, _ in temps:
+            usd_io.remove_quietly(tmp)
     return BakeResult(out_layer.layer, run_report, os.path.abspath(out) if out else None)
+
+
+def _in_worker(fn, *args):
+    """``fn(*args)`` (a long call into the core) on a worker thread, the main
+    thread waiting for it: a signal's handler (SIGINT's KeyboardInterrupt, the
+    command line's SIGTERM) then runs at once, not when the frame is done. The
+    interrupted call runs on to its end in the background and is thrown away."""
+    if threading.current_thread() is not threading.main_thread():
+        return fn(*args)
+    box = {}
+
+    def target():
+        try:
+            box["value"] = fn(*args)
+        except BaseException as exc:  # handed to the main thread as is
+            box["error"] = exc
+
+    worker = threading.Thread(target=target, name="hairgi-core", daemon=True)
+    worker.start()
+    worker.join()  # interruptible: lock waits return to run signal handlers
+    if "error" in box:
+        raise box["error"]
+    return box["value"]
 
 
 def _check_verify(samples, rays):
@@ -269,17 +303,27 @@ def _check_output_path(out, input_path, label):
         raise InputError(f"--out {out}: folder {out_dir} does not exist")
 
 
-def write_json_atomic(path, data):
-    path = os.path.abspath(path)
-    tmp = f"{path}.tmp-{os.getpid()}"
+def write_json_temp(path, data):
+    """``data`` as JSON in a new temporary file beside ``path``; returns its path."""
+    tmp = usd_io.temp_path_beside(path, ".json.tmp")
     try:
         with open(tmp, "w", encoding="utf-8") as f:
             json.dump(data, f, indent=1, sort_keys=False, default=_json_default)
             f.write("\n")
-        os.replace(tmp, path)
+    except BaseException:
+        usd_io.remove_quietly(tmp)
+        raise
+    return tmp
+
+
+def write_json_atomic(path, data):
+    """``data`` as JSON at ``path``, through a temporary file renamed over it."""
+    path = os.path.abspath(path)
+    tmp = write_json_temp(path, data)
+    try:
+        usd_io.commit_files([(tmp, path)])
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        usd_io.remove_quietly(tmp)
 
 
 def _json_default(value):

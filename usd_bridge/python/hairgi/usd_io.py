@@ -13,13 +13,16 @@ from __future__ import annotations
 
 import math
 import os
+import signal
+import tempfile
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, Vt
 
 from . import schema
-from .errors import InputError
+from .errors import InputError, Interrupted
 
 # Per-curve identity primvars we accept, in order of preference (uniform ints).
 CURVE_ID_PRIMVARS = ("id", "ids", "curveId", "curve_id", "hairId", "strandId")
@@ -618,20 +621,74 @@ class OutputLayer:
         save_layer_atomic(self.layer, self.out_path)
 
 
-def save_layer_atomic(layer, path):
-    """Exports ``layer`` to a temporary file beside ``path`` (same extension, so
-    the same format), then renames it over ``path``: a reader never sees a
-    half-written file, and a failure leaves none behind."""
+def temp_path_beside(path, ext=None):
+    """A new, empty file beside ``path`` for an atomic write: ``NAME.tmp-PID-XXXX EXT``.
+
+    Created exclusively (``mkstemp``): a stale temporary file left by a killed
+    run, even one of the same process id, is never reused or written through."""
     out = os.path.abspath(path)
-    base, ext = os.path.splitext(out)
-    tmp = f"{base}.tmp-{os.getpid()}{ext}"
+    base, own_ext = os.path.splitext(out)
+    fd, tmp = tempfile.mkstemp(prefix=f"{os.path.basename(base)}.tmp-{os.getpid()}-",
+                               suffix=own_ext if ext is None else ext, dir=os.path.dirname(out))
+    os.close(fd)
+    return tmp
+
+
+def export_layer_temp(layer, path):
+    """Exports ``layer`` to a new temporary file beside ``path`` (same extension,
+    so the same format) and returns its path; removed again if the export fails."""
+    out = os.path.abspath(path)
+    tmp = temp_path_beside(out)
     try:
         if not layer.Export(tmp):
             raise OSError(f"{out}: usd-core could not write the layer")
-        os.replace(tmp, out)
+    except BaseException:
+        remove_quietly(tmp)
+        raise
+    return tmp
+
+
+def commit_files(pairs):
+    """Renames each ``(tmp, final)`` in ``pairs``, with SIGINT and SIGTERM held
+    back (in the main thread): when one is already pending nothing is renamed,
+    the temporary files are removed and the interrupt is raised; one that
+    arrives during the renames is raised after them, every output complete."""
+    held = {signal.SIGINT, signal.SIGTERM}
+    in_main = threading.current_thread() is threading.main_thread()
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, held) if in_main else None
+    pending = set()
+    try:
+        pending = (held & signal.sigpending()) if in_main else set()
+        if pending:
+            for tmp, _ in pairs:
+                remove_quietly(tmp)
+        else:
+            for tmp, final in pairs:
+                os.replace(tmp, final)
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        if old is not None:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)  # a pending signal's handler runs here
+    if pending:
+        raise Interrupted(min(pending))  # the handler did not raise (a caller's own handler)
+
+
+def remove_quietly(path):
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
+def save_layer_atomic(layer, path):
+    """Exports ``layer`` to a temporary file beside ``path`` (same extension, so
+    the same format), then renames it over ``path``: a reader never sees a
+    half-written file, and a failure or an interrupt leaves none behind."""
+    out = os.path.abspath(path)
+    tmp = export_layer_temp(layer, out)
+    try:
+        commit_files([(tmp, out)])
+    finally:
+        remove_quietly(tmp)
 
 
 def _set_results(api, ao, indirect, time):

@@ -147,7 +147,9 @@ pub struct MeshStats {
 /// face) averaged over the kept faces around each vertex; `vertex`/`varying`
 /// (1 per point) as is; `faceVarying` (1 per face-vertex) averaged over the
 /// kept face corners at each vertex. A primvar of the wrong size or with a
-/// non-finite value gives a warning and `default_albedo`.
+/// non-finite value gives a warning and `default_albedo`; values outside
+/// [0, 1] (no surface reflects more light than it receives) are clamped to it,
+/// with a warning.
 ///
 /// # Errors
 /// [`MeshError::CountSumMismatch`] when the counts do not match the indices,
@@ -407,7 +409,16 @@ fn vertex_albedo(
         });
         return vec![default_albedo; n_points];
     }
-    let values = &primvar.values;
+    let clamped: Vec<Vec3> = primvar.values.iter().map(|v| v.clamp(Vec3::ZERO, Vec3::ONE)).collect();
+    if let Some(i) = primvar.values.iter().zip(&clamped).position(|(a, b)| a != b) {
+        warnings.push(Warning {
+            prim: mesh.name.clone(),
+            attribute: Some("albedo".into()),
+            curve: None,
+            message: format!("albedo value {i} ({:?}) is outside [0, 1]; values clamped to [0, 1]", primvar.values[i]),
+        });
+    }
+    let values = &clamped;
     let averaged = |per_corner: &dyn Fn(usize, usize) -> Vec3| {
         let mut sum = vec![Vec3::ZERO; n_points];
         let mut count = vec![0u32; n_points];
@@ -425,7 +436,7 @@ fn vertex_albedo(
     };
     match primvar.interpolation {
         Interpolation::Constant => vec![values[0]; n_points],
-        Interpolation::Vertex | Interpolation::Varying => values.clone(),
+        Interpolation::Vertex | Interpolation::Varying => clamped.clone(),
         Interpolation::Uniform => averaged(&|i_face, _| values[i_face]),
         Interpolation::FaceVarying => averaged(&|_, corner| values[corner]),
     }
@@ -808,6 +819,13 @@ mod tests {
         assert_eq!(w.len(), 1);
         assert!(w[0].message.contains("found") || w[0].message.contains("4 values"), "{}", w[0].message);
         assert_eq!(w[0].attribute.as_deref(), Some("albedo"));
+
+        // Found by tests/fuzz_usd.py: a diffuseColor of 1e30 made the bounce
+        // overflow to inf in the GI. Outside [0, 1] is clamped, with a warning.
+        let (t, _, w) = albedo(with(vec![Vec3::new(1e30, -2.0, 0.5)], Interpolation::Constant));
+        assert_eq!(t.vertex_albedo, vec![Vec3::new(1.0, 0.0, 0.5); 5]);
+        assert_eq!(w.len(), 1);
+        assert!(w[0].message.contains("outside [0, 1]"), "{}", w[0].message);
     }
 
     mod properties {

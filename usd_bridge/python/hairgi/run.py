@@ -136,7 +136,7 @@ def bake(
     ref_frame = usd_io.read_frame(stage, index, ref_time, (width, height), [])
     try:
         plan_report = json.loads(_in_worker(session.plan, ref_frame))
-    except ValueError as exc:  # a value the reader passed on that the core cannot take
+    except (ValueError, TypeError) as exc:  # a value the reader passed on that the core cannot take
         raise InputError(f"{label}: {exc}") from None
     plan_report["read_seconds"] = _time.perf_counter() - t0
     plan_report["reference_frame"] = ref_frame["time"]
@@ -167,7 +167,7 @@ def bake(
             sys.stderr.flush()
         try:
             result = _in_worker(session.run_frame, frame, frame_label)
-        except ValueError as exc:
+        except (ValueError, TypeError) as exc:
             raise InputError(f"{label} at {frame_label}: {exc}") from None
         rep = json.loads(result["report"])
         for skipped in rep.get("skipped_prims", []):

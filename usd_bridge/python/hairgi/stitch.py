@@ -80,7 +80,7 @@ def _open_chunk(path):
         # Opened as anonymous: never a stale copy from the layer registry.
         layer = Sdf.Layer.OpenAsAnonymous(path)
     except Exception as exc:  # pxr raises Tf.ErrorException
-        raise InputError(f"{path}: not a USD layer that usd-core can open ({str(exc).strip().splitlines()[-1]})") from None
+        raise InputError(f"{path}: not a USD layer that usd-core can open ({usd_io._first_line(exc)})") from None
     if layer is None:
         raise InputError(f"{path}: not a USD layer that usd-core can open")
     return layer
@@ -193,13 +193,14 @@ def _check_ids(ordered):
             ids_path, u_path = prim.AppendProperty("ids"), prim.AppendProperty("primvars:hairgi:u")
             p_path = prim.AppendProperty("points")
             for t in c.layer.ListTimeSamplesForPath(p_path):
-                n_points = len(c.layer.QueryTimeSample(p_path, t))
                 ids = c.layer.QueryTimeSample(ids_path, t) if c.layer.GetAttributeAtPath(ids_path) else None
                 if ids is None:
                     raise InputError(f"{c.path}: {prim}.ids has no value at frame {t:g}: baked by an older hairgi "
                                      "(without sample ids); rebake the chunk")
-                ids = np.asarray(ids, dtype=np.int64)
-                u = np.asarray(c.layer.QueryTimeSample(u_path, t), dtype=np.float32)
+                n_points = _array(c, p_path, t, np.float32, 2)
+                ids = _array(c, ids_path, t, np.int64, 1)
+                u = _array(c, u_path, t, np.float32, 1)
+                n_points = len(n_points)
                 if len(ids) != n_points or len(u) != n_points:
                     raise InputError(f"{c.path}: {prim} at frame {t:g}: {len(ids)} ids and {len(u)} u for {n_points} points")
                 order = np.argsort(ids, kind="stable")
@@ -226,6 +227,50 @@ def _check_ids(ordered):
                     merged_bits = np.concatenate([ref_bits, bits[~known]])
                     o = np.argsort(merged, kind="stable")
                     seen[str(prim)] = (merged[o], merged_bits[o], where)
+
+
+def _array(chunk, path, t, dtype, ndim):
+    """The time sample of ``path`` at ``t`` as a numpy array of ``ndim`` dimensions, or InputError."""
+    value = chunk.layer.QueryTimeSample(path, t)
+    try:
+        arr = np.asarray(value)
+        ok = arr.ndim == ndim and arr.dtype.kind in ("iu" if np.dtype(dtype).kind == "i" else "fiu")
+    except Exception:  # noqa: BLE001
+        ok = False
+    if not ok:
+        raise InputError(f"{chunk.path}: {path} at frame {t:g} is {type(value).__name__}, not what hairgi bake writes")
+    return arr.astype(dtype)
+
+
+def _check_values(chunks):
+    """Every float in every chunk is finite, ``primvars:ao`` is in [0, 1], and an
+    attribute has the same type in every chunk that has it: what a hairgi bake
+    writes. A chunk edited or damaged since is refused, naming the attribute."""
+    types = {}
+    for c in chunks:
+        paths = []
+        c.layer.Traverse(Sdf.Path.absoluteRootPath, paths.append)
+        for path in paths:
+            if not path.IsPropertyPath():
+                continue
+            spec = c.layer.GetAttributeAtPath(path)
+            if spec is None:
+                continue
+            type_name = str(spec.typeName)
+            first = types.setdefault(str(path), (type_name, c.path))
+            if first[0] != type_name:
+                raise InputError(f"{c.path}: {path} is {type_name}, in {first[1]} it is {first[0]}: not chunks of one bake")
+            values = [("default", spec.default)] if spec.default is not None else []
+            values += [(f"frame {t:g}", c.layer.QueryTimeSample(path, t)) for t in c.layer.ListTimeSamplesForPath(path)]
+            for when, value in values:
+                try:
+                    arr = np.asarray(value, dtype=np.float64)
+                except (TypeError, ValueError):
+                    continue  # tokens, strings, asset paths
+                if not np.all(np.isfinite(arr)):
+                    raise InputError(f"{c.path}: {path} at {when} holds a value that is not finite: a damaged chunk")
+                if path.name == "primvars:ao" and arr.size and not (arr.min() >= 0.0 and arr.max() <= 1.0):
+                    raise InputError(f"{c.path}: {path} at {when} holds ao outside [0, 1]: a damaged chunk")
 
 
 def _check_out(out, chunks):
@@ -318,6 +363,7 @@ def stitch(out: str, chunks, *, frames: str | None = None, chunk_reports=(), rep
         raise InputError("stitch: no chunk layers given")
     ext = _check_out(out, chunks)
     ordered = _check_together([_chunk(c) for c in chunks])
+    _check_values(ordered)
     _check_ids(ordered)
     all_times = sorted(t for c in ordered for t in c.times)
     if frames is not None:
@@ -336,7 +382,10 @@ def stitch(out: str, chunks, *, frames: str | None = None, chunk_reports=(), rep
     layer = Sdf.Layer.CreateAnonymous(ext)
     layer.TransferContent(ordered[0].layer)
     for c in ordered[1:]:
-        UsdUtils.StitchLayers(layer, c.layer)
+        try:
+            UsdUtils.StitchLayers(layer, c.layer)
+        except Exception as exc:  # noqa: BLE001  pxr raises Tf.ErrorException
+            raise InputError(f"{c.path}: cannot be merged with {ordered[0].path}: {usd_io._first_line(exc)}") from None
     # The input, relative to the output's folder (as a single-process bake writes it).
     out_dir = os.path.dirname(os.path.abspath(out))
     layer.subLayerPaths.clear()

@@ -72,7 +72,7 @@ def open_stage(path: str):
 
 
 def _first_line(exc) -> str:
-    text = str(exc).strip().splitlines()
+    text = error_text(exc).strip().splitlines()
     return text[-1].strip() if text else type(exc).__name__
 
 
@@ -150,12 +150,23 @@ def index_stage(stage, selection: Selection, time) -> SceneIndex:
         settings.sort(key=lambda p: str(p.GetPath()) != settings_path)
     if settings:
         rs = UsdRender.Settings(settings[0])
-        res = rs.GetResolutionAttr().Get()
-        if res is not None:
-            resolution = (int(res[0]), int(res[1]))
+        rs_path = str(settings[0].GetPath())
+        try:
+            res = rs.GetResolutionAttr().Get()
+            res = None if res is None else (int(res[0]), int(res[1]))
+        except (TypeError, ValueError, IndexError, OverflowError):
+            res = "unreadable"
+        if res is not None and (res == "unreadable" or res[0] <= 0 or res[1] <= 0):
+            left_out.append({"prim": rs_path, "reason": f"resolution {res} is not two positive integers: --resolution used"})
+        elif res is not None:
+            resolution = res
         targets = rs.GetCameraRel().GetForwardedTargets()
         if targets:
-            render_camera = stage.GetPrimAtPath(targets[0])
+            target = stage.GetPrimAtPath(targets[0])
+            if target and target.IsValid():
+                render_camera = target
+            else:
+                left_out.append({"prim": rs_path, "reason": f"camera {targets[0]} names no prim: not used"})
 
     camera = None
     if selection.camera:
@@ -185,32 +196,99 @@ def _get(attr, time):
     return value
 
 
+class BadAttribute(Exception):
+    """An attribute the reader cannot use: the prim is skipped with a warning
+    naming ``attribute`` (or, for the camera, the run stops with an InputError)."""
+
+    def __init__(self, attribute, message):
+        super().__init__(message)
+        self.attribute = attribute
+
+
+def error_text(exc) -> str:
+    """``str(exc)`` that never fails (usd-core's messages can hold bytes that are not UTF-8)."""
+    try:
+        text = str(exc)
+    except Exception:  # noqa: BLE001  a str() that raises: say what it was
+        text = ""
+    if not text:
+        parts = []
+        for a in getattr(exc, "args", ()):
+            try:
+                parts.append(a.decode("utf-8", "replace") if isinstance(a, bytes) else repr(a))
+            except Exception:  # noqa: BLE001  a repr() that raises too (bytes that are not UTF-8)
+                continue
+        text = " ".join(parts) or f"{type(exc).__name__} (its message is not valid UTF-8)"
+    return text.encode("utf-8", "replace").decode("utf-8")
+
+
 def _world(prim, time):
-    """World-from-object as 16 doubles, glam column-major (= USD's row-major)."""
-    m = UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(time)
+    """World-from-object as 16 doubles, glam column-major (= USD's row-major).
+
+    Raises :class:`BadAttribute` (``xformOpOrder``) where usd-core refuses the
+    prim's or an ancestor's transform ops (an unknown op, an op of the wrong type)."""
+    try:
+        m = UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(time)
+    except Exception as exc:  # pxr raises Tf.ErrorException
+        raise BadAttribute("xformOpOrder", f"transform not computable: {_first_line(exc)}") from None
     return np.array(m, dtype=np.float64).reshape(16)
 
 
-def _vt(value, dtype, shape_tail=()):
+# numpy kinds accepted per expected dtype: floats read as floats (any precision),
+# integers as integers (any width; range-checked below).
+_KINDS = {np.dtype(np.float32): "fiu", np.dtype(np.float64): "fiu", np.dtype(np.int32): "iu", np.dtype(np.int64): "iu"}
+
+
+def _vt(value, dtype, shape_tail=(), what="value", type_name=None):
+    """A Vt array as a contiguous numpy array of ``dtype`` and shape ``(n,) + shape_tail``.
+
+    Raises :class:`BadAttribute` when the value is of another shape or kind (an
+    attribute authored with the wrong type, e.g. ``points`` as ``float2[]``) or an
+    integer out of ``dtype``'s range."""
     if value is None:
         return None
-    arr = np.asarray(value, dtype=dtype)
-    if shape_tail:
-        arr = arr.reshape((-1,) + shape_tail)
-    return np.ascontiguousarray(arr)
+    dtype = np.dtype(dtype)
+    try:
+        arr = np.asarray(value)
+    except Exception:  # noqa: BLE001  a pxr value numpy cannot read
+        arr = None
+    shown = type_name or type(value).__name__
+    expected = f"{'a ' + str(shape_tail[0]) + '-vector' if shape_tail else 'a number'} array"
+    if arr is None or arr.dtype.kind not in _KINDS[dtype] or arr.ndim != 1 + len(shape_tail) or tuple(arr.shape[1:]) != tuple(shape_tail):
+        if arr is not None and arr.size == 0 and arr.dtype.kind in _KINDS[dtype]:
+            return np.zeros((0,) + tuple(shape_tail), dtype=dtype)
+        raise BadAttribute(what, f"is {shown}, expected {expected}")
+    if dtype.kind == "i" and arr.size:
+        info = np.iinfo(dtype)
+        lo, hi = int(arr.min()), int(arr.max())
+        if lo < info.min or hi > info.max:
+            raise BadAttribute(what, f"holds {lo if lo < info.min else hi}, out of the range of {dtype.name}")
+    return np.ascontiguousarray(arr.astype(dtype))
+
+
+def _read(attr, time, dtype, shape_tail=()):
+    """``attr`` at ``time`` (:func:`_get`) as :func:`_vt`; ``None`` when it has no value."""
+    try:
+        value = _get(attr, time)
+    except Exception as exc:  # noqa: BLE001  pxr could not read the value
+        raise BadAttribute(attr.GetName(), f"unreadable: {_first_line(exc)}") from None
+    return _vt(value, dtype, shape_tail, attr.GetName(), str(attr.GetTypeName()))
 
 
 def _primvar(prim, name, time, dtype, shape_tail=()):
     pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar(name)
     if not pv or not pv.HasAuthoredValue():
         return None
-    value = pv.ComputeFlattened(time)
-    if value is None and time.IsDefault():
-        value = pv.ComputeFlattened(Usd.TimeCode.EarliestTime())
+    try:
+        value = pv.ComputeFlattened(time)
+        if value is None and time.IsDefault():
+            value = pv.ComputeFlattened(Usd.TimeCode.EarliestTime())
+    except Exception as exc:  # noqa: BLE001  e.g. indices of the wrong type
+        raise BadAttribute(f"primvars:{name}", f"unreadable: {_first_line(exc)}") from None
     if value is None:
         return None
-    return {"values": _vt(value, dtype, shape_tail), "interpolation": str(pv.GetInterpolation()),
-            "authored_interpolation": pv.HasAuthoredInterpolation()}
+    return {"values": _vt(value, dtype, shape_tail, f"primvars:{name}", str(pv.GetTypeName())),
+            "interpolation": str(pv.GetInterpolation()), "authored_interpolation": pv.HasAuthoredInterpolation()}
 
 
 def _curve_ids(prim, time):
@@ -218,10 +296,18 @@ def _curve_ids(prim, time):
     for name in CURVE_ID_PRIMVARS:
         pv = api.GetPrimvar(name)
         if pv and pv.HasAuthoredValue() and pv.GetInterpolation() == UsdGeom.Tokens.uniform:
-            value = pv.ComputeFlattened(time)
             type_name = pv.GetTypeName().scalarType
-            if value is not None and type_name in (Sdf.ValueTypeNames.Int, Sdf.ValueTypeNames.Int64, Sdf.ValueTypeNames.UInt, Sdf.ValueTypeNames.UInt64):
-                return _vt(value, np.int64), f"primvars:{name}"
+            if type_name not in (Sdf.ValueTypeNames.Int, Sdf.ValueTypeNames.Int64, Sdf.ValueTypeNames.UInt, Sdf.ValueTypeNames.UInt64):
+                continue
+            try:
+                value = pv.ComputeFlattened(time)
+            except Exception as exc:  # noqa: BLE001
+                raise BadAttribute(f"primvars:{name}", f"unreadable: {_first_line(exc)}") from None
+            if value is not None:
+                ids = np.asarray(value)
+                if ids.dtype.kind == "u" and ids.size and int(ids.max()) > np.iinfo(np.int64).max:
+                    raise BadAttribute(f"primvars:{name}", f"holds {int(ids.max())}, beyond int64")
+                return _vt(value, np.int64, (), f"primvars:{name}", str(pv.GetTypeName())), f"primvars:{name}"
     return None, None
 
 
@@ -238,29 +324,36 @@ def read_curves(prim, time, label):
         return None, f"{label}: {path}.basis = {basis!r} is not bezier, bspline or catmullRom"
     if wrap not in _CURVE_WRAPS:
         return None, f"{label}: {path}.wrap = {wrap!r} is not nonperiodic, periodic or pinned"
-    points = _get(curves.GetPointsAttr(), time)
-    counts = _get(curves.GetCurveVertexCountsAttr(), time)
+    try:
+        return _read_curves(prim, curves, path, ctype, basis, wrap, time, label), None
+    except BadAttribute as exc:
+        return None, f"{label}: {path}.{exc.attribute} {exc}"
+
+
+def _read_curves(prim, curves, path, ctype, basis, wrap, time, label):
+    points = _read(curves.GetPointsAttr(), time, np.float32, (3,))
+    counts = _read(curves.GetCurveVertexCountsAttr(), time, np.int32)
     if points is None:
-        points = []
+        points = np.zeros((0, 3), np.float32)
     if counts is None:
-        counts = []
+        counts = np.zeros(0, np.int32)
     widths = None
     wattr = curves.GetWidthsAttr()
     if wattr.HasAuthoredValue():
-        wvalue = _get(wattr, time)
+        wvalue = _read(wattr, time, np.float32)
         if wvalue is not None and len(wvalue) > 0:
             interp = curves.GetWidthsInterpolation()
             authored = wattr.GetMetadata("interpolation") is not None
             if len(wvalue) == 1 and not authored:
                 interp = "constant"  # one value, no interpolation authored: constant
             if str(interp) not in _INTERPOLATIONS:
-                return None, f"{label}: {path}.widths interpolation = {str(interp)!r} is not one of {', '.join(_INTERPOLATIONS)}"
-            widths = {"values": _vt(wvalue, np.float32), "interpolation": str(interp)}
+                raise BadAttribute("widths", f"interpolation = {str(interp)!r} is not one of {', '.join(_INTERPOLATIONS)}")
+            widths = {"values": wvalue, "interpolation": str(interp)}
     color = _primvar(prim, "displayColor", time, np.float32, (3,))
     if color is not None and len(color["values"]) == 1 and not color["authored_interpolation"]:
         color["interpolation"] = "constant"
     if color is not None and color["interpolation"] not in _INTERPOLATIONS:
-        return None, f"{label}: {path}.primvars:displayColor interpolation = {color['interpolation']!r} is not one of {', '.join(_INTERPOLATIONS)}"
+        raise BadAttribute("primvars:displayColor", f"interpolation = {color['interpolation']!r} is not one of {', '.join(_INTERPOLATIONS)}")
     ids, id_attr = _curve_ids(prim, time)
     return {
         "name": path,
@@ -268,14 +361,14 @@ def read_curves(prim, time, label):
         # The basis means nothing to linear curves (whatever token it holds).
         "basis": str(basis) if (ctype == "cubic" and basis) else "bezier",
         "wrap": str(wrap),
-        "curve_vertex_counts": _vt(counts, np.int32),
-        "points": _vt(points, np.float32, (3,)),
+        "curve_vertex_counts": counts,
+        "points": points,
         "world_from_object": _world(prim, time),
         "widths": widths,
         "display_color": color,
         "curve_ids": ids,
         "curve_id_attribute": id_attr,
-    }, None
+    }
 
 
 def _material_diffuse(prim, time):
@@ -293,23 +386,34 @@ def _material_diffuse(prim, time):
         return None
     if inp.HasConnectedSource():
         return None  # a texture: not read; fall back to displayColor
-    value = inp.Get(time)
-    if value is None:
+    try:
+        value = np.asarray(inp.Get(time), dtype=np.float64)
+    except Exception:  # noqa: BLE001  diffuseColor of another type: not a colour
         return None
-    return {"values": np.array([value], dtype=np.float32).reshape(1, 3), "interpolation": "constant"}
+    if value.shape != (3,):
+        return None
+    return {"values": value.astype(np.float32).reshape(1, 3), "interpolation": "constant"}
 
 
 def read_mesh(prim, collide, time):
+    """One Mesh prim as a dict; raises :class:`BadAttribute` when it cannot be read."""
     mesh = UsdGeom.Mesh(prim)
     albedo = _material_diffuse(prim, time) or _primvar(prim, "displayColor", time, np.float32, (3,))
     if albedo is not None:
         albedo = {"values": albedo["values"], "interpolation": albedo["interpolation"]}
+        if albedo["interpolation"] not in _INTERPOLATIONS:
+            albedo = None  # the core's default albedo; an unknown token means nothing
+    empty = lambda tail=(): np.zeros((0,) + tail, np.float32 if tail else np.int32)  # noqa: E731
+    points = _read(mesh.GetPointsAttr(), time, np.float32, (3,))
+    counts = _read(mesh.GetFaceVertexCountsAttr(), time, np.int32)
+    indices = _read(mesh.GetFaceVertexIndicesAttr(), time, np.int32)
+    holes = _read(mesh.GetHoleIndicesAttr(), time, np.int32)
     return {
         "name": str(prim.GetPath()),
-        "points": _vt(_get(mesh.GetPointsAttr(), time) or [], np.float32, (3,)),
-        "face_vertex_counts": _vt(_get(mesh.GetFaceVertexCountsAttr(), time) or [], np.int32),
-        "face_vertex_indices": _vt(_get(mesh.GetFaceVertexIndicesAttr(), time) or [], np.int32),
-        "hole_indices": _vt(_get(mesh.GetHoleIndicesAttr(), time) or [], np.int32),
+        "points": empty((3,)) if points is None else points,
+        "face_vertex_counts": empty() if counts is None else counts,
+        "face_vertex_indices": empty() if indices is None else indices,
+        "hole_indices": empty() if holes is None else holes,
         "world_from_object": _world(prim, time),
         "albedo": albedo,
         "collide": bool(collide),
@@ -331,14 +435,28 @@ def _conform_window(frustum, aspect):
     frustum.SetWindow(Gf.Range2d(Gf.Vec2d(cx - w / 2, cy - h / 2), Gf.Vec2d(cx + w / 2, cy + h / 2)))
 
 
-def read_camera(prim, time, resolution):
-    cam = UsdGeom.Camera(prim).GetCamera(time)
-    frustum = cam.frustum
-    _conform_window(frustum, resolution[0] / resolution[1])
-    clip_from_world = frustum.ComputeViewMatrix() * frustum.ComputeProjectionMatrix()
+def read_camera(prim, time, resolution, label=""):
+    """The camera's projection. The camera sets the point density of the plan, so a
+    camera that cannot be used stops the run (InputError naming prim and attribute)."""
+    path = str(prim.GetPath())
+    try:
+        _world(prim, time)
+        cam = UsdGeom.Camera(prim).GetCamera(time)
+        frustum = cam.frustum
+        _conform_window(frustum, resolution[0] / resolution[1])
+        clip_from_world = np.array(frustum.ComputeViewMatrix() * frustum.ComputeProjectionMatrix(), dtype=np.float64).reshape(16)
+    except BadAttribute as exc:
+        raise InputError(f"{label}: camera {path}.{exc.attribute} {exc}; fix it or choose another with --camera") from None
+    except Exception as exc:  # noqa: BLE001  pxr refused an attribute of the camera
+        raise InputError(f"{label}: camera {path}: {_first_line(exc)}; fix it or choose another with --camera") from None
+    if not np.all(np.isfinite(clip_from_world)) or cam.focalLength <= 0 or not math.isfinite(cam.focalLength) \
+            or not (cam.horizontalAperture > 0 and cam.verticalAperture > 0):
+        raise InputError(f"{label}: camera {path}: no usable projection at {_time_value(time)} (focalLength "
+                         f"{cam.focalLength:g}, horizontalAperture {cam.horizontalAperture:g}, verticalAperture "
+                         f"{cam.verticalAperture:g}, or its transform is not finite); fix it or choose another with --camera")
     return {
-        "name": str(prim.GetPath()),
-        "clip_from_world": np.array(clip_from_world, dtype=np.float64).reshape(16),
+        "name": path,
+        "clip_from_world": clip_from_world,
         "resolution": [int(resolution[0]), int(resolution[1])],
     }
 
@@ -357,27 +475,64 @@ def _light_input(light, name, default, time):
     return default
 
 
+# Brighter than this (linear radiance, any channel) is a typo, not a light: its
+# bounce would overflow the f32 sums of the GI.
+MAX_LIGHT_RADIANCE = 1e12
+
+
+def _light_number(light, name, default, time, lo=-math.inf):
+    value = _light_input(light, name, default, time)
+    try:
+        x = float(value)
+    except (TypeError, ValueError, OverflowError):
+        raise BadAttribute(f"inputs:{name}", f"is {type(value).__name__} {value!r:.60}, expected a number") from None
+    if not (math.isfinite(x) and x >= lo):
+        raise BadAttribute(f"inputs:{name}", f"= {x!r} is not a finite number{'' if lo == -math.inf else f' >= {lo:g}'}")
+    return x
+
+
 def read_light(prim, time, warnings):
-    """One UsdLux light as a dict, or None (with a warning) when unsupported."""
+    """One UsdLux light as a dict, or None (with a warning) when unsupported or unusable."""
     path = str(prim.GetPath())
+    try:
+        return _read_light(prim, path, time, warnings)
+    except BadAttribute as exc:
+        warnings.append({"prim": path, "attribute": exc.attribute, "message": f"{path}.{exc.attribute} {exc}; light ignored"})
+        return None
+
+
+def _read_light(prim, path, time, warnings):
     light = UsdLux.LightAPI(prim)
-    color = Gf.Vec3f(_light_input(light, "color", Gf.Vec3f(1, 1, 1), time))
-    intensity = float(_light_input(light, "intensity", 1.0, time))
-    exposure = float(_light_input(light, "exposure", 0.0, time))
-    radiance = [float(c) * intensity * 2.0 ** exposure for c in color]
-    world = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(time), dtype=np.float64)
+    color = _light_input(light, "color", Gf.Vec3f(1, 1, 1), time)
+    try:
+        color = np.asarray(color, dtype=np.float64)
+    except (TypeError, ValueError):
+        color = None
+    if color is None or color.shape != (3,) or not np.all(np.isfinite(color)) or np.any(color < 0):
+        raise BadAttribute("inputs:color", "is not three finite numbers >= 0")
+    intensity = _light_number(light, "intensity", 1.0, time, lo=0.0)
+    exposure = _light_number(light, "exposure", 0.0, time)
+    scale = intensity * 2.0 ** min(exposure, 1000.0)  # 2^1024 overflows a double
+    radiance = [float(c) * scale for c in color]
+    if not all(math.isfinite(c) and c <= MAX_LIGHT_RADIANCE for c in radiance):
+        raise BadAttribute("inputs:intensity", f"color × intensity × 2^exposure = {max(radiance):.3g}, above {MAX_LIGHT_RADIANCE:g}")
+    world = _world(prim, time).reshape(4, 4)
+    if not np.all(np.isfinite(world)):
+        raise BadAttribute("xformOpOrder", "transform is not finite")
     if prim.IsA(UsdLux.DistantLight):
         # Lights emit along their local -Z.
         d = -world[2, :3]
         d = d / (np.linalg.norm(d) or 1.0)
         return {"name": path, "kind": "distant", "color": radiance, "direction": d.tolist(),
-                "angle": float(_light_input(light, "angle", 0.53, time))}
+                "angle": _light_number(light, "angle", 0.53, time, lo=0.0)}
     if prim.IsA(UsdLux.SphereLight):
         return {"name": path, "kind": "sphere", "color": radiance, "position": world[3, :3].tolist(),
-                "radius": float(_light_input(light, "radius", 0.5, time))}
+                "radius": _light_number(light, "radius", 0.5, time, lo=0.0)}
     if prim.IsA(UsdLux.DomeLight) or prim.GetTypeName() == "DomeLight_1":
         tex = _light_input(light, "texture:file", None, time)
         tex_path = None
+        if tex is not None and not isinstance(tex, Sdf.AssetPath):
+            raise BadAttribute("inputs:texture:file", f"is {type(tex).__name__}, expected an asset path")
         if tex is not None:
             tex_path = tex.resolvedPath or tex.path or None
             if tex_path and not os.path.isabs(tex_path):
@@ -396,13 +551,21 @@ def read_frame(stage, index: SceneIndex, time, default_resolution, warnings):
     for prim in index.hair:
         data, err = read_curves(prim, time, label)
         if data is None:
-            attribute = next((a for a in ("widths", "primvars:displayColor", "basis", "type", "wrap") if f".{a}" in err), None)
-            warnings.append({"prim": str(prim.GetPath()), "attribute": attribute, "message": err + "; prim skipped"})
+            path = str(prim.GetPath())
+            attribute = err.split(f"{path}.", 1)[1].split(" ", 1)[0] if f"{path}." in err else None
+            warnings.append({"prim": path, "attribute": attribute, "message": err + "; prim skipped"})
             continue
         hair.append(data)
-    meshes = [read_mesh(prim, collide, time) for prim, collide in index.meshes]
+    meshes = []
+    for prim, collide in index.meshes:
+        try:
+            meshes.append(read_mesh(prim, collide, time))
+        except BadAttribute as exc:
+            path = str(prim.GetPath())
+            warnings.append({"prim": path, "attribute": exc.attribute,
+                             "message": f"{label}: {path}.{exc.attribute} {exc}; mesh skipped (neither fades nor occludes)"})
     resolution = index.resolution or default_resolution
-    camera = read_camera(index.camera, time, resolution) if index.camera is not None else None
+    camera = read_camera(index.camera, time, resolution, label) if index.camera is not None else None
     lights = []
     for prim in index.lights:
         light = read_light(prim, time, warnings)
@@ -415,15 +578,28 @@ def _time_value(time):
     return None if time.IsDefault() else float(time.GetValue())
 
 
+# More frames than this in the stage's own range is a typo in its metadata, not
+# a shot (10,000 frames is 7 minutes at 24 fps): the run asks for --frames.
+MAX_STAGE_FRAMES = 10_000
+# More frames than this in --frames is refused before any list is built.
+MAX_FRAMES = 1_000_000
+
+
 def frame_times(stage, frames: str | None):
     """The time codes to compute: ``--frames`` or the stage's authored range."""
     if frames:
         return [Usd.TimeCode(t) for t in parse_frames(frames)]
     if stage.HasAuthoredTimeCodeRange():
         start, end = stage.GetStartTimeCode(), stage.GetEndTimeCode()
+        label = stage_label(stage)
+        if not (math.isfinite(start) and math.isfinite(end)):
+            raise InputError(f"{label}: layer metadata startTimeCode {start} / endTimeCode {end} is not finite")
         if end < start:
-            raise InputError(f"{stage_label(stage)}: endTimeCode {end} is before startTimeCode {start}")
+            raise InputError(f"{label}: endTimeCode {end} is before startTimeCode {start}")
         n = int(math.floor(end - start + 1e-9)) + 1
+        if n > MAX_STAGE_FRAMES:
+            raise InputError(f"{label}: layer metadata startTimeCode {start:g} .. endTimeCode {end:g} is {n} frames, more than "
+                             f"{MAX_STAGE_FRAMES}: give the frames to bake with --frames")
         return [Usd.TimeCode(start + i) for i in range(n)]
     return [Usd.TimeCode.Default()]
 
@@ -441,6 +617,8 @@ def parse_frames(text: str):
             if step <= 0 or b < a or not all(math.isfinite(x) for x in parts):
                 raise ValueError
             n = int(math.floor((b - a) / step + 1e-9)) + 1
+            if n > MAX_FRAMES:
+                raise InputError(f"--frames {text!r}: {n} frames, more than {MAX_FRAMES}")
             return [a + i * step for i in range(n)]
         values = [float(x) for x in text.split(",") if x.strip()]
         if not values or not all(math.isfinite(x) for x in values):
@@ -490,8 +668,14 @@ class OutputLayer:
             if stage.HasAuthoredMetadata(key):
                 self.stage.SetMetadata(key, stage.GetMetadata(key))
         # Always authored, so that the output says what it was computed in.
-        UsdGeom.SetStageUpAxis(self.stage, UsdGeom.GetStageUpAxis(stage))
-        UsdGeom.SetStageMetersPerUnit(self.stage, UsdGeom.GetStageMetersPerUnit(stage))
+        up, meters = UsdGeom.GetStageUpAxis(stage), UsdGeom.GetStageMetersPerUnit(stage)
+        label = stage_label(stage)
+        if up not in (UsdGeom.Tokens.y, UsdGeom.Tokens.z):
+            raise InputError(f"{label}: layer metadata upAxis = {str(up)!r} is not Y or Z")
+        if not (isinstance(meters, (int, float)) and math.isfinite(meters) and meters > 0):
+            raise InputError(f"{label}: layer metadata metersPerUnit = {meters!r} is not a positive number")
+        UsdGeom.SetStageUpAxis(self.stage, up)
+        UsdGeom.SetStageMetersPerUnit(self.stage, meters)
         UsdGeom.Scope.Define(self.stage, "/HairGI")
         # The composed stage takes its default prim from the root layer: keep the input's.
         default_prim = stage.GetDefaultPrim()

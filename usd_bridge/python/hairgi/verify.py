@@ -376,7 +376,12 @@ def build_parser():
 def _open(path):
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path}: no such file")
-    stage = Usd.Stage.Open(path)
+    try:
+        stage = Usd.Stage.Open(path)
+    except Exception as exc:  # noqa: BLE001  pxr raises Tf.ErrorException
+        from .usd_io import _first_line
+
+        raise ValueError(f"{path}: not a USD file that usd-core can open ({_first_line(exc)})") from None
     if stage is None:
         raise ValueError(f"{path}: not a USD file that usd-core can open")
     return stage
@@ -397,10 +402,18 @@ def main(argv=None) -> int:
     result["input"], result["output"] = args.input, args.output
     print(format_table(result))
     if args.json:
-        tmp = args.json + ".tmp"
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(result, f, indent=1, allow_nan=False, default=lambda x: None)
-        os.replace(tmp, args.json)
+        from .usd_io import commit_files, remove_quietly, temp_path_beside
+
+        tmp = temp_path_beside(args.json, ".json.tmp")
+        try:
+            with open(tmp, "w", encoding="utf-8") as f:
+                json.dump(result, f, indent=1, allow_nan=False, default=lambda x: None)
+            commit_files([(tmp, os.path.abspath(args.json))])
+        except (OSError, ValueError) as exc:
+            print(f"hairgi verify: error: --json {args.json}: {exc}", file=sys.stderr)
+            return 2
+        finally:
+            remove_quietly(tmp)
     return 0
 
 

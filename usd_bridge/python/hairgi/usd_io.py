@@ -252,7 +252,7 @@ def _vt(value, dtype, shape_tail=(), what="value", type_name=None):
         arr = np.asarray(value)
     except Exception:  # noqa: BLE001  a pxr value numpy cannot read
         arr = None
-    shown = type_name or type(value).__name__
+    shown = _value_type_name(value) or type_name or type(value).__name__
     expected = f"{'a ' + str(shape_tail[0]) + '-vector' if shape_tail else 'a number'} array"
     if arr is None or arr.dtype.kind not in _KINDS[dtype] or arr.ndim != 1 + len(shape_tail) or tuple(arr.shape[1:]) != tuple(shape_tail):
         if arr is not None and arr.size == 0 and arr.dtype.kind in _KINDS[dtype]:
@@ -264,6 +264,15 @@ def _vt(value, dtype, shape_tail=(), what="value", type_name=None):
         if lo < info.min or hi > info.max:
             raise BadAttribute(what, f"holds {lo if lo < info.min else hi}, out of the range of {dtype.name}")
     return np.ascontiguousarray(arr.astype(dtype))
+
+
+def _value_type_name(value):
+    """The USD type of a value as authored (``float2[]``), whatever the schema declares."""
+    try:
+        name = Sdf.GetValueTypeNameForValue(value)
+    except Exception:  # noqa: BLE001
+        return None
+    return str(name) if name else None
 
 
 def _read(attr, time, dtype, shape_tail=()):
@@ -515,7 +524,8 @@ def _read_light(prim, path, time, warnings):
     scale = intensity * 2.0 ** min(exposure, 1000.0)  # 2^1024 overflows a double
     radiance = [float(c) * scale for c in color]
     if not all(math.isfinite(c) and c <= MAX_LIGHT_RADIANCE for c in radiance):
-        raise BadAttribute("inputs:intensity", f"color × intensity × 2^exposure = {max(radiance):.3g}, above {MAX_LIGHT_RADIANCE:g}")
+        culprit = "inputs:intensity" if max(color) * intensity > MAX_LIGHT_RADIANCE else "inputs:exposure"
+        raise BadAttribute(culprit, f"gives color × intensity × 2^exposure = {max(radiance):.3g}, above {MAX_LIGHT_RADIANCE:g}")
     world = _world(prim, time).reshape(4, 4)
     if not np.all(np.isfinite(world)):
         raise BadAttribute("xformOpOrder", "transform is not finite")

@@ -6,7 +6,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 OUT    := out
 
-.PHONY: demo test build venv rust-test py-test bench clean
+.PHONY: demo test build venv rust-test py-test bench fuzz-bench clean
 
 $(VENV)/.installed: requirements.txt
 	$(PYTHON) -m venv $(VENV)
@@ -39,6 +39,11 @@ py-test: build
 
 bench: build
 	cargo bench -p hairgi
+
+# The mutation fuzzer's bench: 5,000 mutants (docs/fuzz.md); make test runs a fixed 240.
+fuzz-bench: build
+	mkdir -p $(OUT)
+	$(PY) tests/fuzz_usd.py run --count 5000 --jobs 2 --json $(OUT)/fuzz.json
 
 clean:
 	rm -rf $(VENV) $(OUT) target

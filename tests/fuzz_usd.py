@@ -107,11 +107,16 @@ def make_seeds(folder: Path):
     groom = folder / "groom.usda"
     subprocess.run([sys.executable, str(ROOT / "examples" / "make_groom.py"), str(groom), "--curves", "40",
                     "--cvs-per-curve", "6", "--frames", "2"], check=True, capture_output=True)
-    seeds = {"groom": Usd.Stage.Open(str(groom)).Flatten().ExportToString()}
+    def flat(path, name):
+        layer = Usd.Stage.Open(str(path)).Flatten()
+        layer.documentation = f"hairgi fuzz seed {name}"  # Flatten's names the folder: mutants must not depend on it
+        return layer.ExportToString()
+
+    seeds = {"groom": flat(groom, "groom")}
     for rel in CONFORMANCE_SEEDS:
         path = CONFORMANCE / rel
         if path.exists():
-            seeds[rel] = Usd.Stage.Open(str(path)).Flatten().ExportToString()
+            seeds[rel] = flat(path, rel)
     for name, text in seeds.items():
         (folder / (_slug(name) + ".usda")).write_text(text)
     # Baked layers of the groom: two chunks (stitch) and a whole output with GI (verify).

@@ -278,3 +278,42 @@ def test_stitch_refuses_a_damaged_chunk(capsys, chunks, tmp_path, what, edit, wo
     assert not out.exists()
     code, err = _run(capsys, "stitch", out, chunks / "c1.usda", chunks / "c2.usda")
     assert code == 0 and out.exists(), err
+
+
+
+def test_verify_leaves_out_a_mesh_usd_cannot_transform(capsys, tmp_path):
+    """The bake skips the mesh (warning on xformOpOrder); the ground truth raised on it."""
+    src = tmp_path / "scene.usda"
+    _scene_with_mesh_and_light(src, lambda stage: stage.GetPrimAtPath("/World/Ground").CreateAttribute(
+        "xformOpOrder", Sdf.ValueTypeNames.TokenArray, variability=Sdf.VariabilityUniform).Set(["xformOp:missing"]))
+    out = tmp_path / "out.usda"
+    code, err, rep = _bake(capsys, src, out, *GI)
+    assert code == 0, err
+    assert any(w["attribute"] == "xformOpOrder" for w in _warnings(rep, "/World/Ground"))
+    code, err = _run(capsys, "verify", src, out, "--samples", "3", "--rays", "8")
+    assert code == 0, err
+
+
+def test_a_material_usd_cannot_resolve_falls_back_to_display_color(capsys, tmp_path, monkeypatch):
+    """A byte-damaged .usdc whose outputs:surface connection 'is not a path list-op':
+    ComputeSurfaceSource raised (Tf.ErrorException, a RuntimeError) out of the reader."""
+    def bright_material(stage):
+        material = UsdShade.Material.Define(stage, "/World/Looks/M")
+        shader = UsdShade.Shader.Define(stage, "/World/Looks/M/Surface")
+        shader.CreateIdAttr("UsdPreviewSurface")
+        shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(0.5, 0.5, 0.5))
+        material.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
+        UsdShade.MaterialBindingAPI.Apply(stage.GetPrimAtPath("/World/Ground")).Bind(material)
+
+    src = tmp_path / "scene.usda"
+    _scene_with_mesh_and_light(src, bright_material)
+
+    def damaged(self, *args, **kwargs):
+        raise RuntimeError(f"{src}</World/Looks/M.outputs:surface> field 'connectionPaths' is not a path list-op")
+
+    monkeypatch.setattr(UsdShade.Material, "ComputeSurfaceSource", damaged)
+    code, err, rep = _bake(capsys, src, tmp_path / "out.usda", *GI)
+    assert code == 0, err
+    # The mesh was read (with the default albedo), not skipped: it has its ao.
+    layer = Sdf.Layer.OpenAsAnonymous(str(tmp_path / "out.usda"))
+    assert layer.GetAttributeAtPath("/World/Ground.primvars:ao") is not None

@@ -593,6 +593,11 @@ def cosine_directions(normals, u1, u2, reference=None):
 # ---------------------------------------------------------------- scene
 
 
+# What reading a damaged prim raises: numpy on values of the wrong type or shape,
+# pxr (Tf.ErrorException is a RuntimeError) on transforms it refuses.
+_UNREADABLE = (ValueError, TypeError, IndexError, OverflowError, RuntimeError)
+
+
 class GroundTruthScene:
     """Every visible hair curve (as tubes) and mesh of a stage at one time, in Embree.
 
@@ -610,15 +615,26 @@ class GroundTruthScene:
         self.hair = {}  # path -> (HairCurvesWorld, Tube, geom id)
         self.meshes = {}  # path -> (points, tris, normals, geom id)
         parts = []
+        # Prims the bake skips (attributes of the wrong type, transforms usd-core
+        # refuses) are left out here too, and listed.
+        self.skipped = []
         for prim in curve_prims:
-            h = read_hair(prim, time)
+            try:
+                h = read_hair(prim, time)
+            except _UNREADABLE as exc:
+                self.skipped.append((str(prim.GetPath()), type(exc).__name__))
+                continue
             if h is None:
                 continue
             tube = build_tubes(h, sides, rings_per_segment)
             if len(tube.triangles):
                 parts.append(("hair", h.path, h, tube))
         for prim in mesh_prims:
-            pw, tris, nrm = read_mesh_world(prim, time)
+            try:
+                pw, tris, nrm = read_mesh_world(prim, time)
+            except _UNREADABLE as exc:
+                self.skipped.append((str(prim.GetPath()), type(exc).__name__))
+                continue
             self.meshes[str(prim.GetPath())] = (pw, tris, nrm, -1)
             if len(tris):
                 parts.append(("mesh", str(prim.GetPath()), pw, tris))

@@ -387,14 +387,15 @@ def _material_diffuse(prim, time):
         return None
     if not material:
         return None
-    shader = material.ComputeSurfaceSource()[0]
-    if not shader:
+    try:
+        shader = material.ComputeSurfaceSource()[0]
+        if not shader:
+            return None
+        inp = shader.GetInput("diffuseColor")
+        if not inp or inp.HasConnectedSource():
+            return None  # a texture: not read; fall back to displayColor
+    except Exception:  # noqa: BLE001  pxr: a connection that is not a path list-op, say
         return None
-    inp = shader.GetInput("diffuseColor")
-    if not inp:
-        return None
-    if inp.HasConnectedSource():
-        return None  # a texture: not read; fall back to displayColor
     try:
         value = np.asarray(inp.Get(time), dtype=np.float64)
     except Exception:  # noqa: BLE001  diffuseColor of another type: not a colour

@@ -701,7 +701,10 @@ def check_output(path):
             return [f"{path}: not strict JSON ({exc})"]
         return []
     problems = []
-    layer = Sdf.Layer.OpenAsAnonymous(path)
+    try:
+        layer = Sdf.Layer.OpenAsAnonymous(path)
+    except Exception as exc:  # noqa: BLE001  pxr: the output does not parse
+        return [f"{path}: does not open ({str(exc).strip().splitlines()[-1][:200]})"]
     if layer is None:
         return [f"{path}: does not open"]
     if Usd.Stage.Open(layer) is None:
@@ -730,8 +733,9 @@ def check_output(path):
     for p in paths:
         if p.IsPrimPath() and layer.GetPrimAtPath(p).typeName == "Points":
             pts, ids = p.AppendProperty("points"), p.AppendProperty("ids")
+            pts_spec = layer.GetAttributeAtPath(pts)
             for t in layer.ListTimeSamplesForPath(pts) or [None]:
-                n = len(layer.QueryTimeSample(pts, t) if t is not None else (layer.GetAttributeAtPath(pts).default or []))
+                n = len(layer.QueryTimeSample(pts, t) if t is not None else ((pts_spec.default if pts_spec else None) or []))
                 id_spec = layer.GetAttributeAtPath(ids)
                 got = None if id_spec is None else (layer.QueryTimeSample(ids, t) if t is not None else id_spec.default)
                 if got is None or len(got) != n:

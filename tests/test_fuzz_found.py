@@ -67,6 +67,22 @@ def test_attribute_of_the_wrong_type_skips_the_prim(capsys, tmp_path, name, type
     assert stage.GetPrimAtPath("/HairGI/World/Good").IsValid() and not stage.GetPrimAtPath("/HairGI/World/Bad").IsValid()
 
 
+def test_hair_scaled_beyond_f32_areas_is_skipped(capsys, tmp_path):
+    """A transform scaling the hair by 1e20: its areas overflowed f32 and the output
+    held inf (primvars:hairgi:area). The prim is skipped, naming the transform."""
+    def huge(prim):
+        UsdGeom.Xformable(prim).AddTransformOp().Set(Gf.Matrix4d(1e20, 0, 0, 0, 0, 1e20, 0, 0, 0, 0, 1e20, 0, 1e8, 0, 0, 1))
+
+    src = tmp_path / "scene.usda"
+    _two_curve_prims(src, huge)
+    out = tmp_path / "out.usda"
+    code, err, rep = _bake(capsys, src, out, *GI)
+    assert code == 0, err
+    w = _warnings(rep, "/World/Bad")
+    assert w and w[0]["attribute"] == "xformOpOrder" and "beyond 1e+15 scene units" in w[0]["message"], w
+    _all_finite(out)
+
+
 def test_transform_usd_refuses_skips_the_prim(capsys, tmp_path):
     """xformOpOrder naming an op that is not there: usd-core raises in ComputeLocalToWorldTransform."""
     src = tmp_path / "scene.usda"
@@ -157,6 +173,8 @@ def test_albedo_beyond_one_gives_finite_bleeding(capsys, tmp_path):
 RUN_LEVEL = [
     ("upAxis", lambda layer: layer.pseudoRoot.SetInfo("upAxis", "W"), "upAxis = 'W' is not Y or Z"),
     ("metersPerUnit", lambda layer: layer.pseudoRoot.SetInfo("metersPerUnit", 0.0), "metersPerUnit = 0.0"),
+    # Copied into the output, which usd-core then could not open again.
+    ("framesPerSecond", lambda layer: setattr(layer, "framesPerSecond", -24.0), "framesPerSecond = -24.0 is not a positive number"),
     # A million frames from the stage's own range: the run used to go on for hours.
     ("startTimeCode", lambda layer: setattr(layer, "startTimeCode", -1e6) or setattr(layer, "endTimeCode", 2.0),
      "1000003 frames, more than 10000"),
@@ -250,6 +268,8 @@ def _edited_chunk(chunks, tmp_path, edit):
 
 
 STITCH = [
+    ("a Points prim without points", lambda layer: setattr(layer.GetPrimAtPath("/HairGI/World"), "typeName", "Points"),
+     "/HairGI/World is a Points prim without time-sampled points"),
     ("points as int", lambda layer: _retype_spec(layer, "/HairGI/World/Good.points", Sdf.ValueTypeNames.Int, {2.0: 3}),
      "points is int"),
     ("NaN width", lambda layer: layer.SetTimeSample("/HairGI/World/Good.widths", 2.0,
@@ -317,3 +337,32 @@ def test_a_material_usd_cannot_resolve_falls_back_to_display_color(capsys, tmp_p
     # The mesh was read (with the default albedo), not skipped: it has its ao.
     layer = Sdf.Layer.OpenAsAnonymous(str(tmp_path / "out.usda"))
     assert layer.GetAttributeAtPath("/World/Ground.primvars:ao") is not None
+
+
+@pytest.fixture(scope="module")
+def fuzz_material(tmp_path_factory):
+    import fuzz_usd
+
+    return fuzz_usd.make_seeds(tmp_path_factory.mktemp("fuzz_seeds"))
+
+
+# Mutants of seed 0 that broke the contract in the 5,000-mutant bench (docs/fuzz.md)
+# and that no smaller scene reproduces (damaged .usdc bytes), rebuilt exactly (the
+# fuzzer is deterministic) and run as the bench ran them. A stitch mutant starts
+# from chunks the current hairgi bakes: if the output format changes, it becomes
+# another mutant (and still has to pass).
+BENCH_MUTANTS = {
+    2596: "stitch: a chunk value usd-core cannot unpack raised Tf.ErrorException in the chunk checks",
+    4863: "bake: a prim type name that is not UTF-8 raised UnicodeDecodeError in index_stage",
+}
+
+
+@pytest.mark.parametrize("i", sorted(BENCH_MUTANTS), ids=[f"mutant{i}" for i in sorted(BENCH_MUTANTS)])
+def test_bench_mutant(fuzz_material, tmp_path, i):
+    import fuzz_usd
+
+    desc = fuzz_usd.make_mutant(0, i, fuzz_material, tmp_path / f"m{i}")
+    before = fuzz_usd._digest(desc["inputs"])
+    code, escaped, stderr = fuzz_usd.run_in_process(desc)
+    outcome, detail = fuzz_usd.classify(desc, code, escaped, stderr, 0.0, before)
+    assert outcome == "exit 2", f"{BENCH_MUTANTS[i]}: {outcome}\n{detail}"

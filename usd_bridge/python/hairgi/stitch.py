@@ -192,7 +192,10 @@ def _check_ids(ordered):
         for prim in _points_specs(c.layer):
             ids_path, u_path = prim.AppendProperty("ids"), prim.AppendProperty("primvars:hairgi:u")
             p_path = prim.AppendProperty("points")
-            for t in c.layer.ListTimeSamplesForPath(p_path):
+            times = c.layer.ListTimeSamplesForPath(p_path)
+            if not times:
+                raise InputError(f"{c.path}: {prim} is a Points prim without time-sampled points: not what hairgi bake writes")
+            for t in times:
                 ids = c.layer.QueryTimeSample(ids_path, t) if c.layer.GetAttributeAtPath(ids_path) else None
                 if ids is None:
                     raise InputError(f"{c.path}: {prim}.ids has no value at frame {t:g}: baked by an older hairgi "
@@ -260,8 +263,11 @@ def _check_values(chunks):
             first = types.setdefault(str(path), (type_name, c.path))
             if first[0] != type_name:
                 raise InputError(f"{c.path}: {path} is {type_name}, in {first[1]} it is {first[0]}: not chunks of one bake")
-            values = [("default", spec.default)] if spec.default is not None else []
-            values += [(f"frame {t:g}", c.layer.QueryTimeSample(path, t)) for t in c.layer.ListTimeSamplesForPath(path)]
+            try:
+                values = [("default", spec.default)] if spec.default is not None else []
+                values += [(f"frame {t:g}", c.layer.QueryTimeSample(path, t)) for t in c.layer.ListTimeSamplesForPath(path)]
+            except Exception as exc:  # noqa: BLE001  pxr: a value a damaged .usdc cannot unpack
+                raise InputError(f"{c.path}: {path} cannot be read ({usd_io._first_line(exc)}): a damaged chunk") from None
             for when, value in values:
                 try:
                     arr = np.asarray(value, dtype=np.float64)

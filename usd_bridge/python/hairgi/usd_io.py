@@ -19,7 +19,7 @@ import threading
 from dataclasses import dataclass, field
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, Vt
+from pxr import Gf, Sdf, Tf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, Vt
 
 from . import schema
 from .errors import InputError, Interrupted
@@ -93,6 +93,24 @@ def _under(path, roots) -> bool:
     return any(path.HasPrefix(r) for r in roots)
 
 
+def _damaged(fn):
+    """Reading a damaged ``.usdc`` fails lazily, wherever usd-core first unpacks a
+    bad value (``Tf.ErrorException`` from a prim's type name, say): a run-level
+    error naming the file (the message names the prim or value usd-core reports)."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(stage, *args, **kwargs):
+        try:
+            return fn(stage, *args, **kwargs)
+        except Tf.ErrorException as exc:
+            raise InputError(f"{stage_label(stage)}: usd-core could not read it (a damaged file?): {_first_line(exc)}") from None
+        except UnicodeDecodeError as exc:  # a name or token whose bytes are not UTF-8
+            raise InputError(f"{stage_label(stage)}: holds a name or token that is not UTF-8 (a damaged file?): {exc}") from None
+    return wrapper
+
+
+@_damaged
 def index_stage(stage, selection: Selection, time) -> SceneIndex:
     """Finds the hair, meshes, camera and lights, leaving out what a renderer would."""
     label = stage_label(stage)
@@ -275,6 +293,32 @@ def _value_type_name(value):
     return str(name) if name else None
 
 
+# The core computes in f32 and squares lengths (areas, squared distances): a
+# world-space coordinate or width beyond this (scene units) would overflow them.
+MAX_WORLD_LENGTH = 1e15
+
+
+def _world_checked(prim, time, points, widths=None):
+    """:func:`_world`, and :class:`BadAttribute` when the prim's finite points or
+    widths reach beyond :data:`MAX_WORLD_LENGTH` in world space."""
+    m = _world(prim, time)
+    if len(points):
+        mat = m.reshape(4, 4)
+        with np.errstate(all="ignore"):
+            p = points.astype(np.float64) @ mat[:3, :3] + mat[3, :3]
+            big = np.abs(p[np.all(np.isfinite(points), axis=1)])
+        if big.size and not (np.nanmax(big) <= MAX_WORLD_LENGTH):
+            raise BadAttribute("xformOpOrder", f"puts points {float(np.nanmax(big)):.3g} from the origin in world space, beyond "
+                               f"{MAX_WORLD_LENGTH:g} scene units (the core's f32 areas would overflow)")
+    if widths is not None and len(widths):
+        with np.errstate(all="ignore"):
+            scale = abs(float(np.linalg.det(m.reshape(4, 4)[:3, :3]))) ** (1.0 / 3.0)
+            w = np.abs(widths[np.isfinite(widths)]).astype(np.float64) * scale
+        if w.size and not (w.max() <= MAX_WORLD_LENGTH):
+            raise BadAttribute("widths", f"reach {w.max():.3g} in world space, beyond {MAX_WORLD_LENGTH:g} scene units")
+    return m
+
+
 def _read(attr, time, dtype, shape_tail=()):
     """``attr`` at ``time`` (:func:`_get`) as :func:`_vt`; ``None`` when it has no value."""
     try:
@@ -372,7 +416,7 @@ def _read_curves(prim, curves, path, ctype, basis, wrap, time, label):
         "wrap": str(wrap),
         "curve_vertex_counts": counts,
         "points": points,
-        "world_from_object": _world(prim, time),
+        "world_from_object": _world_checked(prim, time, points, None if widths is None else widths["values"]),
         "widths": widths,
         "display_color": color,
         "curve_ids": ids,
@@ -424,7 +468,7 @@ def read_mesh(prim, collide, time):
         "face_vertex_counts": empty() if counts is None else counts,
         "face_vertex_indices": empty() if indices is None else indices,
         "hole_indices": empty() if holes is None else holes,
-        "world_from_object": _world(prim, time),
+        "world_from_object": _world_checked(prim, time, empty((3,)) if points is None else points),
         "albedo": albedo,
         "collide": bool(collide),
     }
@@ -555,6 +599,7 @@ def _read_light(prim, path, time, warnings):
     return None
 
 
+@_damaged
 def read_frame(stage, index: SceneIndex, time, default_resolution, warnings):
     """The scene at one time code, as the dict ``_core`` reads."""
     label = stage_label(stage)
@@ -675,6 +720,11 @@ class OutputLayer:
         # The input is sublayered only when the layer is finished (`finish`):
         # authoring then does not compose, or re-compose, the whole scene.
         self.input_path = input_path
+        for key in ("framesPerSecond", "timeCodesPerSecond"):
+            value = stage.GetMetadata(key) if stage.HasAuthoredMetadata(key) else 1.0
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                # usd-core writes it but cannot read it back: the output would not open.
+                raise InputError(f"{stage_label(stage)}: layer metadata {key} = {value!r} is not a positive number")
         for key in ("framesPerSecond", "timeCodesPerSecond", "startTimeCode", "endTimeCode"):
             if stage.HasAuthoredMetadata(key):
                 self.stage.SetMetadata(key, stage.GetMetadata(key))

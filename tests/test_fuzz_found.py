@@ -354,7 +354,10 @@ def fuzz_material(tmp_path_factory):
 BENCH_MUTANTS = {
     2596: "stitch: a chunk value usd-core cannot unpack raised Tf.ErrorException in the chunk checks",
     4863: "bake: a prim type name that is not UTF-8 raised UnicodeDecodeError in index_stage",
+    3636: "verify: a baked layer with a primvar removed and a prim retyped raised RuntimeError from pxr",
+    4910: "bake: a torso vertex at 3e38 made the GI run past the 60 s timeout (the mesh is now skipped, > 1e15)",
 }
+EXPECTED = {4910: "exit 0"}
 
 
 @pytest.mark.parametrize("i", sorted(BENCH_MUTANTS), ids=[f"mutant{i}" for i in sorted(BENCH_MUTANTS)])
@@ -365,4 +368,4 @@ def test_bench_mutant(fuzz_material, tmp_path, i):
     before = fuzz_usd._digest(desc["inputs"])
     code, escaped, stderr = fuzz_usd.run_in_process(desc)
     outcome, detail = fuzz_usd.classify(desc, code, escaped, stderr, 0.0, before)
-    assert outcome == "exit 2", f"{BENCH_MUTANTS[i]}: {outcome}\n{detail}"
+    assert outcome == EXPECTED.get(i, "exit 2"), f"{BENCH_MUTANTS[i]}: {outcome}\n{detail}"

@@ -399,6 +399,11 @@ def main(argv=None) -> int:
     except (OSError, ValueError, ImportError) as exc:
         print(f"hairgi verify: error: {exc}", file=sys.stderr)
         return 2
+    except (RuntimeError, TypeError, IndexError, KeyError) as exc:  # pxr on a damaged output (a primvar of the wrong type, ...)
+        from .usd_io import error_text
+
+        print(f"hairgi verify: error: {args.output}: not a layer hairgi bake wrote, or damaged: {error_text(exc)}", file=sys.stderr)
+        return 2
     result["input"], result["output"] = args.input, args.output
     print(format_table(result))
     if args.json:

@@ -298,15 +298,28 @@ def _value_type_name(value):
 MAX_WORLD_LENGTH = 1e15
 
 
-def _world_checked(prim, time, points, widths=None):
+def _world_checked(prim, time, points, widths=None, counts=None):
     """:func:`_world`, and :class:`BadAttribute` when the prim's finite points or
-    widths reach beyond :data:`MAX_WORLD_LENGTH` in world space."""
+    widths reach beyond :data:`MAX_WORLD_LENGTH` in world space.
+
+    With ``counts`` (curves), only the CVs of curves whose CVs are all finite
+    count, as for the local origin: validation drops the others whatever they hold."""
     m = _world(prim, time)
-    if len(points):
+    usable = np.all(np.isfinite(points), axis=1) if len(points) else np.zeros(0, bool)
+    if counts is not None and len(points):
+        n = np.maximum(counts.astype(np.int64), 0)
+        if int(n.sum()) != len(points):
+            usable = np.zeros(len(points), bool)  # the core skips the prim (counts do not add up)
+        else:
+            starts = np.minimum(np.concatenate([[0], np.cumsum(n)[:-1]]), len(points) - 1)  # empty curves: overridden below
+            curve_ok = np.logical_and.reduceat(usable, starts) if len(n) else np.zeros(0, bool)
+            curve_ok = np.where(n > 0, curve_ok, False)
+            usable = np.repeat(curve_ok, n)
+    if usable.any():
         mat = m.reshape(4, 4)
         with np.errstate(all="ignore"):
-            p = points.astype(np.float64) @ mat[:3, :3] + mat[3, :3]
-            big = np.abs(p[np.all(np.isfinite(points), axis=1)])
+            p = points[usable].astype(np.float64) @ mat[:3, :3] + mat[3, :3]
+            big = np.abs(p)
         if big.size and not (np.nanmax(big) <= MAX_WORLD_LENGTH):
             raise BadAttribute("xformOpOrder", f"puts points {float(np.nanmax(big)):.3g} from the origin in world space, beyond "
                                f"{MAX_WORLD_LENGTH:g} scene units (the core's f32 areas would overflow)")
@@ -416,7 +429,7 @@ def _read_curves(prim, curves, path, ctype, basis, wrap, time, label):
         "wrap": str(wrap),
         "curve_vertex_counts": counts,
         "points": points,
-        "world_from_object": _world_checked(prim, time, points, None if widths is None else widths["values"]),
+        "world_from_object": _world_checked(prim, time, points, None if widths is None else widths["values"], counts),
         "widths": widths,
         "display_color": color,
         "curve_ids": ids,

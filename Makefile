@@ -8,7 +8,7 @@ BLENDER_VENV := .venv-blender
 PY     := $(VENV)/bin/python
 OUT    := out
 
-.PHONY: demo test build venv blender rust-test py-test bench clean
+.PHONY: demo test build venv blender rust-test py-test bench fuzz-bench clean
 
 $(VENV)/.installed: requirements.txt
 	$(PYTHON) -m venv $(VENV)
@@ -49,6 +49,11 @@ py-test: build blender
 
 bench: build
 	cargo bench -p hairgi
+
+# The mutation fuzzer's bench: 5,000 mutants (docs/fuzz.md); make test runs a fixed 240.
+fuzz-bench: build
+	mkdir -p $(OUT)
+	$(PY) tests/fuzz_usd.py run --count 5000 --jobs 2 --json $(OUT)/fuzz.json
 
 clean:
 	rm -rf $(VENV) $(BLENDER_VENV) $(OUT) target

@@ -17,8 +17,9 @@ chunk file alive. Stitching makes one ordinary layer and is exact.
 Before anything is written the chunks are checked to belong together: each must
 be a hairgi bake (customData ``hairgi:version``/``hairgi:params``/
 ``hairgi:referenceFrame`` on its points prims), all must agree on those, on the
-layer metadata and on the input they sublayer, and no frame may be in two
-chunks. Any mismatch raises :class:`~hairgi.errors.InputError` naming the files.
+layer metadata and on the input they sublayer, no frame may be in two
+chunks, and each sample id (``ids`` of the points prims) must name the same
+curve parameter ``u`` in every chunk and frame. Any mismatch raises :class:`~hairgi.errors.InputError` naming the files.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import os
 import time as _time
 from dataclasses import dataclass
 
+import numpy as np
 from pxr import Sdf, UsdUtils
 
 from . import usd_io
@@ -78,7 +80,7 @@ def _open_chunk(path):
         # Opened as anonymous: never a stale copy from the layer registry.
         layer = Sdf.Layer.OpenAsAnonymous(path)
     except Exception as exc:  # pxr raises Tf.ErrorException
-        raise InputError(f"{path}: not a USD layer that usd-core can open ({str(exc).strip().splitlines()[-1]})") from None
+        raise InputError(f"{path}: not a USD layer that usd-core can open ({usd_io._first_line(exc)})") from None
     if layer is None:
         raise InputError(f"{path}: not a USD layer that usd-core can open")
     return layer
@@ -164,6 +166,117 @@ def _check_together(chunks):
             if both:
                 raise InputError(f"{a.path} and {b.path} overlap: both hold frame(s) {_frame_list(both)}")
     return ordered
+
+
+def _points_specs(layer):
+    out = []
+
+    def visit(spec):
+        if spec.typeName == "Points":
+            out.append(spec.path)
+        for child in spec.nameChildren:
+            visit(child)
+
+    root = layer.GetPrimAtPath("/HairGI")
+    if root is not None:
+        visit(root)
+    return out
+
+
+def _check_ids(ordered):
+    """Every sample id names the same ``u`` in every chunk and frame (``ids`` and
+    ``primvars:hairgi:u`` of each points prim): chunks planned alike agree, chunks
+    baked from a changed input or an older hairgi do not."""
+    seen = {}  # prim path -> (sorted ids, their u as float32 bits, where first seen)
+    for c in ordered:
+        for prim in _points_specs(c.layer):
+            ids_path, u_path = prim.AppendProperty("ids"), prim.AppendProperty("primvars:hairgi:u")
+            p_path = prim.AppendProperty("points")
+            times = c.layer.ListTimeSamplesForPath(p_path)
+            if not times:
+                raise InputError(f"{c.path}: {prim} is a Points prim without time-sampled points: not what hairgi bake writes")
+            for t in times:
+                ids = c.layer.QueryTimeSample(ids_path, t) if c.layer.GetAttributeAtPath(ids_path) else None
+                if ids is None:
+                    raise InputError(f"{c.path}: {prim}.ids has no value at frame {t:g}: baked by an older hairgi "
+                                     "(without sample ids); rebake the chunk")
+                n_points = _array(c, p_path, t, np.float32, 2)
+                ids = _array(c, ids_path, t, np.int64, 1)
+                u = _array(c, u_path, t, np.float32, 1)
+                n_points = len(n_points)
+                if len(ids) != n_points or len(u) != n_points:
+                    raise InputError(f"{c.path}: {prim} at frame {t:g}: {len(ids)} ids and {len(u)} u for {n_points} points")
+                order = np.argsort(ids, kind="stable")
+                ids, bits = ids[order], u[order].view(np.uint32)
+                if len(ids) > 1 and np.any(ids[1:] == ids[:-1]):
+                    dup = int(ids[1:][ids[1:] == ids[:-1]][0])
+                    raise InputError(f"{c.path}: {prim}.ids at frame {t:g}: id {dup} is given to two points")
+                if str(prim) not in seen:
+                    seen[str(prim)] = (ids, bits, f"{c.path} frame {t:g}")
+                    continue
+                ref_ids, ref_bits, where = seen[str(prim)]
+                k = np.searchsorted(ref_ids, ids)
+                known = k < len(ref_ids)
+                known[known] = ref_ids[k[known]] == ids[known]
+                differ = np.flatnonzero(known & (ref_bits[np.minimum(k, len(ref_ids) - 1)] != bits))
+                if len(differ):
+                    i = differ[0]
+                    u_ref = ref_bits[k[i]:k[i] + 1].view(np.float32)[0]
+                    raise InputError(f"{c.path}: {prim}.ids at frame {t:g}: id {int(ids[i])} is the sample at u = "
+                                     f"{float(bits[i:i + 1].view(np.float32)[0]):.9g}, in {where} at u = {float(u_ref):.9g}: "
+                                     f"the chunks were planned differently (was the input changed between the bakes?)")
+                if not known.all():
+                    merged = np.concatenate([ref_ids, ids[~known]])
+                    merged_bits = np.concatenate([ref_bits, bits[~known]])
+                    o = np.argsort(merged, kind="stable")
+                    seen[str(prim)] = (merged[o], merged_bits[o], where)
+
+
+def _array(chunk, path, t, dtype, ndim):
+    """The time sample of ``path`` at ``t`` as a numpy array of ``ndim`` dimensions, or InputError."""
+    value = chunk.layer.QueryTimeSample(path, t)
+    try:
+        arr = np.asarray(value)
+        ok = arr.ndim == ndim and arr.dtype.kind in ("iu" if np.dtype(dtype).kind == "i" else "fiu")
+    except Exception:  # noqa: BLE001
+        ok = False
+    if not ok:
+        raise InputError(f"{chunk.path}: {path} at frame {t:g} is {type(value).__name__}, not what hairgi bake writes")
+    return arr.astype(dtype)
+
+
+def _check_values(chunks):
+    """Every float in every chunk is finite, ``primvars:ao`` is in [0, 1], and an
+    attribute has the same type in every chunk that has it: what a hairgi bake
+    writes. A chunk edited or damaged since is refused, naming the attribute."""
+    types = {}
+    for c in chunks:
+        paths = []
+        c.layer.Traverse(Sdf.Path.absoluteRootPath, paths.append)
+        for path in paths:
+            if not path.IsPropertyPath():
+                continue
+            spec = c.layer.GetAttributeAtPath(path)
+            if spec is None:
+                continue
+            type_name = str(spec.typeName)
+            first = types.setdefault(str(path), (type_name, c.path))
+            if first[0] != type_name:
+                raise InputError(f"{c.path}: {path} is {type_name}, in {first[1]} it is {first[0]}: not chunks of one bake")
+            try:
+                values = [("default", spec.default)] if spec.default is not None else []
+                values += [(f"frame {t:g}", c.layer.QueryTimeSample(path, t)) for t in c.layer.ListTimeSamplesForPath(path)]
+            except Exception as exc:  # noqa: BLE001  pxr: a value a damaged .usdc cannot unpack
+                raise InputError(f"{c.path}: {path} cannot be read ({usd_io._first_line(exc)}): a damaged chunk") from None
+            for when, value in values:
+                try:
+                    arr = np.asarray(value, dtype=np.float64)
+                except (TypeError, ValueError):
+                    continue  # tokens, strings, asset paths
+                if not np.all(np.isfinite(arr)):
+                    raise InputError(f"{c.path}: {path} at {when} holds a value that is not finite: a damaged chunk")
+                if path.name == "primvars:ao" and arr.size and not (arr.min() >= 0.0 and arr.max() <= 1.0):
+                    raise InputError(f"{c.path}: {path} at {when} holds ao outside [0, 1]: a damaged chunk")
 
 
 def _check_out(out, chunks):
@@ -256,6 +369,8 @@ def stitch(out: str, chunks, *, frames: str | None = None, chunk_reports=(), rep
         raise InputError("stitch: no chunk layers given")
     ext = _check_out(out, chunks)
     ordered = _check_together([_chunk(c) for c in chunks])
+    _check_values(ordered)
+    _check_ids(ordered)
     all_times = sorted(t for c in ordered for t in c.times)
     if frames is not None:
         wanted = [float(t) for t in usd_io.parse_frames(frames)]
@@ -273,7 +388,10 @@ def stitch(out: str, chunks, *, frames: str | None = None, chunk_reports=(), rep
     layer = Sdf.Layer.CreateAnonymous(ext)
     layer.TransferContent(ordered[0].layer)
     for c in ordered[1:]:
-        UsdUtils.StitchLayers(layer, c.layer)
+        try:
+            UsdUtils.StitchLayers(layer, c.layer)
+        except Exception as exc:  # noqa: BLE001  pxr raises Tf.ErrorException
+            raise InputError(f"{c.path}: cannot be merged with {ordered[0].path}: {usd_io._first_line(exc)}") from None
     # The input, relative to the output's folder (as a single-process bake writes it).
     out_dir = os.path.dirname(os.path.abspath(out))
     layer.subLayerPaths.clear()

@@ -7,7 +7,8 @@
  *
  * A ray may carry its receiver's own strand (geometry, curve, distance): hits
  * on that curve nearer than the distance are passed through, as
- * hairgi.groundtruth passes through the own strand near the receiver.
+ * hairgi.groundtruth passes through the own strand near the receiver; and so
+ * is a hit where the ray leaves a curve.
  */
 #include <embree3/rtcore.h>
 #include <math.h>
@@ -106,16 +107,23 @@ double hg_commit(HgScene *s) {
     return now() - t0;
 }
 
-static void own_strand_filter(const struct RTCFilterFunctionNArguments *args) {
+/* Passes through a hit on a curve that the ray is leaving (it started inside
+ * a strand: its own, or one that interpenetrates it) and a hit on the
+ * receiver's own strand nearer than its distance, as hairgi.groundtruth does
+ * with its tubes. */
+static void strand_filter(const struct RTCFilterFunctionNArguments *args) {
     const HgContext *c = (const HgContext *)args->context;
-    if (c->own_geom < 0) return;
-    for (unsigned i = 0; i < args->N; i++) {
+    const unsigned N = args->N;
+    for (unsigned i = 0; i < N; i++) {
         if (args->valid[i] != -1) continue;
         /* The SoA layouts of rtcore_ray.h (its accessors are C++ only). */
-        unsigned prim = ((const unsigned *)args->hit)[5 * args->N + i];
-        unsigned geom = ((const unsigned *)args->hit)[6 * args->N + i];
-        float t = ((const float *)args->ray)[8 * args->N + i]; /* the hit's distance */
-        if ((int)geom == c->own_geom && c->s->geom_is_curve[geom] && c->s->prim_curve[geom][prim] == c->own_curve && t < c->own_dist)
+        const float *hit = (const float *)args->hit, *ray = (const float *)args->ray;
+        unsigned prim = ((const unsigned *)args->hit)[5 * N + i];
+        unsigned geom = ((const unsigned *)args->hit)[6 * N + i];
+        if (!c->s->geom_is_curve[geom]) continue;
+        float ng_dot_d = hit[0 * N + i] * ray[4 * N + i] + hit[1 * N + i] * ray[5 * N + i] + hit[2 * N + i] * ray[6 * N + i];
+        float t = ray[8 * N + i]; /* the hit's distance */
+        if (ng_dot_d > 0.0f || ((int)geom == c->own_geom && c->s->prim_curve[geom][prim] == c->own_curve && t < c->own_dist))
             args->valid[i] = 0;
     }
 }
@@ -130,7 +138,7 @@ double hg_occluded(const HgScene *s, long n, const float *org, const float *dir,
     for (long i = 0; i < n; i++) {
         HgContext c;
         rtcInitIntersectContext(&c.base);
-        c.base.filter = own_strand_filter;
+        c.base.filter = strand_filter;
         c.own_geom = own_geom ? own_geom[i] : -1;
         c.own_curve = own_curve ? own_curve[i] : -1;
         c.own_dist = own_dist ? own_dist[i] : 0.0f;

@@ -100,14 +100,16 @@
 // `!(x > y)` comparisons are deliberate: they also reject NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
-use crate::spatial::PointIndex;
+mod grid;
+
+use crate::spatial::{distance_sq, PointIndex};
 use crate::types::HairPoints;
 use glam::{DVec3, Vec3};
+use grid::{greedy_cover, CellGrid};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use std::collections::HashMap;
 use std::fmt;
-use std::hash::{BuildHasherDefault, Hasher};
+use std::ops::Range;
 
 /// Neighbour count the default radius aims at: the median distance to the
 /// 1024th nearest neighbour. The poster averages "amongst thousands of
@@ -124,6 +126,39 @@ pub const DEFAULT_RADIUS_MIN_WIDTHS: f64 = 10.0;
 
 /// Points sampled (evenly by row) to estimate the default radius.
 const DEFAULT_RADIUS_SAMPLES: usize = 2048;
+
+/// Of those, points whose distance is found by a kd-tree query first; the
+/// others by a grid ball query of [`DEFAULT_RADIUS_REACH`] times their median.
+const DEFAULT_RADIUS_PROBES: usize = 64;
+
+/// See [`DEFAULT_RADIUS_PROBES`]: covers all but a few of the sample points
+/// on the grooms of `docs/filter.md` (the rest fall back to the kd-tree).
+const DEFAULT_RADIUS_REACH: f64 = 1.5;
+
+/// Pairs summed side by side in the field's inner loop (separate sums).
+const LANES: usize = 4;
+
+/// Instruction set of the field's inner loop.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Simd {
+    /// The build's baseline (SSE2 on x86-64).
+    Baseline,
+    /// AVX2, detected at run time.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    Avx2,
+}
+
+fn simd_level() -> Simd {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        return Simd::Avx2;
+    }
+    Simd::Baseline
+}
+
+/// Cells per R of the field's grid: the ball query then scans about twice
+/// the ball's volume in (2R·3 + 1)² columns.
+const FIELD_CELLS_PER_RADIUS: f64 = 3.0;
 
 /// Distance shells of the `neighbour_fraction` speed-up (equal steps in r²).
 pub const N_SHELLS: usize = 8;
@@ -386,14 +421,11 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         .iter()
         .map(|&i| frame.to_unit(points.p[i as usize]))
         .collect();
-    let index = PointIndex::new(&xs);
-    debug_assert_eq!(index.len(), xs.len());
-
     let radius = match params.radius {
         Some(r) => r as f64,
         None => {
             stats.radius_is_default = true;
-            default_radius(&points, &rows, &xs, &index, frame.scale)
+            default_radius(&points, &rows, &xs, frame.scale)
         }
     };
     stats.radius = radius as f32;
@@ -407,16 +439,27 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         ));
     }
 
+    let all: Vec<u32> = (0..xs.len() as u32).collect();
+    let query_radius = rn.min(QUERY_RADIUS_CAP) * (1.0 + 1e-5);
+    let grid = CellGrid::new(&xs, &all, query_radius / FIELD_CELLS_PER_RADIUS);
     let mut ctx = FieldContext {
         xs: &xs,
         rows: &rows,
-        index: &index,
+        grid: &grid,
         inv_rn: 1.0 / rn,
         inv_rn_sq: 1.0 / (rn * rn),
         gradients: false,
-        query_radius_sq: (rn.min(QUERY_RADIUS_CAP).powi(2) * (1.0 + 1e-5)) as f32,
+        query_radius,
         fraction: params.neighbour_fraction as f64,
         seed: params.seed,
+    };
+    let interior_threshold = params.interior_threshold as f64;
+    let volume_threshold = params.volume_threshold as f64;
+    let decide = |s: &Sample| {
+        (
+            s.is_interior(interior_threshold, volume_threshold),
+            s.normalised_field(),
+        )
     };
 
     // Spacings are fractions of R, but of at most the cloud's largest extent
@@ -424,10 +467,10 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     // the cloud, and one evaluated point would otherwise stand for all.
     let spacing_unit = rn.min(2.0);
     // The field: exact on the evaluated subset, interpolated elsewhere.
+    // Per compact point: (interior, V / W).
     let eval_spacing = params.eval_spacing as f64 * spacing_unit;
-    let samples: Vec<Sample> = if params.eval_spacing > 0.0 && xs.len() > 1 {
-        let all: Vec<u32> = (0..xs.len() as u32).collect();
-        let survivor = greedy_merge(&xs, &all, eval_spacing);
+    let decided: Vec<(bool, Vec3)> = if params.eval_spacing > 0.0 && xs.len() > 1 {
+        let survivor = greedy_cover(&xs, &all, eval_spacing);
         let evaluated: Vec<u32> = all
             .iter()
             .copied()
@@ -445,45 +488,59 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         for (k, &c) in evaluated.iter().enumerate() {
             slot[c as usize] = k as u32;
         }
-        let evaluated_xs: Vec<Vec3> = evaluated.iter().map(|&c| xs[c as usize]).collect();
-        let evaluated_index = PointIndex::new(&evaluated_xs);
+        // Every point has its survivor closer than the spacing, so within
+        // the 27 cells of side `reach` around it.
         let reach = INTERPOLATION_REACH * eval_spacing;
         let inv_reach_sq = 1.0 / (reach * reach);
-        let reach_sq = (reach * reach * (1.0 + 1e-5)) as f32;
-        (0..xs.len() as u32)
+        let targets = CellGrid::new(&xs, &all, reach);
+        let sources = CellGrid::new(&xs, &evaluated, reach);
+        let per_cell: Vec<Vec<(bool, Vec3)>> = (0..targets.n_cells())
             .into_par_iter()
-            .map_init(Vec::new, |buf, c| {
-                let k = slot[c as usize];
-                if k != u32::MAX {
-                    return evaluated_samples[k as usize];
-                }
-                buf.clear();
-                evaluated_index.within_unsorted_into(xs[c as usize], reach_sq, buf);
-                let x = xs[c as usize].as_dvec3();
-                let mut sum = Sample::default();
-                let mut total = 0.0;
-                for &(k, _) in buf.iter() {
-                    let dx = x - evaluated_xs[k as usize].as_dvec3();
-                    let kernel = soft_object(dx.length_squared() * inv_reach_sq);
-                    if kernel > 0.0 {
-                        sum.add_scaled(&evaluated_samples[k as usize].extrapolated(dx), kernel);
-                        total += kernel;
+            .map(|cell| {
+                let mut near: Vec<(DVec3, u32)> = Vec::new();
+                sources.for_each_neighbour_cell(targets.cell_coords_of(cell), 1, |n| {
+                    for k in sources.cell_items(n) {
+                        near.push((sources.pos[k].as_dvec3(), slot[sources.items[k] as usize]));
                     }
-                }
-                if total > 0.0 {
-                    sum.scale(1.0 / total);
-                    sum.w = sum.w.max(0.0);
-                    sum
-                } else {
-                    // Cannot happen for a greedy cover (an evaluated point is
-                    // always closer than the spacing); evaluate to be safe.
-                    let mut inner = Vec::new();
-                    let mut s = ctx.field_at(c, &mut inner);
-                    (s.jv, s.gw) = ([0.0; 6], DVec3::ZERO);
-                    s
-                }
+                });
+                targets
+                    .cell_items(cell)
+                    .map(|item| {
+                        let c = targets.items[item];
+                        let k = slot[c as usize];
+                        if k != u32::MAX {
+                            return decide(&evaluated_samples[k as usize]);
+                        }
+                        let x = targets.pos[item].as_dvec3();
+                        let mut sum = Sample::default();
+                        let mut total = 0.0;
+                        for &(p, k) in &near {
+                            let dx = x - p;
+                            let kernel = soft_object(dx.length_squared() * inv_reach_sq);
+                            if kernel > 0.0 {
+                                sum.add_extrapolated(&evaluated_samples[k as usize], dx, kernel);
+                                total += kernel;
+                            }
+                        }
+                        if total > 0.0 {
+                            sum.scale(1.0 / total);
+                            sum.w = sum.w.max(0.0);
+                            decide(&sum)
+                        } else {
+                            // Cannot happen for a greedy cover (an evaluated point is
+                            // always closer than the spacing); evaluate to be safe.
+                            let mut inner = Vec::new();
+                            decide(&ctx.field_at(c, &mut inner))
+                        }
+                    })
+                    .collect()
             })
-            .collect()
+            .collect();
+        let mut decided = vec![(false, Vec3::ZERO); xs.len()];
+        for (&c, d) in targets.items.iter().zip(per_cell.into_iter().flatten()) {
+            decided[c as usize] = d;
+        }
+        decided
     } else {
         let samples: Vec<Sample> = (0..xs.len() as u32)
             .into_par_iter()
@@ -491,8 +548,9 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
             .collect();
         stats.n_evaluated = samples.len();
         stats.mean_neighbours = mean_neighbours(&samples);
-        samples
+        samples.par_iter().map(decide).collect()
     };
+    drop(grid);
     if stats.n_evaluated > 0 && stats.mean_neighbours < FEW_NEIGHBOURS {
         stats.warnings.push(format!(
             "only {:.1} neighbours per point within the filter radius {radius}: the interior test \
@@ -502,49 +560,40 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     }
 
     // Interior points.
-    let interior: Vec<bool> = samples
-        .iter()
-        .map(|s| {
-            s.is_interior(
-                params.interior_threshold as f64,
-                params.volume_threshold as f64,
-            )
-        })
-        .collect();
-    stats.n_interior = interior.iter().filter(|&&b| b).count();
-    stats.area_interior = interior
+    stats.n_interior = decided.iter().filter(|d| d.0).count();
+    stats.area_interior = decided
         .iter()
         .zip(&rows)
-        .filter(|(&b, _)| b)
+        .filter(|(d, _)| d.0)
         .map(|(_, &r)| points.area[r as usize] as f64)
         .fold(0.0, |t, a| t + a);
 
     // Thinning of the surface points, area moved to the survivors.
     let surface: Vec<u32> = (0..xs.len() as u32)
-        .filter(|&c| !interior[c as usize])
+        .filter(|&c| !decided[c as usize].0)
         .collect();
     let survivor = if params.thin_spacing > 0.0 {
-        greedy_merge(&xs, &surface, params.thin_spacing as f64 * spacing_unit)
+        greedy_cover(&xs, &surface, params.thin_spacing as f64 * spacing_unit)
     } else {
-        surface.clone()
+        all
     };
     let mut area_sum = vec![0.0f64; xs.len()];
-    for (&c, &s) in surface.iter().zip(&survivor) {
-        area_sum[s as usize] += points.area[rows[c as usize] as usize] as f64;
+    for &c in &surface {
+        area_sum[survivor[c as usize] as usize] += points.area[rows[c as usize] as usize] as f64;
     }
     let mut dropped = vec![false; n_in];
-    for (c, &b) in interior.iter().enumerate() {
-        dropped[rows[c] as usize] = b;
+    for (c, d) in decided.iter().enumerate() {
+        dropped[rows[c] as usize] = d.0;
     }
     let mut keep = vec![false; n_in];
     let mut field = Vec::new();
     points.own_area = points.area.clone();
-    for (&c, &s) in surface.iter().zip(&survivor) {
+    for &c in &surface {
         let row = rows[c as usize] as usize;
-        if c == s {
+        if survivor[c as usize] == c {
             keep[row] = true;
             points.area[row] = area_sum[c as usize] as f32;
-            field.push(samples[c as usize].normalised_field());
+            field.push(decided[c as usize].1);
         } else {
             dropped[row] = true;
         }
@@ -688,26 +737,12 @@ impl NormalisedFrame {
 }
 
 /// R from the cloud, scene units: see [`FilterParams::radius`].
-fn default_radius(
-    points: &HairPoints,
-    rows: &[u32],
-    xs: &[Vec3],
-    index: &PointIndex,
-    scale: f64,
-) -> f64 {
+fn default_radius(points: &HairPoints, rows: &[u32], xs: &[Vec3], scale: f64) -> f64 {
     let stride = xs.len().div_ceil(DEFAULT_RADIUS_SAMPLES).max(1);
     let k = DEFAULT_RADIUS_NEIGHBOURS.min(xs.len().saturating_sub(1));
     let spacing = if k > 0 {
-        let sample: Vec<usize> = (0..xs.len()).step_by(stride).collect();
-        let mut d: Vec<f64> = sample
-            .par_iter()
-            .map(|&c| {
-                index
-                    .nearest_n(xs[c], k + 1)
-                    .last()
-                    .map_or(0.0, |&(_, d_sq)| (d_sq as f64).sqrt())
-            })
-            .collect();
+        let sample: Vec<u32> = (0..xs.len() as u32).step_by(stride).collect();
+        let mut d = kth_neighbour_distances(xs, &sample, k);
         median(&mut d) * scale
     } else {
         0.0
@@ -730,6 +765,61 @@ fn default_radius(
     } else {
         1.0
     }
+}
+
+/// Distance (normalised units) from each point of `sample` to its `k`-th
+/// nearest other point: the (k + 1)-th smallest f32 squared distance, the
+/// point itself included, as the kd-tree's `nearest_n` gives it.
+///
+/// A kd-tree query for k ≈ 1000 keeps a heap of k entries and costs ~0.3 ms;
+/// so it is done on at most [`DEFAULT_RADIUS_PROBES`] points only. Their
+/// median distance ρ, times [`DEFAULT_RADIUS_REACH`], is the radius of one
+/// grid ball query per sample point, whose (k + 1)-th smallest distance is
+/// exact whenever it is inside the ball (every point closer was found);
+/// the other samples fall back to the kd-tree. The result is the same as
+/// the kd-tree's for every sample.
+fn kth_neighbour_distances(xs: &[Vec3], sample: &[u32], k: usize) -> Vec<f64> {
+    let index = PointIndex::new(xs);
+    let exact = |c: u32| -> f64 {
+        index
+            .nearest_n(xs[c as usize], k + 1)
+            .last()
+            .map_or(0.0, |&(_, d_sq)| (d_sq as f64).sqrt())
+    };
+    if sample.len() <= DEFAULT_RADIUS_PROBES {
+        return sample.par_iter().map(|&c| exact(c)).collect();
+    }
+    let probes: Vec<u32> = sample
+        .iter()
+        .copied()
+        .step_by(sample.len().div_ceil(DEFAULT_RADIUS_PROBES))
+        .collect();
+    let mut probe_d: Vec<f64> = probes.par_iter().map(|&c| exact(c)).collect();
+    let reach = median(&mut probe_d) * DEFAULT_RADIUS_REACH;
+    if !(reach > 0.0) {
+        return sample.par_iter().map(|&c| exact(c)).collect();
+    }
+    let all: Vec<u32> = (0..xs.len() as u32).collect();
+    let grid = CellGrid::new(xs, &all, reach / 2.0);
+    // Squared distances below this are inside the ball despite f32 rounding.
+    let inside_sq = (reach * reach * (1.0 - 1e-5)) as f32;
+    sample
+        .par_iter()
+        .map_init(Vec::new, |buf: &mut Vec<f32>, &c| {
+            buf.clear();
+            let x = xs[c as usize];
+            grid.ball_runs(x.as_dvec3(), reach, |run| {
+                buf.extend(grid.pos[run].iter().map(|&q| distance_sq(q, x)));
+            });
+            if buf.len() > k {
+                let (_, &mut d_sq, _) = buf.select_nth_unstable_by(k, f32::total_cmp);
+                if d_sq <= inside_sq {
+                    return (d_sq as f64).sqrt();
+                }
+            }
+            exact(c)
+        })
+        .collect()
 }
 
 fn median(values: &mut [f64]) -> f64 {
@@ -764,19 +854,6 @@ struct Sample {
 }
 
 impl Sample {
-    #[inline]
-    fn add_push(&mut self, u: DVec3, w: f64) {
-        let wu = u * w;
-        self.v += wu;
-        self.w += w;
-        self.m[0] += wu.x * u.x;
-        self.m[1] += wu.y * u.y;
-        self.m[2] += wu.z * u.z;
-        self.m[3] += wu.x * u.y;
-        self.m[4] += wu.x * u.z;
-        self.m[5] += wu.y * u.z;
-    }
-
     fn add_scaled(&mut self, other: &Sample, k: f64) {
         self.v += other.v * k;
         self.w += other.w * k;
@@ -798,20 +875,20 @@ impl Sample {
         }
     }
 
-    /// First-order Taylor estimate of V and W at an offset `dx` (normalised
-    /// units) from this sample's point; M is carried over unchanged.
-    fn extrapolated(&self, dx: DVec3) -> Sample {
-        let j = &self.jv;
+    /// Adds `k` times the first-order Taylor estimate of `other`'s V and W
+    /// at an offset `dx` (normalised units) from its point; M unchanged.
+    #[inline]
+    fn add_extrapolated(&mut self, other: &Sample, dx: DVec3, k: f64) {
+        let j = &other.jv;
         let jdx = DVec3::new(
             j[0] * dx.x + j[3] * dx.y + j[4] * dx.z,
             j[3] * dx.x + j[1] * dx.y + j[5] * dx.z,
             j[4] * dx.x + j[5] * dx.y + j[2] * dx.z,
         );
-        Sample {
-            v: self.v + jdx,
-            w: self.w + self.gw.dot(dx),
-            m: self.m,
-            ..Default::default()
+        self.v += (other.v + jdx) * k;
+        self.w += (other.w + other.gw.dot(dx)) * k;
+        for (a, b) in self.m.iter_mut().zip(other.m) {
+            *a += b * k;
         }
     }
 
@@ -862,40 +939,37 @@ struct FieldContext<'a> {
     xs: &'a [Vec3],
     /// Input row of each compact point (the stable identity for hashing).
     rows: &'a [u32],
-    index: &'a PointIndex,
+    /// Every compact point, in cells of side R / [`FIELD_CELLS_PER_RADIUS`].
+    grid: &'a CellGrid,
     /// 1 / R and 1 / R² in normalised units.
     inv_rn: f64,
     inv_rn_sq: f64,
     /// Also sum the field's derivatives (for interpolation).
     gradients: bool,
-    query_radius_sq: f32,
+    /// Reach of the neighbour search, normalised units (R, capped).
+    query_radius: f64,
     fraction: f64,
     seed: u64,
 }
 
 impl FieldContext<'_> {
     /// The field sums at compact point `c`; `buf` is scratch space.
-    fn field_at(&self, c: u32, buf: &mut Vec<(u32, f32)>) -> Sample {
-        buf.clear();
-        let x = self.xs[c as usize];
-        self.index
-            .within_unsorted_into(x, self.query_radius_sq, buf);
-        let x = x.as_dvec3();
+    fn field_at(&self, c: u32, buf: &mut Vec<Range<usize>>) -> Sample {
+        let x = self.xs[c as usize].as_dvec3();
         if self.fraction >= 1.0 {
-            let mut s = Sample::default();
-            for &(j, _) in buf.iter() {
-                if j != c {
-                    self.push(&mut s, x, j);
-                }
-            }
+            let mut s = self.all_pushes(x, simd_level(), buf);
+            // The point itself was counted (r = 0) and pushed nothing.
+            s.n_neighbours -= 1;
             return s;
         }
+        self.grid.ball_runs_into(x, self.query_radius, buf);
+        let neighbours = || buf.iter().flat_map(|run| self.grid.items[run.clone()].iter().copied());
         // One pass: count neighbours per shell, sum the drawn pairs per shell.
         let row_c = (self.rows[c as usize] as u64) << 32;
         let mut n_shell = [0u32; N_SHELLS];
         let mut n_drawn = [0u32; N_SHELLS];
         let mut shells = [Sample::default(); N_SHELLS];
-        for &(j, _) in buf.iter() {
+        for j in neighbours() {
             if j == c {
                 continue;
             }
@@ -912,7 +986,7 @@ impl FieldContext<'_> {
         }
         // A shell where no pair was drawn is summed in full (rare: a second pass).
         if (0..N_SHELLS).any(|k| n_drawn[k] == 0 && n_shell[k] > 0) {
-            for &(j, _) in buf.iter() {
+            for j in neighbours() {
                 if j == c {
                     continue;
                 }
@@ -936,108 +1010,161 @@ impl FieldContext<'_> {
             if used > 0 {
                 s.add_scaled(shell, n_shell[k] as f64 / used as f64);
             }
-            s.n_neighbours += n_shell[k];
+        }
+        s.n_neighbours = n_shell.iter().sum();
+        s
+    }
+
+    /// The pushes of every point within R on the point at `x`, counting
+    /// them; with `simd` = [`Simd::Avx2`] compiled for AVX2. Both give the same
+    /// bits: the same IEEE operations in the same order (no fused
+    /// multiply-add), four lanes per instruction instead of two (tested).
+    fn all_pushes(&self, x: DVec3, simd: Simd, runs: &mut Vec<Range<usize>>) -> Sample {
+        self.grid.ball_runs_into(x, self.query_radius, runs);
+        match simd {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `Simd::Avx2` comes from `simd_level`, which checked the CPU.
+            Simd::Avx2 => unsafe { self.sum_runs_avx2(x, runs) },
+            _ => self.sum_runs(x, runs),
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn sum_runs_avx2(&self, x: DVec3, runs: &[Range<usize>]) -> Sample {
+        self.sum_runs(x, runs)
+    }
+
+    #[inline(always)]
+    fn sum_runs(&self, x: DVec3, runs: &[Range<usize>]) -> Sample {
+        let mut s = Sample::default();
+        for run in runs {
+            let run = &self.grid.pos[run.clone()];
+            if self.gradients {
+                self.sum_run::<true>(&mut s, x, run);
+            } else {
+                self.sum_run::<false>(&mut s, x, run);
+            }
         }
         s
     }
 
-    /// Adds the push of compact point `j` on the point at `x`.
+    /// Adds the pushes of the points at `run` on the point at `x`, counting
+    /// those within R (the point itself included, if in the run).
+    ///
+    /// This is the per-pair cost of the whole filter. The pairs go [`LANES`]
+    /// at a time into separate per-lane sums (added in a fixed order at the
+    /// end, so the result depends on the run only), and the body is
+    /// branch-free: a pair beyond R, or coincident with x, gets a zero
+    /// weight. Both let the compiler use vector instructions.
+    #[inline(always)]
+    fn sum_run<const GRADIENTS: bool>(&self, s: &mut Sample, x: DVec3, run: &[Vec3]) {
+        // Sums per lane: V (3), W, M (6), ∂V/∂p (6), ∂W/∂p (3).
+        let mut acc = [[0.0f64; LANES]; 19];
+        let mut n = [0u32; LANES];
+        let chunks = run.chunks_exact(LANES);
+        let tail = chunks.remainder();
+        for chunk in chunks {
+            let q: &[Vec3; LANES] = chunk.try_into().expect("a chunk of LANES");
+            self.sum_lanes::<GRADIENTS>(&mut acc, &mut n, x, q, LANES);
+        }
+        if !tail.is_empty() {
+            let mut q = [Vec3::ZERO; LANES];
+            q[..tail.len()].copy_from_slice(tail);
+            self.sum_lanes::<GRADIENTS>(&mut acc, &mut n, x, &q, tail.len());
+        }
+        let total = |k: usize| acc[k].iter().fold(0.0, |t, a| t + a);
+        s.v += DVec3::new(total(0), total(1), total(2));
+        s.w += total(3);
+        for i in 0..6 {
+            s.m[i] += total(4 + i);
+        }
+        if GRADIENTS {
+            for i in 0..6 {
+                s.jv[i] += total(10 + i);
+            }
+            s.gw += DVec3::new(total(16), total(17), total(18));
+        }
+        s.n_neighbours += n.iter().sum::<u32>();
+    }
+
+    /// One step of [`Self::sum_run`]: the first `used` of `q` into lanes.
+    #[inline(always)]
+    fn sum_lanes<const GRADIENTS: bool>(
+        &self,
+        acc: &mut [[f64; LANES]; 19],
+        n: &mut [u32; LANES],
+        x: DVec3,
+        q: &[Vec3; LANES],
+        used: usize,
+    ) {
+        let (inv_rn, inv_rn_sq) = (self.inv_rn, self.inv_rn_sq);
+        // Relative to p and in f64: exact differences of f32 positions.
+        let mut d = [[0.0f64; LANES]; 3];
+        for l in 0..LANES {
+            d[0][l] = x.x - q[l].x as f64;
+            d[1][l] = x.y - q[l].y as f64;
+            d[2][l] = x.z - q[l].z as f64;
+        }
+        let mut t = [0.0f64; LANES];
+        let mut inv_len = [0.0f64; LANES];
+        let mut len_sq = [0.0f64; LANES];
+        let mut r_sq = [0.0f64; LANES];
+        for l in 0..LANES {
+            len_sq[l] = d[0][l] * d[0][l] + d[1][l] * d[1][l] + d[2][l] * d[2][l];
+            r_sq[l] = len_sq[l] * inv_rn_sq;
+            let inside = r_sq[l] < 1.0 && l < used;
+            n[l] += inside as u32;
+            // Coincident (r = 0): w = 0, no direction.
+            let on = inside && len_sq[l] > 0.0;
+            let mask = if on { 1.0 } else { 0.0 };
+            t[l] = (1.0 - r_sq[l]) * mask;
+            // Unconditional (vectorisable) square root and division.
+            inv_len[l] = mask / (if on { len_sq[l] } else { 1.0 }).sqrt();
+        }
+        for l in 0..LANES {
+            // w = r (1 − r²)²; w u = d (1 − r²)² / R; w u uᵀ = d dᵀ (1 − r²)² / (R |d|).
+            let t2_r = t[l] * t[l] * inv_rn;
+            let wm = t2_r * inv_len[l];
+            let (dx, dy, dz) = (d[0][l], d[1][l], d[2][l]);
+            acc[0][l] += dx * t2_r;
+            acc[1][l] += dy * t2_r;
+            acc[2][l] += dz * t2_r;
+            acc[3][l] += len_sq[l] * wm;
+            acc[4][l] += wm * dx * dx;
+            acc[5][l] += wm * dy * dy;
+            acc[6][l] += wm * dz * dz;
+            acc[7][l] += wm * dx * dy;
+            acc[8][l] += wm * dx * dz;
+            acc[9][l] += wm * dy * dz;
+            if GRADIENTS {
+                // push = d/R (1 − r²)²: ∂/∂p = [(1 − r²)² I − 4 (1 − r²) d dᵀ / R²] / R.
+                let b = 4.0 * t[l] * inv_rn_sq * inv_rn;
+                acc[10][l] += t2_r - b * dx * dx;
+                acc[11][l] += t2_r - b * dy * dy;
+                acc[12][l] += t2_r - b * dz * dz;
+                acc[13][l] -= b * dx * dy;
+                acc[14][l] -= b * dx * dz;
+                acc[15][l] -= b * dy * dz;
+                // w = r (1 − r²)²: ∂w/∂p = (1 − r²)(1 − 5r²) u / R.
+                let g = t[l] * (1.0 - 5.0 * r_sq[l]) * inv_rn * inv_len[l];
+                acc[16][l] += dx * g;
+                acc[17][l] += dy * g;
+                acc[18][l] += dz * g;
+            }
+        }
+    }
+
+    /// Adds the push of compact point `j` on the point at `x` (counted if
+    /// within R).
     #[inline]
     fn push(&self, s: &mut Sample, x: DVec3, j: u32) {
-        // Relative to p and in f64: exact differences of f32 positions.
-        let d = x - self.xs[j as usize].as_dvec3();
-        let len_sq = d.length_squared();
-        let r_sq = len_sq * self.inv_rn_sq;
-        if r_sq >= 1.0 {
-            return;
-        }
-        s.n_neighbours += 1;
-        // Coincident (r = 0): w = 0, no direction.
-        if len_sq == 0.0 {
-            return;
-        }
-        let t = 1.0 - r_sq;
-        let r = r_sq.sqrt();
-        let u = d / len_sq.sqrt();
-        s.add_push(u, r * t * t);
+        let q = [self.xs[j as usize]];
         if self.gradients {
-            // push = d/R (1 − r²)²: ∂/∂p = [(1 − r²)² I − 4 (1 − r²) d dᵀ / R²] / R.
-            let (a, b) = (t * t * self.inv_rn, 4.0 * t * self.inv_rn_sq * self.inv_rn);
-            s.jv[0] += a - b * d.x * d.x;
-            s.jv[1] += a - b * d.y * d.y;
-            s.jv[2] += a - b * d.z * d.z;
-            s.jv[3] -= b * d.x * d.y;
-            s.jv[4] -= b * d.x * d.z;
-            s.jv[5] -= b * d.y * d.z;
-            // w = r (1 − r²)²: ∂w/∂p = (1 − r²)(1 − 5r²) u / R.
-            s.gw += u * (t * (1.0 - 5.0 * r_sq) * self.inv_rn);
+            self.sum_run::<true>(s, x, &q);
+        } else {
+            self.sum_run::<false>(s, x, &q);
         }
-    }
-}
-
-/// Greedy merge in the order of `order` (compact indices): each point joins
-/// the nearest survivor closer than `spacing` (ties: the lower index), or
-/// becomes a survivor. Returns each listed point's survivor.
-fn greedy_merge(xs: &[Vec3], order: &[u32], spacing: f64) -> Vec<u32> {
-    let inv_cell = 1.0 / spacing;
-    let spacing_sq = spacing * spacing;
-    let cell_of = |x: Vec3| -> [i64; 3] {
-        let c = x.as_dvec3() * inv_cell;
-        [c.x.floor() as i64, c.y.floor() as i64, c.z.floor() as i64]
-    };
-    let mut grid: HashMap<[i64; 3], Vec<u32>, BuildHasherDefault<CellHasher>> = HashMap::default();
-    let mut survivor = Vec::with_capacity(order.len());
-    for &c in order {
-        let x = xs[c as usize];
-        let key = cell_of(x);
-        let mut best: Option<(f64, u32)> = None;
-        for dx in -1..=1 {
-            for dy in -1..=1 {
-                for dz in -1..=1 {
-                    let Some(cell) = grid.get(&[key[0] + dx, key[1] + dy, key[2] + dz]) else {
-                        continue;
-                    };
-                    for &s in cell {
-                        let d_sq = (xs[s as usize].as_dvec3() - x.as_dvec3()).length_squared();
-                        if d_sq < spacing_sq && best.map_or(true, |b| (d_sq, s) < b) {
-                            best = Some((d_sq, s));
-                        }
-                    }
-                }
-            }
-        }
-        match best {
-            Some((_, s)) => survivor.push(s),
-            None => {
-                grid.entry(key).or_default().push(c);
-                survivor.push(c);
-            }
-        }
-    }
-    survivor
-}
-
-/// A fast hasher for integer grid cells (multiply-rotate; no DoS concern here).
-#[derive(Default)]
-struct CellHasher(u64);
-
-impl Hasher for CellHasher {
-    fn finish(&self) -> u64 {
-        self.0
-    }
-    fn write(&mut self, bytes: &[u8]) {
-        for &b in bytes {
-            self.write_u64(b as u64);
-        }
-    }
-    fn write_usize(&mut self, i: usize) {
-        self.write_u64(i as u64);
-    }
-    fn write_i64(&mut self, i: i64) {
-        self.write_u64(i as u64);
-    }
-    fn write_u64(&mut self, i: u64) {
-        self.0 = (self.0.rotate_left(21) ^ i).wrapping_mul(0x9E37_79B9_7F4A_7C15);
     }
 }
 
@@ -1165,6 +1292,7 @@ mod tests {
     use super::synthetic::{clumped_groom, Groom, Rng};
     use super::*;
     use crate::normals::{normals, DEGENERATE_FIELD_LENGTH};
+    use std::collections::HashMap;
 
     /// Area of each test point: a power of two, so sums of a few thousand are exact in f32.
     const AREA: f32 = 1.0 / 1024.0;
@@ -1653,9 +1781,28 @@ mod tests {
         assert_eq!(shifted.field, base.field);
         assert_eq!(shifted.points.area, base.points.area);
 
-        // Scaled: the speed-ups' greedy choices can flip on rounding, so compare
-        // exact runs for the tolerance on the field.
-        let (params, scale) = (params.exact(), 1e-4);
+        // Scaled: the greedy choices (evaluation subset, thinning) can flip on
+        // rounding, a point moving across a grid cell's boundary changes the
+        // order they are made in, so compare exact runs without thinning
+        // for the keep/drop decisions and the field, and the thinned counts
+        // apart.
+        let scale = 1e-4;
+        let thinned = |params: &FilterParams, scale: f32| {
+            let scaled_params = FilterParams {
+                radius: Some(0.5 * scale),
+                ..params.clone()
+            };
+            filter(cloud(ps.iter().map(|p| *p * scale).collect()), &scaled_params)
+                .unwrap()
+                .stats
+        };
+        let (a, b) = (thinned(&params.exact(), 1.0), thinned(&params.exact(), scale));
+        assert_eq!(a.n_interior + a.n_thinned + a.n_out, b.n_interior + b.n_thinned + b.n_out);
+        assert!(a.n_out.abs_diff(b.n_out) * 1000 <= a.n_out, "kept {} vs {}", a.n_out, b.n_out);
+        let params = FilterParams {
+            thin_spacing: 0.0,
+            ..params.exact()
+        };
         let base = filter(cloud(ps.clone()), &params).unwrap();
         let scaled_params = FilterParams {
             radius: Some(0.5 * scale),
@@ -1810,6 +1957,35 @@ mod tests {
             let two = run(2, &params);
             assert!(one.stats.n_out > 0);
             assert_eq!(one, two);
+        }
+    }
+
+    #[test]
+    fn vector_and_baseline_field_sums_are_identical() {
+        // On a CPU without AVX2 both calls take the baseline path.
+        let xs = crate::spatial::tests::random_points(3000, 21);
+        let rows: Vec<u32> = (0..xs.len() as u32).collect();
+        let rn = 0.5;
+        let grid = CellGrid::new(&xs, &rows, rn / FIELD_CELLS_PER_RADIUS);
+        for gradients in [false, true] {
+            let ctx = FieldContext {
+                xs: &xs,
+                rows: &rows,
+                grid: &grid,
+                inv_rn: 1.0 / rn,
+                inv_rn_sq: 1.0 / (rn * rn),
+                gradients,
+                query_radius: rn,
+                fraction: 1.0,
+                seed: 0,
+            };
+            let mut runs = Vec::new();
+            for x in xs.iter().step_by(7) {
+                let a = ctx.all_pushes(x.as_dvec3(), Simd::Baseline, &mut runs);
+                let b = ctx.all_pushes(x.as_dvec3(), simd_level(), &mut runs);
+                assert!(a.n_neighbours > 20);
+                assert_eq!(format!("{a:?}"), format!("{b:?}"));
+            }
         }
     }
 

@@ -19,6 +19,7 @@
 use glam::{DVec3, Vec3};
 use rayon::prelude::*;
 use std::ops::Range;
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 
 /// At most this many (x, y) columns (dense column table, 4 bytes each): a
 /// smaller cell side is raised to fit. Only speed depends on the side.
@@ -143,6 +144,11 @@ impl CellGrid {
         self.cell_start[c] as usize..self.cell_start[c + 1] as usize
     }
 
+    /// Cell holding item `item` (an index into `items`).
+    pub(crate) fn cell_of_item(&self, item: usize) -> usize {
+        self.cell_start.partition_point(|&s| s as usize <= item) - 1
+    }
+
     /// Cell coordinates of cell `c`.
     pub(crate) fn cell_coords_of(&self, c: usize) -> [i64; 3] {
         let col = self.cell_column[c] as i64;
@@ -238,55 +244,50 @@ pub(crate) fn greedy_cover(xs: &[Vec3], points: &[u32], spacing: f64) -> Vec<u32
     // closer than the spacing, even with the cell assignment's rounding.
     let grid = CellGrid::new(xs, points, spacing * (1.0 + 1e-6));
     let spacing_sq = spacing * spacing;
-    // Survivors of each cell (items of the grid), filled round by round.
-    let mut cell_survivors: Vec<Vec<u32>> = vec![Vec::new(); grid.n_cells()];
-    for parity in 0..8i64 {
-        let cells: Vec<usize> = (0..grid.n_cells())
-            .filter(|&c| {
-                let [x, y, z] = grid.cell_coords_of(c);
-                (x & 1) | (y & 1) << 1 | (z & 1) << 2 == parity
-            })
-            .collect();
-        let done = &cell_survivors;
-        // Per cell: its survivors, and (point, survivor) for each of its points.
-        type CellResult = (Vec<u32>, Vec<(u32, u32)>);
-        let results: Vec<CellResult> = cells
-            .par_iter()
-            .map(|&c| {
-                let mut near: Vec<(DVec3, u32)> = Vec::new();
-                grid.for_each_neighbour_cell(grid.cell_coords_of(c), 1, |n| {
-                    near.extend(done[n].iter().map(|&s| (xs[s as usize].as_dvec3(), s)));
-                });
-                let mut mine = Vec::new();
-                let mut assigned = Vec::with_capacity(grid.cell_items(c).len());
-                for k in grid.cell_items(c) {
-                    let i = grid.items[k];
-                    let x = grid.pos[k].as_dvec3();
-                    let mut best: Option<(f64, u32)> = None;
-                    for &(p, s) in &near {
-                        let d_sq = (p - x).length_squared();
-                        if d_sq < spacing_sq && best.map_or(true, |b| (d_sq, s) < b) {
-                            best = Some((d_sq, s));
-                        }
-                    }
-                    match best {
-                        Some((_, s)) => assigned.push((i, s)),
-                        None => {
-                            near.push((x, i));
-                            mine.push(i);
-                            assigned.push((i, i));
-                        }
+    // Written by the cell that owns each item, read by the cells of later
+    // rounds only (rayon's join orders the rounds).
+    let is_survivor: Vec<AtomicBool> = (0..grid.items.len()).map(|_| AtomicBool::new(false)).collect();
+    let survivor_of: Vec<AtomicU32> = (0..grid.items.len()).map(|_| AtomicU32::new(u32::MAX)).collect();
+    let mut rounds: [Vec<u32>; 8] = Default::default();
+    for c in 0..grid.n_cells() {
+        let [x, y, z] = grid.cell_coords_of(c);
+        rounds[((x & 1) | (y & 1) << 1 | (z & 1) << 2) as usize].push(c as u32);
+    }
+    for cells in &rounds {
+        cells.par_iter().for_each_init(Vec::new, |near: &mut Vec<(DVec3, u32)>, &c| {
+            let c = c as usize;
+            near.clear();
+            grid.for_each_neighbour_cell(grid.cell_coords_of(c), 1, |n| {
+                for k in grid.cell_items(n) {
+                    if is_survivor[k].load(Ordering::Relaxed) {
+                        near.push((grid.pos[k].as_dvec3(), grid.items[k]));
                     }
                 }
-                (mine, assigned)
-            })
-            .collect();
-        for (&c, (mine, assigned)) in cells.iter().zip(results) {
-            cell_survivors[c] = mine;
-            for (i, s) in assigned {
-                survivor[i as usize] = s;
+            });
+            for k in grid.cell_items(c) {
+                let i = grid.items[k];
+                let x = grid.pos[k].as_dvec3();
+                let mut best: Option<(f64, u32)> = None;
+                for &(p, s) in near.iter() {
+                    let d_sq = (p - x).length_squared();
+                    if d_sq < spacing_sq && best.map_or(true, |b| (d_sq, s) < b) {
+                        best = Some((d_sq, s));
+                    }
+                }
+                let s = match best {
+                    Some((_, s)) => s,
+                    None => {
+                        near.push((x, i));
+                        is_survivor[k].store(true, Ordering::Relaxed);
+                        i
+                    }
+                };
+                survivor_of[k].store(s, Ordering::Relaxed);
             }
-        }
+        });
+    }
+    for (&i, s) in grid.items.iter().zip(survivor_of) {
+        survivor[i as usize] = s.into_inner();
     }
     survivor
 }

@@ -102,7 +102,7 @@
 
 mod grid;
 
-use crate::spatial::{distance_sq, PointIndex};
+use crate::spatial::distance_sq;
 use crate::types::HairPoints;
 use glam::{DVec3, Vec3};
 use grid::{greedy_cover, CellGrid};
@@ -127,13 +127,13 @@ pub const DEFAULT_RADIUS_MIN_WIDTHS: f64 = 10.0;
 /// Points sampled (evenly by row) to estimate the default radius.
 const DEFAULT_RADIUS_SAMPLES: usize = 2048;
 
-/// Of those, points whose distance is found by a kd-tree query first; the
-/// others by a grid ball query of [`DEFAULT_RADIUS_REACH`] times their median.
+/// Of those, points whose distance is found first, to start the others'
+/// searches from [`DEFAULT_RADIUS_REACH`] times their median.
 const DEFAULT_RADIUS_PROBES: usize = 64;
 
 /// See [`DEFAULT_RADIUS_PROBES`]: covers all but a few of the sample points
-/// on the grooms of `docs/filter.md` (the rest fall back to the kd-tree).
-const DEFAULT_RADIUS_REACH: f64 = 1.5;
+/// on the grooms of `docs/filter.md` (the rest search again from twice as far).
+const DEFAULT_RADIUS_REACH: f64 = 1.25;
 
 /// Pairs summed side by side in the field's inner loop (separate sums).
 const LANES: usize = 4;
@@ -494,50 +494,54 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         let inv_reach_sq = 1.0 / (reach * reach);
         let targets = CellGrid::new(&xs, &all, reach);
         let sources = CellGrid::new(&xs, &evaluated, reach);
-        let per_cell: Vec<Vec<(bool, Vec3)>> = (0..targets.n_cells())
+        // Per item of `targets`, in parallel; each thread keeps the evaluated
+        // points around the cell of its last item (items come cell by cell).
+        let by_item: Vec<(bool, Vec3)> = (0..targets.items.len())
             .into_par_iter()
-            .map(|cell| {
-                let mut near: Vec<(DVec3, u32)> = Vec::new();
-                sources.for_each_neighbour_cell(targets.cell_coords_of(cell), 1, |n| {
-                    for k in sources.cell_items(n) {
-                        near.push((sources.pos[k].as_dvec3(), slot[sources.items[k] as usize]));
+            .map_init(
+                || (0usize, Vec::<(DVec3, u32)>::new()),
+                |(cell, near), item| {
+                    let c = targets.items[item];
+                    let k = slot[c as usize];
+                    if k != u32::MAX {
+                        return decide(&evaluated_samples[k as usize]);
                     }
-                });
-                targets
-                    .cell_items(cell)
-                    .map(|item| {
-                        let c = targets.items[item];
-                        let k = slot[c as usize];
-                        if k != u32::MAX {
-                            return decide(&evaluated_samples[k as usize]);
-                        }
-                        let x = targets.pos[item].as_dvec3();
-                        let mut sum = Sample::default();
-                        let mut total = 0.0;
-                        for &(p, k) in &near {
-                            let dx = x - p;
-                            let kernel = soft_object(dx.length_squared() * inv_reach_sq);
-                            if kernel > 0.0 {
-                                sum.add_extrapolated(&evaluated_samples[k as usize], dx, kernel);
-                                total += kernel;
+                    if near.is_empty() || !targets.cell_items(*cell).contains(&item) {
+                        let item_cell = targets.cell_of_item(item);
+                        *cell = item_cell;
+                        near.clear();
+                        sources.for_each_neighbour_cell(targets.cell_coords_of(item_cell), 1, |n| {
+                            for k in sources.cell_items(n) {
+                                near.push((sources.pos[k].as_dvec3(), slot[sources.items[k] as usize]));
                             }
+                        });
+                    }
+                    let x = targets.pos[item].as_dvec3();
+                    let mut sum = Sample::default();
+                    let mut total = 0.0;
+                    for &(p, k) in near.iter() {
+                        let dx = x - p;
+                        let kernel = soft_object(dx.length_squared() * inv_reach_sq);
+                        if kernel > 0.0 {
+                            sum.add_extrapolated(&evaluated_samples[k as usize], dx, kernel);
+                            total += kernel;
                         }
-                        if total > 0.0 {
-                            sum.scale(1.0 / total);
-                            sum.w = sum.w.max(0.0);
-                            decide(&sum)
-                        } else {
-                            // Cannot happen for a greedy cover (an evaluated point is
-                            // always closer than the spacing); evaluate to be safe.
-                            let mut inner = Vec::new();
-                            decide(&ctx.field_at(c, &mut inner))
-                        }
-                    })
-                    .collect()
-            })
+                    }
+                    if total > 0.0 {
+                        sum.scale(1.0 / total);
+                        sum.w = sum.w.max(0.0);
+                        decide(&sum)
+                    } else {
+                        // Cannot happen for a greedy cover (an evaluated point is
+                        // always closer than the spacing); evaluate to be safe.
+                        let mut inner = Vec::new();
+                        decide(&ctx.field_at(c, &mut inner))
+                    }
+                },
+            )
             .collect();
         let mut decided = vec![(false, Vec3::ZERO); xs.len()];
-        for (&c, d) in targets.items.iter().zip(per_cell.into_iter().flatten()) {
+        for (&c, d) in targets.items.iter().zip(by_item) {
             decided[c as usize] = d;
         }
         decided
@@ -769,57 +773,72 @@ fn default_radius(points: &HairPoints, rows: &[u32], xs: &[Vec3], scale: f64) ->
 
 /// Distance (normalised units) from each point of `sample` to its `k`-th
 /// nearest other point: the (k + 1)-th smallest f32 squared distance, the
-/// point itself included, as the kd-tree's `nearest_n` gives it.
+/// point itself included (the value a kd-tree's k-nearest query gives).
 ///
-/// A kd-tree query for k ≈ 1000 keeps a heap of k entries and costs ~0.3 ms;
-/// so it is done on at most [`DEFAULT_RADIUS_PROBES`] points only. Their
-/// median distance ρ, times [`DEFAULT_RADIUS_REACH`], is the radius of one
-/// grid ball query per sample point, whose (k + 1)-th smallest distance is
-/// exact whenever it is inside the ball (every point closer was found);
-/// the other samples fall back to the kd-tree. The result is the same as
-/// the kd-tree's for every sample.
+/// By grid ball queries ([`kth_distance`]): first for at most
+/// [`DEFAULT_RADIUS_PROBES`] of the samples, from the radius holding k + 1
+/// points if they filled the bounding box evenly, on a coarse grid; then for
+/// all, from [`DEFAULT_RADIUS_REACH`] times the probes' median, on a grid of
+/// a third of that side. Each answer is exact whatever the starting radius.
 fn kth_neighbour_distances(xs: &[Vec3], sample: &[u32], k: usize) -> Vec<f64> {
-    let index = PointIndex::new(xs);
-    let exact = |c: u32| -> f64 {
-        index
-            .nearest_n(xs[c as usize], k + 1)
-            .last()
-            .map_or(0.0, |&(_, d_sq)| (d_sq as f64).sqrt())
-    };
-    if sample.len() <= DEFAULT_RADIUS_PROBES {
-        return sample.par_iter().map(|&c| exact(c)).collect();
-    }
+    let all: Vec<u32> = (0..xs.len() as u32).collect();
+    let even = (3.0 * (k + 1) as f64 * 8.0 / (4.0 * std::f64::consts::PI * xs.len() as f64)).cbrt();
+    let coarse = CellGrid::new(xs, &all, even / 2.0);
     let probes: Vec<u32> = sample
         .iter()
         .copied()
-        .step_by(sample.len().div_ceil(DEFAULT_RADIUS_PROBES))
+        .step_by(sample.len().div_ceil(DEFAULT_RADIUS_PROBES).max(1))
         .collect();
-    let mut probe_d: Vec<f64> = probes.par_iter().map(|&c| exact(c)).collect();
+    let mut probe_d: Vec<f64> = probes
+        .par_iter()
+        .map_init(Vec::new, |buf, &c| kth_distance(&coarse, xs[c as usize], k, even, buf))
+        .collect();
+    drop(coarse);
     let reach = median(&mut probe_d) * DEFAULT_RADIUS_REACH;
     if !(reach > 0.0) {
-        return sample.par_iter().map(|&c| exact(c)).collect();
+        // Over half the probes have k + 1 coincident points.
+        return sample.iter().map(|_| 0.0).collect();
     }
-    let all: Vec<u32> = (0..xs.len() as u32).collect();
-    let grid = CellGrid::new(xs, &all, reach / 2.0);
-    // Squared distances below this are inside the ball despite f32 rounding.
-    let inside_sq = (reach * reach * (1.0 - 1e-5)) as f32;
+    let grid = CellGrid::new(xs, &all, reach / 3.0);
     sample
         .par_iter()
-        .map_init(Vec::new, |buf: &mut Vec<f32>, &c| {
-            buf.clear();
-            let x = xs[c as usize];
-            grid.ball_runs(x.as_dvec3(), reach, |run| {
-                buf.extend(grid.pos[run].iter().map(|&q| distance_sq(q, x)));
-            });
-            if buf.len() > k {
-                let (_, &mut d_sq, _) = buf.select_nth_unstable_by(k, f32::total_cmp);
-                if d_sq <= inside_sq {
-                    return (d_sq as f64).sqrt();
-                }
-            }
-            exact(c)
-        })
+        .map_init(Vec::new, |buf, &c| kth_distance(&grid, xs[c as usize], k, reach, buf))
         .collect()
+}
+
+/// The (k + 1)-th smallest f32 squared distance from `x` to the points of
+/// `grid` (at least k + 1 of them), square-rooted: a ball query of `radius`,
+/// doubled until the answer is inside the ball (so that every closer point
+/// was found). `buf` is scratch space.
+fn kth_distance(grid: &CellGrid, x: Vec3, k: usize, radius: f64, buf: &mut Vec<u32>) -> f64 {
+    let mut radius = radius.clamp(1e-30, QUERY_RADIUS_CAP);
+    loop {
+        let ball_sq = (radius * radius) as f32;
+        buf.clear();
+        grid.ball_runs(x.as_dvec3(), radius, |run| {
+            // Non-negative floats order as their bits.
+            buf.extend(
+                grid.pos[run]
+                    .iter()
+                    .map(|&q| distance_sq(q, x))
+                    .filter(|&d_sq| d_sq <= ball_sq)
+                    .map(f32::to_bits),
+            );
+        });
+        let everything = radius >= QUERY_RADIUS_CAP;
+        if buf.len() > k {
+            let (_, &mut bits, _) = buf.select_nth_unstable(k);
+            let d_sq = f32::from_bits(bits);
+            // Inside the ball despite f32 rounding.
+            if everything || d_sq <= (radius * radius * (1.0 - 1e-5)) as f32 {
+                return (d_sq as f64).sqrt();
+            }
+        } else if everything {
+            debug_assert!(false, "fewer than k + 1 points in the grid");
+            return 0.0;
+        }
+        radius = (radius * 2.0).min(QUERY_RADIUS_CAP);
+    }
 }
 
 fn median(values: &mut [f64]) -> f64 {
@@ -1292,6 +1311,7 @@ mod tests {
     use super::synthetic::{clumped_groom, Groom, Rng};
     use super::*;
     use crate::normals::{normals, DEGENERATE_FIELD_LENGTH};
+    use crate::spatial::PointIndex;
     use std::collections::HashMap;
 
     /// Area of each test point: a power of two, so sums of a few thousand are exact in f32.

@@ -156,6 +156,11 @@ fn simd_level() -> Simd {
     Simd::Baseline
 }
 
+/// A sparse cloud's default R is at most this fraction of the bake's
+/// spacing divided by `thin_spacing`: thinning then merges only points closer
+/// than half the spacing (see [`FilterParams::radius`]).
+pub const SPARSE_THIN_FRACTION: f64 = 0.5;
+
 /// Cells per R of the field's grid: the ball query then scans about twice
 /// the ball's volume in (2R·3 + 1)² columns.
 const FIELD_CELLS_PER_RADIUS: f64 = 3.0;
@@ -271,6 +276,9 @@ pub struct FilterStats {
     pub radius: f32,
     /// R was derived from the cloud (`FilterParams::radius` was `None`).
     pub radius_is_default: bool,
+    /// The default R was capped because the cloud is sparse (see
+    /// [`FilterParams::radius`]): thinning then keeps the bake's spacing.
+    pub radius_sparse_cap: bool,
     pub n_in: usize,
     /// Rows dropped because their position was NaN or infinite.
     pub n_non_finite: usize,
@@ -425,7 +433,9 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         Some(r) => r as f64,
         None => {
             stats.radius_is_default = true;
-            default_radius(&points, &rows, &xs, frame.scale)
+            let (r, capped) = default_radius(&points, &rows, &xs, frame.scale, params);
+            stats.radius_sparse_cap = capped;
+            r
         }
     };
     stats.radius = radius as f32;
@@ -740,35 +750,91 @@ impl NormalisedFrame {
     }
 }
 
-/// R from the cloud, scene units: see [`FilterParams::radius`].
-fn default_radius(points: &HairPoints, rows: &[u32], xs: &[Vec3], scale: f64) -> f64 {
+/// R from the cloud, scene units, and whether the sparse-cloud cap applied:
+/// see [`FilterParams::radius`].
+fn default_radius(
+    points: &HairPoints,
+    rows: &[u32],
+    xs: &[Vec3],
+    scale: f64,
+    params: &FilterParams,
+) -> (f64, bool) {
     let stride = xs.len().div_ceil(DEFAULT_RADIUS_SAMPLES).max(1);
     let k = DEFAULT_RADIUS_NEIGHBOURS.min(xs.len().saturating_sub(1));
+    let sample: Vec<u32> = (0..xs.len() as u32).step_by(stride).collect();
+    let mut sparse = None;
     let spacing = if k > 0 {
-        let sample: Vec<u32> = (0..xs.len() as u32).step_by(stride).collect();
-        let mut d = kth_neighbour_distances(xs, &sample, k);
-        median(&mut d) * scale
+        let (mut d, grid) = kth_neighbour_distances(xs, &sample, k);
+        let rn = median(&mut d);
+        if params.thin_spacing > 0.0 && rn > 0.0 {
+            sparse = Some(is_sparse(xs, &sample, &grid, rn, params.volume_threshold as f64));
+        }
+        rn * scale
     } else {
         0.0
     };
-    let mut widths: Vec<f64> = rows
-        .iter()
-        .step_by(stride)
-        .filter_map(|&r| points.width.get(r as usize))
-        .filter(|w| w.is_finite() && **w > 0.0)
-        .map(|&w| w as f64)
-        .collect();
-    let width_floor = if widths.is_empty() {
-        0.0
-    } else {
-        DEFAULT_RADIUS_MIN_WIDTHS * median(&mut widths)
+    let median_of = |column: &[f32]| {
+        let mut v: Vec<f64> = rows
+            .iter()
+            .step_by(stride)
+            .filter_map(|&r| column.get(r as usize))
+            .filter(|w| w.is_finite() && **w > 0.0)
+            .map(|&w| w as f64)
+            .collect();
+        (!v.is_empty()).then(|| median(&mut v))
     };
-    let r = spacing.max(width_floor);
-    if r > 0.0 && r.is_finite() {
-        r
-    } else {
-        1.0
+    let width_floor = median_of(&points.width).map_or(0.0, |w| DEFAULT_RADIUS_MIN_WIDTHS * w);
+    let mut r = spacing.max(width_floor);
+    let mut capped = false;
+    if sparse == Some(true) {
+        // The bake's spacing: the pieces' arc length, else the distance to
+        // the nearest other point.
+        let bake_spacing = median_of(&points.length).unwrap_or_else(|| {
+            let grid = CellGrid::new(xs, &(0..xs.len() as u32).collect::<Vec<_>>(), 2.0 / 64.0);
+            let mut buf = Vec::new();
+            let mut d: Vec<f64> = sample
+                .iter()
+                .map(|&c| kth_distance(&grid, xs[c as usize], 1, 1e-3, &mut buf))
+                .collect();
+            median(&mut d) * scale
+        });
+        let cap = SPARSE_THIN_FRACTION * bake_spacing / params.thin_spacing as f64;
+        if cap > 0.0 && cap < r {
+            r = cap;
+            capped = true;
+        }
     }
+    if r > 0.0 && r.is_finite() {
+        (r, capped)
+    } else {
+        (1.0, false)
+    }
+}
+
+/// A cloud is sparse when most sample points' neighbourhoods within `rn`
+/// (normalised units) fail the volume test of the interior decision: lines
+/// (a lone strand, a few curves, strands far apart) or sheets.
+fn is_sparse(xs: &[Vec3], sample: &[u32], grid: &CellGrid, rn: f64, volume_threshold: f64) -> bool {
+    let ctx = FieldContext {
+        xs,
+        rows: &[],
+        grid,
+        inv_rn: 1.0 / rn,
+        inv_rn_sq: 1.0 / (rn * rn),
+        gradients: false,
+        query_radius: rn.min(QUERY_RADIUS_CAP) * (1.0 + 1e-5),
+        fraction: 1.0,
+        seed: 0,
+    };
+    let simd = simd_level();
+    let n_volume = sample
+        .par_iter()
+        .map_init(Vec::new, |runs, &c| {
+            let s = ctx.all_pushes(xs[c as usize].as_dvec3(), simd, runs);
+            (smallest_direction_eigenvalue(&s.m) >= volume_threshold) as usize
+        })
+        .sum::<usize>();
+    2 * n_volume < sample.len()
 }
 
 /// Distance (normalised units) from each point of `sample` to its `k`-th
@@ -780,7 +846,7 @@ fn default_radius(points: &HairPoints, rows: &[u32], xs: &[Vec3], scale: f64) ->
 /// points if they filled the bounding box evenly, on a coarse grid; then for
 /// all, from [`DEFAULT_RADIUS_REACH`] times the probes' median, on a grid of
 /// a third of that side. Each answer is exact whatever the starting radius.
-fn kth_neighbour_distances(xs: &[Vec3], sample: &[u32], k: usize) -> Vec<f64> {
+fn kth_neighbour_distances(xs: &[Vec3], sample: &[u32], k: usize) -> (Vec<f64>, CellGrid) {
     let all: Vec<u32> = (0..xs.len() as u32).collect();
     let even = (3.0 * (k + 1) as f64 * 8.0 / (4.0 * std::f64::consts::PI * xs.len() as f64)).cbrt();
     let coarse = CellGrid::new(xs, &all, even / 2.0);
@@ -793,17 +859,18 @@ fn kth_neighbour_distances(xs: &[Vec3], sample: &[u32], k: usize) -> Vec<f64> {
         .par_iter()
         .map_init(Vec::new, |buf, &c| kth_distance(&coarse, xs[c as usize], k, even, buf))
         .collect();
-    drop(coarse);
     let reach = median(&mut probe_d) * DEFAULT_RADIUS_REACH;
     if !(reach > 0.0) {
         // Over half the probes have k + 1 coincident points.
-        return sample.iter().map(|_| 0.0).collect();
+        return (sample.iter().map(|_| 0.0).collect(), coarse);
     }
+    drop(coarse);
     let grid = CellGrid::new(xs, &all, reach / 3.0);
-    sample
+    let d = sample
         .par_iter()
         .map_init(Vec::new, |buf, &c| kth_distance(&grid, xs[c as usize], k, reach, buf))
-        .collect()
+        .collect();
+    (d, grid)
 }
 
 /// The (k + 1)-th smallest f32 squared distance from `x` to the points of
@@ -1953,6 +2020,102 @@ mod tests {
         assert!(s.radius_is_default);
         assert!(s.radius > 0.1 && s.radius < 2.0, "{s:?}");
         assert!(s.n_interior > 0 && s.n_out > 0, "{s:?}");
+    }
+
+    /// `n` bake-like points along an arc of radius 2 (spacing 0.02, `length`
+    /// and `tangent` filled, as the bake does), in the plane z = `z`, turned
+    /// by `angle` about z.
+    fn arc_strand(n: usize, z: f32, angle: f32, curve: u32) -> HairPoints {
+        let spacing = 0.02f32;
+        let (sin, cos) = angle.sin_cos();
+        let mut h = HairPoints::default();
+        for i in 0..n {
+            let t = i as f32 * spacing / 2.0;
+            let (x, y) = (2.0 * t.cos(), 2.0 * t.sin());
+            h.p.push(Vec3::new(cos * x - sin * y, sin * x + cos * y, z));
+            h.tangent.push(Vec3::new(-(cos * t.sin() + sin * t.cos()), cos * t.cos() - sin * t.sin(), 0.0));
+            h.length.push(spacing);
+            h.width.push(0.005);
+            h.area.push(0.005 * spacing);
+            h.curve.push(curve);
+            h.u.push(i as f32 / (n - 1) as f32);
+        }
+        h
+    }
+
+    fn concat(parts: Vec<HairPoints>) -> HairPoints {
+        let mut all = HairPoints::default();
+        for h in parts {
+            all.p.extend(h.p);
+            all.tangent.extend(h.tangent);
+            all.length.extend(h.length);
+            all.width.extend(h.width);
+            all.area.extend(h.area);
+            all.curve.extend(h.curve);
+            all.u.extend(h.u);
+        }
+        all
+    }
+
+    #[test]
+    fn a_lone_strand_keeps_its_points_at_the_defaults() {
+        let out = filter(arc_strand(475, 0.0, 0.0, 0), &FilterParams::default()).unwrap();
+        let s = &out.stats;
+        assert!(s.radius_is_default && s.radius_sparse_cap, "{s:?}");
+        // R = 0.5 · spacing / thin_spacing: thinning merges only points
+        // closer than half the bake's spacing.
+        assert!((s.radius - 0.1).abs() < 1e-6, "{s:?}");
+        assert_eq!(s.n_interior, 0);
+        assert!(s.n_out * 10 >= 475 * 9, "{s:?}");
+        // The user's R is taken as given (the old behaviour at this R).
+        let set = filter(arc_strand(475, 0.0, 0.0, 0), &FilterParams { radius: Some(2.0), ..Default::default() }).unwrap();
+        assert!(!set.stats.radius_sparse_cap && set.stats.n_out < 100, "{:?}", set.stats);
+    }
+
+    #[test]
+    fn a_few_curves_keep_their_points_at_the_defaults() {
+        let curves: Vec<HairPoints> = (0..5)
+            .map(|k| arc_strand(300, 0.05 * k as f32, 0.3 * k as f32, k))
+            .collect();
+        let out = filter(concat(curves), &FilterParams::default()).unwrap();
+        let s = &out.stats;
+        assert!(s.radius_sparse_cap, "{s:?}");
+        assert!(s.n_out * 10 >= 1500 * 9, "{s:?}");
+    }
+
+    #[test]
+    fn a_sparse_groom_keeps_its_points_at_the_defaults() {
+        // 40 hairs in 40 directions: no clumps, strands far apart. Without a
+        // `length` column the spacing is the nearest-neighbour distance.
+        let groom = clumped_groom(&Groom {
+            n_hairs: 40,
+            n_clumps: 40,
+            ..Groom::default()
+        });
+        assert!(groom.length.is_empty() && groom.len() == 10_000);
+        let out = filter(groom, &FilterParams::default()).unwrap();
+        let s = &out.stats;
+        assert!(s.radius_sparse_cap, "{s:?}");
+        assert!(s.n_out * 10 >= s.n_in * 9, "{s:?}");
+    }
+
+    #[test]
+    fn a_dense_groom_keeps_the_neighbour_count_radius() {
+        // The default R of a dense groom is the median 1024th-neighbour
+        // distance over every `stride`-th point, as a kd-tree finds it.
+        let groom = small_groom();
+        let out = filter(groom.clone(), &FilterParams::default()).unwrap();
+        assert!(!out.stats.radius_sparse_cap);
+        let frame = NormalisedFrame::of(groom.p.iter().copied());
+        let xs: Vec<Vec3> = groom.p.iter().map(|&p| frame.to_unit(p)).collect();
+        let index = PointIndex::new(&xs);
+        let stride = xs.len().div_ceil(DEFAULT_RADIUS_SAMPLES);
+        let mut d: Vec<f64> = (0..xs.len())
+            .step_by(stride)
+            .map(|c| (index.nearest_n(xs[c], DEFAULT_RADIUS_NEIGHBOURS + 1).last().unwrap().1 as f64).sqrt())
+            .collect();
+        let want = (median(&mut d) * frame.scale) as f32;
+        assert_eq!(out.stats.radius, want);
     }
 
     #[test]

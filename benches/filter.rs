@@ -1,4 +1,5 @@
-//! Filter stage: exact vs the default speed-ups, by cloud size and radius.
+//! Filter stage: exact vs the default speed-ups, by cloud size and radius;
+//! the defaults on 1M and 1.3M points.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use hairgi::filter::synthetic::{clumped_groom, Groom};
@@ -38,6 +39,21 @@ fn bench_filter(c: &mut Criterion) {
                 });
             }
         }
+    }
+    // The speed target (`docs/filter.md`, "Speed"): 1M and 1.3M points at
+    // the defaults (default R included), 2 threads.
+    for n_points in [1_000_000usize, 1_300_000] {
+        let groom = Groom::default();
+        let n_hairs = n_points / groom.points_per_hair;
+        let points = clumped_groom(&Groom {
+            n_hairs,
+            n_clumps: (n_hairs / 20).max(1),
+            ..groom
+        });
+        let id = BenchmarkId::new("default", format!("n{n_points}_default_radius"));
+        group.bench_with_input(id, &FilterParams::default(), |b, params| {
+            b.iter(|| filter(points.clone(), params).unwrap())
+        });
     }
     group.finish();
 }

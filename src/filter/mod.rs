@@ -63,7 +63,7 @@
 //! point … consider a fraction of points at each distance")
 //!
 //! - `eval_spacing` (fraction of R, 0 = exact): V is computed only on a subset
-//!   of points at least `eval_spacing · R` apart (greedy in row order), and
+//!   of points at least `eval_spacing · R` apart (greedy, `filter/grid.rs`), and
 //!   interpolated for the others from the evaluated points within
 //!   `1.5 · eval_spacing · R`, weighted by the (1 − r²)³ kernel (every point
 //!   has an evaluated point closer than `eval_spacing · R`, so the weights never
@@ -92,10 +92,24 @@
 //!
 //! ## Determinism
 //!
-//! Parallel work is `par_iter().map().collect()`; every sum is taken by one
-//! thread in the kd-tree's traversal order, which depends only on the tree;
-//! random choices come from a seeded hash of row indices. The output does not
-//! depend on the number of threads.
+//! Parallel work is `par_iter().map().collect()` (or writes each owned by
+//! one task); every sum is taken by one thread in the cell grid's order
+//! (columns, cells, then ascending index) and, in the pair loop, in
+//! four separate partial sums added in a fixed order; the greedy
+//! subsets run in 8 rounds by cell parity (`filter/grid.rs`); random choices come
+//! from a seeded hash of row indices. The output does not depend on the
+//! number of threads, nor on whether the pair loop uses AVX2.
+//!
+//! ## Speed
+//!
+//! Each evaluated point sums ~1000 neighbours; the kernel's support is the
+//! neighbourhood itself, so grouping far points into tree nodes (Barnes–Hut)
+//! saves little: a node must be under ~R/8 for its moments to stand for its
+//! points, and such a cell holds 2–3 hair points at the default R. The
+//! speed comes instead from the evaluation subset, a cell grid whose ball
+//! query is one contiguous run of points per column, a branch-free pair loop
+//! in four lanes, and greedy subsets done in parallel (`docs/filter.md`,
+//! "Speed").
 
 // `!(x > y)` comparisons are deliberate: they also reject NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
@@ -195,6 +209,18 @@ pub struct FilterParams {
     /// of 250 points on a head of radius 10, clumps of radius 1) this gives
     /// R ≈ 0.8 (~1300 neighbours), just under a clump's radius; set R smaller
     /// to keep finer detail.
+    ///
+    /// A *sparse* cloud's default is capped: when most of the sampled points'
+    /// neighbourhoods at that radius fail the volume test (`volume_threshold`;
+    /// a lone strand, a few curves, strands farther apart than the bake's
+    /// spacing by far), R is at most [`SPARSE_THIN_FRACTION`] (0.5) × the
+    /// bake's spacing / `thin_spacing`, the spacing being the median `length`
+    /// (the bake's piece length), else the median nearest-neighbour distance.
+    /// Thinning then merges only points closer than half that spacing, so
+    /// such clouds keep their points ([`FilterStats::radius_sparse_cap`]);
+    /// nothing in them is interior anyway. Without the cap, a cloud of at
+    /// most 1024 points got the median distance to its farthest point, and a
+    /// lone strand thinned to a few points. No cap with `thin_spacing` 0.
     /// Must be finite and > 0. A radius larger than the cloud is allowed but
     /// makes every point a neighbour of every other: cost grows as n², and
     /// the stats carry a warning; `thin_spacing` and `eval_spacing` are then
@@ -211,7 +237,7 @@ pub struct FilterParams {
     /// interior. 0: the poster's plain |V| test.
     pub volume_threshold: f32,
     /// Kept points closer than `thin_spacing · R` to an already kept point
-    /// (row order) are merged into it, area moved (fraction of R, ≥ 0;
+    /// (greedy, cell by cell in 8 parity rounds, each cell in row order) are merged into it, area moved (fraction of R, ≥ 0;
     /// default 0.1; 0: no thinning).
     pub thin_spacing: f32,
     /// Evaluate V only on points at least `eval_spacing · R` apart and
@@ -220,7 +246,7 @@ pub struct FilterParams {
     pub eval_spacing: f32,
     /// Fraction of the neighbours summed per distance shell, reweighted
     /// (in (0, 1]; 1 = exact; default 1: on the sweep in `docs/filter.md` it
-    /// cost accuracy without saving time, as the kd-tree query, which finds
+    /// cost accuracy without saving time, as the neighbour search, which finds
     /// every neighbour anyway, dominates).
     pub neighbour_fraction: f32,
     /// Seed of the neighbour-sampling hash. Keep it fixed across frames.

@@ -170,6 +170,13 @@ fn simd_level() -> Simd {
     Simd::Baseline
 }
 
+/// A cloud is sparse (its default R capped) when fewer than this fraction of
+/// the sampled neighbourhoods are volumes. Groups of strands far apart are
+/// not caught: 5 to 40 hairs in as many directions (synthetic) have 14–44%
+/// volumes, the test scene of 600 curves 32%, a dense groom 57%; no threshold
+/// separates them (`docs/filter.md`).
+pub const SPARSE_VOLUME_FRACTION: f64 = 0.1;
+
 /// A sparse cloud's default R is at most this fraction of the bake's
 /// spacing divided by `thin_spacing`: thinning then merges only points closer
 /// than half the spacing (see [`FilterParams::radius`]).
@@ -210,10 +217,10 @@ pub struct FilterParams {
     /// R ≈ 0.8 (~1300 neighbours), just under a clump's radius; set R smaller
     /// to keep finer detail.
     ///
-    /// A *sparse* cloud's default is capped: when most of the sampled points'
-    /// neighbourhoods at that radius fail the volume test (`volume_threshold`;
-    /// a lone strand, a few curves, strands farther apart than the bake's
-    /// spacing by far), R is at most [`SPARSE_THIN_FRACTION`] (0.5) × the
+    /// A *sparse* cloud's default is capped: when nearly all the sampled
+    /// points' neighbourhoods at that radius fail the volume test
+    /// (`volume_threshold`; under [`SPARSE_VOLUME_FRACTION`] pass: a lone
+    /// strand, a few curves), R is at most [`SPARSE_THIN_FRACTION`] (0.5) × the
     /// bake's spacing / `thin_spacing`, the spacing being the median `length`
     /// (the bake's piece length), else the median nearest-neighbour distance.
     /// Thinning then merges only points closer than half that spacing, so
@@ -837,9 +844,10 @@ fn default_radius(
     }
 }
 
-/// A cloud is sparse when most sample points' neighbourhoods within `rn`
-/// (normalised units) fail the volume test of the interior decision: lines
-/// (a lone strand, a few curves, strands far apart) or sheets.
+/// A cloud is sparse when nearly all sample points' neighbourhoods within
+/// `rn` (normalised units) fail the volume test of the interior decision:
+/// lines or sheets (a lone strand, a few curves), under
+/// [`SPARSE_VOLUME_FRACTION`] of them volumes.
 fn is_sparse(xs: &[Vec3], sample: &[u32], grid: &CellGrid, rn: f64, volume_threshold: f64) -> bool {
     let ctx = FieldContext {
         xs,
@@ -860,7 +868,7 @@ fn is_sparse(xs: &[Vec3], sample: &[u32], grid: &CellGrid, rn: f64, volume_thres
             (smallest_direction_eigenvalue(&s.m) >= volume_threshold) as usize
         })
         .sum::<usize>();
-    2 * n_volume < sample.len()
+    (n_volume as f64) < SPARSE_VOLUME_FRACTION * sample.len() as f64
 }
 
 /// Distance (normalised units) from each point of `sample` to its `k`-th
@@ -2110,19 +2118,30 @@ mod tests {
     }
 
     #[test]
-    fn a_sparse_groom_keeps_its_points_at_the_defaults() {
-        // 40 hairs in 40 directions: no clumps, strands far apart. Without a
-        // `length` column the spacing is the nearest-neighbour distance.
+    fn strands_without_length_use_the_nearest_neighbour_spacing() {
+        // Without a `length` column the bake's spacing is the median
+        // nearest-neighbour distance (0.02 along the arcs).
+        let mut curves = concat((0..3).map(|k| arc_strand(400, 0.05 * k as f32, 0.3 * k as f32, k)).collect());
+        curves.length.clear();
+        curves.tangent.clear();
+        let out = filter(curves, &FilterParams::default()).unwrap();
+        let s = &out.stats;
+        assert!(s.radius_sparse_cap && (s.radius - 0.1).abs() < 1e-3, "{s:?}");
+        assert!(s.n_out * 10 >= s.n_in * 9, "{s:?}");
+    }
+
+    #[test]
+    fn a_groom_of_separate_strands_with_some_volume_is_not_capped() {
+        // 40 hairs in 40 directions: 44% of the sampled neighbourhoods are
+        // volumes at the 1024-neighbour radius, like the 600-curve test scene
+        // (32%), whose GI accuracy tests hold at that radius.
         let groom = clumped_groom(&Groom {
             n_hairs: 40,
             n_clumps: 40,
             ..Groom::default()
         });
-        assert!(groom.length.is_empty() && groom.len() == 10_000);
         let out = filter(groom, &FilterParams::default()).unwrap();
-        let s = &out.stats;
-        assert!(s.radius_sparse_cap, "{s:?}");
-        assert!(s.n_out * 10 >= s.n_in * 9, "{s:?}");
+        assert!(!out.stats.radius_sparse_cap, "{:?}", out.stats);
     }
 
     #[test]

@@ -2134,7 +2134,7 @@ mod tests {
     fn a_groom_of_separate_strands_with_some_volume_is_not_capped() {
         // 40 hairs in 40 directions: 44% of the sampled neighbourhoods are
         // volumes at the 1024-neighbour radius, like the 600-curve test scene
-        // (32%), whose GI accuracy tests hold at that radius.
+        // of the GI and transfer tests (32%).
         let groom = clumped_groom(&Groom {
             n_hairs: 40,
             n_clumps: 40,

@@ -123,6 +123,8 @@ use grid::{greedy_cover, CellGrid};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::fmt;
+use std::collections::HashMap;
+use std::hash::{BuildHasherDefault, Hasher};
 use std::ops::Range;
 
 /// Neighbour count the default radius aims at: the median distance to the
@@ -620,7 +622,12 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         .filter(|&c| !decided[c as usize].0)
         .collect();
     let survivor = if params.thin_spacing > 0.0 {
-        greedy_cover(&xs, &surface, params.thin_spacing as f64 * spacing_unit)
+        let mut survivor = all;
+        let merged = greedy_merge(&xs, &surface, params.thin_spacing as f64 * spacing_unit);
+        for (&c, &m) in surface.iter().zip(&merged) {
+            survivor[c as usize] = m;
+        }
+        survivor
     } else {
         all
     };
@@ -1288,6 +1295,72 @@ impl FieldContext<'_> {
     }
 }
 
+/// Greedy merge in the order of `order` (compact indices): each point joins
+/// the nearest survivor closer than `spacing` (ties: the lower index), or
+/// becomes a survivor. Returns each listed point's survivor.
+fn greedy_merge(xs: &[Vec3], order: &[u32], spacing: f64) -> Vec<u32> {
+    let inv_cell = 1.0 / spacing;
+    let spacing_sq = spacing * spacing;
+    let cell_of = |x: Vec3| -> [i64; 3] {
+        let c = x.as_dvec3() * inv_cell;
+        [c.x.floor() as i64, c.y.floor() as i64, c.z.floor() as i64]
+    };
+    let mut grid: HashMap<[i64; 3], Vec<u32>, BuildHasherDefault<CellHasher>> = HashMap::default();
+    let mut survivor = Vec::with_capacity(order.len());
+    for &c in order {
+        let x = xs[c as usize];
+        let key = cell_of(x);
+        let mut best: Option<(f64, u32)> = None;
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    let Some(cell) = grid.get(&[key[0] + dx, key[1] + dy, key[2] + dz]) else {
+                        continue;
+                    };
+                    for &s in cell {
+                        let d_sq = (xs[s as usize].as_dvec3() - x.as_dvec3()).length_squared();
+                        if d_sq < spacing_sq && best.map_or(true, |b| (d_sq, s) < b) {
+                            best = Some((d_sq, s));
+                        }
+                    }
+                }
+            }
+        }
+        match best {
+            Some((_, s)) => survivor.push(s),
+            None => {
+                grid.entry(key).or_default().push(c);
+                survivor.push(c);
+            }
+        }
+    }
+    survivor
+}
+
+/// A fast hasher for integer grid cells (multiply-rotate; no DoS concern here).
+#[derive(Default)]
+struct CellHasher(u64);
+
+impl Hasher for CellHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(b as u64);
+        }
+    }
+    fn write_usize(&mut self, i: usize) {
+        self.write_u64(i as u64);
+    }
+    fn write_i64(&mut self, i: i64) {
+        self.write_u64(i as u64);
+    }
+    fn write_u64(&mut self, i: u64) {
+        self.0 = (self.0.rotate_left(21) ^ i).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    }
+}
+
 /// A uniform number in [0, 1) from the seed and a pair of row indices packed
 /// as `row_p << 32 | row_q` (splitmix64).
 #[inline]
@@ -1413,7 +1486,6 @@ mod tests {
     use super::*;
     use crate::normals::{normals, DEGENERATE_FIELD_LENGTH};
     use crate::spatial::PointIndex;
-    use std::collections::HashMap;
 
     /// Area of each test point: a power of two, so sums of a few thousand are exact in f32.
     const AREA: f32 = 1.0 / 1024.0;

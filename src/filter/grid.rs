@@ -10,8 +10,8 @@
 //! points keep ascending index order. Every order here depends on the
 //! positions and the cell side only, never on threads.
 //!
-//! [`greedy_cover`] is the greedy merge of the filter (evaluation subset,
-//! thinning) made parallel: the cells are processed in 8 rounds by the parity
+//! [`greedy_cover`] is the greedy merge of the filter's evaluation subset
+//! made parallel: the cells are processed in 8 rounds by the parity
 //! of their coordinates; two distinct cells of one parity are at least a cell
 //! side apart, so with the side at least the merge spacing they never
 //! interact and each round's cells run in parallel, each in index order.

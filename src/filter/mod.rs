@@ -96,7 +96,8 @@
 //! one task); every sum is taken by one thread in the cell grid's order
 //! (columns, cells, then ascending index) and, in the pair loop, in
 //! four separate partial sums added in a fixed order; the greedy
-//! subsets run in 8 rounds by cell parity (`filter/grid.rs`); random choices come
+//! evaluation subset is built in 8 rounds by cell parity (`filter/grid.rs`),
+//! the thinning in row order; random choices come
 //! from a seeded hash of row indices. The output does not depend on the
 //! number of threads, nor on whether the pair loop uses AVX2.
 //!
@@ -108,8 +109,8 @@
 //! points, and such a cell holds 2–3 hair points at the default R. The
 //! speed comes instead from the evaluation subset, a cell grid whose ball
 //! query is one contiguous run of points per column, a branch-free pair loop
-//! in four lanes, and greedy subsets done in parallel (`docs/filter.md`,
-//! "Speed").
+//! in four lanes, and the evaluation subset built in parallel
+//! (`docs/filter.md`, "Speed").
 
 // `!(x > y)` comparisons are deliberate: they also reject NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
@@ -246,7 +247,7 @@ pub struct FilterParams {
     /// interior. 0: the poster's plain |V| test.
     pub volume_threshold: f32,
     /// Kept points closer than `thin_spacing · R` to an already kept point
-    /// (greedy, cell by cell in 8 parity rounds, each cell in row order) are merged into it, area moved (fraction of R, ≥ 0;
+    /// (row order) are merged into it, area moved (fraction of R, ≥ 0;
     /// default 0.1; 0: no thinning).
     pub thin_spacing: f32,
     /// Evaluate V only on points at least `eval_spacing · R` apart and

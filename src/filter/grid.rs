@@ -135,6 +135,7 @@ impl CellGrid {
         }
     }
 
+    #[allow(dead_code)] // used by `greedy_cover`
     pub(crate) fn n_cells(&self) -> usize {
         self.cell_z.len()
     }
@@ -235,6 +236,7 @@ fn cell_coords(x: Vec3, inv_side: f64, n_axis: i64) -> [i64; 3] {
 /// a survivor. Returns each compact index's survivor (`u32::MAX` for indices
 /// not in `points`). Survivors are pairwise at least `spacing` apart and every
 /// point is closer than `spacing` to its survivor.
+#[allow(dead_code)] // unused: its order made the filter less stable between frames (docs/filter.md)
 pub(crate) fn greedy_cover(xs: &[Vec3], points: &[u32], spacing: f64) -> Vec<u32> {
     let mut survivor = vec![u32::MAX; xs.len()];
     if points.is_empty() {

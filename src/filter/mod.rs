@@ -120,7 +120,7 @@ mod grid;
 use crate::spatial::distance_sq;
 use crate::types::HairPoints;
 use glam::{DVec3, Vec3};
-use grid::{greedy_cover, CellGrid};
+use grid::CellGrid;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -516,7 +516,7 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     // Per compact point: (interior, V / W).
     let eval_spacing = params.eval_spacing as f64 * spacing_unit;
     let decided: Vec<(bool, Vec3)> = if params.eval_spacing > 0.0 && xs.len() > 1 {
-        let survivor = greedy_cover(&xs, &all, eval_spacing);
+        let survivor = greedy_merge(&xs, &all, eval_spacing);
         let evaluated: Vec<u32> = all
             .iter()
             .copied()

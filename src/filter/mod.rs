@@ -63,7 +63,7 @@
 //! point … consider a fraction of points at each distance")
 //!
 //! - `eval_spacing` (fraction of R, 0 = exact): V is computed only on a subset
-//!   of points at least `eval_spacing · R` apart (greedy in row order), and
+//!   of points at least `eval_spacing · R` apart (greedy, `filter/grid.rs`), and
 //!   interpolated for the others from the evaluated points within
 //!   `1.5 · eval_spacing · R`, weighted by the (1 − r²)³ kernel (every point
 //!   has an evaluated point closer than `eval_spacing · R`, so the weights never
@@ -92,22 +92,41 @@
 //!
 //! ## Determinism
 //!
-//! Parallel work is `par_iter().map().collect()`; every sum is taken by one
-//! thread in the kd-tree's traversal order, which depends only on the tree;
-//! random choices come from a seeded hash of row indices. The output does not
-//! depend on the number of threads.
+//! Parallel work is `par_iter().map().collect()` (or writes each owned by
+//! one task); every sum is taken by one thread in the cell grid's order
+//! (columns, cells, then ascending index) and, in the pair loop, in
+//! four separate partial sums added in a fixed order; the greedy
+//! evaluation subset is built in 8 rounds by cell parity (`filter/grid.rs`),
+//! the thinning in row order; random choices come
+//! from a seeded hash of row indices. The output does not depend on the
+//! number of threads, nor on whether the pair loop uses AVX2.
+//!
+//! ## Speed
+//!
+//! Each evaluated point sums ~1000 neighbours; the kernel's support is the
+//! neighbourhood itself, so grouping far points into tree nodes (Barnes–Hut)
+//! saves little: a node must be under ~R/8 for its moments to stand for its
+//! points, and such a cell holds 2–3 hair points at the default R. The
+//! speed comes instead from the evaluation subset, a cell grid whose ball
+//! query is one contiguous run of points per column, a branch-free pair loop
+//! in four lanes, and the evaluation subset built in parallel
+//! (`docs/filter.md`, "Speed").
 
 // `!(x > y)` comparisons are deliberate: they also reject NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
-use crate::spatial::PointIndex;
+mod grid;
+
+use crate::spatial::distance_sq;
 use crate::types::HairPoints;
 use glam::{DVec3, Vec3};
+use grid::CellGrid;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use std::collections::HashMap;
 use std::fmt;
+use std::collections::HashMap;
 use std::hash::{BuildHasherDefault, Hasher};
+use std::ops::Range;
 
 /// Neighbour count the default radius aims at: the median distance to the
 /// 1024th nearest neighbour. The poster averages "amongst thousands of
@@ -124,6 +143,51 @@ pub const DEFAULT_RADIUS_MIN_WIDTHS: f64 = 10.0;
 
 /// Points sampled (evenly by row) to estimate the default radius.
 const DEFAULT_RADIUS_SAMPLES: usize = 2048;
+
+/// Of those, points whose distance is found first, to start the others'
+/// searches from [`DEFAULT_RADIUS_REACH`] times their median.
+const DEFAULT_RADIUS_PROBES: usize = 64;
+
+/// See [`DEFAULT_RADIUS_PROBES`]: covers all but a few of the sample points
+/// on the grooms of `docs/filter.md` (the rest search again from twice as far).
+const DEFAULT_RADIUS_REACH: f64 = 1.25;
+
+/// Pairs summed side by side in the field's inner loop (separate sums).
+const LANES: usize = 4;
+
+/// Instruction set of the field's inner loop.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Simd {
+    /// The build's baseline (SSE2 on x86-64).
+    Baseline,
+    /// AVX2, detected at run time.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    Avx2,
+}
+
+fn simd_level() -> Simd {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        return Simd::Avx2;
+    }
+    Simd::Baseline
+}
+
+/// A cloud is sparse (its default R capped) when fewer than this fraction of
+/// the sampled neighbourhoods are volumes. Groups of strands far apart are
+/// not caught: 5 to 40 hairs in as many directions (synthetic) have 14–44%
+/// volumes, the test scene of 600 curves 32%, a dense groom 57%; no threshold
+/// separates them (`docs/filter.md`).
+pub const SPARSE_VOLUME_FRACTION: f64 = 0.1;
+
+/// A sparse cloud's default R is at most this fraction of the bake's
+/// spacing divided by `thin_spacing`: thinning then merges only points closer
+/// than half the spacing (see [`FilterParams::radius`]).
+pub const SPARSE_THIN_FRACTION: f64 = 0.5;
+
+/// Cells per R of the field's grid: the ball query then scans about twice
+/// the ball's volume in (2R·3 + 1)² columns.
+const FIELD_CELLS_PER_RADIUS: f64 = 3.0;
 
 /// Distance shells of the `neighbour_fraction` speed-up (equal steps in r²).
 pub const N_SHELLS: usize = 8;
@@ -155,6 +219,18 @@ pub struct FilterParams {
     /// of 250 points on a head of radius 10, clumps of radius 1) this gives
     /// R ≈ 0.8 (~1300 neighbours), just under a clump's radius; set R smaller
     /// to keep finer detail.
+    ///
+    /// A *sparse* cloud's default is capped: when nearly all the sampled
+    /// points' neighbourhoods at that radius fail the volume test
+    /// (`volume_threshold`; under [`SPARSE_VOLUME_FRACTION`] pass: a lone
+    /// strand, a few curves), R is at most [`SPARSE_THIN_FRACTION`] (0.5) × the
+    /// bake's spacing / `thin_spacing`, the spacing being the median `length`
+    /// (the bake's piece length), else the median nearest-neighbour distance.
+    /// Thinning then merges only points closer than half that spacing, so
+    /// such clouds keep their points ([`FilterStats::radius_sparse_cap`]);
+    /// nothing in them is interior anyway. Without the cap, a cloud of at
+    /// most 1024 points got the median distance to its farthest point, and a
+    /// lone strand thinned to a few points. No cap with `thin_spacing` 0.
     /// Must be finite and > 0. A radius larger than the cloud is allowed but
     /// makes every point a neighbour of every other: cost grows as n², and
     /// the stats carry a warning; `thin_spacing` and `eval_spacing` are then
@@ -180,7 +256,7 @@ pub struct FilterParams {
     pub eval_spacing: f32,
     /// Fraction of the neighbours summed per distance shell, reweighted
     /// (in (0, 1]; 1 = exact; default 1: on the sweep in `docs/filter.md` it
-    /// cost accuracy without saving time, as the kd-tree query, which finds
+    /// cost accuracy without saving time, as the neighbour search, which finds
     /// every neighbour anyway, dominates).
     pub neighbour_fraction: f32,
     /// Seed of the neighbour-sampling hash. Keep it fixed across frames.
@@ -236,6 +312,9 @@ pub struct FilterStats {
     pub radius: f32,
     /// R was derived from the cloud (`FilterParams::radius` was `None`).
     pub radius_is_default: bool,
+    /// The default R was capped because the cloud is sparse (see
+    /// [`FilterParams::radius`]): thinning then keeps the bake's spacing.
+    pub radius_sparse_cap: bool,
     pub n_in: usize,
     /// Rows dropped because their position was NaN or infinite.
     pub n_non_finite: usize,
@@ -386,14 +465,13 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         .iter()
         .map(|&i| frame.to_unit(points.p[i as usize]))
         .collect();
-    let index = PointIndex::new(&xs);
-    debug_assert_eq!(index.len(), xs.len());
-
     let radius = match params.radius {
         Some(r) => r as f64,
         None => {
             stats.radius_is_default = true;
-            default_radius(&points, &rows, &xs, &index, frame.scale)
+            let (r, capped) = default_radius(&points, &rows, &xs, frame.scale, params);
+            stats.radius_sparse_cap = capped;
+            r
         }
     };
     stats.radius = radius as f32;
@@ -407,16 +485,27 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         ));
     }
 
+    let all: Vec<u32> = (0..xs.len() as u32).collect();
+    let query_radius = rn.min(QUERY_RADIUS_CAP) * (1.0 + 1e-5);
+    let grid = CellGrid::new(&xs, &all, query_radius / FIELD_CELLS_PER_RADIUS);
     let mut ctx = FieldContext {
         xs: &xs,
         rows: &rows,
-        index: &index,
+        grid: &grid,
         inv_rn: 1.0 / rn,
         inv_rn_sq: 1.0 / (rn * rn),
         gradients: false,
-        query_radius_sq: (rn.min(QUERY_RADIUS_CAP).powi(2) * (1.0 + 1e-5)) as f32,
+        query_radius,
         fraction: params.neighbour_fraction as f64,
         seed: params.seed,
+    };
+    let interior_threshold = params.interior_threshold as f64;
+    let volume_threshold = params.volume_threshold as f64;
+    let decide = |s: &Sample| {
+        (
+            s.is_interior(interior_threshold, volume_threshold),
+            s.normalised_field(),
+        )
     };
 
     // Spacings are fractions of R, but of at most the cloud's largest extent
@@ -424,9 +513,9 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     // the cloud, and one evaluated point would otherwise stand for all.
     let spacing_unit = rn.min(2.0);
     // The field: exact on the evaluated subset, interpolated elsewhere.
+    // Per compact point: (interior, V / W).
     let eval_spacing = params.eval_spacing as f64 * spacing_unit;
-    let samples: Vec<Sample> = if params.eval_spacing > 0.0 && xs.len() > 1 {
-        let all: Vec<u32> = (0..xs.len() as u32).collect();
+    let decided: Vec<(bool, Vec3)> = if params.eval_spacing > 0.0 && xs.len() > 1 {
         let survivor = greedy_merge(&xs, &all, eval_spacing);
         let evaluated: Vec<u32> = all
             .iter()
@@ -445,45 +534,63 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         for (k, &c) in evaluated.iter().enumerate() {
             slot[c as usize] = k as u32;
         }
-        let evaluated_xs: Vec<Vec3> = evaluated.iter().map(|&c| xs[c as usize]).collect();
-        let evaluated_index = PointIndex::new(&evaluated_xs);
+        // Every point has its survivor closer than the spacing, so within
+        // the 27 cells of side `reach` around it.
         let reach = INTERPOLATION_REACH * eval_spacing;
         let inv_reach_sq = 1.0 / (reach * reach);
-        let reach_sq = (reach * reach * (1.0 + 1e-5)) as f32;
-        (0..xs.len() as u32)
+        let targets = CellGrid::new(&xs, &all, reach);
+        let sources = CellGrid::new(&xs, &evaluated, reach);
+        // Per item of `targets`, in parallel; each thread keeps the evaluated
+        // points around the cell of its last item (items come cell by cell).
+        let by_item: Vec<(bool, Vec3)> = (0..targets.items.len())
             .into_par_iter()
-            .map_init(Vec::new, |buf, c| {
-                let k = slot[c as usize];
-                if k != u32::MAX {
-                    return evaluated_samples[k as usize];
-                }
-                buf.clear();
-                evaluated_index.within_unsorted_into(xs[c as usize], reach_sq, buf);
-                let x = xs[c as usize].as_dvec3();
-                let mut sum = Sample::default();
-                let mut total = 0.0;
-                for &(k, _) in buf.iter() {
-                    let dx = x - evaluated_xs[k as usize].as_dvec3();
-                    let kernel = soft_object(dx.length_squared() * inv_reach_sq);
-                    if kernel > 0.0 {
-                        sum.add_scaled(&evaluated_samples[k as usize].extrapolated(dx), kernel);
-                        total += kernel;
+            .map_init(
+                || (0usize, Vec::<(DVec3, u32)>::new()),
+                |(cell, near), item| {
+                    let c = targets.items[item];
+                    let k = slot[c as usize];
+                    if k != u32::MAX {
+                        return decide(&evaluated_samples[k as usize]);
                     }
-                }
-                if total > 0.0 {
-                    sum.scale(1.0 / total);
-                    sum.w = sum.w.max(0.0);
-                    sum
-                } else {
-                    // Cannot happen for a greedy cover (an evaluated point is
-                    // always closer than the spacing); evaluate to be safe.
-                    let mut inner = Vec::new();
-                    let mut s = ctx.field_at(c, &mut inner);
-                    (s.jv, s.gw) = ([0.0; 6], DVec3::ZERO);
-                    s
-                }
-            })
-            .collect()
+                    if near.is_empty() || !targets.cell_items(*cell).contains(&item) {
+                        let item_cell = targets.cell_of_item(item);
+                        *cell = item_cell;
+                        near.clear();
+                        sources.for_each_neighbour_cell(targets.cell_coords_of(item_cell), 1, |n| {
+                            for k in sources.cell_items(n) {
+                                near.push((sources.pos[k].as_dvec3(), slot[sources.items[k] as usize]));
+                            }
+                        });
+                    }
+                    let x = targets.pos[item].as_dvec3();
+                    let mut sum = Sample::default();
+                    let mut total = 0.0;
+                    for &(p, k) in near.iter() {
+                        let dx = x - p;
+                        let kernel = soft_object(dx.length_squared() * inv_reach_sq);
+                        if kernel > 0.0 {
+                            sum.add_extrapolated(&evaluated_samples[k as usize], dx, kernel);
+                            total += kernel;
+                        }
+                    }
+                    if total > 0.0 {
+                        sum.scale(1.0 / total);
+                        sum.w = sum.w.max(0.0);
+                        decide(&sum)
+                    } else {
+                        // Cannot happen for a greedy cover (an evaluated point is
+                        // always closer than the spacing); evaluate to be safe.
+                        let mut inner = Vec::new();
+                        decide(&ctx.field_at(c, &mut inner))
+                    }
+                },
+            )
+            .collect();
+        let mut decided = vec![(false, Vec3::ZERO); xs.len()];
+        for (&c, d) in targets.items.iter().zip(by_item) {
+            decided[c as usize] = d;
+        }
+        decided
     } else {
         let samples: Vec<Sample> = (0..xs.len() as u32)
             .into_par_iter()
@@ -491,8 +598,9 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
             .collect();
         stats.n_evaluated = samples.len();
         stats.mean_neighbours = mean_neighbours(&samples);
-        samples
+        samples.par_iter().map(decide).collect()
     };
+    drop(grid);
     if stats.n_evaluated > 0 && stats.mean_neighbours < FEW_NEIGHBOURS {
         stats.warnings.push(format!(
             "only {:.1} neighbours per point within the filter radius {radius}: the interior test \
@@ -502,49 +610,45 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     }
 
     // Interior points.
-    let interior: Vec<bool> = samples
-        .iter()
-        .map(|s| {
-            s.is_interior(
-                params.interior_threshold as f64,
-                params.volume_threshold as f64,
-            )
-        })
-        .collect();
-    stats.n_interior = interior.iter().filter(|&&b| b).count();
-    stats.area_interior = interior
+    stats.n_interior = decided.iter().filter(|d| d.0).count();
+    stats.area_interior = decided
         .iter()
         .zip(&rows)
-        .filter(|(&b, _)| b)
+        .filter(|(d, _)| d.0)
         .map(|(_, &r)| points.area[r as usize] as f64)
         .fold(0.0, |t, a| t + a);
 
     // Thinning of the surface points, area moved to the survivors.
     let surface: Vec<u32> = (0..xs.len() as u32)
-        .filter(|&c| !interior[c as usize])
+        .filter(|&c| !decided[c as usize].0)
         .collect();
     let survivor = if params.thin_spacing > 0.0 {
-        greedy_merge(&xs, &surface, params.thin_spacing as f64 * spacing_unit)
+        let mut survivor = all;
+        let merged = greedy_merge(&xs, &surface, params.thin_spacing as f64 * spacing_unit);
+        for (&c, &m) in surface.iter().zip(&merged) {
+            survivor[c as usize] = m;
+        }
+        survivor
     } else {
-        surface.clone()
+        all
     };
     let mut area_sum = vec![0.0f64; xs.len()];
-    for (&c, &s) in surface.iter().zip(&survivor) {
-        area_sum[s as usize] += points.area[rows[c as usize] as usize] as f64;
+    for &c in &surface {
+        area_sum[survivor[c as usize] as usize] += points.area[rows[c as usize] as usize] as f64;
     }
     let mut dropped = vec![false; n_in];
-    for (c, &b) in interior.iter().enumerate() {
-        dropped[rows[c] as usize] = b;
+    for (c, d) in decided.iter().enumerate() {
+        dropped[rows[c] as usize] = d.0;
     }
     let mut keep = vec![false; n_in];
     let mut field = Vec::new();
     points.own_area = points.area.clone();
-    for (&c, &s) in surface.iter().zip(&survivor) {
+    for &c in &surface {
         let row = rows[c as usize] as usize;
-        if c == s {
+        if survivor[c as usize] == c {
             keep[row] = true;
             points.area[row] = area_sum[c as usize] as f32;
-            field.push(samples[c as usize].normalised_field());
+            field.push(decided[c as usize].1);
         } else {
             dropped[row] = true;
         }
@@ -687,48 +791,162 @@ impl NormalisedFrame {
     }
 }
 
-/// R from the cloud, scene units: see [`FilterParams::radius`].
+/// R from the cloud, scene units, and whether the sparse-cloud cap applied:
+/// see [`FilterParams::radius`].
 fn default_radius(
     points: &HairPoints,
     rows: &[u32],
     xs: &[Vec3],
-    index: &PointIndex,
     scale: f64,
-) -> f64 {
+    params: &FilterParams,
+) -> (f64, bool) {
     let stride = xs.len().div_ceil(DEFAULT_RADIUS_SAMPLES).max(1);
     let k = DEFAULT_RADIUS_NEIGHBOURS.min(xs.len().saturating_sub(1));
+    let sample: Vec<u32> = (0..xs.len() as u32).step_by(stride).collect();
+    let mut sparse = None;
     let spacing = if k > 0 {
-        let sample: Vec<usize> = (0..xs.len()).step_by(stride).collect();
-        let mut d: Vec<f64> = sample
-            .par_iter()
-            .map(|&c| {
-                index
-                    .nearest_n(xs[c], k + 1)
-                    .last()
-                    .map_or(0.0, |&(_, d_sq)| (d_sq as f64).sqrt())
-            })
+        let (mut d, grid) = kth_neighbour_distances(xs, &sample, k);
+        let rn = median(&mut d);
+        if params.thin_spacing > 0.0 && rn > 0.0 {
+            sparse = Some(is_sparse(xs, &sample, &grid, rn, params.volume_threshold as f64));
+        }
+        rn * scale
+    } else {
+        0.0
+    };
+    let median_of = |column: &[f32]| {
+        let mut v: Vec<f64> = rows
+            .iter()
+            .step_by(stride)
+            .filter_map(|&r| column.get(r as usize))
+            .filter(|w| w.is_finite() && **w > 0.0)
+            .map(|&w| w as f64)
             .collect();
-        median(&mut d) * scale
-    } else {
-        0.0
+        (!v.is_empty()).then(|| median(&mut v))
     };
-    let mut widths: Vec<f64> = rows
-        .iter()
-        .step_by(stride)
-        .filter_map(|&r| points.width.get(r as usize))
-        .filter(|w| w.is_finite() && **w > 0.0)
-        .map(|&w| w as f64)
-        .collect();
-    let width_floor = if widths.is_empty() {
-        0.0
-    } else {
-        DEFAULT_RADIUS_MIN_WIDTHS * median(&mut widths)
-    };
-    let r = spacing.max(width_floor);
+    let width_floor = median_of(&points.width).map_or(0.0, |w| DEFAULT_RADIUS_MIN_WIDTHS * w);
+    let mut r = spacing.max(width_floor);
+    let mut capped = false;
+    if sparse == Some(true) {
+        // The bake's spacing: the pieces' arc length, else the distance to
+        // the nearest other point.
+        let bake_spacing = median_of(&points.length).unwrap_or_else(|| {
+            let grid = CellGrid::new(xs, &(0..xs.len() as u32).collect::<Vec<_>>(), 2.0 / 64.0);
+            let mut buf = Vec::new();
+            let mut d: Vec<f64> = sample
+                .iter()
+                .map(|&c| kth_distance(&grid, xs[c as usize], 1, 1e-3, &mut buf))
+                .collect();
+            median(&mut d) * scale
+        });
+        let cap = SPARSE_THIN_FRACTION * bake_spacing / params.thin_spacing as f64;
+        if cap > 0.0 && cap < r {
+            r = cap;
+            capped = true;
+        }
+    }
     if r > 0.0 && r.is_finite() {
-        r
+        (r, capped)
     } else {
-        1.0
+        (1.0, false)
+    }
+}
+
+/// A cloud is sparse when nearly all sample points' neighbourhoods within
+/// `rn` (normalised units) fail the volume test of the interior decision:
+/// lines or sheets (a lone strand, a few curves), under
+/// [`SPARSE_VOLUME_FRACTION`] of them volumes.
+fn is_sparse(xs: &[Vec3], sample: &[u32], grid: &CellGrid, rn: f64, volume_threshold: f64) -> bool {
+    let ctx = FieldContext {
+        xs,
+        rows: &[],
+        grid,
+        inv_rn: 1.0 / rn,
+        inv_rn_sq: 1.0 / (rn * rn),
+        gradients: false,
+        query_radius: rn.min(QUERY_RADIUS_CAP) * (1.0 + 1e-5),
+        fraction: 1.0,
+        seed: 0,
+    };
+    let simd = simd_level();
+    let n_volume = sample
+        .par_iter()
+        .map_init(Vec::new, |runs, &c| {
+            let s = ctx.all_pushes(xs[c as usize].as_dvec3(), simd, runs);
+            (smallest_direction_eigenvalue(&s.m) >= volume_threshold) as usize
+        })
+        .sum::<usize>();
+    (n_volume as f64) < SPARSE_VOLUME_FRACTION * sample.len() as f64
+}
+
+/// Distance (normalised units) from each point of `sample` to its `k`-th
+/// nearest other point: the (k + 1)-th smallest f32 squared distance, the
+/// point itself included (the value a kd-tree's k-nearest query gives).
+///
+/// By grid ball queries ([`kth_distance`]): first for at most
+/// [`DEFAULT_RADIUS_PROBES`] of the samples, from the radius holding k + 1
+/// points if they filled the bounding box evenly, on a coarse grid; then for
+/// all, from [`DEFAULT_RADIUS_REACH`] times the probes' median, on a grid of
+/// a third of that side. Each answer is exact whatever the starting radius.
+fn kth_neighbour_distances(xs: &[Vec3], sample: &[u32], k: usize) -> (Vec<f64>, CellGrid) {
+    let all: Vec<u32> = (0..xs.len() as u32).collect();
+    let even = (3.0 * (k + 1) as f64 * 8.0 / (4.0 * std::f64::consts::PI * xs.len() as f64)).cbrt();
+    let coarse = CellGrid::new(xs, &all, even / 2.0);
+    let probes: Vec<u32> = sample
+        .iter()
+        .copied()
+        .step_by(sample.len().div_ceil(DEFAULT_RADIUS_PROBES).max(1))
+        .collect();
+    let mut probe_d: Vec<f64> = probes
+        .par_iter()
+        .map_init(Vec::new, |buf, &c| kth_distance(&coarse, xs[c as usize], k, even, buf))
+        .collect();
+    let reach = median(&mut probe_d) * DEFAULT_RADIUS_REACH;
+    if !(reach > 0.0) {
+        // Over half the probes have k + 1 coincident points.
+        return (sample.iter().map(|_| 0.0).collect(), coarse);
+    }
+    drop(coarse);
+    let grid = CellGrid::new(xs, &all, reach / 3.0);
+    let d = sample
+        .par_iter()
+        .map_init(Vec::new, |buf, &c| kth_distance(&grid, xs[c as usize], k, reach, buf))
+        .collect();
+    (d, grid)
+}
+
+/// The (k + 1)-th smallest f32 squared distance from `x` to the points of
+/// `grid` (at least k + 1 of them), square-rooted: a ball query of `radius`,
+/// doubled until the answer is inside the ball (so that every closer point
+/// was found). `buf` is scratch space.
+fn kth_distance(grid: &CellGrid, x: Vec3, k: usize, radius: f64, buf: &mut Vec<u32>) -> f64 {
+    let mut radius = radius.clamp(1e-30, QUERY_RADIUS_CAP);
+    loop {
+        let ball_sq = (radius * radius) as f32;
+        buf.clear();
+        grid.ball_runs(x.as_dvec3(), radius, |run| {
+            // Non-negative floats order as their bits.
+            buf.extend(
+                grid.pos[run]
+                    .iter()
+                    .map(|&q| distance_sq(q, x))
+                    .filter(|&d_sq| d_sq <= ball_sq)
+                    .map(f32::to_bits),
+            );
+        });
+        let everything = radius >= QUERY_RADIUS_CAP;
+        if buf.len() > k {
+            let (_, &mut bits, _) = buf.select_nth_unstable(k);
+            let d_sq = f32::from_bits(bits);
+            // Inside the ball despite f32 rounding.
+            if everything || d_sq <= (radius * radius * (1.0 - 1e-5)) as f32 {
+                return (d_sq as f64).sqrt();
+            }
+        } else if everything {
+            debug_assert!(false, "fewer than k + 1 points in the grid");
+            return 0.0;
+        }
+        radius = (radius * 2.0).min(QUERY_RADIUS_CAP);
     }
 }
 
@@ -764,19 +982,6 @@ struct Sample {
 }
 
 impl Sample {
-    #[inline]
-    fn add_push(&mut self, u: DVec3, w: f64) {
-        let wu = u * w;
-        self.v += wu;
-        self.w += w;
-        self.m[0] += wu.x * u.x;
-        self.m[1] += wu.y * u.y;
-        self.m[2] += wu.z * u.z;
-        self.m[3] += wu.x * u.y;
-        self.m[4] += wu.x * u.z;
-        self.m[5] += wu.y * u.z;
-    }
-
     fn add_scaled(&mut self, other: &Sample, k: f64) {
         self.v += other.v * k;
         self.w += other.w * k;
@@ -798,20 +1003,20 @@ impl Sample {
         }
     }
 
-    /// First-order Taylor estimate of V and W at an offset `dx` (normalised
-    /// units) from this sample's point; M is carried over unchanged.
-    fn extrapolated(&self, dx: DVec3) -> Sample {
-        let j = &self.jv;
+    /// Adds `k` times the first-order Taylor estimate of `other`'s V and W
+    /// at an offset `dx` (normalised units) from its point; M unchanged.
+    #[inline]
+    fn add_extrapolated(&mut self, other: &Sample, dx: DVec3, k: f64) {
+        let j = &other.jv;
         let jdx = DVec3::new(
             j[0] * dx.x + j[3] * dx.y + j[4] * dx.z,
             j[3] * dx.x + j[1] * dx.y + j[5] * dx.z,
             j[4] * dx.x + j[5] * dx.y + j[2] * dx.z,
         );
-        Sample {
-            v: self.v + jdx,
-            w: self.w + self.gw.dot(dx),
-            m: self.m,
-            ..Default::default()
+        self.v += (other.v + jdx) * k;
+        self.w += (other.w + other.gw.dot(dx)) * k;
+        for (a, b) in self.m.iter_mut().zip(other.m) {
+            *a += b * k;
         }
     }
 
@@ -862,40 +1067,37 @@ struct FieldContext<'a> {
     xs: &'a [Vec3],
     /// Input row of each compact point (the stable identity for hashing).
     rows: &'a [u32],
-    index: &'a PointIndex,
+    /// Every compact point, in cells of side R / [`FIELD_CELLS_PER_RADIUS`].
+    grid: &'a CellGrid,
     /// 1 / R and 1 / R² in normalised units.
     inv_rn: f64,
     inv_rn_sq: f64,
     /// Also sum the field's derivatives (for interpolation).
     gradients: bool,
-    query_radius_sq: f32,
+    /// Reach of the neighbour search, normalised units (R, capped).
+    query_radius: f64,
     fraction: f64,
     seed: u64,
 }
 
 impl FieldContext<'_> {
     /// The field sums at compact point `c`; `buf` is scratch space.
-    fn field_at(&self, c: u32, buf: &mut Vec<(u32, f32)>) -> Sample {
-        buf.clear();
-        let x = self.xs[c as usize];
-        self.index
-            .within_unsorted_into(x, self.query_radius_sq, buf);
-        let x = x.as_dvec3();
+    fn field_at(&self, c: u32, buf: &mut Vec<Range<usize>>) -> Sample {
+        let x = self.xs[c as usize].as_dvec3();
         if self.fraction >= 1.0 {
-            let mut s = Sample::default();
-            for &(j, _) in buf.iter() {
-                if j != c {
-                    self.push(&mut s, x, j);
-                }
-            }
+            let mut s = self.all_pushes(x, simd_level(), buf);
+            // The point itself was counted (r = 0) and pushed nothing.
+            s.n_neighbours -= 1;
             return s;
         }
+        self.grid.ball_runs_into(x, self.query_radius, buf);
+        let neighbours = || buf.iter().flat_map(|run| self.grid.items[run.clone()].iter().copied());
         // One pass: count neighbours per shell, sum the drawn pairs per shell.
         let row_c = (self.rows[c as usize] as u64) << 32;
         let mut n_shell = [0u32; N_SHELLS];
         let mut n_drawn = [0u32; N_SHELLS];
         let mut shells = [Sample::default(); N_SHELLS];
-        for &(j, _) in buf.iter() {
+        for j in neighbours() {
             if j == c {
                 continue;
             }
@@ -912,7 +1114,7 @@ impl FieldContext<'_> {
         }
         // A shell where no pair was drawn is summed in full (rare: a second pass).
         if (0..N_SHELLS).any(|k| n_drawn[k] == 0 && n_shell[k] > 0) {
-            for &(j, _) in buf.iter() {
+            for j in neighbours() {
                 if j == c {
                     continue;
                 }
@@ -936,41 +1138,160 @@ impl FieldContext<'_> {
             if used > 0 {
                 s.add_scaled(shell, n_shell[k] as f64 / used as f64);
             }
-            s.n_neighbours += n_shell[k];
+        }
+        s.n_neighbours = n_shell.iter().sum();
+        s
+    }
+
+    /// The pushes of every point within R on the point at `x`, counting
+    /// them; with `simd` = [`Simd::Avx2`] compiled for AVX2. Both give the same
+    /// bits: the same IEEE operations in the same order (no fused
+    /// multiply-add), four lanes per instruction instead of two (tested).
+    fn all_pushes(&self, x: DVec3, simd: Simd, runs: &mut Vec<Range<usize>>) -> Sample {
+        self.grid.ball_runs_into(x, self.query_radius, runs);
+        match simd {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `Simd::Avx2` comes from `simd_level`, which checked the CPU.
+            Simd::Avx2 => unsafe { self.sum_runs_avx2(x, runs) },
+            _ => self.sum_runs(x, runs),
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn sum_runs_avx2(&self, x: DVec3, runs: &[Range<usize>]) -> Sample {
+        self.sum_runs(x, runs)
+    }
+
+    #[inline(always)]
+    fn sum_runs(&self, x: DVec3, runs: &[Range<usize>]) -> Sample {
+        let mut s = Sample::default();
+        for run in runs {
+            let run = &self.grid.pos[run.clone()];
+            if self.gradients {
+                self.sum_run::<true>(&mut s, x, run);
+            } else {
+                self.sum_run::<false>(&mut s, x, run);
+            }
         }
         s
     }
 
-    /// Adds the push of compact point `j` on the point at `x`.
+    /// Adds the pushes of the points at `run` on the point at `x`, counting
+    /// those within R (the point itself included, if in the run).
+    ///
+    /// This is the per-pair cost of the whole filter. The pairs go [`LANES`]
+    /// at a time into separate per-lane sums (added in a fixed order at the
+    /// end, so the result depends on the run only), and the body is
+    /// branch-free: a pair beyond R, or coincident with x, gets a zero
+    /// weight. Both let the compiler use vector instructions.
+    #[inline(always)]
+    fn sum_run<const GRADIENTS: bool>(&self, s: &mut Sample, x: DVec3, run: &[Vec3]) {
+        // Sums per lane: V (3), W, M (6), ∂V/∂p (6), ∂W/∂p (3).
+        let mut acc = [[0.0f64; LANES]; 19];
+        let mut n = [0u32; LANES];
+        let chunks = run.chunks_exact(LANES);
+        let tail = chunks.remainder();
+        for chunk in chunks {
+            let q: &[Vec3; LANES] = chunk.try_into().expect("a chunk of LANES");
+            self.sum_lanes::<GRADIENTS>(&mut acc, &mut n, x, q, LANES);
+        }
+        if !tail.is_empty() {
+            let mut q = [Vec3::ZERO; LANES];
+            q[..tail.len()].copy_from_slice(tail);
+            self.sum_lanes::<GRADIENTS>(&mut acc, &mut n, x, &q, tail.len());
+        }
+        let total = |k: usize| acc[k].iter().fold(0.0, |t, a| t + a);
+        s.v += DVec3::new(total(0), total(1), total(2));
+        s.w += total(3);
+        for i in 0..6 {
+            s.m[i] += total(4 + i);
+        }
+        if GRADIENTS {
+            for i in 0..6 {
+                s.jv[i] += total(10 + i);
+            }
+            s.gw += DVec3::new(total(16), total(17), total(18));
+        }
+        s.n_neighbours += n.iter().sum::<u32>();
+    }
+
+    /// One step of [`Self::sum_run`]: the first `used` of `q` into lanes.
+    #[inline(always)]
+    fn sum_lanes<const GRADIENTS: bool>(
+        &self,
+        acc: &mut [[f64; LANES]; 19],
+        n: &mut [u32; LANES],
+        x: DVec3,
+        q: &[Vec3; LANES],
+        used: usize,
+    ) {
+        let (inv_rn, inv_rn_sq) = (self.inv_rn, self.inv_rn_sq);
+        // Relative to p and in f64: exact differences of f32 positions.
+        let mut d = [[0.0f64; LANES]; 3];
+        for l in 0..LANES {
+            d[0][l] = x.x - q[l].x as f64;
+            d[1][l] = x.y - q[l].y as f64;
+            d[2][l] = x.z - q[l].z as f64;
+        }
+        let mut t = [0.0f64; LANES];
+        let mut inv_len = [0.0f64; LANES];
+        let mut len_sq = [0.0f64; LANES];
+        let mut r_sq = [0.0f64; LANES];
+        for l in 0..LANES {
+            len_sq[l] = d[0][l] * d[0][l] + d[1][l] * d[1][l] + d[2][l] * d[2][l];
+            r_sq[l] = len_sq[l] * inv_rn_sq;
+            let inside = r_sq[l] < 1.0 && l < used;
+            n[l] += inside as u32;
+            // Coincident (r = 0): w = 0, no direction.
+            let on = inside && len_sq[l] > 0.0;
+            let mask = if on { 1.0 } else { 0.0 };
+            t[l] = (1.0 - r_sq[l]) * mask;
+            // Unconditional (vectorisable) square root and division.
+            inv_len[l] = mask / (if on { len_sq[l] } else { 1.0 }).sqrt();
+        }
+        for l in 0..LANES {
+            // w = r (1 − r²)²; w u = d (1 − r²)² / R; w u uᵀ = d dᵀ (1 − r²)² / (R |d|).
+            let t2_r = t[l] * t[l] * inv_rn;
+            let wm = t2_r * inv_len[l];
+            let (dx, dy, dz) = (d[0][l], d[1][l], d[2][l]);
+            acc[0][l] += dx * t2_r;
+            acc[1][l] += dy * t2_r;
+            acc[2][l] += dz * t2_r;
+            acc[3][l] += len_sq[l] * wm;
+            acc[4][l] += wm * dx * dx;
+            acc[5][l] += wm * dy * dy;
+            acc[6][l] += wm * dz * dz;
+            acc[7][l] += wm * dx * dy;
+            acc[8][l] += wm * dx * dz;
+            acc[9][l] += wm * dy * dz;
+            if GRADIENTS {
+                // push = d/R (1 − r²)²: ∂/∂p = [(1 − r²)² I − 4 (1 − r²) d dᵀ / R²] / R.
+                let b = 4.0 * t[l] * inv_rn_sq * inv_rn;
+                acc[10][l] += t2_r - b * dx * dx;
+                acc[11][l] += t2_r - b * dy * dy;
+                acc[12][l] += t2_r - b * dz * dz;
+                acc[13][l] -= b * dx * dy;
+                acc[14][l] -= b * dx * dz;
+                acc[15][l] -= b * dy * dz;
+                // w = r (1 − r²)²: ∂w/∂p = (1 − r²)(1 − 5r²) u / R.
+                let g = t[l] * (1.0 - 5.0 * r_sq[l]) * inv_rn * inv_len[l];
+                acc[16][l] += dx * g;
+                acc[17][l] += dy * g;
+                acc[18][l] += dz * g;
+            }
+        }
+    }
+
+    /// Adds the push of compact point `j` on the point at `x` (counted if
+    /// within R).
     #[inline]
     fn push(&self, s: &mut Sample, x: DVec3, j: u32) {
-        // Relative to p and in f64: exact differences of f32 positions.
-        let d = x - self.xs[j as usize].as_dvec3();
-        let len_sq = d.length_squared();
-        let r_sq = len_sq * self.inv_rn_sq;
-        if r_sq >= 1.0 {
-            return;
-        }
-        s.n_neighbours += 1;
-        // Coincident (r = 0): w = 0, no direction.
-        if len_sq == 0.0 {
-            return;
-        }
-        let t = 1.0 - r_sq;
-        let r = r_sq.sqrt();
-        let u = d / len_sq.sqrt();
-        s.add_push(u, r * t * t);
+        let q = [self.xs[j as usize]];
         if self.gradients {
-            // push = d/R (1 − r²)²: ∂/∂p = [(1 − r²)² I − 4 (1 − r²) d dᵀ / R²] / R.
-            let (a, b) = (t * t * self.inv_rn, 4.0 * t * self.inv_rn_sq * self.inv_rn);
-            s.jv[0] += a - b * d.x * d.x;
-            s.jv[1] += a - b * d.y * d.y;
-            s.jv[2] += a - b * d.z * d.z;
-            s.jv[3] -= b * d.x * d.y;
-            s.jv[4] -= b * d.x * d.z;
-            s.jv[5] -= b * d.y * d.z;
-            // w = r (1 − r²)²: ∂w/∂p = (1 − r²)(1 − 5r²) u / R.
-            s.gw += u * (t * (1.0 - 5.0 * r_sq) * self.inv_rn);
+            self.sum_run::<true>(s, x, &q);
+        } else {
+            self.sum_run::<false>(s, x, &q);
         }
     }
 }
@@ -1165,6 +1486,7 @@ mod tests {
     use super::synthetic::{clumped_groom, Groom, Rng};
     use super::*;
     use crate::normals::{normals, DEGENERATE_FIELD_LENGTH};
+    use crate::spatial::PointIndex;
 
     /// Area of each test point: a power of two, so sums of a few thousand are exact in f32.
     const AREA: f32 = 1.0 / 1024.0;
@@ -1653,9 +1975,28 @@ mod tests {
         assert_eq!(shifted.field, base.field);
         assert_eq!(shifted.points.area, base.points.area);
 
-        // Scaled: the speed-ups' greedy choices can flip on rounding, so compare
-        // exact runs for the tolerance on the field.
-        let (params, scale) = (params.exact(), 1e-4);
+        // Scaled: the greedy choices (evaluation subset, thinning) can flip on
+        // rounding, a point moving across a grid cell's boundary changes the
+        // order they are made in, so compare exact runs without thinning
+        // for the keep/drop decisions and the field, and the thinned counts
+        // apart.
+        let scale = 1e-4;
+        let thinned = |params: &FilterParams, scale: f32| {
+            let scaled_params = FilterParams {
+                radius: Some(0.5 * scale),
+                ..params.clone()
+            };
+            filter(cloud(ps.iter().map(|p| *p * scale).collect()), &scaled_params)
+                .unwrap()
+                .stats
+        };
+        let (a, b) = (thinned(&params.exact(), 1.0), thinned(&params.exact(), scale));
+        assert_eq!(a.n_interior + a.n_thinned + a.n_out, b.n_interior + b.n_thinned + b.n_out);
+        assert!(a.n_out.abs_diff(b.n_out) * 1000 <= a.n_out, "kept {} vs {}", a.n_out, b.n_out);
+        let params = FilterParams {
+            thin_spacing: 0.0,
+            ..params.exact()
+        };
         let base = filter(cloud(ps.clone()), &params).unwrap();
         let scaled_params = FilterParams {
             radius: Some(0.5 * scale),
@@ -1788,6 +2129,113 @@ mod tests {
         assert!(s.n_interior > 0 && s.n_out > 0, "{s:?}");
     }
 
+    /// `n` bake-like points along an arc of radius 2 (spacing 0.02, `length`
+    /// and `tangent` filled, as the bake does), in the plane z = `z`, turned
+    /// by `angle` about z.
+    fn arc_strand(n: usize, z: f32, angle: f32, curve: u32) -> HairPoints {
+        let spacing = 0.02f32;
+        let (sin, cos) = angle.sin_cos();
+        let mut h = HairPoints::default();
+        for i in 0..n {
+            let t = i as f32 * spacing / 2.0;
+            let (x, y) = (2.0 * t.cos(), 2.0 * t.sin());
+            h.p.push(Vec3::new(cos * x - sin * y, sin * x + cos * y, z));
+            h.tangent.push(Vec3::new(-(cos * t.sin() + sin * t.cos()), cos * t.cos() - sin * t.sin(), 0.0));
+            h.length.push(spacing);
+            h.width.push(0.005);
+            h.area.push(0.005 * spacing);
+            h.curve.push(curve);
+            h.u.push(i as f32 / (n - 1) as f32);
+        }
+        h
+    }
+
+    fn concat(parts: Vec<HairPoints>) -> HairPoints {
+        let mut all = HairPoints::default();
+        for h in parts {
+            all.p.extend(h.p);
+            all.tangent.extend(h.tangent);
+            all.length.extend(h.length);
+            all.width.extend(h.width);
+            all.area.extend(h.area);
+            all.curve.extend(h.curve);
+            all.u.extend(h.u);
+        }
+        all
+    }
+
+    #[test]
+    fn a_lone_strand_keeps_its_points_at_the_defaults() {
+        let out = filter(arc_strand(475, 0.0, 0.0, 0), &FilterParams::default()).unwrap();
+        let s = &out.stats;
+        assert!(s.radius_is_default && s.radius_sparse_cap, "{s:?}");
+        // R = 0.5 · spacing / thin_spacing: thinning merges only points
+        // closer than half the bake's spacing.
+        assert!((s.radius - 0.1).abs() < 1e-6, "{s:?}");
+        assert_eq!(s.n_interior, 0);
+        assert!(s.n_out * 10 >= 475 * 9, "{s:?}");
+        // The user's R is taken as given (the old behaviour at this R).
+        let set = filter(arc_strand(475, 0.0, 0.0, 0), &FilterParams { radius: Some(2.0), ..Default::default() }).unwrap();
+        assert!(!set.stats.radius_sparse_cap && set.stats.n_out < 100, "{:?}", set.stats);
+    }
+
+    #[test]
+    fn a_few_curves_keep_their_points_at_the_defaults() {
+        let curves: Vec<HairPoints> = (0..5)
+            .map(|k| arc_strand(300, 0.05 * k as f32, 0.3 * k as f32, k))
+            .collect();
+        let out = filter(concat(curves), &FilterParams::default()).unwrap();
+        let s = &out.stats;
+        assert!(s.radius_sparse_cap, "{s:?}");
+        assert!(s.n_out * 10 >= 1500 * 9, "{s:?}");
+    }
+
+    #[test]
+    fn strands_without_length_use_the_nearest_neighbour_spacing() {
+        // Without a `length` column the bake's spacing is the median
+        // nearest-neighbour distance (0.02 along the arcs).
+        let mut curves = concat((0..3).map(|k| arc_strand(400, 0.05 * k as f32, 0.3 * k as f32, k)).collect());
+        curves.length.clear();
+        curves.tangent.clear();
+        let out = filter(curves, &FilterParams::default()).unwrap();
+        let s = &out.stats;
+        assert!(s.radius_sparse_cap && (s.radius - 0.1).abs() < 1e-3, "{s:?}");
+        assert!(s.n_out * 10 >= s.n_in * 9, "{s:?}");
+    }
+
+    #[test]
+    fn a_groom_of_separate_strands_with_some_volume_is_not_capped() {
+        // 40 hairs in 40 directions: 44% of the sampled neighbourhoods are
+        // volumes at the 1024-neighbour radius, like the 600-curve test scene
+        // of the GI and transfer tests (32%).
+        let groom = clumped_groom(&Groom {
+            n_hairs: 40,
+            n_clumps: 40,
+            ..Groom::default()
+        });
+        let out = filter(groom, &FilterParams::default()).unwrap();
+        assert!(!out.stats.radius_sparse_cap, "{:?}", out.stats);
+    }
+
+    #[test]
+    fn a_dense_groom_keeps_the_neighbour_count_radius() {
+        // The default R of a dense groom is the median 1024th-neighbour
+        // distance over every `stride`-th point, as a kd-tree finds it.
+        let groom = small_groom();
+        let out = filter(groom.clone(), &FilterParams::default()).unwrap();
+        assert!(!out.stats.radius_sparse_cap);
+        let frame = NormalisedFrame::of(groom.p.iter().copied());
+        let xs: Vec<Vec3> = groom.p.iter().map(|&p| frame.to_unit(p)).collect();
+        let index = PointIndex::new(&xs);
+        let stride = xs.len().div_ceil(DEFAULT_RADIUS_SAMPLES);
+        let mut d: Vec<f64> = (0..xs.len())
+            .step_by(stride)
+            .map(|c| (index.nearest_n(xs[c], DEFAULT_RADIUS_NEIGHBOURS + 1).last().unwrap().1 as f64).sqrt())
+            .collect();
+        let want = (median(&mut d) * frame.scale) as f32;
+        assert_eq!(out.stats.radius, want);
+    }
+
     #[test]
     fn thread_count_does_not_change_the_output() {
         let groom = small_groom();
@@ -1810,6 +2258,35 @@ mod tests {
             let two = run(2, &params);
             assert!(one.stats.n_out > 0);
             assert_eq!(one, two);
+        }
+    }
+
+    #[test]
+    fn vector_and_baseline_field_sums_are_identical() {
+        // On a CPU without AVX2 both calls take the baseline path.
+        let xs = crate::spatial::tests::random_points(3000, 21);
+        let rows: Vec<u32> = (0..xs.len() as u32).collect();
+        let rn = 0.5;
+        let grid = CellGrid::new(&xs, &rows, rn / FIELD_CELLS_PER_RADIUS);
+        for gradients in [false, true] {
+            let ctx = FieldContext {
+                xs: &xs,
+                rows: &rows,
+                grid: &grid,
+                inv_rn: 1.0 / rn,
+                inv_rn_sq: 1.0 / (rn * rn),
+                gradients,
+                query_radius: rn,
+                fraction: 1.0,
+                seed: 0,
+            };
+            let mut runs = Vec::new();
+            for x in xs.iter().step_by(7) {
+                let a = ctx.all_pushes(x.as_dvec3(), Simd::Baseline, &mut runs);
+                let b = ctx.all_pushes(x.as_dvec3(), simd_level(), &mut runs);
+                assert!(a.n_neighbours > 20);
+                assert_eq!(format!("{a:?}"), format!("{b:?}"));
+            }
         }
     }
 

@@ -1,5 +1,4 @@
-//! A uniform cell grid over the filter's normalised positions, and the greedy
-//! cover built on it.
+//! A uniform cell grid over the filter's normalised positions.
 //!
 //! [`CellGrid`] sorts a set of points (compact indices into the filter's
 //! position array, which fits in [−1, 1]³) into cubic cells of one side,
@@ -9,17 +8,10 @@
 //! points per column it crosses ([`CellGrid::ball_runs`]). Within a cell,
 //! points keep ascending index order. Every order here depends on the
 //! positions and the cell side only, never on threads.
-//!
-//! [`greedy_cover`] is the greedy merge of the filter's evaluation subset
-//! made parallel: the cells are processed in 8 rounds by the parity
-//! of their coordinates; two distinct cells of one parity are at least a cell
-//! side apart, so with the side at least the merge spacing they never
-//! interact and each round's cells run in parallel, each in index order.
 
 use glam::{DVec3, Vec3};
 use rayon::prelude::*;
 use std::ops::Range;
-use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 
 /// At most this many (x, y) columns (dense column table, 4 bytes each): a
 /// smaller cell side is raised to fit. Only speed depends on the side.
@@ -135,11 +127,6 @@ impl CellGrid {
         }
     }
 
-    #[allow(dead_code)] // used by `greedy_cover`
-    pub(crate) fn n_cells(&self) -> usize {
-        self.cell_z.len()
-    }
-
     /// Item range of cell `c`.
     pub(crate) fn cell_items(&self, c: usize) -> Range<usize> {
         self.cell_start[c] as usize..self.cell_start[c + 1] as usize
@@ -230,70 +217,6 @@ fn cell_coords(x: Vec3, inv_side: f64, n_axis: i64) -> [i64; 3] {
     [clamp(c.x), clamp(c.y), clamp(c.z)]
 }
 
-/// Greedy merge of `points` (compact indices into `xs`) at `spacing`: each
-/// point, in the order described in the module documentation, joins the
-/// nearest survivor closer than `spacing` (ties: the lower index), or becomes
-/// a survivor. Returns each compact index's survivor (`u32::MAX` for indices
-/// not in `points`). Survivors are pairwise at least `spacing` apart and every
-/// point is closer than `spacing` to its survivor.
-#[allow(dead_code)] // unused: its order made the filter less stable between frames (docs/filter.md)
-pub(crate) fn greedy_cover(xs: &[Vec3], points: &[u32], spacing: f64) -> Vec<u32> {
-    let mut survivor = vec![u32::MAX; xs.len()];
-    if points.is_empty() {
-        return survivor;
-    }
-    // A side a little over the spacing: cells two apart never hold points
-    // closer than the spacing, even with the cell assignment's rounding.
-    let grid = CellGrid::new(xs, points, spacing * (1.0 + 1e-6));
-    let spacing_sq = spacing * spacing;
-    // Written by the cell that owns each item, read by the cells of later
-    // rounds only (rayon's join orders the rounds).
-    let is_survivor: Vec<AtomicBool> = (0..grid.items.len()).map(|_| AtomicBool::new(false)).collect();
-    let survivor_of: Vec<AtomicU32> = (0..grid.items.len()).map(|_| AtomicU32::new(u32::MAX)).collect();
-    let mut rounds: [Vec<u32>; 8] = Default::default();
-    for c in 0..grid.n_cells() {
-        let [x, y, z] = grid.cell_coords_of(c);
-        rounds[((x & 1) | (y & 1) << 1 | (z & 1) << 2) as usize].push(c as u32);
-    }
-    for cells in &rounds {
-        cells.par_iter().for_each_init(Vec::new, |near: &mut Vec<(DVec3, u32)>, &c| {
-            let c = c as usize;
-            near.clear();
-            grid.for_each_neighbour_cell(grid.cell_coords_of(c), 1, |n| {
-                for k in grid.cell_items(n) {
-                    if is_survivor[k].load(Ordering::Relaxed) {
-                        near.push((grid.pos[k].as_dvec3(), grid.items[k]));
-                    }
-                }
-            });
-            for k in grid.cell_items(c) {
-                let i = grid.items[k];
-                let x = grid.pos[k].as_dvec3();
-                let mut best: Option<(f64, u32)> = None;
-                for &(p, s) in near.iter() {
-                    let d_sq = (p - x).length_squared();
-                    if d_sq < spacing_sq && best.map_or(true, |b| (d_sq, s) < b) {
-                        best = Some((d_sq, s));
-                    }
-                }
-                let s = match best {
-                    Some((_, s)) => s,
-                    None => {
-                        near.push((x, i));
-                        is_survivor[k].store(true, Ordering::Relaxed);
-                        i
-                    }
-                };
-                survivor_of[k].store(s, Ordering::Relaxed);
-            }
-        });
-    }
-    for (&i, s) in grid.items.iter().zip(survivor_of) {
-        survivor[i as usize] = s.into_inner();
-    }
-    survivor
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -324,32 +247,4 @@ mod tests {
         }
     }
 
-    #[test]
-    fn greedy_cover_is_a_cover_of_separated_survivors() {
-        let xs = random_points(4000, 9);
-        let subset: Vec<u32> = (0..xs.len() as u32).filter(|i| i % 3 != 0).collect();
-        let spacing = 0.2;
-        let survivor = greedy_cover(&xs, &subset, spacing);
-        let survivors: Vec<u32> = subset
-            .iter()
-            .copied()
-            .filter(|&i| survivor[i as usize] == i)
-            .collect();
-        assert!(
-            survivors.len() > 100 && survivors.len() < subset.len() / 3,
-            "{} survivors",
-            survivors.len()
-        );
-        for &i in &subset {
-            let s = survivor[i as usize];
-            assert_eq!(survivor[s as usize], s, "{i} merged into a non-survivor");
-            assert!(xs[i as usize].distance(xs[s as usize]) < spacing as f32 * 1.0001);
-        }
-        for (a, &i) in survivors.iter().enumerate() {
-            for &j in &survivors[a + 1..] {
-                assert!(xs[i as usize].as_dvec3().distance(xs[j as usize].as_dvec3()) >= spacing);
-            }
-        }
-        assert!((0..xs.len()).filter(|i| i % 3 == 0).all(|i| survivor[i] == u32::MAX));
-    }
 }

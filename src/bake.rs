@@ -661,16 +661,7 @@ pub fn bake(sets: &[CurveSet], plan: &BakePlan, params: &BakeParams) -> (HairPoi
                     continue;
                 }
                 stats.curves_baked += 1;
-                points.p.extend(p.p);
-                points.width.extend(p.width);
-                points.area.extend(p.area);
-                points.color.extend(p.color);
-                points.prim.extend(p.prim);
-                points.curve.extend(p.curve);
-                points.u.extend(p.u);
-                points.tangent.extend(p.tangent);
-                points.length.extend(p.length);
-                points.id.extend(p.id);
+                points.append(p);
             }
         }
     }

@@ -271,6 +271,25 @@ impl HairPoints {
         out
     }
 
+    /// Moves `other`'s rows after these, column by column (callers append
+    /// points made the same way, so their columns are filled alike).
+    pub fn append(&mut self, other: HairPoints) {
+        let HairPoints { p, width, area, color, prim, curve, u, tangent, length, own_area, normal, fade, id } = other;
+        self.p.extend(p);
+        self.width.extend(width);
+        self.area.extend(area);
+        self.color.extend(color);
+        self.prim.extend(prim);
+        self.curve.extend(curve);
+        self.u.extend(u);
+        self.tangent.extend(tangent);
+        self.length.extend(length);
+        self.own_area.extend(own_area);
+        self.normal.extend(normal);
+        self.fade.extend(fade);
+        self.id.extend(id);
+    }
+
     /// Keeps the rows where `keep[i]` is true, in order, in every column.
     pub fn retain_rows(&mut self, keep: &[bool]) {
         debug_assert_eq!(keep.len(), self.len());

@@ -2153,13 +2153,7 @@ mod tests {
     fn concat(parts: Vec<HairPoints>) -> HairPoints {
         let mut all = HairPoints::default();
         for h in parts {
-            all.p.extend(h.p);
-            all.tangent.extend(h.tangent);
-            all.length.extend(h.length);
-            all.width.extend(h.width);
-            all.area.extend(h.area);
-            all.curve.extend(h.curve);
-            all.u.extend(h.u);
+            all.append(h);
         }
         all
     }

@@ -35,7 +35,7 @@ import os
 import re
 import time as _time
 
-from . import _core
+from . import _core, usd_io
 from .errors import InputError
 
 FORMATS = {".png": "png", ".exr": "exr"}
@@ -125,15 +125,20 @@ class Preview:
                           "width": out["width"], "height": out["height"],
                           "camera": out["camera"]}}
 
-    def write(self):
-        """Writes every image atomically (temp file beside it, then a rename)."""
-        for path, data in self.images:
-            tmp = f"{path}.tmp-{os.getpid()}"
-            try:
+    def write_temps(self):
+        """Writes every image to a new temporary file beside its path and
+        returns the ``(temporary, final)`` pairs, for the bake to rename with
+        its layer and report (``usd_io.commit_files``): an interrupt or an
+        error before then leaves no image behind either."""
+        pairs = []
+        try:
+            for path, data in self.images:
+                tmp = usd_io.temp_path_beside(path)
+                pairs.append((tmp, os.path.abspath(path)))
                 with open(tmp, "wb") as f:
                     f.write(data)
-                os.replace(tmp, path)
-            finally:
-                if os.path.exists(tmp):
-                    os.unlink(tmp)
-        return [p for p, _ in self.images]
+        except BaseException:
+            for tmp, _ in pairs:
+                usd_io.remove_quietly(tmp)
+            raise
+        return pairs

@@ -225,15 +225,15 @@ def bake(
         raise StrictError(f"{label}: --strict and the input has problems, first: {_warning_text(first)}")
     out_layer.finish()
     run_report["seconds"] = _time.perf_counter() - t_run
-    # The layer and the report go to temporary files beside their paths and are
-    # renamed together at the end: an error or an interrupt (SIGINT, SIGTERM)
+    # The layer, the preview images and the report go to temporary files beside
+    # their paths and are renamed together at the end: an error or an interrupt (SIGINT, SIGTERM)
     # before that leaves nothing at either path, and removes the temporary files.
     temps = []
     try:
         if out:
             temps.append((usd_io.export_layer_temp(out_layer.layer, out), os.path.abspath(out)))
         if previewer is not None:
-            previewer.write()
+            temps.extend(previewer.write_temps())
             run_report["preview"] = previewer.records
         if verify_samples is not None:
             from . import verify as _verify

@@ -1091,21 +1091,19 @@ impl FieldContext<'_> {
             return s;
         }
         self.grid.ball_runs_into(x, self.query_radius, buf);
-        let neighbours = || buf.iter().flat_map(|run| self.grid.items[run.clone()].iter().copied());
+        // The neighbours other than `c` within R, each with its distance shell.
+        let neighbours = || {
+            buf.iter().flat_map(|run| self.grid.items[run.clone()].iter().copied()).filter(move |&j| j != c).filter_map(move |j| {
+                let r_sq = (self.xs[j as usize].as_dvec3() - x).length_squared() * self.inv_rn_sq;
+                (r_sq < 1.0).then(|| (j, ((r_sq * N_SHELLS as f64) as usize).min(N_SHELLS - 1)))
+            })
+        };
         // One pass: count neighbours per shell, sum the drawn pairs per shell.
         let row_c = (self.rows[c as usize] as u64) << 32;
         let mut n_shell = [0u32; N_SHELLS];
         let mut n_drawn = [0u32; N_SHELLS];
         let mut shells = [Sample::default(); N_SHELLS];
-        for j in neighbours() {
-            if j == c {
-                continue;
-            }
-            let r_sq = (self.xs[j as usize].as_dvec3() - x).length_squared() * self.inv_rn_sq;
-            if r_sq >= 1.0 {
-                continue;
-            }
-            let shell = ((r_sq * N_SHELLS as f64) as usize).min(N_SHELLS - 1);
+        for (j, shell) in neighbours() {
             n_shell[shell] += 1;
             if unit_hash(self.seed, row_c | self.rows[j as usize] as u64) < self.fraction {
                 n_drawn[shell] += 1;
@@ -1114,15 +1112,7 @@ impl FieldContext<'_> {
         }
         // A shell where no pair was drawn is summed in full (rare: a second pass).
         if (0..N_SHELLS).any(|k| n_drawn[k] == 0 && n_shell[k] > 0) {
-            for j in neighbours() {
-                if j == c {
-                    continue;
-                }
-                let r_sq = (self.xs[j as usize].as_dvec3() - x).length_squared() * self.inv_rn_sq;
-                if r_sq >= 1.0 {
-                    continue;
-                }
-                let shell = ((r_sq * N_SHELLS as f64) as usize).min(N_SHELLS - 1);
+            for (j, shell) in neighbours() {
                 if n_drawn[shell] == 0 {
                     self.push(&mut shells[shell], x, j);
                 }

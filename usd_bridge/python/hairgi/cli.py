@@ -56,6 +56,8 @@ def _add_bake_args(p):
     p.add_argument("--verify", type=int, metavar="N", help="after the bake, compare N random points per output prim and "
                    "frame with Embree ground truth (as hairgi verify) and add it to the report under 'verify'")
     p.add_argument("--verify-rays", type=int, metavar="K", help="rays per point of --verify (default: 256)")
+    p.add_argument("--verify-truth", choices=("auto", "native", "tubes"), help="ground truth of --verify, as hairgi verify "
+                   "--truth (default: auto: Embree's native round curves where they can run, else tubes)")
     p.add_argument("--preview-discs", choices=("surfel", "width"), default="surfel",
                    help="hair points in the preview: surfel = a disc of the point's area (diameter max(width, 2 sqrt(area/pi)), facing the "
                    "point's normal); width = the disc of the hair width (default: surfel); used with --preview-hair points")
@@ -180,6 +182,7 @@ def _cmd_bake(args):
         preview_width=args.preview_width,
         verify_samples=args.verify,
         verify_rays=args.verify_rays,
+        verify_truth=args.verify_truth,
         preview_discs=args.preview_discs,
         preview_hair=args.preview_hair,
     )
@@ -193,8 +196,11 @@ def _cmd_bake(args):
     for image in rep.get("preview", []):
         print(f"hairgi: preview {image['path']} ({image['width']} x {image['height']} per panel, camera {image['camera']})")
     if "verify" in rep:
-        from .verify import summary_line
+        from .verify import fallback_line, summary_line
 
+        line = fallback_line("hairgi", rep["verify"])
+        if line:
+            print(line, file=sys.stderr)
         print(summary_line(rep["verify"]))
     if args.report:
         print(f"hairgi: report {args.report}")

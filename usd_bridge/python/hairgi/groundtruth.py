@@ -417,6 +417,45 @@ def _perpendicular(t):
     return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
+def strand_rings(hair: HairCurvesWorld, curves, rings_per_segment=DEFAULT_RINGS_PER_SEGMENT):
+    """The tube rings of ``curves`` (indices of valid curves of ``hair`` with one
+    CV count): ``(u, positions, diameters, unit tangents)``, ``u`` (R,) and the
+    rest (len(curves), R, ...). R = segments × ``rings_per_segment`` + 1 for a
+    cubic curve, segments + 1 for a linear one. The tubes are built on these
+    rings, and the native-curve truth (:mod:`hairgi.native_curves`) takes its
+    own-strand windows and ray frames from them, so both see the same."""
+    idx = list(curves)
+    n_cv = len(hair.cvs_world[idx[0]])
+    segs = n_segments(hair.ctype, hair.basis, hair.wrap, n_cv)
+    per = 1 if hair.ctype == "linear" else int(rings_per_segment)
+    u = np.linspace(0.0, 1.0, segs * per + 1)
+    n_rings = len(u)
+    pos = np.empty((len(idx), n_rings, 3))
+    der = np.empty((len(idx), n_rings, 3))
+    wid = np.empty((len(idx), n_rings))
+    for j, i in enumerate(idx):
+        pos[j], der[j] = evaluate_curve(hair.ctype, hair.basis, hair.wrap, hair.cvs_world[i], u)
+        wid[j] = eval_width(hair.ctype, hair.basis, hair.wrap, hair.widths[i], u)
+    if hair.ctype == "linear":
+        # A straight segment's direction; at a corner, the mean of the two.
+        d = np.diff(pos, axis=1)
+        tan = np.concatenate([d[:, :1], d[:, :-1] + d[:, 1:], d[:, -1:]], axis=1)
+    else:
+        tan = der.copy()
+        fd = np.gradient(pos, axis=1)
+        bad = np.linalg.norm(tan, axis=2) < 1e-12
+        tan[bad] = fd[bad]
+    tl = np.linalg.norm(tan, axis=2, keepdims=True)
+    tan = np.where(tl > 0, tan / np.where(tl > 0, tl, 1), np.array([0, 0, 1.0]))
+    return u, pos, wid, tan
+
+
+def ring_arc_lengths(pos):
+    """Arc length at each ring (polyline through the rings), (curves, R)."""
+    seg_len = np.linalg.norm(np.diff(pos, axis=1), axis=2)
+    return np.concatenate([np.zeros((len(pos), 1)), np.cumsum(seg_len, axis=1)], axis=1)
+
+
 def build_tubes(hair: HairCurvesWorld, sides=DEFAULT_SIDES, rings_per_segment=DEFAULT_RINGS_PER_SEGMENT) -> Tube:
     """Triangulated tubes around every valid curve of ``hair``.
 
@@ -437,27 +476,8 @@ def build_tubes(hair: HairCurvesWorld, sides=DEFAULT_SIDES, rings_per_segment=DE
     ring_u, ring_s, ring_w, ring_t = [None] * n_curves, [None] * n_curves, [None] * n_curves, [None] * n_curves
     v_base = 0
     for n_cv, idx in sorted(groups.items()):
-        segs = n_segments(hair.ctype, hair.basis, hair.wrap, n_cv)
-        per = 1 if hair.ctype == "linear" else int(rings_per_segment)
-        u = np.linspace(0.0, 1.0, segs * per + 1)
+        u, pos, wid, tan = strand_rings(hair, idx, rings_per_segment)
         n_rings = len(u)
-        pos = np.empty((len(idx), n_rings, 3))
-        der = np.empty((len(idx), n_rings, 3))
-        wid = np.empty((len(idx), n_rings))
-        for j, i in enumerate(idx):
-            pos[j], der[j] = evaluate_curve(hair.ctype, hair.basis, hair.wrap, hair.cvs_world[i], u)
-            wid[j] = eval_width(hair.ctype, hair.basis, hair.wrap, hair.widths[i], u)
-        if hair.ctype == "linear":
-            # A straight segment's direction; at a corner, the mean of the two.
-            d = np.diff(pos, axis=1)
-            tan = np.concatenate([d[:, :1], d[:, :-1] + d[:, 1:], d[:, -1:]], axis=1)
-        else:
-            tan = der.copy()
-            fd = np.gradient(pos, axis=1)
-            bad = np.linalg.norm(tan, axis=2) < 1e-12
-            tan[bad] = fd[bad]
-        tl = np.linalg.norm(tan, axis=2, keepdims=True)
-        tan = np.where(tl > 0, tan / np.where(tl > 0, tl, 1), np.array([0, 0, 1.0]))
         frame_n = np.empty_like(pos)
         frame_n[:, 0] = _perpendicular(tan[:, 0])
         for k in range(1, n_rings):
@@ -484,8 +504,7 @@ def build_tubes(hair: HairCurvesWorld, sides=DEFAULT_SIDES, rings_per_segment=DE
         q10, q11 = vid(c, k + 1, a), vid(c, k + 1, b)
         t1 = np.stack(np.broadcast_arrays(q00, q10, q11), axis=-1).reshape(-1, 3)
         t2 = np.stack(np.broadcast_arrays(q00, q11, q01), axis=-1).reshape(-1, 3)
-        seg_len = np.linalg.norm(np.diff(pos, axis=1), axis=2)
-        s = np.concatenate([np.zeros((len(idx), 1)), np.cumsum(seg_len, axis=1)], axis=1)
+        s = ring_arc_lengths(pos)
         shape = (len(idx), n_rings - 1, m)
         cur = np.broadcast_to(np.asarray(idx)[:, None, None], shape).reshape(-1)
         s0 = np.broadcast_to(s[:, :-1, None], shape).reshape(-1)

@@ -59,6 +59,7 @@ def bake(
     preview_width: int = 960,
     verify_samples: int | None = None,
     verify_rays: int | None = None,
+    verify_truth: str | None = None,
     preview_discs: str = "surfel",
     preview_hair: str = "curves",
 ) -> BakeResult:
@@ -93,6 +94,8 @@ def bake(
             per output prim and frame with Embree ground truth
             (:func:`hairgi.verify.after_bake`, ``verify_rays`` rays each) and
             add the result to the report under ``verify``.
+        verify_truth: the ground truth of ``verify_samples``: ``"auto"``
+            (default), ``"native"`` or ``"tubes"`` (:func:`hairgi.verify.resolve_truth`).
         preview_discs: ``"surfel"``: each hair point drawn as a disc of its area
             (diameter ``max(width, 2 sqrt(area / pi))``, facing its normal);
             ``"width"``: as the disc of its projected width only (with
@@ -126,8 +129,8 @@ def bake(
     params = dict(params or {})
     previewer = _preview.Preview(preview, params, stage, (width, height), preview_width, preview_discs,
                                   preview_hair) if preview else None
-    if verify_samples is not None or verify_rays is not None:
-        _check_verify(verify_samples, verify_rays)
+    if verify_samples is not None or verify_rays is not None or verify_truth is not None:
+        _check_verify(verify_samples, verify_rays, verify_truth)
     try:
         session = _core.Session(json.dumps(params), int(threads), bool(progress))
     except ValueError as exc:
@@ -241,7 +244,7 @@ def bake(
             # The saved layer (beside OUT, so its relative sublayer resolves as OUT's will).
             run_report["verify"] = _verify.after_bake(
                 stage, temps[0][0] if out else out_layer.layer, int(verify_samples), int(verify_rays or _verify.DEFAULT_RAYS),
-                max_distance=run_report["params"]["gi"]["max_distance"])
+                max_distance=run_report["params"]["gi"]["max_distance"], truth=verify_truth or "auto")
         if report:
             temps.append((write_json_temp(report, run_report), os.path.abspath(report)))
         usd_io.commit_files(temps)
@@ -274,17 +277,20 @@ def _in_worker(fn, *args):
     return box["value"]
 
 
-def _check_verify(samples, rays):
-    """Before any work: ``verify_samples`` / ``verify_rays`` usable and embreex importable."""
+def _check_verify(samples, rays, truth=None):
+    """Before any work: ``verify_samples`` / ``verify_rays`` / ``verify_truth``
+    usable and the ground truth able to run."""
     if samples is None:
-        raise InputError("--verify-rays: needs --verify N")
+        raise InputError(f"{'--verify-rays' if rays is not None else '--verify-truth'}: needs --verify N")
+    if truth is not None and truth not in ("auto", "native", "tubes"):
+        raise InputError(f"--verify-truth {truth!r}: expected auto, native or tubes")
     for name, value in (("--verify", samples), ("--verify-rays", rays)):
         if value is not None and (not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value <= 0):
             raise InputError(f"{name} {value!r}: expected a positive integer")
     from . import verify as _verify
 
     try:
-        _verify.check_available()
+        _verify.check_available(truth or "auto")
     except ImportError as exc:
         raise InputError(f"--verify: {exc}") from None
 

@@ -3,9 +3,12 @@
 For N random points of each ``/HairGI/...`` Points prim and N random vertices of
 each mesh with ``primvars:ao`` in the output, at every frame (time sample) of
 the output, the AO is recomputed with K cosine-distributed rays against every
-hair curve (as tubes of its width) and every mesh of the input
-(:mod:`hairgi.groundtruth`), at the same positions and about the same normals
-as ours. Per prim and frame: mean absolute error, RMS, 95th percentile of
+hair curve and every mesh of the input, at the same positions and about the
+same normals as ours. The truth's backend (``--truth``): ``native``, Embree's
+round curves of each prim's basis (:mod:`hairgi.native_curves`, needs
+Debian's libembree-dev and a C compiler); ``tubes``, triangulated tubes of the
+curves' width through embreex (:mod:`hairgi.groundtruth`); ``auto`` (the
+default), native where it can be built and loaded, else tubes. Per prim and frame: mean absolute error, RMS, 95th percentile of
 |error|, bias (mean of ours − truth) and the ray-noise floor (RMS of the
 per-point standard errors). Between consecutive frames, for the same points
 (same ``curveIndex`` and ``u``; same vertex index): mean |Δao| of ours and of
@@ -19,7 +22,7 @@ strand within ``OWN_STRAND_WINDOW_WIDTHS`` hair widths of arc length is not an
 occluder (the point stands for the strand's surface), farther along it is.
 See ``docs/verify.md``.
 
-    hairgi verify INPUT OUTPUT [--samples N] [--rays K] [--seed S] [--json PATH]
+    hairgi verify INPUT OUTPUT [--samples N] [--rays K] [--seed S] [--truth auto|native|tubes] [--json PATH]
 """
 
 from __future__ import annotations
@@ -34,10 +37,61 @@ import numpy as np
 from pxr import Sdf, Usd, UsdGeom
 
 from . import groundtruth as gt
+from . import native_curves as nc
 
 FORMAT = "hairgi.verify/1"
 DEFAULT_SAMPLES = 256
 DEFAULT_RAYS = 256
+TRUTHS = ("auto", "native", "tubes")
+
+
+def resolve_truth(truth="auto"):
+    """``(backend, fallback)``: the backend ``truth`` runs on, ``"native"`` or
+    ``"tubes"``, and for ``auto`` falling back to tubes, the one-line reason
+    (else None). Raises ImportError (saying why) when the backend asked for, or
+    for ``auto`` neither, can run."""
+    if truth not in TRUTHS:
+        raise ValueError(f"truth {truth!r}: expected one of {', '.join(TRUTHS)}")
+    if truth == "tubes":
+        gt._embree()
+        return "tubes", None
+    try:
+        nc.load()
+        return "native", None
+    except nc.NativeUnavailable as exc:
+        if truth == "native":
+            raise ImportError(f"native round-curve truth unavailable: {exc}") from None
+        reason = str(exc)
+    try:
+        gt._embree()
+    except ImportError as exc:
+        raise ImportError(f"no ground truth can run: native round curves unavailable ({reason}); {exc}") from None
+    return "tubes", reason
+
+
+def _embree_version(backend):
+    if backend == "native":
+        return nc.load().embree_version
+    from importlib import metadata
+
+    try:
+        return f"embreex {metadata.version('embreex')}"
+    except metadata.PackageNotFoundError:
+        return "embreex"
+
+
+def _scene(backend, stage, tc):
+    if backend == "native":
+        return nc.NativeCurvesScene(stage, tc)
+    return gt.GroundTruthScene(stage, tc)
+
+
+def fallback_line(prog, section):
+    """The line saying why ``auto`` fell back to tubes, or None."""
+    t = section.get("truth") or {}
+    if t.get("fallback"):
+        return f"{prog}: truth: tubes (embreex), the native round curves being unavailable: {t['fallback']}"
+    return None
 
 
 def _times(attrs):
@@ -162,15 +216,20 @@ def _temporal(frames, keyed):
 
 
 def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS, seed=0, bias=None,
-           max_distance=None, progress=None):
+           max_distance=None, progress=None, truth="auto", per_point=None):
     """Compares the output's AO with Embree ground truth. Returns a JSON-able dict.
 
     ``input_stage``: the scene that was baked; ``output_stage``: the baked layer
     opened as a stage (it sublayers the input, so its meshes compose). ``bias``
     default: 1e-5 of the scene diagonal per frame. ``max_distance``: occluders
     beyond are ignored (use the bake's ``gi.max_distance`` if it set one).
+    ``truth``: ``"auto"``, ``"native"`` or ``"tubes"`` (:func:`resolve_truth`).
+    ``per_point``: a dict that, when given, receives per (prim, time) the
+    sampled rows and their ours, truth and standard error arrays.
     """
     t_start = _time.perf_counter()
+    backend, fallback = resolve_truth(truth)
+    n_traced = 0
     rng = np.random.default_rng(seed)
     hair = hair_targets(output_stage)
     meshes = mesh_targets(output_stage)
@@ -194,7 +253,7 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
     scene_info = []
     for fi, tc in enumerate(frames):
         t0 = _time.perf_counter()
-        scene = gt.GroundTruthScene(input_stage, tc)
+        scene = _scene(backend, input_stage, tc)
         t_build = _time.perf_counter() - t0
         b = scene.default_bias if bias is None else float(bias)
         t0 = _time.perf_counter()
@@ -215,6 +274,9 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
             tan = scene.strand_tangent(src, ci[idx], u[idx].astype(np.float64))
             truth, se = scene.ambient_occlusion(p[idx], n[idx], rays, seed=seed, bias=b, max_distance=max_distance,
                                                 stream_ids=sid, exclude=ex, reference=tan)
+            n_traced += len(idx) * rays
+            if per_point is not None:
+                per_point[(path, _time_value(tc))] = (idx, ao[idx], truth, se)
             ok = np.isfinite(truth) & np.isfinite(ao[idx])
             st = _stats(ao[idx][ok], truth[ok], se[ok]) if ok.any() else {"n": 0}
             st["time"] = _time_value(tc)
@@ -237,14 +299,21 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
             edge = gt.vertex_edge(pw, tris)[idx]
             truth, se = scene.ambient_occlusion(pw[idx], nrm[idx], rays, seed=seed, bias=b,
                                                 max_distance=max_distance, stream_ids=sid, reference=edge)
+            n_traced += len(idx) * rays
+            if per_point is not None:
+                per_point[(path, _time_value(tc))] = (idx, ours[idx], truth, se)
             ok = np.isfinite(truth) & np.isfinite(ours[idx])
             st = _stats(ours[idx][ok], truth[ok], se[ok]) if ok.any() else {"n": 0}
             st["time"] = _time_value(tc)
             st["n_points"] = int(len(ours))
             results[path]["frames"].append(st)
             keyed[path].append({int(i): (float(ours[i]), float(tv), float(e)) for i, tv, e, good in zip(idx, truth, se, ok) if good})
-        scene_info.append({"time": _time_value(tc), "triangles": int(scene.n_triangles), "bias": b,
-                           "build_seconds": t_build, "trace_seconds": _time.perf_counter() - t0})
+        info = {"time": _time_value(tc), "triangles": int(scene.n_triangles), "bias": b,
+                "build_seconds": t_build, "trace_seconds": _time.perf_counter() - t0}
+        if backend == "native":
+            info.update({"segments": int(scene.n_segments), "bvh_seconds": scene.build_seconds})
+            scene.close()
+        scene_info.append(info)
         if progress:
             progress(fi + 1, len(frames))
     tvals = [_time_value(tc) for tc in frames]
@@ -277,6 +346,9 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
         "rays": int(rays),
         "seed": int(seed),
         "max_distance": max_distance,
+        "truth": {"backend": backend, "embree": _embree_version(backend), "fallback": fallback,
+                  "rays_traced": int(n_traced), "build_seconds": float(sum(i["build_seconds"] for i in scene_info)),
+                  "trace_seconds": float(sum(i["trace_seconds"] for i in scene_info))},
         "own_strand_window_widths": gt.OWN_STRAND_WINDOW_WIDTHS,
         "frames": tvals,
         "scenes": scene_info,
@@ -288,7 +360,10 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
 
 def format_table(result) -> str:
     """The result as a plain-text table, one row per prim and frame."""
-    lines = [f"hairgi verify: {result['samples']} samples/prim/frame, {result['rays']} rays/sample, seed {result['seed']}"]
+    t = result["truth"]
+    lines = [f"hairgi verify: {result['samples']} samples/prim/frame, {result['rays']} rays/sample, seed {result['seed']}, "
+             f"truth {t['backend']} (Embree {t['embree']}): {t['rays_traced']} rays, scenes {t['build_seconds']:.1f} s, "
+             f"tracing {t['trace_seconds']:.1f} s"]
     head = f"{'prim':<36} {'frame':>8} {'n':>5} {'ours':>6} {'truth':>6} {'MAE':>6} {'RMS':>6} {'p95':>6} {'bias':>7} {'noise':>6}"
     lines += [head, "-" * len(head)]
     for r in result["prims"]:
@@ -314,9 +389,9 @@ def format_table(result) -> str:
     return "\n".join(lines)
 
 
-def check_available():
-    """Raises ImportError (naming the package) when the ground truth cannot run."""
-    gt._embree()
+def check_available(truth="auto"):
+    """Raises ImportError (saying why) when the ground truth ``truth`` cannot run."""
+    resolve_truth(truth)
 
 
 def for_report(result):
@@ -328,11 +403,11 @@ def for_report(result):
               "frames": [{k: f[k] for k in keep if k in f} for f in r["frames"]], "temporal": r["temporal"]}
              for r in result["prims"]]
     return {"format": result["format"], "samples": result["samples"], "rays": result["rays"], "seed": result["seed"],
-            "max_distance": result["max_distance"], "prims": prims, "overall": result["overall"],
+            "max_distance": result["max_distance"], "truth": result["truth"], "prims": prims, "overall": result["overall"],
             "seconds": result["seconds"]}
 
 
-def after_bake(input_stage, output, samples, rays=DEFAULT_RAYS, seed=0, max_distance=None):
+def after_bake(input_stage, output, samples, rays=DEFAULT_RAYS, seed=0, max_distance=None, truth="auto"):
     """``hairgi bake --verify``: :func:`verify` on the output just baked (the
     saved file's path, or the in-memory ``Sdf.Layer``; it sublayers the input)
     against ``input_stage``; returns :func:`for_report` of it."""
@@ -344,7 +419,7 @@ def after_bake(input_stage, output, samples, rays=DEFAULT_RAYS, seed=0, max_dist
     else:
         output_stage = Usd.Stage.Open(output)
     return for_report(verify(input_stage, output_stage, samples=samples, rays=rays, seed=seed,
-                             max_distance=max_distance))
+                             max_distance=max_distance, truth=truth))
 
 
 def summary_line(section) -> str:
@@ -355,7 +430,9 @@ def summary_line(section) -> str:
         if o.get("flicker_ratio") is not None:
             text += f" flicker {o['flicker_ratio']:.2f}"
         parts.append(text)
-    return (f"hairgi: verify ({section['samples']} samples, {section['rays']} rays, seed {section['seed']}): "
+    t = section.get("truth") or {}
+    return (f"hairgi: verify ({section['samples']} samples, {section['rays']} rays, seed {section['seed']}, "
+            f"truth {t.get('backend')}): "
             + ("; ".join(parts) or "nothing to compare") + f" ({section['seconds']:.1f} s)")
 
 
@@ -369,6 +446,9 @@ def build_parser():
     p.add_argument("--bias", type=float, help="ray origin offset along the normal, scene units (default: 1e-5 of the scene diagonal)")
     p.add_argument("--max-distance", type=float, help="occluders farther than this are ignored, scene units (default: none; "
                                                       "set it to the bake's --max-distance if it used one)")
+    p.add_argument("--truth", choices=TRUTHS, default="auto",
+                   help="ground truth: native = Embree's round curves (needs libembree-dev and a C compiler), tubes = "
+                        "triangle tubes through embreex, auto = native where it can run, else tubes (default: auto)")
     p.add_argument("--json", metavar="PATH", help="also write the result as JSON here")
     return p
 
@@ -395,8 +475,8 @@ def main(argv=None) -> int:
     try:
         inp, out = _open(args.input), _open(args.output)
         result = verify(inp, out, samples=args.samples, rays=args.rays, seed=args.seed, bias=args.bias,
-                        max_distance=args.max_distance)
-    except (OSError, ValueError, ImportError) as exc:
+                        max_distance=args.max_distance, truth=args.truth)
+    except (OSError, ValueError, ImportError, MemoryError) as exc:
         print(f"hairgi verify: error: {exc}", file=sys.stderr)
         return 2
     except (RuntimeError, TypeError, IndexError, KeyError) as exc:  # pxr on a damaged output (a primvar of the wrong type, ...)
@@ -405,6 +485,9 @@ def main(argv=None) -> int:
         print(f"hairgi verify: error: {args.output}: not a layer hairgi bake wrote, or damaged: {error_text(exc)}", file=sys.stderr)
         return 2
     result["input"], result["output"] = args.input, args.output
+    line = fallback_line("hairgi verify", result)
+    if line:
+        print(line, file=sys.stderr)
     print(format_table(result))
     if args.json:
         from .usd_io import commit_files, remove_quietly, temp_path_beside

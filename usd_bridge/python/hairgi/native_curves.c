@@ -1,14 +1,18 @@
 /* Occlusion rays against hair as Embree's native round curves and meshes as
- * triangles: the ray tracer a renderer would use, as the peer of hairgi's
- * point-based AO (benches/native_curves.py drives it through ctypes).
+ * triangles: the ground truth of `hairgi verify --truth native`
+ * (hairgi/native_curves.py loads it through ctypes and compiles it on first
+ * use into a per-user cache).
  *
- * Build: cc -O2 -fPIC -shared -fopenmp hg_embree.c -lembree3 -o libhg_embree.so
+ * Build: cc -O2 -fPIC -shared -fopenmp native_curves.c -lembree3 -o libhg_embree.so
  * (Debian's libembree-dev, Embree 3.13).
  *
- * A ray may carry its receiver's own strand (geometry, curve, distance): hits
- * on that curve nearer than the distance are passed through, as
- * hairgi.groundtruth passes through the own strand near the receiver; and so
- * is a hit where the ray leaves a curve.
+ * Each ray belongs to a receiver (ray i to receiver i / rays_per_receiver).
+ * A receiver may carry its own strand: a geometry and a range [lo, hi] of
+ * "ring intervals" (primitive * rings_per_segment + ring within the
+ * segment, from the hit's segment parameter u). Hits on that geometry in
+ * that range are passed through, as hairgi.groundtruth passes through the
+ * tube triangles of the own strand near the receiver; and so is a hit where
+ * the ray leaves a curve (it started inside a strand).
  */
 #include <embree3/rtcore.h>
 #include <math.h>
@@ -19,16 +23,15 @@
 typedef struct {
     RTCDevice device;
     RTCScene scene;
-    /* Per geometry: the curve of each primitive (NULL for a mesh). */
+    /* Per geometry: rings per segment (0 for a mesh). */
     int n_geoms;
-    int *geom_is_curve;
-    const int **prim_curve;
+    int *geom_rings;
 } HgScene;
 
 typedef struct {
     struct RTCIntersectContext base; /* first: Embree passes this pointer */
-    int own_geom, own_curve;
-    float own_dist;
+    int own_geom;
+    long long own_lo, own_hi;
     const HgScene *s;
 } HgContext;
 
@@ -38,8 +41,18 @@ static double now(void) {
     return t.tv_sec + 1e-9 * t.tv_nsec;
 }
 
+/* Embree's version as major * 10000 + minor * 100 + patch. */
+long hg_embree_version(void) {
+    RTCDevice d = rtcNewDevice(NULL);
+    if (!d) return -1;
+    long v = (long)rtcGetDeviceProperty(d, RTC_DEVICE_PROPERTY_VERSION);
+    rtcReleaseDevice(d);
+    return v;
+}
+
 HgScene *hg_scene_new(void) {
     HgScene *s = calloc(1, sizeof *s);
+    if (!s) return NULL;
     s->device = rtcNewDevice(NULL);
     if (!s->device) {
         free(s);
@@ -49,68 +62,73 @@ HgScene *hg_scene_new(void) {
     return s;
 }
 
-static void remember(HgScene *s, unsigned id, int is_curve, const int *prim_curve) {
+static int remember(HgScene *s, unsigned id, int rings) {
     if ((int)id >= s->n_geoms) {
         int n = id + 1;
-        s->geom_is_curve = realloc(s->geom_is_curve, n * sizeof(int));
-        s->prim_curve = realloc(s->prim_curve, n * sizeof(int *));
-        for (int i = s->n_geoms; i < n; i++) {
-            s->geom_is_curve[i] = 0;
-            s->prim_curve[i] = NULL;
-        }
+        int *g = realloc(s->geom_rings, n * sizeof(int));
+        if (!g) return -1;
+        s->geom_rings = g;
+        for (int i = s->n_geoms; i < n; i++) g[i] = 0;
         s->n_geoms = n;
     }
-    s->geom_is_curve[id] = is_curve;
-    s->prim_curve[id] = prim_curve;
+    s->geom_rings[id] = rings;
+    return (int)id;
 }
 
 /* Round curves: kind 0 linear, 1 bezier, 2 bspline, 3 catmull-rom;
  * `xyzr` 4 floats per vertex, `first` the first vertex of each segment
- * (2 or 4 consecutive vertices), `prim_curve` the curve of each segment
- * (kept by reference: it must outlive the scene). Returns the geometry id. */
-int hg_add_curves(HgScene *s, int kind, const float *xyzr, int n_vertices, const unsigned *first, int n_segments, const int *prim_curve) {
+ * (its 2 or 4 vertices are consecutive), `rings` the ring intervals per
+ * segment of the own-strand ranges. Returns the geometry id, -1 on failure. */
+int hg_add_curves(HgScene *s, int kind, const float *xyzr, long n_vertices, const unsigned *first, long n_segments, int rings) {
     enum RTCGeometryType type = kind == 0 ? RTC_GEOMETRY_TYPE_ROUND_LINEAR_CURVE
                               : kind == 1 ? RTC_GEOMETRY_TYPE_ROUND_BEZIER_CURVE
                               : kind == 2 ? RTC_GEOMETRY_TYPE_ROUND_BSPLINE_CURVE
                                           : RTC_GEOMETRY_TYPE_ROUND_CATMULL_ROM_CURVE;
     RTCGeometry g = rtcNewGeometry(s->device, type);
+    if (!g) return -1;
     float *v = rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT4, 4 * sizeof(float), n_vertices);
-    for (long i = 0; i < 4L * n_vertices; i++) v[i] = xyzr[i];
     unsigned *ix = rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_INDEX, 0, RTC_FORMAT_UINT, sizeof(unsigned), n_segments);
-    for (int i = 0; i < n_segments; i++) ix[i] = first[i];
+    if (!v || !ix) {
+        rtcReleaseGeometry(g);
+        return -1;
+    }
+    for (long i = 0; i < 4L * n_vertices; i++) v[i] = xyzr[i];
+    for (long i = 0; i < n_segments; i++) ix[i] = first[i];
     rtcCommitGeometry(g);
     unsigned id = rtcAttachGeometry(s->scene, g);
     rtcReleaseGeometry(g);
-    remember(s, id, 1, prim_curve);
-    return (int)id;
+    return remember(s, id, rings > 0 ? rings : 1);
 }
 
-int hg_add_mesh(HgScene *s, const float *xyz, int n_vertices, const unsigned *tris, int n_tris) {
+int hg_add_mesh(HgScene *s, const float *xyz, long n_vertices, const unsigned *tris, long n_tris) {
     RTCGeometry g = rtcNewGeometry(s->device, RTC_GEOMETRY_TYPE_TRIANGLE);
+    if (!g) return -1;
     float *v = rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT3, 3 * sizeof(float), n_vertices);
-    for (long i = 0; i < 3L * n_vertices; i++) v[i] = xyz[i];
     unsigned *ix = rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_INDEX, 0, RTC_FORMAT_UINT3, 3 * sizeof(unsigned), n_tris);
+    if (!v || !ix) {
+        rtcReleaseGeometry(g);
+        return -1;
+    }
+    for (long i = 0; i < 3L * n_vertices; i++) v[i] = xyz[i];
     for (long i = 0; i < 3L * n_tris; i++) ix[i] = tris[i];
     rtcCommitGeometry(g);
     unsigned id = rtcAttachGeometry(s->scene, g);
     rtcReleaseGeometry(g);
-    remember(s, id, 0, NULL);
-    return (int)id;
+    return remember(s, id, 0);
 }
 
-/* Builds the BVH; returns the seconds it took. */
+/* Builds the BVH; returns the seconds it took, or -1 when Embree reports an error. */
 double hg_commit(HgScene *s) {
     double t0 = now();
     rtcSetSceneFlags(s->scene, RTC_SCENE_FLAG_CONTEXT_FILTER_FUNCTION);
     rtcSetSceneBuildQuality(s->scene, RTC_BUILD_QUALITY_MEDIUM);
     rtcCommitScene(s->scene);
+    if (rtcGetDeviceError(s->device) != RTC_ERROR_NONE) return -1.0;
     return now() - t0;
 }
 
-/* Passes through a hit on a curve that the ray is leaving (it started inside
- * a strand: its own, or one that interpenetrates it) and a hit on the
- * receiver's own strand nearer than its distance, as hairgi.groundtruth does
- * with its tubes. */
+/* Passes through a hit on a curve that the ray is leaving and a hit on the
+ * receiver's own strand within its ring-interval range. */
 static void strand_filter(const struct RTCFilterFunctionNArguments *args) {
     const HgContext *c = (const HgContext *)args->context;
     const unsigned N = args->N;
@@ -120,28 +138,40 @@ static void strand_filter(const struct RTCFilterFunctionNArguments *args) {
         const float *hit = (const float *)args->hit, *ray = (const float *)args->ray;
         unsigned prim = ((const unsigned *)args->hit)[5 * N + i];
         unsigned geom = ((const unsigned *)args->hit)[6 * N + i];
-        if (!c->s->geom_is_curve[geom]) continue;
+        int rings = c->s->geom_rings[geom];
+        if (!rings) continue; /* a mesh: always an occluder */
         float ng_dot_d = hit[0 * N + i] * ray[4 * N + i] + hit[1 * N + i] * ray[5 * N + i] + hit[2 * N + i] * ray[6 * N + i];
-        float t = ray[8 * N + i]; /* the hit's distance */
-        if (ng_dot_d > 0.0f || ((int)geom == c->own_geom && c->s->prim_curve[geom][prim] == c->own_curve && t < c->own_dist))
+        if (ng_dot_d > 0.0f) {
             args->valid[i] = 0;
+            continue;
+        }
+        if ((int)geom == c->own_geom) {
+            float u = hit[3 * N + i];
+            int ring = (int)floorf(u * rings);
+            ring = ring < 0 ? 0 : (ring >= rings ? rings - 1 : ring);
+            long long key = (long long)prim * rings + ring;
+            if (key >= c->own_lo && key <= c->own_hi) args->valid[i] = 0;
+        }
     }
 }
 
-/* Occluded flags of n rays (origins, unit directions, far ends; own strand
- * per ray or geometry -1) into `out`, on `threads` threads (0: all).
- * Returns the seconds the tracing took. */
-double hg_occluded(const HgScene *s, long n, const float *org, const float *dir, const float *tfar, const int *own_geom, const int *own_curve, const float *own_dist, unsigned char *out, int threads) {
+/* Occluded flags of n rays (origins, unit directions, relative to the
+ * scene; far end tfar) into `out`, on `threads` threads (0: all). Ray i
+ * belongs to receiver i / per; own_geom[r] (-1: none), own_lo[r],
+ * own_hi[r] its own strand's ring-interval range. Returns the seconds the
+ * tracing took. */
+double hg_occluded(const HgScene *s, long n, long per, const float *org, const float *dir, float tfar,
+                   const int *own_geom, const long long *own_lo, const long long *own_hi, unsigned char *out, int threads) {
     double t0 = now();
-    (void)threads;
 #pragma omp parallel for schedule(dynamic, 4096) num_threads(threads > 0 ? threads : omp_get_max_threads())
     for (long i = 0; i < n; i++) {
+        long r_ = i / per;
         HgContext c;
         rtcInitIntersectContext(&c.base);
         c.base.filter = strand_filter;
-        c.own_geom = own_geom ? own_geom[i] : -1;
-        c.own_curve = own_curve ? own_curve[i] : -1;
-        c.own_dist = own_dist ? own_dist[i] : 0.0f;
+        c.own_geom = own_geom ? own_geom[r_] : -1;
+        c.own_lo = own_lo ? own_lo[r_] : 0;
+        c.own_hi = own_hi ? own_hi[r_] : -1;
         c.s = s;
         struct RTCRay r;
         r.org_x = org[3 * i];
@@ -151,7 +181,7 @@ double hg_occluded(const HgScene *s, long n, const float *org, const float *dir,
         r.dir_y = dir[3 * i + 1];
         r.dir_z = dir[3 * i + 2];
         r.tnear = 0.0f;
-        r.tfar = tfar[i];
+        r.tfar = tfar;
         r.mask = 0xFFFFFFFF;
         r.flags = 0;
         r.time = 0.0f;
@@ -165,7 +195,6 @@ void hg_scene_free(HgScene *s) {
     if (!s) return;
     rtcReleaseScene(s->scene);
     rtcReleaseDevice(s->device);
-    free(s->geom_is_curve);
-    free(s->prim_curve);
+    free(s->geom_rings);
     free(s);
 }

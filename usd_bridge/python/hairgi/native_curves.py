@@ -268,10 +268,11 @@ class NativeCurvesScene:
         verts, firsts = [], []
         seg_start = np.zeros(len(h.cvs_world) + 1, dtype=np.int64)
         n_v = n_s = 0
+        shift = np.append(self.origin, 0.0)
         for c, cv in enumerate(h.cvs_world):
             if cv is not None:
                 v, first = _layout(h, c)
-                verts.append(v)
+                verts.append((v - shift).astype(np.float32))
                 firsts.append(first + n_v)
                 n_v += len(v)
                 n_s += len(first)
@@ -280,10 +281,8 @@ class NativeCurvesScene:
             return
         if n_v >= 1 << 32:
             raise MemoryError(f"{h.path}: {n_v} curve vertices exceed Embree's 32-bit indices")
-        v = np.concatenate(verts)
+        v = np.ascontiguousarray(np.concatenate(verts))
         del verts
-        v[:, :3] -= self.origin
-        v = np.ascontiguousarray(v, dtype=np.float32)
         first = np.ascontiguousarray(np.concatenate(firsts), dtype=np.uint32)
         gid = self.lib.hg_add_curves(self.scene, KINDS["linear" if h.ctype == "linear" else h.basis], _ptr(v), len(v),
                                      _ptr(first), len(first), rings)

@@ -71,7 +71,7 @@ def resolve_truth(truth="auto"):
 
 def _embree_version(backend):
     if backend == "native":
-        return nc.load().embree_version
+        return f"Embree {nc.load().embree_version}"
     from importlib import metadata
 
     try:
@@ -362,7 +362,7 @@ def format_table(result) -> str:
     """The result as a plain-text table, one row per prim and frame."""
     t = result["truth"]
     lines = [f"hairgi verify: {result['samples']} samples/prim/frame, {result['rays']} rays/sample, seed {result['seed']}, "
-             f"truth {t['backend']} (Embree {t['embree']}): {t['rays_traced']} rays, scenes {t['build_seconds']:.1f} s, "
+             f"truth {t['backend']} ({t['embree']}): {t['rays_traced']} rays, scenes {t['build_seconds']:.1f} s, "
              f"tracing {t['trace_seconds']:.1f} s"]
     head = f"{'prim':<36} {'frame':>8} {'n':>5} {'ours':>6} {'truth':>6} {'MAE':>6} {'RMS':>6} {'p95':>6} {'bias':>7} {'noise':>6}"
     lines += [head, "-" * len(head)]

@@ -36,6 +36,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+import time as _time
 from pathlib import Path
 
 import numpy as np
@@ -252,13 +253,17 @@ class NativeCurvesScene:
                     raise MemoryError(f"Embree could not create the triangles of {path}")
                 self.meshes[path] = (pw, tris, nrm, gid)
                 self.n_triangles += len(t)
+            cpu = _time.process_time()
             self.build_seconds = float(self.lib.hg_commit(self.scene))
+            #: CPU seconds of the BVH build, every thread (the process's, over the call).
+            self.build_cpu_seconds = _time.process_time() - cpu
             if self.build_seconds < 0:
                 raise MemoryError("Embree could not build the scene")
         except BaseException:
             self.close()
             raise
         self.trace_seconds = 0.0
+        self.trace_cpu_seconds = 0.0
         self.n_rays = 0
         #: Kept for the interface of GroundTruthScene (the filter never gives up).
         self.n_unresolved = 0
@@ -348,6 +353,18 @@ class NativeCurvesScene:
                 out[sel, j] = np.interp(u[sel], r[0], r[3][:, j])
         return out
 
+    def occluded(self, origins, directions, max_distance=None, exclude=None):
+        """Occluded flags of single rays: world-space ``origins`` (N, 3), unit
+        ``directions`` (N, 3), ``exclude`` per ray from :meth:`own_strand`."""
+        o = np.ascontiguousarray(np.asarray(origins, dtype=np.float64).reshape(-1, 3) - self.origin, dtype=np.float32)
+        d = np.ascontiguousarray(np.asarray(directions, dtype=np.float64).reshape(-1, 3), dtype=np.float32)
+        own = [None, None, None] if exclude is None else [
+            np.ascontiguousarray(x, dtype=t) for x, t in zip(exclude, (np.int32, np.int64, np.int64))]
+        out = np.zeros(len(o), dtype=np.uint8)
+        tfar = 3.0e37 if max_distance is None else min(float(max_distance), 3.0e37)
+        self.lib.hg_occluded(self.scene, len(o), 1, _ptr(o), _ptr(d), tfar, *(_ptr(x) for x in own), _ptr(out), 0)
+        return out.astype(bool)
+
     def ambient_occlusion(self, points, normals, n_rays, seed=0, bias=None, max_distance=None,
                           stream_ids=None, exclude=None, reference=None):
         """As :meth:`hairgi.groundtruth.GroundTruthScene.ambient_occlusion` (the
@@ -377,8 +394,10 @@ class NativeCurvesScene:
                 own = [np.ascontiguousarray(np.asarray(x)[a:b], dtype=t)
                        for x, t in zip(exclude, (np.int32, np.int64, np.int64))]
             out = np.zeros(len(o), dtype=np.uint8)
+            cpu = _time.process_time()
             self.trace_seconds += float(self.lib.hg_occluded(self.scene, len(o), k, _ptr(o), _ptr(d), tfar,
                                                              *(_ptr(x) for x in own), _ptr(out), 0))
+            self.trace_cpu_seconds += _time.process_time() - cpu
             self.n_rays += len(o)
             hits[a:b] = out.reshape(b - a, k).sum(axis=1, dtype=np.int64)
         ao = hits / k

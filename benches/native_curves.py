@@ -67,7 +67,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     truth_scene = gt.GroundTruthScene(stage, tc)
     tube_build = time.perf_counter() - t0
-    native = NativeCurvesScene(stage, tc)
+    native = NativeCurvesScene(stage, tc, compact=False)  # the renderer's peer: the faster trace
     rows = {"ours": [], "truth": [], "native": {int(k): [] for k in a.rays.split(",")}}
     n_points_frame = 0
     native_trace = {int(k): 0.0 for k in a.rays.split(",")}

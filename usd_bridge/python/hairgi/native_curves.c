@@ -118,13 +118,13 @@ int hg_add_mesh(HgScene *s, const float *xyz, long n_vertices, const unsigned *t
 }
 
 /* Builds the BVH; returns the seconds it took, or -1 when Embree reports an error.
- * Compact: at 12M curve segments (30k curves x 400 CVs) it takes 1.7 GB of peak
- * RSS instead of 2.5 GB and 12% less build CPU, for 30% slower tracing; the
- * ground truth traces a few hundred thousand rays per scene, so the build and
- * the memory are what count. */
-double hg_commit(HgScene *s) {
+ * Compact: at 12M curve segments (30k curves x 400 CVs) 1.6 GiB of peak RSS
+ * instead of 2.4 GiB and 15% less build CPU, for 25% fewer rays per CPU
+ * second; the ground truth traces a few hundred thousand rays per scene, so
+ * there the build and the memory count; a speed peer traces more. */
+double hg_commit(HgScene *s, int compact) {
     double t0 = now();
-    rtcSetSceneFlags(s->scene, RTC_SCENE_FLAG_CONTEXT_FILTER_FUNCTION | RTC_SCENE_FLAG_COMPACT);
+    rtcSetSceneFlags(s->scene, RTC_SCENE_FLAG_CONTEXT_FILTER_FUNCTION | (compact ? RTC_SCENE_FLAG_COMPACT : 0));
     rtcSetSceneBuildQuality(s->scene, RTC_BUILD_QUALITY_MEDIUM);
     rtcCommitScene(s->scene);
     if (rtcGetDeviceError(s->device) != RTC_ERROR_NONE) return -1.0;

@@ -133,7 +133,7 @@ def load():
         so.hg_add_curves.restype = i
         so.hg_add_mesh.argtypes = [p, p, lg, p, lg]
         so.hg_add_mesh.restype = i
-        so.hg_commit.argtypes = [p]
+        so.hg_commit.argtypes = [p, i]
         so.hg_commit.restype = d
         so.hg_occluded.argtypes = [p, lg, lg, p, p, ctypes.c_float, p, p, p, p, i]
         so.hg_occluded.restype = d
@@ -196,7 +196,10 @@ class NativeCurvesScene:
 
     backend = "native"
 
-    def __init__(self, stage, time=None, *, rings_per_segment=gt.DEFAULT_RINGS_PER_SEGMENT):
+    def __init__(self, stage, time=None, *, rings_per_segment=gt.DEFAULT_RINGS_PER_SEGMENT, compact=True):
+        """``compact``: the BVH built with ``RTC_SCENE_FLAG_COMPACT`` (2/3 of the
+        memory at production size, fewer rays per second: right for a ground
+        truth that traces a few hundred thousand rays per scene)."""
         self.lib = load()
         if time is None:
             time = Usd.TimeCode.Default()
@@ -254,7 +257,7 @@ class NativeCurvesScene:
                 self.meshes[path] = (pw, tris, nrm, gid)
                 self.n_triangles += len(t)
             cpu = _time.process_time()
-            self.build_seconds = float(self.lib.hg_commit(self.scene))
+            self.build_seconds = float(self.lib.hg_commit(self.scene, 1 if compact else 0))
             #: CPU seconds of the BVH build, every thread (the process's, over the call).
             self.build_cpu_seconds = _time.process_time() - cpu
             if self.build_seconds < 0:

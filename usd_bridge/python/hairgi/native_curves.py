@@ -103,14 +103,28 @@ def _build(lib: Path):
 
 
 _LIB = None
+#: Why loading failed, per (library given, compiler, cache directory): tried once.
+_FAILED = {}
 
 
 def load():
     """The tracer as a ``ctypes.CDLL`` (built into the cache on first use).
-    Raises :class:`NativeUnavailable`."""
+    Raises :class:`NativeUnavailable` (a failure is remembered for the process)."""
     global _LIB
     if _LIB is not None:
         return _LIB
+    key = (os.environ.get("HAIRGI_NATIVE_LIB"), os.environ.get("CC"), str(cache_dir()))
+    if key in _FAILED:
+        raise NativeUnavailable(_FAILED[key])
+    try:
+        _LIB = _load()
+    except NativeUnavailable as exc:
+        _FAILED[key] = str(exc)
+        raise
+    return _LIB
+
+
+def _load():
     given = os.environ.get("HAIRGI_NATIVE_LIB")
     if given:
         lib = Path(given)
@@ -144,7 +158,6 @@ def load():
     if v < 0:
         raise NativeUnavailable("Embree: rtcNewDevice failed")
     so.embree_version = f"{v // 10000}.{v // 100 % 100}.{v % 100}"
-    _LIB = so
     return so
 
 

@@ -377,7 +377,10 @@ fn run_transfer(
     let prims: Vec<(u32, transfer::Cvs<'_>)> = source
         .iter()
         .zip(&valid)
-        .map(|(&i, v)| (i, transfer::Cvs { p: &frame.hair[i as usize].points, valid: v }))
+        .map(|(&i, v)| {
+            let hair = &frame.hair[i as usize];
+            (i, transfer::Cvs { p: &hair.points, valid: v, curve_vertex_counts: &hair.curve_vertex_counts })
+        })
         .collect();
     let n_in: usize = prims.iter().map(|(_, c)| c.p.len()).sum();
     if let Some((values, stats)) = transfer::transfer(&cloud, &points.prim, &prims, &params.transfer) {

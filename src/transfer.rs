@@ -9,7 +9,7 @@
 //! # The kernel
 //!
 //! For a CV at `x`, the `k` nearest cloud points `p_1 .. p_k` (sorted by
-//! (distance, index)) are found with the kd-tree of [`crate::spatial`];
+//! (distance, index)) are found (see "Finding the neighbours");
 //! `h = |x − p_k|`, the distance to the k-th. Each neighbour gets the compact
 //! weight `c_i = (1 − (d_i/h)²)²` (Wendland-like: 1 at the CV, 0 at `h`). The
 //! value is `Σ w_i v_i / Σ w_i` with
@@ -53,6 +53,34 @@
 //! ([`TransferStats`]) and `docs/transfer.md` measures against ray-traced ground
 //! truth.
 //!
+//! # Finding the neighbours
+//!
+//! The CVs of a curve are visited in order (one rayon task per curve). The
+//! first finite CV of a run is searched in a kd-tree (kiddo's
+//! `ImmutableKdTree`, as [`crate::spatial`]); each next CV's `k` nearest lie
+//! within the farthest of the previous CV's `k` neighbours from it, so it
+//! is searched within that distance, in a grid of cells of about the cloud's
+//! own `k`-th-neighbour distance, a row of cells along x being one range of
+//! points (rows beyond the current `k`-th distance are skipped). The
+//! neighbours are the same as the tree's ([`Queries::Independent`]); among
+//! points tied at the `k`-th distance the grid keeps the lowest rows.
+//! Results do not depend on the thread count: each curve is one sequence.
+//!
+//! # Along the curve
+//!
+//! [`Queries::AlongCurve`] queries only some CVs of a curve and interpolates
+//! the others linearly in arc length between the two queried CVs around
+//! them. The rule comes from the data: the local length scale at a queried CV
+//! is the larger of its distance to the nearest cloud point and the cloud's
+//! spacing (median distance from a cloud point to its nearest other one); a
+//! stretch of curve between two queried CVs is interpolated when its arc
+//! length is at most a fraction of the length scale at both ends, else the
+//! middle CV is queried and the two halves are tried again. A curve whose CV
+//! step exceeds that (every curve of the example grooms) has every CV
+//! queried, with the same result as [`Queries::EveryCv`]. It is not the
+//! default: on a production groom the baked values vary from point to point
+//! too fast for the interpolation (`docs/transfer.md`, "Speed").
+//!
 //! # Invalid curves
 //!
 //! CVs of curves that validation dropped still get a value where their
@@ -61,10 +89,13 @@
 //! `ao = 0` (open) and `indirect = 0`. Both are counted.
 
 use glam::Vec3;
+use kiddo::immutable::float::kdtree::ImmutableKdTree;
+use kiddo::SquaredEuclidean;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::num::NonZeroUsize;
 
-use crate::spatial::PointIndex;
+use crate::spatial::{distance_sq, sort_by_distance};
 
 /// The weighting of the `k` nearest cloud points (module doc).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -122,6 +153,10 @@ pub struct Cvs<'a> {
     pub p: &'a [Vec3],
     /// Per CV: does it belong to a curve that validation kept?
     pub valid: &'a [bool],
+    /// CVs per curve, in order (`curveVertexCounts`; a negative count is 0).
+    /// Values are interpolated along a curve, never across two. CVs beyond
+    /// the counts' sum are taken as curves of one CV.
+    pub curve_vertex_counts: &'a [i32],
 }
 
 /// Values at one prim's CVs, in CV order.
@@ -138,32 +173,288 @@ pub struct TransferStats {
     pub kernel: Option<Kernel>,
     pub cloud_points: usize,
     pub cvs: usize,
+    /// CVs that had a k-NN query of their own; the other finite CVs were
+    /// interpolated along their curve between two queried ones.
+    pub queried: usize,
+    /// The cloud's spacing (median distance from a cloud point to its nearest
+    /// other one; the median over prims), the floor of the step rule's length
+    /// scale.
+    pub cloud_spacing_median: f32,
     /// CVs of curves that validation dropped (interpolated where finite).
     pub invalid_curve_cvs: usize,
     /// CVs with a non-finite position: ao 0, indirect 0.
     pub non_finite_cvs: usize,
-    /// CVs that sat on a cloud point (distance 0).
+    /// Queried CVs that sat on a cloud point (distance 0).
     pub coincident: usize,
-    /// CVs whose weights were all 0 (took the nearest point's value).
+    /// Queried CVs whose weights were all 0 (took the nearest point's value).
     pub degenerate: usize,
     /// Prims without cloud points of their own that used the whole cloud.
     pub prims_using_whole_cloud: usize,
     /// Distance from a CV to its nearest cloud point, scene units: median, 90th
-    /// percentile and maximum over the finite CVs (how deep inside the hair the
+    /// percentile and maximum over the queried CVs (how deep inside the hair the
     /// CVs are relative to the filtered cloud).
     pub nearest_distance_median: f32,
     pub nearest_distance_p90: f32,
     pub nearest_distance_max: f32,
 }
 
-/// The result at one CV, plus what happened there.
-struct CvOut {
-    ao: f32,
-    indirect: Vec3,
-    nearest: f32,
-    coincident: bool,
-    degenerate: bool,
-    finite: bool,
+/// Which CVs get a k-NN query of their own (module doc, "Along the curve").
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Queries {
+    /// Every finite CV, each with an unbounded kd-tree search: the reference.
+    Independent,
+    /// Every finite CV, the search bounded by the neighbours of the CV before
+    /// it on its curve and run on a cell grid: the same neighbours as
+    /// [`Queries::Independent`] (up to ties at the k-th distance), found
+    /// faster. What [`transfer`] does.
+    EveryCv,
+    /// The CVs the step rule picks along each curve, with this step fraction
+    /// (see [`STEP_FRACTION`]); the others are interpolated linearly in arc
+    /// length between the two queried CVs around them.
+    AlongCurve(f64),
+}
+
+/// A step fraction for [`Queries::AlongCurve`]: two queried CVs of a curve at
+/// most this times the local length scale apart (at both of them) have the
+/// CVs between them interpolated. At 0.5 a 400-CV production groom still has
+/// 98 % of its CVs queried, and the other 2 % are off by up to 0.4 in ao
+/// (`docs/transfer.md`, "Speed"): the default stays [`Queries::EveryCv`].
+pub const STEP_FRACTION: f64 = 0.5;
+
+/// Cloud points (at most) whose nearest neighbour gives the cloud's spacing.
+const SPACING_SAMPLES: usize = 4096;
+
+/// Leaf bucket size of the k-NN tree (kiddo's default, as `spatial`).
+const BUCKET: usize = 32;
+
+/// k-NN search over some rows of the cloud.
+struct Searcher {
+    tree: ImmutableKdTree<f32, u32, 3, BUCKET>,
+    /// Cloud row of each tree item (ascending).
+    rows: Vec<u32>,
+    /// The same points in a cell grid, for bounded searches.
+    grid: Grid,
+    /// The cloud's spacing: median distance from a point to its nearest other
+    /// point, over every `⌈n / SPACING_SAMPLES⌉`-th point.
+    spacing: f32,
+}
+
+impl Searcher {
+    /// Over the finite points among `rows` (ascending); `None` when there is none.
+    fn new(p: &[Vec3], rows: impl Iterator<Item = u32>, k: usize) -> Option<Self> {
+        let rows: Vec<u32> = rows.filter(|&r| p[r as usize].is_finite()).collect();
+        if rows.is_empty() {
+            return None;
+        }
+        let coords: Vec<[f32; 3]> = rows.iter().map(|&r| p[r as usize].to_array()).collect();
+        let tree = ImmutableKdTree::new_from_slice(&coords);
+        // From a sample of the points: the distance to the nearest other point
+        // (the spacing) and to the k-th other point (the grid's cell size).
+        let (mut spacing, mut reach) = (0.0, 0.0);
+        if rows.len() >= 2 {
+            let n = NonZeroUsize::new((k + 1).min(rows.len())).expect("at least 2");
+            let stride = rows.len().div_ceil(SPACING_SAMPLES);
+            let (mut near, mut far): (Vec<f32>, Vec<f32>) = coords
+                .iter()
+                .step_by(stride)
+                // The first is the point itself (or one on it).
+                .map(|c| {
+                    let f = tree.nearest_n::<SquaredEuclidean>(c, n);
+                    (f[1].distance.sqrt(), f[f.len() - 1].distance.sqrt())
+                })
+                .unzip();
+            let mid = near.len() / 2;
+            spacing = *near.select_nth_unstable_by(mid, f32::total_cmp).1;
+            reach = *far.select_nth_unstable_by(mid, f32::total_cmp).1;
+        }
+        let grid = Grid::new(p, &rows, reach);
+        Some(Self { tree, rows, grid, spacing })
+    }
+
+    /// The `k` nearest to `x` (fewer if the tree holds fewer) as (cloud row,
+    /// d²), sorted by (d², row). `prev`: the neighbours of a query nearby;
+    /// when it holds `k` points, the search is bounded by the farthest of
+    /// them from `x` (there are at least `k` points within that distance, so
+    /// the `k` nearest are the same) and runs on the grid.
+    fn nearest(&self, p: &[Vec3], x: Vec3, k: usize, prev: &[(u32, f32)]) -> Vec<(u32, f32)> {
+        if prev.len() >= k {
+            let m = prev.iter().map(|&(r, _)| distance_sq(x, p[r as usize])).fold(0.0f32, f32::max);
+            // A little over, so that rounding cannot leave one of them out.
+            let bound = m * (1.0 + 1e-5) + f32::MIN_POSITIVE;
+            if let Some(found) = self.grid.nearest(x, k, bound) {
+                return found;
+            }
+        }
+        let n = NonZeroUsize::new(k).expect("k validated >= 1");
+        let mut out: Vec<(u32, f32)> = self
+            .tree
+            .nearest_n::<SquaredEuclidean>(&x.to_array(), n)
+            .into_iter()
+            .map(|nn| (self.rows[nn.item as usize], nn.distance))
+            .collect();
+        sort_by_distance(&mut out);
+        out
+    }
+}
+
+/// Cells a bounded grid search visits at most; a wider one goes to the tree.
+const MAX_GRID_CELLS: usize = 4096;
+
+/// Grid cells per point at most (the cell size grows to keep to it).
+const CELLS_PER_POINT: usize = 8;
+
+/// The points in a uniform grid of cubic cells, sorted by cell (x fastest)
+/// and, within a cell, by row: a row of cells along x is one range of points.
+struct Grid {
+    origin: Vec3,
+    /// 1 / cell size.
+    inv: f32,
+    dims: [usize; 3],
+    /// Per cell, where its points start; one past the end last.
+    start: Vec<u32>,
+    /// Point coordinates (one array per axis) and cloud rows, in cell order.
+    xs: Vec<f32>,
+    ys: Vec<f32>,
+    zs: Vec<f32>,
+    row: Vec<u32>,
+}
+
+impl Grid {
+    /// Over `rows` (finite) of `p`, cells of about `cell` (enlarged to keep
+    /// the cell count within [`CELLS_PER_POINT`] per point).
+    fn new(p: &[Vec3], rows: &[u32], cell: f32) -> Self {
+        let (mut lo, mut hi) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
+        for &r in rows {
+            lo = lo.min(p[r as usize]);
+            hi = hi.max(p[r as usize]);
+        }
+        let ext = (hi - lo).max(Vec3::splat(f32::MIN_POSITIVE));
+        let max_cells = (CELLS_PER_POINT * rows.len()).max(1) as f64;
+        let mut size = if cell > 0.0 && cell.is_finite() { cell as f64 } else { ext.max_element() as f64 };
+        let count = |s: f64| ext.to_array().map(|e| ((e as f64 / s).floor() as usize).saturating_add(1));
+        while count(size).iter().map(|&d| d as f64).product::<f64>() > max_cells {
+            size *= 1.25;
+        }
+        let dims = count(size);
+        let inv = (1.0 / size) as f32;
+        let n_cells = dims[0] * dims[1] * dims[2];
+        let cell_of = |x: Vec3| {
+            let c = ((x - lo) * inv).to_array();
+            let at = |a: usize| (c[a].max(0.0) as usize).min(dims[a] - 1);
+            (at(2) * dims[1] + at(1)) * dims[0] + at(0)
+        };
+        let mut keyed: Vec<(u32, u32)> = rows.iter().map(|&r| (cell_of(p[r as usize]) as u32, r)).collect();
+        keyed.sort_unstable();
+        let mut start = vec![0u32; n_cells + 1];
+        for &(c, _) in &keyed {
+            start[c as usize + 1] += 1;
+        }
+        for c in 0..n_cells {
+            start[c + 1] += start[c];
+        }
+        Self {
+            origin: lo,
+            inv,
+            dims,
+            start,
+            xs: keyed.iter().map(|&(_, r)| p[r as usize].x).collect(),
+            ys: keyed.iter().map(|&(_, r)| p[r as usize].y).collect(),
+            zs: keyed.iter().map(|&(_, r)| p[r as usize].z).collect(),
+            row: keyed.iter().map(|&(_, r)| r).collect(),
+        }
+    }
+
+    /// The `k` nearest to `x` among the points within `bound_sq` (squared),
+    /// as (row, d²) sorted by (d², row), ties at the k-th distance going to
+    /// the lower rows; `None` when the bound spans more than
+    /// [`MAX_GRID_CELLS`] cells.
+    fn nearest(&self, x: Vec3, k: usize, bound_sq: f32) -> Option<Vec<(u32, f32)>> {
+        // Cell coordinates, with a margin (in cells) far above the rounding of
+        // a point's own cell, so that no point within the bound is missed.
+        const MARGIN: f32 = 1e-3;
+        let c = ((x - self.origin) * self.inv).to_array();
+        let rc = bound_sq.sqrt() * self.inv + MARGIN;
+        let mut span = [(0usize, 0usize); 3];
+        for a in 0..3 {
+            let (lo, hi) = (c[a] - rc, c[a] + rc);
+            if !(hi >= 0.0) || lo >= self.dims[a] as f32 {
+                return Some(Vec::new());
+            }
+            span[a] = ((lo.max(0.0) as usize).min(self.dims[a] - 1), (hi as usize).min(self.dims[a] - 1));
+        }
+        let cells: usize = span.iter().map(|&(a, b)| b - a + 1).product();
+        if cells > MAX_GRID_CELLS {
+            return None;
+        }
+        // Squared distance, in cells², from the query to each cell slab along y and z.
+        let gap2 = |a: usize, i: usize| {
+            let g = ((i as f32 - c[a]).max(c[a] - (i + 1) as f32) - MARGIN).max(0.0);
+            g * g
+        };
+        let cell2 = 1.0 / (self.inv * self.inv);
+        let q = x.to_array();
+        // The best k so far, sorted by (d², row); a point enters when it beats the last.
+        let mut best: Vec<(u32, f32)> = Vec::with_capacity(k);
+        let mut worst = bound_sq;
+        let (nx, ny) = (self.dims[0], self.dims[1]);
+        const CHUNK: usize = 16;
+        let mut d2 = [0.0f32; CHUNK];
+        for cz in span[2].0..=span[2].1 {
+            let gz = gap2(2, cz);
+            for cy in span[1].0..=span[1].1 {
+                // A row of cells along x is one range of points; skip it when
+                // its slab is beyond the current k-th distance.
+                if (gz + gap2(1, cy)) * cell2 > worst {
+                    continue;
+                }
+                let base = (cz * ny + cy) * nx;
+                let (from, to) = (self.start[base + span[0].0] as usize, self.start[base + span[0].1 + 1] as usize);
+                let mut at = from;
+                while at < to {
+                    let n = CHUNK.min(to - at);
+                    // Distances a chunk at a time (the loop vectorises), as
+                    // `spatial::distance_sq` and kiddo compute them.
+                    let (xs, ys, zs) = (&self.xs[at..at + n], &self.ys[at..at + n], &self.zs[at..at + n]);
+                    for j in 0..n {
+                        let (dx, dy, dz) = (xs[j] - q[0], ys[j] - q[1], zs[j] - q[2]);
+                        d2[j] = dx * dx + dy * dy + dz * dz;
+                    }
+                    for (j, &d) in d2[..n].iter().enumerate() {
+                        if d <= worst {
+                            insert_best(&mut best, k, (self.row[at + j], d));
+                            if best.len() == k {
+                                worst = best[k - 1].1;
+                            }
+                        }
+                    }
+                    at += n;
+                }
+            }
+        }
+        Some(best)
+    }
+}
+
+/// Inserts `e` into `best` (sorted by (d², row), at most `k` long) when it
+/// belongs among the `k` smallest.
+#[inline]
+fn insert_best(best: &mut Vec<(u32, f32)>, k: usize, e: (u32, f32)) {
+    let less = |a: (u32, f32), b: (u32, f32)| a.1 < b.1 || (a.1 == b.1 && a.0 < b.0);
+    let mut at = best.len();
+    if at == k {
+        if !less(e, best[k - 1]) {
+            return;
+        }
+        at -= 1;
+    } else {
+        best.push(e);
+    }
+    let b = best.as_mut_slice();
+    while at > 0 && less(e, b[at - 1]) {
+        b[at] = b[at - 1];
+        at -= 1;
+    }
+    b[at] = e;
 }
 
 /// Interpolates one query point from its sorted neighbours `(index, d²)`.
@@ -208,91 +499,294 @@ fn interpolate(found: &[(u32, f32)], kernel: Kernel, ao: &[f32], indirect: Optio
     ((sa / sw) as f32, (si / sw).as_vec3(), false, false)
 }
 
-/// `ao` (and `indirect`) at every CV of every prim.
+/// The result of one CV's own query.
+struct Probe {
+    ao: f32,
+    indirect: Vec3,
+    /// Distance to the nearest cloud point.
+    nearest: f32,
+    /// Its neighbours, to bound the next query.
+    found: Vec<(u32, f32)>,
+}
+
+/// What one curve's CVs did, summed over curves for [`TransferStats`].
+#[derive(Clone, Copy, Default)]
+struct Counts {
+    queried: usize,
+    coincident: usize,
+    degenerate: usize,
+    non_finite: usize,
+}
+
+impl std::ops::Add for Counts {
+    type Output = Self;
+    fn add(self, o: Self) -> Self {
+        Self {
+            queried: self.queried + o.queried,
+            coincident: self.coincident + o.coincident,
+            degenerate: self.degenerate + o.degenerate,
+            non_finite: self.non_finite + o.non_finite,
+        }
+    }
+}
+
+/// One curve's outputs: ao, indirect (empty without indirect), and the
+/// nearest-point distance of each queried CV (NaN for the others).
+struct CurveOut<'o> {
+    ao: &'o mut [f32],
+    indirect: &'o mut [Vec3],
+    nearest: &'o mut [f32],
+}
+
+impl CurveOut<'_> {
+    fn set(&mut self, j: usize, q: &Probe) {
+        self.ao[j] = q.ao;
+        if !self.indirect.is_empty() {
+            self.indirect[j] = q.indirect;
+        }
+        self.nearest[j] = q.nearest;
+    }
+}
+
+/// One prim's search and the parameters, shared by its curves.
+struct PrimJob<'a> {
+    cloud: &'a Cloud<'a>,
+    searcher: &'a Searcher,
+    params: &'a TransferParams,
+    queries: Queries,
+}
+
+impl PrimJob<'_> {
+    fn probe(&self, x: Vec3, prev: &[(u32, f32)], counts: &mut Counts) -> Probe {
+        let found = match self.queries {
+            Queries::Independent => self.searcher.nearest(self.cloud.p, x, self.params.k, &[]),
+            _ => self.searcher.nearest(self.cloud.p, x, self.params.k, prev),
+        };
+        let (ao, indirect, coincident, degenerate) = interpolate(&found, self.params.kernel, self.cloud.ao, self.cloud.indirect);
+        counts.queried += 1;
+        counts.coincident += usize::from(coincident);
+        counts.degenerate += usize::from(degenerate);
+        Probe { ao, indirect, nearest: found[0].1.sqrt(), found }
+    }
+
+    /// The local length scale at a queried CV: the larger of its distance to
+    /// the nearest cloud point and the cloud's spacing.
+    fn scale(&self, q: &Probe) -> f64 {
+        (q.nearest as f64).max(self.searcher.spacing as f64)
+    }
+
+    /// Every CV of one curve.
+    fn curve(&self, p: &[Vec3], out: CurveOut<'_>) -> Counts {
+        let mut counts = Counts::default();
+        let mut i = 0;
+        while i < p.len() {
+            if !p[i].is_finite() {
+                out.ao[i] = 0.0;
+                if !out.indirect.is_empty() {
+                    out.indirect[i] = Vec3::ZERO;
+                }
+                out.nearest[i] = f32::NAN;
+                counts.non_finite += 1;
+                i += 1;
+                continue;
+            }
+            // A run of finite CVs: nothing is interpolated across a non-finite one.
+            let e = p[i..].iter().position(|x| !x.is_finite()).map_or(p.len(), |n| i + n);
+            let ind_run = if out.indirect.is_empty() { &mut [][..] } else { &mut out.indirect[i..e] };
+            let run = CurveOut { ao: &mut out.ao[i..e], indirect: ind_run, nearest: &mut out.nearest[i..e] };
+            self.run(&p[i..e], run, &mut counts);
+            i = e;
+        }
+        counts
+    }
+
+    /// A run of finite CVs.
+    fn run(&self, p: &[Vec3], mut out: CurveOut<'_>, counts: &mut Counts) {
+        let Queries::AlongCurve(fraction) = self.queries else {
+            let mut prev = Vec::new();
+            for (j, &x) in p.iter().enumerate() {
+                let q = self.probe(x, &prev, counts);
+                out.set(j, &q);
+                prev = q.found;
+            }
+            return;
+        };
+        // Arc length along the CV polygon.
+        let mut arc = Vec::with_capacity(p.len());
+        let mut s = 0.0f64;
+        arc.push(0.0);
+        for w in p.windows(2) {
+            s += (w[1] - w[0]).as_dvec3().length();
+            arc.push(s);
+        }
+        let mut a = 0;
+        let mut qa = self.probe(p[0], &[], counts);
+        out.set(0, &qa);
+        while a + 1 < p.len() {
+            // The farthest CV within the step allowed at `a` (at least the next one).
+            let reach = arc[a] + fraction * self.scale(&qa);
+            let mut b = a + 1;
+            while b + 1 < p.len() && arc[b + 1] <= reach {
+                b += 1;
+            }
+            let qb = self.probe(p[b], &qa.found, counts);
+            out.set(b, &qb);
+            self.fill(p, &arc, fraction, a, &qa, b, &qb, &mut out, counts);
+            a = b;
+            qa = qb;
+        }
+    }
+
+    /// The CVs strictly between the queried `a` and `b`: interpolated when
+    /// the step rule allows it at both ends, else split at the middle CV.
+    #[allow(clippy::too_many_arguments)]
+    fn fill(&self, p: &[Vec3], arc: &[f64], fraction: f64, a: usize, qa: &Probe, b: usize, qb: &Probe, out: &mut CurveOut<'_>, counts: &mut Counts) {
+        if b - a < 2 {
+            return;
+        }
+        let len = arc[b] - arc[a];
+        if len <= fraction * self.scale(qa).min(self.scale(qb)) {
+            for j in a + 1..b {
+                let t = if len > 0.0 { (arc[j] - arc[a]) / len } else { 0.0 };
+                out.ao[j] = (qa.ao as f64 + (qb.ao as f64 - qa.ao as f64) * t) as f32;
+                if !out.indirect.is_empty() {
+                    let (ia, ib) = (qa.indirect.as_dvec3(), qb.indirect.as_dvec3());
+                    out.indirect[j] = (ia + (ib - ia) * t).as_vec3();
+                }
+                out.nearest[j] = f32::NAN;
+            }
+            return;
+        }
+        let m = (a + b) / 2;
+        let qm = self.probe(p[m], &qa.found, counts);
+        out.set(m, &qm);
+        self.fill(p, arc, fraction, a, qa, m, &qm, out, counts);
+        self.fill(p, arc, fraction, m, &qm, b, qb, out, counts);
+    }
+}
+
+/// `ao` (and `indirect`) at every CV of every prim, each CV with its own
+/// query ([`Queries::EveryCv`]).
 ///
 /// `cloud_prim[i]` names the prim of cloud point `i` with the same numbers as
-/// `prims[j].0`. Prims come back in the order given. An empty cloud gives
-/// `None`: there is nothing to interpolate from.
+/// `prims[j].0`. Prims come back in the order given. An empty cloud (no
+/// finite point) gives `None`: there is nothing to interpolate from.
 pub fn transfer(
     cloud: &Cloud<'_>,
     cloud_prim: &[u32],
     prims: &[(u32, Cvs<'_>)],
     params: &TransferParams,
 ) -> Option<(Vec<CvValues>, TransferStats)> {
+    transfer_with(cloud, cloud_prim, prims, params, Queries::EveryCv)
+}
+
+/// [`transfer`] with the choice of which CVs are queried.
+pub fn transfer_with(
+    cloud: &Cloud<'_>,
+    cloud_prim: &[u32],
+    prims: &[(u32, Cvs<'_>)],
+    params: &TransferParams,
+    queries: Queries,
+) -> Option<(Vec<CvValues>, TransferStats)> {
     assert_eq!(cloud.p.len(), cloud.ao.len(), "one ao per cloud point");
     assert_eq!(cloud.p.len(), cloud_prim.len(), "one prim per cloud point");
     if let Some(ind) = cloud.indirect {
         assert_eq!(ind.len(), cloud.p.len(), "one indirect per cloud point");
     }
-    let whole = PointIndex::new(cloud.p);
-    if whole.is_empty() {
+    let n_finite = cloud.p.iter().filter(|p| p.is_finite()).count();
+    if n_finite == 0 {
         return None;
     }
     let mut stats = TransferStats {
         k: params.k,
         kernel: Some(params.kernel),
-        cloud_points: whole.len(),
+        cloud_points: n_finite,
         ..Default::default()
     };
+    // The whole cloud's search, built when a prim needs it.
+    let whole = std::cell::OnceCell::new();
+    let whole_search = || whole.get_or_init(|| Searcher::new(cloud.p, 0..cloud.p.len() as u32, params.k).expect("a finite point"));
     let mut nearest_all = Vec::new();
+    let mut counts = Counts::default();
+    let mut spacings = Vec::new();
     let mut out = Vec::with_capacity(prims.len());
     for (prim, cvs) in prims {
         assert_eq!(cvs.p.len(), cvs.valid.len(), "one validity flag per CV");
-        // The prim's own points, with their indices into the cloud.
-        let own: Option<(PointIndex, Vec<u32>)> = if params.same_prim {
-            let rows: Vec<u32> = (0..cloud_prim.len() as u32).filter(|&r| cloud_prim[r as usize] == *prim).collect();
-            let pts: Vec<Vec3> = rows.iter().map(|&r| cloud.p[r as usize]).collect();
-            let index = PointIndex::new(&pts);
-            if index.is_empty() {
+        // The prim's own points (rows ascend, so (distance, row) order is kept).
+        let own = if params.same_prim {
+            let own = Searcher::new(cloud.p, (0..cloud_prim.len() as u32).filter(|&r| cloud_prim[r as usize] == *prim), params.k);
+            if own.is_none() {
                 stats.prims_using_whole_cloud += 1;
-                None
-            } else {
-                Some((index, rows))
             }
+            own
         } else {
             None
         };
-        let results: Vec<CvOut> = cvs
-            .p
-            .par_iter()
-            .map(|&x| {
-                if !x.is_finite() {
-                    return CvOut { ao: 0.0, indirect: Vec3::ZERO, nearest: f32::NAN, coincident: false, degenerate: false, finite: false };
+        let searcher = match &own {
+            Some(s) => s,
+            None => whole_search(),
+        };
+        spacings.push(searcher.spacing);
+        let job = PrimJob { cloud, searcher, params, queries };
+        let n = cvs.p.len();
+        let mut ao = vec![0.0f32; n];
+        let mut indirect = vec![Vec3::ZERO; if cloud.indirect.is_some() { n } else { 0 }];
+        let mut nearest = vec![f32::NAN; n];
+        // The curves, as disjoint pieces of the outputs. CVs beyond the
+        // counts (which validation makes add up) are one curve each.
+        let mut pieces = Vec::with_capacity(cvs.curve_vertex_counts.len());
+        {
+            let (mut ra, mut ri, mut rn) = (&mut ao[..], &mut indirect[..], &mut nearest[..]);
+            let mut start = 0usize;
+            let lens = cvs.curve_vertex_counts.iter().map(|&c| c.max(0) as usize).chain(std::iter::repeat(1));
+            for len in lens {
+                if start >= n {
+                    break;
                 }
-                let found = match &own {
-                    Some((index, rows)) => {
-                        let mut f = index.nearest_n(x, params.k);
-                        // Back to cloud indices; the order (distance, local index)
-                        // is the order of the cloud rows too (rows ascend).
-                        for e in f.iter_mut() {
-                            e.0 = rows[e.0 as usize];
-                        }
-                        f
-                    }
-                    None => whole.nearest_n(x, params.k),
+                let len = len.min(n - start);
+                if len == 0 {
+                    continue;
+                }
+                let (ha, ta) = std::mem::take(&mut ra).split_at_mut(len);
+                let (hn, tn) = std::mem::take(&mut rn).split_at_mut(len);
+                let hi = if ri.is_empty() {
+                    &mut [][..]
+                } else {
+                    let (hi, ti) = std::mem::take(&mut ri).split_at_mut(len);
+                    ri = ti;
+                    hi
                 };
-                let (ao, indirect, coincident, degenerate) = interpolate(&found, params.kernel, cloud.ao, cloud.indirect);
-                CvOut { ao, indirect, nearest: found[0].1.sqrt(), coincident, degenerate, finite: true }
-            })
-            .collect();
-        stats.cvs += results.len();
-        stats.invalid_curve_cvs += cvs.valid.iter().filter(|v| !**v).count();
-        for r in &results {
-            stats.non_finite_cvs += usize::from(!r.finite);
-            stats.coincident += usize::from(r.coincident);
-            stats.degenerate += usize::from(r.degenerate);
-            if r.finite {
-                nearest_all.push(r.nearest);
+                (ra, rn) = (ta, tn);
+                pieces.push((start, CurveOut { ao: ha, indirect: hi, nearest: hn }));
+                start += len;
             }
         }
-        out.push(CvValues {
-            ao: results.iter().map(|r| r.ao).collect(),
-            indirect: cloud.indirect.map(|_| results.iter().map(|r| r.indirect).collect()),
-        });
+        let sum = pieces
+            .into_par_iter()
+            .map(|(start, piece)| {
+                let len = piece.ao.len();
+                job.curve(&cvs.p[start..start + len], piece)
+            })
+            .reduce(Counts::default, |a, b| a + b);
+        counts = counts + sum;
+        stats.cvs += n;
+        stats.invalid_curve_cvs += cvs.valid.iter().filter(|v| !**v).count();
+        nearest_all.extend(nearest.into_iter().filter(|d| !d.is_nan()));
+        out.push(CvValues { ao, indirect: cloud.indirect.map(|_| indirect) });
+    }
+    stats.queried = counts.queried;
+    stats.non_finite_cvs = counts.non_finite;
+    stats.coincident = counts.coincident;
+    stats.degenerate = counts.degenerate;
+    if !spacings.is_empty() {
+        let mid = spacings.len() / 2;
+        stats.cloud_spacing_median = *spacings.select_nth_unstable_by(mid, f32::total_cmp).1;
     }
     if !nearest_all.is_empty() {
-        nearest_all.sort_unstable_by(f32::total_cmp);
-        let at = |q: f64| nearest_all[((nearest_all.len() - 1) as f64 * q).round() as usize];
+        let mut at = |q: f64| {
+            let i = ((nearest_all.len() - 1) as f64 * q).round() as usize;
+            *nearest_all.select_nth_unstable_by(i, f32::total_cmp).1
+        };
         stats.nearest_distance_median = at(0.5);
         stats.nearest_distance_p90 = at(0.9);
         stats.nearest_distance_max = at(1.0);
@@ -309,7 +803,9 @@ mod tests {
         let cloud = Cloud { p: cloud_p, ao, indirect: ind };
         let prim = vec![0u32; cloud_p.len()];
         let valid = vec![true; cvs.len()];
-        let (mut v, s) = transfer(&cloud, &prim, &[(0, Cvs { p: cvs, valid: &valid })], params).unwrap();
+        // Scattered CVs: each its own curve.
+        let counts = vec![1; cvs.len()];
+        let (mut v, s) = transfer(&cloud, &prim, &[(0, Cvs { p: cvs, valid: &valid, curve_vertex_counts: &counts })], params).unwrap();
         (v.remove(0), s)
     }
 
@@ -405,7 +901,7 @@ mod tests {
         let cvs = vec![Vec3::ZERO, Vec3::new(f32::NAN, 0.0, 0.0), Vec3::new(0.1, 0.0, 0.0)];
         let valid = vec![true, false, false];
         let prim = vec![0u32; 50];
-        let (v, s) = transfer(&Cloud { p: &cloud, ao: &ao, indirect: None }, &prim, &[(0, Cvs { p: &cvs, valid: &valid })], &TransferParams::default()).unwrap();
+        let (v, s) = transfer(&Cloud { p: &cloud, ao: &ao, indirect: None }, &prim, &[(0, Cvs { p: &cvs, valid: &valid, curve_vertex_counts: &[3] })], &TransferParams::default()).unwrap();
         assert_eq!(v[0].ao, vec![0.5, 0.0, 0.5]);
         assert_eq!((s.invalid_curve_cvs, s.non_finite_cvs, s.cvs), (2, 1, 3));
         assert!(v[0].indirect.is_none());
@@ -425,7 +921,9 @@ mod tests {
         }
         let x = [Vec3::new(0.95, 0.0, 0.0)];
         let valid = [true];
-        let prims = [(0, Cvs { p: &x, valid: &valid }), (1, Cvs { p: &x, valid: &valid }), (2, Cvs { p: &x, valid: &valid })];
+        let one = [1];
+        let cv = || Cvs { p: &x, valid: &valid, curve_vertex_counts: &one };
+        let prims = [(0, cv()), (1, cv()), (2, cv())];
         let c = Cloud { p: &cloud, ao: &ao, indirect: None };
         let (v, s) = transfer(&c, &prim, &prims, &TransferParams::default()).unwrap();
         assert!((v[0].ao[0] - 0.1).abs() < 1e-6);
@@ -441,7 +939,7 @@ mod tests {
     fn empty_cloud_gives_none() {
         let x = [Vec3::ZERO];
         let valid = [true];
-        assert!(transfer(&Cloud { p: &[], ao: &[], indirect: None }, &[], &[(0, Cvs { p: &x, valid: &valid })], &TransferParams::default()).is_none());
+        assert!(transfer(&Cloud { p: &[], ao: &[], indirect: None }, &[], &[(0, Cvs { p: &x, valid: &valid, curve_vertex_counts: &[1] })], &TransferParams::default()).is_none());
     }
 
     #[test]
@@ -461,21 +959,126 @@ mod tests {
         assert_eq!(a.indirect, b.indirect);
     }
 
-    /// Time per million CVs (`cargo test --release -p hairgi --lib -- --ignored
-    /// transfer_timing --nocapture`): 150 000 cloud points, 1 000 000 CVs in the
-    /// same unit cube, one prim, default parameters.
+    /// `n` curves of `m` CVs each, `step` apart, wandering smoothly through
+    /// the cube [-0.8, 0.8]³ (seeded).
+    fn wavy_curves(n: usize, m: usize, step: f32, seed: u64) -> (Vec<Vec3>, Vec<i32>) {
+        let starts = random_points(n, seed);
+        let phases = random_points(n, seed + 1);
+        let mut p = Vec::with_capacity(n * m);
+        for (s, ph) in starts.iter().zip(&phases) {
+            let mut x = *s * 0.8;
+            for j in 0..m {
+                p.push(x);
+                let t = j as f32 * step * 3.0;
+                let dir = Vec3::new((t + ph.x * 3.0).sin(), (1.3 * t + ph.y * 3.0).cos(), 0.5 + 0.5 * ph.z).normalize();
+                x = (x + dir * step).clamp(Vec3::splat(-0.8), Vec3::splat(0.8));
+            }
+        }
+        (p, vec![m as i32; n])
+    }
+
+    fn run_curves(cloud_p: &[Vec3], ao: &[f32], ind: Option<&[Vec3]>, cvs: &[Vec3], counts: &[i32], q: Queries) -> (CvValues, TransferStats) {
+        let cloud = Cloud { p: cloud_p, ao, indirect: ind };
+        let prim = vec![0u32; cloud_p.len()];
+        let valid = vec![true; cvs.len()];
+        let prims = [(0, Cvs { p: cvs, valid: &valid, curve_vertex_counts: counts })];
+        let (mut v, s) = transfer_with(&cloud, &prim, &prims, &TransferParams::default(), q).unwrap();
+        (v.remove(0), s)
+    }
+
+    fn bits(v: &CvValues) -> (Vec<u32>, Vec<[u32; 3]>) {
+        let ind = v.indirect.iter().flatten().map(|c| c.to_array().map(f32::to_bits)).collect();
+        (v.ao.iter().map(|a| a.to_bits()).collect(), ind)
+    }
+
+    /// A rough field: smooth plus per-point noise, so that a wrong neighbour shows.
+    fn rough_field(cloud: &[Vec3]) -> (Vec<f32>, Vec<Vec3>) {
+        let ao: Vec<f32> = cloud.iter().enumerate().map(|(i, p)| 0.5 + 0.3 * (3.0 * p.x).sin() * p.y + 0.1 * ((i as f32 * 0.618).fract() - 0.5)).collect();
+        let ind = cloud.iter().zip(&ao).map(|(p, &a)| Vec3::new(a, p.z.abs(), 1.0 - a)).collect();
+        (ao, ind)
+    }
+
     #[test]
-    #[ignore]
-    fn transfer_timing() {
-        let cloud = random_points(150_000, 10);
-        let ao: Vec<f32> = cloud.iter().map(|p| p.x * 0.5 + 0.5).collect();
-        let ind: Vec<Vec3> = cloud.iter().map(|p| p.abs()).collect();
-        let cvs = random_points(1_000_000, 11);
-        for threads in [1, 2] {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-            let t0 = std::time::Instant::now();
-            let (v, _) = pool.install(|| run(&cloud, &ao, Some(&ind), &cvs, &TransferParams::default()));
-            println!("transfer: {} CVs from {} points, {threads} thread(s): {:.3} s", v.ao.len(), cloud.len(), t0.elapsed().as_secs_f64());
+    fn bounded_search_finds_the_same_neighbours() {
+        // CVs 0.01 apart (much finer than the cloud) and 0.3 apart (much coarser):
+        // both the grid path and the kd-tree fallbacks are exercised.
+        let cloud = random_points(20_000, 12);
+        let (ao, ind) = rough_field(&cloud);
+        for (step, m) in [(0.01, 200), (0.3, 12)] {
+            let (cvs, counts) = wavy_curves(60, m, step, 13);
+            let (a, sa) = run_curves(&cloud, &ao, Some(&ind), &cvs, &counts, Queries::Independent);
+            let (b, sb) = run_curves(&cloud, &ao, Some(&ind), &cvs, &counts, Queries::EveryCv);
+            assert_eq!(bits(&a), bits(&b), "step {step}");
+            assert_eq!(sa, sb);
+            assert_eq!(sa.queried, cvs.len());
+        }
+        // Sparse and clustered clouds: a few points, and two far-apart clumps.
+        let mut clumps: Vec<Vec3> = random_points(300, 14).into_iter().map(|p| p * 0.05 + Vec3::splat(0.5)).collect();
+        clumps.extend(random_points(300, 15).into_iter().map(|p| p * 0.05 - Vec3::splat(0.5)));
+        for cloud in [random_points(9, 16), clumps] {
+            let (ao, ind) = rough_field(&cloud);
+            let (cvs, counts) = wavy_curves(20, 80, 0.02, 17);
+            let (a, _) = run_curves(&cloud, &ao, Some(&ind), &cvs, &counts, Queries::Independent);
+            let (b, _) = run_curves(&cloud, &ao, Some(&ind), &cvs, &counts, Queries::EveryCv);
+            assert_eq!(bits(&a), bits(&b), "{} points", cloud.len());
+        }
+    }
+
+    #[test]
+    fn along_curve_equals_every_cv_where_every_cv_is_queried() {
+        // CV step 0.3, far coarser than half the cloud's spacing or the CVs'
+        // distance to it: the rule queries every CV, and nothing changes.
+        let cloud = random_points(20_000, 18);
+        let (ao, ind) = rough_field(&cloud);
+        let (cvs, counts) = wavy_curves(100, 6, 0.3, 19);
+        let (a, sa) = run_curves(&cloud, &ao, Some(&ind), &cvs, &counts, Queries::EveryCv);
+        let (b, sb) = run_curves(&cloud, &ao, Some(&ind), &cvs, &counts, Queries::AlongCurve(STEP_FRACTION));
+        assert!(sa.cloud_spacing_median > 0.0 && sa.nearest_distance_max * STEP_FRACTION as f32 * 2.0 < 0.3, "{sa:?}");
+        assert_eq!(sb.queried, cvs.len());
+        assert_eq!(bits(&a), bits(&b));
+        assert_eq!(sa, sb);
+    }
+
+    #[test]
+    fn along_curve_interpolates_a_dense_curve_within_a_bound() {
+        // A smooth field (no per-point noise) and curves with CVs 0.002 apart,
+        // some 30 times finer than the cloud's spacing.
+        let cloud = random_points(20_000, 20);
+        let f = |p: Vec3| 0.5 + 0.3 * (2.0 * p.x).sin() * p.y;
+        let ao: Vec<f32> = cloud.iter().map(|&p| f(p)).collect();
+        let (cvs, counts) = wavy_curves(30, 400, 0.002, 21);
+        let (a, sa) = run_curves(&cloud, &ao, None, &cvs, &counts, Queries::EveryCv);
+        let (b, sb) = run_curves(&cloud, &ao, None, &cvs, &counts, Queries::AlongCurve(STEP_FRACTION));
+        assert!(sa.cloud_spacing_median > 20.0 * 0.002, "{sa:?}");
+        // Most CVs interpolated...
+        assert!(sb.queried * 4 < cvs.len(), "{} of {} queried", sb.queried, cvs.len());
+        // ...the queried ones exactly, the others within a small bound of the full query.
+        let err: Vec<f32> = a.ao.iter().zip(&b.ao).map(|(x, y)| (x - y).abs()).collect();
+        let max = err.iter().cloned().fold(0.0, f32::max);
+        let mean = err.iter().sum::<f32>() / err.len() as f32;
+        // Measured: 1,270 of 12,000 queried, max 0.010, mean 0.0003.
+        assert!(max < 0.02 && mean < 0.001, "max {max}, mean {mean}");
+        assert!(err.iter().filter(|&&e| e == 0.0).count() >= sb.queried);
+        assert!(max > 0.0, "interpolated CVs differ a little from their own query");
+    }
+
+    #[test]
+    fn curves_are_deterministic_across_thread_counts() {
+        let cloud = random_points(5000, 22);
+        let (ao, ind) = rough_field(&cloud);
+        let (mut cvs, counts) = wavy_curves(200, 50, 0.01, 23);
+        cvs[77] = Vec3::NAN;
+        for q in [Queries::EveryCv, Queries::AlongCurve(STEP_FRACTION), Queries::AlongCurve(4.0)] {
+            let go = |threads: usize| {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                pool.install(|| run_curves(&cloud, &ao, Some(&ind), &cvs, &counts, q))
+            };
+            let (a, sa) = go(1);
+            let (b, sb) = go(2);
+            assert_eq!(sa, sb, "{q:?}");
+            assert_eq!(sa.non_finite_cvs, 1);
+            assert_eq!(bits(&a), bits(&b), "{q:?}");
+            assert_eq!(a.ao[77], 0.0);
         }
     }
 

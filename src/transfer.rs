@@ -301,7 +301,14 @@ impl Searcher {
 const MAX_GRID_CELLS: usize = 4096;
 
 /// Grid cells per point at most (the cell size grows to keep to it).
-const CELLS_PER_POINT: usize = 8;
+const CELLS_PER_POINT: usize = 4;
+
+/// One point of a [`Grid`]: 16 bytes.
+#[derive(Clone, Copy)]
+struct GridPoint {
+    p: [f32; 3],
+    row: u32,
+}
 
 /// The points in a uniform grid of cubic cells, sorted by cell (x fastest)
 /// and, within a cell, by row: a row of cells along x is one range of points.
@@ -312,11 +319,8 @@ struct Grid {
     dims: [usize; 3],
     /// Per cell, where its points start; one past the end last.
     start: Vec<u32>,
-    /// Point coordinates (one array per axis) and cloud rows, in cell order.
-    xs: Vec<f32>,
-    ys: Vec<f32>,
-    zs: Vec<f32>,
-    row: Vec<u32>,
+    /// Point coordinates and cloud rows, in cell order.
+    pts: Vec<GridPoint>,
 }
 
 impl Grid {
@@ -357,17 +361,14 @@ impl Grid {
             inv,
             dims,
             start,
-            xs: keyed.iter().map(|&(_, r)| p[r as usize].x).collect(),
-            ys: keyed.iter().map(|&(_, r)| p[r as usize].y).collect(),
-            zs: keyed.iter().map(|&(_, r)| p[r as usize].z).collect(),
-            row: keyed.iter().map(|&(_, r)| r).collect(),
+            pts: keyed.iter().map(|&(_, r)| GridPoint { p: p[r as usize].to_array(), row: r }).collect(),
         }
     }
 
     /// The `k` nearest to `x` among the points within `bound_sq` (squared),
     /// as (row, d²) sorted by (d², row), ties at the k-th distance going to
     /// the lower rows; `None` when the bound spans more than
-    /// [`MAX_GRID_CELLS`] cells.
+    /// [`MAX_GRID_CELLS`] cells or holds fewer than `k` points.
     fn nearest(&self, x: Vec3, k: usize, bound_sq: f32) -> Option<Vec<(u32, f32)>> {
         // Cell coordinates, with a margin (in cells) far above the rounding of
         // a point's own cell, so that no point within the bound is missed.
@@ -377,8 +378,10 @@ impl Grid {
         let mut span = [(0usize, 0usize); 3];
         for a in 0..3 {
             let (lo, hi) = (c[a] - rc, c[a] + rc);
-            if !(hi >= 0.0) || lo >= self.dims[a] as f32 {
-                return Some(Vec::new());
+            if !(hi >= 0.0) || !(lo < self.dims[a] as f32) {
+                // Cannot happen with k points within the bound, but rounding
+                // in a degenerate grid must not give a wrong answer.
+                return None;
             }
             span[a] = ((lo.max(0.0) as usize).min(self.dims[a] - 1), (hi as usize).min(self.dims[a] - 1));
         }
@@ -397,8 +400,6 @@ impl Grid {
         let mut best: Vec<(u32, f32)> = Vec::with_capacity(k);
         let mut worst = bound_sq;
         let (nx, ny) = (self.dims[0], self.dims[1]);
-        const CHUNK: usize = 16;
-        let mut d2 = [0.0f32; CHUNK];
         for cz in span[2].0..=span[2].1 {
             let gz = gap2(2, cz);
             for cy in span[1].0..=span[1].1 {
@@ -409,29 +410,21 @@ impl Grid {
                 }
                 let base = (cz * ny + cy) * nx;
                 let (from, to) = (self.start[base + span[0].0] as usize, self.start[base + span[0].1 + 1] as usize);
-                let mut at = from;
-                while at < to {
-                    let n = CHUNK.min(to - at);
-                    // Distances a chunk at a time (the loop vectorises), as
-                    // `spatial::distance_sq` and kiddo compute them.
-                    let (xs, ys, zs) = (&self.xs[at..at + n], &self.ys[at..at + n], &self.zs[at..at + n]);
-                    for j in 0..n {
-                        let (dx, dy, dz) = (xs[j] - q[0], ys[j] - q[1], zs[j] - q[2]);
-                        d2[j] = dx * dx + dy * dy + dz * dz;
-                    }
-                    for (j, &d) in d2[..n].iter().enumerate() {
-                        if d <= worst {
-                            insert_best(&mut best, k, (self.row[at + j], d));
-                            if best.len() == k {
-                                worst = best[k - 1].1;
-                            }
+                for gp in &self.pts[from..to] {
+                    // As `spatial::distance_sq` and kiddo compute it.
+                    let (dx, dy, dz) = (gp.p[0] - q[0], gp.p[1] - q[1], gp.p[2] - q[2]);
+                    let d2 = dx * dx + dy * dy + dz * dz;
+                    if d2 <= worst {
+                        insert_best(&mut best, k, (gp.row, d2));
+                        if best.len() == k {
+                            worst = best[k - 1].1;
                         }
                     }
-                    at += n;
                 }
             }
         }
-        Some(best)
+        // Fewer than k (or all) found means the bound did not hold: the tree decides.
+        (best.len() == k.min(self.pts.len())).then_some(best)
     }
 }
 

@@ -298,7 +298,7 @@ impl Searcher {
 }
 
 /// Cells a bounded grid search visits at most; a wider one goes to the tree.
-const MAX_GRID_CELLS: usize = 4096;
+const MAX_GRID_CELLS: usize = 512;
 
 /// Grid cells per point at most (the cell size grows to keep to it).
 const CELLS_PER_POINT: usize = 4;

@@ -217,7 +217,7 @@ pub enum Queries {
 /// A step fraction for [`Queries::AlongCurve`]: two queried CVs of a curve at
 /// most this times the local length scale apart (at both of them) have the
 /// CVs between them interpolated. At 0.5 a 400-CV production groom still has
-/// 98 % of its CVs queried, and the other 2 % are off by up to 0.4 in ao
+/// 98 % of its CVs queried, and the other 2 % are off by up to 0.5 in ao
 /// (`docs/transfer.md`, "Speed"): the default stays [`Queries::EveryCv`].
 pub const STEP_FRACTION: f64 = 0.5;
 

@@ -15,6 +15,11 @@
 //! ratio to the reference (steadier than wall time on a loaded machine), the share of CVs queried, the CVs whose ao differs from the
 //! reference by any bit, and the max and p99 absolute difference of ao and of
 //! indirect (largest channel) against the reference.
+//!
+//! `TRANSFER_BENCH_ONLY=independent|every|along` runs that one way only (along:
+//! at the first of `--fractions`), for a profiler: the instructions per CV
+//! are the difference of two such runs under `valgrind --tool=callgrind` at
+//! two `--curves` counts, divided by the CVs between them.
 
 use glam::Vec3;
 use hairgi::transfer::{transfer_with, Cloud, CvValues, Cvs, Queries, TransferParams, TransferStats, STEP_FRACTION};
@@ -94,10 +99,16 @@ fn main() {
         let cpu = c0.zip(cpu_seconds()).map_or(f64::NAN, |(a, b)| b - a);
         (v, s, t0.elapsed().as_secs_f64(), cpu)
     };
-    if std::env::var_os("TRANSFER_BENCH_ONLY").is_some() {
-        // One run of the default, for a profiler.
-        let (_, s, t, c) = go(Queries::AlongCurve(fractions[0]));
-        println!("AlongCurve({}): {t:.3} s, {c:.2} CPU s, {} queried", fractions[0], s.queried);
+    if let Ok(only) = std::env::var("TRANSFER_BENCH_ONLY") {
+        // One run of one way, for a profiler: `independent`, `every`, or the
+        // first of --fractions along the curve.
+        let q = match only.as_str() {
+            "independent" => Queries::Independent,
+            "every" => Queries::EveryCv,
+            _ => Queries::AlongCurve(fractions[0]),
+        };
+        let (_, s, t, c) = go(q);
+        println!("{q:?}: {t:.3} s, {c:.2} CPU s, {} queried", s.queried);
         return;
     }
     let (reference, rs, rt, rc) = go(Queries::Independent);

@@ -1035,7 +1035,7 @@ mod tests {
     #[test]
     fn along_curve_interpolates_a_dense_curve_within_a_bound() {
         // A smooth field (no per-point noise) and curves with CVs 0.002 apart,
-        // some 30 times finer than the cloud's spacing.
+        // some 20 times finer than the cloud's spacing.
         let cloud = random_points(20_000, 20);
         let f = |p: Vec3| 0.5 + 0.3 * (2.0 * p.x).sin() * p.y;
         let ao: Vec<f32> = cloud.iter().map(|&p| f(p)).collect();

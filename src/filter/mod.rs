@@ -174,11 +174,26 @@ fn simd_level() -> Simd {
 }
 
 /// A cloud is sparse (its default R capped) when fewer than this fraction of
-/// the sampled neighbourhoods are volumes. Groups of strands far apart are
-/// not caught: 5 to 40 hairs in as many directions (synthetic) have 14–44%
-/// volumes, the test scene of 600 curves 32%, a dense groom 57%; no threshold
-/// separates them (`docs/filter.md`).
+/// the sampled neighbourhoods are volumes: a lone strand, a few curves, a
+/// sheet or a bundle thinner than R. Groups of strands far apart pass it
+/// (5 to 40 hairs in as many directions have 14–44% volumes, the test scene
+/// of 600 curves 32%); the hair's coverage ([`SPARSE_COVERAGE`]) catches them.
 pub const SPARSE_VOLUME_FRACTION: f64 = 0.1;
+
+/// Coverage band of the sparse-cloud rule: the median over the sampled points
+/// of the hair area within the 1024-neighbour radius R₁₀₂₄ divided by
+/// π R₁₀₂₄² ([`FilterStats::coverage`]; `area` is the bake's, which stands
+/// for the unbaked curves too). It is the hair's optical depth at the scale
+/// of R, up to a constant: at or above the upper bound the cloud is a hair
+/// volume (the default R is unchanged), at or below the lower bound its
+/// strands are isolated at that scale (a sparse cloud: R capped, nothing
+/// interior), in between R and the interior threshold move continuously
+/// from one to the other (so that a groom near the band does not flip
+/// between frames). Measured (`docs/filter.md`, "Small inputs and sparse
+/// clouds"): 0.12–0.57 for the example grooms and the 600-curve test scene
+/// at every curve fraction and point spacing tried, ≤ 0.053 for grooms of
+/// 30 to 300 curves and the 5,000-curve fur ball.
+pub const SPARSE_COVERAGE: (f64, f64) = (0.06, 0.1);
 
 /// A sparse cloud's default R is at most this fraction of the bake's
 /// spacing divided by `thin_spacing`: thinning then merges only points closer
@@ -220,17 +235,24 @@ pub struct FilterParams {
     /// R ≈ 0.8 (~1300 neighbours), just under a clump's radius; set R smaller
     /// to keep finer detail.
     ///
-    /// A *sparse* cloud's default is capped: when nearly all the sampled
-    /// points' neighbourhoods at that radius fail the volume test
+    /// A *sparse* cloud's default is capped: when the hair is optically thin
+    /// at R₁₀₂₄ (its [`FilterStats::coverage`] at most the lower bound of
+    /// [`SPARSE_COVERAGE`]: a few curves, a groom of strands far apart) or
+    /// nearly all the sampled neighbourhoods fail the volume test
     /// (`volume_threshold`; under [`SPARSE_VOLUME_FRACTION`] pass: a lone
-    /// strand, a few curves), R is at most [`SPARSE_THIN_FRACTION`] (0.5) × the
+    /// strand, a sheet), R is at most [`SPARSE_THIN_FRACTION`] (0.5) × the
     /// bake's spacing / `thin_spacing`, the spacing being the median `length`
-    /// (the bake's piece length), else the median nearest-neighbour distance.
-    /// Thinning then merges only points closer than half that spacing, so
-    /// such clouds keep their points ([`FilterStats::radius_sparse_cap`]);
-    /// nothing in them is interior anyway. Without the cap, a cloud of at
-    /// most 1024 points got the median distance to its farthest point, and a
-    /// lone strand thinned to a few points. No cap with `thin_spacing` 0.
+    /// (the bake's piece length), else the median nearest-neighbour distance,
+    /// and no point is interior (the strands hide nothing, and the smaller R
+    /// must not make a few close strands look like a volume). Thinning then
+    /// merges only points closer than half that spacing, so such clouds keep
+    /// their points ([`FilterStats::radius_sparse_cap`]). Within the coverage
+    /// band, R moves geometrically from R₁₀₂₄ to the cap and the interior
+    /// threshold linearly to 0, by [`FilterStats::sparse_weight`]. Without
+    /// the cap, a cloud of at most 1024 points got the median distance to its
+    /// farthest point, and a lone strand thinned to a few points. No cap with
+    /// `thin_spacing` 0 (the interior rule still holds); none of this when R
+    /// is set.
     /// Must be finite and > 0. A radius larger than the cloud is allowed but
     /// makes every point a neighbour of every other: cost grows as n², and
     /// the stats carry a warning; `thin_spacing` and `eval_spacing` are then
@@ -315,6 +337,16 @@ pub struct FilterStats {
     /// The default R was capped because the cloud is sparse (see
     /// [`FilterParams::radius`]): thinning then keeps the bake's spacing.
     pub radius_sparse_cap: bool,
+    /// How sparse the cloud was found, in [0, 1]: 0 for a hair volume (or a
+    /// radius set by the user), 1 for a sparse cloud, in between within the
+    /// [`SPARSE_COVERAGE`] band. The default R is R₁₀₂₄^(1 − t) · cap^t and
+    /// the interior threshold `interior_threshold` · (1 − t).
+    pub sparse_weight: f64,
+    /// Median over the sampled points of the hair area within R₁₀₂₄ (the
+    /// 1024-neighbour radius) divided by π R₁₀₂₄², dimensionless: the
+    /// sparse-cloud rule's measure ([`SPARSE_COVERAGE`]). `None` with a radius
+    /// set by the user or a cloud of one point.
+    pub coverage: Option<f64>,
     pub n_in: usize,
     /// Rows dropped because their position was NaN or infinite.
     pub n_non_finite: usize,
@@ -469,9 +501,11 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         Some(r) => r as f64,
         None => {
             stats.radius_is_default = true;
-            let (r, capped) = default_radius(&points, &rows, &xs, frame.scale, params);
-            stats.radius_sparse_cap = capped;
-            r
+            let d = default_radius(&points, &rows, &xs, frame.scale, params);
+            stats.radius_sparse_cap = d.capped;
+            stats.sparse_weight = d.sparse_weight;
+            stats.coverage = d.coverage;
+            d.radius
         }
     };
     stats.radius = radius as f32;
@@ -499,7 +533,8 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         fraction: params.neighbour_fraction as f64,
         seed: params.seed,
     };
-    let interior_threshold = params.interior_threshold as f64;
+    // A sparse cloud hides nothing (see `FilterParams::radius`).
+    let interior_threshold = params.interior_threshold as f64 * (1.0 - stats.sparse_weight);
     let volume_threshold = params.volume_threshold as f64;
     let decide = |s: &Sample| {
         (
@@ -791,24 +826,42 @@ impl NormalisedFrame {
     }
 }
 
-/// R from the cloud, scene units, and whether the sparse-cloud cap applied:
-/// see [`FilterParams::radius`].
+/// The default R and what the sparse-cloud rule made of it.
+struct DefaultRadius {
+    /// Scene units.
+    radius: f64,
+    /// [`FilterStats::radius_sparse_cap`].
+    capped: bool,
+    /// [`FilterStats::sparse_weight`].
+    sparse_weight: f64,
+    /// [`FilterStats::coverage`].
+    coverage: Option<f64>,
+}
+
+/// R from the cloud: see [`FilterParams::radius`].
 fn default_radius(
     points: &HairPoints,
     rows: &[u32],
     xs: &[Vec3],
     scale: f64,
     params: &FilterParams,
-) -> (f64, bool) {
+) -> DefaultRadius {
     let stride = xs.len().div_ceil(DEFAULT_RADIUS_SAMPLES).max(1);
     let k = DEFAULT_RADIUS_NEIGHBOURS.min(xs.len().saturating_sub(1));
     let sample: Vec<u32> = (0..xs.len() as u32).step_by(stride).collect();
-    let mut sparse = None;
+    let mut sparse_weight = 0.0;
+    let mut coverage = None;
     let spacing = if k > 0 {
         let (mut d, grid) = kth_neighbour_distances(xs, &sample, k);
         let rn = median(&mut d);
-        if params.thin_spacing > 0.0 && rn > 0.0 {
-            sparse = Some(is_sparse(xs, &sample, &grid, rn, params.volume_threshold as f64));
+        if rn > 0.0 {
+            let area = |c: u32| points.area[rows[c as usize] as usize];
+            let c = median_coverage(xs, &sample, &grid, rn, rn * scale, area);
+            coverage = Some(c);
+            sparse_weight = coverage_weight(c);
+            if sparse_weight < 1.0 && is_sparse(xs, &sample, &grid, rn, params.volume_threshold as f64) {
+                sparse_weight = 1.0;
+            }
         }
         rn * scale
     } else {
@@ -827,7 +880,7 @@ fn default_radius(
     let width_floor = median_of(&points.width).map_or(0.0, |w| DEFAULT_RADIUS_MIN_WIDTHS * w);
     let mut r = spacing.max(width_floor);
     let mut capped = false;
-    if sparse == Some(true) {
+    if sparse_weight > 0.0 && params.thin_spacing > 0.0 {
         // The bake's spacing: the pieces' arc length, else the distance to
         // the nearest other point.
         let bake_spacing = median_of(&points.length).unwrap_or_else(|| {
@@ -841,15 +894,62 @@ fn default_radius(
         });
         let cap = SPARSE_THIN_FRACTION * bake_spacing / params.thin_spacing as f64;
         if cap > 0.0 && cap < r {
-            r = cap;
+            // Geometric: the sparse weight moves R by equal factors.
+            r = if sparse_weight >= 1.0 { cap } else { r * (cap / r).powf(sparse_weight) };
             capped = true;
         }
     }
     if r > 0.0 && r.is_finite() {
-        (r, capped)
+        DefaultRadius { radius: r, capped, sparse_weight, coverage }
     } else {
-        (1.0, false)
+        DefaultRadius { radius: 1.0, capped: false, sparse_weight, coverage }
     }
+}
+
+/// The sparse weight of a coverage: 1 at or below the lower bound of
+/// [`SPARSE_COVERAGE`], 0 at or above the upper one, linear in log coverage
+/// between them.
+fn coverage_weight(coverage: f64) -> f64 {
+    let (lo, hi) = SPARSE_COVERAGE;
+    if !(coverage > lo) {
+        1.0
+    } else if coverage >= hi {
+        0.0
+    } else {
+        (hi / coverage).ln() / (hi / lo).ln()
+    }
+}
+
+/// Median over `sample` of the area (scene units², `area` of a compact
+/// index) of the points within `rn` (normalised units; the point itself
+/// included) divided by π `r`² (`r` = `rn` in scene units). Each point's sum
+/// is taken in the grid's order, in f64.
+fn median_coverage(
+    xs: &[Vec3],
+    sample: &[u32],
+    grid: &CellGrid,
+    rn: f64,
+    r: f64,
+    area: impl Fn(u32) -> f32 + Sync,
+) -> f64 {
+    let ball_sq = rn * rn;
+    let disc = std::f64::consts::PI * r * r;
+    let mut c: Vec<f64> = sample
+        .par_iter()
+        .map(|&c| {
+            let x = xs[c as usize];
+            let mut sum = 0.0f64;
+            grid.ball_runs(x.as_dvec3(), rn.min(QUERY_RADIUS_CAP) * (1.0 + 1e-5), |run| {
+                for (&q, &i) in grid.pos[run.clone()].iter().zip(&grid.items[run]) {
+                    if (distance_sq(q, x) as f64) <= ball_sq {
+                        sum += area(i) as f64;
+                    }
+                }
+            });
+            sum / disc
+        })
+        .collect();
+    median(&mut c)
 }
 
 /// A cloud is sparse when nearly all sample points' neighbourhoods within
@@ -2188,17 +2288,105 @@ mod tests {
     }
 
     #[test]
-    fn a_groom_of_separate_strands_with_some_volume_is_not_capped() {
+    fn a_groom_of_separate_strands_is_sparse_by_its_coverage() {
         // 40 hairs in 40 directions: 44% of the sampled neighbourhoods are
-        // volumes at the 1024-neighbour radius, like the 600-curve test scene
-        // of the GI and transfer tests (32%).
+        // volumes at the 1024-neighbour radius (the volume-fraction rule
+        // passes it, as the 600-curve test scene's 32%), but the hair covers
+        // under 1% of a disc of that radius.
         let groom = clumped_groom(&Groom {
             n_hairs: 40,
             n_clumps: 40,
             ..Groom::default()
         });
+        let frame = NormalisedFrame::of(groom.p.iter().copied());
+        let xs: Vec<Vec3> = groom.p.iter().map(|&p| frame.to_unit(p)).collect();
+        let sample: Vec<u32> = (0..xs.len() as u32).step_by(xs.len().div_ceil(DEFAULT_RADIUS_SAMPLES)).collect();
+        let (mut d, grid) = kth_neighbour_distances(&xs, &sample, DEFAULT_RADIUS_NEIGHBOURS);
+        assert!(!is_sparse(&xs, &sample, &grid, median(&mut d), 0.1));
         let out = filter(groom, &FilterParams::default()).unwrap();
-        assert!(!out.stats.radius_sparse_cap, "{:?}", out.stats);
+        let s = &out.stats;
+        assert!(s.coverage.unwrap() < SPARSE_COVERAGE.0, "{s:?}");
+        assert!(s.radius_sparse_cap && s.sparse_weight == 1.0, "{s:?}");
+        assert_eq!(s.n_interior, 0);
+        assert!(s.n_out * 10 >= s.n_in * 9, "{s:?}");
+        // R set by the user: no sparse rule, no coverage.
+        let set = filter(
+            clumped_groom(&Groom { n_hairs: 40, n_clumps: 40, ..Groom::default() }),
+            &FilterParams { radius: Some(s.radius * 20.0), ..Default::default() },
+        )
+        .unwrap();
+        assert!(!set.stats.radius_sparse_cap && set.stats.sparse_weight == 0.0 && set.stats.coverage.is_none());
+        assert!(set.stats.n_out * 2 < s.n_in, "{:?}", set.stats);
+    }
+
+    /// `n` points 0.02 apart along a straight strand up from (x, 0, z), with
+    /// `length` and `tangent` as the bake fills them.
+    fn straight_strand(n: usize, x: f32, z: f32, curve: u32) -> HairPoints {
+        let spacing = 0.02f32;
+        let mut h = HairPoints::default();
+        for i in 0..n {
+            h.p.push(Vec3::new(x, i as f32 * spacing, z));
+            h.tangent.push(Vec3::Y);
+            h.length.push(spacing);
+            h.width.push(0.002);
+            h.area.push(0.002 * spacing);
+            h.curve.push(curve);
+            h.u.push(i as f32 / (n - 1) as f32);
+        }
+        h
+    }
+
+    #[test]
+    fn a_few_close_strands_are_not_made_interior_by_the_cap() {
+        // Four parallel strands 4 spacings apart (2 × 2): lines at R₁₀₂₄,
+        // but a volume at the capped R = 5 spacings, where |V| ≈ 0 by
+        // symmetry. The cap must not drop them as interior.
+        let strands = (0..4).map(|k| straight_strand(300, 0.08 * (k % 2) as f32, 0.08 * (k / 2) as f32, k)).collect();
+        let out = filter(concat(strands), &FilterParams::default()).unwrap();
+        let s = &out.stats;
+        assert!(s.radius_sparse_cap && s.sparse_weight == 1.0 && (s.radius - 0.1).abs() < 1e-6, "{s:?}");
+        assert_eq!(s.n_interior, 0, "{s:?}");
+        assert!(s.n_out * 10 >= s.n_in * 9, "{s:?}");
+    }
+
+    #[test]
+    fn a_groom_in_the_coverage_band_gets_a_radius_in_between() {
+        // The same groom with its area scaled so that its coverage is the
+        // band's geometric middle: sparse weight 1/2, R halfway (in log)
+        // between R₁₀₂₄ and the cap, fewer interior points than as a volume.
+        let groom = small_groom();
+        let dense = filter(groom.clone(), &FilterParams::default()).unwrap().stats;
+        let target = (SPARSE_COVERAGE.0 * SPARSE_COVERAGE.1).sqrt();
+        let k = (target / dense.coverage.unwrap()) as f32;
+        let mut thin = groom.clone();
+        thin.area.iter_mut().for_each(|a| *a *= k);
+        let mid = filter(thin.clone(), &FilterParams::default()).unwrap().stats;
+        assert!((mid.sparse_weight - 0.5).abs() < 1e-3, "{mid:?}");
+        assert!(mid.radius_sparse_cap && mid.radius < 0.8 * dense.radius, "{mid:?} {dense:?}");
+        thin.area.iter_mut().for_each(|a| *a *= 0.5);
+        let sparse = filter(thin, &FilterParams::default()).unwrap().stats;
+        assert!(sparse.sparse_weight == 1.0 && sparse.radius < 0.8 * mid.radius, "{sparse:?}");
+        let geometric = (dense.radius as f64 * sparse.radius as f64).sqrt();
+        assert!((mid.radius as f64 / geometric - 1.0).abs() < 0.01, "{mid:?} {geometric}");
+        assert!(sparse.n_interior == 0 && mid.n_interior < dense.n_interior, "{sparse:?} {mid:?} {dense:?}");
+    }
+
+    #[test]
+    fn the_coverage_weight_is_continuous_and_monotone() {
+        let (lo, hi) = SPARSE_COVERAGE;
+        assert_eq!(coverage_weight(0.0), 1.0);
+        assert_eq!(coverage_weight(lo), 1.0);
+        assert_eq!(coverage_weight(hi), 0.0);
+        assert_eq!(coverage_weight(1.0), 0.0);
+        assert_eq!(coverage_weight(f64::NAN), 1.0);
+        let mut last = 1.0;
+        for i in 0..=1000 {
+            let c = lo + (hi - lo) * i as f64 / 1000.0;
+            let t = coverage_weight(c);
+            assert!(t <= last && last - t < 2e-3, "{c} {t} {last}");
+            last = t;
+        }
+        assert!((coverage_weight((lo * hi).sqrt()) - 0.5).abs() < 1e-12);
     }
 
     #[test]
@@ -2207,7 +2395,8 @@ mod tests {
         // distance over every `stride`-th point, as a kd-tree finds it.
         let groom = small_groom();
         let out = filter(groom.clone(), &FilterParams::default()).unwrap();
-        assert!(!out.stats.radius_sparse_cap);
+        assert!(!out.stats.radius_sparse_cap && out.stats.sparse_weight == 0.0, "{:?}", out.stats);
+        assert!(out.stats.coverage.unwrap() > SPARSE_COVERAGE.1, "{:?}", out.stats);
         let frame = NormalisedFrame::of(groom.p.iter().copied());
         let xs: Vec<Vec3> = groom.p.iter().map(|&p| frame.to_unit(p)).collect();
         let index = PointIndex::new(&xs);

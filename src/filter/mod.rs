@@ -173,31 +173,32 @@ fn simd_level() -> Simd {
     Simd::Baseline
 }
 
-/// A cloud is sparse (its default R capped) when fewer than this fraction of
-/// the sampled neighbourhoods are volumes: a lone strand, a few curves, a
-/// sheet or a bundle thinner than R. Groups of strands far apart pass it
+/// A cloud is sparse when fewer than this fraction of the sampled
+/// neighbourhoods are volumes at the default R: a lone strand, a few curves,
+/// a sheet or a bundle thinner than R. Groups of strands far apart pass it
 /// (5 to 40 hairs in as many directions have 14–44% volumes, the test scene
-/// of 600 curves 32%); the hair's coverage ([`SPARSE_COVERAGE`]) catches them.
+/// of 600 curves 32%); their coverage ([`SPARSE_COVERAGE`]) catches them.
 pub const SPARSE_VOLUME_FRACTION: f64 = 0.1;
 
-/// Coverage band of the sparse-cloud rule: the median over the sampled points
-/// of the hair area within the 1024-neighbour radius R₁₀₂₄ divided by
-/// π R₁₀₂₄² ([`FilterStats::coverage`]; `area` is the bake's, which stands
-/// for the unbaked curves too). It is the hair's optical depth at the scale
-/// of R, up to a constant: at or above the upper bound the cloud is a hair
-/// volume (the default R is unchanged), at or below the lower bound its
-/// strands are isolated at that scale (a sparse cloud: R capped, nothing
-/// interior), in between R and the interior threshold move continuously
-/// from one to the other (so that a groom near the band does not flip
-/// between frames). Measured (`docs/filter.md`, "Small inputs and sparse
-/// clouds"): 0.12–0.57 for the example grooms and the 600-curve test scene
-/// at every curve fraction and point spacing tried, ≤ 0.053 for grooms of
-/// 30 to 300 curves and the 5,000-curve fur ball.
+/// Coverage band of the sparse-cloud rule. The coverage
+/// ([`FilterStats::coverage`]) is the median over the sampled points of the
+/// hair `area` within the 1024-neighbour radius R₁₀₂₄ divided by π R₁₀₂₄²:
+/// up to a constant, the hair's optical depth at the scale of R (the bake's
+/// `area` stands for the unbaked curves too, so it hardly depends on
+/// `curve_fraction` or on the point spacing). At or above the upper bound the
+/// cloud is a hair volume and the filter is the poster's; at or below the
+/// lower bound its strands are isolated at the scale of R (sparse: nothing
+/// interior, thinning at half the bake's spacing); in between, the interior
+/// threshold and the thinning distance move continuously from one to the
+/// other, so that a groom near the band does not flip between frames.
+/// Measured (`docs/filter.md`, "Small inputs and sparse clouds"): 0.12–0.57
+/// for the example grooms and the 600-curve test scene at every curve
+/// fraction and point spacing tried, at most 0.053 for grooms of 30 to 300
+/// curves and for a 5,000-curve fur ball.
 pub const SPARSE_COVERAGE: (f64, f64) = (0.06, 0.1);
 
-/// A sparse cloud's default R is at most this fraction of the bake's
-/// spacing divided by `thin_spacing`: thinning then merges only points closer
-/// than half the spacing (see [`FilterParams::radius`]).
+/// A sparse cloud is thinned at this fraction of the bake's spacing: only
+/// points closer than half the spacing merge (see [`FilterParams::radius`]).
 pub const SPARSE_THIN_FRACTION: f64 = 0.5;
 
 /// Cells per R of the field's grid: the ball query then scans about twice
@@ -235,24 +236,22 @@ pub struct FilterParams {
     /// R ≈ 0.8 (~1300 neighbours), just under a clump's radius; set R smaller
     /// to keep finer detail.
     ///
-    /// A *sparse* cloud's default is capped: when the hair is optically thin
-    /// at R₁₀₂₄ (its [`FilterStats::coverage`] at most the lower bound of
-    /// [`SPARSE_COVERAGE`]: a few curves, a groom of strands far apart) or
-    /// nearly all the sampled neighbourhoods fail the volume test
+    /// With the default R, a *sparse* cloud keeps its points: when the hair
+    /// is optically thin at R (its [`FilterStats::coverage`] at most the lower
+    /// bound of [`SPARSE_COVERAGE`]: a few curves, a groom of strands far
+    /// apart) or nearly all the sampled neighbourhoods fail the volume test
     /// (`volume_threshold`; under [`SPARSE_VOLUME_FRACTION`] pass: a lone
-    /// strand, a sheet), R is at most [`SPARSE_THIN_FRACTION`] (0.5) × the
-    /// bake's spacing / `thin_spacing`, the spacing being the median `length`
-    /// (the bake's piece length), else the median nearest-neighbour distance,
-    /// and no point is interior (the strands hide nothing, and the smaller R
-    /// must not make a few close strands look like a volume). Thinning then
-    /// merges only points closer than half that spacing, so such clouds keep
-    /// their points ([`FilterStats::radius_sparse_cap`]). Within the coverage
-    /// band, R moves geometrically from R₁₀₂₄ to the cap and the interior
-    /// threshold linearly to 0, by [`FilterStats::sparse_weight`]. Without
-    /// the cap, a cloud of at most 1024 points got the median distance to its
-    /// farthest point, and a lone strand thinned to a few points. No cap with
-    /// `thin_spacing` 0 (the interior rule still holds); none of this when R
-    /// is set.
+    /// strand, a sheet), no point is interior (the strands hide nothing) and
+    /// thinning merges only points closer than [`SPARSE_THIN_FRACTION`] (0.5)
+    /// × the bake's spacing, the median `length` (the bake's piece length),
+    /// else the median nearest-neighbour distance (if that is under
+    /// `thin_spacing` · R; [`FilterStats::sparse_thin_cap`]). R itself, and so
+    /// the field and the normals, stay as for a volume. Within the coverage
+    /// band the interior threshold falls linearly and the thinning distance
+    /// geometrically by [`FilterStats::sparse_weight`]. (Before, a cloud of at
+    /// most 1024 points got the median distance to its farthest point as R
+    /// and a lone strand thinned to 14 of its 475 points.) None of this when
+    /// R is set.
     /// Must be finite and > 0. A radius larger than the cloud is allowed but
     /// makes every point a neighbour of every other: cost grows as n², and
     /// the stats carry a warning; `thin_spacing` and `eval_spacing` are then
@@ -334,16 +333,20 @@ pub struct FilterStats {
     pub radius: f32,
     /// R was derived from the cloud (`FilterParams::radius` was `None`).
     pub radius_is_default: bool,
-    /// The default R was capped because the cloud is sparse (see
-    /// [`FilterParams::radius`]): thinning then keeps the bake's spacing.
-    pub radius_sparse_cap: bool,
-    /// How sparse the cloud was found, in [0, 1]: 0 for a hair volume (or a
-    /// radius set by the user), 1 for a sparse cloud, in between within the
-    /// [`SPARSE_COVERAGE`] band. The default R is R₁₀₂₄^(1 − t) · cap^t and
-    /// the interior threshold `interior_threshold` · (1 − t).
+    /// Kept points closer than this to an already kept point were merged,
+    /// scene units: `thin_spacing` · R, or less for a sparse cloud.
+    pub thin_distance: f32,
+    /// The thinning distance was lowered towards half the bake's spacing
+    /// because the cloud is sparse (see [`FilterParams::radius`]).
+    pub sparse_thin_cap: bool,
+    /// How sparse the cloud was found, t in [0, 1]: 0 for a hair volume (or
+    /// a radius set by the user), 1 for a sparse cloud, in between within the
+    /// [`SPARSE_COVERAGE`] band. The interior threshold is
+    /// `interior_threshold` · (1 − t), the thinning distance
+    /// (`thin_spacing` · R)^(1 − t) · (half the bake's spacing)^t.
     pub sparse_weight: f64,
-    /// Median over the sampled points of the hair area within R₁₀₂₄ (the
-    /// 1024-neighbour radius) divided by π R₁₀₂₄², dimensionless: the
+    /// Median over the sampled points of the hair area within the
+    /// 1024-neighbour radius R₁₀₂₄ divided by π R₁₀₂₄², dimensionless: the
     /// sparse-cloud rule's measure ([`SPARSE_COVERAGE`]). `None` with a radius
     /// set by the user or a cloud of one point.
     pub coverage: Option<f64>,
@@ -497,14 +500,16 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         .iter()
         .map(|&i| frame.to_unit(points.p[i as usize]))
         .collect();
+    // Thinning distance for a sparse cloud, scene units.
+    let mut sparse_thin = None;
     let radius = match params.radius {
         Some(r) => r as f64,
         None => {
             stats.radius_is_default = true;
             let d = default_radius(&points, &rows, &xs, frame.scale, params);
-            stats.radius_sparse_cap = d.capped;
             stats.sparse_weight = d.sparse_weight;
             stats.coverage = d.coverage;
+            sparse_thin = d.thin_distance;
             d.radius
         }
     };
@@ -547,6 +552,12 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     // (2 in normalised units): with a huge R the field still varies across
     // the cloud, and one evaluated point would otherwise stand for all.
     let spacing_unit = rn.min(2.0);
+    let mut thin_distance = params.thin_spacing as f64 * spacing_unit;
+    if let Some(d) = sparse_thin.map(|d| d / frame.scale).filter(|&d| d < thin_distance) {
+        thin_distance = d;
+        stats.sparse_thin_cap = true;
+    }
+    stats.thin_distance = (thin_distance * frame.scale) as f32;
     // The field: exact on the evaluated subset, interpolated elsewhere.
     // Per compact point: (interior, V / W).
     let eval_spacing = params.eval_spacing as f64 * spacing_unit;
@@ -659,7 +670,7 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         .collect();
     let survivor = if params.thin_spacing > 0.0 {
         let mut survivor = all;
-        let merged = greedy_merge(&xs, &surface, params.thin_spacing as f64 * spacing_unit);
+        let merged = greedy_merge(&xs, &surface, thin_distance);
         for (&c, &m) in surface.iter().zip(&merged) {
             survivor[c as usize] = m;
         }
@@ -830,12 +841,13 @@ impl NormalisedFrame {
 struct DefaultRadius {
     /// Scene units.
     radius: f64,
-    /// [`FilterStats::radius_sparse_cap`].
-    capped: bool,
     /// [`FilterStats::sparse_weight`].
     sparse_weight: f64,
     /// [`FilterStats::coverage`].
     coverage: Option<f64>,
+    /// The sparse-cloud thinning distance (scene units), if the cloud is at
+    /// all sparse and `thin_spacing` > 0.
+    thin_distance: Option<f64>,
 }
 
 /// R from the cloud: see [`FilterParams::radius`].
@@ -878,8 +890,9 @@ fn default_radius(
         (!v.is_empty()).then(|| median(&mut v))
     };
     let width_floor = median_of(&points.width).map_or(0.0, |w| DEFAULT_RADIUS_MIN_WIDTHS * w);
-    let mut r = spacing.max(width_floor);
-    let mut capped = false;
+    let r = spacing.max(width_floor);
+    let r = if r > 0.0 && r.is_finite() { r } else { 1.0 };
+    let mut thin_distance = None;
     if sparse_weight > 0.0 && params.thin_spacing > 0.0 {
         // The bake's spacing: the pieces' arc length, else the distance to
         // the nearest other point.
@@ -892,18 +905,14 @@ fn default_radius(
                 .collect();
             median(&mut d) * scale
         });
-        let cap = SPARSE_THIN_FRACTION * bake_spacing / params.thin_spacing as f64;
-        if cap > 0.0 && cap < r {
-            // Geometric: the sparse weight moves R by equal factors.
-            r = if sparse_weight >= 1.0 { cap } else { r * (cap / r).powf(sparse_weight) };
-            capped = true;
+        let sparse = SPARSE_THIN_FRACTION * bake_spacing;
+        let volume = params.thin_spacing as f64 * r;
+        if sparse > 0.0 && sparse < volume {
+            // Geometric: the weight moves the distance by equal factors.
+            thin_distance = Some(if sparse_weight >= 1.0 { sparse } else { volume * (sparse / volume).powf(sparse_weight) });
         }
     }
-    if r > 0.0 && r.is_finite() {
-        DefaultRadius { radius: r, capped, sparse_weight, coverage }
-    } else {
-        DefaultRadius { radius: 1.0, capped: false, sparse_weight, coverage }
-    }
+    DefaultRadius { radius: r, sparse_weight, coverage, thin_distance }
 }
 
 /// The sparse weight of a coverage: 1 at or below the lower bound of
@@ -2252,15 +2261,18 @@ mod tests {
     fn a_lone_strand_keeps_its_points_at_the_defaults() {
         let out = filter(arc_strand(475, 0.0, 0.0, 0), &FilterParams::default()).unwrap();
         let s = &out.stats;
-        assert!(s.radius_is_default && s.radius_sparse_cap, "{s:?}");
-        // R = 0.5 · spacing / thin_spacing: thinning merges only points
-        // closer than half the bake's spacing.
-        assert!((s.radius - 0.1).abs() < 1e-6, "{s:?}");
+        assert!(s.radius_is_default && s.sparse_thin_cap && s.sparse_weight == 1.0, "{s:?}");
+        // R is the 1024-neighbour one (the median distance to the farthest
+        // point); thinning merges only points closer than half the bake's
+        // spacing.
+        assert!(s.radius > 1.0, "{s:?}");
+        assert!((s.thin_distance - 0.01).abs() < 1e-6, "{s:?}");
         assert_eq!(s.n_interior, 0);
         assert!(s.n_out * 10 >= 475 * 9, "{s:?}");
         // The user's R is taken as given (the old behaviour at this R).
         let set = filter(arc_strand(475, 0.0, 0.0, 0), &FilterParams { radius: Some(2.0), ..Default::default() }).unwrap();
-        assert!(!set.stats.radius_sparse_cap && set.stats.n_out < 100, "{:?}", set.stats);
+        assert!(!set.stats.sparse_thin_cap && set.stats.n_out < 100, "{:?}", set.stats);
+        assert!((set.stats.thin_distance - 0.2).abs() < 1e-6, "{:?}", set.stats);
     }
 
     #[test]
@@ -2270,7 +2282,7 @@ mod tests {
             .collect();
         let out = filter(concat(curves), &FilterParams::default()).unwrap();
         let s = &out.stats;
-        assert!(s.radius_sparse_cap, "{s:?}");
+        assert!(s.sparse_thin_cap, "{s:?}");
         assert!(s.n_out * 10 >= 1500 * 9, "{s:?}");
     }
 
@@ -2283,7 +2295,7 @@ mod tests {
         curves.tangent.clear();
         let out = filter(curves, &FilterParams::default()).unwrap();
         let s = &out.stats;
-        assert!(s.radius_sparse_cap && (s.radius - 0.1).abs() < 1e-3, "{s:?}");
+        assert!(s.sparse_thin_cap && (s.thin_distance - 0.01).abs() < 1e-4, "{s:?}");
         assert!(s.n_out * 10 >= s.n_in * 9, "{s:?}");
     }
 
@@ -2306,7 +2318,7 @@ mod tests {
         let out = filter(groom, &FilterParams::default()).unwrap();
         let s = &out.stats;
         assert!(s.coverage.unwrap() < SPARSE_COVERAGE.0, "{s:?}");
-        assert!(s.radius_sparse_cap && s.sparse_weight == 1.0, "{s:?}");
+        assert!(s.sparse_thin_cap && s.sparse_weight == 1.0, "{s:?}");
         assert_eq!(s.n_interior, 0);
         assert!(s.n_out * 10 >= s.n_in * 9, "{s:?}");
         // R set by the user: no sparse rule, no coverage.
@@ -2315,7 +2327,7 @@ mod tests {
             &FilterParams { radius: Some(s.radius * 20.0), ..Default::default() },
         )
         .unwrap();
-        assert!(!set.stats.radius_sparse_cap && set.stats.sparse_weight == 0.0 && set.stats.coverage.is_none());
+        assert!(!set.stats.sparse_thin_cap && set.stats.sparse_weight == 0.0 && set.stats.coverage.is_none());
         assert!(set.stats.n_out * 2 < s.n_in, "{:?}", set.stats);
     }
 
@@ -2338,13 +2350,14 @@ mod tests {
 
     #[test]
     fn a_few_close_strands_are_not_made_interior_by_the_cap() {
-        // Four parallel strands 4 spacings apart (2 × 2): lines at R₁₀₂₄,
-        // but a volume at the capped R = 5 spacings, where |V| ≈ 0 by
-        // symmetry. The cap must not drop them as interior.
+        // Four parallel strands 4 spacings apart (2 × 2): lines at R₁₀₂₄.
+        // (R capped at 5 spacings, as a first version of the sparse rule had
+        // it, made them a volume where |V| ≈ 0 by symmetry and dropped 97%
+        // of such a bundle as interior.)
         let strands = (0..4).map(|k| straight_strand(300, 0.08 * (k % 2) as f32, 0.08 * (k / 2) as f32, k)).collect();
         let out = filter(concat(strands), &FilterParams::default()).unwrap();
         let s = &out.stats;
-        assert!(s.radius_sparse_cap && s.sparse_weight == 1.0 && (s.radius - 0.1).abs() < 1e-6, "{s:?}");
+        assert!(s.sparse_thin_cap && s.sparse_weight == 1.0 && (s.thin_distance - 0.01).abs() < 1e-6, "{s:?}");
         assert_eq!(s.n_interior, 0, "{s:?}");
         assert!(s.n_out * 10 >= s.n_in * 9, "{s:?}");
     }
@@ -2352,8 +2365,9 @@ mod tests {
     #[test]
     fn a_groom_in_the_coverage_band_gets_a_radius_in_between() {
         // The same groom with its area scaled so that its coverage is the
-        // band's geometric middle: sparse weight 1/2, R halfway (in log)
-        // between R₁₀₂₄ and the cap, fewer interior points than as a volume.
+        // band's geometric middle: sparse weight 1/2, the same R, the
+        // thinning distance halfway (in log) between the volume's and the
+        // sparse cloud's, fewer interior points than as a volume.
         let groom = small_groom();
         let dense = filter(groom.clone(), &FilterParams::default()).unwrap().stats;
         let target = (SPARSE_COVERAGE.0 * SPARSE_COVERAGE.1).sqrt();
@@ -2362,12 +2376,13 @@ mod tests {
         thin.area.iter_mut().for_each(|a| *a *= k);
         let mid = filter(thin.clone(), &FilterParams::default()).unwrap().stats;
         assert!((mid.sparse_weight - 0.5).abs() < 1e-3, "{mid:?}");
-        assert!(mid.radius_sparse_cap && mid.radius < 0.8 * dense.radius, "{mid:?} {dense:?}");
+        assert!(mid.sparse_thin_cap && mid.thin_distance < 0.8 * dense.thin_distance, "{mid:?} {dense:?}");
         thin.area.iter_mut().for_each(|a| *a *= 0.5);
         let sparse = filter(thin, &FilterParams::default()).unwrap().stats;
-        assert!(sparse.sparse_weight == 1.0 && sparse.radius < 0.8 * mid.radius, "{sparse:?}");
-        let geometric = (dense.radius as f64 * sparse.radius as f64).sqrt();
-        assert!((mid.radius as f64 / geometric - 1.0).abs() < 0.01, "{mid:?} {geometric}");
+        assert!(sparse.sparse_weight == 1.0 && sparse.thin_distance < 0.8 * mid.thin_distance, "{sparse:?}");
+        assert!(dense.radius == mid.radius && mid.radius == sparse.radius);
+        let geometric = (dense.thin_distance as f64 * sparse.thin_distance as f64).sqrt();
+        assert!((mid.thin_distance as f64 / geometric - 1.0).abs() < 0.01, "{mid:?} {geometric}");
         assert!(sparse.n_interior == 0 && mid.n_interior < dense.n_interior, "{sparse:?} {mid:?} {dense:?}");
     }
 
@@ -2395,7 +2410,7 @@ mod tests {
         // distance over every `stride`-th point, as a kd-tree finds it.
         let groom = small_groom();
         let out = filter(groom.clone(), &FilterParams::default()).unwrap();
-        assert!(!out.stats.radius_sparse_cap && out.stats.sparse_weight == 0.0, "{:?}", out.stats);
+        assert!(!out.stats.sparse_thin_cap && out.stats.sparse_weight == 0.0, "{:?}", out.stats);
         assert!(out.stats.coverage.unwrap() > SPARSE_COVERAGE.1, "{:?}", out.stats);
         let frame = NormalisedFrame::of(groom.p.iter().copied());
         let xs: Vec<Vec3> = groom.p.iter().map(|&p| frame.to_unit(p)).collect();

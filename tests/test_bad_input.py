@@ -154,6 +154,19 @@ def test_bad_tokens_skip_the_prim_with_a_warning(tmp_path):
     """A BasisCurves prim with basis "bogus" or widths interpolation "bogus" is skipped
     with a warning naming the prim, the attribute and the value (exit 0; 1 with
     --strict, nothing written); the other prim is baked as it is alone."""
+    import numpy as np
+    from pxr import Usd
+
+    def good_arrays(out):
+        stage = Usd.Stage.Open(str(out))
+        prim = stage.GetPrimAtPath("/HairGI/World/Good")
+        return {a.GetName(): np.asarray(a.Get()) for a in prim.GetAttributes() if a.GetTypeName().isArray and a.Get() is not None}
+
+    alone_src = tmp_path / "alone.usda"
+    _two_curve_prims(alone_src, lambda prim: prim.GetStage().RemovePrim(prim.GetPath()))
+    alone, _, _ = bake_cli(alone_src, tmp_path, "--curve-fraction", "1", name="alone_out.usda")
+    want = good_arrays(alone)
+    assert "points" in want and "primvars:ao" in want, sorted(want)
     for bad, attribute in ((_bogus_basis, "basis"), (_bogus_widths_interpolation, "widths")):
         src = tmp_path / f"{bad.__name__}.usda"
         _two_curve_prims(src, bad)
@@ -167,6 +180,8 @@ def test_bad_tokens_skip_the_prim_with_a_warning(tmp_path):
         assert stage.GetPrimAtPath("/HairGI/World/Good").IsValid()
         assert not stage.GetPrimAtPath("/HairGI/World/Bad").IsValid()
         assert len(UsdGeom.Points(stage.GetPrimAtPath("/HairGI/World/Good")).GetPointsAttr().Get(Usd.TimeCode.Default()) or []) > 0
+        got = good_arrays(out)
+        assert sorted(got) == sorted(want) and all(np.array_equal(got[k], want[k]) for k in want), attribute
         strict_out = tmp_path / f"{bad.__name__}_strict.usda"
         proc = run_cli("bake", src, "--out", strict_out, "--strict", "--no-progress", check=1)
         assert "/World/Bad" in proc.stderr and "Traceback" not in proc.stderr

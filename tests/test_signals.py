@@ -95,11 +95,13 @@ def test_stale_temporary_files_do_not_disturb_the_next_run(long_groom, tmp_path)
              tmp_path / f"gi.usda.report.json.tmp-{os.getpid()}"]
     for p in stale:
         p.write_text("#usda 1.0\n(half a layer")
+    before = long_groom.read_bytes()
     killed = _start([long_groom, "--out", out, "--no-progress"])
     _wait_for(killed, lambda: _cpu_seconds(killed.pid) > 2.5, "2.5 CPU seconds")
     killed.kill()
     killed.wait()
     assert not out.exists()
+    assert long_groom.read_bytes() == before, "the killed run changed its input"
     run_cli("bake", long_groom, "--out", out, "--report", tmp_path / "gi.usda.report.json", "--no-progress", "--frames", "1",
             "--curve-fraction", "0.05", "--no-gi", check=0)
     from pxr import Usd

@@ -227,14 +227,15 @@ def test_curves_with_one_or_two_cvs(scenes, tmp_path):
 
 def test_single_curve_is_forced_and_shaded(scenes, tmp_path):
     """A prim with one curve is baked whatever the 15% hash says (the smallest hash is
-    forced in). With fewer than 1024 points the default R is the median distance to the
-    farthest point (src/filter.rs, default_radius), so thinning at 0.1 R keeps a coarse
-    line of points that still carries all the area."""
+    forced in). A lone strand is a sparse cloud (src/filter/mod.rs, default_radius): no
+    point is interior and thinning merges only points closer than half the bake's
+    spacing, so it keeps its points, and all the area."""
     out, rep, _ = bake_cli(scenes / "single.usda", tmp_path, *FAST)
     bake = stage_stats(rep, "bake")
     assert bake["curves_chosen"] == 1 and bake["curves_baked"] == 1, bake
     filt = stage_stats(rep, "filter")
     assert filt["radius_is_default"] and filt["n_interior"] == 0, filt
+    assert filt["sparse_weight"] == 1.0 and filt["n_out"] >= 0.9 * filt["n_in"], filt
     assert filt["n_out"] + filt["n_thinned"] == filt["n_in"] == rep["plan"]["n_points"]
     assert abs(filt["area_out"] - filt["area_in"]) <= 1e-6 * filt["area_in"]
     d = read_points(out, "/World/Curve")

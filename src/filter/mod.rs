@@ -244,7 +244,7 @@ pub struct FilterParams {
     /// strand, a sheet), no point is interior (the strands hide nothing) and
     /// thinning merges only points closer than [`SPARSE_THIN_FRACTION`] (0.5)
     /// × the bake's spacing, the median `length` (the bake's piece length),
-    /// else the median nearest-neighbour distance (if that is under
+    /// else the median nearest-neighbour distance (when that is less than
     /// `thin_spacing` · R; [`FilterStats::sparse_thin_cap`]). R itself, and so
     /// the field and the normals, stay as for a volume. Within the coverage
     /// band the interior threshold falls linearly and the thinning distance

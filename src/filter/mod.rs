@@ -173,16 +173,32 @@ fn simd_level() -> Simd {
     Simd::Baseline
 }
 
-/// A cloud is sparse (its default R capped) when fewer than this fraction of
-/// the sampled neighbourhoods are volumes. Groups of strands far apart are
-/// not caught: 5 to 40 hairs in as many directions (synthetic) have 14–44%
-/// volumes, the test scene of 600 curves 32%, a dense groom 57%; no threshold
-/// separates them (`docs/filter.md`).
+/// A cloud is sparse when fewer than this fraction of the sampled
+/// neighbourhoods are volumes at the default R: a lone strand, a few curves,
+/// a sheet or a bundle thinner than R. Groups of strands far apart pass it
+/// (5 to 40 hairs in as many directions have 14–44% volumes, the test scene
+/// of 600 curves 32%); their coverage ([`SPARSE_COVERAGE`]) catches them.
 pub const SPARSE_VOLUME_FRACTION: f64 = 0.1;
 
-/// A sparse cloud's default R is at most this fraction of the bake's
-/// spacing divided by `thin_spacing`: thinning then merges only points closer
-/// than half the spacing (see [`FilterParams::radius`]).
+/// Coverage band of the sparse-cloud rule. The coverage
+/// ([`FilterStats::coverage`]) is the median over the sampled points of the
+/// hair `area` within the 1024-neighbour radius R₁₀₂₄ divided by π R₁₀₂₄²:
+/// up to a constant, the hair's optical depth at the scale of R (the bake's
+/// `area` stands for the unbaked curves too, so it hardly depends on
+/// `curve_fraction` or on the point spacing). At or above the upper bound the
+/// cloud is a hair volume and the filter is the poster's; at or below the
+/// lower bound its strands are isolated at the scale of R (sparse: nothing
+/// interior, thinning at half the bake's spacing); in between, the interior
+/// threshold and the thinning distance move continuously from one to the
+/// other, so that a groom near the band does not flip between frames.
+/// Measured (`docs/filter.md`, "Small inputs and sparse clouds"): 0.12–0.57
+/// for the example grooms and the 600-curve test scene at every curve
+/// fraction and point spacing tried, at most 0.053 for grooms of 30 to 300
+/// curves and for a 5,000-curve fur ball.
+pub const SPARSE_COVERAGE: (f64, f64) = (0.06, 0.1);
+
+/// A sparse cloud is thinned at this fraction of the bake's spacing: only
+/// points closer than half the spacing merge (see [`FilterParams::radius`]).
 pub const SPARSE_THIN_FRACTION: f64 = 0.5;
 
 /// Cells per R of the field's grid: the ball query then scans about twice
@@ -220,17 +236,22 @@ pub struct FilterParams {
     /// R ≈ 0.8 (~1300 neighbours), just under a clump's radius; set R smaller
     /// to keep finer detail.
     ///
-    /// A *sparse* cloud's default is capped: when nearly all the sampled
-    /// points' neighbourhoods at that radius fail the volume test
+    /// With the default R, a *sparse* cloud keeps its points: when the hair
+    /// is optically thin at R (its [`FilterStats::coverage`] at most the lower
+    /// bound of [`SPARSE_COVERAGE`]: a few curves, a groom of strands far
+    /// apart) or nearly all the sampled neighbourhoods fail the volume test
     /// (`volume_threshold`; under [`SPARSE_VOLUME_FRACTION`] pass: a lone
-    /// strand, a few curves), R is at most [`SPARSE_THIN_FRACTION`] (0.5) × the
-    /// bake's spacing / `thin_spacing`, the spacing being the median `length`
-    /// (the bake's piece length), else the median nearest-neighbour distance.
-    /// Thinning then merges only points closer than half that spacing, so
-    /// such clouds keep their points ([`FilterStats::radius_sparse_cap`]);
-    /// nothing in them is interior anyway. Without the cap, a cloud of at
-    /// most 1024 points got the median distance to its farthest point, and a
-    /// lone strand thinned to a few points. No cap with `thin_spacing` 0.
+    /// strand, a sheet), no point is interior (the strands hide nothing) and
+    /// thinning merges only points closer than [`SPARSE_THIN_FRACTION`] (0.5)
+    /// × the bake's spacing, the median `length` (the bake's piece length),
+    /// else the median nearest-neighbour distance (when that is less than
+    /// `thin_spacing` · R; [`FilterStats::sparse_thin_cap`]). R itself, and so
+    /// the field and the normals, stay as for a volume. Within the coverage
+    /// band the interior threshold falls linearly and the thinning distance
+    /// geometrically by [`FilterStats::sparse_weight`]. (Before, a cloud of at
+    /// most 1024 points got the median distance to its farthest point as R
+    /// and a lone strand thinned to 14 of its 475 points.) None of this when
+    /// R is set.
     /// Must be finite and > 0. A radius larger than the cloud is allowed but
     /// makes every point a neighbour of every other: cost grows as n², and
     /// the stats carry a warning; `thin_spacing` and `eval_spacing` are then
@@ -312,9 +333,23 @@ pub struct FilterStats {
     pub radius: f32,
     /// R was derived from the cloud (`FilterParams::radius` was `None`).
     pub radius_is_default: bool,
-    /// The default R was capped because the cloud is sparse (see
-    /// [`FilterParams::radius`]): thinning then keeps the bake's spacing.
-    pub radius_sparse_cap: bool,
+    /// Kept points closer than this to an already kept point were merged,
+    /// scene units: `thin_spacing` · R, or less for a sparse cloud.
+    pub thin_distance: f32,
+    /// The thinning distance was lowered towards half the bake's spacing
+    /// because the cloud is sparse (see [`FilterParams::radius`]).
+    pub sparse_thin_cap: bool,
+    /// How sparse the cloud was found, t in [0, 1]: 0 for a hair volume (or
+    /// a radius set by the user), 1 for a sparse cloud, in between within the
+    /// [`SPARSE_COVERAGE`] band. The interior threshold is
+    /// `interior_threshold` · (1 − t), the thinning distance
+    /// (`thin_spacing` · R)^(1 − t) · (half the bake's spacing)^t.
+    pub sparse_weight: f64,
+    /// Median over the sampled points of the hair area within the
+    /// 1024-neighbour radius R₁₀₂₄ divided by π R₁₀₂₄², dimensionless: the
+    /// sparse-cloud rule's measure ([`SPARSE_COVERAGE`]). `None` with a radius
+    /// set by the user or a cloud of one point.
+    pub coverage: Option<f64>,
     pub n_in: usize,
     /// Rows dropped because their position was NaN or infinite.
     pub n_non_finite: usize,
@@ -465,13 +500,17 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         .iter()
         .map(|&i| frame.to_unit(points.p[i as usize]))
         .collect();
+    // Thinning distance for a sparse cloud, scene units.
+    let mut sparse_thin = None;
     let radius = match params.radius {
         Some(r) => r as f64,
         None => {
             stats.radius_is_default = true;
-            let (r, capped) = default_radius(&points, &rows, &xs, frame.scale, params);
-            stats.radius_sparse_cap = capped;
-            r
+            let d = default_radius(&points, &rows, &xs, frame.scale, params);
+            stats.sparse_weight = d.sparse_weight;
+            stats.coverage = d.coverage;
+            sparse_thin = d.thin_distance;
+            d.radius
         }
     };
     stats.radius = radius as f32;
@@ -499,7 +538,8 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         fraction: params.neighbour_fraction as f64,
         seed: params.seed,
     };
-    let interior_threshold = params.interior_threshold as f64;
+    // A sparse cloud hides nothing (see `FilterParams::radius`).
+    let interior_threshold = params.interior_threshold as f64 * (1.0 - stats.sparse_weight);
     let volume_threshold = params.volume_threshold as f64;
     let decide = |s: &Sample| {
         (
@@ -512,6 +552,12 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     // (2 in normalised units): with a huge R the field still varies across
     // the cloud, and one evaluated point would otherwise stand for all.
     let spacing_unit = rn.min(2.0);
+    let mut thin_distance = params.thin_spacing as f64 * spacing_unit;
+    if let Some(d) = sparse_thin.map(|d| d / frame.scale).filter(|&d| d < thin_distance) {
+        thin_distance = d;
+        stats.sparse_thin_cap = true;
+    }
+    stats.thin_distance = (thin_distance * frame.scale) as f32;
     // The field: exact on the evaluated subset, interpolated elsewhere.
     // Per compact point: (interior, V / W).
     let eval_spacing = params.eval_spacing as f64 * spacing_unit;
@@ -624,7 +670,7 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         .collect();
     let survivor = if params.thin_spacing > 0.0 {
         let mut survivor = all;
-        let merged = greedy_merge(&xs, &surface, params.thin_spacing as f64 * spacing_unit);
+        let merged = greedy_merge(&xs, &surface, thin_distance);
         for (&c, &m) in surface.iter().zip(&merged) {
             survivor[c as usize] = m;
         }
@@ -791,24 +837,43 @@ impl NormalisedFrame {
     }
 }
 
-/// R from the cloud, scene units, and whether the sparse-cloud cap applied:
-/// see [`FilterParams::radius`].
+/// The default R and what the sparse-cloud rule made of it.
+struct DefaultRadius {
+    /// Scene units.
+    radius: f64,
+    /// [`FilterStats::sparse_weight`].
+    sparse_weight: f64,
+    /// [`FilterStats::coverage`].
+    coverage: Option<f64>,
+    /// The sparse-cloud thinning distance (scene units), if the cloud is at
+    /// all sparse and `thin_spacing` > 0.
+    thin_distance: Option<f64>,
+}
+
+/// R from the cloud: see [`FilterParams::radius`].
 fn default_radius(
     points: &HairPoints,
     rows: &[u32],
     xs: &[Vec3],
     scale: f64,
     params: &FilterParams,
-) -> (f64, bool) {
+) -> DefaultRadius {
     let stride = xs.len().div_ceil(DEFAULT_RADIUS_SAMPLES).max(1);
     let k = DEFAULT_RADIUS_NEIGHBOURS.min(xs.len().saturating_sub(1));
     let sample: Vec<u32> = (0..xs.len() as u32).step_by(stride).collect();
-    let mut sparse = None;
+    let mut sparse_weight = 0.0;
+    let mut coverage = None;
     let spacing = if k > 0 {
         let (mut d, grid) = kth_neighbour_distances(xs, &sample, k);
         let rn = median(&mut d);
-        if params.thin_spacing > 0.0 && rn > 0.0 {
-            sparse = Some(is_sparse(xs, &sample, &grid, rn, params.volume_threshold as f64));
+        if rn > 0.0 {
+            let area = |c: u32| points.area[rows[c as usize] as usize];
+            let c = median_coverage(xs, &sample, &grid, rn, rn * scale, area);
+            coverage = Some(c);
+            sparse_weight = coverage_weight(c);
+            if sparse_weight < 1.0 && is_sparse(xs, &sample, &grid, rn, params.volume_threshold as f64) {
+                sparse_weight = 1.0;
+            }
         }
         rn * scale
     } else {
@@ -825,9 +890,10 @@ fn default_radius(
         (!v.is_empty()).then(|| median(&mut v))
     };
     let width_floor = median_of(&points.width).map_or(0.0, |w| DEFAULT_RADIUS_MIN_WIDTHS * w);
-    let mut r = spacing.max(width_floor);
-    let mut capped = false;
-    if sparse == Some(true) {
+    let r = spacing.max(width_floor);
+    let r = if r > 0.0 && r.is_finite() { r } else { 1.0 };
+    let mut thin_distance = None;
+    if sparse_weight > 0.0 && params.thin_spacing > 0.0 {
         // The bake's spacing: the pieces' arc length, else the distance to
         // the nearest other point.
         let bake_spacing = median_of(&points.length).unwrap_or_else(|| {
@@ -839,17 +905,60 @@ fn default_radius(
                 .collect();
             median(&mut d) * scale
         });
-        let cap = SPARSE_THIN_FRACTION * bake_spacing / params.thin_spacing as f64;
-        if cap > 0.0 && cap < r {
-            r = cap;
-            capped = true;
+        let sparse = SPARSE_THIN_FRACTION * bake_spacing;
+        let volume = params.thin_spacing as f64 * r;
+        if sparse > 0.0 && sparse < volume {
+            // Geometric: the weight moves the distance by equal factors.
+            thin_distance = Some(if sparse_weight >= 1.0 { sparse } else { volume * (sparse / volume).powf(sparse_weight) });
         }
     }
-    if r > 0.0 && r.is_finite() {
-        (r, capped)
+    DefaultRadius { radius: r, sparse_weight, coverage, thin_distance }
+}
+
+/// The sparse weight of a coverage: 1 at or below the lower bound of
+/// [`SPARSE_COVERAGE`], 0 at or above the upper one, linear in log coverage
+/// between them.
+fn coverage_weight(coverage: f64) -> f64 {
+    let (lo, hi) = SPARSE_COVERAGE;
+    if !(coverage > lo) {
+        1.0
+    } else if coverage >= hi {
+        0.0
     } else {
-        (1.0, false)
+        (hi / coverage).ln() / (hi / lo).ln()
     }
+}
+
+/// Median over `sample` of the area (scene units², `area` of a compact
+/// index) of the points within `rn` (normalised units; the point itself
+/// included) divided by π `r`² (`r` = `rn` in scene units). Each point's sum
+/// is taken in the grid's order, in f64.
+fn median_coverage(
+    xs: &[Vec3],
+    sample: &[u32],
+    grid: &CellGrid,
+    rn: f64,
+    r: f64,
+    area: impl Fn(u32) -> f32 + Sync,
+) -> f64 {
+    let ball_sq = rn * rn;
+    let disc = std::f64::consts::PI * r * r;
+    let mut c: Vec<f64> = sample
+        .par_iter()
+        .map(|&c| {
+            let x = xs[c as usize];
+            let mut sum = 0.0f64;
+            grid.ball_runs(x.as_dvec3(), rn.min(QUERY_RADIUS_CAP) * (1.0 + 1e-5), |run| {
+                for (&q, &i) in grid.pos[run.clone()].iter().zip(&grid.items[run]) {
+                    if (distance_sq(q, x) as f64) <= ball_sq {
+                        sum += area(i) as f64;
+                    }
+                }
+            });
+            sum / disc
+        })
+        .collect();
+    median(&mut c)
 }
 
 /// A cloud is sparse when nearly all sample points' neighbourhoods within
@@ -2152,15 +2261,18 @@ mod tests {
     fn a_lone_strand_keeps_its_points_at_the_defaults() {
         let out = filter(arc_strand(475, 0.0, 0.0, 0), &FilterParams::default()).unwrap();
         let s = &out.stats;
-        assert!(s.radius_is_default && s.radius_sparse_cap, "{s:?}");
-        // R = 0.5 · spacing / thin_spacing: thinning merges only points
-        // closer than half the bake's spacing.
-        assert!((s.radius - 0.1).abs() < 1e-6, "{s:?}");
+        assert!(s.radius_is_default && s.sparse_thin_cap && s.sparse_weight == 1.0, "{s:?}");
+        // R is the 1024-neighbour one (the median distance to the farthest
+        // point); thinning merges only points closer than half the bake's
+        // spacing.
+        assert!(s.radius > 1.0, "{s:?}");
+        assert!((s.thin_distance - 0.01).abs() < 1e-6, "{s:?}");
         assert_eq!(s.n_interior, 0);
         assert!(s.n_out * 10 >= 475 * 9, "{s:?}");
         // The user's R is taken as given (the old behaviour at this R).
         let set = filter(arc_strand(475, 0.0, 0.0, 0), &FilterParams { radius: Some(2.0), ..Default::default() }).unwrap();
-        assert!(!set.stats.radius_sparse_cap && set.stats.n_out < 100, "{:?}", set.stats);
+        assert!(!set.stats.sparse_thin_cap && set.stats.n_out < 100, "{:?}", set.stats);
+        assert!((set.stats.thin_distance - 0.2).abs() < 1e-6, "{:?}", set.stats);
     }
 
     #[test]
@@ -2170,7 +2282,7 @@ mod tests {
             .collect();
         let out = filter(concat(curves), &FilterParams::default()).unwrap();
         let s = &out.stats;
-        assert!(s.radius_sparse_cap, "{s:?}");
+        assert!(s.sparse_thin_cap, "{s:?}");
         assert!(s.n_out * 10 >= 1500 * 9, "{s:?}");
     }
 
@@ -2183,22 +2295,113 @@ mod tests {
         curves.tangent.clear();
         let out = filter(curves, &FilterParams::default()).unwrap();
         let s = &out.stats;
-        assert!(s.radius_sparse_cap && (s.radius - 0.1).abs() < 1e-3, "{s:?}");
+        assert!(s.sparse_thin_cap && (s.thin_distance - 0.01).abs() < 1e-4, "{s:?}");
         assert!(s.n_out * 10 >= s.n_in * 9, "{s:?}");
     }
 
     #[test]
-    fn a_groom_of_separate_strands_with_some_volume_is_not_capped() {
+    fn a_groom_of_separate_strands_is_sparse_by_its_coverage() {
         // 40 hairs in 40 directions: 44% of the sampled neighbourhoods are
-        // volumes at the 1024-neighbour radius, like the 600-curve test scene
-        // of the GI and transfer tests (32%).
+        // volumes at the 1024-neighbour radius (the volume-fraction rule
+        // passes it, as the 600-curve test scene's 32%), but the hair covers
+        // under 1% of a disc of that radius.
         let groom = clumped_groom(&Groom {
             n_hairs: 40,
             n_clumps: 40,
             ..Groom::default()
         });
+        let frame = NormalisedFrame::of(groom.p.iter().copied());
+        let xs: Vec<Vec3> = groom.p.iter().map(|&p| frame.to_unit(p)).collect();
+        let sample: Vec<u32> = (0..xs.len() as u32).step_by(xs.len().div_ceil(DEFAULT_RADIUS_SAMPLES)).collect();
+        let (mut d, grid) = kth_neighbour_distances(&xs, &sample, DEFAULT_RADIUS_NEIGHBOURS);
+        assert!(!is_sparse(&xs, &sample, &grid, median(&mut d), 0.1));
         let out = filter(groom, &FilterParams::default()).unwrap();
-        assert!(!out.stats.radius_sparse_cap, "{:?}", out.stats);
+        let s = &out.stats;
+        assert!(s.coverage.unwrap() < SPARSE_COVERAGE.0, "{s:?}");
+        assert!(s.sparse_thin_cap && s.sparse_weight == 1.0, "{s:?}");
+        assert_eq!(s.n_interior, 0);
+        assert!(s.n_out * 10 >= s.n_in * 9, "{s:?}");
+        // R set by the user: no sparse rule, no coverage.
+        let set = filter(
+            clumped_groom(&Groom { n_hairs: 40, n_clumps: 40, ..Groom::default() }),
+            &FilterParams { radius: Some(s.radius * 20.0), ..Default::default() },
+        )
+        .unwrap();
+        assert!(!set.stats.sparse_thin_cap && set.stats.sparse_weight == 0.0 && set.stats.coverage.is_none());
+        assert!(set.stats.n_out * 2 < s.n_in, "{:?}", set.stats);
+    }
+
+    /// `n` points 0.02 apart along a straight strand up from (x, 0, z), with
+    /// `length` and `tangent` as the bake fills them.
+    fn straight_strand(n: usize, x: f32, z: f32, curve: u32) -> HairPoints {
+        let spacing = 0.02f32;
+        let mut h = HairPoints::default();
+        for i in 0..n {
+            h.p.push(Vec3::new(x, i as f32 * spacing, z));
+            h.tangent.push(Vec3::Y);
+            h.length.push(spacing);
+            h.width.push(0.002);
+            h.area.push(0.002 * spacing);
+            h.curve.push(curve);
+            h.u.push(i as f32 / (n - 1) as f32);
+        }
+        h
+    }
+
+    #[test]
+    fn a_few_close_strands_are_not_made_interior_by_the_cap() {
+        // Four parallel strands 4 spacings apart (2 × 2): lines at R₁₀₂₄.
+        // (R capped at 5 spacings, as a first version of the sparse rule had
+        // it, made them a volume where |V| ≈ 0 by symmetry and dropped 97%
+        // of such a bundle as interior.)
+        let strands = (0..4).map(|k| straight_strand(300, 0.08 * (k % 2) as f32, 0.08 * (k / 2) as f32, k)).collect();
+        let out = filter(concat(strands), &FilterParams::default()).unwrap();
+        let s = &out.stats;
+        assert!(s.sparse_thin_cap && s.sparse_weight == 1.0 && (s.thin_distance - 0.01).abs() < 1e-6, "{s:?}");
+        assert_eq!(s.n_interior, 0, "{s:?}");
+        assert!(s.n_out * 10 >= s.n_in * 9, "{s:?}");
+    }
+
+    #[test]
+    fn a_groom_in_the_coverage_band_gets_a_radius_in_between() {
+        // The same groom with its area scaled so that its coverage is the
+        // band's geometric middle: sparse weight 1/2, the same R, the
+        // thinning distance halfway (in log) between the volume's and the
+        // sparse cloud's, fewer interior points than as a volume.
+        let groom = small_groom();
+        let dense = filter(groom.clone(), &FilterParams::default()).unwrap().stats;
+        let target = (SPARSE_COVERAGE.0 * SPARSE_COVERAGE.1).sqrt();
+        let k = (target / dense.coverage.unwrap()) as f32;
+        let mut thin = groom.clone();
+        thin.area.iter_mut().for_each(|a| *a *= k);
+        let mid = filter(thin.clone(), &FilterParams::default()).unwrap().stats;
+        assert!((mid.sparse_weight - 0.5).abs() < 1e-3, "{mid:?}");
+        assert!(mid.sparse_thin_cap && mid.thin_distance < 0.8 * dense.thin_distance, "{mid:?} {dense:?}");
+        thin.area.iter_mut().for_each(|a| *a *= 0.5);
+        let sparse = filter(thin, &FilterParams::default()).unwrap().stats;
+        assert!(sparse.sparse_weight == 1.0 && sparse.thin_distance < 0.8 * mid.thin_distance, "{sparse:?}");
+        assert!(dense.radius == mid.radius && mid.radius == sparse.radius);
+        let geometric = (dense.thin_distance as f64 * sparse.thin_distance as f64).sqrt();
+        assert!((mid.thin_distance as f64 / geometric - 1.0).abs() < 0.01, "{mid:?} {geometric}");
+        assert!(sparse.n_interior == 0 && mid.n_interior < dense.n_interior, "{sparse:?} {mid:?} {dense:?}");
+    }
+
+    #[test]
+    fn the_coverage_weight_is_continuous_and_monotone() {
+        let (lo, hi) = SPARSE_COVERAGE;
+        assert_eq!(coverage_weight(0.0), 1.0);
+        assert_eq!(coverage_weight(lo), 1.0);
+        assert_eq!(coverage_weight(hi), 0.0);
+        assert_eq!(coverage_weight(1.0), 0.0);
+        assert_eq!(coverage_weight(f64::NAN), 1.0);
+        let mut last = 1.0;
+        for i in 0..=1000 {
+            let c = lo + (hi - lo) * i as f64 / 1000.0;
+            let t = coverage_weight(c);
+            assert!(t <= last && last - t < 2e-3, "{c} {t} {last}");
+            last = t;
+        }
+        assert!((coverage_weight((lo * hi).sqrt()) - 0.5).abs() < 1e-12);
     }
 
     #[test]
@@ -2207,7 +2410,8 @@ mod tests {
         // distance over every `stride`-th point, as a kd-tree finds it.
         let groom = small_groom();
         let out = filter(groom.clone(), &FilterParams::default()).unwrap();
-        assert!(!out.stats.radius_sparse_cap);
+        assert!(!out.stats.sparse_thin_cap && out.stats.sparse_weight == 0.0, "{:?}", out.stats);
+        assert!(out.stats.coverage.unwrap() > SPARSE_COVERAGE.1, "{:?}", out.stats);
         let frame = NormalisedFrame::of(groom.p.iter().copied());
         let xs: Vec<Vec3> = groom.p.iter().map(|&p| frame.to_unit(p)).collect();
         let index = PointIndex::new(&xs);

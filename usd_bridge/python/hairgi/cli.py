@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -244,6 +245,7 @@ def _raise_interrupted(signum, frame):
 
 
 def main(argv=None) -> int:
+    as_program = argv is None  # the console script or ``python -m hairgi``
     argv = sys.argv[1:] if argv is None else list(argv)
     # SIGINT and SIGTERM unwind the run as an exception, so that every
     # temporary file is removed on the way out; exit 128 + the signal number.
@@ -256,6 +258,15 @@ def main(argv=None) -> int:
     except KeyboardInterrupt as exc:
         signum = getattr(exc, "signum", signal.SIGINT)
         print(f"hairgi: interrupted ({signal.Signals(signum).name}); nothing written", file=sys.stderr)
+        if as_program:
+            # Leave without finalising the interpreter: the interrupted frame
+            # may still run in the core (its result is not wanted, see
+            # run._in_worker), and a thread coming back into a finalised
+            # interpreter aborts the process. Every temporary file was
+            # removed as the interrupt unwound.
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(128 + int(signum))
         return 128 + int(signum)
     finally:
         for signum, handler in handlers.items():

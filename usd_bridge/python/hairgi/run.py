@@ -254,11 +254,19 @@ def bake(
     return BakeResult(out_layer.layer, run_report, os.path.abspath(out) if out else None)
 
 
+CORE_THREAD = "hairgi-core"
+
+
 def _in_worker(fn, *args):
     """``fn(*args)`` (a long call into the core) on a worker thread, the main
     thread waiting for it: a signal's handler (SIGINT's KeyboardInterrupt, the
     command line's SIGTERM) then runs at once, not when the frame is done. The
-    interrupted call runs on to its end in the background and is thrown away."""
+    interrupted call runs on to its end in the background and is thrown away.
+    The thread is not a daemon: an interpreter that exits while the core still
+    runs waits for it, instead of finalising under it (a thread coming back
+    from the core into a finalised interpreter is torn down by a forced unwind
+    that aborts the process). The command line does not wait: it leaves with
+    ``os._exit`` once its temporary files are gone (``cli.main``)."""
     if threading.current_thread() is not threading.main_thread():
         return fn(*args)
     box = {}
@@ -269,7 +277,7 @@ def _in_worker(fn, *args):
         except BaseException as exc:  # handed to the main thread as is
             box["error"] = exc
 
-    worker = threading.Thread(target=target, name="hairgi-core", daemon=True)
+    worker = threading.Thread(target=target, name=CORE_THREAD, daemon=False)
     worker.start()
     worker.join()  # interruptible: lock waits return to run signal handlers
     if "error" in box:

@@ -281,7 +281,9 @@ def _vt(value, dtype, shape_tail=(), what="value", type_name=None):
         lo, hi = int(arr.min()), int(arr.max())
         if lo < info.min or hi > info.max:
             raise BadAttribute(what, f"holds {lo if lo < info.min else hi}, out of the range of {dtype.name}")
-    return np.ascontiguousarray(arr.astype(dtype))
+    # A view of the Vt array's own buffer (read-only) when it already has the dtype:
+    # one conversion at most, no copy of a points array of millions of CVs.
+    return np.ascontiguousarray(arr.astype(dtype, copy=False))
 
 
 def _value_type_name(value):
@@ -305,6 +307,8 @@ def _world_checked(prim, time, points, widths=None, counts=None):
     With ``counts`` (curves), only the CVs of curves whose CVs are all finite
     count, as for the local origin: validation drops the others whatever they hold."""
     m = _world(prim, time)
+    if _certainly_within(points, m) and (widths is None or _widths_certainly_within(widths, m)):
+        return m
     usable = np.all(np.isfinite(points), axis=1) if len(points) else np.zeros(0, bool)
     if counts is not None and len(points):
         n = np.maximum(counts.astype(np.int64), 0)
@@ -330,6 +334,31 @@ def _world_checked(prim, time, points, widths=None, counts=None):
         if w.size and not (w.max() <= MAX_WORLD_LENGTH):
             raise BadAttribute("widths", f"reach {w.max():.3g} in world space, beyond {MAX_WORLD_LENGTH:g} scene units")
     return m
+
+
+def _certainly_within(points, m):
+    """True when no point can land beyond :data:`MAX_WORLD_LENGTH` in world space,
+    from a bound on all of them at once (the largest coordinate, the matrix's
+    column sums), without transforming each: the common case, checked in two
+    passes over the array. False (a NaN or infinite CV, or a bound too large):
+    :func:`_world_checked` transforms the usable points one by one."""
+    if not len(points):
+        return True
+    with np.errstate(all="ignore"):
+        r = max(abs(float(np.max(points))), abs(float(np.min(points))))  # NaN when any is NaN
+        mat = m.reshape(4, 4)
+        bound = r * float(np.abs(mat[:3, :3]).sum(axis=0).max()) + float(np.abs(mat[3, :3]).max())
+    return bool(bound * (1.0 + 1e-9) <= MAX_WORLD_LENGTH)
+
+
+def _widths_certainly_within(widths, m):
+    """As :func:`_certainly_within`, for widths (all finite and small enough)."""
+    if not len(widths):
+        return True
+    with np.errstate(all="ignore"):
+        r = max(abs(float(np.max(widths))), abs(float(np.min(widths))))
+        scale = abs(float(np.linalg.det(m.reshape(4, 4)[:3, :3]))) ** (1.0 / 3.0)
+    return bool(r * scale * (1.0 + 1e-9) <= MAX_WORLD_LENGTH)
 
 
 def _read(attr, time, dtype, shape_tail=()):

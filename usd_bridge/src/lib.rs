@@ -62,12 +62,32 @@ fn interpolation(d: &Bound<'_, PyDict>, what: &str) -> PyResult<Interpolation> {
     Interpolation::from_token(&token).ok_or_else(|| err(format!("{what}: unknown interpolation {token:?}")))
 }
 
-/// Local-space points: world_from_object * p − origin, in f64.
-fn to_local(points: &[[f32; 3]], world_from_object: &DMat4, origin: DVec3) -> Vec<Vec3> {
-    points
-        .iter()
-        .map(|p| (world_from_object.transform_point3(DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64)) - origin).as_vec3())
-        .collect()
+/// Calls `f` with the rows of a float32 (N, 3) array as one flat slice of 3N
+/// floats: the numpy buffer itself when it is C-contiguous (what the reader
+/// hands over: a view of the Vt array), a copy only when it is not.
+fn with_flat3<R>(obj: &Bound<'_, PyAny>, what: &str, f: impl FnOnce(&[f32]) -> R) -> PyResult<R> {
+    let arr: PyReadonlyArray2<f32> = obj.extract().map_err(|_| err(format!("{what}: expected a float32 (N, 3) array")))?;
+    let view = arr.as_array();
+    if view.ncols() != 3 && view.nrows() != 0 {
+        return Err(err(format!("{what}: expected (N, 3), got {:?}", view.shape())));
+    }
+    if view.nrows() == 0 {
+        return Ok(f(&[]));
+    }
+    Ok(match arr.as_slice() {
+        Ok(flat) => f(flat),
+        Err(_) => f(&view.iter().copied().collect::<Vec<f32>>()),
+    })
+}
+
+fn transform(m: &DMat4, p: &[f32]) -> DVec3 {
+    m.transform_point3(DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+}
+
+/// Local-space points of a float32 (N, 3) array: world_from_object * p − origin,
+/// in f64, straight from the numpy buffer.
+fn local_points(obj: &Bound<'_, PyAny>, what: &str, world_from_object: &DMat4, origin: DVec3) -> PyResult<Vec<Vec3>> {
+    with_flat3(obj, what, |flat| flat.chunks_exact(3).map(|p| (transform(world_from_object, p) - origin).as_vec3()).collect())
 }
 
 /// How object-space lengths (widths) scale into world space: the cube root of
@@ -98,7 +118,7 @@ fn hair_from_py(d: &Bound<'_, PyDict>, origin: DVec3) -> PyResult<HairCurves> {
     };
     let m = mat4(&req(d, "world_from_object")?, &name)?;
     let counts: PyReadonlyArray1<i32> = req(d, "curve_vertex_counts")?.extract()?;
-    let points = vec3s(&req(d, "points")?, &format!("{name}.points"))?;
+    let points = local_points(&req(d, "points")?, &format!("{name}.points"), &m, origin)?;
     let scale = length_scale(&m);
     let widths = match item(d, "widths")? {
         Some(w) => {
@@ -126,7 +146,7 @@ fn hair_from_py(d: &Bound<'_, PyDict>, origin: DVec3) -> PyResult<HairCurves> {
         basis,
         wrap,
         curve_vertex_counts: counts.as_array().to_vec(),
-        points: to_local(&points, &m, origin),
+        points,
         widths,
         display_color,
         curve_ids,
@@ -136,7 +156,7 @@ fn hair_from_py(d: &Bound<'_, PyDict>, origin: DVec3) -> PyResult<HairCurves> {
 fn mesh_from_py(d: &Bound<'_, PyDict>, origin: DVec3) -> PyResult<Mesh> {
     let name: String = req(d, "name")?.extract()?;
     let m = mat4(&req(d, "world_from_object")?, &name)?;
-    let points = vec3s(&req(d, "points")?, &format!("{name}.points"))?;
+    let points = local_points(&req(d, "points")?, &format!("{name}.points"), &m, origin)?;
     let ints = |key: &str| -> PyResult<Vec<i32>> {
         Ok(req(d, key)?.extract::<PyReadonlyArray1<i32>>()?.as_array().to_vec())
     };
@@ -149,7 +169,7 @@ fn mesh_from_py(d: &Bound<'_, PyDict>, origin: DVec3) -> PyResult<Mesh> {
         None => None,
     };
     Ok(Mesh {
-        points: to_local(&points, &m, origin),
+        points,
         face_vertex_counts: ints("face_vertex_counts")?,
         face_vertex_indices: ints("face_vertex_indices")?,
         hole_indices: ints("hole_indices")?,
@@ -230,34 +250,35 @@ fn choose_origin(d: &Bound<'_, PyDict>) -> PyResult<DVec3> {
         for prim in req(d, key)?.downcast_into::<PyList>()?.iter() {
             let prim = prim.downcast_into::<PyDict>()?;
             let m = mat4(&req(&prim, "world_from_object")?, "world_from_object")?;
-            let world: Vec<DVec3> = vec3s(&req(&prim, "points")?, "points")?
-                .iter()
-                .map(|p| m.transform_point3(DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64)))
-                .collect();
-            let mut curves: Vec<&[DVec3]> = vec![&world];
-            if key == "hair" {
+            let counts: Option<Vec<i32>> = if key == "hair" {
                 let counts: PyReadonlyArray1<i32> = req(&prim, "curve_vertex_counts")?.extract()?;
-                let counts = counts.as_array();
-                if counts.iter().map(|&c| c.max(0) as usize).sum::<usize>() != world.len() {
-                    continue;
-                }
-                let mut rest = world.as_slice();
-                curves = counts
-                    .iter()
-                    .map(|&c| {
-                        let (curve, tail) = rest.split_at(c.max(0) as usize);
-                        rest = tail;
-                        curve
-                    })
-                    .filter(|curve| curve.iter().all(|w| w.is_finite()))
-                    .collect();
-            }
-            for w in curves.into_iter().flatten() {
+                Some(counts.as_array().to_vec())
+            } else {
+                None
+            };
+            let mut grow = |w: DVec3| {
                 if w.is_finite() {
-                    lo = lo.min(*w);
-                    hi = hi.max(*w);
+                    lo = lo.min(w);
+                    hi = hi.max(w);
                 }
-            }
+            };
+            // Point by point in world space, a curve at a time (no world-space copy of the prim).
+            with_flat3(&req(&prim, "points")?, "points", |flat| match &counts {
+                None => flat.chunks_exact(3).for_each(|p| grow(transform(&m, p))),
+                Some(counts) => {
+                    if counts.iter().map(|&c| c.max(0) as usize).sum::<usize>() * 3 != flat.len() {
+                        return;
+                    }
+                    let mut rest = flat;
+                    for &c in counts {
+                        let (curve, tail) = rest.split_at(3 * c.max(0) as usize);
+                        rest = tail;
+                        if curve.chunks_exact(3).all(|p| transform(&m, p).is_finite()) {
+                            curve.chunks_exact(3).for_each(|p| grow(transform(&m, p)));
+                        }
+                    }
+                }
+            })?;
         }
         if lo.x <= hi.x {
             return Ok((lo + hi) * 0.5);
@@ -330,25 +351,32 @@ impl Session {
         serde_json::to_string(&self.params).unwrap_or_default()
     }
 
-    /// Fixes the local origin and the bake plan at the reference frame. Returns the plan report (JSON).
+    /// Fixes the local origin and the bake plan at the reference frame. Returns the plan report
+    /// (JSON; `convert_seconds`: the origin and the frame dict to the core's `Frame`).
     fn plan(&mut self, py: Python<'_>, frame: &Bound<'_, PyDict>) -> PyResult<String> {
+        let t0 = Instant::now();
         let origin = choose_origin(frame)?;
         let frame = frame_from_py(frame, origin)?;
+        let convert_seconds = t0.elapsed().as_secs_f64();
         let params = &self.params;
         let pool = &self.pool;
         let (plan, report) = py.allow_threads(|| pool.install(|| pipeline::plan(&frame, params)));
         let mut value = serde_json::to_value(&report).map_err(|e| err(e.to_string()))?;
         value["origin"] = serde_json::json!([origin.x, origin.y, origin.z]);
         value["n_points"] = serde_json::json!(plan.n_points());
+        value["convert_seconds"] = serde_json::json!(convert_seconds);
         self.plan = Some((plan, origin));
         Ok(value.to_string())
     }
 
-    /// Runs every stage on one frame; returns `{"hair": [...], "meshes": [...], "report": json}`.
+    /// Runs every stage on one frame; returns `{"hair": [...], "meshes": [...], "report": json,
+    /// "convert_seconds"}` (`convert_seconds`: the frame dict to the core's `Frame`, part of reading).
     fn run_frame<'py>(&self, py: Python<'py>, frame: &Bound<'py, PyDict>, label: &str) -> PyResult<Bound<'py, PyDict>> {
         let (plan, origin) = self.plan.as_ref().ok_or_else(|| err("Session.plan must run before run_frame"))?;
         let origin = *origin;
+        let t0 = Instant::now();
         let frame = frame_from_py(frame, origin)?;
+        let convert_seconds = t0.elapsed().as_secs_f64();
         let params = &self.params;
         let pool = &self.pool;
         let progress = StderrProgress { label: label.to_string(), start: Instant::now(), last_ms: AtomicU64::new(0), lock: Mutex::new(()) };
@@ -424,6 +452,7 @@ impl Session {
             meshes.append(d)?;
         }
         out.set_item("meshes", meshes)?;
+        out.set_item("convert_seconds", convert_seconds)?;
         out.set_item("report", serde_json::to_string(&result.report).map_err(|e| err(e.to_string()))?)?;
         Ok(out)
     }

@@ -139,18 +139,25 @@ def bake(
     index = usd_io.index_stage(stage, selection, ref_time)
     warnings: list = []
     t0 = _time.perf_counter()
-    ref_frame = usd_io.read_frame(stage, index, ref_time, (width, height), [])
+    ref_warnings: list = []
+    ref_frame = usd_io.read_frame(stage, index, ref_time, (width, height), ref_warnings)
+    t_read = _time.perf_counter() - t0
     try:
         plan_report = json.loads(_in_worker(session.plan, ref_frame))
     except (ValueError, TypeError) as exc:  # a value the reader passed on that the core cannot take
         raise InputError(f"{label}: {exc}") from None
-    plan_report["read_seconds"] = _time.perf_counter() - t0
-    plan_report["reference_frame"] = ref_frame["time"]
+    # Reading: USD to numpy, then numpy to the core's frame (in the plan call).
+    plan_report["read_seconds"] = t_read + plan_report.pop("convert_seconds", 0.0)
+    ref_time_value = ref_frame["time"]
+    plan_report["reference_frame"] = ref_time_value
+    # The frame at the reference time (usually the first) is not read again.
+    shared = (ref_frame, ref_warnings) if any(tc == ref_time for tc in times) else None
+    del ref_frame
 
     out_layer = usd_io.OutputLayer(stage, out or "", input_path)
     run_info = {
         "version": _core.__version__,
-        "referenceFrame": "default" if ref_frame["time"] is None else ref_frame["time"],
+        "referenceFrame": "default" if ref_time_value is None else ref_time_value,
         "params": session.params_json(),
         # What was baked and from where: chunks of one shot must agree (hairgi stitch).
         "selection": json.dumps({
@@ -163,9 +170,14 @@ def bake(
     explicit = {str(p) for p in selection.hair}
     frame_reports = []
     for i_frame, tc in enumerate(times):
-        frame_warnings: list = []
         t0 = _time.perf_counter()
-        frame = usd_io.read_frame(stage, index, tc, (width, height), frame_warnings)
+        read_stats = None
+        if shared is not None and tc == ref_time:
+            (frame, frame_warnings), shared = shared, None
+            read_stats = {"shared_with_plan": True}  # read once, for the plan (plan.read_seconds)
+        else:
+            frame_warnings = []
+            frame = usd_io.read_frame(stage, index, tc, (width, height), frame_warnings)
         t_read = _time.perf_counter() - t0
         frame_label = "default" if frame["time"] is None else f"{frame['time']:g}"
         if progress:
@@ -191,9 +203,12 @@ def bake(
                 rep["skipped_stages"].append({"stage": "mesh results", "reason": not_written})
         t_write = _time.perf_counter() - t0
         rep["time"] = frame["time"]
-        rep["stages"].insert(0, {"stage": "read", "seconds": t_read,
-                                 "n_in": sum(len(h["points"]) for h in frame["hair"]),
-                                 "n_out": sum(len(h["points"]) for h in frame["hair"])})
+        read_stage = {"stage": "read", "seconds": t_read + result.get("convert_seconds", 0.0),
+                      "n_in": sum(len(h["points"]) for h in frame["hair"]),
+                      "n_out": sum(len(h["points"]) for h in frame["hair"])}
+        if read_stats is not None:
+            read_stage["stats"] = read_stats
+        rep["stages"].insert(0, read_stage)
         rep["stages"].append({"stage": "write", "seconds": t_write,
                               "n_in": sum(len(h["p"]) for h in result["hair"]),
                               "n_out": sum(len(h["p"]) for h in result["hair"])})
@@ -202,6 +217,7 @@ def bake(
         rep["warnings"] = frame_warnings + rep.get("warnings", [])
         warnings.extend(rep["warnings"])
         frame_reports.append(rep)
+        del frame, result  # before the next frame is read
     if progress:
         sys.stderr.write("\n")
 

@@ -560,6 +560,16 @@ struct Job<'a> {
 /// prim (frame order), then curve index, then `u`, for any thread count.
 /// `normal` and `fade` are left empty.
 pub fn bake(sets: &[CurveSet], plan: &BakePlan, params: &BakeParams) -> (HairPoints, BakeStats, Vec<Warning>) {
+    bake_with_progress(sets, plan, params, &crate::types::NoProgress)
+}
+
+/// [`bake`], telling `progress` the curves baked (`"bake"`, about a hundred updates).
+pub fn bake_with_progress(
+    sets: &[CurveSet],
+    plan: &BakePlan,
+    params: &BakeParams,
+    progress: &dyn crate::types::Progress,
+) -> (HairPoints, BakeStats, Vec<Warning>) {
     let (params, mut warnings) = params.sanitized();
     let mut stats = BakeStats { prims: sets.len(), ..Default::default() };
     let mut plan_by_name: HashMap<&str, &PrimPlan> = HashMap::new();
@@ -639,7 +649,19 @@ pub fn bake(sets: &[CurveSet], plan: &BakePlan, params: &BakeParams) -> (HairPoi
         }
     }
 
-    let outs: Vec<CurveOut> = jobs.par_iter().map(|job| bake_curve(&sets[job.prim], job, &params)).collect();
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let step = (jobs.len() / 100).max(1);
+    let outs: Vec<CurveOut> = jobs
+        .par_iter()
+        .map(|job| {
+            let out = bake_curve(&sets[job.prim], job, &params);
+            let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            if d % step == 0 || d == jobs.len() {
+                progress.update("bake", d, jobs.len());
+            }
+            out
+        })
+        .collect();
 
     let mut points = HairPoints::default();
     for (out, job) in outs.into_iter().zip(&jobs) {

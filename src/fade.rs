@@ -165,6 +165,11 @@ pub struct FadeStats {
 /// assert_eq!(points.fade, vec![0.5, 1.0]); // smoothstep(0.5), untouched
 /// ```
 pub fn fade(points: &mut HairPoints, colliders: &TriangleBvh, params: &FadeParams) -> FadeStats {
+    fade_with_progress(points, colliders, params, &crate::types::NoProgress)
+}
+
+/// [`fade`], telling `progress` the points done (`"fade"`, about a hundred updates).
+pub fn fade_with_progress(points: &mut HairPoints, colliders: &TriangleBvh, params: &FadeParams, progress: &dyn crate::types::Progress) -> FadeStats {
     let mut warnings = Vec::new();
     let (distance, distance_source) = fade_distance(points, params, &mut warnings);
     let mut min_weight = params.min_weight;
@@ -185,9 +190,17 @@ pub fn fade(points: &mut HairPoints, colliders: &TriangleBvh, params: &FadeParam
     // BVH nodes (a large speed-up when the points come shuffled); each result
     // depends on its point only, so the order changes nothing else.
     let order = if colliders.is_empty() { Vec::new() } else { morton_order(&points.p) };
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let (total, step) = (order.len(), (order.len() / 100).max(1));
     let in_order: Vec<(f32, bool)> = order
         .par_iter()
-        .map(|&i| points.p[i as usize])
+        .map(|&i| {
+            let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            if d % step == 0 || d == total {
+                progress.update("fade", d, total);
+            }
+            points.p[i as usize]
+        })
         .map(|p| {
             if colliders.is_empty() || !p.is_finite() {
                 return (1.0, false);

@@ -196,15 +196,17 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
     let n_cvs: usize = report.hair_prims.iter().map(|s| s.cvs).sum();
 
     // Bake.
+    progress.begin("bake", n_cvs);
     let (mut points, bake_warnings) = report.time(
         "bake",
         n_cvs,
         || {
-            let (points, stats, warnings) = bake::bake(&sets, plan, &params.bake);
+            let (points, stats, warnings) = bake::bake_with_progress(&sets, plan, &params.bake, progress);
             ((points, warnings), stats)
         },
         |((p, _), stats)| (p.len(), stats_json(stats)),
     ).0;
+    ended(progress, &report);
     report.warnings.extend(bake_warnings);
     // `prim` indexes the validated sets; map it back to the frame's hair list.
     for prim in points.prim.iter_mut() {
@@ -226,10 +228,12 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
     } else {
         let n_in = points.len();
         let taken = std::mem::take(&mut points);
+        progress.begin("filter", n_in);
         let result = report.time("filter", n_in, || filter::filter(taken, &params.filter), |r| match r {
             Ok(out) => (out.points.len(), stats_json(&out.stats)),
             Err(_) => (0, None),
         });
+        ended(progress, &report);
         match result {
             Ok(out) => {
                 points = out.points;
@@ -293,8 +297,9 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
     } else {
         let t0 = Instant::now();
         let n_in = points.len();
+        progress.begin("fade", n_in);
         let bvh = TriangleBvh::build(&colliders);
-        let stats = fade::fade(&mut points, &bvh, &params.fade);
+        let stats = fade::fade_with_progress(&mut points, &bvh, &params.fade, progress);
         report.warnings.extend(stats.warnings.iter().cloned());
         let mut json = stats_json(&stats);
         if !dropped.is_empty() {
@@ -308,6 +313,7 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
             }
         }
         report.record("fade", t0, n_in, points.len(), json);
+        ended(progress, &report);
     }
 
     // GI.
@@ -335,7 +341,12 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
     } else if points.is_empty() {
         report.skip("transfer", "no hair points to interpolate from");
     } else {
+        progress.begin("transfer", report.hair_prims.iter().map(|h| h.cvs).sum());
+        let n_stages = report.stages.len();
         run_transfer(&points, &sets, &source, frame, params, &mut report, &mut result);
+        if report.stages.len() > n_stages {
+            ended(progress, &report);
+        }
     }
     let prefilter = report.seconds_of(&["filter", "normals"]);
     let gi_seconds = report.seconds_of(&["gi"]);
@@ -345,6 +356,13 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
     result.points = points;
     result.report = report;
     result
+}
+
+/// Tells `progress` that the stage `report` recorded last has ended.
+fn ended(progress: &dyn Progress, report: &FrameReport) {
+    if let Some(s) = report.stages.last() {
+        progress.end(&s.stage, s.n_in, s.n_out, s.seconds);
+    }
 }
 
 /// Interpolates the hair points' ao / indirect onto every CV of every hair prim.
@@ -484,6 +502,7 @@ fn run_gi(
     result: &mut FrameResult,
 ) {
     let t0 = Instant::now();
+    progress.begin("surfels", points.len() + dropped.len() + tris.len());
     let spacing = params.gi.mesh_spacing_for(tris);
     let (mut surfels, _origin) = gi::mesh_surfels(tris, spacing);
     let n_mesh_surfels = surfels.p.len();
@@ -505,22 +524,27 @@ fn run_gi(
         "mesh_surfels": n_mesh_surfels, "hair_surfels": n_hair, "dropped_occluders": dropped.len(),
         "mesh_spacing": spacing, "hair_model": params.gi.hair,
     })));
+    ended(progress, report);
 
     if !frame.lights.is_empty() {
         let t0 = Instant::now();
+        progress.begin("direct", surfels.p.len());
         gi::direct_lighting(&mut surfels, &frame.lights, &params.gi);
         report.record("direct", t0, surfels.p.len(), surfels.p.len(), None);
+        ended(progress, report);
     }
 
     let mut receivers = Receivers { p: points.p.clone(), n: points.normal.clone(), ..Default::default() };
     let near = if strands && params.gi.near_field && !points.tangent.is_empty() {
         let t0 = Instant::now();
+        progress.begin("near field", sets.iter().map(|s| s.n_valid()).sum());
         let mut radii: Vec<f32> = bundle.iter().copied().filter(|r| *r > 0.0 && r.is_finite()).collect();
         radii.sort_by(f32::total_cmp);
         let radius = NEAR_RADIUS_BUNDLES * radii.get(radii.len() / 2).copied().unwrap_or(0.0);
         let near = (radius > 0.0).then(|| near_hair(sets, source, radius, params.bake.default_width));
         let n_pieces = near.as_ref().map_or(0, |h| h.pieces.len());
         report.record("near field", t0, sets.iter().map(|s| s.n_valid()).sum(), n_pieces, Some(serde_json::json!({ "radius": radius })));
+        ended(progress, report);
         near
     } else {
         None
@@ -545,8 +569,10 @@ fn run_gi(
         receivers.n.extend_from_slice(&t.vertex_normals);
     }
     let t0 = Instant::now();
+    progress.begin("gi", receivers.p.len());
     let out = gi::gi_near(&surfels, near.as_ref(), &receivers, &frame.lights, &params.gi, progress);
     report.record("gi", t0, receivers.p.len(), out.ao.len(), stats_json(&out.stats));
+    ended(progress, report);
 
     let split = |v: &[f32], a: usize, b: usize| v[a..b].to_vec();
     result.ao = Some(split(&out.ao, 0, n_hair));

@@ -337,8 +337,17 @@ pub struct Warning {
 
 /// Receives progress from long stages. Called from worker threads, coarsely
 /// (at most a few hundred times per stage).
+///
+/// `pipeline::run_frame` calls `begin` and `end` round every stage it runs, so
+/// a display can show which stage is running and for how long even when the
+/// stage itself reports nothing in between; stages that can count their work
+/// call `update` in between (`done` of `total` items).
 pub trait Progress: Sync {
     fn update(&self, stage: &str, done: usize, total: usize);
+    /// A stage starts, on `total` items (points, CVs, receivers: its `n_in`).
+    fn begin(&self, _stage: &str, _total: usize) {}
+    /// The stage ended: `n_in` items in, `n_out` out, in `seconds` (as in the report).
+    fn end(&self, _stage: &str, _n_in: usize, _n_out: usize, _seconds: f64) {}
 }
 
 /// Progress that goes nowhere.

@@ -6,9 +6,8 @@
 //! `hairgi::pipeline`, and the results go back as numpy arrays in world space.
 //! No USD here; no numerics beyond the space change.
 
-use std::io::Write;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Mutex;
+mod progress;
+
 use std::time::Instant;
 
 use glam::{DMat3, DMat4, DVec3, Mat3, Vec3};
@@ -287,31 +286,6 @@ fn choose_origin(d: &Bound<'_, PyDict>) -> PyResult<DVec3> {
     Ok(DVec3::ZERO)
 }
 
-/// Progress on stderr, at most ten updates a second.
-struct StderrProgress {
-    label: String,
-    start: Instant,
-    last_ms: AtomicU64,
-    lock: Mutex<()>,
-}
-
-impl Progress for StderrProgress {
-    fn update(&self, stage: &str, done: usize, total: usize) {
-        let now = self.start.elapsed().as_millis() as u64;
-        let last = self.last_ms.load(Ordering::Relaxed);
-        if now < last + 100 && done < total {
-            return;
-        }
-        self.last_ms.store(now, Ordering::Relaxed);
-        if let Ok(_guard) = self.lock.try_lock() {
-            let pct = if total > 0 { 100.0 * done as f64 / total as f64 } else { 100.0 };
-            let mut err = std::io::stderr().lock();
-            let _ = write!(err, "\rhairgi: frame {} {stage} {pct:5.1}% ({done}/{total})      ", self.label);
-            let _ = err.flush();
-        }
-    }
-}
-
 fn numpy_vec3<'py>(py: Python<'py>, v: &[Vec3], origin: DVec3) -> PyResult<Bound<'py, PyAny>> {
     let flat: Vec<f32> = v
         .iter()
@@ -332,8 +306,26 @@ fn numpy_dirs<'py>(py: Python<'py>, v: &[Vec3]) -> PyResult<Bound<'py, PyAny>> {
 struct Session {
     params: Params,
     pool: rayon::ThreadPool,
-    progress: bool,
+    /// The progress display (`progress` on), shared by the core's stages and the Python side's.
+    display: Option<progress::Display>,
     plan: Option<(BakePlan, DVec3)>,
+}
+
+impl Session {
+    fn progress(&self) -> &dyn Progress {
+        match &self.display {
+            Some(d) => d,
+            None => &hairgi::types::NoProgress,
+        }
+    }
+
+    /// The end of the read stage on the display: `read_seconds` in Python, then the hand-over.
+    fn read_ended(&self, frame: &Frame, read_seconds: Option<f64>, convert_seconds: f64) {
+        if let Some(t) = read_seconds {
+            let n: usize = frame.hair.iter().map(|h| h.points.len()).sum();
+            self.progress().end("read", n, n, t + convert_seconds);
+        }
+    }
 }
 
 #[pymethods]
@@ -343,7 +335,38 @@ impl Session {
     fn new(params_json: &str, threads: usize, progress: bool) -> PyResult<Self> {
         let params = Params::from_json(params_json).map_err(err)?;
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| err(e.to_string()))?;
-        Ok(Session { params, pool, progress, plan: None })
+        let display = progress.then(progress::Display::new);
+        Ok(Session { params, pool, display, plan: None })
+    }
+
+    /// The progress display (a no-op without `progress`): the frame the next
+    /// lines name (`frame 1 (1/4)`, `plan`), for the stages that follow.
+    fn progress_frame(&self, frame: &str) {
+        if let Some(d) = &self.display {
+            d.set_frame(frame);
+        }
+    }
+
+    /// The progress display: a stage of the Python side starts (`total` items, 0: not known).
+    fn progress_begin(&self, stage: &str, total: usize) {
+        self.progress().begin(stage, total);
+    }
+
+    /// The progress display: `done` of `total` items of the running stage.
+    fn progress_update(&self, stage: &str, done: usize, total: usize) {
+        self.progress().update(stage, done, total);
+    }
+
+    /// The progress display: a stage ended (one line that stays).
+    fn progress_end(&self, stage: &str, n_in: usize, n_out: usize, seconds: f64) {
+        self.progress().end(stage, n_in, n_out, seconds);
+    }
+
+    /// The progress display is over: its status line is blanked.
+    fn progress_close(&self) {
+        if let Some(d) = &self.display {
+            d.close();
+        }
     }
 
     /// The parameters in force, defaults filled in, as JSON.
@@ -353,14 +376,22 @@ impl Session {
 
     /// Fixes the local origin and the bake plan at the reference frame. Returns the plan report
     /// (JSON; `convert_seconds`: the origin and the frame dict to the core's `Frame`).
-    fn plan(&mut self, py: Python<'_>, frame: &Bound<'_, PyDict>) -> PyResult<String> {
+    /// `read_seconds` (the Python side's read of `frame`): the display's read stage ends here.
+    #[pyo3(signature = (frame, read_seconds=None))]
+    fn plan(&mut self, py: Python<'_>, frame: &Bound<'_, PyDict>, read_seconds: Option<f64>) -> PyResult<String> {
         let t0 = Instant::now();
         let origin = choose_origin(frame)?;
         let frame = frame_from_py(frame, origin)?;
         let convert_seconds = t0.elapsed().as_secs_f64();
+        self.read_ended(&frame, read_seconds, convert_seconds);
         let params = &self.params;
         let pool = &self.pool;
+        let n_curves: usize = frame.hair.iter().map(|h| h.curve_vertex_counts.len()).sum();
+        self.progress().begin("plan", n_curves);
         let (plan, report) = py.allow_threads(|| pool.install(|| pipeline::plan(&frame, params)));
+        if let Some(s) = report.stages.iter().find(|s| s.stage == "plan") {
+            self.progress().end("plan", s.n_in, s.n_out, s.seconds);
+        }
         let mut value = serde_json::to_value(&report).map_err(|e| err(e.to_string()))?;
         value["origin"] = serde_json::json!([origin.x, origin.y, origin.z]);
         value["n_points"] = serde_json::json!(plan.n_points());
@@ -371,17 +402,20 @@ impl Session {
 
     /// Runs every stage on one frame; returns `{"hair": [...], "meshes": [...], "report": json,
     /// "convert_seconds"}` (`convert_seconds`: the frame dict to the core's `Frame`, part of reading).
-    fn run_frame<'py>(&self, py: Python<'py>, frame: &Bound<'py, PyDict>, label: &str) -> PyResult<Bound<'py, PyDict>> {
+    /// `label` names the frame in errors; the display names it as `progress_frame` said.
+    /// `read_seconds` (the Python side's read of `frame`): the display's read stage ends here.
+    #[pyo3(signature = (frame, label, read_seconds=None))]
+    fn run_frame<'py>(&self, py: Python<'py>, frame: &Bound<'py, PyDict>, label: &str, read_seconds: Option<f64>) -> PyResult<Bound<'py, PyDict>> {
+        let _ = label;
         let (plan, origin) = self.plan.as_ref().ok_or_else(|| err("Session.plan must run before run_frame"))?;
         let origin = *origin;
         let t0 = Instant::now();
         let frame = frame_from_py(frame, origin)?;
         let convert_seconds = t0.elapsed().as_secs_f64();
+        self.read_ended(&frame, read_seconds, convert_seconds);
         let params = &self.params;
         let pool = &self.pool;
-        let progress = StderrProgress { label: label.to_string(), start: Instant::now(), last_ms: AtomicU64::new(0), lock: Mutex::new(()) };
-        let quiet = hairgi::types::NoProgress;
-        let progress: &dyn Progress = if self.progress { &progress } else { &quiet };
+        let progress = self.progress();
         let result = py.allow_threads(|| pool.install(|| pipeline::run_frame(&frame, plan, params, progress)));
 
         let out = PyDict::new(py);

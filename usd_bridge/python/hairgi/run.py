@@ -133,138 +133,159 @@ def bake(
     except ValueError as exc:
         raise InputError(f"parameters: {exc}") from None
 
-    selection = usd_io.Selection(list(hair), list(collide), camera)
-    times = usd_io.frame_times(stage, frames)
-    ref_time = usd_io.reference_time(stage, times) if reference_frame is None else usd_io.time_code(reference_frame)
-    index = usd_io.index_stage(stage, selection, ref_time)
-    warnings: list = []
-    t0 = _time.perf_counter()
-    ref_warnings: list = []
-    ref_frame = usd_io.read_frame(stage, index, ref_time, (width, height), ref_warnings)
-    t_read = _time.perf_counter() - t0
     try:
-        plan_report = json.loads(_in_worker(session.plan, ref_frame))
-    except (ValueError, TypeError) as exc:  # a value the reader passed on that the core cannot take
-        raise InputError(f"{label}: {exc}") from None
-    # Reading: USD to numpy, then numpy to the core's frame (in the plan call).
-    plan_report["read_seconds"] = t_read + plan_report.pop("convert_seconds", 0.0)
-    ref_time_value = ref_frame["time"]
-    plan_report["reference_frame"] = ref_time_value
-    # The frame at the reference time (usually the first) is not read again.
-    shared = (ref_frame, ref_warnings) if any(tc == ref_time for tc in times) else None
-    del ref_frame
-
-    out_layer = usd_io.OutputLayer(stage, out or "", input_path)
-    run_info = {
-        "version": _core.__version__,
-        "referenceFrame": "default" if ref_time_value is None else ref_time_value,
-        "params": session.params_json(),
-        # What was baked and from where: chunks of one shot must agree (hairgi stitch).
-        "selection": json.dumps({
-            "hair": sorted(str(p) for p in selection.hair),
-            "collide": sorted(str(p) for p in selection.collide),
-            "camera": str(index.camera.GetPath()) if index.camera is not None else None,
-            "resolution": [width, height],
-        }, sort_keys=True),
-    }
-    explicit = {str(p) for p in selection.hair}
-    frame_reports = []
-    for i_frame, tc in enumerate(times):
+        selection = usd_io.Selection(list(hair), list(collide), camera)
+        times = usd_io.frame_times(stage, frames)
+        ref_time = usd_io.reference_time(stage, times) if reference_frame is None else usd_io.time_code(reference_frame)
+        index = usd_io.index_stage(stage, selection, ref_time)
+        warnings: list = []
         t0 = _time.perf_counter()
-        read_stats = None
-        if shared is not None and tc == ref_time:
-            (frame, frame_warnings), shared = shared, None
-            read_stats = {"shared_with_plan": True}  # read once, for the plan (plan.read_seconds)
-        else:
-            frame_warnings = []
-            frame = usd_io.read_frame(stage, index, tc, (width, height), frame_warnings)
+        ref_warnings: list = []
+        session.progress_frame(f"plan at {_time_label(ref_time)}")
+        session.progress_begin("read", 0)
+        ref_frame = usd_io.read_frame(stage, index, ref_time, (width, height), ref_warnings)
         t_read = _time.perf_counter() - t0
-        frame_label = "default" if frame["time"] is None else f"{frame['time']:g}"
-        if progress:
-            sys.stderr.write(f"\rhairgi: frame {frame_label} ({i_frame + 1}/{len(times)})          ")
-            sys.stderr.flush()
         try:
-            result = _in_worker(session.run_frame, frame, frame_label)
-        except (ValueError, TypeError) as exc:
-            raise InputError(f"{label} at {frame_label}: {exc}") from None
-        rep = json.loads(result["report"])
-        for skipped in rep.get("skipped_prims", []):
-            if skipped["prim"] in explicit:
-                raise InputError(f"{label}: {skipped['message']}")
-        t0 = _time.perf_counter()
-        for h in result["hair"]:
-            out_layer.write_hair(h["name"], tc, h, run_info)
-            not_written = out_layer.write_hair_cvs(h["name"], tc, h.get("cv_ao"), h.get("cv_indirect"))
-            if not_written:
-                rep["skipped_stages"].append({"stage": "transfer", "reason": not_written})
-        for m in result["meshes"]:
-            not_written = out_layer.write_mesh(m["name"], tc, m.get("ao"), m.get("indirect"), m.get("environment"))
-            if not_written:
-                rep["skipped_stages"].append({"stage": "mesh results", "reason": not_written})
-        t_write = _time.perf_counter() - t0
-        rep["time"] = frame["time"]
-        read_stage = {"stage": "read", "seconds": t_read + result.get("convert_seconds", 0.0),
-                      "n_in": sum(len(h["points"]) for h in frame["hair"]),
-                      "n_out": sum(len(h["points"]) for h in frame["hair"])}
-        if read_stats is not None:
-            read_stage["stats"] = read_stats
-        rep["stages"].insert(0, read_stage)
-        rep["stages"].append({"stage": "write", "seconds": t_write,
-                              "n_in": sum(len(h["p"]) for h in result["hair"]),
-                              "n_out": sum(len(h["p"]) for h in result["hair"])})
-        if previewer is not None and previewer.wants(i_frame):
-            rep["stages"].append(previewer.render(session, frame, result))
-        rep["warnings"] = frame_warnings + rep.get("warnings", [])
-        warnings.extend(rep["warnings"])
-        frame_reports.append(rep)
-        del frame, result  # before the next frame is read
-    if progress:
-        sys.stderr.write("\n")
+            plan_report = json.loads(_in_worker(session.plan, ref_frame, t_read))
+        except (ValueError, TypeError) as exc:  # a value the reader passed on that the core cannot take
+            raise InputError(f"{label}: {exc}") from None
+        # Reading: USD to numpy, then numpy to the core's frame (in the plan call).
+        plan_report["read_seconds"] = t_read + plan_report.pop("convert_seconds", 0.0)
+        ref_time_value = ref_frame["time"]
+        plan_report["reference_frame"] = ref_time_value
+        # The frame at the reference time (usually the first) is not read again.
+        shared = (ref_frame, ref_warnings) if any(tc == ref_time for tc in times) else None
+        del ref_frame
 
-    run_report = {
-        "format": REPORT_FORMAT,
-        "version": _core.__version__,
-        "input": input_path or label,
-        "output": os.path.abspath(out) if out else None,
-        "threads": int(threads),
-        "params": json.loads(session.params_json()),
-        "frames": [f["time"] for f in frame_reports],
-        "plan": plan_report,
-        "left_out": index.left_out,
-        "camera": str(index.camera.GetPath()) if index.camera is not None else None,
-        "frame_reports": frame_reports,
-        "n_warnings": len(warnings),
-        "seconds": 0.0,
-    }
-    if strict and (warnings or any(f.get("skipped_prims") for f in frame_reports)):
-        first = (warnings or [f["skipped_prims"][0] for f in frame_reports if f.get("skipped_prims")])[0]
-        raise StrictError(f"{label}: --strict and the input has problems, first: {_warning_text(first)}")
-    out_layer.finish()
-    run_report["seconds"] = _time.perf_counter() - t_run
-    # The layer, the preview images and the report go to temporary files beside
-    # their paths and are renamed together at the end: an error or an interrupt (SIGINT, SIGTERM)
-    # before that leaves nothing at either path, and removes the temporary files.
-    temps = []
-    try:
-        if out:
-            temps.append((usd_io.export_layer_temp(out_layer.layer, out), os.path.abspath(out)))
-        if previewer is not None:
-            temps.extend(previewer.write_temps())
-            run_report["preview"] = previewer.records
-        if verify_samples is not None:
-            from . import verify as _verify
+        out_layer = usd_io.OutputLayer(stage, out or "", input_path)
+        run_info = {
+            "version": _core.__version__,
+            "referenceFrame": "default" if ref_time_value is None else ref_time_value,
+            "params": session.params_json(),
+            # What was baked and from where: chunks of one shot must agree (hairgi stitch).
+            "selection": json.dumps({
+                "hair": sorted(str(p) for p in selection.hair),
+                "collide": sorted(str(p) for p in selection.collide),
+                "camera": str(index.camera.GetPath()) if index.camera is not None else None,
+                "resolution": [width, height],
+            }, sort_keys=True),
+        }
+        explicit = {str(p) for p in selection.hair}
+        frame_reports = []
+        for i_frame, tc in enumerate(times):
+            session.progress_frame(f"frame {_time_label(tc)} ({i_frame + 1}/{len(times)})")
+            t0 = _time.perf_counter()
+            read_stats = None
+            session.progress_begin("read", 0)
+            if shared is not None and tc == ref_time:
+                (frame, frame_warnings), shared = shared, None
+                read_stats = {"shared_with_plan": True}  # read once, for the plan (plan.read_seconds)
+            else:
+                frame_warnings = []
+                frame = usd_io.read_frame(stage, index, tc, (width, height), frame_warnings)
+            t_read = _time.perf_counter() - t0
+            frame_label = "default" if frame["time"] is None else f"{frame['time']:g}"
+            try:
+                result = _in_worker(session.run_frame, frame, frame_label, t_read)
+            except (ValueError, TypeError) as exc:
+                raise InputError(f"{label} at {frame_label}: {exc}") from None
+            rep = json.loads(result["report"])
+            for skipped in rep.get("skipped_prims", []):
+                if skipped["prim"] in explicit:
+                    raise InputError(f"{label}: {skipped['message']}")
+            t0 = _time.perf_counter()
+            n_written = sum(len(h["p"]) for h in result["hair"])
+            session.progress_begin("write", n_written)
+            for h in result["hair"]:
+                out_layer.write_hair(h["name"], tc, h, run_info)
+                not_written = out_layer.write_hair_cvs(h["name"], tc, h.get("cv_ao"), h.get("cv_indirect"))
+                if not_written:
+                    rep["skipped_stages"].append({"stage": "transfer", "reason": not_written})
+            for m in result["meshes"]:
+                not_written = out_layer.write_mesh(m["name"], tc, m.get("ao"), m.get("indirect"), m.get("environment"))
+                if not_written:
+                    rep["skipped_stages"].append({"stage": "mesh results", "reason": not_written})
+            t_write = _time.perf_counter() - t0
+            session.progress_end("write", n_written, n_written, t_write)
+            rep["time"] = frame["time"]
+            read_stage = {"stage": "read", "seconds": t_read + result.get("convert_seconds", 0.0),
+                          "n_in": sum(len(h["points"]) for h in frame["hair"]),
+                          "n_out": sum(len(h["points"]) for h in frame["hair"])}
+            if read_stats is not None:
+                read_stage["stats"] = read_stats
+            rep["stages"].insert(0, read_stage)
+            rep["stages"].append({"stage": "write", "seconds": t_write,
+                                  "n_in": sum(len(h["p"]) for h in result["hair"]),
+                                  "n_out": sum(len(h["p"]) for h in result["hair"])})
+            if previewer is not None and previewer.wants(i_frame):
+                session.progress_begin("preview", 0)
+                rep["stages"].append(previewer.render(session, frame, result))
+                last = rep["stages"][-1]
+                session.progress_end("preview", last["n_in"], last["n_out"], last["seconds"])
+            rep["warnings"] = frame_warnings + rep.get("warnings", [])
+            warnings.extend(rep["warnings"])
+            frame_reports.append(rep)
+            del frame, result  # before the next frame is read
 
-            # The saved layer (beside OUT, so its relative sublayer resolves as OUT's will).
-            run_report["verify"] = _verify.after_bake(
-                stage, temps[0][0] if out else out_layer.layer, int(verify_samples), int(verify_rays or _verify.DEFAULT_RAYS),
-                max_distance=run_report["params"]["gi"]["max_distance"])
-        if report:
-            temps.append((write_json_temp(report, run_report), os.path.abspath(report)))
-        usd_io.commit_files(temps)
+        run_report = {
+            "format": REPORT_FORMAT,
+            "version": _core.__version__,
+            "input": input_path or label,
+            "output": os.path.abspath(out) if out else None,
+            "threads": int(threads),
+            "params": json.loads(session.params_json()),
+            "frames": [f["time"] for f in frame_reports],
+            "plan": plan_report,
+            "left_out": index.left_out,
+            "camera": str(index.camera.GetPath()) if index.camera is not None else None,
+            "frame_reports": frame_reports,
+            "n_warnings": len(warnings),
+            "seconds": 0.0,
+        }
+        if strict and (warnings or any(f.get("skipped_prims") for f in frame_reports)):
+            first = (warnings or [f["skipped_prims"][0] for f in frame_reports if f.get("skipped_prims")])[0]
+            raise StrictError(f"{label}: --strict and the input has problems, first: {_warning_text(first)}")
+        out_layer.finish()
+        run_report["seconds"] = _time.perf_counter() - t_run
+        # The layer, the preview images and the report go to temporary files beside
+        # their paths and are renamed together at the end: an error or an interrupt (SIGINT, SIGTERM)
+        # before that leaves nothing at either path, and removes the temporary files.
+        temps = []
+        try:
+            if out:
+                session.progress_frame("after the bake")
+                session.progress_begin("save", 0)
+                t0 = _time.perf_counter()
+                temps.append((usd_io.export_layer_temp(out_layer.layer, out), os.path.abspath(out)))
+                session.progress_end("save", 0, 0, _time.perf_counter() - t0)
+            if previewer is not None:
+                temps.extend(previewer.write_temps())
+                run_report["preview"] = previewer.records
+            if verify_samples is not None:
+                from . import verify as _verify
+
+                # The saved layer (beside OUT, so its relative sublayer resolves as OUT's will).
+                session.progress_frame("after the bake")
+                session.progress_begin("verify", 0)
+                t0 = _time.perf_counter()
+                run_report["verify"] = _verify.after_bake(
+                    stage, temps[0][0] if out else out_layer.layer, int(verify_samples), int(verify_rays or _verify.DEFAULT_RAYS),
+                    max_distance=run_report["params"]["gi"]["max_distance"])
+                session.progress_end("verify", int(verify_samples), int(verify_samples), _time.perf_counter() - t0)
+            if report:
+                temps.append((write_json_temp(report, run_report), os.path.abspath(report)))
+            usd_io.commit_files(temps)
+        finally:
+            for tmp, _ in temps:
+                usd_io.remove_quietly(tmp)
+        return BakeResult(out_layer.layer, run_report, os.path.abspath(out) if out else None)
     finally:
-        for tmp, _ in temps:
-            usd_io.remove_quietly(tmp)
-    return BakeResult(out_layer.layer, run_report, os.path.abspath(out) if out else None)
+        session.progress_close()  # the status line blanked, whatever happened
+
+
+def _time_label(tc):
+    """A time code as the progress display names it: ``1``, ``12.5``, ``default``."""
+    return "default" if tc.IsDefault() else f"{tc.GetValue():g}"
 
 
 def _in_worker(fn, *args):

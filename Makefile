@@ -8,7 +8,7 @@ BLENDER_VENV := .venv-blender
 PY     := $(VENV)/bin/python
 OUT    := out
 
-.PHONY: demo test build venv blender rust-test py-test bench fuzz-bench clean
+.PHONY: demo test build venv blender rust-test py-test bench fuzz-bench scale-bench clean
 
 $(VENV)/.installed: requirements.txt
 	$(PYTHON) -m venv $(VENV)
@@ -54,6 +54,13 @@ bench: build
 fuzz-bench: build
 	mkdir -p $(OUT)
 	$(PY) tests/fuzz_usd.py run --count 5000 --jobs 2 --json $(OUT)/fuzz.json
+
+# The scale bench (docs/scale.md): production-size grooms, --no-gi, seconds and memory per
+# stage and their growth; a few minutes on 2 cores, not part of `make test`. GI rows:
+#   $(PY) benches/scale.py --gi 7500x100,15000x100,30000x100 --md docs/scale.md
+scale-bench: build
+	mkdir -p $(OUT)
+	$(PY) benches/scale.py --work $(OUT)/scale --trace 30000x400 --md docs/scale.md
 
 clean:
 	rm -rf $(VENV) $(BLENDER_VENV) $(OUT) target

@@ -665,6 +665,11 @@ impl CurveSet {
         self.n_valid
     }
 
+    /// Every CV of the prim as authored, in `points` order (curve `i`'s are `cvs(i)`).
+    pub fn points(&self) -> &[Vec3] {
+        &self.points
+    }
+
     /// Curve `i`'s CVs as authored (empty for a count `<= 0`).
     pub fn cvs(&self, i: usize) -> &[Vec3] {
         &self.points[self.starts[i]..self.starts[i + 1]]

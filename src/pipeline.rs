@@ -19,7 +19,7 @@ use crate::mesh;
 use crate::normals;
 use crate::transfer::{self, TransferParams};
 use crate::report::{stats_json, FrameReport, HairPrimSummary, SkippedPrim, MAX_LISTED};
-use crate::types::{Frame, HairPoints, Progress, TriMesh, Warning};
+use crate::types::{Frame, HairCurves, HairPoints, Progress, TriMesh, Warning};
 
 /// Mesh albedo when a mesh has neither a bound `diffuseColor` nor a `displayColor`.
 pub const DEFAULT_MESH_ALBEDO: Vec3 = Vec3::splat(0.5);
@@ -143,26 +143,29 @@ pub struct MeshResult {
     pub environment: Option<Vec<Vec3>>,
 }
 
-/// Validates the hair prims of a frame; prims that cannot be used are reported.
-fn validate_hair(frame: &Frame, report: &mut FrameReport) -> (Vec<CurveSet>, Vec<u32>) {
+/// Validates the hair prims of a frame (moved in: the curve sets take their
+/// arrays without a copy); prims that cannot be used are reported. `source`:
+/// each set's index in the frame's hair list.
+fn validate_hair(hair: Vec<HairCurves>, report: &mut FrameReport) -> (Vec<CurveSet>, Vec<u32>) {
     let mut sets = Vec::new();
     let mut source = Vec::new();
-    for (i, hair) in frame.hair.iter().enumerate() {
-        match curves::validate(hair.clone()) {
+    for (i, hair) in hair.into_iter().enumerate() {
+        let name = hair.name.clone();
+        match curves::validate(hair) {
             Ok((set, warnings)) => {
                 report.warnings.extend(warnings);
                 report.hair_prims.push(HairPrimSummary {
-                    prim: hair.name.clone(),
+                    prim: name,
                     curves: set.n_curves(),
                     valid_curves: set.n_valid(),
-                    cvs: hair.points.len(),
+                    cvs: set.points().len(),
                     invalid_curves: (0..set.n_curves()).filter(|&i| !set.is_valid(i)).take(MAX_LISTED).collect(),
                 });
                 sets.push(set);
                 source.push(i as u32);
             }
             Err(e) => report.skipped_prims.push(SkippedPrim {
-                prim: hair.name.clone(),
+                prim: name,
                 attribute: e.attribute().map(str::to_string),
                 message: format!("{e}; prim skipped"),
             }),
@@ -173,8 +176,20 @@ fn validate_hair(frame: &Frame, report: &mut FrameReport) -> (Vec<CurveSet>, Vec
 
 /// Chooses the curves and their sample parameters at the reference frame.
 pub fn plan(frame: &Frame, params: &Params) -> (BakePlan, FrameReport) {
+    plan_hair(frame, frame.hair.clone(), params)
+}
+
+/// [`plan`] on a frame given by value: its hair goes to validation without a
+/// copy (at 12M CVs, 190 MB less at once).
+pub fn plan_owned(mut frame: Frame, params: &Params) -> (BakePlan, FrameReport) {
+    let hair = std::mem::take(&mut frame.hair);
+    plan_hair(&frame, hair, params)
+}
+
+/// [`plan`] with the frame's hair apart (`frame.hair` is not read).
+fn plan_hair(frame: &Frame, hair: Vec<HairCurves>, params: &Params) -> (BakePlan, FrameReport) {
     let mut report = FrameReport::default();
-    let (sets, _) = validate_hair(frame, &mut report);
+    let (sets, _) = validate_hair(hair, &mut report);
     let n_curves: usize = sets.iter().map(|s| s.n_curves()).sum();
     let plan = report.time(
         "plan",
@@ -191,8 +206,21 @@ pub fn plan(frame: &Frame, params: &Params) -> (BakePlan, FrameReport) {
 
 /// Runs every stage on one frame.
 pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn Progress) -> FrameResult {
+    run_frame_hair(frame, frame.hair.clone(), plan, params, progress)
+}
+
+/// [`run_frame`] on a frame given by value: its hair goes to validation
+/// without a copy (at 12M CVs, 190 MB less at once). The same result.
+pub fn run_frame_owned(mut frame: Frame, plan: &BakePlan, params: &Params, progress: &dyn Progress) -> FrameResult {
+    let hair = std::mem::take(&mut frame.hair);
+    run_frame_hair(&frame, hair, plan, params, progress)
+}
+
+/// [`run_frame`] with the frame's hair apart (`frame.hair` is not read: the
+/// curve sets hold the hair from validation on).
+fn run_frame_hair(frame: &Frame, hair: Vec<HairCurves>, plan: &BakePlan, params: &Params, progress: &dyn Progress) -> FrameResult {
     let mut report = FrameReport::default();
-    let (sets, source) = validate_hair(frame, &mut report);
+    let (sets, source) = validate_hair(hair, &mut report);
     let n_cvs: usize = report.hair_prims.iter().map(|s| s.cvs).sum();
 
     // Bake.
@@ -212,7 +240,7 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
     for prim in points.prim.iter_mut() {
         *prim = source[*prim as usize];
     }
-    let hair_names = source.iter().map(|&i| (i, frame.hair[i as usize].name.clone())).collect();
+    let hair_names = source.iter().zip(&sets).map(|(&i, set)| (i, set.name().to_string())).collect();
 
     // Filter and normals.
     let mut have_normals = false;
@@ -343,7 +371,7 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
     } else {
         progress.begin("transfer", report.hair_prims.iter().map(|h| h.cvs).sum());
         let n_stages = report.stages.len();
-        run_transfer(&points, &sets, &source, frame, params, &mut report, &mut result);
+        run_transfer(&points, &sets, &source, params, &mut report, &mut result);
         if report.stages.len() > n_stages {
             ended(progress, &report);
         }
@@ -370,7 +398,6 @@ fn run_transfer(
     points: &HairPoints,
     sets: &[CurveSet],
     source: &[u32],
-    frame: &Frame,
     params: &Params,
     report: &mut FrameReport,
     result: &mut FrameResult,
@@ -378,24 +405,22 @@ fn run_transfer(
     let t0 = Instant::now();
     let ao = result.ao.as_deref().expect("checked by the caller");
     let cloud = transfer::Cloud { p: &points.p, ao, indirect: result.indirect.as_deref() };
-    // Per CV: does its curve pass validation? The counts (negative as 0) sum to
-    // the number of points, or validation would have rejected the prim.
+    // Per CV: does its curve pass validation? (`cvs(c)`: the count, negative as 0.)
     let valid: Vec<Vec<bool>> = sets
         .iter()
-        .zip(source)
-        .map(|(set, &i)| {
-            let hair = &frame.hair[i as usize];
-            let mut v = Vec::with_capacity(hair.points.len());
-            for (c, &n) in hair.curve_vertex_counts.iter().enumerate() {
-                v.extend(std::iter::repeat(set.is_valid(c)).take(n.max(0) as usize));
+        .map(|set| {
+            let mut v = Vec::with_capacity(set.points().len());
+            for c in 0..set.n_curves() {
+                v.extend(std::iter::repeat(set.is_valid(c)).take(set.cvs(c).len()));
             }
             v
         })
         .collect();
     let prims: Vec<(u32, transfer::Cvs<'_>)> = source
         .iter()
+        .zip(sets)
         .zip(&valid)
-        .map(|(&i, v)| (i, transfer::Cvs { p: &frame.hair[i as usize].points, valid: v }))
+        .map(|((&i, set), v)| (i, transfer::Cvs { p: set.points(), valid: v }))
         .collect();
     let n_in: usize = prims.iter().map(|(_, c)| c.p.len()).sum();
     if let Some((values, stats)) = transfer::transfer(&cloud, &points.prim, &prims, &params.transfer) {

@@ -248,3 +248,29 @@ fn bad_parameters_are_refused_by_name() {
     assert!(Params::from_json("{}").is_ok());
 }
 
+
+/// The by-value entry points (what the bridge calls: no copy of the hair for
+/// validation) give what the borrowing ones give, on a frame with an invalid
+/// curve among valid ones (the transfer's per-CV validity comes from the sets).
+#[test]
+fn owned_frames_give_the_same_result() {
+    let mut f = frame(vec![sun()], true);
+    f.hair[0].points[3 * 8 + 2] = Vec3::NAN; // curve 3 is dropped by validation
+    let params = Params { bake: hairgi::bake::BakeParams { curve_fraction: 0.5, ..Default::default() }, ..Default::default() };
+    let (plan, plan_report) = pipeline::plan(&f, &params);
+    let (plan_owned, plan_report_owned) = pipeline::plan_owned(f.clone(), &params);
+    assert_eq!(plan, plan_owned);
+    assert_eq!(plan_report.hair_prims.len(), plan_report_owned.hair_prims.len());
+    let a = pipeline::run_frame(&f, &plan, &params, &NoProgress);
+    let b = pipeline::run_frame_owned(f.clone(), &plan_owned, &params, &NoProgress);
+    assert_eq!(a.points, b.points);
+    assert_eq!(a.ao, b.ao);
+    assert_eq!(a.indirect, b.indirect);
+    assert!(!a.cvs.is_empty());
+    assert_eq!(a.cvs, b.cvs);
+    assert_eq!(a.hair_names, b.hair_names);
+    assert_eq!(a.report.hair_prims[0].cvs, f.hair[0].points.len());
+    assert_eq!(b.report.hair_prims[0].cvs, f.hair[0].points.len());
+    assert_eq!(a.report.hair_prims[0].invalid_curves, vec![3]);
+    assert_eq!(b.report.hair_prims[0].invalid_curves, vec![3]);
+}

@@ -388,7 +388,7 @@ impl Session {
         let pool = &self.pool;
         let n_curves: usize = frame.hair.iter().map(|h| h.curve_vertex_counts.len()).sum();
         self.progress().begin("plan", n_curves);
-        let (plan, report) = py.allow_threads(|| pool.install(|| pipeline::plan(&frame, params)));
+        let (plan, report) = py.allow_threads(|| pool.install(|| pipeline::plan_owned(frame, params)));
         if let Some(s) = report.stages.iter().find(|s| s.stage == "plan") {
             self.progress().end("plan", s.n_in, s.n_out, s.seconds);
         }
@@ -416,7 +416,7 @@ impl Session {
         let params = &self.params;
         let pool = &self.pool;
         let progress = self.progress();
-        let result = py.allow_threads(|| pool.install(|| pipeline::run_frame(&frame, plan, params, progress)));
+        let result = py.allow_threads(|| pool.install(|| pipeline::run_frame_owned(frame, plan, params, progress)));
 
         let out = PyDict::new(py);
         let hair = PyList::empty(py);

@@ -416,7 +416,7 @@ impl Session {
         let params = &self.params;
         let pool = &self.pool;
         let progress = self.progress();
-        let result = py.allow_threads(|| pool.install(|| pipeline::run_frame_owned(frame, plan, params, progress)));
+        let mut result = py.allow_threads(|| pool.install(|| pipeline::run_frame_owned(frame, plan, params, progress)));
 
         let out = PyDict::new(py);
         let hair = PyList::empty(py);
@@ -461,10 +461,10 @@ impl Session {
                 d.set_item("bent_normal", numpy_dirs(py, &pick3(bent))?)?;
             }
             // The transfer stage: per CV of the hair prim, in `points` order.
-            if let Some((_, cv)) = result.cvs.iter().find(|(i, _)| i == i_prim) {
-                d.set_item("cv_ao", cv.ao.clone().into_pyarray(py))?;
-                if let Some(ind) = &cv.indirect {
-                    d.set_item("cv_indirect", numpy_dirs(py, ind)?)?;
+            if let Some((_, cv)) = result.cvs.iter_mut().find(|(i, _)| i == i_prim) {
+                d.set_item("cv_ao", std::mem::take(&mut cv.ao).into_pyarray(py))?; // moved: 48 MB at 12M CVs
+                if let Some(ind) = cv.indirect.take() {
+                    d.set_item("cv_indirect", numpy_dirs(py, &ind)?)?; // freed here, not with the result
                 }
             }
             hair.append(d)?;

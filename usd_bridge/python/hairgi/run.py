@@ -264,10 +264,10 @@ def bake(
             if verify_samples is not None:
                 from . import verify as _verify
 
-                # The saved layer (beside OUT, so its relative sublayer resolves as OUT's will).
                 session.progress_frame("after the bake")
                 session.progress_begin("verify", 0)
                 t0 = _time.perf_counter()
+                # The saved layer (beside OUT, so its relative sublayer resolves as OUT's will).
                 run_report["verify"] = _verify.after_bake(
                     stage, temps[0][0] if out else out_layer.layer, int(verify_samples), int(verify_rays or _verify.DEFAULT_RAYS),
                     max_distance=run_report["params"]["gi"]["max_distance"])

@@ -84,14 +84,18 @@ def make_groom(size, work, python):
 
 
 def rss_kb(pid):
+    """(VmRSS, RssAnon) of a process in kB: all resident memory, and the part not
+    backed by a file (RssFile, the rest, holds the mapped libraries and the input
+    .usdc, which usd-core maps and reads arrays from without a copy)."""
+    out = {}
     try:
         with open(f"/proc/{pid}/status") as f:
             for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1])
+                if line.startswith(("VmRSS:", "RssAnon:")):
+                    out[line.split(":")[0]] = int(line.split()[1])
     except OSError:
         pass
-    return None
+    return (out["VmRSS"], out.get("RssAnon", 0)) if "VmRSS" in out else None
 
 
 def bake(groom, out_dir, gi, python, threads):
@@ -111,7 +115,7 @@ def bake(groom, out_dir, gi, python, threads):
     proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=slave)
     os.close(slave)
     current = ("", "start")
-    stage_rss: dict[str, int] = {}
+    stage_rss: dict[str, tuple] = {}
     order: list[str] = []
     text = b""
     pending = ""
@@ -121,9 +125,9 @@ def bake(groom, out_dir, gi, python, threads):
         name = stage if frame.startswith("frame") or not frame else f"{stage} ({frame})"
         if name not in stage_rss:
             order.append(name)
-            stage_rss[name] = 0
+            stage_rss[name] = (0, 0)
         if kb is not None:
-            stage_rss[name] = max(stage_rss[name], kb)
+            stage_rss[name] = (max(stage_rss[name][0], kb[0]), max(stage_rss[name][1], kb[1]))
 
     while True:
         ready, _, _ = select.select([master], [], [], 0.02)
@@ -171,7 +175,7 @@ def bake(groom, out_dir, gi, python, threads):
         "groom": groom.name, "gi": gi, "wall_seconds": wall, "run_seconds": rep["seconds"],
         "peak_rss_mb": usage.ru_maxrss / 1024.0, "user_seconds": usage.ru_utime, "system_seconds": usage.ru_stime,
         "load_before": load, "load_after": os.getloadavg(), "stages": stages,
-        "rss_mb_by_stage": [(name, stage_rss[name] / 1024.0) for name in order if name in stage_rss],
+        "rss_mb_by_stage": [(name, stage_rss[name][0] / 1024.0, stage_rss[name][1] / 1024.0) for name in order],
         "threads": threads or os.cpu_count(),
     }
 
@@ -298,12 +302,15 @@ def write_md(rows, traces, path, gens):
             r = row_of(s, gi)
             if r is None:
                 continue
-            w(f"Resident memory by stage, {s[0]:,} × {s[1]:,}{' with GI' if gi else ', --no-gi'} (largest 20 ms sample "
-              "while the stage ran; \"after X\": between X and the next stage):")
+            w(f"Resident memory by stage, {s[0]:,} × {s[1]:,}{' with GI' if gi else ', --no-gi'}, MB (largest 20 ms sample "
+              "while the stage ran; \"after X\": between the end of X and the next stage; anonymous: not backed by a "
+              "file, i.e. without the libraries and the mapped input .usdc):")
             w("")
-            w("| " + " | ".join(n for n, _ in r["rss_mb_by_stage"]) + " |")
-            w("|" + "---|" * len(r["rss_mb_by_stage"]))
-            w("| " + " | ".join(f"{v:,.0f}" for _, v in r["rss_mb_by_stage"]) + " |")
+            w("| | " + " | ".join(x[0] for x in r["rss_mb_by_stage"]) + " |")
+            w("|---|" + "---|" * len(r["rss_mb_by_stage"]))
+            w("| resident | " + " | ".join(f"{x[1]:,.0f}" for x in r["rss_mb_by_stage"]) + " |")
+            if all(len(x) > 2 for x in r["rss_mb_by_stage"]):
+                w("| anonymous | " + " | ".join(f"{x[2]:,.0f}" for x in r["rss_mb_by_stage"]) + " |")
             w("")
     for t in traces:
         w(f"Python-traced memory (tracemalloc: numpy arrays and Python objects; not usd-core's Vt arrays nor the "

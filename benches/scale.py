@@ -275,10 +275,13 @@ def write_md(rows, traces, path, gens):
         w("")
         # Growth exponents.
         for pts, label in ((CURVE_AXIS, "the curves (at 100 CVs)"), (CV_AXIS, "the CVs per curve (at 7,500 curves)")):
-            a, b = row_of(pts[0], gi), row_of(pts[-1], gi)
+            # 1x to 4x; to 2x when the 4x row is missing (GI rows not run yet).
+            far = next((p for p in pts[::-1] if p != pts[0] and row_of(p, gi)), None)
+            a, b = row_of(pts[0], gi), (row_of(far, gi) if far else None)
             if a is None or b is None:
                 continue
-            w(f"Growth with {label}, 1× → 4× ({size_name(pts[0])} → {size_name(pts[-1])}), as the exponent k of "
+            factor = (far[0] * far[1]) / (pts[0][0] * pts[0][1])
+            w(f"Growth with {label}, 1× → {factor:g}× ({size_name(pts[0])} → {size_name(far)}), as the exponent k of "
               "v ∝ size^k:")
             w("")
             cells, heads = [], []
@@ -288,11 +291,11 @@ def write_md(rows, traces, path, gens):
                     continue
                 heads.append(n)
                 fit = sa["seconds"] >= MIN_FIT_SECONDS and sb["seconds"] >= MIN_FIT_SECONDS and not sa.get("shared")
-                cells.append(fmt(slope(sa["seconds"], sb["seconds"])) if fit else "—")
+                cells.append(fmt(slope(sa["seconds"], sb["seconds"], factor)) if fit else "—")
             heads += ["run", "peak RSS", "baked points", "kept points"]
-            cells += [fmt(slope(a["run_seconds"], b["run_seconds"])), fmt(slope(a["peak_rss_mb"], b["peak_rss_mb"])),
-                      fmt(slope(a["stages"]["bake"]["n_out"], b["stages"]["bake"]["n_out"])),
-                      fmt(slope(a["stages"]["filter"]["n_out"], b["stages"]["filter"]["n_out"])) if "filter" in a["stages"] else "—"]
+            cells += [fmt(slope(a["run_seconds"], b["run_seconds"], factor)), fmt(slope(a["peak_rss_mb"], b["peak_rss_mb"], factor)),
+                      fmt(slope(a["stages"]["bake"]["n_out"], b["stages"]["bake"]["n_out"], factor)),
+                      fmt(slope(a["stages"]["filter"]["n_out"], b["stages"]["filter"]["n_out"], factor)) if "filter" in a["stages"] else "—"]
             w("| " + " | ".join(heads) + " |")
             w("|" + "---|" * len(heads))
             w("| " + " | ".join(cells) + " |")
@@ -318,8 +321,8 @@ def write_md(rows, traces, path, gens):
           "read: " + ", ".join(f"{v:,.0f} MB" for _, v in t["marks_mb"]) + ".")
         w("")
     if gens:
-        w("Generating the grooms (`examples/make_groom.py --frames 1`, wall-clock): "
-          + ", ".join(f"{k} {v:.1f} s" for k, v in gens.items()) + ".")
+        w("Generating the grooms (`examples/make_groom.py --frames 1`, wall-clock, when this bench made them): "
+          + ", ".join(f"{k} {gens[k]:.1f} s" for k in map(size_name, SIZES) if k in gens) + ".")
         w("")
     text = "\n".join(lines) + "\n"
     doc = Path(path)
@@ -341,6 +344,7 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None, help="rows as JSON (default: WORK/scale.json); rows of "
                     "earlier runs there are kept unless rerun")
+    ap.add_argument("--tables-only", action="store_true", help="bake nothing: write --md from the rows in --json")
     ap.add_argument("--md", type=Path, default=None, help="write the tables into this file between the "
                     "scale.py markers (docs/scale.md)")
     a = ap.parse_args(argv)
@@ -348,8 +352,8 @@ def main(argv=None):
     a.work.mkdir(parents=True, exist_ok=True)
     json_path = a.json or (a.work / "scale.json")
     data = json.loads(json_path.read_text()) if json_path.exists() else {"rows": [], "traces": [], "generate": {}}
-    sizes = a.only or SIZES
-    gi_sizes = SIZES if a.gi == "all" else [parse_size(x) for x in a.gi.split(",") if x.strip()]
+    sizes = [] if a.tables_only else (a.only or SIZES)
+    gi_sizes = [] if a.tables_only else SIZES if a.gi == "all" else [parse_size(x) for x in a.gi.split(",") if x.strip()]
     for size in sorted(set(sizes) | set(gi_sizes), key=lambda s: SIZES.index(s) if s in SIZES else len(SIZES)):
         groom, gen = make_groom(size, a.work, python)
         if gen is not None:
@@ -362,7 +366,7 @@ def main(argv=None):
             print(f"{groom.name} {'GI' if gi else 'no GI'}: {row['run_seconds']:.1f} s, peak {row['peak_rss_mb']:,.0f} MB, "
                   f"load {row['load_before'][0]:.1f}; {st}", flush=True)
             json_path.write_text(json.dumps(data, indent=1))
-    if a.trace:
+    if a.trace and not a.tables_only:
         groom, _ = make_groom(a.trace, a.work, python)
         t = trace(groom, a.work)
         data["traces"] = [x for x in data["traces"] if x["groom"] != t["groom"]] + [t]

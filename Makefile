@@ -42,7 +42,7 @@ demo: build
 test: build rust-test py-test
 
 rust-test:
-	cargo test --release -p hairgi
+	cargo test --release -p hairgi -p hairgi_bridge
 
 py-test: build blender
 	$(PY) -m pytest -q tests usd_bridge/tests

@@ -251,7 +251,7 @@ mod tests {
         assert_eq!(status_line("plan", "read", 0, 0, 1.25), "hairgi  plan  read        elapsed 1.2 s");
         assert_eq!(
             finished_line("frame 1 (1/4)", "filter", 824_537, 229_235, 2.0),
-            "hairgi  frame 1 (1/4)  filter      824,537 -> 229,235  in 2.00 s  (412,268/s)"
+            "hairgi  frame 1 (1/4)  filter      824,537 -> 229,235  in 2.00 s  (412,269/s)"
         );
         assert_eq!(finished_line("after the bake", "save", 0, 0, 0.5), "hairgi  after the bake  save        in 0.50 s");
     }

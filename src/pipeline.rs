@@ -464,7 +464,22 @@ fn near_hair(sets: &[CurveSet], source: &[u32], radius: f32, default_width: f32)
             (out, keys)
         })
         .collect();
-    let mut near = gi::NearHair { radius, ..Default::default() };
+    // One allocation of the final size per column, and each curve's part freed
+    // as soon as it is copied: growing by doubling while every part is still
+    // alive held about twice the pieces at once (1.2 GB at 30,000 × 400 CVs).
+    let total: usize = parts.iter().map(|(s, _)| s.len()).sum();
+    let pieces = gi::Surfels {
+        p: Vec::with_capacity(total),
+        n: Vec::with_capacity(total),
+        area: Vec::with_capacity(total),
+        albedo: Vec::with_capacity(total),
+        radiosity: Vec::with_capacity(total),
+        two_sided: Vec::with_capacity(total),
+        tangent: Vec::with_capacity(total),
+        length: Vec::with_capacity(total),
+        spread: Vec::with_capacity(total),
+    };
+    let mut near = gi::NearHair { radius, pieces, strand: Vec::with_capacity(total) };
     for (s, k) in parts {
         near.pieces.extend(&s);
         near.strand.extend(k);

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -238,6 +239,7 @@ def _raise_interrupted(signum, frame):
 
 
 def main(argv=None) -> int:
+    from_command_line = argv is None
     argv = sys.argv[1:] if argv is None else list(argv)
     # SIGINT and SIGTERM unwind the run as an exception, so that every
     # temporary file is removed on the way out; exit 128 + the signal number.
@@ -250,6 +252,16 @@ def main(argv=None) -> int:
     except KeyboardInterrupt as exc:
         signum = getattr(exc, "signum", signal.SIGINT)
         print(f"hairgi: interrupted ({signal.Signals(signum).name}); nothing written", file=sys.stderr)
+        from .run import core_call_running
+
+        if from_command_line and core_call_running():
+            # The interrupted core call runs on in its worker thread; were the
+            # interpreter to shut down around it, the thread would be ended where
+            # it takes the GIL back, which aborts the process (SIGABRT, "exception
+            # not rethrown"). The temporary files are removed already: leave now.
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(128 + int(signum))
         return 128 + int(signum)
     finally:
         for signum, handler in handlers.items():

@@ -288,6 +288,18 @@ def _time_label(tc):
     return "default" if tc.IsDefault() else f"{tc.GetValue():g}"
 
 
+_core_calls = {"running": 0}
+_core_calls_lock = threading.Lock()
+
+
+def core_call_running():
+    """True while a core call left behind by an interrupt still runs on its
+    worker thread. (Counted by the worker itself: after a join that a signal
+    interrupted, ``Thread.is_alive`` can say False of a thread still running.)"""
+    with _core_calls_lock:
+        return _core_calls["running"] > 0
+
+
 def _in_worker(fn, *args):
     """``fn(*args)`` (a long call into the core) on a worker thread, the main
     thread waiting for it: a signal's handler (SIGINT's KeyboardInterrupt, the
@@ -302,9 +314,20 @@ def _in_worker(fn, *args):
             box["value"] = fn(*args)
         except BaseException as exc:  # handed to the main thread as is
             box["error"] = exc
+        finally:
+            with _core_calls_lock:
+                _core_calls["running"] -= 1
+
+    with _core_calls_lock:
+        _core_calls["running"] += 1
 
     worker = threading.Thread(target=target, name="hairgi-core", daemon=True)
-    worker.start()
+    try:
+        worker.start()
+    except BaseException:
+        with _core_calls_lock:
+            _core_calls["running"] -= 1
+        raise
     worker.join()  # interruptible: lock waits return to run signal handlers
     if "error" in box:
         raise box["error"]

@@ -19,7 +19,7 @@ use crate::mesh;
 use crate::normals;
 use crate::transfer::{self, TransferParams};
 use crate::report::{stats_json, FrameReport, HairPrimSummary, SkippedPrim, MAX_LISTED};
-use crate::types::{Frame, HairPoints, Progress, TriMesh, Warning};
+use crate::types::{Frame, HairCurves, HairPoints, Progress, TriMesh, Warning};
 
 /// Mesh albedo when a mesh has neither a bound `diffuseColor` nor a `displayColor`.
 pub const DEFAULT_MESH_ALBEDO: Vec3 = Vec3::splat(0.5);
@@ -143,26 +143,29 @@ pub struct MeshResult {
     pub environment: Option<Vec<Vec3>>,
 }
 
-/// Validates the hair prims of a frame; prims that cannot be used are reported.
-fn validate_hair(frame: &Frame, report: &mut FrameReport) -> (Vec<CurveSet>, Vec<u32>) {
+/// Validates the hair prims of a frame (moved in: the curve sets take their
+/// arrays without a copy); prims that cannot be used are reported. `source`:
+/// each set's index in the frame's hair list.
+fn validate_hair(hair: Vec<HairCurves>, report: &mut FrameReport) -> (Vec<CurveSet>, Vec<u32>) {
     let mut sets = Vec::new();
     let mut source = Vec::new();
-    for (i, hair) in frame.hair.iter().enumerate() {
-        match curves::validate(hair.clone()) {
+    for (i, hair) in hair.into_iter().enumerate() {
+        let name = hair.name.clone();
+        match curves::validate(hair) {
             Ok((set, warnings)) => {
                 report.warnings.extend(warnings);
                 report.hair_prims.push(HairPrimSummary {
-                    prim: hair.name.clone(),
+                    prim: name,
                     curves: set.n_curves(),
                     valid_curves: set.n_valid(),
-                    cvs: hair.points.len(),
+                    cvs: set.points().len(),
                     invalid_curves: (0..set.n_curves()).filter(|&i| !set.is_valid(i)).take(MAX_LISTED).collect(),
                 });
                 sets.push(set);
                 source.push(i as u32);
             }
             Err(e) => report.skipped_prims.push(SkippedPrim {
-                prim: hair.name.clone(),
+                prim: name,
                 attribute: e.attribute().map(str::to_string),
                 message: format!("{e}; prim skipped"),
             }),
@@ -173,8 +176,20 @@ fn validate_hair(frame: &Frame, report: &mut FrameReport) -> (Vec<CurveSet>, Vec
 
 /// Chooses the curves and their sample parameters at the reference frame.
 pub fn plan(frame: &Frame, params: &Params) -> (BakePlan, FrameReport) {
+    plan_hair(frame, frame.hair.clone(), params)
+}
+
+/// [`plan`] on a frame given by value: its hair goes to validation without a
+/// copy (at 12M CVs, 190 MB less at once).
+pub fn plan_owned(mut frame: Frame, params: &Params) -> (BakePlan, FrameReport) {
+    let hair = std::mem::take(&mut frame.hair);
+    plan_hair(&frame, hair, params)
+}
+
+/// [`plan`] with the frame's hair apart (`frame.hair` is not read).
+fn plan_hair(frame: &Frame, hair: Vec<HairCurves>, params: &Params) -> (BakePlan, FrameReport) {
     let mut report = FrameReport::default();
-    let (sets, _) = validate_hair(frame, &mut report);
+    let (sets, _) = validate_hair(hair, &mut report);
     let n_curves: usize = sets.iter().map(|s| s.n_curves()).sum();
     let plan = report.time(
         "plan",
@@ -191,26 +206,41 @@ pub fn plan(frame: &Frame, params: &Params) -> (BakePlan, FrameReport) {
 
 /// Runs every stage on one frame.
 pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn Progress) -> FrameResult {
+    run_frame_hair(frame, frame.hair.clone(), plan, params, progress)
+}
+
+/// [`run_frame`] on a frame given by value: its hair goes to validation
+/// without a copy (at 12M CVs, 190 MB less at once). The same result.
+pub fn run_frame_owned(mut frame: Frame, plan: &BakePlan, params: &Params, progress: &dyn Progress) -> FrameResult {
+    let hair = std::mem::take(&mut frame.hair);
+    run_frame_hair(&frame, hair, plan, params, progress)
+}
+
+/// [`run_frame`] with the frame's hair apart (`frame.hair` is not read: the
+/// curve sets hold the hair from validation on).
+fn run_frame_hair(frame: &Frame, hair: Vec<HairCurves>, plan: &BakePlan, params: &Params, progress: &dyn Progress) -> FrameResult {
     let mut report = FrameReport::default();
-    let (sets, source) = validate_hair(frame, &mut report);
+    let (sets, source) = validate_hair(hair, &mut report);
     let n_cvs: usize = report.hair_prims.iter().map(|s| s.cvs).sum();
 
     // Bake.
+    progress.begin("bake", n_cvs);
     let (mut points, bake_warnings) = report.time(
         "bake",
         n_cvs,
         || {
-            let (points, stats, warnings) = bake::bake(&sets, plan, &params.bake);
+            let (points, stats, warnings) = bake::bake_with_progress(&sets, plan, &params.bake, progress);
             ((points, warnings), stats)
         },
         |((p, _), stats)| (p.len(), stats_json(stats)),
     ).0;
+    ended(progress, &report);
     report.warnings.extend(bake_warnings);
     // `prim` indexes the validated sets; map it back to the frame's hair list.
     for prim in points.prim.iter_mut() {
         *prim = source[*prim as usize];
     }
-    let hair_names = source.iter().map(|&i| (i, frame.hair[i as usize].name.clone())).collect();
+    let hair_names = source.iter().zip(&sets).map(|(&i, set)| (i, set.name().to_string())).collect();
 
     // Filter and normals.
     let mut have_normals = false;
@@ -226,10 +256,12 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
     } else {
         let n_in = points.len();
         let taken = std::mem::take(&mut points);
+        progress.begin("filter", n_in);
         let result = report.time("filter", n_in, || filter::filter(taken, &params.filter), |r| match r {
             Ok(out) => (out.points.len(), stats_json(&out.stats)),
             Err(_) => (0, None),
         });
+        ended(progress, &report);
         match result {
             Ok(out) => {
                 points = out.points;
@@ -293,8 +325,9 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
     } else {
         let t0 = Instant::now();
         let n_in = points.len();
+        progress.begin("fade", n_in);
         let bvh = TriangleBvh::build(&colliders);
-        let stats = fade::fade(&mut points, &bvh, &params.fade);
+        let stats = fade::fade_with_progress(&mut points, &bvh, &params.fade, progress);
         report.warnings.extend(stats.warnings.iter().cloned());
         let mut json = stats_json(&stats);
         if !dropped.is_empty() {
@@ -308,6 +341,7 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
             }
         }
         report.record("fade", t0, n_in, points.len(), json);
+        ended(progress, &report);
     }
 
     // GI.
@@ -335,7 +369,12 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
     } else if points.is_empty() {
         report.skip("transfer", "no hair points to interpolate from");
     } else {
-        run_transfer(&points, &sets, &source, frame, params, &mut report, &mut result);
+        progress.begin("transfer", report.hair_prims.iter().map(|h| h.cvs).sum());
+        let n_stages = report.stages.len();
+        run_transfer(&points, &sets, &source, params, &mut report, &mut result);
+        if report.stages.len() > n_stages {
+            ended(progress, &report);
+        }
     }
     let prefilter = report.seconds_of(&["filter", "normals"]);
     let gi_seconds = report.seconds_of(&["gi"]);
@@ -347,12 +386,18 @@ pub fn run_frame(frame: &Frame, plan: &BakePlan, params: &Params, progress: &dyn
     result
 }
 
+/// Tells `progress` that the stage `report` recorded last has ended.
+fn ended(progress: &dyn Progress, report: &FrameReport) {
+    if let Some(s) = report.stages.last() {
+        progress.end(&s.stage, s.n_in, s.n_out, s.seconds);
+    }
+}
+
 /// Interpolates the hair points' ao / indirect onto every CV of every hair prim.
 fn run_transfer(
     points: &HairPoints,
     sets: &[CurveSet],
     source: &[u32],
-    frame: &Frame,
     params: &Params,
     report: &mut FrameReport,
     result: &mut FrameResult,
@@ -360,27 +405,25 @@ fn run_transfer(
     let t0 = Instant::now();
     let ao = result.ao.as_deref().expect("checked by the caller");
     let cloud = transfer::Cloud { p: &points.p, ao, indirect: result.indirect.as_deref() };
-    // Per CV: does its curve pass validation? The counts (negative as 0) sum to
-    // the number of points, or validation would have rejected the prim.
+    // Per CV: does its curve pass validation? (`cvs(c)`: the count, negative as 0.)
     let valid: Vec<Vec<bool>> = sets
         .iter()
-        .zip(source)
-        .map(|(set, &i)| {
-            let hair = &frame.hair[i as usize];
-            let mut v = Vec::with_capacity(hair.points.len());
-            for (c, &n) in hair.curve_vertex_counts.iter().enumerate() {
-                v.extend(std::iter::repeat(set.is_valid(c)).take(n.max(0) as usize));
+        .map(|set| {
+            let mut v = Vec::with_capacity(set.points().len());
+            for c in 0..set.n_curves() {
+                v.extend(std::iter::repeat(set.is_valid(c)).take(set.cvs(c).len()));
             }
             v
         })
         .collect();
+    // CVs per curve as the set holds them (a negative count as 0).
+    let counts: Vec<Vec<i32>> = sets.iter().map(|set| (0..set.n_curves()).map(|c| set.cvs(c).len() as i32).collect()).collect();
     let prims: Vec<(u32, transfer::Cvs<'_>)> = source
         .iter()
+        .zip(sets)
         .zip(&valid)
-        .map(|(&i, v)| {
-            let hair = &frame.hair[i as usize];
-            (i, transfer::Cvs { p: &hair.points, valid: v, curve_vertex_counts: &hair.curve_vertex_counts })
-        })
+        .zip(&counts)
+        .map(|(((&i, set), v), n)| (i, transfer::Cvs { p: set.points(), valid: v, curve_vertex_counts: n }))
         .collect();
     let n_in: usize = prims.iter().map(|(_, c)| c.p.len()).sum();
     if let Some((values, stats)) = transfer::transfer(&cloud, &points.prim, &prims, &params.transfer) {
@@ -424,7 +467,22 @@ fn near_hair(sets: &[CurveSet], source: &[u32], radius: f32, default_width: f32)
             (out, keys)
         })
         .collect();
-    let mut near = gi::NearHair { radius, ..Default::default() };
+    // One allocation of the final size per column, and each curve's part freed
+    // as soon as it is copied: growing by doubling while every part is still
+    // alive held about twice the pieces at once (1.2 GB at 30,000 × 400 CVs).
+    let total: usize = parts.iter().map(|(s, _)| s.len()).sum();
+    let pieces = gi::Surfels {
+        p: Vec::with_capacity(total),
+        n: Vec::with_capacity(total),
+        area: Vec::with_capacity(total),
+        albedo: Vec::with_capacity(total),
+        radiosity: Vec::with_capacity(total),
+        two_sided: Vec::with_capacity(total),
+        tangent: Vec::with_capacity(total),
+        length: Vec::with_capacity(total),
+        spread: Vec::with_capacity(total),
+    };
+    let mut near = gi::NearHair { radius, pieces, strand: Vec::with_capacity(total) };
     for (s, k) in parts {
         near.pieces.extend(&s);
         near.strand.extend(k);
@@ -487,6 +545,7 @@ fn run_gi(
     result: &mut FrameResult,
 ) {
     let t0 = Instant::now();
+    progress.begin("surfels", points.len() + dropped.len() + tris.len());
     let spacing = params.gi.mesh_spacing_for(tris);
     let (mut surfels, _origin) = gi::mesh_surfels(tris, spacing);
     let n_mesh_surfels = surfels.p.len();
@@ -508,22 +567,27 @@ fn run_gi(
         "mesh_surfels": n_mesh_surfels, "hair_surfels": n_hair, "dropped_occluders": dropped.len(),
         "mesh_spacing": spacing, "hair_model": params.gi.hair,
     })));
+    ended(progress, report);
 
     if !frame.lights.is_empty() {
         let t0 = Instant::now();
+        progress.begin("direct", surfels.p.len());
         gi::direct_lighting(&mut surfels, &frame.lights, &params.gi);
         report.record("direct", t0, surfels.p.len(), surfels.p.len(), None);
+        ended(progress, report);
     }
 
     let mut receivers = Receivers { p: points.p.clone(), n: points.normal.clone(), ..Default::default() };
     let near = if strands && params.gi.near_field && !points.tangent.is_empty() {
         let t0 = Instant::now();
+        progress.begin("near field", sets.iter().map(|s| s.n_valid()).sum());
         let mut radii: Vec<f32> = bundle.iter().copied().filter(|r| *r > 0.0 && r.is_finite()).collect();
         radii.sort_by(f32::total_cmp);
         let radius = NEAR_RADIUS_BUNDLES * radii.get(radii.len() / 2).copied().unwrap_or(0.0);
         let near = (radius > 0.0).then(|| near_hair(sets, source, radius, params.bake.default_width));
         let n_pieces = near.as_ref().map_or(0, |h| h.pieces.len());
         report.record("near field", t0, sets.iter().map(|s| s.n_valid()).sum(), n_pieces, Some(serde_json::json!({ "radius": radius })));
+        ended(progress, report);
         near
     } else {
         None
@@ -548,8 +612,10 @@ fn run_gi(
         receivers.n.extend_from_slice(&t.vertex_normals);
     }
     let t0 = Instant::now();
+    progress.begin("gi", receivers.p.len());
     let out = gi::gi_near(&surfels, near.as_ref(), &receivers, &frame.lights, &params.gi, progress);
     report.record("gi", t0, receivers.p.len(), out.ao.len(), stats_json(&out.stats));
+    ended(progress, report);
 
     let split = |v: &[f32], a: usize, b: usize| v[a..b].to_vec();
     result.ao = Some(split(&out.ao, 0, n_hair));

@@ -793,17 +793,10 @@ class GroundTruthScene:
         Returns ``(ao, stderr)``: occluded fraction in [0, 1] and its standard
         error ``sqrt(ao (1 - ao) / n_rays)``. A zero normal gives NaN.
         """
-        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        nrm = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
-        length = np.linalg.norm(nrm, axis=1)
-        valid = length > 1e-12
-        nrm = np.where(valid[:, None], nrm / np.where(valid, length, 1)[:, None], np.array([0, 0, 1.0]))
-        n_pts, k = len(p), int(n_rays)
-        if k <= 0:
-            raise ValueError("n_rays must be positive")
+        p, nrm, valid, k, sid = ao_inputs(points, normals, n_rays, stream_ids)
+        n_pts = len(p)
         if bias is None:
             bias = self.default_bias
-        sid = np.arange(n_pts, dtype=np.uint64) if stream_ids is None else np.asarray(stream_ids, dtype=np.uint64)
         hits = np.zeros(n_pts, dtype=np.int64)
         per_batch = max(1, RAY_BATCH // k)
         for a in range(0, n_pts, per_batch):
@@ -822,6 +815,23 @@ class GroundTruthScene:
         ao = np.where(valid, ao, np.nan)
         stderr = np.where(valid, stderr, np.nan)
         return ao, stderr
+
+
+def ao_inputs(points, normals, n_rays, stream_ids=None):
+    """The arguments of an ``ambient_occlusion`` call as both truths use them:
+    points and unit normals as float64 rows (a zero normal replaced by +z and
+    marked in ``valid``), the ray count (positive, else ``ValueError``) and the
+    per-point ray stream ids (the point's index unless given)."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    nrm = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    length = np.linalg.norm(nrm, axis=1)
+    valid = length > 1e-12
+    nrm = np.where(valid[:, None], nrm / np.where(valid, length, 1)[:, None], np.array([0, 0, 1.0]))
+    k = int(n_rays)
+    if k <= 0:
+        raise ValueError("n_rays must be positive")
+    sid = np.arange(len(p), dtype=np.uint64) if stream_ids is None else np.asarray(stream_ids, dtype=np.uint64)
+    return p, nrm, valid, k, sid
 
 
 def ambient_occlusion(scene: GroundTruthScene, points, normals, n_rays, seed=0, bias=None, max_distance=None, **kw):

@@ -385,17 +385,10 @@ class NativeCurvesScene:
                           stream_ids=None, exclude=None, reference=None):
         """As :meth:`hairgi.groundtruth.GroundTruthScene.ambient_occlusion` (the
         same rays), with ``exclude`` from :meth:`own_strand`."""
-        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        nrm = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
-        length = np.linalg.norm(nrm, axis=1)
-        valid = length > 1e-12
-        nrm = np.where(valid[:, None], nrm / np.where(valid, length, 1)[:, None], np.array([0, 0, 1.0]))
-        n_pts, k = len(p), int(n_rays)
-        if k <= 0:
-            raise ValueError("n_rays must be positive")
+        p, nrm, valid, k, sid = gt.ao_inputs(points, normals, n_rays, stream_ids)
+        n_pts = len(p)
         if bias is None:
             bias = self.default_bias
-        sid = np.arange(n_pts, dtype=np.uint64) if stream_ids is None else np.asarray(stream_ids, dtype=np.uint64)
         tfar = 3.0e37 if max_distance is None else min(float(max_distance), 3.0e37)
         hits = np.zeros(n_pts, dtype=np.int64)
         per_batch = max(1, RAY_BATCH // k)

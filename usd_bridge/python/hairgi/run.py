@@ -254,9 +254,9 @@ def bake(
         # their paths and are renamed together at the end: an error or an interrupt (SIGINT, SIGTERM)
         # before that leaves nothing at either path, and removes the temporary files.
         temps = []
+        session.progress_frame("after the bake")
         try:
             if out:
-                session.progress_frame("after the bake")
                 session.progress_begin("save", 0)
                 t0 = _time.perf_counter()
                 temps.append((usd_io.export_layer_temp(out_layer.layer, out), os.path.abspath(out)))
@@ -267,7 +267,6 @@ def bake(
             if verify_samples is not None:
                 from . import verify as _verify
 
-                session.progress_frame("after the bake")
                 session.progress_begin("verify", 0)
                 t0 = _time.perf_counter()
                 # The saved layer (beside OUT, so its relative sublayer resolves as OUT's will).

@@ -124,7 +124,9 @@ use grid::CellGrid;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::fmt;
+#[cfg(test)]
 use std::collections::HashMap;
+#[cfg(test)]
 use std::hash::{BuildHasherDefault, Hasher};
 use std::ops::Range;
 
@@ -1398,38 +1400,54 @@ impl FieldContext<'_> {
 /// Greedy merge in the order of `order` (compact indices): each point joins
 /// the nearest survivor closer than `spacing` (ties: the lower index), or
 /// becomes a survivor. Returns each listed point's survivor.
+///
+/// The survivors are kept in cells of side `spacing`, so a point's
+/// candidates are in the 27 cells around its own. The cells are a dense
+/// grid over the points' bounds ([`DenseCells`]) when that holds at most a
+/// few cells per point, else the points' own cells, sorted, with each one's
+/// neighbours found once before the loop ([`SortedCells`]). Hashed cells
+/// looked up 27 times a point ([`HashedCells`], the reference) give the same
+/// candidates, so the same result (tested), 2–4× slower. The loop is
+/// sequential (each decision depends on the ones before it).
 fn greedy_merge(xs: &[Vec3], order: &[u32], spacing: f64) -> Vec<u32> {
     let inv_cell = 1.0 / spacing;
+    let keys: Vec<[i64; 3]> = order.par_iter().map(|&c| merge_cell(xs[c as usize], inv_cell)).collect();
+    match DenseCells::new(&keys) {
+        Some(cells) => greedy_merge_with(xs, order, &keys, spacing, cells),
+        None => greedy_merge_with(xs, order, &keys, spacing, SortedCells::new(&keys)),
+    }
+}
+
+/// The cell of side `1 / inv_cell` that holds `x`.
+#[inline]
+fn merge_cell(x: Vec3, inv_cell: f64) -> [i64; 3] {
+    let c = x.as_dvec3() * inv_cell;
+    [c.x.floor() as i64, c.y.floor() as i64, c.z.floor() as i64]
+}
+
+/// Survivors by cell, for [`greedy_merge`]: `visit` calls back with the
+/// survivors of the 27 cells around `key` (in any order).
+trait MergeCells {
+    fn insert(&mut self, key: [i64; 3], c: u32);
+    fn visit(&mut self, key: [i64; 3], f: impl FnMut(u32));
+}
+
+fn greedy_merge_with(xs: &[Vec3], order: &[u32], keys: &[[i64; 3]], spacing: f64, mut cells: impl MergeCells) -> Vec<u32> {
     let spacing_sq = spacing * spacing;
-    let cell_of = |x: Vec3| -> [i64; 3] {
-        let c = x.as_dvec3() * inv_cell;
-        [c.x.floor() as i64, c.y.floor() as i64, c.z.floor() as i64]
-    };
-    let mut grid: HashMap<[i64; 3], Vec<u32>, BuildHasherDefault<CellHasher>> = HashMap::default();
     let mut survivor = Vec::with_capacity(order.len());
-    for &c in order {
-        let x = xs[c as usize];
-        let key = cell_of(x);
+    for (&c, &key) in order.iter().zip(keys) {
+        let x = xs[c as usize].as_dvec3();
         let mut best: Option<(f64, u32)> = None;
-        for dx in -1..=1 {
-            for dy in -1..=1 {
-                for dz in -1..=1 {
-                    let Some(cell) = grid.get(&[key[0] + dx, key[1] + dy, key[2] + dz]) else {
-                        continue;
-                    };
-                    for &s in cell {
-                        let d_sq = (xs[s as usize].as_dvec3() - x.as_dvec3()).length_squared();
-                        if d_sq < spacing_sq && best.map_or(true, |b| (d_sq, s) < b) {
-                            best = Some((d_sq, s));
-                        }
-                    }
-                }
+        cells.visit(key, |s| {
+            let d_sq = (xs[s as usize].as_dvec3() - x).length_squared();
+            if d_sq < spacing_sq && best.map_or(true, |b| (d_sq, s) < b) {
+                best = Some((d_sq, s));
             }
-        }
+        });
         match best {
             Some((_, s)) => survivor.push(s),
             None => {
-                grid.entry(key).or_default().push(c);
+                cells.insert(key, c);
                 survivor.push(c);
             }
         }
@@ -1437,10 +1455,187 @@ fn greedy_merge(xs: &[Vec3], order: &[u32], spacing: f64) -> Vec<u32> {
     survivor
 }
 
+#[cfg(test)]
+#[derive(Default)]
+struct HashedCells(HashMap<[i64; 3], Vec<u32>, BuildHasherDefault<CellHasher>>);
+
+#[cfg(test)]
+impl MergeCells for HashedCells {
+    fn insert(&mut self, key: [i64; 3], c: u32) {
+        self.0.entry(key).or_default().push(c);
+    }
+    fn visit(&mut self, key: [i64; 3], mut f: impl FnMut(u32)) {
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    if let Some(cell) = self.0.get(&[key[0].saturating_add(dx), key[1].saturating_add(dy), key[2].saturating_add(dz)]) {
+                        cell.iter().for_each(|&s| f(s));
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// A dense grid of cells over the listed points' bounds, one border cell all
+/// round (so the 27 cells around any listed point are in it), each the head
+/// of a list of its survivors.
+struct DenseCells {
+    lo: [i64; 3],
+    /// Index strides of x and y (z is 1).
+    stride: [usize; 2],
+    head: Vec<u32>,
+    /// Per survivor (by the order it was inserted in): the next of its cell,
+    /// and its compact index.
+    next: Vec<(u32, u32)>,
+}
+
+impl DenseCells {
+    /// `None` when the grid would hold more than 4 cells per point (and
+    /// 2¹⁶ besides): a far outlier or a spacing tiny against the bounds.
+    fn new(keys: &[[i64; 3]]) -> Option<DenseCells> {
+        let limit = 4 * keys.len() + (1 << 16);
+        let mut lo = [0i64; 3];
+        let mut hi = [0i64; 3];
+        if let Some(first) = keys.first() {
+            (lo, hi) = (*first, *first);
+        }
+        for k in keys {
+            for a in 0..3 {
+                lo[a] = lo[a].min(k[a]);
+                hi[a] = hi[a].max(k[a]);
+            }
+        }
+        let mut n = 1usize;
+        let mut dims = [0usize; 3];
+        for a in 0..3 {
+            let d = usize::try_from(hi[a].checked_sub(lo[a])?.checked_add(3)?).ok()?;
+            dims[a] = d;
+            n = n.checked_mul(d).filter(|&n| n <= limit)?;
+        }
+        Some(DenseCells {
+            lo: [lo[0] - 1, lo[1] - 1, lo[2] - 1],
+            stride: [dims[1] * dims[2], dims[2]],
+            head: vec![u32::MAX; n],
+            next: Vec::new(),
+        })
+    }
+
+    #[inline]
+    fn index(&self, key: [i64; 3]) -> usize {
+        (key[0] - self.lo[0]) as usize * self.stride[0] + (key[1] - self.lo[1]) as usize * self.stride[1] + (key[2] - self.lo[2]) as usize
+    }
+}
+
+impl MergeCells for DenseCells {
+    fn insert(&mut self, key: [i64; 3], c: u32) {
+        let i = self.index(key);
+        self.next.push((self.head[i], c));
+        self.head[i] = (self.next.len() - 1) as u32;
+    }
+    #[inline]
+    fn visit(&mut self, key: [i64; 3], mut f: impl FnMut(u32)) {
+        let centre = self.index(key);
+        let [sx, sy] = self.stride;
+        for base in [centre - sx, centre, centre + sx] {
+            for row in [base - sy, base, base + sy] {
+                for &first in &self.head[row - 1..=row + 1] {
+                    let mut s = first;
+                    while s != u32::MAX {
+                        let (next, c) = self.next[s as usize];
+                        f(c);
+                        s = next;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The listed points' cells, sorted (x, then y, then z), each the head of a
+/// list of its survivors. A cell's 27 neighbours lie in 9 rows of constant
+/// (x, y), each a run of at most 3 consecutive cells: `rows` holds, per cell
+/// and row, where that run starts (low 30 bits) and its length (high 2).
+struct SortedCells {
+    rows: Vec<[u32; 9]>,
+    /// Per listed point (in `order`), its cell.
+    slot: Vec<u32>,
+    head: Vec<u32>,
+    /// Per survivor (by the order it was inserted in): the next of its cell,
+    /// and its compact index.
+    next: Vec<(u32, u32)>,
+    /// How many points have been inserted or passed over (`order` position).
+    at: usize,
+}
+
+impl SortedCells {
+    fn new(point_keys: &[[i64; 3]]) -> SortedCells {
+        assert!(point_keys.len() < 1 << 30, "cells are indexed in 30 bits");
+        let mut sorted: Vec<([i64; 3], u32)> = point_keys.iter().zip(0u32..).map(|(&k, i)| (k, i)).collect();
+        sorted.par_sort_unstable();
+        let mut keys: Vec<[i64; 3]> = Vec::new();
+        let mut slot = vec![0u32; point_keys.len()];
+        for &(k, i) in &sorted {
+            if keys.last() != Some(&k) {
+                keys.push(k);
+            }
+            slot[i as usize] = (keys.len() - 1) as u32;
+        }
+        drop(sorted);
+        // Per row offset, a merge of the sorted cells against themselves
+        // shifted by it (a shift keeps the order).
+        let mut rows = vec![[0u32; 9]; keys.len()];
+        for (r, (dx, dy)) in (-1..=1i64).flat_map(|dx| (-1..=1i64).map(move |dy| (dx, dy))).enumerate() {
+            let mut j = 0usize;
+            for (i, k) in keys.iter().enumerate() {
+                let (x, y) = (k[0].saturating_add(dx), k[1].saturating_add(dy));
+                let first = [x, y, k[2].saturating_sub(1)];
+                while j < keys.len() && keys[j] < first {
+                    j += 1;
+                }
+                let last = [x, y, k[2].saturating_add(1)];
+                let mut e = j;
+                while e < keys.len() && keys[e] <= last {
+                    e += 1;
+                }
+                rows[i][r] = j as u32 | ((e - j) as u32) << 30;
+            }
+        }
+        let n = keys.len();
+        SortedCells { rows, slot, head: vec![u32::MAX; n], next: Vec::new(), at: 0 }
+    }
+}
+
+impl MergeCells for SortedCells {
+    fn insert(&mut self, _key: [i64; 3], c: u32) {
+        let i = self.slot[self.at - 1] as usize;
+        self.next.push((self.head[i], c));
+        self.head[i] = (self.next.len() - 1) as u32;
+    }
+    #[inline]
+    fn visit(&mut self, _key: [i64; 3], mut f: impl FnMut(u32)) {
+        let cell = self.slot[self.at] as usize;
+        self.at += 1;
+        for &row in &self.rows[cell] {
+            let start = (row & (u32::MAX >> 2)) as usize;
+            for &first in &self.head[start..start + (row >> 30) as usize] {
+                let mut s = first;
+                while s != u32::MAX {
+                    let (next, c) = self.next[s as usize];
+                    f(c);
+                    s = next;
+                }
+            }
+        }
+    }
+}
+
 /// A fast hasher for integer grid cells (multiply-rotate; no DoS concern here).
+#[cfg(test)]
 #[derive(Default)]
 struct CellHasher(u64);
 
+#[cfg(test)]
 impl Hasher for CellHasher {
     fn finish(&self) -> u64 {
         self.0
@@ -1611,6 +1806,56 @@ mod tests {
     fn ball(n: usize, radius: f32, seed: u64) -> Vec<Vec3> {
         let mut rng = Rng::new(seed);
         (0..n).map(|_| rng.in_ball() * radius).collect()
+    }
+
+    #[test]
+    fn greedy_merge_sorted_and_hashed_cells_agree() {
+        // Points along random strands (the bake's order), some in one far
+        // corner, in a random order too; every survivor must be the one the
+        // hashed cells give, and a survivor stands for itself.
+        let mut rng = Rng::new(17);
+        let mut xs = ball(4000, 1.0, 5);
+        for _ in 0..40 {
+            let mut x = rng.in_ball();
+            let step = rng.in_ball() * 0.02;
+            for _ in 0..50 {
+                xs.push(x);
+                x += step;
+            }
+        }
+        xs.extend(ball(200, 0.05, 6).into_iter().map(|p| p + Vec3::splat(0.9)));
+        let inorder: Vec<u32> = (0..xs.len() as u32).collect();
+        let mut shuffled = inorder.clone();
+        for i in (1..shuffled.len()).rev() {
+            shuffled.swap(i, ((rng.next_f32() * (i + 1) as f32) as usize).min(i));
+        }
+        for order in [&inorder, &shuffled] {
+            for spacing in [0.01, 0.05, 0.2, 3.0] {
+                let inv = 1.0 / spacing;
+                let keys: Vec<[i64; 3]> = order.iter().map(|&c| merge_cell(xs[c as usize], inv)).collect();
+                let a = greedy_merge_with(&xs, order, &keys, spacing, SortedCells::new(&keys));
+                match DenseCells::new(&keys) {
+                    Some(dense) => assert_eq!(a, greedy_merge_with(&xs, order, &keys, spacing, dense), "spacing {spacing}"),
+                    None => assert!(spacing <= 0.05, "a dense grid of cells {spacing} wide"),
+                }
+                let b = greedy_merge_with(&xs, order, &keys, spacing, HashedCells::default());
+                assert_eq!(a, b, "spacing {spacing}");
+                assert_eq!(a, greedy_merge(&xs, order, spacing));
+                let survivors: Vec<u32> = order.iter().zip(&a).filter(|(c, s)| c == s).map(|(c, _)| *c).collect();
+                assert!(survivors.len() < order.len() && (survivors.len() > 1) == (spacing < 1.0), "spacing {spacing}");
+                for (&c, &s) in order.iter().zip(&a) {
+                    assert!(s == c || distance_sq(xs[c as usize], xs[s as usize]) < (spacing * spacing) as f32 * 1.0001);
+                }
+            }
+        }
+        // Cells far apart (too many for a dense grid), and cells at the ends
+        // of the i64 range.
+        let far = vec![Vec3::ZERO, Vec3::splat(1e-3), Vec3::new(1.0, 0.0, 0.0)];
+        let keys: Vec<[i64; 3]> = far.iter().map(|&x| merge_cell(x, 1e6)).collect();
+        assert!(DenseCells::new(&keys).is_none());
+        assert_eq!(greedy_merge(&far, &[0, 1, 2], 1e-6), vec![0, 1, 2]);
+        assert_eq!(greedy_merge(&far, &[0, 1, 2], 1e-30), vec![0, 1, 2]);
+        assert_eq!(greedy_merge(&far, &[0, 1, 2], 2e-3), vec![0, 0, 2]);
     }
 
     fn angle_deg(a: Vec3, b: Vec3) -> f32 {

@@ -3,7 +3,7 @@
 renderer would use, at equal error.
 
     .venv/bin/python benches/native_curves.py SCENE.usd BAKED.usdc [--report BAKED.report.json]
-        [--frame F] [--points 300] [--truth-rays 1024] [--rays 4,8,16,...] [--json OUT.json]
+        [--frame F] [--points 300] [--truth-rays 1024] [--truth tubes|native] [--rays 4,8,16,...] [--json OUT.json]
 
 Needs Debian's libembree-dev (Embree 3.13) and a C compiler: the tracer is
 ``hairgi.native_curves`` (``hairgi verify --truth native``), compiled on first
@@ -18,7 +18,9 @@ The rays are ``hairgi.groundtruth``'s: the same cosine directions per
 passed through on the ring intervals the tubes' window covers.
 
 Measured, at ``--points`` random hair points per prim of the baked frame:
-the truth (``hairgi.groundtruth``, tubes, ``--truth-rays``), hairgi's error
+the truth (``hairgi.groundtruth``'s tubes, or with ``--truth native`` the
+native curves themselves with an independent seed: tubes cannot be built for
+production grooms, ≈ 190M triangles for 12M CVs; ``--truth-rays``), hairgi's error
 there, and for each K of ``--rays`` the native tracer's error and its time
 for the whole frame: its scene build plus its trace time scaled to every hair
 point of the frame (tracing is linear in rays). Prints a table and writes
@@ -49,6 +51,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frame", type=float, default=None, help="frame (default: the first of the bake)")
     ap.add_argument("--points", type=int, default=300)
     ap.add_argument("--truth-rays", type=int, default=1024)
+    ap.add_argument("--truth", choices=("tubes", "native"), default="tubes",
+                    help="tubes: hairgi.groundtruth; native: the native curves, another seed (production size)")
     ap.add_argument("--rays", default="2,4,8,16,32,64,128,256")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json")
@@ -65,15 +69,15 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(a.seed)
 
     t0 = time.perf_counter()
-    truth_scene = gt.GroundTruthScene(stage, tc)
-    tube_build = time.perf_counter() - t0
+    truth_scene = gt.GroundTruthScene(stage, tc) if a.truth == "tubes" else None
+    tube_build = time.perf_counter() - t0 if truth_scene is not None else None
     native = NativeCurvesScene(stage, tc, compact=False)  # the renderer's peer: the faster trace
     rows = {"ours": [], "truth": [], "native": {int(k): [] for k in a.rays.split(",")}}
     n_points_frame = 0
     native_trace = {int(k): 0.0 for k in a.rays.split(",")}
     queried = 0
     for prim, src in targets:
-        if src not in truth_scene.hair or src not in native.hair:
+        if (truth_scene is not None and src not in truth_scene.hair) or src not in native.hair:
             continue
         p, n, ao, ci, u = hv._read_hair_frame(prim, tc)
         n_points_frame += len(p)
@@ -82,10 +86,15 @@ def main(argv=None) -> int:
         sid = np.array([int(gt.stream_id(ph, int(c), int(uu))) for c, uu in zip(ci[idx], u[idx].view(np.uint32))],
                        dtype=np.uint64)
         uu = u[idx].astype(np.float64)
-        tan = truth_scene.strand_tangent(src, ci[idx], uu)
-        truth, _ = truth_scene.ambient_occlusion(p[idx], n[idx], a.truth_rays, seed=a.seed, stream_ids=sid,
-                                                 exclude=truth_scene.own_strand(src, ci[idx], uu), reference=tan)
         own = native.own_strand(src, ci[idx], uu)
+        if truth_scene is not None:
+            tan = truth_scene.strand_tangent(src, ci[idx], uu)
+            truth, _ = truth_scene.ambient_occlusion(p[idx], n[idx], a.truth_rays, seed=a.seed, stream_ids=sid,
+                                                     exclude=truth_scene.own_strand(src, ci[idx], uu), reference=tan)
+        else:
+            tan = native.strand_tangent(src, ci[idx], uu)
+            truth, _ = native.ambient_occlusion(p[idx], n[idx], a.truth_rays, seed=a.seed, stream_ids=sid,
+                                                exclude=own, reference=tan)
         for k in rows["native"]:
             # An independent seed: the native estimate's noise is its own.
             before = native.trace_seconds
@@ -102,7 +111,7 @@ def main(argv=None) -> int:
     ok = np.isfinite(ours) & np.isfinite(truth)
     result = {
         "scene": a.scene, "baked": a.baked, "time": None if tc.IsDefault() else tc.GetValue(),
-        "points": int(ok.sum()), "points_in_frame": int(n_points_frame), "truth_rays": a.truth_rays,
+        "points": int(ok.sum()), "points_in_frame": int(n_points_frame), "truth_rays": a.truth_rays, "truth": a.truth,
         "native": {"segments": native.n_segments, "triangles": native.n_triangles,
                    "build_seconds": native.build_seconds, "threads": os.cpu_count()},
         "tubes_build_seconds": tube_build,
@@ -121,7 +130,7 @@ def main(argv=None) -> int:
         result["rays"].append({"k": k, "mae": float(np.abs(est - truth)[ok].mean()),
                                "bias": float((est - truth)[ok].mean()), "trace_rays_per_second": 1.0 / per_ray if per_ray else None,
                                "frame_seconds": frame})
-    print(f"{a.scene} t={result['time']}: {result['points']} points, truth {a.truth_rays} rays (tubes); "
+    print(f"{a.scene} t={result['time']}: {result['points']} points, truth {a.truth_rays} rays ({a.truth}); "
           f"native curves {native.n_segments} segments + {native.n_triangles} triangles, BVH {native.build_seconds:.3f} s")
     h = result["hairgi"]
     print(f"hairgi: MAE {h['mae']:.4f} bias {h['bias']:+.4f}" + (f", GI {h['gi_seconds']:.2f} s, frame {h['frame_seconds']:.2f} s" if "gi_seconds" in h else ""))

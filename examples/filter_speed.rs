@@ -2,24 +2,40 @@
 //! error against the exact filter (see `docs/filter.md`, "Speed").
 //!
 //! ```text
-//! cargo run --release --example filter_speed [n_points] [repeats] [--exact]
+//! cargo run --release --example filter_speed [n_points] [repeats] [--exact] [--points FILE] [--eval-spacing S]
 //! ```
 //! `n_points` (default 1,000,000): size of the seeded groom (hairs of 250
 //! points, 20 hairs per clump, as `filter_sweep`); `repeats` (default 3): timed
 //! runs of the defaults, the fastest is reported; `--exact`: also run
-//! `FilterParams::exact()` and print the normal-angle error (mean, p95, max,
+//! `FilterParams::exact()` and print the normal-angle error (mean, p95, p99, max,
 //! over the rows both keep), the share of rows whose interior decision differs
-//! (thinning off for that comparison) and the kept-count difference.
+//! (thinning off for that comparison) and the kept-count difference;
+//! `--points FILE`: filter the points of FILE instead of the synthetic groom
+//! (little-endian: the point count as u64, then positions as 3 × f32, width
+//! f32, area f32, curve u32 and u f32, each a whole column in turn; e.g. a
+//! bake's `--no-filter` output points dumped with numpy; the curve column is
+//! replaced by the row index, as for the synthetic groom); `--eval-spacing S`:
+//! `FilterParams::eval_spacing` of the timed runs (default: the default).
 
 use hairgi::filter::synthetic::{clumped_groom, Groom};
 use hairgi::filter::{filter, FilterOutput, FilterParams};
 use hairgi::normals::{normal, DEGENERATE_NORMAL};
+use hairgi::types::HairPoints;
+use glam::Vec3;
 use std::time::Instant;
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let with_exact = args.iter().any(|a| a == "--exact");
-    let numbers: Vec<&String> = args.iter().filter(|a| !a.starts_with("--")).collect();
+    let value_of = |flag: &str| args.iter().position(|a| a == flag).map(|i| args.get(i + 1).unwrap_or_else(|| panic!("{flag} needs a value")).clone());
+    let file = value_of("--points");
+    let eval_spacing: Option<f32> = value_of("--eval-spacing").map(|s| s.parse().expect("--eval-spacing"));
+    let numbers: Vec<&String> = args
+        .iter()
+        .enumerate()
+        .filter(|(i, a)| !a.starts_with("--") && (*i == 0 || !matches!(args[i - 1].as_str(), "--points" | "--eval-spacing")))
+        .map(|(_, a)| a)
+        .collect();
     let n_points: usize = numbers.first().map_or(1_000_000, |a| a.parse().expect("n_points"));
     let repeats: usize = numbers.get(1).map_or(3, |a| a.parse().expect("repeats"));
     let groom = Groom::default();
@@ -29,7 +45,11 @@ fn main() {
         n_clumps: (n_hairs / 20).max(1),
         ..groom
     };
-    let mut points = clumped_groom(&groom);
+    let mut points = match &file {
+        Some(f) => read_points(f),
+        None => clumped_groom(&groom),
+    };
+    // Row identity for the comparison against the exact run.
     points.curve = (0..points.len() as u32).collect();
     println!(
         "groom: {} points, {} rayon threads",
@@ -46,7 +66,10 @@ fn main() {
         }
         (out, t)
     };
-    let defaults = FilterParams::default();
+    let defaults = FilterParams {
+        eval_spacing: eval_spacing.unwrap_or(FilterParams::default().eval_spacing),
+        ..FilterParams::default()
+    };
     let mut best = f64::INFINITY;
     let mut out = None;
     for _ in 0..repeats.max(1) {
@@ -100,6 +123,7 @@ fn main() {
     angles.sort_by(f64::total_cmp);
     let mean = angles.iter().sum::<f64>() / angles.len().max(1) as f64;
     let p95 = angles.get(angles.len() * 95 / 100).copied().unwrap_or(0.0);
+    let p99 = angles.get(angles.len() * 99 / 100).copied().unwrap_or(0.0);
     let max = angles.last().copied().unwrap_or(0.0);
     let changed = kept
         .iter()
@@ -107,7 +131,7 @@ fn main() {
         .filter(|(k, e)| **k != e.is_some())
         .count();
     println!(
-        "vs exact: normal angle mean {mean:.2}° p95 {p95:.2}° max {max:.2}° ({} rows); interior decision \
+        "vs exact: normal angle mean {mean:.2}° p95 {p95:.2}° p99 {p99:.2}° max {max:.2}° ({} rows); interior decision \
          differs for {:.2}% of rows ({changed}); kept (thinning off) {} vs {}; kept (defaults) {} vs {} ({:+.2}%)",
         angles.len(),
         100.0 * changed as f64 / points.len() as f64,
@@ -118,6 +142,27 @@ fn main() {
         100.0 * (out.stats.n_out as f64 - exact_thinned.stats.n_out as f64)
             / exact_thinned.stats.n_out.max(1) as f64
     );
+}
+
+/// The points of a `--points` file (see the module documentation).
+fn read_points(path: &str) -> HairPoints {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{path}: {e}"));
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("count")) as usize;
+    assert_eq!(bytes.len(), 8 + n * 28, "{path}: size for {n} points");
+    let words: Vec<u32> = bytes[8..].chunks_exact(4).map(|b| u32::from_le_bytes(b.try_into().expect("word"))).collect();
+    let (p, rest) = words.split_at(3 * n);
+    let (width, rest) = rest.split_at(n);
+    let (area, rest) = rest.split_at(n);
+    let (curve, u) = rest.split_at(n);
+    let f = |w: &[u32]| w.iter().map(|&b| f32::from_bits(b)).collect::<Vec<f32>>();
+    HairPoints {
+        p: f(p).chunks_exact(3).map(|c| Vec3::new(c[0], c[1], c[2])).collect(),
+        width: f(width),
+        area: f(area),
+        curve: curve.to_vec(),
+        u: f(u),
+        ..Default::default()
+    }
 }
 
 /// User + system CPU time of this process (all threads), seconds, from

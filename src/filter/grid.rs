@@ -178,7 +178,7 @@ impl CellGrid {
     /// (x, y) column the ball crosses, in (x, y) order.
     #[inline(always)]
     pub(crate) fn ball_runs(&self, x: DVec3, radius: f64, mut f: impl FnMut(Range<usize>)) {
-        let to_cell = |v: f64| ((v + FRAME) * self.inv_side).floor() as i64;
+        let to_cell = |v: f64| floor_i64((v + FRAME) * self.inv_side);
         let (x_lo, x_hi) = (to_cell(x.x - radius).max(0), to_cell(x.x + radius).min(self.n_axis - 1));
         let (y_lo, y_hi) = (to_cell(x.y - radius).max(0), to_cell(x.y + radius).min(self.n_axis - 1));
         let radius_sq = radius * radius;
@@ -213,13 +213,37 @@ impl CellGrid {
 
 fn cell_coords(x: Vec3, inv_side: f64, n_axis: i64) -> [i64; 3] {
     let c = (x.as_dvec3() + FRAME) * inv_side;
-    let clamp = |v: f64| (v.floor() as i64).clamp(0, n_axis - 1);
+    let clamp = |v: f64| floor_i64(v).clamp(0, n_axis - 1);
     [clamp(c.x), clamp(c.y), clamp(c.z)]
+}
+
+/// `v.floor() as i64`, inline: the baseline x86-64 build has no rounding
+/// instruction and calls the C library for `floor`, once per coordinate of
+/// every point of every grid and merge.
+#[inline(always)]
+pub(crate) fn floor_i64(v: f64) -> i64 {
+    let t = v as i64; // towards zero, saturating; 0 for NaN
+    t.saturating_sub(((t as f64) > v) as i64)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn floor_i64_is_floor() {
+        let mut values = vec![0.0, -0.0, 0.5, -0.5, 1.0, -1.0, 2.5, -2.5, 1e-300, -1e-300, 1e18, -1e18, 9.3e18, -9.3e18, 1e30, -1e30];
+        values.extend([f64::NAN, f64::INFINITY, f64::NEG_INFINITY, f64::MAX, f64::MIN, i64::MAX as f64, i64::MIN as f64]);
+        // Neighbours of integers (one unit in the last place either way).
+        for v in [1.0f64, -1.0, 3.0, -3.0, 4503599627370496.0, -4503599627370496.0] {
+            values.extend([f64::from_bits(v.to_bits() + 1), f64::from_bits(v.to_bits() - 1)]);
+        }
+        let mut rng = crate::rng::SplitMix64::new(3);
+        values.extend((0..10_000).map(|_| ((rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 1e3));
+        for v in values {
+            assert_eq!(floor_i64(v), v.floor() as i64, "{v:e}");
+        }
+    }
     use crate::spatial::tests::random_points;
 
     #[test]

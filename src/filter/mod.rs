@@ -564,18 +564,15 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     // Per compact point: (interior, V / W).
     let eval_spacing = params.eval_spacing as f64 * spacing_unit;
     let decided: Vec<(bool, Vec3)> = if params.eval_spacing > 0.0 && xs.len() > 1 {
-        let survivor = greedy_merge(&xs, &all, eval_spacing);
+        ctx.gradients = true;
+        let ctx = &ctx;
+        let (survivor, evaluated_samples) = greedy_merge_evaluated(&xs, &all, eval_spacing, |buf, c| ctx.field_at(c, buf));
         let evaluated: Vec<u32> = all
             .iter()
             .copied()
             .filter(|&c| survivor[c as usize] == c)
             .collect();
-        ctx.gradients = true;
-        let ctx = &ctx;
-        let evaluated_samples: Vec<Sample> = evaluated
-            .par_iter()
-            .map_init(Vec::new, |buf, &c| ctx.field_at(c, buf))
-            .collect();
+        debug_assert_eq!(evaluated.len(), evaluated_samples.len());
         stats.n_evaluated = evaluated.len();
         stats.mean_neighbours = mean_neighbours(&evaluated_samples);
         let mut slot = vec![u32::MAX; xs.len()];
@@ -1270,9 +1267,26 @@ impl FieldContext<'_> {
         for run in runs {
             let run = &self.grid.pos[run.clone()];
             if self.gradients {
-                self.sum_run::<true>(&mut s, x, run);
+                self.sum_run::<true, true>(&mut s, x, run);
             } else {
-                self.sum_run::<false>(&mut s, x, run);
+                self.sum_run::<false, true>(&mut s, x, run);
+            }
+        }
+        s
+    }
+
+    /// [`Self::all_pushes`] (baseline instructions) without skipping the
+    /// groups of pairs all beyond R: the reference for that skip.
+    #[cfg(test)]
+    fn all_pushes_unskipped(&self, x: DVec3, runs: &mut Vec<Range<usize>>) -> Sample {
+        self.grid.ball_runs_into(x, self.query_radius, runs);
+        let mut s = Sample::default();
+        for run in runs.iter() {
+            let run = &self.grid.pos[run.clone()];
+            if self.gradients {
+                self.sum_run::<true, false>(&mut s, x, run);
+            } else {
+                self.sum_run::<false, false>(&mut s, x, run);
             }
         }
         s
@@ -1287,7 +1301,7 @@ impl FieldContext<'_> {
     /// branch-free: a pair beyond R, or coincident with x, gets a zero
     /// weight. Both let the compiler use vector instructions.
     #[inline(always)]
-    fn sum_run<const GRADIENTS: bool>(&self, s: &mut Sample, x: DVec3, run: &[Vec3]) {
+    fn sum_run<const GRADIENTS: bool, const SKIP: bool>(&self, s: &mut Sample, x: DVec3, run: &[Vec3]) {
         // Sums per lane: V (3), W, M (6), ∂V/∂p (6), ∂W/∂p (3).
         let mut acc = [[0.0f64; LANES]; 19];
         let mut n = [0u32; LANES];
@@ -1295,12 +1309,12 @@ impl FieldContext<'_> {
         let tail = chunks.remainder();
         for chunk in chunks {
             let q: &[Vec3; LANES] = chunk.try_into().expect("a chunk of LANES");
-            self.sum_lanes::<GRADIENTS>(&mut acc, &mut n, x, q, LANES);
+            self.sum_lanes::<GRADIENTS, SKIP>(&mut acc, &mut n, x, q, LANES);
         }
         if !tail.is_empty() {
             let mut q = [Vec3::ZERO; LANES];
             q[..tail.len()].copy_from_slice(tail);
-            self.sum_lanes::<GRADIENTS>(&mut acc, &mut n, x, &q, tail.len());
+            self.sum_lanes::<GRADIENTS, SKIP>(&mut acc, &mut n, x, &q, tail.len());
         }
         let total = |k: usize| acc[k].iter().fold(0.0, |t, a| t + a);
         s.v += DVec3::new(total(0), total(1), total(2));
@@ -1319,7 +1333,7 @@ impl FieldContext<'_> {
 
     /// One step of [`Self::sum_run`]: the first `used` of `q` into lanes.
     #[inline(always)]
-    fn sum_lanes<const GRADIENTS: bool>(
+    fn sum_lanes<const GRADIENTS: bool, const SKIP: bool>(
         &self,
         acc: &mut [[f64; LANES]; 19],
         n: &mut [u32; LANES],
@@ -1339,9 +1353,18 @@ impl FieldContext<'_> {
         let mut inv_len = [0.0f64; LANES];
         let mut len_sq = [0.0f64; LANES];
         let mut r_sq = [0.0f64; LANES];
+        let mut any_inside = false;
         for l in 0..LANES {
             len_sq[l] = d[0][l] * d[0][l] + d[1][l] * d[1][l] + d[2][l] * d[2][l];
             r_sq[l] = len_sq[l] * inv_rn_sq;
+            any_inside |= r_sq[l] < 1.0 && l < used;
+        }
+        // Four pairs beyond R would add only zeros (+0 to sums that are never
+        // −0): skipping them leaves every bit as it was.
+        if SKIP && !any_inside {
+            return;
+        }
+        for l in 0..LANES {
             let inside = r_sq[l] < 1.0 && l < used;
             n[l] += inside as u32;
             // Coincident (r = 0): w = 0, no direction.
@@ -1390,9 +1413,9 @@ impl FieldContext<'_> {
     fn push(&self, s: &mut Sample, x: DVec3, j: u32) {
         let q = [self.xs[j as usize]];
         if self.gradients {
-            self.sum_run::<true>(s, x, &q);
+            self.sum_run::<true, true>(s, x, &q);
         } else {
-            self.sum_run::<false>(s, x, &q);
+            self.sum_run::<false, true>(s, x, &q);
         }
     }
 }
@@ -1410,19 +1433,117 @@ impl FieldContext<'_> {
 /// candidates, so the same result (tested), 2–4× slower. The loop is
 /// sequential (each decision depends on the ones before it).
 fn greedy_merge(xs: &[Vec3], order: &[u32], spacing: f64) -> Vec<u32> {
-    let inv_cell = 1.0 / spacing;
-    let keys: Vec<[i64; 3]> = order.par_iter().map(|&c| merge_cell(xs[c as usize], inv_cell)).collect();
-    match DenseCells::new(&keys) {
-        Some(cells) => greedy_merge_with(xs, order, &keys, spacing, cells),
-        None => greedy_merge_with(xs, order, &keys, spacing, SortedCells::new(&keys)),
+    MergePlan::new(xs, order, spacing).run(xs, order, |_| {})
+}
+
+/// What [`greedy_merge`] builds (in parallel) before its sequential loop.
+struct MergePlan {
+    spacing: f64,
+    /// Each listed point's cell.
+    keys: Vec<[i64; 3]>,
+    cells: PlannedCells,
+}
+
+enum PlannedCells {
+    Dense(DenseCells),
+    Sorted(SortedCells),
+}
+
+impl MergePlan {
+    fn new(xs: &[Vec3], order: &[u32], spacing: f64) -> Self {
+        let inv_cell = 1.0 / spacing;
+        let keys: Vec<[i64; 3]> = order.par_iter().map(|&c| merge_cell(xs[c as usize], inv_cell)).collect();
+        let cells = match DenseCells::new(&keys) {
+            Some(cells) => PlannedCells::Dense(cells),
+            None => PlannedCells::Sorted(SortedCells::new(&keys)),
+        };
+        Self { spacing, keys, cells }
     }
+
+    /// The merge's loop, sequential and free of rayon calls (so that it can
+    /// run beside a consumer of its survivors, see [`SurvivorFeed`]);
+    /// `new_survivor` is called with each survivor as it is found.
+    fn run(self, xs: &[Vec3], order: &[u32], new_survivor: impl FnMut(u32)) -> Vec<u32> {
+        match self.cells {
+            PlannedCells::Dense(cells) => greedy_merge_with(xs, order, &self.keys, self.spacing, cells, new_survivor),
+            PlannedCells::Sorted(cells) => greedy_merge_with(xs, order, &self.keys, self.spacing, cells, new_survivor),
+        }
+    }
+}
+
+/// Survivors of a greedy merge handed, in batches and in the merge's order,
+/// from the thread running it to one that evaluates them meanwhile.
+#[derive(Default)]
+struct SurvivorFeed {
+    /// Survivors published so far, and whether the merge has ended.
+    state: std::sync::Mutex<(Vec<u32>, bool)>,
+    ready: std::sync::Condvar,
+}
+
+/// Survivors per published batch of a [`SurvivorFeed`].
+const FEED_BATCH: usize = 512;
+
+impl SurvivorFeed {
+    fn publish(&self, batch: &mut Vec<u32>, last: bool) {
+        let mut state = self.state.lock().expect("survivor feed");
+        state.0.append(batch);
+        state.1 |= last;
+        self.ready.notify_all();
+    }
+
+    /// The survivors after the first `done`, waiting for some; `None` when
+    /// the merge has ended and all were taken.
+    fn after(&self, done: usize) -> Option<Vec<u32>> {
+        let mut state = self.state.lock().expect("survivor feed");
+        while state.0.len() == done && !state.1 {
+            state = self.ready.wait(state).expect("survivor feed");
+        }
+        (state.0.len() > done).then(|| state.0[done..].to_vec())
+    }
+}
+
+/// [`greedy_merge`] of all compact points in index order, with `eval` applied
+/// to each survivor while the merge goes on: the merge runs on one thread
+/// and the survivors it has found are evaluated in parallel on the others.
+/// Returns each point's survivor and `eval` of the survivors in index order:
+/// the same as evaluating them after the merge.
+fn greedy_merge_evaluated<T: Send>(
+    xs: &[Vec3],
+    all: &[u32],
+    spacing: f64,
+    eval: impl Fn(&mut Vec<Range<usize>>, u32) -> T + Sync,
+) -> (Vec<u32>, Vec<T>) {
+    // Everything parallel before the join: the merge itself must not wait
+    // on rayon work, or this thread could take up the consumer below it.
+    let plan = MergePlan::new(xs, all, spacing);
+    let feed = SurvivorFeed::default();
+    rayon::join(
+        || {
+            let mut batch = Vec::with_capacity(FEED_BATCH);
+            let survivor = plan.run(xs, all, |c| {
+                batch.push(c);
+                if batch.len() == FEED_BATCH {
+                    feed.publish(&mut batch, false);
+                }
+            });
+            feed.publish(&mut batch, true);
+            survivor
+        },
+        || {
+            let mut out: Vec<T> = Vec::new();
+            while let Some(batch) = feed.after(out.len()) {
+                out.par_extend(batch.par_iter().map_init(Vec::new, |buf, &c| eval(buf, c)));
+            }
+            out
+        },
+    )
 }
 
 /// The cell of side `1 / inv_cell` that holds `x`.
 #[inline]
 fn merge_cell(x: Vec3, inv_cell: f64) -> [i64; 3] {
     let c = x.as_dvec3() * inv_cell;
-    [c.x.floor() as i64, c.y.floor() as i64, c.z.floor() as i64]
+    [grid::floor_i64(c.x), grid::floor_i64(c.y), grid::floor_i64(c.z)]
 }
 
 /// Survivors by cell, for [`greedy_merge`]: `visit` calls back with the
@@ -1432,7 +1553,14 @@ trait MergeCells {
     fn visit(&mut self, key: [i64; 3], f: impl FnMut(u32));
 }
 
-fn greedy_merge_with(xs: &[Vec3], order: &[u32], keys: &[[i64; 3]], spacing: f64, mut cells: impl MergeCells) -> Vec<u32> {
+fn greedy_merge_with(
+    xs: &[Vec3],
+    order: &[u32],
+    keys: &[[i64; 3]],
+    spacing: f64,
+    mut cells: impl MergeCells,
+    mut new_survivor: impl FnMut(u32),
+) -> Vec<u32> {
     let spacing_sq = spacing * spacing;
     let mut survivor = Vec::with_capacity(order.len());
     for (&c, &key) in order.iter().zip(keys) {
@@ -1449,6 +1577,7 @@ fn greedy_merge_with(xs: &[Vec3], order: &[u32], keys: &[[i64; 3]], spacing: f64
             None => {
                 cells.insert(key, c);
                 survivor.push(c);
+                new_survivor(c);
             }
         }
     }
@@ -1833,12 +1962,12 @@ mod tests {
             for spacing in [0.01, 0.05, 0.2, 3.0] {
                 let inv = 1.0 / spacing;
                 let keys: Vec<[i64; 3]> = order.iter().map(|&c| merge_cell(xs[c as usize], inv)).collect();
-                let a = greedy_merge_with(&xs, order, &keys, spacing, SortedCells::new(&keys));
+                let a = greedy_merge_with(&xs, order, &keys, spacing, SortedCells::new(&keys), |_| {});
                 match DenseCells::new(&keys) {
-                    Some(dense) => assert_eq!(a, greedy_merge_with(&xs, order, &keys, spacing, dense), "spacing {spacing}"),
+                    Some(dense) => assert_eq!(a, greedy_merge_with(&xs, order, &keys, spacing, dense, |_| {}), "spacing {spacing}"),
                     None => assert!(spacing <= 0.05, "a dense grid of cells {spacing} wide"),
                 }
-                let b = greedy_merge_with(&xs, order, &keys, spacing, HashedCells::default());
+                let b = greedy_merge_with(&xs, order, &keys, spacing, HashedCells::default(), |_| {});
                 assert_eq!(a, b, "spacing {spacing}");
                 assert_eq!(a, greedy_merge(&xs, order, spacing));
                 let survivors: Vec<u32> = order.iter().zip(&a).filter(|(c, s)| c == s).map(|(c, _)| *c).collect();
@@ -2719,6 +2848,64 @@ mod tests {
                 let b = ctx.all_pushes(x.as_dvec3(), simd_level(), &mut runs);
                 assert!(a.n_neighbours > 20);
                 assert_eq!(format!("{a:?}"), format!("{b:?}"));
+            }
+        }
+    }
+
+    #[test]
+    fn skipping_pairs_beyond_the_radius_changes_no_bit() {
+        // A query radius far above R: most groups of four pairs in a run are
+        // all beyond R and skipped.
+        let xs = crate::spatial::tests::random_points(4000, 23);
+        let rows: Vec<u32> = (0..xs.len() as u32).collect();
+        let rn = 0.3;
+        let grid = CellGrid::new(&xs, &rows, rn / FIELD_CELLS_PER_RADIUS);
+        for (gradients, reach) in [(false, 1.0), (true, 1.0), (true, 3.0)] {
+            let ctx = FieldContext {
+                xs: &xs,
+                rows: &rows,
+                grid: &grid,
+                inv_rn: 1.0 / rn,
+                inv_rn_sq: 1.0 / (rn * rn),
+                gradients,
+                query_radius: rn * reach,
+                fraction: 1.0,
+                seed: 0,
+            };
+            let mut runs = Vec::new();
+            for x in xs.iter().step_by(5) {
+                let a = ctx.all_pushes_unskipped(x.as_dvec3(), &mut runs);
+                for simd in [Simd::Baseline, simd_level()] {
+                    let b = ctx.all_pushes(x.as_dvec3(), simd, &mut runs);
+                    assert!(a.n_neighbours > 5, "{a:?}");
+                    assert_eq!(format!("{a:?}"), format!("{b:?}"));
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_merge_and_its_survivors_evaluated_meanwhile_are_the_merge_then_the_evaluation() {
+        // The evaluation subset's merge with each survivor evaluated while
+        // it goes on, in 1- and 2-thread pools: the plain merge's survivors,
+        // and the evaluations in index order.
+        let mut xs = ball(20_000, 1.0, 9);
+        xs.extend(ball(3000, 0.02, 10));
+        let all: Vec<u32> = (0..xs.len() as u32).collect();
+        for spacing in [0.01, 0.05, 0.3] {
+            let plain = greedy_merge(&xs, &all, spacing);
+            let evaluated: Vec<u32> = all.iter().copied().filter(|&c| plain[c as usize] == c).collect();
+            let want: Vec<(u32, f32)> = evaluated.iter().map(|&c| (c, xs[c as usize].length())).collect();
+            for threads in [1, 2] {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                let (survivor, values) = pool.install(|| {
+                    greedy_merge_evaluated(&xs, &all, spacing, |buf: &mut Vec<Range<usize>>, c| {
+                        buf.clear();
+                        (c, xs[c as usize].length())
+                    })
+                });
+                assert_eq!(survivor, plain, "spacing {spacing}, {threads} threads");
+                assert_eq!(values, want, "spacing {spacing}, {threads} threads");
             }
         }
     }

@@ -109,8 +109,9 @@
 //! points, and such a cell holds 2–3 hair points at the default R. The
 //! speed comes instead from the evaluation subset, a cell grid whose ball
 //! query is one contiguous run of points per column, a branch-free pair loop
-//! in four lanes, and the evaluation subset built in parallel
-//! (`docs/filter.md`, "Speed").
+//! in four lanes that skips groups of pairs all beyond R, and the evaluation
+//! subset's field summed while its sequential merge goes on
+//! (`docs/filter.md`, "Speed" and "At production size").
 
 // `!(x > y)` comparisons are deliberate: they also reject NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]

@@ -110,8 +110,8 @@
 //! speed comes instead from the evaluation subset, a cell grid whose ball
 //! query is one contiguous run of points per column, a branch-free pair loop
 //! in four lanes that skips groups of pairs all beyond R, and the evaluation
-//! subset's field summed while its sequential merge goes on
-//! (`docs/filter.md`, "Speed" and "At production size").
+//! subset built in parallel (`docs/filter.md`, "Speed" and "At production
+//! size").
 
 // `!(x > y)` comparisons are deliberate: they also reject NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
@@ -565,15 +565,18 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     // Per compact point: (interior, V / W).
     let eval_spacing = params.eval_spacing as f64 * spacing_unit;
     let decided: Vec<(bool, Vec3)> = if params.eval_spacing > 0.0 && xs.len() > 1 {
-        ctx.gradients = true;
-        let ctx = &ctx;
-        let (survivor, evaluated_samples) = greedy_merge_evaluated(&xs, &all, eval_spacing, |buf, c| ctx.field_at(c, buf));
+        let survivor = greedy_merge(&xs, &all, eval_spacing);
         let evaluated: Vec<u32> = all
             .iter()
             .copied()
             .filter(|&c| survivor[c as usize] == c)
             .collect();
-        debug_assert_eq!(evaluated.len(), evaluated_samples.len());
+        ctx.gradients = true;
+        let ctx = &ctx;
+        let evaluated_samples: Vec<Sample> = evaluated
+            .par_iter()
+            .map_init(Vec::new, |buf, &c| ctx.field_at(c, buf))
+            .collect();
         stats.n_evaluated = evaluated.len();
         stats.mean_neighbours = mean_neighbours(&evaluated_samples);
         let mut slot = vec![u32::MAX; xs.len()];
@@ -1434,110 +1437,12 @@ impl FieldContext<'_> {
 /// candidates, so the same result (tested), 2–4× slower. The loop is
 /// sequential (each decision depends on the ones before it).
 fn greedy_merge(xs: &[Vec3], order: &[u32], spacing: f64) -> Vec<u32> {
-    MergePlan::new(xs, order, spacing).run(xs, order, |_| {})
-}
-
-/// What [`greedy_merge`] builds (in parallel) before its sequential loop.
-struct MergePlan {
-    spacing: f64,
-    /// Each listed point's cell.
-    keys: Vec<[i64; 3]>,
-    cells: PlannedCells,
-}
-
-enum PlannedCells {
-    Dense(DenseCells),
-    Sorted(SortedCells),
-}
-
-impl MergePlan {
-    fn new(xs: &[Vec3], order: &[u32], spacing: f64) -> Self {
-        let inv_cell = 1.0 / spacing;
-        let keys: Vec<[i64; 3]> = order.par_iter().map(|&c| merge_cell(xs[c as usize], inv_cell)).collect();
-        let cells = match DenseCells::new(&keys) {
-            Some(cells) => PlannedCells::Dense(cells),
-            None => PlannedCells::Sorted(SortedCells::new(&keys)),
-        };
-        Self { spacing, keys, cells }
+    let inv_cell = 1.0 / spacing;
+    let keys: Vec<[i64; 3]> = order.par_iter().map(|&c| merge_cell(xs[c as usize], inv_cell)).collect();
+    match DenseCells::new(&keys) {
+        Some(cells) => greedy_merge_with(xs, order, &keys, spacing, cells),
+        None => greedy_merge_with(xs, order, &keys, spacing, SortedCells::new(&keys)),
     }
-
-    /// The merge's loop, sequential and free of rayon calls (so that it can
-    /// run beside a consumer of its survivors, see [`SurvivorFeed`]);
-    /// `new_survivor` is called with each survivor as it is found.
-    fn run(self, xs: &[Vec3], order: &[u32], new_survivor: impl FnMut(u32)) -> Vec<u32> {
-        match self.cells {
-            PlannedCells::Dense(cells) => greedy_merge_with(xs, order, &self.keys, self.spacing, cells, new_survivor),
-            PlannedCells::Sorted(cells) => greedy_merge_with(xs, order, &self.keys, self.spacing, cells, new_survivor),
-        }
-    }
-}
-
-/// Survivors of a greedy merge handed, in batches and in the merge's order,
-/// from the thread running it to one that evaluates them meanwhile.
-#[derive(Default)]
-struct SurvivorFeed {
-    /// Survivors published so far, and whether the merge has ended.
-    state: std::sync::Mutex<(Vec<u32>, bool)>,
-    ready: std::sync::Condvar,
-}
-
-/// Survivors per published batch of a [`SurvivorFeed`].
-const FEED_BATCH: usize = 512;
-
-impl SurvivorFeed {
-    fn publish(&self, batch: &mut Vec<u32>, last: bool) {
-        let mut state = self.state.lock().expect("survivor feed");
-        state.0.append(batch);
-        state.1 |= last;
-        self.ready.notify_all();
-    }
-
-    /// The survivors after the first `done`, waiting for some; `None` when
-    /// the merge has ended and all were taken.
-    fn after(&self, done: usize) -> Option<Vec<u32>> {
-        let mut state = self.state.lock().expect("survivor feed");
-        while state.0.len() == done && !state.1 {
-            state = self.ready.wait(state).expect("survivor feed");
-        }
-        (state.0.len() > done).then(|| state.0[done..].to_vec())
-    }
-}
-
-/// [`greedy_merge`] of all compact points in index order, with `eval` applied
-/// to each survivor while the merge goes on: the merge runs on one thread
-/// and the survivors it has found are evaluated in parallel on the others.
-/// Returns each point's survivor and `eval` of the survivors in index order:
-/// the same as evaluating them after the merge.
-fn greedy_merge_evaluated<T: Send>(
-    xs: &[Vec3],
-    all: &[u32],
-    spacing: f64,
-    eval: impl Fn(&mut Vec<Range<usize>>, u32) -> T + Sync,
-) -> (Vec<u32>, Vec<T>) {
-    // Everything parallel before the join: the merge itself must not wait
-    // on rayon work, or this thread could take up the consumer below it.
-    let plan = MergePlan::new(xs, all, spacing);
-    let feed = SurvivorFeed::default();
-    rayon::join(
-        || {
-            let mut batch = Vec::with_capacity(FEED_BATCH);
-            let survivor = plan.run(xs, all, |c| {
-                batch.push(c);
-                if batch.len() == FEED_BATCH {
-                    feed.publish(&mut batch, false);
-                }
-            });
-            feed.publish(&mut batch, true);
-            survivor
-        },
-        || {
-            let mut out: Vec<T> = Vec::new();
-            while let Some(batch) = feed.after(out.len()) {
-                out.par_extend(batch.par_iter().map_init(Vec::new, |buf, &c| eval(buf, c)));
-            }
-            out
-        },
-    )
 }
 
 /// The cell of side `1 / inv_cell` that holds `x`.
@@ -1554,14 +1459,7 @@ trait MergeCells {
     fn visit(&mut self, key: [i64; 3], f: impl FnMut(u32));
 }
 
-fn greedy_merge_with(
-    xs: &[Vec3],
-    order: &[u32],
-    keys: &[[i64; 3]],
-    spacing: f64,
-    mut cells: impl MergeCells,
-    mut new_survivor: impl FnMut(u32),
-) -> Vec<u32> {
+fn greedy_merge_with(xs: &[Vec3], order: &[u32], keys: &[[i64; 3]], spacing: f64, mut cells: impl MergeCells) -> Vec<u32> {
     let spacing_sq = spacing * spacing;
     let mut survivor = Vec::with_capacity(order.len());
     for (&c, &key) in order.iter().zip(keys) {
@@ -1578,7 +1476,6 @@ fn greedy_merge_with(
             None => {
                 cells.insert(key, c);
                 survivor.push(c);
-                new_survivor(c);
             }
         }
     }
@@ -1963,12 +1860,12 @@ mod tests {
             for spacing in [0.01, 0.05, 0.2, 3.0] {
                 let inv = 1.0 / spacing;
                 let keys: Vec<[i64; 3]> = order.iter().map(|&c| merge_cell(xs[c as usize], inv)).collect();
-                let a = greedy_merge_with(&xs, order, &keys, spacing, SortedCells::new(&keys), |_| {});
+                let a = greedy_merge_with(&xs, order, &keys, spacing, SortedCells::new(&keys));
                 match DenseCells::new(&keys) {
-                    Some(dense) => assert_eq!(a, greedy_merge_with(&xs, order, &keys, spacing, dense, |_| {}), "spacing {spacing}"),
+                    Some(dense) => assert_eq!(a, greedy_merge_with(&xs, order, &keys, spacing, dense), "spacing {spacing}"),
                     None => assert!(spacing <= 0.05, "a dense grid of cells {spacing} wide"),
                 }
-                let b = greedy_merge_with(&xs, order, &keys, spacing, HashedCells::default(), |_| {});
+                let b = greedy_merge_with(&xs, order, &keys, spacing, HashedCells::default());
                 assert_eq!(a, b, "spacing {spacing}");
                 assert_eq!(a, greedy_merge(&xs, order, spacing));
                 let survivors: Vec<u32> = order.iter().zip(&a).filter(|(c, s)| c == s).map(|(c, _)| *c).collect();
@@ -2881,32 +2778,6 @@ mod tests {
                     assert!(a.n_neighbours > 5, "{a:?}");
                     assert_eq!(format!("{a:?}"), format!("{b:?}"));
                 }
-            }
-        }
-    }
-
-    #[test]
-    fn the_merge_and_its_survivors_evaluated_meanwhile_are_the_merge_then_the_evaluation() {
-        // The evaluation subset's merge with each survivor evaluated while
-        // it goes on, in 1- and 2-thread pools: the plain merge's survivors,
-        // and the evaluations in index order.
-        let mut xs = ball(20_000, 1.0, 9);
-        xs.extend(ball(3000, 0.02, 10));
-        let all: Vec<u32> = (0..xs.len() as u32).collect();
-        for spacing in [0.01, 0.05, 0.3] {
-            let plain = greedy_merge(&xs, &all, spacing);
-            let evaluated: Vec<u32> = all.iter().copied().filter(|&c| plain[c as usize] == c).collect();
-            let want: Vec<(u32, f32)> = evaluated.iter().map(|&c| (c, xs[c as usize].length())).collect();
-            for threads in [1, 2] {
-                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-                let (survivor, values) = pool.install(|| {
-                    greedy_merge_evaluated(&xs, &all, spacing, |buf: &mut Vec<Range<usize>>, c| {
-                        buf.clear();
-                        (c, xs[c as usize].length())
-                    })
-                });
-                assert_eq!(survivor, plain, "spacing {spacing}, {threads} threads");
-                assert_eq!(values, want, "spacing {spacing}, {threads} threads");
             }
         }
     }

@@ -109,8 +109,9 @@
 //! points, and such a cell holds 2–3 hair points at the default R. The
 //! speed comes instead from the evaluation subset, a cell grid whose ball
 //! query is one contiguous run of points per column, a branch-free pair loop
-//! in four lanes, and the evaluation subset built in parallel
-//! (`docs/filter.md`, "Speed").
+//! in four lanes that skips groups of pairs all beyond R, and the evaluation
+//! subset built in parallel (`docs/filter.md`, "Speed" and "At production
+//! size").
 
 // `!(x > y)` comparisons are deliberate: they also reject NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
@@ -1270,9 +1271,26 @@ impl FieldContext<'_> {
         for run in runs {
             let run = &self.grid.pos[run.clone()];
             if self.gradients {
-                self.sum_run::<true>(&mut s, x, run);
+                self.sum_run::<true, true>(&mut s, x, run);
             } else {
-                self.sum_run::<false>(&mut s, x, run);
+                self.sum_run::<false, true>(&mut s, x, run);
+            }
+        }
+        s
+    }
+
+    /// [`Self::all_pushes`] (baseline instructions) without skipping the
+    /// groups of pairs all beyond R: the reference for that skip.
+    #[cfg(test)]
+    fn all_pushes_unskipped(&self, x: DVec3, runs: &mut Vec<Range<usize>>) -> Sample {
+        self.grid.ball_runs_into(x, self.query_radius, runs);
+        let mut s = Sample::default();
+        for run in runs.iter() {
+            let run = &self.grid.pos[run.clone()];
+            if self.gradients {
+                self.sum_run::<true, false>(&mut s, x, run);
+            } else {
+                self.sum_run::<false, false>(&mut s, x, run);
             }
         }
         s
@@ -1287,7 +1305,7 @@ impl FieldContext<'_> {
     /// branch-free: a pair beyond R, or coincident with x, gets a zero
     /// weight. Both let the compiler use vector instructions.
     #[inline(always)]
-    fn sum_run<const GRADIENTS: bool>(&self, s: &mut Sample, x: DVec3, run: &[Vec3]) {
+    fn sum_run<const GRADIENTS: bool, const SKIP: bool>(&self, s: &mut Sample, x: DVec3, run: &[Vec3]) {
         // Sums per lane: V (3), W, M (6), ∂V/∂p (6), ∂W/∂p (3).
         let mut acc = [[0.0f64; LANES]; 19];
         let mut n = [0u32; LANES];
@@ -1295,12 +1313,12 @@ impl FieldContext<'_> {
         let tail = chunks.remainder();
         for chunk in chunks {
             let q: &[Vec3; LANES] = chunk.try_into().expect("a chunk of LANES");
-            self.sum_lanes::<GRADIENTS>(&mut acc, &mut n, x, q, LANES);
+            self.sum_lanes::<GRADIENTS, SKIP>(&mut acc, &mut n, x, q, LANES);
         }
         if !tail.is_empty() {
             let mut q = [Vec3::ZERO; LANES];
             q[..tail.len()].copy_from_slice(tail);
-            self.sum_lanes::<GRADIENTS>(&mut acc, &mut n, x, &q, tail.len());
+            self.sum_lanes::<GRADIENTS, SKIP>(&mut acc, &mut n, x, &q, tail.len());
         }
         let total = |k: usize| acc[k].iter().fold(0.0, |t, a| t + a);
         s.v += DVec3::new(total(0), total(1), total(2));
@@ -1319,7 +1337,7 @@ impl FieldContext<'_> {
 
     /// One step of [`Self::sum_run`]: the first `used` of `q` into lanes.
     #[inline(always)]
-    fn sum_lanes<const GRADIENTS: bool>(
+    fn sum_lanes<const GRADIENTS: bool, const SKIP: bool>(
         &self,
         acc: &mut [[f64; LANES]; 19],
         n: &mut [u32; LANES],
@@ -1339,9 +1357,18 @@ impl FieldContext<'_> {
         let mut inv_len = [0.0f64; LANES];
         let mut len_sq = [0.0f64; LANES];
         let mut r_sq = [0.0f64; LANES];
+        let mut any_inside = false;
         for l in 0..LANES {
             len_sq[l] = d[0][l] * d[0][l] + d[1][l] * d[1][l] + d[2][l] * d[2][l];
             r_sq[l] = len_sq[l] * inv_rn_sq;
+            any_inside |= r_sq[l] < 1.0 && l < used;
+        }
+        // Four pairs beyond R would add only zeros (+0 to sums that are never
+        // −0): skipping them leaves every bit as it was.
+        if SKIP && !any_inside {
+            return;
+        }
+        for l in 0..LANES {
             let inside = r_sq[l] < 1.0 && l < used;
             n[l] += inside as u32;
             // Coincident (r = 0): w = 0, no direction.
@@ -1390,9 +1417,9 @@ impl FieldContext<'_> {
     fn push(&self, s: &mut Sample, x: DVec3, j: u32) {
         let q = [self.xs[j as usize]];
         if self.gradients {
-            self.sum_run::<true>(s, x, &q);
+            self.sum_run::<true, true>(s, x, &q);
         } else {
-            self.sum_run::<false>(s, x, &q);
+            self.sum_run::<false, true>(s, x, &q);
         }
     }
 }
@@ -1422,7 +1449,7 @@ fn greedy_merge(xs: &[Vec3], order: &[u32], spacing: f64) -> Vec<u32> {
 #[inline]
 fn merge_cell(x: Vec3, inv_cell: f64) -> [i64; 3] {
     let c = x.as_dvec3() * inv_cell;
-    [c.x.floor() as i64, c.y.floor() as i64, c.z.floor() as i64]
+    [grid::floor_i64(c.x), grid::floor_i64(c.y), grid::floor_i64(c.z)]
 }
 
 /// Survivors by cell, for [`greedy_merge`]: `visit` calls back with the
@@ -2719,6 +2746,38 @@ mod tests {
                 let b = ctx.all_pushes(x.as_dvec3(), simd_level(), &mut runs);
                 assert!(a.n_neighbours > 20);
                 assert_eq!(format!("{a:?}"), format!("{b:?}"));
+            }
+        }
+    }
+
+    #[test]
+    fn skipping_pairs_beyond_the_radius_changes_no_bit() {
+        // A query radius far above R: most groups of four pairs in a run are
+        // all beyond R and skipped.
+        let xs = crate::spatial::tests::random_points(4000, 23);
+        let rows: Vec<u32> = (0..xs.len() as u32).collect();
+        let rn = 0.3;
+        let grid = CellGrid::new(&xs, &rows, rn / FIELD_CELLS_PER_RADIUS);
+        for (gradients, reach) in [(false, 1.0), (true, 1.0), (true, 3.0)] {
+            let ctx = FieldContext {
+                xs: &xs,
+                rows: &rows,
+                grid: &grid,
+                inv_rn: 1.0 / rn,
+                inv_rn_sq: 1.0 / (rn * rn),
+                gradients,
+                query_radius: rn * reach,
+                fraction: 1.0,
+                seed: 0,
+            };
+            let mut runs = Vec::new();
+            for x in xs.iter().step_by(5) {
+                let a = ctx.all_pushes_unskipped(x.as_dvec3(), &mut runs);
+                for simd in [Simd::Baseline, simd_level()] {
+                    let b = ctx.all_pushes(x.as_dvec3(), simd, &mut runs);
+                    assert!(a.n_neighbours > 5, "{a:?}");
+                    assert_eq!(format!("{a:?}"), format!("{b:?}"));
+                }
             }
         }
     }

@@ -255,6 +255,22 @@ impl TriangleBvh {
         (best.map(|b| b.1), inside)
     }
 
+    /// Per mesh of the BVH (in its order), the distance from `p` to that
+    /// mesh's closest point and whether `p` is inside that mesh (always
+    /// `false` for an open mesh), into `out` (cleared first).
+    ///
+    /// Each mesh is searched on its own, without the bound a nearer mesh
+    /// gives: the distances are lower bounds for every point near `p` (a
+    /// point `r` from `p` is at least `distance - r` from that mesh), which
+    /// is what the fade's coherent queries need.
+    pub fn per_mesh_distance_and_inside(&self, p: Vec3, out: &mut Vec<(f32, bool)>) {
+        out.clear();
+        out.extend(self.trees.iter().map(|tree| match tree.closest(p, f32::INFINITY) {
+            Some((_, hit, (feature, slot))) => (hit.distance, tree.contains(p, Some((hit.point, feature, slot)))),
+            None => (f32::INFINITY, false),
+        }));
+    }
+
     /// The first hit of the ray `origin + t * dir` with `0 < t <= t_max`,
     /// either side of a triangle (Möller–Trumbore). `dir` need not be unit.
     pub fn intersect_ray(&self, origin: Vec3, dir: Vec3, t_max: f32) -> Option<RayHit> {

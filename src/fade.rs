@@ -168,7 +168,7 @@ pub fn fade(points: &mut HairPoints, colliders: &TriangleBvh, params: &FadeParam
     fade_with_progress(points, colliders, params, &crate::types::NoProgress)
 }
 
-/// [`fade`], telling `progress` the points done (`"fade"`, about a hundred updates).
+/// [`fade`], telling `progress` the points done (`"fade"`, after every [`FADE_CHUNK`] points).
 pub fn fade_with_progress(points: &mut HairPoints, colliders: &TriangleBvh, params: &FadeParams, progress: &dyn crate::types::Progress) -> FadeStats {
     let mut warnings = Vec::new();
     let (distance, distance_source) = fade_distance(points, params, &mut warnings);
@@ -191,43 +191,21 @@ pub fn fade_with_progress(points: &mut HairPoints, colliders: &TriangleBvh, para
     // depends on its point only, so the order changes nothing else.
     let order = if colliders.is_empty() { Vec::new() } else { morton_order(&points.p) };
     let done = std::sync::atomic::AtomicUsize::new(0);
-    let (total, step) = (order.len(), (order.len() / 100).max(1));
+    let total = order.len();
+    let query = Query { colliders, any_closed, distance, falloff: params.falloff };
+    // Chunks of the Morton order, each walked in order with the last fully
+    // searched point as its anchor (see `Query::coherent`); each result
+    // depends on its point only, so neither the chunks nor the thread count
+    // change anything.
     let in_order: Vec<(f32, bool)> = order
-        .par_iter()
-        .map(|&i| {
-            let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-            if d % step == 0 || d == total {
-                progress.update("fade", d, total);
-            }
-            points.p[i as usize]
-        })
-        .map(|p| {
-            if colliders.is_empty() || !p.is_finite() {
-                return (1.0, false);
-            }
-            let (d, inside) = if any_closed {
-                let (hit, inside) = colliders.closest_point_and_inside(p);
-                (hit.map_or(f32::INFINITY, |h| h.distance), inside)
-            } else {
-                // No inside to find: only distances under D matter (D = 0:
-                // only contact, which a bound of 0 would exclude).
-                let hit = if distance > 0.0 {
-                    colliders.closest_point_within(p, distance)
-                } else {
-                    colliders.closest_point(p)
-                };
-                (hit.map_or(f32::INFINITY, |h| h.distance), false)
-            };
-            let weight = if inside {
-                0.0
-            } else if distance > 0.0 {
-                params.falloff.eval(d / distance)
-            } else if d > 0.0 {
-                1.0
-            } else {
-                0.0
-            };
-            (weight, inside)
+        .par_chunks(FADE_CHUNK)
+        .flat_map_iter(|chunk| {
+            let mut anchor = None;
+            let mut scratch = Vec::new();
+            let out: Vec<(f32, bool)> = chunk.iter().map(|&i| query.coherent(points.p[i as usize], &mut anchor, &mut scratch)).collect();
+            let d = done.fetch_add(chunk.len(), std::sync::atomic::Ordering::Relaxed) + chunk.len();
+            progress.update("fade", d, total);
+            out
         })
         .collect();
     // (weight, inside) per point, in the cloud's order.
@@ -286,6 +264,117 @@ pub fn fade_with_progress(points: &mut HairPoints, colliders: &TriangleBvh, para
         warnings,
     }
 }
+
+/// Points per chunk of the Morton order walked by one thread with one anchor.
+const FADE_CHUNK: usize = 4096;
+
+/// The fade's per-point question: (weight, inside a closed mesh).
+struct Query<'a> {
+    colliders: &'a TriangleBvh,
+    any_closed: bool,
+    /// `D`.
+    distance: f32,
+    falloff: Falloff,
+}
+
+/// A point searched in full, whose per-mesh distances bound those of the
+/// points near it: the point, and per mesh (distance, inside).
+struct Anchor {
+    p: Vec3,
+    per_mesh: Vec<(f32, bool)>,
+}
+
+impl Query<'_> {
+    /// The weight and inside flag of `p`, searched in full.
+    fn plain(&self, p: Vec3) -> (f32, bool) {
+        let colliders = self.colliders;
+        let distance = self.distance;
+        if colliders.is_empty() || !p.is_finite() {
+            return (1.0, false);
+        }
+        let (d, inside) = if self.any_closed {
+            let (hit, inside) = colliders.closest_point_and_inside(p);
+            (hit.map_or(f32::INFINITY, |h| h.distance), inside)
+        } else {
+            // No inside to find: only distances under D matter (D = 0:
+            // only contact, which a bound of 0 would exclude).
+            let hit = if distance > 0.0 {
+                colliders.closest_point_within(p, distance)
+            } else {
+                colliders.closest_point(p)
+            };
+            (hit.map_or(f32::INFINITY, |h| h.distance), false)
+        };
+        let weight = if inside {
+            0.0
+        } else if distance > 0.0 {
+            self.falloff.eval(d / distance)
+        } else if d > 0.0 {
+            1.0
+        } else {
+            0.0
+        };
+        (weight, inside)
+    }
+
+    /// [`plain`](Self::plain)'s answer, found with little or no search when
+    /// `p` is well off every surface and near `anchor`, the last point
+    /// searched in full (`scratch`: its per-mesh answers, reused).
+    ///
+    /// A point `r` from the anchor is at least `d_k - r` from mesh `k`, where
+    /// `d_k` is the anchor's distance to it. When that is at least `D` (with a
+    /// margin far above f32 rounding) for every mesh, `plain` gives weight 1
+    /// outside every closed mesh and 0 inside one; and since the segment from
+    /// the anchor to `p` meets no surface, `p` is inside mesh `k` exactly when
+    /// the anchor is. Failing that, a search bounded by `D` that finds
+    /// nothing near `p` does the same when the two empty balls overlap. Both
+    /// points are then well off every surface, where the pseudo-normal test
+    /// classes them correctly (only points within rounding distance of a
+    /// surface can be classed either way), so the answer is `plain`'s, bit
+    /// for bit. Otherwise `p` is searched in full and becomes the anchor.
+    fn coherent(&self, p: Vec3, anchor: &mut Option<Anchor>, scratch: &mut Vec<(f32, bool)>) -> (f32, bool) {
+        if self.colliders.is_empty() || !p.is_finite() {
+            return (1.0, false);
+        }
+        let need = self.distance * (1.0 + ANCHOR_MARGIN);
+        if let Some(a) = anchor.as_ref() {
+            let r = a.p.distance(p);
+            let scale = a.p.abs().max_element().max(p.abs().max_element());
+            let slack = r * ANCHOR_REL_EPS + scale * ANCHOR_REL_EPS;
+            if r.is_finite() && a.per_mesh.iter().all(|&(d, _)| d - r - slack > need + slack) {
+                let inside = a.per_mesh.iter().any(|&(_, inside)| inside);
+                return (if inside { 0.0 } else { 1.0 }, inside);
+            }
+            // Nothing within `need + slack` of `p` either: the two empty
+            // balls overlap (`r` short of the sum of their radii), so the
+            // anchor and `p` are on the same side of every surface, and the
+            // anchor is no nearer than D / 2 to any (classed correctly); `p` is then
+            // at least D off every surface, as above.
+            if r.is_finite()
+                && a.per_mesh.iter().all(|&(d, _)| d > 0.5 * need + 100.0 * slack && r + slack < d + need)
+                && self.colliders.closest_point_within(p, need + 2.0 * slack).is_none()
+            {
+                let inside = a.per_mesh.iter().any(|&(_, inside)| inside);
+                return (if inside { 0.0 } else { 1.0 }, inside);
+            }
+        }
+        let answer = self.plain(p);
+        self.colliders.per_mesh_distance_and_inside(p, scratch);
+        match anchor {
+            Some(a) => {
+                a.p = p;
+                a.per_mesh.clone_from(scratch);
+            }
+            None => *anchor = Some(Anchor { p, per_mesh: scratch.clone() }),
+        }
+        answer
+    }
+}
+
+/// Relative margin on `D` for [`Query::coherent`]'s shortcut.
+const ANCHOR_MARGIN: f32 = 0.01;
+/// Relative rounding allowance, of the coordinates' size, for the same.
+const ANCHOR_REL_EPS: f32 = 1e-5;
 
 /// Indices of `p` sorted along a Z-order (Morton) curve over their bounding
 /// box, ties by index; non-finite points last.
@@ -405,6 +494,55 @@ mod tests {
             fade: vec![],
             id: vec![],
             p,
+        }
+    }
+
+    /// Random walks (the coherent case) and scattered points, through
+    /// closed and open meshes, on, near, inside and far from them.
+    fn walk_points(rng: &mut Rng, n: usize) -> Vec<Vec3> {
+        let mut p = Vec::with_capacity(n);
+        let mut x = rng.vec3(-4.0, 4.0);
+        for k in 0..n {
+            if k % 500 == 0 {
+                x = rng.vec3(-4.0, 4.0);
+            }
+            let step = [0.002, 0.02, 0.2][k % 3];
+            x += rng.vec3(-step, step);
+            p.push(if k % 97 == 0 { rng.vec3(-6.0, 6.0) } else { x });
+        }
+        // Exactly on a face and on a vertex of the cube below.
+        p.push(Vec3::new(0.25, 0.1, 1.0));
+        p.push(Vec3::new(1.0, 1.0, 1.0));
+        p.push(Vec3::NAN);
+        p
+    }
+
+    #[test]
+    fn coherent_queries_match_plain_bit_for_bit() {
+        let meshes = [
+            torus(2.0, 0.6, 24, 12, Vec3::new(0.5, 0.0, 0.0)),
+            cube(Vec3::new(-1.0, -1.0, -1.0), Vec3::new(1.0, 1.0, 1.0)),
+            plane(3.0),
+        ];
+        let mut rng = Rng(0xfade);
+        let points = walk_points(&mut rng, 20_000);
+        for (set, d) in [(&[0, 1, 2][..], 0.3), (&[0, 1][..], 0.05), (&[2][..], 0.3), (&[2][..], 0.0), (&[0, 2][..], 0.0), (&[1][..], 1.5)] {
+            let chosen: Vec<&TriMesh> = set.iter().map(|&k| &meshes[k]).collect();
+            let bvh = TriangleBvh::build(&chosen);
+            for falloff in [Falloff::Smoothstep, Falloff::Linear] {
+                let q = Query { colliders: &bvh, any_closed: bvh.any_closed(), distance: d, falloff };
+                let (mut anchor, mut scratch) = (None, Vec::new());
+                let mut shortcuts = 0;
+                for &p in &points {
+                    let before = anchor.as_ref().map(|a: &Anchor| a.p);
+                    let got = q.coherent(p, &mut anchor, &mut scratch);
+                    let want = q.plain(p);
+                    assert_eq!((got.0.to_bits(), got.1), (want.0.to_bits(), want.1), "meshes {set:?}, D {d}, point {p}");
+                    shortcuts += usize::from(p.is_finite() && before.is_some() && anchor.as_ref().map(|a| a.p) == before);
+                }
+                // The shortcut is taken (the test checks it, not only the search).
+                assert!(shortcuts > points.len() / 4, "{shortcuts} shortcuts of {}", points.len());
+            }
         }
     }
 

@@ -84,19 +84,190 @@ const SPACING_NEIGHBOURS: usize = 32;
 /// strand (`strand[i]` differs), among its [`SPACING_NEIGHBOURS`] nearest;
 /// infinite when none is (a lone strand, or strands far apart next to the
 /// spacing along them). Non-finite points get infinity.
+///
+/// The answer is that of [`other_strand_spacing_kd`] (the k nearest from the
+/// kd-tree, sorted by (distance², index), the first of another strand), found
+/// without listing the k nearest: a search in growing shells of grid cells
+/// finds the nearest point of another strand, squared distance `m`, and
+/// counts the points nearer than `m` and those at `m` exactly. Fewer than k
+/// nearer and at most k up to `m`: every point up to `m` is among the k
+/// nearest, and the answer is `√m`; k or more nearer: infinity. Only when
+/// the k-th distance is `m` itself, so that the tree's choice among the
+/// points tied there decides, does the point go to the tree.
 pub fn other_strand_spacing(p: &[Vec3], strand: &[u64]) -> Vec<f32> {
     use rayon::prelude::*;
-    let index = crate::spatial::PointIndex::new(p);
-    (0..p.len())
-        .into_par_iter()
-        .map(|i| {
-            index
-                .nearest_n(p[i], SPACING_NEIGHBOURS)
-                .into_iter()
-                .find(|&(j, _)| strand[j as usize] != strand[i])
-                .map_or(f32::INFINITY, |(_, d2)| d2.sqrt())
+    let grid = StrandGrid::new(p, strand);
+    let tree = std::sync::OnceLock::new();
+    let by_tree = |i: usize| spacing_from_tree(tree.get_or_init(|| crate::spatial::PointIndex::new(p)), p, strand, i);
+    let found: Vec<(u32, f32)> = grid
+        .pts
+        .par_chunks(1024)
+        .flat_map_iter(|chunk| {
+            let mut seen = Vec::new();
+            chunk
+                .iter()
+                .map(|gp| (gp.row, grid.spacing(gp, &mut seen).unwrap_or_else(|| by_tree(gp.row as usize))))
+                .collect::<Vec<_>>()
         })
-        .collect()
+        .collect();
+    let mut out = vec![f32::INFINITY; p.len()];
+    for (row, d) in found {
+        out[row as usize] = d;
+    }
+    out
+}
+
+/// [`other_strand_spacing`] from the kd-tree's k nearest of every point:
+/// the reference the grid search is tested against.
+#[cfg(test)]
+pub(crate) fn other_strand_spacing_kd(p: &[Vec3], strand: &[u64]) -> Vec<f32> {
+    use rayon::prelude::*;
+    let index = crate::spatial::PointIndex::new(p);
+    (0..p.len()).into_par_iter().map(|i| spacing_from_tree(&index, p, strand, i)).collect()
+}
+
+fn spacing_from_tree(index: &crate::spatial::PointIndex, p: &[Vec3], strand: &[u64], i: usize) -> f32 {
+    index
+        .nearest_n(p[i], SPACING_NEIGHBOURS)
+        .into_iter()
+        .find(|&(j, _)| strand[j as usize] != strand[i])
+        .map_or(f32::INFINITY, |(_, d2)| d2.sqrt())
+}
+
+/// Grid cells per finite point at most.
+const SPACING_CELLS_PER_POINT: f64 = 1.0;
+
+/// One point of a [`StrandGrid`].
+#[derive(Clone, Copy)]
+struct StrandPoint {
+    p: [f32; 3],
+    row: u32,
+    strand: u64,
+}
+
+/// The finite points in a uniform grid of cubic cells, sorted by cell (x
+/// fastest) and, within a cell, by row.
+struct StrandGrid {
+    origin: Vec3,
+    /// Cell size and its inverse.
+    size: f32,
+    inv: f32,
+    dims: [usize; 3],
+    /// Per cell, where its points start; one past the end last.
+    start: Vec<u32>,
+    pts: Vec<StrandPoint>,
+}
+
+impl StrandGrid {
+    fn new(p: &[Vec3], strand: &[u64]) -> Self {
+        use rayon::prelude::*;
+        let rows: Vec<u32> = (0..p.len() as u32).filter(|&i| p[i as usize].is_finite()).collect();
+        let (mut lo, mut hi) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
+        for &r in &rows {
+            lo = lo.min(p[r as usize]);
+            hi = hi.max(p[r as usize]);
+        }
+        if rows.is_empty() {
+            (lo, hi) = (Vec3::ZERO, Vec3::ZERO);
+        }
+        let ext = (hi - lo).max(Vec3::splat(f32::MIN_POSITIVE));
+        let max_cells = (SPACING_CELLS_PER_POINT * rows.len() as f64).max(1.0);
+        let count = |s: f64| ext.to_array().map(|e| ((e as f64 / s).floor() as usize).saturating_add(1));
+        // The cube root of the volume per point, grown until the cells are few enough.
+        let mut size = (ext.x as f64 * ext.y as f64 * ext.z as f64 / max_cells).cbrt().max(ext.max_element() as f64 / 4096.0);
+        while count(size).iter().map(|&d| d as f64).product::<f64>() > max_cells {
+            size *= 1.25;
+        }
+        let dims = count(size);
+        let inv = (1.0 / size) as f32;
+        let n_cells = dims[0] * dims[1] * dims[2];
+        let cell_of = |x: Vec3| {
+            let c = ((x - lo) * inv).to_array();
+            let at = |a: usize| (c[a].max(0.0) as usize).min(dims[a] - 1);
+            (at(2) * dims[1] + at(1)) * dims[0] + at(0)
+        };
+        let mut keyed: Vec<(u32, u32)> = rows.par_iter().map(|&r| (cell_of(p[r as usize]) as u32, r)).collect();
+        keyed.par_sort_unstable();
+        let mut start = vec![0u32; n_cells + 1];
+        for &(c, _) in &keyed {
+            start[c as usize + 1] += 1;
+        }
+        for c in 0..n_cells {
+            start[c + 1] += start[c];
+        }
+        let pts = keyed.par_iter().map(|&(_, r)| StrandPoint { p: p[r as usize].to_array(), row: r, strand: strand[r as usize] }).collect();
+        Self { origin: lo, size: size as f32, inv, dims, start, pts }
+    }
+
+    /// [`other_strand_spacing`] of grid point `q`; `None` when the points tied
+    /// at the k-th distance decide it (the tree's choice). `seen`: scratch.
+    fn spacing(&self, q: &StrandPoint, seen: &mut Vec<f32>) -> Option<f32> {
+        // Cells of margin, far above the rounding of a point's own cell.
+        const MARGIN: f32 = 1e-3;
+        let k = SPACING_NEIGHBOURS;
+        let x = Vec3::from_array(q.p);
+        let c = ((x - self.origin) * self.inv).to_array();
+        let home = [0, 1, 2].map(|a| (c[a].max(0.0) as usize).min(self.dims[a] - 1));
+        seen.clear();
+        let mut m = f32::INFINITY;
+        let (nx, ny) = (self.dims[0], self.dims[1]);
+        let visit = |cz: usize, cy: usize, x0: usize, x1: usize, seen: &mut Vec<f32>, m: &mut f32| {
+            let base = (cz * ny + cy) * nx;
+            let (from, to) = (self.start[base + x0] as usize, self.start[base + x1 + 1] as usize);
+            for gp in &self.pts[from..to] {
+                // As `spatial::distance_sq` and kiddo compute it.
+                let (dx, dy, dz) = (gp.p[0] - q.p[0], gp.p[1] - q.p[1], gp.p[2] - q.p[2]);
+                let d2 = dx * dx + dy * dy + dz * dz;
+                seen.push(d2);
+                if gp.strand != q.strand && d2 < *m {
+                    *m = d2;
+                }
+            }
+        };
+        for r in 0usize.. {
+            // The shell of cells at Chebyshev distance r from the home cell.
+            let span = [0, 1, 2].map(|a| (home[a].saturating_sub(r), (home[a] + r).min(self.dims[a] - 1)));
+            for cz in span[2].0..=span[2].1 {
+                for cy in span[1].0..=span[1].1 {
+                    let on_face = cz.abs_diff(home[2]) == r || cy.abs_diff(home[1]) == r;
+                    if on_face {
+                        visit(cz, cy, span[0].0, span[0].1, seen, &mut m);
+                    } else {
+                        if home[0] >= r {
+                            visit(cz, cy, home[0] - r, home[0] - r, seen, &mut m);
+                        }
+                        if r > 0 && home[0] + r < self.dims[0] {
+                            visit(cz, cy, home[0] + r, home[0] + r, seen, &mut m);
+                        }
+                    }
+                }
+            }
+            let all = (0..3).all(|a| home[a] <= r && home[a] + r + 1 >= self.dims[a]);
+            // Every point with d² below `safe` has been seen.
+            let safe = if all {
+                f32::INFINITY
+            } else {
+                let g = ((r as f32 - MARGIN) * self.size).max(0.0);
+                g * g
+            };
+            if m < safe {
+                let below = seen.iter().filter(|&&d| d < m).count();
+                let at = seen.iter().filter(|&&d| d == m).count();
+                return if below >= k {
+                    Some(f32::INFINITY)
+                } else if below + at <= k {
+                    Some(m.sqrt())
+                } else {
+                    None
+                };
+            }
+            if all || seen.iter().filter(|&&d| d < safe).count() >= k {
+                // Every point nearer than `safe` is of this strand, and k of them.
+                return Some(f32::INFINITY);
+            }
+        }
+        unreachable!("the shells cover the grid")
+    }
 }
 
 /// Radius of the bundle a decimated strand stands for, from the spacing to
@@ -135,6 +306,62 @@ pub fn self_bundle_depth(area: f32, width: f32, length: f32, radius: f32) -> f32
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Strands as random walks of `per` points, `step` apart on average.
+    fn strands(n: usize, per: usize, step: f32, seed: u64) -> (Vec<Vec3>, Vec<u64>) {
+        let mut rng = crate::rng::SplitMix64::new(seed);
+        let mut r = |lo: f32, hi: f32| lo + (hi - lo) * rng.next_f32();
+        let (mut p, mut key) = (Vec::new(), Vec::new());
+        for s in 0..n {
+            let mut x = Vec3::new(r(-1.0, 1.0), r(-1.0, 1.0), r(-1.0, 1.0));
+            for _ in 0..per {
+                x += Vec3::new(r(-step, step), r(-step, step), r(0.0, step));
+                p.push(x);
+                key.push(s as u64 * 7 + 3);
+            }
+        }
+        (p, key)
+    }
+
+    fn same_bits(a: &[f32], b: &[f32]) -> bool {
+        a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+    }
+
+    #[test]
+    fn other_strand_spacing_matches_the_tree_bit_for_bit() {
+        for (n, per, step, seed) in [(300, 40, 0.01, 1), (40, 200, 0.002, 2), (2000, 3, 0.05, 3), (1, 50, 0.01, 4), (3, 10, 1.0, 5)] {
+            let (mut p, key) = strands(n, per, step, seed);
+            if n > 1 && per > 12 {
+                p[7] = Vec3::NAN;
+                p[11] = p[12 + per]; // a point of another strand at distance 0
+            }
+            let got = other_strand_spacing(&p, &key);
+            let want = other_strand_spacing_kd(&p, &key);
+            assert!(same_bits(&got, &want), "{n} strands of {per}");
+            assert!(got.iter().any(|d| d.is_finite()) || n == 1);
+        }
+        assert!(other_strand_spacing(&[], &[]).is_empty());
+        assert_eq!(other_strand_spacing(&[Vec3::NAN], &[0]), vec![f32::INFINITY]);
+    }
+
+    #[test]
+    fn other_strand_spacing_ties_on_a_lattice_match_the_tree() {
+        // Integer lattice points, strands along x: every distance is tied
+        // many times over, also at the k-th, where the tree decides.
+        let mut p = Vec::new();
+        let mut key = Vec::new();
+        for z in 0..6 {
+            for y in 0..7 {
+                for x in 0..9 {
+                    p.push(Vec3::new(x as f32, y as f32, z as f32 * 0.5));
+                    key.push((z * 7 + y) as u64 / 2);
+                }
+            }
+        }
+        let got = other_strand_spacing(&p, &key);
+        assert!(same_bits(&got, &other_strand_spacing_kd(&p, &key)));
+        assert!(got.iter().all(|d| d.is_finite()));
+    }
 
     #[test]
     fn surfels_keep_area_and_albedo() {

@@ -88,6 +88,7 @@ const SPACING_NEIGHBOURS: usize = 32;
 /// The answer is that of [`other_strand_spacing_kd`] (the k nearest from the
 /// kd-tree, sorted by (distance², index), the first of another strand), found
 /// without listing the k nearest: a search in growing shells of grid cells
+/// (without the cells beyond the nearest point of another strand so far)
 /// finds the nearest point of another strand, squared distance `m`, and
 /// counts the points nearer than `m` and those at `m` exactly. Fewer than k
 /// nearer and at most k up to `m`: every point up to `m` is among the k
@@ -134,8 +135,9 @@ fn spacing_from_tree(index: &crate::spatial::PointIndex, p: &[Vec3], strand: &[u
         .map_or(f32::INFINITY, |(_, d2)| d2.sqrt())
 }
 
-/// Grid cells per finite point at most.
-const SPACING_CELLS_PER_POINT: f64 = 1.0;
+/// Grid cells per finite point at most (on the 30,000 x 400 groom's 824k
+/// points: 4 took 0.29 s, 1 and 8 took 0.43-0.5 s, 0.25 took 0.63 s).
+const SPACING_CELLS_PER_POINT: f64 = 4.0;
 
 /// One point of a [`StrandGrid`].
 #[derive(Clone, Copy)]
@@ -218,25 +220,54 @@ impl StrandGrid {
                 // As `spatial::distance_sq` and kiddo compute it.
                 let (dx, dy, dz) = (gp.p[0] - q.p[0], gp.p[1] - q.p[1], gp.p[2] - q.p[2]);
                 let d2 = dx * dx + dy * dy + dz * dz;
-                seen.push(d2);
-                if gp.strand != q.strand && d2 < *m {
-                    *m = d2;
+                // Only points up to the nearest other strand so far count
+                // (it only comes nearer).
+                if d2 <= *m {
+                    seen.push(d2);
+                    if gp.strand != q.strand && d2 < *m {
+                        *m = d2;
+                    }
                 }
             }
         };
+        // Squared distance, world units, from the query to cell slab `i` along
+        // axis `a`, less a margin far above the rounding of its own cell.
+        let cell2 = self.size * self.size;
+        let gap2 = |a: usize, i: usize| {
+            let g = ((i as f32 - c[a]).max(c[a] - (i + 1) as f32) - MARGIN).max(0.0);
+            g * g * cell2
+        };
         for r in 0usize.. {
-            // The shell of cells at Chebyshev distance r from the home cell.
+            // The shell of cells at Chebyshev distance r from the home cell,
+            // without the cells wholly beyond the nearest other strand so far.
             let span = [0, 1, 2].map(|a| (home[a].saturating_sub(r), (home[a] + r).min(self.dims[a] - 1)));
             for cz in span[2].0..=span[2].1 {
+                let gz = gap2(2, cz);
+                if gz > m {
+                    continue;
+                }
                 for cy in span[1].0..=span[1].1 {
+                    let gzy = gz + gap2(1, cy);
+                    if gzy > m {
+                        continue;
+                    }
                     let on_face = cz.abs_diff(home[2]) == r || cy.abs_diff(home[1]) == r;
                     if on_face {
-                        visit(cz, cy, span[0].0, span[0].1, seen, &mut m);
+                        let (mut x0, mut x1) = span[0];
+                        while x0 <= x1 && gzy + gap2(0, x0) > m {
+                            x0 += 1;
+                        }
+                        while x1 > x0 && gzy + gap2(0, x1) > m {
+                            x1 -= 1;
+                        }
+                        if x0 <= x1 {
+                            visit(cz, cy, x0, x1, seen, &mut m);
+                        }
                     } else {
-                        if home[0] >= r {
+                        if home[0] >= r && gzy + gap2(0, home[0] - r) <= m {
                             visit(cz, cy, home[0] - r, home[0] - r, seen, &mut m);
                         }
-                        if r > 0 && home[0] + r < self.dims[0] {
+                        if r > 0 && home[0] + r < self.dims[0] && gzy + gap2(0, home[0] + r) <= m {
                             visit(cz, cy, home[0] + r, home[0] + r, seen, &mut m);
                         }
                     }

@@ -85,7 +85,7 @@ const SPACING_NEIGHBOURS: usize = 32;
 /// infinite when none is (a lone strand, or strands far apart next to the
 /// spacing along them). Non-finite points get infinity.
 ///
-/// The answer is that of [`other_strand_spacing_kd`] (the k nearest from the
+/// The answer is that of the plain search (the k nearest from the
 /// kd-tree, sorted by (distance², index), the first of another strand), found
 /// without listing the k nearest: a search in growing shells of grid cells
 /// (without the cells beyond the nearest point of another strand so far)

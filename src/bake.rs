@@ -368,9 +368,10 @@ fn measure_segment(
     let n_segs = set.segment_count(i) as f64;
     let (mut prev_p, mut prev_q) = prev;
     let mut total = 0.0f64;
+    let mut eval = set.positions(i);
     for c in 1..=n_chords {
         let u = ((k as f64 + c as f64 / n_chords as f64) / n_segs) as f32;
-        let p = set.position(i, u);
+        let p = eval.at(u);
         let q = camera.and_then(|cam| project_guarded(cam, p));
         let count = match (prev_q, q) {
             (Some(a), Some(b)) => a.distance(b) / pixels_per_point,
@@ -525,13 +526,14 @@ pub(crate) fn arc_length(set: &CurveSet, i: usize, a: f32, b: f32) -> f64 {
     let n_segs = set.segment_count(i) as f32;
     let mut length = 0.0f64;
     let mut x = a;
+    let mut eval = set.positions(i);
     while x < b {
         // Next segment boundary after x (or b).
         let next = (((x * n_segs).floor() + 1.0) / n_segs).min(b);
         let next = if next > x { next } else { b };
-        let mut p = set.position(i, x);
+        let mut p = eval.at(x);
         for s in 1..=ARC_SUBSTEPS {
-            let q = set.position(i, x + (next - x) * s as f32 / ARC_SUBSTEPS as f32);
+            let q = eval.at(x + (next - x) * s as f32 / ARC_SUBSTEPS as f32);
             length += p.distance(q) as f64;
             p = q;
         }

@@ -782,7 +782,12 @@ impl CurveSet {
     /// Blends `values` (one per CV of curve `i`) with the curve's basis at `u`.
     fn eval_basis<T: Blend>(&self, i: usize, values: &[T], u: f32) -> T {
         let (k, t) = self.locate(i, u);
-        let v = self.segment_values(values, k);
+        self.blend(&self.segment_values(values, k), t)
+    }
+
+    /// One segment's values blended at local parameter `t`.
+    #[inline]
+    fn blend<T: Blend>(&self, v: &[T; 4], t: f32) -> T {
         match self.curve_type {
             CurveType::Linear => v[0] * (1.0 - t) + v[1] * t,
             CurveType::Cubic => {
@@ -790,6 +795,18 @@ impl CurveSet {
                 v[0] * w[0] + v[1] * w[1] + v[2] * w[2] + v[3] * w[3]
             }
         }
+    }
+
+    /// An evaluator of [`position`](Self::position) along curve `i` that keeps
+    /// the last segment's control values between calls: the same bits, with
+    /// the segment's values looked up once per segment when the parameters
+    /// come in order.
+    ///
+    /// # Panics
+    /// If curve `i` is invalid or out of range.
+    pub fn positions(&self, i: usize) -> CurvePositions<'_> {
+        self.check(i);
+        CurvePositions { set: self, i, cvs: self.cvs(i), k: usize::MAX, v: [Vec3::ZERO; 4] }
     }
 
     fn check(&self, i: usize) {
@@ -867,6 +884,29 @@ impl CurveSet {
         self.check(i);
         let colors = self.colors.as_ref()?;
         Some(self.eval_values(colors, i, u).max(Vec3::ZERO))
+    }
+}
+
+/// [`CurveSet::positions`]: positions along one curve.
+pub struct CurvePositions<'a> {
+    set: &'a CurveSet,
+    i: usize,
+    cvs: &'a [Vec3],
+    /// The segment whose values `v` holds (`usize::MAX`: none yet).
+    k: usize,
+    v: [Vec3; 4],
+}
+
+impl CurvePositions<'_> {
+    /// [`CurveSet::position`] at `u`, bit for bit.
+    #[inline]
+    pub fn at(&mut self, u: f32) -> Vec3 {
+        let (k, t) = self.set.locate(self.i, u);
+        if k != self.k {
+            self.v = self.set.segment_values(self.cvs, k);
+            self.k = k;
+        }
+        self.set.blend(&self.v, t)
     }
 }
 
@@ -1065,6 +1105,33 @@ mod tests {
     }
 
     // ---- evaluation: independent evidence per type / basis / wrap ----
+
+    #[test]
+    fn positions_evaluator_matches_position_bit_for_bit() {
+        let mut rng = crate::rng::SplitMix64::new(17);
+        for t in [Linear, Cubic] {
+            for b in [Bezier, Bspline, CatmullRom] {
+                for w in [Nonperiodic, Periodic, Pinned] {
+                    for n in [4usize, 7, 10, 13] {
+                        let Ok((set, _)) = validate(hair(t, b, w, vec![n as i32], wiggle(n))) else { continue };
+                        if !set.is_valid(0) {
+                            continue;
+                        }
+                        let mut us: Vec<f32> = (0..200).map(|j| j as f32 / 199.0).collect();
+                        // Segment boundaries, out-of-range and out-of-order parameters.
+                        let n_segs = set.segment_count(0);
+                        us.extend((0..=n_segs).map(|k| k as f32 / n_segs as f32));
+                        us.extend([-0.5, 1.5, 0.999_999, 1e-9]);
+                        us.extend((0..100).map(|_| rng.next_f32()));
+                        let mut eval = set.positions(0);
+                        for &u in &us {
+                            assert_eq!(eval.at(u).to_array().map(f32::to_bits), set.position(0, u).to_array().map(f32::to_bits), "{t:?} {b:?} {w:?} {n} at {u}");
+                        }
+                    }
+                }
+            }
+        }
+    }
 
     #[test]
     fn linear_closed_form() {

@@ -451,10 +451,11 @@ fn near_hair(sets: &[CurveSet], source: &[u32], radius: f32, default_width: f32)
             let n = if arc.is_finite() && arc > 0.0 { ((arc / piece).ceil() as usize).clamp(1, MAX_NEAR_PIECES) } else { 0 };
             let mut out = gi::Surfels::default();
             let mut keys = Vec::new();
-            let mut a = set.position(i, 0.0);
+            let mut eval = set.positions(i);
+            let mut a = eval.at(0.0);
             for j in 0..n {
                 let u1 = (j + 1) as f32 / n as f32;
-                let b = set.position(i, u1);
+                let b = eval.at(u1);
                 let d = b - a;
                 let len = d.length();
                 let w = set.width(i, (j as f32 + 0.5) / n as f32).unwrap_or(default_width);

@@ -19,7 +19,11 @@
 //! `TRANSFER_BENCH_ONLY=independent|every|along` runs that one way only (along:
 //! at the first of `--fractions`), for a profiler: the instructions per CV
 //! are the difference of two such runs under `valgrind --tool=callgrind` at
-//! two `--curves` counts, divided by the CVs between them.
+//! two `--curves` counts, divided by the CVs between them. With
+//! `TRANSFER_BENCH_SAVE=FILE` that run writes the bits of every CV's ao and
+//! indirect to `FILE`; with `TRANSFER_BENCH_COMPARE=FILE` it counts the CVs
+//! whose bits differ from such a file (written by another build, e.g. main's)
+//! and exits with an error when any does.
 
 use glam::Vec3;
 use hairgi::transfer::{transfer_with, Cloud, CvValues, Cvs, Queries, TransferParams, TransferStats, STEP_FRACTION};
@@ -107,8 +111,29 @@ fn main() {
             "every" => Queries::EveryCv,
             _ => Queries::AlongCurve(fractions[0]),
         };
-        let (_, s, t, c) = go(q);
+        let (v, s, t, c) = go(q);
         println!("{q:?}: {t:.3} s, {c:.2} CPU s, {} queried", s.queried);
+        // Every CV's ao bits, then its indirect bits (when present), prim after prim.
+        let mut bits: Vec<u8> = Vec::new();
+        for pv in &v {
+            bits.extend(pv.ao.iter().flat_map(|a| a.to_bits().to_le_bytes()));
+            for c in pv.indirect.iter().flatten() {
+                bits.extend(c.to_array().iter().flat_map(|x| x.to_bits().to_le_bytes()));
+            }
+        }
+        bits.extend(format!("{s:?}").into_bytes());
+        if let Ok(path) = std::env::var("TRANSFER_BENCH_SAVE") {
+            std::fs::write(&path, &bits).unwrap_or_else(|e| panic!("{path}: {e}"));
+            println!("wrote {path}");
+        }
+        if let Ok(path) = std::env::var("TRANSFER_BENCH_COMPARE") {
+            let other = std::fs::read(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
+            let differ = bits.chunks(4).zip(other.chunks(4)).filter(|(a, b)| a != b).count();
+            println!("against {path}: {differ} words differ, lengths {} and {}", bits.len(), other.len());
+            if differ != 0 || bits.len() != other.len() {
+                std::process::exit(1);
+            }
+        }
         return;
     }
     let (reference, rs, rt, rc) = go(Queries::Independent);

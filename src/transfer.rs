@@ -272,28 +272,23 @@ impl Searcher {
     }
 
     /// The `k` nearest to `x` (fewer if the tree holds fewer) as (cloud row,
-    /// d²), sorted by (d², row). `prev`: the neighbours of a query nearby;
-    /// when it holds `k` points, the search is bounded by the farthest of
-    /// them from `x` (there are at least `k` points within that distance, so
-    /// the `k` nearest are the same) and runs on the grid.
-    fn nearest(&self, p: &[Vec3], x: Vec3, k: usize, prev: &[(u32, f32)]) -> Vec<(u32, f32)> {
+    /// d²), sorted by (d², row), into `out`. `prev`: the neighbours of a
+    /// query nearby; when it holds `k` points, the search is bounded by the
+    /// farthest of them from `x` (there are at least `k` points within that
+    /// distance, so the `k` nearest are the same) and runs on the grid.
+    fn nearest(&self, p: &[Vec3], x: Vec3, k: usize, prev: &[(u32, f32)], out: &mut Vec<(u32, f32)>) {
         if prev.len() >= k {
             let m = prev.iter().map(|&(r, _)| distance_sq(x, p[r as usize])).fold(0.0f32, f32::max);
             // A little over, so that rounding cannot leave one of them out.
             let bound = m * (1.0 + 1e-5) + f32::MIN_POSITIVE;
-            if let Some(found) = self.grid.nearest(x, k, bound) {
-                return found;
+            if self.grid.nearest(x, k, bound, out) {
+                return;
             }
         }
         let n = NonZeroUsize::new(k).expect("k validated >= 1");
-        let mut out: Vec<(u32, f32)> = self
-            .tree
-            .nearest_n::<SquaredEuclidean>(&x.to_array(), n)
-            .into_iter()
-            .map(|nn| (self.rows[nn.item as usize], nn.distance))
-            .collect();
-        sort_by_distance(&mut out);
-        out
+        out.clear();
+        out.extend(self.tree.nearest_n::<SquaredEuclidean>(&x.to_array(), n).into_iter().map(|nn| (self.rows[nn.item as usize], nn.distance)));
+        sort_by_distance(out);
     }
 }
 
@@ -303,12 +298,8 @@ const MAX_GRID_CELLS: usize = 512;
 /// Grid cells per point at most (the cell size grows to keep to it).
 const CELLS_PER_POINT: usize = 4;
 
-/// One point of a [`Grid`]: 16 bytes.
-#[derive(Clone, Copy)]
-struct GridPoint {
-    p: [f32; 3],
-    row: u32,
-}
+/// Lanes of the distance scan (one SSE register of f32).
+const LANES: usize = 4;
 
 /// The points in a uniform grid of cubic cells, sorted by cell (x fastest)
 /// and, within a cell, by row: a row of cells along x is one range of points.
@@ -319,8 +310,14 @@ struct Grid {
     dims: [usize; 3],
     /// Per cell, where its points start; one past the end last.
     start: Vec<u32>,
-    /// Point coordinates and cloud rows, in cell order.
-    pts: Vec<GridPoint>,
+    /// Point coordinates, one array per axis, in cell order, followed by
+    /// `LANES - 1` infinite ones so that a scan may read whole lanes past
+    /// the end of a range.
+    xs: Vec<f32>,
+    ys: Vec<f32>,
+    zs: Vec<f32>,
+    /// Their cloud rows.
+    rows: Vec<u32>,
 }
 
 impl Grid {
@@ -356,20 +353,18 @@ impl Grid {
         for c in 0..n_cells {
             start[c + 1] += start[c];
         }
-        Self {
-            origin: lo,
-            inv,
-            dims,
-            start,
-            pts: keyed.iter().map(|&(_, r)| GridPoint { p: p[r as usize].to_array(), row: r }).collect(),
-        }
+        let axis = |a: usize| -> Vec<f32> {
+            keyed.iter().map(|&(_, r)| p[r as usize][a]).chain(std::iter::repeat_n(f32::INFINITY, LANES - 1)).collect()
+        };
+        Self { origin: lo, inv, dims, start, xs: axis(0), ys: axis(1), zs: axis(2), rows: keyed.iter().map(|&(_, r)| r).collect() }
     }
 
     /// The `k` nearest to `x` among the points within `bound_sq` (squared),
-    /// as (row, d²) sorted by (d², row), ties at the k-th distance going to
-    /// the lower rows; `None` when the bound spans more than
-    /// [`MAX_GRID_CELLS`] cells or holds fewer than `k` points.
-    fn nearest(&self, x: Vec3, k: usize, bound_sq: f32) -> Option<Vec<(u32, f32)>> {
+    /// as (row, d²) sorted by (d², row) into `best`, ties at the k-th
+    /// distance going to the lower rows; `false` (and `best` unspecified)
+    /// when the bound spans more than [`MAX_GRID_CELLS`] cells or holds
+    /// fewer than `k` points.
+    fn nearest(&self, x: Vec3, k: usize, bound_sq: f32, best: &mut Vec<(u32, f32)>) -> bool {
         // Cell coordinates, with a margin (in cells) far above the rounding of
         // a point's own cell, so that no point within the bound is missed.
         const MARGIN: f32 = 1e-3;
@@ -381,13 +376,13 @@ impl Grid {
             if !(hi >= 0.0) || !(lo < self.dims[a] as f32) {
                 // Cannot happen with k points within the bound, but rounding
                 // in a degenerate grid must not give a wrong answer.
-                return None;
+                return false;
             }
             span[a] = ((lo.max(0.0) as usize).min(self.dims[a] - 1), (hi as usize).min(self.dims[a] - 1));
         }
         let cells: usize = span.iter().map(|&(a, b)| b - a + 1).product();
         if cells > MAX_GRID_CELLS {
-            return None;
+            return false;
         }
         // Squared distance, in cells², from the query to each cell slab along y and z.
         let gap2 = |a: usize, i: usize| {
@@ -395,9 +390,10 @@ impl Grid {
             g * g
         };
         let cell2 = 1.0 / (self.inv * self.inv);
-        let q = x.to_array();
-        // The best k so far, sorted by (d², row); a point enters when it beats the last.
-        let mut best: Vec<(u32, f32)> = Vec::with_capacity(k);
+        // The best k so far, sorted by (d², row); a point enters when it
+        // beats the last. The result is the k smallest in (d², row) among the
+        // points within the bound, whatever the order they are scanned in.
+        best.clear();
         let mut worst = bound_sq;
         let (nx, ny) = (self.dims[0], self.dims[1]);
         for cz in span[2].0..=span[2].1 {
@@ -410,22 +406,80 @@ impl Grid {
                 }
                 let base = (cz * ny + cy) * nx;
                 let (from, to) = (self.start[base + span[0].0] as usize, self.start[base + span[0].1 + 1] as usize);
-                for gp in &self.pts[from..to] {
-                    // As `spatial::distance_sq` and kiddo compute it.
-                    let (dx, dy, dz) = (gp.p[0] - q[0], gp.p[1] - q[1], gp.p[2] - q[2]);
-                    let d2 = dx * dx + dy * dy + dz * dz;
-                    if d2 <= worst {
-                        insert_best(&mut best, k, (gp.row, d2));
-                        if best.len() == k {
-                            worst = best[k - 1].1;
-                        }
-                    }
-                }
+                self.scan(x, from, to, k, best, &mut worst);
             }
         }
         // Fewer than k (or all) found means the bound did not hold: the tree decides.
-        (best.len() == k.min(self.pts.len())).then_some(best)
+        best.len() == k.min(self.rows.len())
     }
+
+    /// Offers the points `from..to` to `best` (module doc of [`Grid::nearest`]):
+    /// those within `worst` (squared), `worst` shrinking to the k-th once
+    /// there are `k`. Distances as `spatial::distance_sq` and kiddo compute
+    /// them (f32, `dx² + dy²` then `+ dz²`), `LANES` points at a time.
+    #[inline]
+    fn scan(&self, x: Vec3, from: usize, to: usize, k: usize, best: &mut Vec<(u32, f32)>, worst: &mut f32) {
+        let (xs, ys, zs) = (&self.xs[..], &self.ys[..], &self.zs[..]);
+        // Whole lanes may read up to LANES - 1 past `to`: the padding holds them.
+        assert!(from <= to && to + LANES - 1 <= xs.len() && xs.len() == ys.len() && ys.len() == zs.len() && to <= self.rows.len());
+        let mut i = from;
+        while i < to {
+            let (d2, mut hits) = lanes_within(xs, ys, zs, i, x, *worst);
+            let left = to - i;
+            if left < LANES {
+                hits &= (1u32 << left) - 1;
+            }
+            while hits != 0 {
+                let l = hits.trailing_zeros() as usize;
+                hits &= hits - 1;
+                let d = d2[l];
+                // `worst` may have shrunk since the lanes were compared.
+                if d <= *worst {
+                    insert_best(best, k, (self.rows[i + l], d));
+                    if best.len() == k {
+                        *worst = best[k - 1].1;
+                    }
+                }
+            }
+            i += LANES;
+        }
+    }
+}
+
+/// Squared distances from `x` to the points `i..i + LANES` and the mask of
+/// those `<= worst`. The caller guarantees `i + LANES <= xs.len()` (and the
+/// same for `ys`, `zs`).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn lanes_within(xs: &[f32], ys: &[f32], zs: &[f32], i: usize, x: Vec3, worst: f32) -> ([f32; LANES], u32) {
+    use std::arch::x86_64::*;
+    debug_assert!(i + LANES <= xs.len() && i + LANES <= ys.len() && i + LANES <= zs.len());
+    // SAFETY: SSE2 is part of x86_64; the loads read `i..i + LANES` of each
+    // slice, in bounds as the caller guarantees (`Grid::scan` asserts it).
+    unsafe {
+        let dx = _mm_sub_ps(_mm_loadu_ps(xs.as_ptr().add(i)), _mm_set1_ps(x.x));
+        let dy = _mm_sub_ps(_mm_loadu_ps(ys.as_ptr().add(i)), _mm_set1_ps(x.y));
+        let dz = _mm_sub_ps(_mm_loadu_ps(zs.as_ptr().add(i)), _mm_set1_ps(x.z));
+        let d2 = _mm_add_ps(_mm_add_ps(_mm_mul_ps(dx, dx), _mm_mul_ps(dy, dy)), _mm_mul_ps(dz, dz));
+        let hits = _mm_movemask_ps(_mm_cmple_ps(d2, _mm_set1_ps(worst))) as u32;
+        let mut out = [0.0f32; LANES];
+        _mm_storeu_ps(out.as_mut_ptr(), d2);
+        (out, hits)
+    }
+}
+
+/// [`lanes_within`] without SIMD, the same arithmetic lane by lane.
+#[cfg(not(target_arch = "x86_64"))]
+#[inline(always)]
+fn lanes_within(xs: &[f32], ys: &[f32], zs: &[f32], i: usize, x: Vec3, worst: f32) -> ([f32; LANES], u32) {
+    let mut out = [0.0f32; LANES];
+    let mut hits = 0u32;
+    for l in 0..LANES {
+        let (dx, dy, dz) = (xs[i + l] - x.x, ys[i + l] - x.y, zs[i + l] - x.z);
+        out[l] = dx * dx + dy * dy + dz * dz;
+        hits |= u32::from(out[l] <= worst) << l;
+    }
+    (out, hits)
 }
 
 /// Inserts `e` into `best` (sorted by (d², row), at most `k` long) when it
@@ -550,16 +604,22 @@ struct PrimJob<'a> {
 }
 
 impl PrimJob<'_> {
-    fn probe(&self, x: Vec3, prev: &[(u32, f32)], counts: &mut Counts) -> Probe {
-        let found = match self.queries {
-            Queries::Independent => self.searcher.nearest(self.cloud.p, x, self.params.k, &[]),
-            _ => self.searcher.nearest(self.cloud.p, x, self.params.k, prev),
-        };
-        let (ao, indirect, coincident, degenerate) = interpolate(&found, self.params.kernel, self.cloud.ao, self.cloud.indirect);
+    /// One CV's own query into `found` (a buffer reused from CV to CV):
+    /// its ao, indirect and distance to the nearest cloud point.
+    fn probe_into(&self, x: Vec3, prev: &[(u32, f32)], found: &mut Vec<(u32, f32)>, counts: &mut Counts) -> (f32, Vec3, f32) {
+        let prev = if self.queries == Queries::Independent { &[][..] } else { prev };
+        self.searcher.nearest(self.cloud.p, x, self.params.k, prev, found);
+        let (ao, indirect, coincident, degenerate) = interpolate(found, self.params.kernel, self.cloud.ao, self.cloud.indirect);
         counts.queried += 1;
         counts.coincident += usize::from(coincident);
         counts.degenerate += usize::from(degenerate);
-        Probe { ao, indirect, nearest: found[0].1.sqrt(), found }
+        (ao, indirect, found[0].1.sqrt())
+    }
+
+    fn probe(&self, x: Vec3, prev: &[(u32, f32)], counts: &mut Counts) -> Probe {
+        let mut found = Vec::with_capacity(self.params.k);
+        let (ao, indirect, nearest) = self.probe_into(x, prev, &mut found, counts);
+        Probe { ao, indirect, nearest, found }
     }
 
     /// The local length scale at a queried CV: the larger of its distance to
@@ -596,11 +656,16 @@ impl PrimJob<'_> {
     /// A run of finite CVs.
     fn run(&self, p: &[Vec3], mut out: CurveOut<'_>, counts: &mut Counts) {
         let Queries::AlongCurve(fraction) = self.queries else {
-            let mut prev = Vec::new();
+            // Two buffers for the neighbours, the previous CV's and this one's.
+            let (mut prev, mut found) = (Vec::with_capacity(self.params.k), Vec::with_capacity(self.params.k));
             for (j, &x) in p.iter().enumerate() {
-                let q = self.probe(x, &prev, counts);
-                out.set(j, &q);
-                prev = q.found;
+                let (ao, indirect, nearest) = self.probe_into(x, &prev, &mut found, counts);
+                out.ao[j] = ao;
+                if !out.indirect.is_empty() {
+                    out.indirect[j] = indirect;
+                }
+                out.nearest[j] = nearest;
+                std::mem::swap(&mut prev, &mut found);
             }
             return;
         };

@@ -419,67 +419,75 @@ impl Grid {
     /// them (f32, `dx² + dy²` then `+ dz²`), `LANES` points at a time.
     #[inline]
     fn scan(&self, x: Vec3, from: usize, to: usize, k: usize, best: &mut Vec<(u32, f32)>, worst: &mut f32) {
-        let (xs, ys, zs) = (&self.xs[..], &self.ys[..], &self.zs[..]);
-        // Whole lanes may read up to LANES - 1 past `to`: the padding holds them.
-        assert!(from <= to && to + LANES - 1 <= xs.len() && xs.len() == ys.len() && ys.len() == zs.len() && to <= self.rows.len());
-        let mut i = from;
-        while i < to {
-            let (d2, mut hits) = lanes_within(xs, ys, zs, i, x, *worst);
-            let left = to - i;
-            if left < LANES {
-                hits &= (1u32 << left) - 1;
-            }
+        if from >= to {
+            return;
+        }
+        // The axis arrays hold `rows.len() + LANES - 1` values (`Grid::new`),
+        // so whole lanes up to `to <= rows.len()` stay within them.
+        assert!(to <= self.rows.len());
+        let rows = &self.rows[..];
+        #[inline(always)]
+        fn offer(rows: &[u32], i: usize, mut hits: u32, d2: [f32; LANES], k: usize, best: &mut Vec<(u32, f32)>, worst: &mut f32) {
             while hits != 0 {
                 let l = hits.trailing_zeros() as usize;
                 hits &= hits - 1;
                 let d = d2[l];
                 // `worst` may have shrunk since the lanes were compared.
                 if d <= *worst {
-                    insert_best(best, k, (self.rows[i + l], d));
+                    insert_best(best, k, (rows[i + l], d));
                     if best.len() == k {
                         *worst = best[k - 1].1;
                     }
                 }
             }
+        }
+        // Whole groups of lanes, then the last one, masked to `to`.
+        let last = from + (to - from - 1) / LANES * LANES;
+        let mut i = from;
+        while i < last {
+            let (d2, hits) = self.lanes_within(i, x, *worst);
+            offer(rows, i, hits, d2, k, best, worst);
             i += LANES;
         }
+        let (d2, hits) = self.lanes_within(last, x, *worst);
+        offer(rows, last, hits & ((1u32 << (to - last)) - 1), d2, k, best, worst);
     }
-}
 
-/// Squared distances from `x` to the points `i..i + LANES` and the mask of
-/// those `<= worst`. The caller guarantees `i + LANES <= xs.len()` (and the
-/// same for `ys`, `zs`).
-#[cfg(target_arch = "x86_64")]
-#[inline(always)]
-fn lanes_within(xs: &[f32], ys: &[f32], zs: &[f32], i: usize, x: Vec3, worst: f32) -> ([f32; LANES], u32) {
-    use std::arch::x86_64::*;
-    debug_assert!(i + LANES <= xs.len() && i + LANES <= ys.len() && i + LANES <= zs.len());
-    // SAFETY: SSE2 is part of x86_64; the loads read `i..i + LANES` of each
-    // slice, in bounds as the caller guarantees (`Grid::scan` asserts it).
-    unsafe {
-        let dx = _mm_sub_ps(_mm_loadu_ps(xs.as_ptr().add(i)), _mm_set1_ps(x.x));
-        let dy = _mm_sub_ps(_mm_loadu_ps(ys.as_ptr().add(i)), _mm_set1_ps(x.y));
-        let dz = _mm_sub_ps(_mm_loadu_ps(zs.as_ptr().add(i)), _mm_set1_ps(x.z));
-        let d2 = _mm_add_ps(_mm_add_ps(_mm_mul_ps(dx, dx), _mm_mul_ps(dy, dy)), _mm_mul_ps(dz, dz));
-        let hits = _mm_movemask_ps(_mm_cmple_ps(d2, _mm_set1_ps(worst))) as u32;
+    /// Squared distances from `x` to the points `i..i + LANES` and the mask
+    /// of those `<= worst`; `i + LANES <= rows.len() + LANES - 1`.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    fn lanes_within(&self, i: usize, x: Vec3, worst: f32) -> ([f32; LANES], u32) {
+        use std::arch::x86_64::*;
+        debug_assert!(i + LANES <= self.xs.len() && self.xs.len() == self.ys.len() && self.ys.len() == self.zs.len());
+        // SAFETY: SSE2 is part of x86_64. The loads read `i..i + LANES` of
+        // each axis array, which `Grid::new` makes `LANES - 1` longer than
+        // `rows`, and `Grid::scan` only asks for `i < rows.len()`.
+        unsafe {
+            let dx = _mm_sub_ps(_mm_loadu_ps(self.xs.as_ptr().add(i)), _mm_set1_ps(x.x));
+            let dy = _mm_sub_ps(_mm_loadu_ps(self.ys.as_ptr().add(i)), _mm_set1_ps(x.y));
+            let dz = _mm_sub_ps(_mm_loadu_ps(self.zs.as_ptr().add(i)), _mm_set1_ps(x.z));
+            let d2 = _mm_add_ps(_mm_add_ps(_mm_mul_ps(dx, dx), _mm_mul_ps(dy, dy)), _mm_mul_ps(dz, dz));
+            let hits = _mm_movemask_ps(_mm_cmple_ps(d2, _mm_set1_ps(worst))) as u32;
+            let mut out = [0.0f32; LANES];
+            _mm_storeu_ps(out.as_mut_ptr(), d2);
+            (out, hits)
+        }
+    }
+
+    /// The same arithmetic lane by lane, without SIMD.
+    #[cfg(not(target_arch = "x86_64"))]
+    #[inline(always)]
+    fn lanes_within(&self, i: usize, x: Vec3, worst: f32) -> ([f32; LANES], u32) {
         let mut out = [0.0f32; LANES];
-        _mm_storeu_ps(out.as_mut_ptr(), d2);
+        let mut hits = 0u32;
+        for l in 0..LANES {
+            let (dx, dy, dz) = (self.xs[i + l] - x.x, self.ys[i + l] - x.y, self.zs[i + l] - x.z);
+            out[l] = dx * dx + dy * dy + dz * dz;
+            hits |= u32::from(out[l] <= worst) << l;
+        }
         (out, hits)
     }
-}
-
-/// [`lanes_within`] without SIMD, the same arithmetic lane by lane.
-#[cfg(not(target_arch = "x86_64"))]
-#[inline(always)]
-fn lanes_within(xs: &[f32], ys: &[f32], zs: &[f32], i: usize, x: Vec3, worst: f32) -> ([f32; LANES], u32) {
-    let mut out = [0.0f32; LANES];
-    let mut hits = 0u32;
-    for l in 0..LANES {
-        let (dx, dy, dz) = (xs[i + l] - x.x, ys[i + l] - x.y, zs[i + l] - x.z);
-        out[l] = dx * dx + dy * dy + dz * dz;
-        hits |= u32::from(out[l] <= worst) << l;
-    }
-    (out, hits)
 }
 
 /// Inserts `e` into `best` (sorted by (d², row), at most `k` long) when it

@@ -731,6 +731,56 @@ impl PrimJob<'_> {
     }
 }
 
+/// The non-NaN values of `parts` at ranks `round((n - 1) q)` in
+/// `f32::total_cmp` order (as `select_nth_unstable_by` on all of them would
+/// give), for each `q` in [0, 1]; `None` when there is none. In parallel: a
+/// histogram of the values' top 16 bits (in an order-preserving encoding)
+/// finds the bin of each rank, and only that bin's values are selected from.
+fn ranks<const N: usize>(parts: &[Vec<f32>], qs: [f64; N]) -> Option<[f32; N]> {
+    const SHIFT: u32 = 16;
+    const BINS: usize = 1 << (32 - SHIFT);
+    const CHUNK: usize = 1 << 18;
+    // `total_cmp` order as unsigned order.
+    let key = |v: f32| {
+        let b = v.to_bits();
+        if b >> 31 == 1 { !b } else { b | 0x8000_0000 }
+    };
+    let chunks = || parts.par_iter().flat_map(|p| p.par_chunks(CHUNK));
+    let hist = chunks()
+        .fold(
+            || vec![0u64; BINS],
+            |mut h, c| {
+                for &v in c.iter().filter(|v| !v.is_nan()) {
+                    h[(key(v) >> SHIFT) as usize] += 1;
+                }
+                h
+            },
+        )
+        .reduce(
+            || vec![0u64; BINS],
+            |mut a, b| {
+                a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
+                a
+            },
+        );
+    let n: u64 = hist.iter().sum();
+    if n == 0 {
+        return None;
+    }
+    Some(qs.map(|q| {
+        let r = ((n - 1) as f64 * q).round() as u64;
+        let (mut bin, mut before) = (0usize, 0u64);
+        while before + hist[bin] <= r {
+            before += hist[bin];
+            bin += 1;
+        }
+        let mut inside: Vec<f32> = chunks()
+            .flat_map_iter(|c| c.iter().copied().filter(move |v| !v.is_nan() && (key(*v) >> SHIFT) as usize == bin))
+            .collect();
+        *inside.select_nth_unstable_by((r - before) as usize, f32::total_cmp).1
+    }))
+}
+
 /// `ao` (and `indirect`) at every CV of every prim, each CV with its own
 /// query ([`Queries::EveryCv`]).
 ///
@@ -772,7 +822,8 @@ pub fn transfer_with(
     // The whole cloud's search, built when a prim needs it.
     let whole = std::cell::OnceCell::new();
     let whole_search = || whole.get_or_init(|| Searcher::new(cloud.p, 0..cloud.p.len() as u32, params.k).expect("a finite point"));
-    let mut nearest_all = Vec::new();
+    // Per prim, the nearest-point distance of each queried CV (NaN for the others).
+    let mut nearest_parts: Vec<Vec<f32>> = Vec::with_capacity(prims.len());
     let mut counts = Counts::default();
     let mut spacings = Vec::new();
     let mut out = Vec::with_capacity(prims.len());
@@ -837,7 +888,7 @@ pub fn transfer_with(
         counts = counts + sum;
         stats.cvs += n;
         stats.invalid_curve_cvs += cvs.valid.iter().filter(|v| !**v).count();
-        nearest_all.extend(nearest.into_iter().filter(|d| !d.is_nan()));
+        nearest_parts.push(nearest);
         out.push(CvValues { ao, indirect: cloud.indirect.map(|_| indirect) });
     }
     stats.queried = counts.queried;
@@ -848,14 +899,10 @@ pub fn transfer_with(
         let mid = spacings.len() / 2;
         stats.cloud_spacing_median = *spacings.select_nth_unstable_by(mid, f32::total_cmp).1;
     }
-    if !nearest_all.is_empty() {
-        let mut at = |q: f64| {
-            let i = ((nearest_all.len() - 1) as f64 * q).round() as usize;
-            *nearest_all.select_nth_unstable_by(i, f32::total_cmp).1
-        };
-        stats.nearest_distance_median = at(0.5);
-        stats.nearest_distance_p90 = at(0.9);
-        stats.nearest_distance_max = at(1.0);
+    if let Some([median, p90, max]) = ranks(&nearest_parts, [0.5, 0.9, 1.0]) {
+        stats.nearest_distance_median = median;
+        stats.nearest_distance_p90 = p90;
+        stats.nearest_distance_max = max;
     }
     Some((out, stats))
 }
@@ -1146,6 +1193,24 @@ mod tests {
             assert_eq!(bits(&a), bits(&b), "{q:?}");
             assert_eq!(a.ao[77], 0.0);
         }
+    }
+
+    #[test]
+    fn ranks_are_those_of_a_full_selection() {
+        // Negative, zero, repeated and NaN values over several parts, one of them empty.
+        let mut rng = crate::rng::SplitMix64::new(31);
+        let mut parts: Vec<Vec<f32>> = Vec::new();
+        for n in [0usize, 1, 700_000, 3] {
+            parts.push((0..n).map(|i| match i % 7 { 0 => f32::NAN, 1 => 0.25, 2 => -rng.next_f32(), _ => rng.next_f32() * 3.0 }).collect());
+        }
+        let mut all: Vec<f32> = parts.iter().flatten().copied().filter(|v| !v.is_nan()).collect();
+        let qs = [0.0, 0.1, 0.5, 0.9, 0.999, 1.0];
+        let got = ranks(&parts, qs).unwrap();
+        for (q, g) in qs.iter().zip(got) {
+            let i = ((all.len() - 1) as f64 * q).round() as usize;
+            assert_eq!(g.to_bits(), all.select_nth_unstable_by(i, f32::total_cmp).1.to_bits(), "q {q}");
+        }
+        assert!(ranks(&[vec![f32::NAN], vec![]], [0.5]).is_none());
     }
 
     #[test]

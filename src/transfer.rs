@@ -409,6 +409,9 @@ impl Grid {
                 self.scan(x, from, to, k, best, &mut worst);
             }
         }
+        if best.len() < k {
+            sort_best(best);
+        }
         // Fewer than k (or all) found means the bound did not hold: the tree decides.
         best.len() == k.min(self.rows.len())
     }
@@ -434,10 +437,19 @@ impl Grid {
                 let d = d2[l];
                 // `worst` may have shrunk since the lanes were compared.
                 if d <= *worst {
-                    insert_best(best, k, (rows[i + l], d));
-                    if best.len() == k {
-                        *worst = best[k - 1].1;
+                    let e = (rows[i + l], d);
+                    if best.len() + 1 < k {
+                        // The first k - 1 in scan order, sorted when the k-th comes.
+                        best.push(e);
+                        continue;
                     }
+                    if best.len() < k {
+                        best.push(e);
+                        sort_best(best);
+                    } else {
+                        insert_best(best, k, e);
+                    }
+                    *worst = best[k - 1].1;
                 }
             }
         }
@@ -490,11 +502,30 @@ impl Grid {
     }
 }
 
+/// (d², row) order, that of the neighbour lists.
+#[inline(always)]
+fn less(a: (u32, f32), b: (u32, f32)) -> bool {
+    a.1 < b.1 || (a.1 == b.1 && a.0 < b.0)
+}
+
+/// Sorts a short list by (d², row) (insertion sort).
+#[inline]
+fn sort_best(best: &mut [(u32, f32)]) {
+    for i in 1..best.len() {
+        let e = best[i];
+        let mut at = i;
+        while at > 0 && less(e, best[at - 1]) {
+            best[at] = best[at - 1];
+            at -= 1;
+        }
+        best[at] = e;
+    }
+}
+
 /// Inserts `e` into `best` (sorted by (d², row), at most `k` long) when it
 /// belongs among the `k` smallest.
 #[inline]
 fn insert_best(best: &mut Vec<(u32, f32)>, k: usize, e: (u32, f32)) {
-    let less = |a: (u32, f32), b: (u32, f32)| a.1 < b.1 || (a.1 == b.1 && a.0 < b.0);
     let mut at = best.len();
     if at == k {
         if !less(e, best[k - 1]) {

@@ -61,7 +61,8 @@
 //! within the farthest of the previous CV's `k` neighbours from it, so it
 //! is searched within that distance, in a grid of cells of about the cloud's
 //! own `k`-th-neighbour distance, a row of cells along x being one range of
-//! points (rows beyond the current `k`-th distance are skipped). The
+//! points (rows beyond the current `k`-th distance are skipped), held one
+//! array per axis and compared four points at a time. The
 //! neighbours are the same as the tree's ([`Queries::Independent`]); among
 //! points tied at the `k`-th distance the grid keeps the lowest rows.
 //! Results do not depend on the thread count: each curve is one sequence.

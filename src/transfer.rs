@@ -61,7 +61,8 @@
 //! within the farthest of the previous CV's `k` neighbours from it, so it
 //! is searched within that distance, in a grid of cells of about the cloud's
 //! own `k`-th-neighbour distance, a row of cells along x being one range of
-//! points (rows beyond the current `k`-th distance are skipped). The
+//! points (rows beyond the current `k`-th distance are skipped), held one
+//! array per axis and compared four points at a time. The
 //! neighbours are the same as the tree's ([`Queries::Independent`]); among
 //! points tied at the `k`-th distance the grid keeps the lowest rows.
 //! Results do not depend on the thread count: each curve is one sequence.
@@ -272,28 +273,23 @@ impl Searcher {
     }
 
     /// The `k` nearest to `x` (fewer if the tree holds fewer) as (cloud row,
-    /// d²), sorted by (d², row). `prev`: the neighbours of a query nearby;
-    /// when it holds `k` points, the search is bounded by the farthest of
-    /// them from `x` (there are at least `k` points within that distance, so
-    /// the `k` nearest are the same) and runs on the grid.
-    fn nearest(&self, p: &[Vec3], x: Vec3, k: usize, prev: &[(u32, f32)]) -> Vec<(u32, f32)> {
+    /// d²), sorted by (d², row), into `out`. `prev`: the neighbours of a
+    /// query nearby; when it holds `k` points, the search is bounded by the
+    /// farthest of them from `x` (there are at least `k` points within that
+    /// distance, so the `k` nearest are the same) and runs on the grid.
+    fn nearest(&self, p: &[Vec3], x: Vec3, k: usize, prev: &[(u32, f32)], out: &mut Vec<(u32, f32)>) {
         if prev.len() >= k {
             let m = prev.iter().map(|&(r, _)| distance_sq(x, p[r as usize])).fold(0.0f32, f32::max);
             // A little over, so that rounding cannot leave one of them out.
             let bound = m * (1.0 + 1e-5) + f32::MIN_POSITIVE;
-            if let Some(found) = self.grid.nearest(x, k, bound) {
-                return found;
+            if self.grid.nearest(x, k, bound, out) {
+                return;
             }
         }
         let n = NonZeroUsize::new(k).expect("k validated >= 1");
-        let mut out: Vec<(u32, f32)> = self
-            .tree
-            .nearest_n::<SquaredEuclidean>(&x.to_array(), n)
-            .into_iter()
-            .map(|nn| (self.rows[nn.item as usize], nn.distance))
-            .collect();
-        sort_by_distance(&mut out);
-        out
+        out.clear();
+        out.extend(self.tree.nearest_n::<SquaredEuclidean>(&x.to_array(), n).into_iter().map(|nn| (self.rows[nn.item as usize], nn.distance)));
+        sort_by_distance(out);
     }
 }
 
@@ -303,12 +299,8 @@ const MAX_GRID_CELLS: usize = 512;
 /// Grid cells per point at most (the cell size grows to keep to it).
 const CELLS_PER_POINT: usize = 4;
 
-/// One point of a [`Grid`]: 16 bytes.
-#[derive(Clone, Copy)]
-struct GridPoint {
-    p: [f32; 3],
-    row: u32,
-}
+/// Lanes of the distance scan (one SSE register of f32).
+const LANES: usize = 4;
 
 /// The points in a uniform grid of cubic cells, sorted by cell (x fastest)
 /// and, within a cell, by row: a row of cells along x is one range of points.
@@ -319,8 +311,14 @@ struct Grid {
     dims: [usize; 3],
     /// Per cell, where its points start; one past the end last.
     start: Vec<u32>,
-    /// Point coordinates and cloud rows, in cell order.
-    pts: Vec<GridPoint>,
+    /// Point coordinates, one array per axis, in cell order, followed by
+    /// `LANES - 1` infinite ones so that a scan may read whole lanes past
+    /// the end of a range.
+    xs: Vec<f32>,
+    ys: Vec<f32>,
+    zs: Vec<f32>,
+    /// Their cloud rows.
+    rows: Vec<u32>,
 }
 
 impl Grid {
@@ -356,20 +354,18 @@ impl Grid {
         for c in 0..n_cells {
             start[c + 1] += start[c];
         }
-        Self {
-            origin: lo,
-            inv,
-            dims,
-            start,
-            pts: keyed.iter().map(|&(_, r)| GridPoint { p: p[r as usize].to_array(), row: r }).collect(),
-        }
+        let axis = |a: usize| -> Vec<f32> {
+            keyed.iter().map(|&(_, r)| p[r as usize][a]).chain(std::iter::repeat_n(f32::INFINITY, LANES - 1)).collect()
+        };
+        Self { origin: lo, inv, dims, start, xs: axis(0), ys: axis(1), zs: axis(2), rows: keyed.iter().map(|&(_, r)| r).collect() }
     }
 
     /// The `k` nearest to `x` among the points within `bound_sq` (squared),
-    /// as (row, d²) sorted by (d², row), ties at the k-th distance going to
-    /// the lower rows; `None` when the bound spans more than
-    /// [`MAX_GRID_CELLS`] cells or holds fewer than `k` points.
-    fn nearest(&self, x: Vec3, k: usize, bound_sq: f32) -> Option<Vec<(u32, f32)>> {
+    /// as (row, d²) sorted by (d², row) into `best`, ties at the k-th
+    /// distance going to the lower rows; `false` (and `best` unspecified)
+    /// when the bound spans more than [`MAX_GRID_CELLS`] cells or holds
+    /// fewer than `k` points.
+    fn nearest(&self, x: Vec3, k: usize, bound_sq: f32, best: &mut Vec<(u32, f32)>) -> bool {
         // Cell coordinates, with a margin (in cells) far above the rounding of
         // a point's own cell, so that no point within the bound is missed.
         const MARGIN: f32 = 1e-3;
@@ -381,13 +377,13 @@ impl Grid {
             if !(hi >= 0.0) || !(lo < self.dims[a] as f32) {
                 // Cannot happen with k points within the bound, but rounding
                 // in a degenerate grid must not give a wrong answer.
-                return None;
+                return false;
             }
             span[a] = ((lo.max(0.0) as usize).min(self.dims[a] - 1), (hi as usize).min(self.dims[a] - 1));
         }
         let cells: usize = span.iter().map(|&(a, b)| b - a + 1).product();
         if cells > MAX_GRID_CELLS {
-            return None;
+            return false;
         }
         // Squared distance, in cells², from the query to each cell slab along y and z.
         let gap2 = |a: usize, i: usize| {
@@ -395,9 +391,10 @@ impl Grid {
             g * g
         };
         let cell2 = 1.0 / (self.inv * self.inv);
-        let q = x.to_array();
-        // The best k so far, sorted by (d², row); a point enters when it beats the last.
-        let mut best: Vec<(u32, f32)> = Vec::with_capacity(k);
+        // The best k so far, sorted by (d², row); a point enters when it
+        // beats the last. The result is the k smallest in (d², row) among the
+        // points within the bound, whatever the order they are scanned in.
+        best.clear();
         let mut worst = bound_sq;
         let (nx, ny) = (self.dims[0], self.dims[1]);
         for cz in span[2].0..=span[2].1 {
@@ -410,21 +407,119 @@ impl Grid {
                 }
                 let base = (cz * ny + cy) * nx;
                 let (from, to) = (self.start[base + span[0].0] as usize, self.start[base + span[0].1 + 1] as usize);
-                for gp in &self.pts[from..to] {
-                    // As `spatial::distance_sq` and kiddo compute it.
-                    let (dx, dy, dz) = (gp.p[0] - q[0], gp.p[1] - q[1], gp.p[2] - q[2]);
-                    let d2 = dx * dx + dy * dy + dz * dz;
-                    if d2 <= worst {
-                        insert_best(&mut best, k, (gp.row, d2));
-                        if best.len() == k {
-                            worst = best[k - 1].1;
-                        }
+                self.scan(x, from, to, k, best, &mut worst);
+            }
+        }
+        if best.len() < k {
+            sort_best(best);
+        }
+        // Fewer than k (or all) found means the bound did not hold: the tree decides.
+        best.len() == k.min(self.rows.len())
+    }
+
+    /// Offers the points `from..to` to `best` (module doc of [`Grid::nearest`]):
+    /// those within `worst` (squared), `worst` shrinking to the k-th once
+    /// there are `k`. Distances as `spatial::distance_sq` and kiddo compute
+    /// them (f32, `dx² + dy²` then `+ dz²`), `LANES` points at a time.
+    #[inline]
+    fn scan(&self, x: Vec3, from: usize, to: usize, k: usize, best: &mut Vec<(u32, f32)>, worst: &mut f32) {
+        if from >= to {
+            return;
+        }
+        // The axis arrays hold `rows.len() + LANES - 1` values (`Grid::new`),
+        // so whole lanes up to `to <= rows.len()` stay within them.
+        assert!(to <= self.rows.len());
+        let rows = &self.rows[..];
+        #[inline(always)]
+        fn offer(rows: &[u32], i: usize, mut hits: u32, d2: [f32; LANES], k: usize, best: &mut Vec<(u32, f32)>, worst: &mut f32) {
+            while hits != 0 {
+                let l = hits.trailing_zeros() as usize;
+                hits &= hits - 1;
+                let d = d2[l];
+                // `worst` may have shrunk since the lanes were compared.
+                if d <= *worst {
+                    let e = (rows[i + l], d);
+                    if best.len() + 1 < k {
+                        // The first k - 1 in scan order, sorted when the k-th comes.
+                        best.push(e);
+                        continue;
                     }
+                    if best.len() < k {
+                        best.push(e);
+                        sort_best(best);
+                    } else {
+                        insert_best(best, k, e);
+                    }
+                    *worst = best[k - 1].1;
                 }
             }
         }
-        // Fewer than k (or all) found means the bound did not hold: the tree decides.
-        (best.len() == k.min(self.pts.len())).then_some(best)
+        // Whole groups of lanes, then the last one, masked to `to`.
+        let last = from + (to - from - 1) / LANES * LANES;
+        let mut i = from;
+        while i < last {
+            let (d2, hits) = self.lanes_within(i, x, *worst);
+            offer(rows, i, hits, d2, k, best, worst);
+            i += LANES;
+        }
+        let (d2, hits) = self.lanes_within(last, x, *worst);
+        offer(rows, last, hits & ((1u32 << (to - last)) - 1), d2, k, best, worst);
+    }
+
+    /// Squared distances from `x` to the points `i..i + LANES` and the mask
+    /// of those `<= worst`; `i + LANES <= rows.len() + LANES - 1`.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    fn lanes_within(&self, i: usize, x: Vec3, worst: f32) -> ([f32; LANES], u32) {
+        use std::arch::x86_64::*;
+        debug_assert!(i + LANES <= self.xs.len() && self.xs.len() == self.ys.len() && self.ys.len() == self.zs.len());
+        // SAFETY: SSE2 is part of x86_64. The loads read `i..i + LANES` of
+        // each axis array, which `Grid::new` makes `LANES - 1` longer than
+        // `rows`, and `Grid::scan` only asks for `i < rows.len()`.
+        unsafe {
+            let dx = _mm_sub_ps(_mm_loadu_ps(self.xs.as_ptr().add(i)), _mm_set1_ps(x.x));
+            let dy = _mm_sub_ps(_mm_loadu_ps(self.ys.as_ptr().add(i)), _mm_set1_ps(x.y));
+            let dz = _mm_sub_ps(_mm_loadu_ps(self.zs.as_ptr().add(i)), _mm_set1_ps(x.z));
+            let d2 = _mm_add_ps(_mm_add_ps(_mm_mul_ps(dx, dx), _mm_mul_ps(dy, dy)), _mm_mul_ps(dz, dz));
+            let hits = _mm_movemask_ps(_mm_cmple_ps(d2, _mm_set1_ps(worst))) as u32;
+            let mut out = [0.0f32; LANES];
+            _mm_storeu_ps(out.as_mut_ptr(), d2);
+            (out, hits)
+        }
+    }
+
+    /// The same arithmetic lane by lane, without SIMD.
+    #[cfg(not(target_arch = "x86_64"))]
+    #[inline(always)]
+    fn lanes_within(&self, i: usize, x: Vec3, worst: f32) -> ([f32; LANES], u32) {
+        let mut out = [0.0f32; LANES];
+        let mut hits = 0u32;
+        for l in 0..LANES {
+            let (dx, dy, dz) = (self.xs[i + l] - x.x, self.ys[i + l] - x.y, self.zs[i + l] - x.z);
+            out[l] = dx * dx + dy * dy + dz * dz;
+            hits |= u32::from(out[l] <= worst) << l;
+        }
+        (out, hits)
+    }
+}
+
+/// (d², row) order, that of the neighbour lists.
+#[inline(always)]
+fn less(a: (u32, f32), b: (u32, f32)) -> bool {
+    a.1 < b.1 || (a.1 == b.1 && a.0 < b.0)
+}
+
+/// Sorts a short list by (d², row) (insertion sort).
+#[inline]
+fn sort_best(best: &mut [(u32, f32)]) {
+    for i in 1..best.len() {
+        let e = best[i];
+        let mut at = i;
+        while at > 0 && less(e, best[at - 1]) {
+            best[at] = best[at - 1];
+            at -= 1;
+        }
+        best[at] = e;
     }
 }
 
@@ -432,7 +527,6 @@ impl Grid {
 /// belongs among the `k` smallest.
 #[inline]
 fn insert_best(best: &mut Vec<(u32, f32)>, k: usize, e: (u32, f32)) {
-    let less = |a: (u32, f32), b: (u32, f32)| a.1 < b.1 || (a.1 == b.1 && a.0 < b.0);
     let mut at = best.len();
     if at == k {
         if !less(e, best[k - 1]) {
@@ -550,16 +644,22 @@ struct PrimJob<'a> {
 }
 
 impl PrimJob<'_> {
-    fn probe(&self, x: Vec3, prev: &[(u32, f32)], counts: &mut Counts) -> Probe {
-        let found = match self.queries {
-            Queries::Independent => self.searcher.nearest(self.cloud.p, x, self.params.k, &[]),
-            _ => self.searcher.nearest(self.cloud.p, x, self.params.k, prev),
-        };
-        let (ao, indirect, coincident, degenerate) = interpolate(&found, self.params.kernel, self.cloud.ao, self.cloud.indirect);
+    /// One CV's own query into `found` (a buffer reused from CV to CV):
+    /// its ao, indirect and distance to the nearest cloud point.
+    fn probe_into(&self, x: Vec3, prev: &[(u32, f32)], found: &mut Vec<(u32, f32)>, counts: &mut Counts) -> (f32, Vec3, f32) {
+        let prev = if self.queries == Queries::Independent { &[][..] } else { prev };
+        self.searcher.nearest(self.cloud.p, x, self.params.k, prev, found);
+        let (ao, indirect, coincident, degenerate) = interpolate(found, self.params.kernel, self.cloud.ao, self.cloud.indirect);
         counts.queried += 1;
         counts.coincident += usize::from(coincident);
         counts.degenerate += usize::from(degenerate);
-        Probe { ao, indirect, nearest: found[0].1.sqrt(), found }
+        (ao, indirect, found[0].1.sqrt())
+    }
+
+    fn probe(&self, x: Vec3, prev: &[(u32, f32)], counts: &mut Counts) -> Probe {
+        let mut found = Vec::with_capacity(self.params.k);
+        let (ao, indirect, nearest) = self.probe_into(x, prev, &mut found, counts);
+        Probe { ao, indirect, nearest, found }
     }
 
     /// The local length scale at a queried CV: the larger of its distance to
@@ -596,11 +696,16 @@ impl PrimJob<'_> {
     /// A run of finite CVs.
     fn run(&self, p: &[Vec3], mut out: CurveOut<'_>, counts: &mut Counts) {
         let Queries::AlongCurve(fraction) = self.queries else {
-            let mut prev = Vec::new();
+            // Two buffers for the neighbours, the previous CV's and this one's.
+            let (mut prev, mut found) = (Vec::with_capacity(self.params.k), Vec::with_capacity(self.params.k));
             for (j, &x) in p.iter().enumerate() {
-                let q = self.probe(x, &prev, counts);
-                out.set(j, &q);
-                prev = q.found;
+                let (ao, indirect, nearest) = self.probe_into(x, &prev, &mut found, counts);
+                out.ao[j] = ao;
+                if !out.indirect.is_empty() {
+                    out.indirect[j] = indirect;
+                }
+                out.nearest[j] = nearest;
+                std::mem::swap(&mut prev, &mut found);
             }
             return;
         };
@@ -658,6 +763,56 @@ impl PrimJob<'_> {
     }
 }
 
+/// The non-NaN values of `parts` at ranks `round((n - 1) q)` in
+/// `f32::total_cmp` order (as `select_nth_unstable_by` on all of them would
+/// give), for each `q` in [0, 1]; `None` when there is none. In parallel: a
+/// histogram of the values' top 16 bits (in an order-preserving encoding)
+/// finds the bin of each rank, and only that bin's values are selected from.
+fn ranks<const N: usize>(parts: &[Vec<f32>], qs: [f64; N]) -> Option<[f32; N]> {
+    const SHIFT: u32 = 16;
+    const BINS: usize = 1 << (32 - SHIFT);
+    const CHUNK: usize = 1 << 18;
+    // `total_cmp` order as unsigned order.
+    let key = |v: f32| {
+        let b = v.to_bits();
+        if b >> 31 == 1 { !b } else { b | 0x8000_0000 }
+    };
+    let chunks = || parts.par_iter().flat_map(|p| p.par_chunks(CHUNK));
+    let hist = chunks()
+        .fold(
+            || vec![0u64; BINS],
+            |mut h, c| {
+                for &v in c.iter().filter(|v| !v.is_nan()) {
+                    h[(key(v) >> SHIFT) as usize] += 1;
+                }
+                h
+            },
+        )
+        .reduce(
+            || vec![0u64; BINS],
+            |mut a, b| {
+                a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
+                a
+            },
+        );
+    let n: u64 = hist.iter().sum();
+    if n == 0 {
+        return None;
+    }
+    Some(qs.map(|q| {
+        let r = ((n - 1) as f64 * q).round() as u64;
+        let (mut bin, mut before) = (0usize, 0u64);
+        while before + hist[bin] <= r {
+            before += hist[bin];
+            bin += 1;
+        }
+        let mut inside: Vec<f32> = chunks()
+            .flat_map_iter(|c| c.iter().copied().filter(move |v| !v.is_nan() && (key(*v) >> SHIFT) as usize == bin))
+            .collect();
+        *inside.select_nth_unstable_by((r - before) as usize, f32::total_cmp).1
+    }))
+}
+
 /// `ao` (and `indirect`) at every CV of every prim, each CV with its own
 /// query ([`Queries::EveryCv`]).
 ///
@@ -699,7 +854,8 @@ pub fn transfer_with(
     // The whole cloud's search, built when a prim needs it.
     let whole = std::cell::OnceCell::new();
     let whole_search = || whole.get_or_init(|| Searcher::new(cloud.p, 0..cloud.p.len() as u32, params.k).expect("a finite point"));
-    let mut nearest_all = Vec::new();
+    // Per prim, the nearest-point distance of each queried CV (NaN for the others).
+    let mut nearest_parts: Vec<Vec<f32>> = Vec::with_capacity(prims.len());
     let mut counts = Counts::default();
     let mut spacings = Vec::new();
     let mut out = Vec::with_capacity(prims.len());
@@ -764,7 +920,7 @@ pub fn transfer_with(
         counts = counts + sum;
         stats.cvs += n;
         stats.invalid_curve_cvs += cvs.valid.iter().filter(|v| !**v).count();
-        nearest_all.extend(nearest.into_iter().filter(|d| !d.is_nan()));
+        nearest_parts.push(nearest);
         out.push(CvValues { ao, indirect: cloud.indirect.map(|_| indirect) });
     }
     stats.queried = counts.queried;
@@ -775,14 +931,10 @@ pub fn transfer_with(
         let mid = spacings.len() / 2;
         stats.cloud_spacing_median = *spacings.select_nth_unstable_by(mid, f32::total_cmp).1;
     }
-    if !nearest_all.is_empty() {
-        let mut at = |q: f64| {
-            let i = ((nearest_all.len() - 1) as f64 * q).round() as usize;
-            *nearest_all.select_nth_unstable_by(i, f32::total_cmp).1
-        };
-        stats.nearest_distance_median = at(0.5);
-        stats.nearest_distance_p90 = at(0.9);
-        stats.nearest_distance_max = at(1.0);
+    if let Some([median, p90, max]) = ranks(&nearest_parts, [0.5, 0.9, 1.0]) {
+        stats.nearest_distance_median = median;
+        stats.nearest_distance_p90 = p90;
+        stats.nearest_distance_max = max;
     }
     Some((out, stats))
 }
@@ -1073,6 +1225,24 @@ mod tests {
             assert_eq!(bits(&a), bits(&b), "{q:?}");
             assert_eq!(a.ao[77], 0.0);
         }
+    }
+
+    #[test]
+    fn ranks_are_those_of_a_full_selection() {
+        // Negative, zero, repeated and NaN values over several parts, one of them empty.
+        let mut rng = crate::rng::SplitMix64::new(31);
+        let mut parts: Vec<Vec<f32>> = Vec::new();
+        for n in [0usize, 1, 700_000, 3] {
+            parts.push((0..n).map(|i| match i % 7 { 0 => f32::NAN, 1 => 0.25, 2 => -rng.next_f32(), _ => rng.next_f32() * 3.0 }).collect());
+        }
+        let mut all: Vec<f32> = parts.iter().flatten().copied().filter(|v| !v.is_nan()).collect();
+        let qs = [0.0, 0.1, 0.5, 0.9, 0.999, 1.0];
+        let got = ranks(&parts, qs).unwrap();
+        for (q, g) in qs.iter().zip(got) {
+            let i = ((all.len() - 1) as f64 * q).round() as usize;
+            assert_eq!(g.to_bits(), all.select_nth_unstable_by(i, f32::total_cmp).1.to_bits(), "q {q}");
+        }
+        assert!(ranks(&[vec![f32::NAN], vec![]], [0.5]).is_none());
     }
 
     #[test]

@@ -119,6 +119,64 @@ impl PointIndex {
     }
 }
 
+
+/// Rows of points in a uniform grid of cubic cells over their bounds, sorted
+/// by cell (x fastest) and, within a cell, by row (so a row of cells along x
+/// is one range of rows): the layout the transfer's k-NN and the bundle
+/// spacing's search scan.
+pub struct CellLayout {
+    /// The low corner of the bounds (zero without rows).
+    pub origin: Vec3,
+    /// Cell size and its inverse.
+    pub size: f64,
+    pub inv: f32,
+    pub dims: [usize; 3],
+    /// Per cell, where its rows start in `rows`; one past the end last.
+    pub start: Vec<u32>,
+    /// The rows, in cell order.
+    pub rows: Vec<u32>,
+}
+
+impl CellLayout {
+    /// Over `rows` (finite points) of `p`: cells of `first_size(extent)`,
+    /// grown by a quarter at a time until there are at most `max_cells`.
+    pub fn new(p: &[Vec3], rows: &[u32], first_size: impl FnOnce(Vec3) -> f64, max_cells: f64) -> CellLayout {
+        use rayon::prelude::*;
+        let (mut lo, mut hi) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
+        for &r in rows {
+            lo = lo.min(p[r as usize]);
+            hi = hi.max(p[r as usize]);
+        }
+        if rows.is_empty() {
+            (lo, hi) = (Vec3::ZERO, Vec3::ZERO);
+        }
+        let ext = (hi - lo).max(Vec3::splat(f32::MIN_POSITIVE));
+        let count = |s: f64| ext.to_array().map(|e| ((e as f64 / s).floor() as usize).saturating_add(1));
+        let mut size = first_size(ext);
+        while count(size).iter().map(|&d| d as f64).product::<f64>() > max_cells {
+            size *= 1.25;
+        }
+        let dims = count(size);
+        let inv = (1.0 / size) as f32;
+        let n_cells = dims[0] * dims[1] * dims[2];
+        let cell_of = |x: Vec3| {
+            let c = ((x - lo) * inv).to_array();
+            let at = |a: usize| (c[a].max(0.0) as usize).min(dims[a] - 1);
+            (at(2) * dims[1] + at(1)) * dims[0] + at(0)
+        };
+        // (cell, row) pairs are distinct: any sort gives the same order.
+        let mut keyed: Vec<(u32, u32)> = rows.par_iter().map(|&r| (cell_of(p[r as usize]) as u32, r)).collect();
+        keyed.par_sort_unstable();
+        let mut start = vec![0u32; n_cells + 1];
+        for &(c, _) in &keyed {
+            start[c as usize + 1] += 1;
+        }
+        for c in 0..n_cells {
+            start[c + 1] += start[c];
+        }
+        CellLayout { origin: lo, size, inv, dims, start, rows: keyed.into_iter().map(|(_, r)| r).collect() }
+    }
+}
 /// Sorts (index, distance²) pairs by (distance², index).
 pub fn sort_by_distance(found: &mut [(u32, f32)]) {
     found.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
@@ -140,6 +198,33 @@ pub(crate) mod tests {
         let mut rng = crate::rng::SplitMix64::new(seed);
         let mut next = || rng.next_f32() * 2.0 - 1.0;
         (0..n).map(|_| Vec3::new(next(), next(), next())).collect()
+    }
+
+    #[test]
+    fn cell_layout_sorts_rows_by_cell_then_row() {
+        let p = random_points(3000, 11);
+        let rows: Vec<u32> = (0..p.len() as u32).step_by(2).collect();
+        for (first, max_cells) in [(0.05, 1e9), (0.05, 600.0), (10.0, 1e9)] {
+            let c = CellLayout::new(&p, &rows, |_| first, max_cells);
+            let n_cells = c.dims.iter().product::<usize>();
+            assert!(n_cells as f64 <= max_cells && c.start.len() == n_cells + 1 && c.start[n_cells] as usize == rows.len());
+            let mut sorted = c.rows.clone();
+            sorted.sort_unstable();
+            assert_eq!(sorted, rows, "every row once");
+            for cell in 0..n_cells {
+                let here = &c.rows[c.start[cell] as usize..c.start[cell + 1] as usize];
+                assert!(here.windows(2).all(|w| w[0] < w[1]), "rows ascend within a cell");
+                let coords = [cell % c.dims[0], cell / c.dims[0] % c.dims[1], cell / (c.dims[0] * c.dims[1])];
+                for &r in here {
+                    let q = ((p[r as usize] - c.origin) * c.inv).to_array();
+                    for a in 0..3 {
+                        assert_eq!((q[a].max(0.0) as usize).min(c.dims[a] - 1), coords[a], "row {r} in its cell");
+                    }
+                }
+            }
+        }
+        let empty = CellLayout::new(&p, &[], |_| 1.0, 8.0);
+        assert!(empty.rows.is_empty() && empty.origin == Vec3::ZERO);
     }
 
     fn linear_within(points: &[Vec3], q: Vec3, radius_sq: f32) -> Vec<(u32, f32)> {

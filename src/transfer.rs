@@ -325,39 +325,15 @@ impl Grid {
     /// Over `rows` (finite) of `p`, cells of about `cell` (enlarged to keep
     /// the cell count within [`CELLS_PER_POINT`] per point).
     fn new(p: &[Vec3], rows: &[u32], cell: f32) -> Self {
-        let (mut lo, mut hi) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
-        for &r in rows {
-            lo = lo.min(p[r as usize]);
-            hi = hi.max(p[r as usize]);
-        }
-        let ext = (hi - lo).max(Vec3::splat(f32::MIN_POSITIVE));
         let max_cells = (CELLS_PER_POINT * rows.len()).max(1) as f64;
-        let mut size = if cell > 0.0 && cell.is_finite() { cell as f64 } else { ext.max_element() as f64 };
-        let count = |s: f64| ext.to_array().map(|e| ((e as f64 / s).floor() as usize).saturating_add(1));
-        while count(size).iter().map(|&d| d as f64).product::<f64>() > max_cells {
-            size *= 1.25;
-        }
-        let dims = count(size);
-        let inv = (1.0 / size) as f32;
-        let n_cells = dims[0] * dims[1] * dims[2];
-        let cell_of = |x: Vec3| {
-            let c = ((x - lo) * inv).to_array();
-            let at = |a: usize| (c[a].max(0.0) as usize).min(dims[a] - 1);
-            (at(2) * dims[1] + at(1)) * dims[0] + at(0)
-        };
-        let mut keyed: Vec<(u32, u32)> = rows.iter().map(|&r| (cell_of(p[r as usize]) as u32, r)).collect();
-        keyed.sort_unstable();
-        let mut start = vec![0u32; n_cells + 1];
-        for &(c, _) in &keyed {
-            start[c as usize + 1] += 1;
-        }
-        for c in 0..n_cells {
-            start[c + 1] += start[c];
-        }
+        let first = |ext: Vec3| if cell > 0.0 && cell.is_finite() { cell as f64 } else { ext.max_element() as f64 };
+        let cells = crate::spatial::CellLayout::new(p, rows, first, max_cells);
         let axis = |a: usize| -> Vec<f32> {
-            keyed.iter().map(|&(_, r)| p[r as usize][a]).chain(std::iter::repeat_n(f32::INFINITY, LANES - 1)).collect()
+            cells.rows.iter().map(|&r| p[r as usize][a]).chain(std::iter::repeat_n(f32::INFINITY, LANES - 1)).collect()
         };
-        Self { origin: lo, inv, dims, start, xs: axis(0), ys: axis(1), zs: axis(2), rows: keyed.iter().map(|&(_, r)| r).collect() }
+        let (xs, ys, zs) = (axis(0), axis(1), axis(2));
+        let crate::spatial::CellLayout { origin, inv, dims, start, rows, .. } = cells;
+        Self { origin, inv, dims, start, xs, ys, zs, rows }
     }
 
     /// The `k` nearest to `x` among the points within `bound_sq` (squared),

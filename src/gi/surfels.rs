@@ -164,41 +164,17 @@ impl StrandGrid {
     fn new(p: &[Vec3], strand: &[u64]) -> Self {
         use rayon::prelude::*;
         let rows: Vec<u32> = (0..p.len() as u32).filter(|&i| p[i as usize].is_finite()).collect();
-        let (mut lo, mut hi) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
-        for &r in &rows {
-            lo = lo.min(p[r as usize]);
-            hi = hi.max(p[r as usize]);
-        }
-        if rows.is_empty() {
-            (lo, hi) = (Vec3::ZERO, Vec3::ZERO);
-        }
-        let ext = (hi - lo).max(Vec3::splat(f32::MIN_POSITIVE));
         let max_cells = (SPACING_CELLS_PER_POINT * rows.len() as f64).max(1.0);
-        let count = |s: f64| ext.to_array().map(|e| ((e as f64 / s).floor() as usize).saturating_add(1));
         // The cube root of the volume per point, grown until the cells are few enough.
-        let mut size = (ext.x as f64 * ext.y as f64 * ext.z as f64 / max_cells).cbrt().max(ext.max_element() as f64 / 4096.0);
-        while count(size).iter().map(|&d| d as f64).product::<f64>() > max_cells {
-            size *= 1.25;
-        }
-        let dims = count(size);
-        let inv = (1.0 / size) as f32;
-        let n_cells = dims[0] * dims[1] * dims[2];
-        let cell_of = |x: Vec3| {
-            let c = ((x - lo) * inv).to_array();
-            let at = |a: usize| (c[a].max(0.0) as usize).min(dims[a] - 1);
-            (at(2) * dims[1] + at(1)) * dims[0] + at(0)
-        };
-        let mut keyed: Vec<(u32, u32)> = rows.par_iter().map(|&r| (cell_of(p[r as usize]) as u32, r)).collect();
-        keyed.par_sort_unstable();
-        let mut start = vec![0u32; n_cells + 1];
-        for &(c, _) in &keyed {
-            start[c as usize + 1] += 1;
-        }
-        for c in 0..n_cells {
-            start[c + 1] += start[c];
-        }
-        let pts = keyed.par_iter().map(|&(_, r)| StrandPoint { p: p[r as usize].to_array(), row: r, strand: strand[r as usize] }).collect();
-        Self { origin: lo, size: size as f32, inv, dims, start, pts }
+        let cells = crate::spatial::CellLayout::new(
+            p,
+            &rows,
+            |ext| (ext.x as f64 * ext.y as f64 * ext.z as f64 / max_cells).cbrt().max(ext.max_element() as f64 / 4096.0),
+            max_cells,
+        );
+        let pts = cells.rows.par_iter().map(|&r| StrandPoint { p: p[r as usize].to_array(), row: r, strand: strand[r as usize] }).collect();
+        let crate::spatial::CellLayout { origin, size, inv, dims, start, .. } = cells;
+        Self { origin, size: size as f32, inv, dims, start, pts }
     }
 
     /// [`other_strand_spacing`] of grid point `q`; `None` when the points tied

@@ -529,7 +529,7 @@ mod tests {
         for (set, d) in [(&[0, 1, 2][..], 0.3), (&[0, 1][..], 0.05), (&[2][..], 0.3), (&[2][..], 0.0), (&[0, 2][..], 0.0), (&[1][..], 1.5)] {
             let chosen: Vec<&TriMesh> = set.iter().map(|&k| &meshes[k]).collect();
             let bvh = TriangleBvh::build(&chosen);
-            for falloff in [Falloff::Smoothstep, Falloff::Linear] {
+            for falloff in [Falloff::Smoothstep, Falloff::Smootherstep, Falloff::Linear] {
                 let q = Query { colliders: &bvh, any_closed: bvh.any_closed(), distance: d, falloff };
                 let (mut anchor, mut scratch) = (None, Vec::new());
                 let mut shortcuts = 0;

@@ -464,10 +464,18 @@ impl Grid {
         }
     }
 
-    /// The same arithmetic lane by lane, without SIMD.
+    /// [`Self::lanes_within_scalar`] where there is no SSE2.
     #[cfg(not(target_arch = "x86_64"))]
     #[inline(always)]
     fn lanes_within(&self, i: usize, x: Vec3, worst: f32) -> ([f32; LANES], u32) {
+        self.lanes_within_scalar(i, x, worst)
+    }
+
+    /// The same arithmetic lane by lane, without SIMD (tested against the
+    /// SSE2 version, so that both give the same bits).
+    #[cfg(any(test, not(target_arch = "x86_64")))]
+    #[inline(always)]
+    fn lanes_within_scalar(&self, i: usize, x: Vec3, worst: f32) -> ([f32; LANES], u32) {
         let mut out = [0.0f32; LANES];
         let mut hits = 0u32;
         for l in 0..LANES {
@@ -919,6 +927,23 @@ pub fn transfer_with(
 mod tests {
     use super::*;
     use crate::spatial::tests::random_points;
+
+    #[test]
+    fn lane_scan_is_the_scalar_arithmetic_bit_for_bit() {
+        // The SSE2 scan (on x86_64) against the lane-by-lane one, up to the
+        // last point (whose lanes reach into the padding).
+        let p = random_points(1001, 41);
+        let rows: Vec<u32> = (0..p.len() as u32).collect();
+        let grid = Grid::new(&p, &rows, 0.1);
+        for (q, &x) in random_points(50, 42).iter().enumerate() {
+            let worst = 0.05 * (q % 7) as f32;
+            for i in 0..rows.len() {
+                let (a, ma) = grid.lanes_within(i, x, worst);
+                let (b, mb) = grid.lanes_within_scalar(i, x, worst);
+                assert_eq!((a.map(f32::to_bits), ma), (b.map(f32::to_bits), mb), "point {i}, query {q}");
+            }
+        }
+    }
 
     fn run(cloud_p: &[Vec3], ao: &[f32], ind: Option<&[Vec3]>, cvs: &[Vec3], params: &TransferParams) -> (CvValues, TransferStats) {
         let cloud = Cloud { p: cloud_p, ao, indirect: ind };

@@ -229,6 +229,7 @@ pub(crate) fn floor_i64(v: f64) -> i64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::spatial::tests::random_points;
 
     #[test]
     fn floor_i64_is_floor() {
@@ -244,7 +245,6 @@ mod tests {
             assert_eq!(floor_i64(v), v.floor() as i64, "{v:e}");
         }
     }
-    use crate::spatial::tests::random_points;
 
     #[test]
     fn ball_runs_hold_every_point_within_the_radius_once() {

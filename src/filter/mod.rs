@@ -2721,6 +2721,12 @@ mod tests {
         }
     }
 
+    /// The field over every neighbour (no sampling) at radius `rn`, queried
+    /// within `query_radius`.
+    fn exact_field<'a>(xs: &'a [Vec3], rows: &'a [u32], grid: &'a CellGrid, rn: f64, gradients: bool, query_radius: f64) -> FieldContext<'a> {
+        FieldContext { xs, rows, grid, inv_rn: 1.0 / rn, inv_rn_sq: 1.0 / (rn * rn), gradients, query_radius, fraction: 1.0, seed: 0 }
+    }
+
     #[test]
     fn vector_and_baseline_field_sums_are_identical() {
         // On a CPU without AVX2 both calls take the baseline path.
@@ -2729,17 +2735,7 @@ mod tests {
         let rn = 0.5;
         let grid = CellGrid::new(&xs, &rows, rn / FIELD_CELLS_PER_RADIUS);
         for gradients in [false, true] {
-            let ctx = FieldContext {
-                xs: &xs,
-                rows: &rows,
-                grid: &grid,
-                inv_rn: 1.0 / rn,
-                inv_rn_sq: 1.0 / (rn * rn),
-                gradients,
-                query_radius: rn,
-                fraction: 1.0,
-                seed: 0,
-            };
+            let ctx = exact_field(&xs, &rows, &grid, rn, gradients, rn);
             let mut runs = Vec::new();
             for x in xs.iter().step_by(7) {
                 let a = ctx.all_pushes(x.as_dvec3(), Simd::Baseline, &mut runs);
@@ -2759,17 +2755,7 @@ mod tests {
         let rn = 0.3;
         let grid = CellGrid::new(&xs, &rows, rn / FIELD_CELLS_PER_RADIUS);
         for (gradients, reach) in [(false, 1.0), (true, 1.0), (true, 3.0)] {
-            let ctx = FieldContext {
-                xs: &xs,
-                rows: &rows,
-                grid: &grid,
-                inv_rn: 1.0 / rn,
-                inv_rn_sq: 1.0 / (rn * rn),
-                gradients,
-                query_radius: rn * reach,
-                fraction: 1.0,
-                seed: 0,
-            };
+            let ctx = exact_field(&xs, &rows, &grid, rn, gradients, rn * reach);
             let mut runs = Vec::new();
             for x in xs.iter().step_by(5) {
                 let a = ctx.all_pushes_unskipped(x.as_dvec3(), &mut runs);

@@ -2,7 +2,7 @@
 //! error against the exact filter (see `docs/filter.md`, "Speed").
 //!
 //! ```text
-//! cargo run --release --example filter_speed [n_points] [repeats] [--exact] [--points FILE] [--eval-spacing S]
+//! cargo run --release --example filter_speed [n_points] [repeats] [--exact] [--points FILE] [--eval-spacing S] [--digest]
 //! ```
 //! `n_points` (default 1,000,000): size of the seeded groom (hairs of 250
 //! points, 20 hairs per clump, as `filter_sweep`); `repeats` (default 3): timed
@@ -15,7 +15,9 @@
 //! f32, area f32, curve u32 and u f32, each a whole column in turn; e.g. a
 //! bake's `--no-filter` output points dumped with numpy; the curve column is
 //! replaced by the row index, as for the synthetic groom); `--eval-spacing S`:
-//! `FilterParams::eval_spacing` of the timed runs (default: the default).
+//! `FilterParams::eval_spacing` of the timed runs (default: the default);
+//! `--digest`: print a hash of the output's bits (to check that a change to
+//! the filter leaves them as they were).
 
 use hairgi::filter::synthetic::{clumped_groom, Groom};
 use hairgi::filter::{filter, FilterOutput, FilterParams};
@@ -78,6 +80,9 @@ fn main() {
         out = Some(o);
     }
     let out = out.expect("one run");
+    if args.iter().any(|a| a == "--digest") {
+        println!("output digest {:016x}", digest(&out));
+    }
     let s = &out.stats;
     println!(
         "defaults: {best:.3} s ({:.0} points/s), R = {:.4}, evaluated {}, {:.1} neighbours/evaluated point, \
@@ -142,6 +147,30 @@ fn main() {
         100.0 * (out.stats.n_out as f64 - exact_thinned.stats.n_out as f64)
             / exact_thinned.stats.n_out.max(1) as f64
     );
+}
+
+/// FNV-1a over the bits of every output array (kept points' positions,
+/// areas and own areas, the field, the occluders' positions and areas): two
+/// runs give the same digest when their outputs are bit for bit the same.
+fn digest(out: &FilterOutput) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    let mut eat = |bits: u32| {
+        for b in bits.to_le_bytes() {
+            h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
+        }
+    };
+    let kept = &out.points;
+    let occ = &out.occluders;
+    for p in kept.p.iter().chain(&occ.p).chain(&out.field) {
+        p.to_array().iter().for_each(|v| eat(v.to_bits()));
+    }
+    for a in kept.area.iter().chain(&kept.own_area).chain(&occ.area) {
+        eat(a.to_bits());
+    }
+    for c in kept.curve.iter().chain(&occ.curve) {
+        eat(*c);
+    }
+    h
 }
 
 /// The points of a `--points` file (see the module documentation).

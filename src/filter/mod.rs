@@ -117,6 +117,8 @@
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 mod grid;
+#[cfg(target_arch = "x86_64")]
+mod lanes_x86;
 
 use crate::spatial::distance_sq;
 use crate::types::HairPoints;
@@ -158,6 +160,12 @@ const DEFAULT_RADIUS_REACH: f64 = 1.25;
 /// Pairs summed side by side in the field's inner loop (separate sums).
 const LANES: usize = 4;
 
+/// Which code sums the pairs of a run (`FieldContext::sum_run`): the
+/// portable lane loop, or [`lanes_x86`] compiled for AVX2 or for AVX-512.
+const KERNEL_PORTABLE: u8 = 0;
+const KERNEL_AVX2: u8 = 1;
+const KERNEL_AVX512: u8 = 2;
+
 /// Instruction set of the field's inner loop.
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Simd {
@@ -166,11 +174,18 @@ enum Simd {
     /// AVX2, detected at run time.
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     Avx2,
+    /// AVX2 with AVX-512F and AVX-512VL (the same 4-lane instructions, 32
+    /// registers), detected at run time.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    Avx512,
 }
 
 fn simd_level() -> Simd {
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") {
+        if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512vl") {
+            return Simd::Avx512;
+        }
         return Simd::Avx2;
     }
     Simd::Baseline
@@ -565,11 +580,10 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
     // Per compact point: (interior, V / W).
     let eval_spacing = params.eval_spacing as f64 * spacing_unit;
     let decided: Vec<(bool, Vec3)> = if params.eval_spacing > 0.0 && xs.len() > 1 {
-        let survivor = greedy_merge(&xs, &all, eval_spacing);
         let evaluated: Vec<u32> = all
             .iter()
-            .copied()
-            .filter(|&c| survivor[c as usize] == c)
+            .zip(greedy_cover(&xs, &all, eval_spacing))
+            .filter_map(|(&c, survives)| survives.then_some(c))
             .collect();
         ctx.gradients = true;
         let ctx = &ctx;
@@ -1255,6 +1269,9 @@ impl FieldContext<'_> {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `Simd::Avx2` comes from `simd_level`, which checked the CPU.
             Simd::Avx2 => unsafe { self.sum_runs_avx2(x, runs) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `Simd::Avx512` comes from `simd_level`, which checked the CPU.
+            Simd::Avx512 => unsafe { self.sum_runs_avx512(x, runs) },
             _ => self.sum_runs(x, runs),
         }
     }
@@ -1262,18 +1279,29 @@ impl FieldContext<'_> {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     unsafe fn sum_runs_avx2(&self, x: DVec3, runs: &[Range<usize>]) -> Sample {
-        self.sum_runs(x, runs)
+        self.sum_runs_with::<KERNEL_AVX2>(x, runs)
     }
 
-    #[inline(always)]
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,avx512f,avx512vl")]
+    unsafe fn sum_runs_avx512(&self, x: DVec3, runs: &[Range<usize>]) -> Sample {
+        self.sum_runs_with::<KERNEL_AVX512>(x, runs)
+    }
+
     fn sum_runs(&self, x: DVec3, runs: &[Range<usize>]) -> Sample {
+        self.sum_runs_with::<KERNEL_PORTABLE>(x, runs)
+    }
+
+    /// With a vector `KERNEL`, only inline into a function compiled for it.
+    #[inline(always)]
+    fn sum_runs_with<const KERNEL: u8>(&self, x: DVec3, runs: &[Range<usize>]) -> Sample {
         let mut s = Sample::default();
         for run in runs {
             let run = &self.grid.pos[run.clone()];
             if self.gradients {
-                self.sum_run::<true, true>(&mut s, x, run);
+                self.sum_run::<true, true, KERNEL>(&mut s, x, run);
             } else {
-                self.sum_run::<false, true>(&mut s, x, run);
+                self.sum_run::<false, true, KERNEL>(&mut s, x, run);
             }
         }
         s
@@ -1288,9 +1316,9 @@ impl FieldContext<'_> {
         for run in runs.iter() {
             let run = &self.grid.pos[run.clone()];
             if self.gradients {
-                self.sum_run::<true, false>(&mut s, x, run);
+                self.sum_run::<true, false, KERNEL_PORTABLE>(&mut s, x, run);
             } else {
-                self.sum_run::<false, false>(&mut s, x, run);
+                self.sum_run::<false, false, KERNEL_PORTABLE>(&mut s, x, run);
             }
         }
         s
@@ -1303,22 +1331,40 @@ impl FieldContext<'_> {
     /// at a time into separate per-lane sums (added in a fixed order at the
     /// end, so the result depends on the run only), and the body is
     /// branch-free: a pair beyond R, or coincident with x, gets a zero
-    /// weight. Both let the compiler use vector instructions.
+    /// weight. Both let the compiler use vector instructions. With a vector
+    /// `KERNEL` the lanes are those of AVX registers ([`lanes_x86::sum_run`],
+    /// the same bits): only inline it into a function compiled for it.
     #[inline(always)]
-    fn sum_run<const GRADIENTS: bool, const SKIP: bool>(&self, s: &mut Sample, x: DVec3, run: &[Vec3]) {
+    fn sum_run<const GRADIENTS: bool, const SKIP: bool, const KERNEL: u8>(&self, s: &mut Sample, x: DVec3, run: &[Vec3]) {
         // Sums per lane: V (3), W, M (6), ∂V/∂p (6), ∂W/∂p (3).
         let mut acc = [[0.0f64; LANES]; 19];
         let mut n = [0u32; LANES];
-        let chunks = run.chunks_exact(LANES);
-        let tail = chunks.remainder();
-        for chunk in chunks {
-            let q: &[Vec3; LANES] = chunk.try_into().expect("a chunk of LANES");
-            self.sum_lanes::<GRADIENTS, SKIP>(&mut acc, &mut n, x, q, LANES);
-        }
-        if !tail.is_empty() {
-            let mut q = [Vec3::ZERO; LANES];
-            q[..tail.len()].copy_from_slice(tail);
-            self.sum_lanes::<GRADIENTS, SKIP>(&mut acc, &mut n, x, &q, tail.len());
+        if KERNEL != KERNEL_PORTABLE {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: a vector `KERNEL` is set only by `sum_runs_avx2` and
+            // `sum_runs_avx512`, called once the CPU was checked.
+            unsafe {
+                let (inv_rn, inv_rn_sq) = (self.inv_rn, self.inv_rn_sq);
+                if KERNEL == KERNEL_AVX512 {
+                    lanes_x86::sum_run_avx512::<GRADIENTS, SKIP>(&mut acc, &mut n, x, run, inv_rn, inv_rn_sq)
+                } else {
+                    lanes_x86::sum_run::<GRADIENTS, SKIP>(&mut acc, &mut n, x, run, inv_rn, inv_rn_sq)
+                }
+            };
+            #[cfg(not(target_arch = "x86_64"))]
+            unreachable!("AVX on another architecture");
+        } else {
+            let chunks = run.chunks_exact(LANES);
+            let tail = chunks.remainder();
+            for chunk in chunks {
+                let q: &[Vec3; LANES] = chunk.try_into().expect("a chunk of LANES");
+                self.sum_lanes::<GRADIENTS, SKIP>(&mut acc, &mut n, x, q, LANES);
+            }
+            if !tail.is_empty() {
+                let mut q = [Vec3::ZERO; LANES];
+                q[..tail.len()].copy_from_slice(tail);
+                self.sum_lanes::<GRADIENTS, SKIP>(&mut acc, &mut n, x, &q, tail.len());
+            }
         }
         let total = |k: usize| acc[k].iter().fold(0.0, |t, a| t + a);
         s.v += DVec3::new(total(0), total(1), total(2));
@@ -1417,9 +1463,9 @@ impl FieldContext<'_> {
     fn push(&self, s: &mut Sample, x: DVec3, j: u32) {
         let q = [self.xs[j as usize]];
         if self.gradients {
-            self.sum_run::<true, true>(s, x, &q);
+            self.sum_run::<true, true, KERNEL_PORTABLE>(s, x, &q);
         } else {
-            self.sum_run::<false, true>(s, x, &q);
+            self.sum_run::<false, true, KERNEL_PORTABLE>(s, x, &q);
         }
     }
 }
@@ -1428,21 +1474,43 @@ impl FieldContext<'_> {
 /// the nearest survivor closer than `spacing` (ties: the lower index), or
 /// becomes a survivor. Returns each listed point's survivor.
 ///
+/// In two steps with the same result: [`greedy_cover_with`] decides, in
+/// order and sequentially (each decision depends on the ones before it),
+/// which points survive, stopping at the first survivor closer than the
+/// spacing; then every merged point finds, in parallel, its nearest survivor
+/// among those before it in the order — the candidates it had when its turn
+/// came.
+///
 /// The survivors are kept in cells of side `spacing`, so a point's
 /// candidates are in the 27 cells around its own. The cells are a dense
 /// grid over the points' bounds ([`DenseCells`]) when that holds at most a
 /// few cells per point, else the points' own cells, sorted, with each one's
-/// neighbours found once before the loop ([`SortedCells`]). Hashed cells
-/// looked up 27 times a point ([`HashedCells`], the reference) give the same
-/// candidates, so the same result (tested), 2–4× slower. The loop is
-/// sequential (each decision depends on the ones before it).
+/// neighbours found once before the loop ([`SortedCells`]). The survivors'
+/// positions are stored in the cells' lists. The one-pass loop over hashed
+/// cells (`greedy_merge_in_one_pass`, the reference) gives the same result
+/// (tested).
 fn greedy_merge(xs: &[Vec3], order: &[u32], spacing: f64) -> Vec<u32> {
-    let inv_cell = 1.0 / spacing;
-    let keys: Vec<[i64; 3]> = order.par_iter().map(|&c| merge_cell(xs[c as usize], inv_cell)).collect();
+    let keys = merge_keys(xs, order, spacing);
     match DenseCells::new(&keys) {
         Some(cells) => greedy_merge_with(xs, order, &keys, spacing, cells),
         None => greedy_merge_with(xs, order, &keys, spacing, SortedCells::new(&keys)),
     }
+}
+
+/// The survivors of [`greedy_merge`] only: per listed point, whether it
+/// survives.
+fn greedy_cover(xs: &[Vec3], order: &[u32], spacing: f64) -> Vec<bool> {
+    let keys = merge_keys(xs, order, spacing);
+    match DenseCells::new(&keys) {
+        Some(mut cells) => greedy_cover_with(xs, order, &keys, spacing, &mut cells),
+        None => greedy_cover_with(xs, order, &keys, spacing, &mut SortedCells::new(&keys)),
+    }
+}
+
+/// The merge cell of each listed point.
+fn merge_keys(xs: &[Vec3], order: &[u32], spacing: f64) -> Vec<[i64; 3]> {
+    let inv_cell = 1.0 / spacing;
+    order.par_iter().map(|&c| merge_cell(xs[c as usize], inv_cell)).collect()
 }
 
 /// The cell of side `1 / inv_cell` that holds `x`.
@@ -1452,29 +1520,101 @@ fn merge_cell(x: Vec3, inv_cell: f64) -> [i64; 3] {
     [grid::floor_i64(c.x), grid::floor_i64(c.y), grid::floor_i64(c.z)]
 }
 
-/// Survivors by cell, for [`greedy_merge`]: `visit` calls back with the
-/// survivors of the 27 cells around `key` (in any order).
-trait MergeCells {
-    fn insert(&mut self, key: [i64; 3], c: u32);
-    fn visit(&mut self, key: [i64; 3], f: impl FnMut(u32));
+/// A survivor of a greedy merge, as its cell lists it.
+#[derive(Clone, Copy)]
+struct Survivor {
+    x: Vec3,
+    /// Compact index.
+    c: u32,
+    /// Position in the merge's order.
+    at: u32,
 }
 
-fn greedy_merge_with(xs: &[Vec3], order: &[u32], keys: &[[i64; 3]], spacing: f64, mut cells: impl MergeCells) -> Vec<u32> {
+/// Survivors by cell, for [`greedy_merge`].
+trait MergeCells: Sync {
+    /// Adds survivor `s`, in cell `key`. Survivors are added in the order of
+    /// the merge.
+    fn insert(&mut self, key: [i64; 3], s: Survivor);
+    /// Calls `f` with the survivors of the 27 cells around `key`, the cell of
+    /// the point at position `at` of the order, its own cell first and then
+    /// in any order, until `f` returns true; whether it did.
+    fn find(&self, at: usize, key: [i64; 3], f: impl FnMut(&Survivor) -> bool) -> bool;
+}
+
+/// Step one of [`greedy_merge`]: per listed point, whether it survives (no
+/// survivor before it in the order closer than `spacing`). Leaves the
+/// survivors in `cells`.
+fn greedy_cover_with(xs: &[Vec3], order: &[u32], keys: &[[i64; 3]], spacing: f64, cells: &mut impl MergeCells) -> Vec<bool> {
     let spacing_sq = spacing * spacing;
+    let mut survives = Vec::with_capacity(order.len());
+    for (at, (&c, &key)) in order.iter().zip(keys).enumerate() {
+        let x = xs[c as usize].as_dvec3();
+        let covered = cells.find(at, key, |s| (s.x.as_dvec3() - x).length_squared() < spacing_sq);
+        if !covered {
+            cells.insert(key, Survivor { x: xs[c as usize], c, at: at as u32 });
+        }
+        survives.push(!covered);
+    }
+    survives
+}
+
+/// Both steps of [`greedy_merge`] with the given (empty) cells.
+fn greedy_merge_with(xs: &[Vec3], order: &[u32], keys: &[[i64; 3]], spacing: f64, mut cells: impl MergeCells) -> Vec<u32> {
+    let survives = greedy_cover_with(xs, order, keys, spacing, &mut cells);
+    let spacing_sq = spacing * spacing;
+    let cells = &cells;
+    (0..order.len())
+        .into_par_iter()
+        .map(|at| {
+            let c = order[at];
+            if survives[at] {
+                return c;
+            }
+            let x = xs[c as usize].as_dvec3();
+            let mut best: Option<(f64, u32)> = None;
+            cells.find(at, keys[at], |s| {
+                if (s.at as usize) < at {
+                    let d_sq = (s.x.as_dvec3() - x).length_squared();
+                    if d_sq < spacing_sq && best.map_or(true, |b| (d_sq, s.c) < b) {
+                        best = Some((d_sq, s.c));
+                    }
+                }
+                false
+            });
+            best.expect("a merged point has a survivor before it within the spacing").1
+        })
+        .collect()
+}
+
+/// The reference for [`greedy_merge`]: one sequential pass, each point
+/// finding its nearest survivor among hashed cells looked up 27 times.
+#[cfg(test)]
+fn greedy_merge_in_one_pass(xs: &[Vec3], order: &[u32], spacing: f64) -> Vec<u32> {
+    let inv_cell = 1.0 / spacing;
+    let spacing_sq = spacing * spacing;
+    let mut cells: HashMap<[i64; 3], Vec<u32>, BuildHasherDefault<CellHasher>> = HashMap::default();
     let mut survivor = Vec::with_capacity(order.len());
-    for (&c, &key) in order.iter().zip(keys) {
+    for &c in order {
+        let key = merge_cell(xs[c as usize], inv_cell);
         let x = xs[c as usize].as_dvec3();
         let mut best: Option<(f64, u32)> = None;
-        cells.visit(key, |s| {
-            let d_sq = (xs[s as usize].as_dvec3() - x).length_squared();
-            if d_sq < spacing_sq && best.map_or(true, |b| (d_sq, s) < b) {
-                best = Some((d_sq, s));
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    let near = [key[0].saturating_add(dx), key[1].saturating_add(dy), key[2].saturating_add(dz)];
+                    for &s in cells.get(&near).into_iter().flatten() {
+                        let d_sq = (xs[s as usize].as_dvec3() - x).length_squared();
+                        if d_sq < spacing_sq && best.map_or(true, |b| (d_sq, s) < b) {
+                            best = Some((d_sq, s));
+                        }
+                    }
+                }
             }
-        });
+        }
         match best {
             Some((_, s)) => survivor.push(s),
             None => {
-                cells.insert(key, c);
+                cells.entry(key).or_default().push(c);
                 survivor.push(c);
             }
         }
@@ -1482,39 +1622,46 @@ fn greedy_merge_with(xs: &[Vec3], order: &[u32], keys: &[[i64; 3]], spacing: f64
     survivor
 }
 
-#[cfg(test)]
-#[derive(Default)]
-struct HashedCells(HashMap<[i64; 3], Vec<u32>, BuildHasherDefault<CellHasher>>);
+/// Cells' lists of survivors: per cell the head of a list, per survivor (in
+/// the order inserted) the next of its cell.
+struct SurvivorLists {
+    head: Vec<u32>,
+    next: Vec<(u32, Survivor)>,
+}
 
-#[cfg(test)]
-impl MergeCells for HashedCells {
-    fn insert(&mut self, key: [i64; 3], c: u32) {
-        self.0.entry(key).or_default().push(c);
+impl SurvivorLists {
+    fn new(n_cells: usize) -> Self {
+        SurvivorLists { head: vec![u32::MAX; n_cells], next: Vec::new() }
     }
-    fn visit(&mut self, key: [i64; 3], mut f: impl FnMut(u32)) {
-        for dx in -1..=1 {
-            for dy in -1..=1 {
-                for dz in -1..=1 {
-                    if let Some(cell) = self.0.get(&[key[0].saturating_add(dx), key[1].saturating_add(dy), key[2].saturating_add(dz)]) {
-                        cell.iter().for_each(|&s| f(s));
-                    }
-                }
+
+    #[inline]
+    fn insert(&mut self, cell: usize, s: Survivor) {
+        self.next.push((self.head[cell], s));
+        self.head[cell] = (self.next.len() - 1) as u32;
+    }
+
+    /// [`MergeCells::find`] over the list of one cell.
+    #[inline]
+    fn find(&self, cell: usize, f: &mut impl FnMut(&Survivor) -> bool) -> bool {
+        let mut i = self.head[cell];
+        while i != u32::MAX {
+            let (next, ref s) = self.next[i as usize];
+            if f(s) {
+                return true;
             }
+            i = next;
         }
+        false
     }
 }
 
 /// A dense grid of cells over the listed points' bounds, one border cell all
-/// round (so the 27 cells around any listed point are in it), each the head
-/// of a list of its survivors.
+/// round (so the 27 cells around any listed point are in it).
 struct DenseCells {
     lo: [i64; 3],
     /// Index strides of x and y (z is 1).
     stride: [usize; 2],
-    head: Vec<u32>,
-    /// Per survivor (by the order it was inserted in): the next of its cell,
-    /// and its compact index.
-    next: Vec<(u32, u32)>,
+    lists: SurvivorLists,
 }
 
 impl DenseCells {
@@ -1543,8 +1690,7 @@ impl DenseCells {
         Some(DenseCells {
             lo: [lo[0] - 1, lo[1] - 1, lo[2] - 1],
             stride: [dims[1] * dims[2], dims[2]],
-            head: vec![u32::MAX; n],
-            next: Vec::new(),
+            lists: SurvivorLists::new(n),
         })
     }
 
@@ -1555,44 +1701,39 @@ impl DenseCells {
 }
 
 impl MergeCells for DenseCells {
-    fn insert(&mut self, key: [i64; 3], c: u32) {
+    fn insert(&mut self, key: [i64; 3], s: Survivor) {
         let i = self.index(key);
-        self.next.push((self.head[i], c));
-        self.head[i] = (self.next.len() - 1) as u32;
+        self.lists.insert(i, s);
     }
     #[inline]
-    fn visit(&mut self, key: [i64; 3], mut f: impl FnMut(u32)) {
+    fn find(&self, _at: usize, key: [i64; 3], mut f: impl FnMut(&Survivor) -> bool) -> bool {
         let centre = self.index(key);
+        if self.lists.find(centre, &mut f) {
+            return true;
+        }
         let [sx, sy] = self.stride;
         for base in [centre - sx, centre, centre + sx] {
             for row in [base - sy, base, base + sy] {
-                for &first in &self.head[row - 1..=row + 1] {
-                    let mut s = first;
-                    while s != u32::MAX {
-                        let (next, c) = self.next[s as usize];
-                        f(c);
-                        s = next;
+                for cell in row - 1..=row + 1 {
+                    if cell != centre && self.lists.find(cell, &mut f) {
+                        return true;
                     }
                 }
             }
         }
+        false
     }
 }
 
-/// The listed points' cells, sorted (x, then y, then z), each the head of a
-/// list of its survivors. A cell's 27 neighbours lie in 9 rows of constant
-/// (x, y), each a run of at most 3 consecutive cells: `rows` holds, per cell
-/// and row, where that run starts (low 30 bits) and its length (high 2).
+/// The listed points' cells, sorted (x, then y, then z). A cell's 27
+/// neighbours lie in 9 rows of constant (x, y), each a run of at most 3
+/// consecutive cells: `rows` holds, per cell and row, where that run starts
+/// (low 30 bits) and its length (high 2).
 struct SortedCells {
     rows: Vec<[u32; 9]>,
     /// Per listed point (in `order`), its cell.
     slot: Vec<u32>,
-    head: Vec<u32>,
-    /// Per survivor (by the order it was inserted in): the next of its cell,
-    /// and its compact index.
-    next: Vec<(u32, u32)>,
-    /// How many points have been inserted or passed over (`order` position).
-    at: usize,
+    lists: SurvivorLists,
 }
 
 impl SortedCells {
@@ -1629,31 +1770,30 @@ impl SortedCells {
             }
         }
         let n = keys.len();
-        SortedCells { rows, slot, head: vec![u32::MAX; n], next: Vec::new(), at: 0 }
+        SortedCells { rows, slot, lists: SurvivorLists::new(n) }
     }
 }
 
 impl MergeCells for SortedCells {
-    fn insert(&mut self, _key: [i64; 3], c: u32) {
-        let i = self.slot[self.at - 1] as usize;
-        self.next.push((self.head[i], c));
-        self.head[i] = (self.next.len() - 1) as u32;
+    fn insert(&mut self, _key: [i64; 3], s: Survivor) {
+        let i = self.slot[s.at as usize] as usize;
+        self.lists.insert(i, s);
     }
     #[inline]
-    fn visit(&mut self, _key: [i64; 3], mut f: impl FnMut(u32)) {
-        let cell = self.slot[self.at] as usize;
-        self.at += 1;
+    fn find(&self, at: usize, _key: [i64; 3], mut f: impl FnMut(&Survivor) -> bool) -> bool {
+        let cell = self.slot[at] as usize;
+        if self.lists.find(cell, &mut f) {
+            return true;
+        }
         for &row in &self.rows[cell] {
             let start = (row & (u32::MAX >> 2)) as usize;
-            for &first in &self.head[start..start + (row >> 30) as usize] {
-                let mut s = first;
-                while s != u32::MAX {
-                    let (next, c) = self.next[s as usize];
-                    f(c);
-                    s = next;
+            for other in start..start + (row >> 30) as usize {
+                if other != cell && self.lists.find(other, &mut f) {
+                    return true;
                 }
             }
         }
+        false
     }
 }
 
@@ -1836,7 +1976,7 @@ mod tests {
     }
 
     #[test]
-    fn greedy_merge_sorted_and_hashed_cells_agree() {
+    fn greedy_merge_in_two_steps_is_the_one_pass_merge() {
         // Points along random strands (the bake's order), some in one far
         // corner, in a random order too; every survivor must be the one the
         // hashed cells give, and a survivor stands for itself.
@@ -1865,8 +2005,10 @@ mod tests {
                     Some(dense) => assert_eq!(a, greedy_merge_with(&xs, order, &keys, spacing, dense), "spacing {spacing}"),
                     None => assert!(spacing <= 0.05, "a dense grid of cells {spacing} wide"),
                 }
-                let b = greedy_merge_with(&xs, order, &keys, spacing, HashedCells::default());
+                let b = greedy_merge_in_one_pass(&xs, order, spacing);
                 assert_eq!(a, b, "spacing {spacing}");
+                let cover = greedy_cover(&xs, order, spacing);
+                assert!(cover.iter().zip(order.iter().zip(&a)).all(|(&k, (c, s))| k == (c == s)), "spacing {spacing}");
                 assert_eq!(a, greedy_merge(&xs, order, spacing));
                 let survivors: Vec<u32> = order.iter().zip(&a).filter(|(c, s)| c == s).map(|(c, _)| *c).collect();
                 assert!(survivors.len() < order.len() && (survivors.len() > 1) == (spacing < 1.0), "spacing {spacing}");
@@ -2727,9 +2869,22 @@ mod tests {
         FieldContext { xs, rows, grid, inv_rn: 1.0 / rn, inv_rn_sq: 1.0 / (rn * rn), gradients, query_radius, fraction: 1.0, seed: 0 }
     }
 
+    /// Every instruction set of the pair loop this CPU has.
+    fn simd_levels() -> Vec<Simd> {
+        let best = simd_level();
+        let mut levels = vec![Simd::Baseline];
+        if best == Simd::Avx512 {
+            levels.push(Simd::Avx2);
+        }
+        if best != Simd::Baseline {
+            levels.push(best);
+        }
+        levels
+    }
+
     #[test]
     fn vector_and_baseline_field_sums_are_identical() {
-        // On a CPU without AVX2 both calls take the baseline path.
+        // On a CPU without AVX2 every call takes the baseline path.
         let xs = crate::spatial::tests::random_points(3000, 21);
         let rows: Vec<u32> = (0..xs.len() as u32).collect();
         let rn = 0.5;
@@ -2739,9 +2894,11 @@ mod tests {
             let mut runs = Vec::new();
             for x in xs.iter().step_by(7) {
                 let a = ctx.all_pushes(x.as_dvec3(), Simd::Baseline, &mut runs);
-                let b = ctx.all_pushes(x.as_dvec3(), simd_level(), &mut runs);
                 assert!(a.n_neighbours > 20);
-                assert_eq!(format!("{a:?}"), format!("{b:?}"));
+                for simd in simd_levels() {
+                    let b = ctx.all_pushes(x.as_dvec3(), simd, &mut runs);
+                    assert_eq!(format!("{a:?}"), format!("{b:?}"), "{simd:?}");
+                }
             }
         }
     }
@@ -2759,7 +2916,7 @@ mod tests {
             let mut runs = Vec::new();
             for x in xs.iter().step_by(5) {
                 let a = ctx.all_pushes_unskipped(x.as_dvec3(), &mut runs);
-                for simd in [Simd::Baseline, simd_level()] {
+                for simd in simd_levels() {
                     let b = ctx.all_pushes(x.as_dvec3(), simd, &mut runs);
                     assert!(a.n_neighbours > 5, "{a:?}");
                     assert_eq!(format!("{a:?}"), format!("{b:?}"));

@@ -160,11 +160,6 @@ const DEFAULT_RADIUS_REACH: f64 = 1.25;
 /// Pairs summed side by side in the field's inner loop (separate sums).
 const LANES: usize = 4;
 
-/// Which code sums the pairs of a run (`FieldContext::sum_run`): the
-/// portable lane loop, or [`lanes_x86`] compiled for AVX2 or for AVX-512.
-const KERNEL_PORTABLE: u8 = 0;
-const KERNEL_AVX2: u8 = 1;
-const KERNEL_AVX512: u8 = 2;
 
 /// Instruction set of the field's inner loop.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -542,9 +537,35 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         ));
     }
 
+    // Spacings are fractions of R, but of at most the cloud's largest extent
+    // (2 in normalised units): with a huge R the field still varies across
+    // the cloud, and one evaluated point would otherwise stand for all.
+    let spacing_unit = rn.min(2.0);
+    let mut thin_distance = params.thin_spacing as f64 * spacing_unit;
+    if let Some(d) = sparse_thin.map(|d| d / frame.scale).filter(|&d| d < thin_distance) {
+        thin_distance = d;
+        stats.sparse_thin_cap = true;
+    }
+    stats.thin_distance = (thin_distance * frame.scale) as f32;
+    let eval_spacing = params.eval_spacing as f64 * spacing_unit;
+    let use_subset = params.eval_spacing > 0.0 && xs.len() > 1;
+    // Every point has its survivor closer than the spacing, so within
+    // the 27 cells of side `reach` around it.
+    let reach = INTERPOLATION_REACH * eval_spacing;
+
     let all: Vec<u32> = (0..xs.len() as u32).collect();
     let query_radius = rn.min(QUERY_RADIUS_CAP) * (1.0 + 1e-5);
-    let grid = CellGrid::new(&xs, &all, query_radius / FIELD_CELLS_PER_RADIUS);
+    let field_grid = || CellGrid::new(&xs, &all, query_radius / FIELD_CELLS_PER_RADIUS);
+    // The evaluation subset (a sequential merge) is chosen while the grids
+    // of the field and of the interpolation's targets are built beside it.
+    let (evaluated, (grid, targets)) = if use_subset {
+        rayon::join(
+            || evaluation_subset(&xs, &all, eval_spacing),
+            || rayon::join(field_grid, || Some(CellGrid::new(&xs, &all, reach))),
+        )
+    } else {
+        (Vec::new(), (field_grid(), None))
+    };
     let mut ctx = FieldContext {
         xs: &xs,
         rows: &rows,
@@ -566,25 +587,9 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         )
     };
 
-    // Spacings are fractions of R, but of at most the cloud's largest extent
-    // (2 in normalised units): with a huge R the field still varies across
-    // the cloud, and one evaluated point would otherwise stand for all.
-    let spacing_unit = rn.min(2.0);
-    let mut thin_distance = params.thin_spacing as f64 * spacing_unit;
-    if let Some(d) = sparse_thin.map(|d| d / frame.scale).filter(|&d| d < thin_distance) {
-        thin_distance = d;
-        stats.sparse_thin_cap = true;
-    }
-    stats.thin_distance = (thin_distance * frame.scale) as f32;
     // The field: exact on the evaluated subset, interpolated elsewhere.
     // Per compact point: (interior, V / W).
-    let eval_spacing = params.eval_spacing as f64 * spacing_unit;
-    let decided: Vec<(bool, Vec3)> = if params.eval_spacing > 0.0 && xs.len() > 1 {
-        let evaluated: Vec<u32> = all
-            .iter()
-            .zip(greedy_cover(&xs, &all, eval_spacing))
-            .filter_map(|(&c, survives)| survives.then_some(c))
-            .collect();
+    let decided: Vec<(bool, Vec3)> = if let Some(targets) = targets {
         ctx.gradients = true;
         let ctx = &ctx;
         let evaluated_samples: Vec<Sample> = evaluated
@@ -597,11 +602,7 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
         for (k, &c) in evaluated.iter().enumerate() {
             slot[c as usize] = k as u32;
         }
-        // Every point has its survivor closer than the spacing, so within
-        // the 27 cells of side `reach` around it.
-        let reach = INTERPOLATION_REACH * eval_spacing;
         let inv_reach_sq = 1.0 / (reach * reach);
-        let targets = CellGrid::new(&xs, &all, reach);
         let sources = CellGrid::new(&xs, &evaluated, reach);
         // Per item of `targets`, in parallel; each thread keeps the evaluated
         // points around the cell of its last item (items come cell by cell).
@@ -1108,6 +1109,21 @@ struct Sample {
 }
 
 impl Sample {
+    /// The sample of the sums V (3), W, M (6), ∂V/∂p (6), ∂W/∂p (3) in that
+    /// order (then one unused), and the neighbour count.
+    #[cfg(target_arch = "x86_64")]
+    fn of_sums((sums, n_neighbours): ([f64; 20], u32)) -> Sample {
+        let array = |from: usize| -> [f64; 6] { sums[from..from + 6].try_into().expect("six sums") };
+        Sample {
+            v: DVec3::new(sums[0], sums[1], sums[2]),
+            w: sums[3],
+            m: array(4),
+            jv: array(10),
+            gw: DVec3::new(sums[16], sums[17], sums[18]),
+            n_neighbours,
+        }
+    }
+
     fn add_scaled(&mut self, other: &Sample, k: f64) {
         self.v += other.v * k;
         self.w += other.w * k;
@@ -1276,32 +1292,49 @@ impl FieldContext<'_> {
         }
     }
 
+    /// [`lanes_x86::sum_runs_avx2`]'s sums as a sample.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
     unsafe fn sum_runs_avx2(&self, x: DVec3, runs: &[Range<usize>]) -> Sample {
-        self.sum_runs_with::<KERNEL_AVX2>(x, runs)
+        let (pos, inv_rn, inv_rn_sq) = (&self.grid.pos[..], self.inv_rn, self.inv_rn_sq);
+        // SAFETY: the caller's contract.
+        Sample::of_sums(unsafe {
+            if self.gradients {
+                lanes_x86::sum_runs_avx2::<true>(pos, runs, x, inv_rn, inv_rn_sq)
+            } else {
+                lanes_x86::sum_runs_avx2::<false>(pos, runs, x, inv_rn, inv_rn_sq)
+            }
+        })
     }
 
+    /// [`lanes_x86::sum_runs_avx512`]'s sums as a sample.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2, AVX-512F and AVX-512VL.
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,avx512f,avx512vl")]
     unsafe fn sum_runs_avx512(&self, x: DVec3, runs: &[Range<usize>]) -> Sample {
-        self.sum_runs_with::<KERNEL_AVX512>(x, runs)
+        let (pos, inv_rn, inv_rn_sq) = (&self.grid.pos[..], self.inv_rn, self.inv_rn_sq);
+        // SAFETY: the caller's contract.
+        Sample::of_sums(unsafe {
+            if self.gradients {
+                lanes_x86::sum_runs_avx512::<true>(pos, runs, x, inv_rn, inv_rn_sq)
+            } else {
+                lanes_x86::sum_runs_avx512::<false>(pos, runs, x, inv_rn, inv_rn_sq)
+            }
+        })
     }
 
-    fn sum_runs(&self, x: DVec3, runs: &[Range<usize>]) -> Sample {
-        self.sum_runs_with::<KERNEL_PORTABLE>(x, runs)
-    }
-
-    /// With a vector `KERNEL`, only inline into a function compiled for it.
     #[inline(always)]
-    fn sum_runs_with<const KERNEL: u8>(&self, x: DVec3, runs: &[Range<usize>]) -> Sample {
+    fn sum_runs(&self, x: DVec3, runs: &[Range<usize>]) -> Sample {
         let mut s = Sample::default();
         for run in runs {
             let run = &self.grid.pos[run.clone()];
             if self.gradients {
-                self.sum_run::<true, true, KERNEL>(&mut s, x, run);
+                self.sum_run::<true, true>(&mut s, x, run);
             } else {
-                self.sum_run::<false, true, KERNEL>(&mut s, x, run);
+                self.sum_run::<false, true>(&mut s, x, run);
             }
         }
         s
@@ -1316,9 +1349,9 @@ impl FieldContext<'_> {
         for run in runs.iter() {
             let run = &self.grid.pos[run.clone()];
             if self.gradients {
-                self.sum_run::<true, false, KERNEL_PORTABLE>(&mut s, x, run);
+                self.sum_run::<true, false>(&mut s, x, run);
             } else {
-                self.sum_run::<false, false, KERNEL_PORTABLE>(&mut s, x, run);
+                self.sum_run::<false, false>(&mut s, x, run);
             }
         }
         s
@@ -1331,40 +1364,23 @@ impl FieldContext<'_> {
     /// at a time into separate per-lane sums (added in a fixed order at the
     /// end, so the result depends on the run only), and the body is
     /// branch-free: a pair beyond R, or coincident with x, gets a zero
-    /// weight. Both let the compiler use vector instructions. With a vector
-    /// `KERNEL` the lanes are those of AVX registers ([`lanes_x86::sum_run`],
-    /// the same bits): only inline it into a function compiled for it.
+    /// weight. Both let the compiler use vector instructions (see
+    /// [`lanes_x86`] for the same loop in AVX registers).
     #[inline(always)]
-    fn sum_run<const GRADIENTS: bool, const SKIP: bool, const KERNEL: u8>(&self, s: &mut Sample, x: DVec3, run: &[Vec3]) {
+    fn sum_run<const GRADIENTS: bool, const SKIP: bool>(&self, s: &mut Sample, x: DVec3, run: &[Vec3]) {
         // Sums per lane: V (3), W, M (6), ∂V/∂p (6), ∂W/∂p (3).
         let mut acc = [[0.0f64; LANES]; 19];
         let mut n = [0u32; LANES];
-        if KERNEL != KERNEL_PORTABLE {
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: a vector `KERNEL` is set only by `sum_runs_avx2` and
-            // `sum_runs_avx512`, called once the CPU was checked.
-            unsafe {
-                let (inv_rn, inv_rn_sq) = (self.inv_rn, self.inv_rn_sq);
-                if KERNEL == KERNEL_AVX512 {
-                    lanes_x86::sum_run_avx512::<GRADIENTS, SKIP>(&mut acc, &mut n, x, run, inv_rn, inv_rn_sq)
-                } else {
-                    lanes_x86::sum_run::<GRADIENTS, SKIP>(&mut acc, &mut n, x, run, inv_rn, inv_rn_sq)
-                }
-            };
-            #[cfg(not(target_arch = "x86_64"))]
-            unreachable!("AVX on another architecture");
-        } else {
-            let chunks = run.chunks_exact(LANES);
-            let tail = chunks.remainder();
-            for chunk in chunks {
-                let q: &[Vec3; LANES] = chunk.try_into().expect("a chunk of LANES");
-                self.sum_lanes::<GRADIENTS, SKIP>(&mut acc, &mut n, x, q, LANES);
-            }
-            if !tail.is_empty() {
-                let mut q = [Vec3::ZERO; LANES];
-                q[..tail.len()].copy_from_slice(tail);
-                self.sum_lanes::<GRADIENTS, SKIP>(&mut acc, &mut n, x, &q, tail.len());
-            }
+        let chunks = run.chunks_exact(LANES);
+        let tail = chunks.remainder();
+        for chunk in chunks {
+            let q: &[Vec3; LANES] = chunk.try_into().expect("a chunk of LANES");
+            self.sum_lanes::<GRADIENTS, SKIP>(&mut acc, &mut n, x, q, LANES);
+        }
+        if !tail.is_empty() {
+            let mut q = [Vec3::ZERO; LANES];
+            q[..tail.len()].copy_from_slice(tail);
+            self.sum_lanes::<GRADIENTS, SKIP>(&mut acc, &mut n, x, &q, tail.len());
         }
         let total = |k: usize| acc[k].iter().fold(0.0, |t, a| t + a);
         s.v += DVec3::new(total(0), total(1), total(2));
@@ -1463,9 +1479,9 @@ impl FieldContext<'_> {
     fn push(&self, s: &mut Sample, x: DVec3, j: u32) {
         let q = [self.xs[j as usize]];
         if self.gradients {
-            self.sum_run::<true, true, KERNEL_PORTABLE>(s, x, &q);
+            self.sum_run::<true, true>(s, x, &q);
         } else {
-            self.sum_run::<false, true, KERNEL_PORTABLE>(s, x, &q);
+            self.sum_run::<false, true>(s, x, &q);
         }
     }
 }
@@ -1495,6 +1511,16 @@ fn greedy_merge(xs: &[Vec3], order: &[u32], spacing: f64) -> Vec<u32> {
         Some(cells) => greedy_merge_with(xs, order, &keys, spacing, cells),
         None => greedy_merge_with(xs, order, &keys, spacing, SortedCells::new(&keys)),
     }
+}
+
+/// The points the field is evaluated at: a greedy subset of `points` at
+/// least `spacing` apart, in their order (see `FilterParams::eval_spacing`).
+fn evaluation_subset(xs: &[Vec3], points: &[u32], spacing: f64) -> Vec<u32> {
+    points
+        .iter()
+        .zip(greedy_cover(xs, points, spacing))
+        .filter_map(|(&c, survives)| survives.then_some(c))
+        .collect()
 }
 
 /// The survivors of [`greedy_merge`] only: per listed point, whether it

@@ -1765,39 +1765,73 @@ struct SortedCells {
 impl SortedCells {
     fn new(point_keys: &[[i64; 3]]) -> SortedCells {
         assert!(point_keys.len() < 1 << 30, "cells are indexed in 30 bits");
-        let mut sorted: Vec<([i64; 3], u32)> = point_keys.iter().zip(0u32..).map(|(&k, i)| (k, i)).collect();
-        sorted.par_sort_unstable();
+        let sorted = key_order(point_keys);
         let mut keys: Vec<[i64; 3]> = Vec::new();
         let mut slot = vec![0u32; point_keys.len()];
-        for &(k, i) in &sorted {
+        for i in sorted {
+            let k = point_keys[i as usize];
             if keys.last() != Some(&k) {
                 keys.push(k);
             }
             slot[i as usize] = (keys.len() - 1) as u32;
         }
-        drop(sorted);
         // Per row offset, a merge of the sorted cells against themselves
-        // shifted by it (a shift keeps the order).
+        // shifted by it (a shift keeps the order), in blocks of cells in
+        // parallel (each block's merge starts from a binary search).
         let mut rows = vec![[0u32; 9]; keys.len()];
-        for (r, (dx, dy)) in (-1..=1i64).flat_map(|dx| (-1..=1i64).map(move |dy| (dx, dy))).enumerate() {
-            let mut j = 0usize;
-            for (i, k) in keys.iter().enumerate() {
-                let (x, y) = (k[0].saturating_add(dx), k[1].saturating_add(dy));
-                let first = [x, y, k[2].saturating_sub(1)];
-                while j < keys.len() && keys[j] < first {
-                    j += 1;
+        const BLOCK: usize = 4096;
+        rows.par_chunks_mut(BLOCK).zip(keys.par_chunks(BLOCK)).for_each(|(rows, block)| {
+            for (r, (dx, dy)) in (-1..=1i64).flat_map(|dx| (-1..=1i64).map(move |dy| (dx, dy))).enumerate() {
+                let row_start = |k: &[i64; 3]| [k[0].saturating_add(dx), k[1].saturating_add(dy), k[2].saturating_sub(1)];
+                let mut j = keys.partition_point(|c| *c < row_start(&block[0]));
+                for (row, k) in rows.iter_mut().zip(block) {
+                    let first = row_start(k);
+                    while j < keys.len() && keys[j] < first {
+                        j += 1;
+                    }
+                    let last = [first[0], first[1], k[2].saturating_add(1)];
+                    let mut e = j;
+                    while e < keys.len() && keys[e] <= last {
+                        e += 1;
+                    }
+                    row[r] = j as u32 | ((e - j) as u32) << 30;
                 }
-                let last = [x, y, k[2].saturating_add(1)];
-                let mut e = j;
-                while e < keys.len() && keys[e] <= last {
-                    e += 1;
-                }
-                rows[i][r] = j as u32 | ((e - j) as u32) << 30;
             }
-        }
+        });
         let n = keys.len();
         SortedCells { rows, slot, lists: SurvivorLists::new(n) }
     }
+}
+
+/// The indices of `keys` in the order of their keys (equal keys in any
+/// order): sorted by one u64 when each axis spans fewer than 2²¹ cells (the
+/// same order), else by the keys themselves.
+fn key_order(keys: &[[i64; 3]]) -> Vec<u32> {
+    const BITS: u32 = 21;
+    let bounds = keys.par_iter().fold(
+        || ([i64::MAX; 3], [i64::MIN; 3]),
+        |(lo, hi), k| (std::array::from_fn(|a| lo[a].min(k[a])), std::array::from_fn(|a| hi[a].max(k[a]))),
+    );
+    let (lo, hi) = bounds.reduce(
+        || ([i64::MAX; 3], [i64::MIN; 3]),
+        |(lo, hi), (l, h)| (std::array::from_fn(|a| lo[a].min(l[a])), std::array::from_fn(|a| hi[a].max(h[a]))),
+    );
+    let fits = (0..3).all(|a| hi[a].checked_sub(lo[a]).is_some_and(|span| span < 1 << BITS));
+    if keys.is_empty() || !fits {
+        let mut sorted: Vec<([i64; 3], u32)> = keys.iter().zip(0u32..).map(|(&k, i)| (k, i)).collect();
+        sorted.par_sort_unstable();
+        return sorted.into_iter().map(|(_, i)| i).collect();
+    }
+    let mut sorted: Vec<(u64, u32)> = keys
+        .par_iter()
+        .zip(0..keys.len() as u32)
+        .map(|(k, i)| {
+            let at = |a: usize| (k[a] - lo[a]) as u64;
+            ((at(0) << (2 * BITS)) | (at(1) << BITS) | at(2), i)
+        })
+        .collect();
+    sorted.par_sort_unstable();
+    sorted.into_iter().map(|(_, i)| i).collect()
 }
 
 impl MergeCells for SortedCells {

@@ -266,9 +266,27 @@ impl HairPoints {
 
     /// A copy of the rows where `keep[i]` is true, in order.
     pub fn select_rows(&self, keep: &[bool]) -> HairPoints {
-        let mut out = self.clone();
-        out.retain_rows(keep);
-        out
+        debug_assert_eq!(keep.len(), self.len());
+        // Column by column, without copying the rows left out first.
+        fn pick<T: Copy>(v: &[T], keep: &[bool]) -> Vec<T> {
+            v.iter().zip(keep).filter(|(_, &k)| k).map(|(x, _)| *x).collect()
+        }
+        let HairPoints { p, width, area, color, prim, curve, u, tangent, length, own_area, normal, fade, id } = self;
+        HairPoints {
+            p: pick(p, keep),
+            width: pick(width, keep),
+            area: pick(area, keep),
+            color: pick(color, keep),
+            prim: pick(prim, keep),
+            curve: pick(curve, keep),
+            u: pick(u, keep),
+            tangent: pick(tangent, keep),
+            length: pick(length, keep),
+            own_area: pick(own_area, keep),
+            normal: pick(normal, keep),
+            fade: pick(fade, keep),
+            id: pick(id, keep),
+        }
     }
 
     /// Moves `other`'s rows after these, column by column (callers append
@@ -355,4 +373,30 @@ pub struct NoProgress;
 
 impl Progress for NoProgress {
     fn update(&self, _stage: &str, _done: usize, _total: usize) {}
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn select_rows_is_a_copy_with_the_other_rows_removed() {
+        let n = 7;
+        let points = HairPoints {
+            p: (0..n).map(|i| Vec3::splat(i as f32)).collect(),
+            width: (0..n).map(|i| i as f32 * 0.1).collect(),
+            area: (0..n).map(|i| i as f32 * 0.01).collect(),
+            curve: (0..n as u32).collect(),
+            u: (0..n).map(|i| i as f32 / n as f32).collect(),
+            id: (0..n as u64).map(|i| i << 40).collect(),
+            ..Default::default()
+        };
+        let keep = [true, false, false, true, true, false, true];
+        let mut expected = points.clone();
+        expected.retain_rows(&keep);
+        let selected = points.select_rows(&keep);
+        assert_eq!(selected, expected);
+        assert_eq!(selected.curve, vec![0, 3, 4, 6]);
+        assert!(selected.color.is_empty() && selected.normal.is_empty());
+    }
 }

@@ -96,10 +96,11 @@
 //! one task); every sum is taken by one thread in the cell grid's order
 //! (columns, cells, then ascending index) and, in the pair loop, in
 //! four separate partial sums added in a fixed order; the greedy
-//! evaluation subset is built in 8 rounds by cell parity (`filter/grid.rs`),
-//! the thinning in row order; random choices come
-//! from a seeded hash of row indices. The output does not depend on the
-//! number of threads, nor on whether the pair loop uses AVX2.
+//! evaluation subset and the thinning decide their survivors in row order
+//! (a merged point then finds its survivor in parallel, the same one);
+//! random choices come from a seeded hash of row indices. The output does
+//! not depend on the number of threads, nor on whether the pair loop uses
+//! AVX2 or AVX-512 (`filter/lanes_x86.rs`).
 //!
 //! ## Speed
 //!
@@ -109,9 +110,10 @@
 //! points, and such a cell holds 2–3 hair points at the default R. The
 //! speed comes instead from the evaluation subset, a cell grid whose ball
 //! query is one contiguous run of points per column, a branch-free pair loop
-//! in four lanes that skips groups of pairs all beyond R, and the evaluation
-//! subset built in parallel (`docs/filter.md`, "Speed" and "At production
-//! size").
+//! in four lanes that skips groups of pairs all beyond R (in AVX registers
+//! where the CPU has them), and greedy merges whose sequential part stops
+//! at the first survivor in reach (`docs/filter.md`, "Speed" and "At
+//! production size").
 
 // `!(x > y)` comparisons are deliberate: they also reject NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
@@ -717,13 +719,13 @@ pub fn filter(mut points: HairPoints, params: &FilterParams) -> Result<FilterOut
             dropped[row] = true;
         }
     }
-    let mut occluders = points.select_rows(&dropped);
     // `points.area` was overwritten for survivors only; dropped rows keep theirs.
+    let (mut occluders, kept) = rayon::join(|| points.select_rows(&dropped), || points.select_rows(&keep));
     occluders.normal.clear();
     occluders.own_area.clear();
     stats.n_out = field.len();
     stats.n_thinned = surface.len() - stats.n_out;
-    points.retain_rows(&keep);
+    points = kept;
     stats.area_out = points
         .area
         .iter()
@@ -1365,7 +1367,7 @@ impl FieldContext<'_> {
     /// end, so the result depends on the run only), and the body is
     /// branch-free: a pair beyond R, or coincident with x, gets a zero
     /// weight. Both let the compiler use vector instructions (see
-    /// [`lanes_x86`] for the same loop in AVX registers).
+    /// `filter/lanes_x86.rs` for the same loop in AVX registers).
     #[inline(always)]
     fn sum_run<const GRADIENTS: bool, const SKIP: bool>(&self, s: &mut Sample, x: DVec3, run: &[Vec3]) {
         // Sums per lane: V (3), W, M (6), ∂V/∂p (6), ∂W/∂p (3).

@@ -3,6 +3,7 @@
 
 use super::env::{dome_from_local, dome_radiance};
 use super::octree::Octree;
+use super::shadow::ShadowTree;
 use super::{GiParams, Surfels};
 use crate::types::{Light, LightKind};
 use glam::{Mat3, Vec3};
@@ -51,7 +52,7 @@ fn cosine_samples(n: Vec3, n_samples: usize, rot: f32, mut f: impl FnMut(Vec3)) 
 
 /// Irradiance at one point from all lights, with shadows.
 #[allow(clippy::too_many_arguments)]
-fn irradiance(tree: &Octree, lights: &[Light], domes: &[Mat3], p: Vec3, n: Vec3, skip: u32, params: &GiParams, rot: f32, stack: &mut Vec<u32>) -> Vec3 {
+fn irradiance(tree: &ShadowTree, lights: &[Light], domes: &[Mat3], p: Vec3, n: Vec3, skip: u32, params: &GiParams, rot: f32, stack: &mut Vec<u32>) -> Vec3 {
     let o = p + n * params.bias;
     let ns = params.light_samples.max(1) as usize;
     let mut e = Vec3::ZERO;
@@ -123,9 +124,10 @@ pub fn direct_lighting(surfels: &mut Surfels, lights: &[Light], params: &GiParam
     if lights.is_empty() || n_surfels == 0 {
         return;
     }
-    let tree = Octree::build(surfels);
+    let octree = Octree::build(surfels);
+    let tree = ShadowTree::new(&octree);
     let mut octree_index = vec![u32::MAX; n_surfels];
-    for (k, &i) in tree.order.iter().enumerate() {
+    for (k, &i) in octree.order.iter().enumerate() {
         octree_index[i as usize] = k as u32;
     }
     let domes: Vec<Mat3> = lights
@@ -135,10 +137,15 @@ pub fn direct_lighting(surfels: &mut Surfels, lights: &[Light], params: &GiParam
             _ => Mat3::IDENTITY,
         })
         .collect();
+    // Surfels in octree order (those outside the tree last): neighbours in
+    // turn, so that their rays find the same nodes and surfels in cache.
+    // Each surfel's value depends on it alone, not on this order.
+    let visit: Vec<u32> = octree.order.iter().copied().chain((0..n_surfels as u32).filter(|&i| octree_index[i as usize] == u32::MAX)).collect();
     let s: &Surfels = surfels;
-    let radiosity: Vec<Vec3> = (0..n_surfels)
-        .into_par_iter()
-        .map_init(Vec::new, |stack, i| {
+    let lit: Vec<Vec3> = visit
+        .par_iter()
+        .map_init(Vec::new, |stack, &i| {
+            let i = i as usize;
             let n = s.n[i].normalize_or_zero();
             if n == Vec3::ZERO || !s.p[i].is_finite() {
                 return Vec3::ZERO;
@@ -147,13 +154,17 @@ pub fn direct_lighting(surfels: &mut Surfels, lights: &[Light], params: &GiParam
             s.albedo[i] * e / PI
         })
         .collect();
+    let mut radiosity = vec![Vec3::ZERO; n_surfels];
+    for (&i, v) in visit.iter().zip(lit) {
+        radiosity[i as usize] = v;
+    }
     surfels.radiosity = radiosity;
 }
 
 /// Irradiance at arbitrary points (used by tests and by callers that want the
 /// direct light at receivers): same lights, shadows and samples as the surfels.
 pub fn irradiance_at(surfels: &Surfels, lights: &[Light], params: &GiParams, p: &[Vec3], n: &[Vec3]) -> Vec<Vec3> {
-    let tree = Octree::build(surfels);
+    let tree = ShadowTree::new(&Octree::build(surfels));
     let domes: Vec<Mat3> = lights
         .iter()
         .map(|l| match &l.kind {

@@ -43,6 +43,7 @@ mod integrate;
 mod microbuffer;
 mod octree;
 mod sh;
+mod shadow;
 mod splat;
 mod surfels;
 mod traverse;

@@ -218,7 +218,7 @@ pub const TILE_RADIUS_SCALE: f32 = 1.253_314_1;
 
 /// Optical depth past which a shadow ray counts as blocked (transmittance
 /// below 1e-4).
-const OPAQUE_DEPTH: f32 = 9.210_34;
+pub(super) const OPAQUE_DEPTH: f32 = 9.210_34;
 
 /// Where the ray `o + t d` (unit `d`) passes closest to the segment
 /// `c ± h t` (unit `t`), if it comes within `rho` of it: the ray parameter
@@ -464,6 +464,10 @@ impl Octree {
         }
     }
 
+    /// The reference for [`super::shadow::ShadowTree::transmittance`], which
+    /// shadow rays use: the same answer to the bit (tested), from the nodes
+    /// themselves, each tested when popped.
+    #[cfg(test)]
     /// Transmittance along the ray `o + t d` (unit `d`), `t_min < t < t_max`,
     /// skipping surfel `skip` (octree order): 0 when a disc is hit (discs
     /// block from both sides), else the product of `exp(−τ)` over the strand

@@ -223,6 +223,7 @@ pub(super) const OPAQUE_DEPTH: f32 = 9.210_34;
 /// Where the ray `o + t d` (unit `d`) passes closest to the segment
 /// `c ± h t` (unit `t`), if it comes within `rho` of it: the ray parameter
 /// at the closest approach.
+#[cfg(test)]
 #[inline]
 pub fn ray_capsule(o: Vec3, d: Vec3, c: Vec3, t: Vec3, h: f32, rho: f32) -> Option<f32> {
     // Closest points of two lines o + s d and c + u t, u clamped to [-h, h].

@@ -13,7 +13,7 @@
 //! same optical depths in the same order: the transmittance is the same to
 //! the bit (tested against [`Octree::transmittance`]).
 
-use super::octree::{ray_capsule, Octree, OPAQUE_DEPTH};
+use super::octree::{Octree, OPAQUE_DEPTH};
 use glam::Vec3;
 
 /// Children an octree node has at most.
@@ -31,7 +31,7 @@ struct ChildBounds {
 #[derive(Clone, Copy, Debug)]
 struct ShadowNode {
     /// Inner node: its first child (children are contiguous) and the index
-    /// of its [`ChildBounds`]. Leaf: its surfels `start..end` (octree order).
+    /// of its [`ChildBounds`]. Leaf: its blocks `start..end`.
     first_child: u32,
     bounds: u32,
     start: u32,
@@ -39,25 +39,34 @@ struct ShadowNode {
     n_children: u32,
 }
 
-/// One surfel as a shadow ray sees it.
+/// Up to [`LANES`] surfels of one leaf as a shadow ray sees them, one array
+/// per number. Unused lanes are discs of radius² −1, which nothing hits.
 #[derive(Clone, Copy, Debug)]
-struct ShadowSurfel {
-    p: Vec3,
+struct LeafBlock {
+    p: [[f32; LANES]; 3],
     /// Strand: its unit tangent; disc: its unit normal.
-    axis: Vec3,
-    /// Strand piece length (> 0), or 0 for a disc.
-    length: f32,
-    /// Strand: its bundle radius (the capsule's); disc: its radius squared.
-    size: f32,
+    axis: [[f32; LANES]; 3],
+    /// Half the strand piece's length, or 0 for a disc.
+    half_length: [f32; LANES],
+    /// Strand: its bundle radius squared (the capsule's); disc: its radius squared.
+    size_sq: [f32; LANES],
     /// Strand: the optical depth a ray through its capsule picks up.
-    depth: f32,
+    depth: [f32; LANES],
+    /// Lane l is surfel `first + l` (octree order).
+    first: u32,
+    /// Which lanes are strands, which discs (bit l for lane l).
+    strands: u8,
+    discs: u8,
 }
+
+/// Surfels a [`LeafBlock`] holds.
+const LANES: usize = 8;
 
 /// What shadow rays read of an [`Octree`]; see the module documentation.
 pub struct ShadowTree {
     nodes: Vec<ShadowNode>,
     bounds: Vec<ChildBounds>,
-    surfels: Vec<ShadowSurfel>,
+    blocks: Vec<LeafBlock>,
     /// The root's bounds (the only node not tested as somebody's child).
     root_lo: Vec3,
     root_hi: Vec3,
@@ -66,7 +75,7 @@ pub struct ShadowTree {
 impl ShadowTree {
     pub fn new(tree: &Octree) -> ShadowTree {
         let mut bounds = Vec::new();
-        let nodes = tree
+        let mut nodes: Vec<ShadowNode> = tree
             .nodes
             .iter()
             .map(|node| {
@@ -87,23 +96,19 @@ impl ShadowTree {
                 ShadowNode { first_child: node.first_child, bounds: b, start: node.start, end: node.end, n_children: node.n_children }
             })
             .collect();
-        let surfels = (0..tree.p.len())
-            .map(|k| {
-                if tree.length[k] > 0.0 {
-                    ShadowSurfel {
-                        p: tree.p[k],
-                        axis: tree.tangent[k],
-                        length: tree.length[k],
-                        size: tree.rho[k],
-                        depth: tree.area[k] / (2.0 * tree.rho[k] * tree.length[k]),
-                    }
-                } else {
-                    ShadowSurfel { p: tree.p[k], axis: tree.n[k], length: 0.0, size: tree.radius[k] * tree.radius[k], depth: 0.0 }
-                }
-            })
-            .collect();
+        let mut blocks = Vec::new();
+        for (node, shadow) in tree.nodes.iter().zip(&mut nodes) {
+            if node.n_children > 0 {
+                continue;
+            }
+            shadow.start = blocks.len() as u32;
+            for first in (node.start..node.end).step_by(LANES) {
+                blocks.push(LeafBlock::new(tree, first..node.end.min(first + LANES as u32)));
+            }
+            shadow.end = blocks.len() as u32;
+        }
         let (root_lo, root_hi) = tree.nodes.first().map_or((Vec3::ZERO, Vec3::ZERO), |r| (r.bmin, r.bmax));
-        ShadowTree { nodes, bounds, surfels, root_lo, root_hi }
+        ShadowTree { nodes, bounds, blocks, root_lo, root_hi }
     }
 
     /// Transmittance along the ray `o + t d` (unit `d`), `t_min < t < t_max`,
@@ -132,31 +137,19 @@ impl ShadowTree {
         while let Some(ni) = stack.pop() {
             let node = &self.nodes[ni as usize];
             if node.n_children == 0 {
-                for (k, s) in (node.start..node.end).zip(&self.surfels[node.start as usize..node.end as usize]) {
-                    if k == skip {
-                        continue;
+                for block in &self.blocks[node.start as usize..node.end as usize] {
+                    let (blocked, mut strands) = block.crossed(o, d, t_min, t_max, skip);
+                    if blocked {
+                        return 0.0;
                     }
-                    if s.length > 0.0 {
-                        if let Some(t) = ray_capsule(o, d, s.p, s.axis, 0.5 * s.length, s.size) {
-                            if t > t_min && t < t_max {
-                                tau += s.depth;
-                                if tau > OPAQUE_DEPTH {
-                                    return 0.0;
-                                }
-                            }
-                        }
-                        continue;
+                    // In lane order, as the surfels' order; depths are
+                    // positive, so past the threshold within the block means
+                    // past it at the block's end.
+                    while strands != 0 {
+                        tau += block.depth[strands.trailing_zeros() as usize];
+                        strands &= strands - 1;
                     }
-                    let denom = d.dot(s.axis);
-                    if denom.abs() < 1e-12 {
-                        continue;
-                    }
-                    let t = (s.p - o).dot(s.axis) / denom;
-                    if t <= t_min || t >= t_max {
-                        continue;
-                    }
-                    let hit = o + d * t;
-                    if (hit - s.p).length_squared() <= s.size {
+                    if tau > OPAQUE_DEPTH {
                         return 0.0;
                     }
                 }
@@ -199,4 +192,158 @@ impl ShadowTree {
         }
         mask
     }
+}
+
+impl LeafBlock {
+    fn new(tree: &Octree, surfels: std::ops::Range<u32>) -> LeafBlock {
+        let mut b = LeafBlock {
+            p: [[0.0; LANES]; 3],
+            axis: [[0.0; LANES]; 3],
+            half_length: [0.0; LANES],
+            size_sq: [-1.0; LANES],
+            depth: [0.0; LANES],
+            first: surfels.start,
+            strands: 0,
+            discs: 0,
+        };
+        for (l, k) in surfels.map(|k| k as usize).enumerate() {
+            let strand = tree.length[k] > 0.0;
+            let axis = if strand { tree.tangent[k] } else { tree.n[k] };
+            for a in 0..3 {
+                b.p[a][l] = tree.p[k][a];
+                b.axis[a][l] = axis[a];
+            }
+            if strand {
+                b.half_length[l] = 0.5 * tree.length[k];
+                b.size_sq[l] = tree.rho[k] * tree.rho[k];
+                b.depth[l] = tree.area[k] / (2.0 * tree.rho[k] * tree.length[k]);
+                b.strands |= 1 << l;
+            } else {
+                b.size_sq[l] = tree.radius[k] * tree.radius[k];
+                b.discs |= 1 << l;
+            }
+        }
+        b
+    }
+
+    /// Whether the ray `o + t d`, `t_min < t < t_max`, hits one of the
+    /// block's discs, and else the lanes whose strand capsule it crosses
+    /// (bit l for lane l). Surfel `skip` (octree order) is left out. The
+    /// arithmetic of `ray_capsule` and of the disc test in
+    /// [`Octree::transmittance`], four lanes at a time (SSE, part of x86-64):
+    /// the same operations in the same order, so the same answers as
+    /// [`Self::crossed_lanes`], lane by lane (tested).
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    fn crossed(&self, o: Vec3, d: Vec3, t_min: f32, t_max: f32, skip: u32) -> (bool, u32) {
+        use std::arch::x86_64::*;
+        let skip_bit = if skip.wrapping_sub(self.first) < LANES as u32 { 1u32 << (skip - self.first) } else { 0 };
+        let mut strands = 0u32;
+        let mut discs = 0u32;
+        // SAFETY: SSE is part of x86_64; every load reads lanes j..j + 4 of
+        // an array of LANES = 8, j ∈ {0, 4}.
+        unsafe {
+            let select = |m: __m128, a: __m128, b: __m128| _mm_or_ps(_mm_and_ps(m, a), _mm_andnot_ps(m, b));
+            let (ox, oy, oz) = (_mm_set1_ps(o.x), _mm_set1_ps(o.y), _mm_set1_ps(o.z));
+            let (dx, dy, dz) = (_mm_set1_ps(d.x), _mm_set1_ps(d.y), _mm_set1_ps(d.z));
+            let (lo_t, hi_t) = (_mm_set1_ps(t_min), _mm_set1_ps(t_max));
+            for j in [0, 4] {
+                let load = |a: &[f32; LANES]| _mm_loadu_ps(a.as_ptr().add(j));
+                let (px, py, pz) = (load(&self.p[0]), load(&self.p[1]), load(&self.p[2]));
+                let (ax, ay, az) = (load(&self.axis[0]), load(&self.axis[1]), load(&self.axis[2]));
+                let size_sq = load(&self.size_sq);
+                let dot = |x: __m128, y: __m128, z: __m128, u: __m128, v: __m128, w: __m128| _mm_add_ps(_mm_add_ps(_mm_mul_ps(x, u), _mm_mul_ps(y, v)), _mm_mul_ps(z, w));
+                if self.strands >> j & 0xf != 0 {
+                    let h = load(&self.half_length);
+                    let (wx, wy, wz) = (_mm_sub_ps(ox, px), _mm_sub_ps(oy, py), _mm_sub_ps(oz, pz));
+                    let b = dot(dx, dy, dz, ax, ay, az);
+                    let dd = dot(dx, dy, dz, wx, wy, wz);
+                    let e = dot(ax, ay, az, wx, wy, wz);
+                    let den = _mm_sub_ps(_mm_set1_ps(1.0), _mm_mul_ps(b, b));
+                    let u = select(_mm_cmpgt_ps(den, _mm_set1_ps(1e-8)), _mm_div_ps(_mm_sub_ps(e, _mm_mul_ps(b, dd)), den), e);
+                    let neg_h = _mm_xor_ps(h, _mm_set1_ps(-0.0));
+                    let u = select(_mm_cmplt_ps(u, neg_h), neg_h, u);
+                    let u = select(_mm_cmpgt_ps(u, h), h, u);
+                    let (qx, qy, qz) = (_mm_add_ps(px, _mm_mul_ps(ax, u)), _mm_add_ps(py, _mm_mul_ps(ay, u)), _mm_add_ps(pz, _mm_mul_ps(az, u)));
+                    let s = dot(_mm_sub_ps(qx, ox), _mm_sub_ps(qy, oy), _mm_sub_ps(qz, oz), dx, dy, dz);
+                    let rx = _mm_sub_ps(_mm_add_ps(ox, _mm_mul_ps(dx, s)), qx);
+                    let ry = _mm_sub_ps(_mm_add_ps(oy, _mm_mul_ps(dy, s)), qy);
+                    let rz = _mm_sub_ps(_mm_add_ps(oz, _mm_mul_ps(dz, s)), qz);
+                    let dist2 = dot(rx, ry, rz, rx, ry, rz);
+                    let hit = _mm_and_ps(_mm_cmple_ps(dist2, size_sq), _mm_and_ps(_mm_cmpgt_ps(s, lo_t), _mm_cmplt_ps(s, hi_t)));
+                    strands |= (_mm_movemask_ps(hit) as u32) << j;
+                }
+                if self.discs >> j & 0xf != 0 {
+                    let denom = dot(dx, dy, dz, ax, ay, az);
+                    let t = _mm_div_ps(dot(_mm_sub_ps(px, ox), _mm_sub_ps(py, oy), _mm_sub_ps(pz, oz), ax, ay, az), denom);
+                    let hx = _mm_sub_ps(_mm_add_ps(ox, _mm_mul_ps(dx, t)), px);
+                    let hy = _mm_sub_ps(_mm_add_ps(oy, _mm_mul_ps(dy, t)), py);
+                    let hz = _mm_sub_ps(_mm_add_ps(oz, _mm_mul_ps(dz, t)), pz);
+                    let r2 = dot(hx, hy, hz, hx, hy, hz);
+                    let abs = _mm_andnot_ps(_mm_set1_ps(-0.0), denom);
+                    let facing = _mm_cmpnlt_ps(abs, _mm_set1_ps(1e-12));
+                    let hit = _mm_and_ps(_mm_and_ps(facing, _mm_cmple_ps(r2, size_sq)), _mm_and_ps(_mm_cmpgt_ps(t, lo_t), _mm_cmplt_ps(t, hi_t)));
+                    discs |= (_mm_movemask_ps(hit) as u32) << j;
+                }
+            }
+        }
+        (discs & self.discs as u32 & !skip_bit != 0, strands & self.strands as u32 & !skip_bit)
+    }
+
+    /// [`Self::crossed_lanes`] where there is no SSE.
+    #[cfg(not(target_arch = "x86_64"))]
+    #[inline(always)]
+    fn crossed(&self, o: Vec3, d: Vec3, t_min: f32, t_max: f32, skip: u32) -> (bool, u32) {
+        self.crossed_lanes(o, d, t_min, t_max, skip)
+    }
+
+    /// [`Self::crossed`], one lane at a time: the path without SSE, and the
+    /// reference for the SSE one.
+    #[cfg_attr(target_arch = "x86_64", cfg(test))]
+    #[inline(always)]
+    fn crossed_lanes(&self, o: Vec3, d: Vec3, t_min: f32, t_max: f32, skip: u32) -> (bool, u32) {
+        let skip_lane = skip.wrapping_sub(self.first);
+        let (o, d) = (o.to_array(), d.to_array());
+        let mut strands = 0u32;
+        let mut blocked = false;
+        for l in 0..LANES {
+            let c = [self.p[0][l], self.p[1][l], self.p[2][l]];
+            let a = [self.axis[0][l], self.axis[1][l], self.axis[2][l]];
+            if l as u32 == skip_lane {
+                continue;
+            }
+            if (self.strands >> l) & 1 != 0 {
+                let h = self.half_length[l];
+                let w = [o[0] - c[0], o[1] - c[1], o[2] - c[2]];
+                let b = d[0] * a[0] + d[1] * a[1] + d[2] * a[2];
+                let dd = d[0] * w[0] + d[1] * w[1] + d[2] * w[2];
+                let e = a[0] * w[0] + a[1] * w[1] + a[2] * w[2];
+                let den = 1.0 - b * b;
+                let u = clamp(if den > 1e-8 { (e - b * dd) / den } else { e }, -h, h);
+                let q = [c[0] + a[0] * u, c[1] + a[1] * u, c[2] + a[2] * u];
+                let s = (q[0] - o[0]) * d[0] + (q[1] - o[1]) * d[1] + (q[2] - o[2]) * d[2];
+                let r = [o[0] + d[0] * s - q[0], o[1] + d[1] * s - q[1], o[2] + d[2] * s - q[2]];
+                let dist2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2];
+                if dist2 <= self.size_sq[l] && s > t_min && s < t_max {
+                    strands |= 1 << l;
+                }
+            } else if (self.discs >> l) & 1 != 0 {
+                let denom = d[0] * a[0] + d[1] * a[1] + d[2] * a[2];
+                let t = ((c[0] - o[0]) * a[0] + (c[1] - o[1]) * a[1] + (c[2] - o[2]) * a[2]) / denom;
+                let hit = [o[0] + d[0] * t - c[0], o[1] + d[1] * t - c[1], o[2] + d[2] * t - c[2]];
+                let r2 = hit[0] * hit[0] + hit[1] * hit[1] + hit[2] * hit[2];
+                blocked |= !(denom.abs() < 1e-12) && t > t_min && t < t_max && r2 <= self.size_sq[l];
+            }
+        }
+        (blocked, strands)
+    }
+}
+
+/// `f32::clamp` without its check that `lo <= hi` (here `hi` ≥ 0 = −`lo`):
+/// the same comparisons in the same order.
+#[cfg_attr(target_arch = "x86_64", cfg(test))]
+#[inline(always)]
+fn clamp(x: f32, lo: f32, hi: f32) -> f32 {
+    let x = if x < lo { lo } else { x };
+    if x > hi { hi } else { x }
 }

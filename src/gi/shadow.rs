@@ -74,6 +74,7 @@ pub struct ShadowTree {
 
 impl ShadowTree {
     pub fn new(tree: &Octree) -> ShadowTree {
+        let (lo, hi) = tight_bounds(tree);
         let mut bounds = Vec::new();
         let mut nodes: Vec<ShadowNode> = tree
             .nodes
@@ -84,10 +85,11 @@ impl ShadowTree {
                 if n > 0 {
                     assert!(n <= KIDS, "an octree node has at most 8 children");
                     let mut cb = ChildBounds { lo: [[f32::INFINITY; KIDS]; 3], hi: [[f32::NEG_INFINITY; KIDS]; 3] };
-                    for (l, child) in tree.nodes[node.first_child as usize..][..n].iter().enumerate() {
+                    for l in 0..n {
+                        let c = node.first_child as usize + l;
                         for a in 0..3 {
-                            cb.lo[a][l] = child.bmin[a];
-                            cb.hi[a][l] = child.bmax[a];
+                            cb.lo[a][l] = lo[c][a];
+                            cb.hi[a][l] = hi[c][a];
                         }
                     }
                     b = bounds.len() as u32;
@@ -107,7 +109,7 @@ impl ShadowTree {
             }
             shadow.end = blocks.len() as u32;
         }
-        let (root_lo, root_hi) = tree.nodes.first().map_or((Vec3::ZERO, Vec3::ZERO), |r| (r.bmin, r.bmax));
+        let (root_lo, root_hi) = (lo.first().copied().unwrap_or(Vec3::ZERO), hi.first().copied().unwrap_or(Vec3::ZERO));
         ShadowTree { nodes, bounds, blocks, root_lo, root_hi }
     }
 
@@ -346,4 +348,46 @@ impl LeafBlock {
 fn clamp(x: f32, lo: f32, hi: f32) -> f32 {
     let x = if x < lo { lo } else { x };
     if x > hi { hi } else { x }
+}
+
+/// Per node, the bounds of what a ray can hit below it: each strand piece's
+/// capsule (its segment's box grown by the bundle radius) and each disc
+/// (its centre ± radius · √(1 − n_a²) along axis a), not the cube of the
+/// surfel's extent the octree's own bounds use (a long strand piece or a
+/// tilted disc fills a small part of that cube). Grown by a margin far above
+/// rounding, and never past the octree's cube, so every point a ray hits on
+/// a surfel lies inside its node's bounds: the same surfels are hit.
+fn tight_bounds(tree: &Octree) -> (Vec<Vec3>, Vec<Vec3>) {
+    let n = tree.nodes.len();
+    let mut lo = vec![Vec3::splat(f32::INFINITY); n];
+    let mut hi = vec![Vec3::splat(f32::NEG_INFINITY); n];
+    // Children have larger indices than their parent.
+    for ni in (0..n).rev() {
+        let node = &tree.nodes[ni];
+        let (mut l, mut h) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
+        if node.n_children == 0 {
+            for k in node.start as usize..node.end as usize {
+                let p = tree.p[k];
+                let cube = Vec3::splat(tree.radius[k]);
+                let slack = Vec3::splat(1e-4 * tree.radius[k] + 8.0 * f32::EPSILON * p.abs().max_element());
+                let extent = if tree.length[k] > 0.0 {
+                    tree.tangent[k].abs() * (0.5 * tree.length[k]) + Vec3::splat(tree.rho[k])
+                } else {
+                    let nk = tree.n[k];
+                    (Vec3::ONE - nk * nk).max(Vec3::ZERO).powf(0.5) * tree.radius[k]
+                };
+                let e = (extent + slack).min(cube);
+                l = l.min(p - e);
+                h = h.max(p + e);
+            }
+        } else {
+            for c in node.first_child as usize..(node.first_child + node.n_children) as usize {
+                l = l.min(lo[c]);
+                h = h.max(hi[c]);
+            }
+        }
+        lo[ni] = l;
+        hi[ni] = h;
+    }
+    (lo, hi)
 }

@@ -1,11 +1,14 @@
 //! Time of the direct lighting (`gi::direct_lighting`: shadow rays through the
-//! octree) on a dumped frame's surfels.
+//! octree), on the synthetic scene of `gi_bench` or on a frame's surfels.
 //!
 //! ```text
-//! cargo run --release --example direct_bench -- DIR [--repeats N] [--save FILE | --compare FILE]
+//! cargo run --release --example direct_bench -- [N_SURFELS (1000000)] [--load DIR] [--repeats N] [--save FILE | --compare FILE]
 //! ```
-//! `DIR` holds the surfels and lights of one frame, as little-endian files
-//! without a header: `p.f32`, `n.f32`, `albedo.f32`, `tangent.f32` (x y z per
+//! The synthetic scene (`examples/common/scene.rs`: clumps of strands over a
+//! ground plane, every surfel facing somewhere) is lit as the example groom
+//! is: a distant key light of angle 1° and a constant dome, 16 shadow rays
+//! each at the defaults. `--load DIR` reads the surfels and lights of one
+//! frame instead, as little-endian files without a header: `p.f32`, `n.f32`, `albedo.f32`, `tangent.f32` (x y z per
 //! surfel), `area.f32`, `length.f32`, `spread.f32` (one per surfel),
 //! `two_sided.u8`, and `lights.txt`: one light a line, `distant DX DY DZ
 //! ANGLE_DEG R G B` or `dome R G B` followed by the 9 numbers of its
@@ -19,6 +22,9 @@ use glam::{Mat3, Vec3};
 use hairgi::gi::{direct_lighting, GiParams, Surfels};
 use hairgi::types::{Light, LightKind};
 use std::time::Instant;
+
+#[path = "common/scene.rs"]
+mod common;
 
 fn floats(dir: &str, name: &str) -> Vec<f32> {
     let b = std::fs::read(format!("{dir}/{name}")).unwrap_or_else(|e| panic!("{dir}/{name}: {e}"));
@@ -77,10 +83,22 @@ fn cpu_seconds() -> Option<f64> {
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let dir = args.first().expect("usage: direct_bench DIR [--repeats N] [--save FILE | --compare FILE]").clone();
     let value_of = |flag: &str| args.iter().position(|a| a == flag).map(|i| args.get(i + 1).unwrap_or_else(|| panic!("{flag} needs a value")).clone());
     let repeats: usize = value_of("--repeats").map_or(1, |r| r.parse().expect("--repeats N"));
-    let (mut s, lights) = load(&dir);
+    let (mut s, lights, dir) = match value_of("--load") {
+        Some(dir) => {
+            let (s, lights) = load(&dir);
+            (s, lights, dir)
+        }
+        None => {
+            let n: usize = args.first().filter(|a| !a.starts_with("--")).map_or(1_000_000, |a| a.parse().expect("N_SURFELS"));
+            let lights = vec![
+                Light { name: "/Key".into(), kind: LightKind::Distant { direction: Vec3::new(0.4, 0.3, -1.0).normalize(), angle_deg: 1.0 }, color: Vec3::new(3.0, 2.64, 2.16) },
+                Light { name: "/Dome".into(), kind: LightKind::Dome { texture: None, local_from_dome: Mat3::IDENTITY }, color: Vec3::new(0.36, 0.4, 0.5) },
+            ];
+            (common::scene(n), lights, format!("synthetic scene of {n} surfels"))
+        }
+    };
     let params = GiParams::default();
     let lit = s.n.iter().zip(&s.p).filter(|(n, p)| n.normalize_or_zero() != Vec3::ZERO && p.is_finite()).count();
     let rays_per_light: usize = lights

@@ -573,14 +573,7 @@ fn run_gi(
     if !frame.lights.is_empty() {
         let t0 = Instant::now();
         progress.begin("direct", surfels.p.len());
-        if let Ok(dir) = std::env::var("HAIRGI_TMP_DUMP_DIRECT") {
-            tmp_dump_direct(&dir, &surfels, &frame.lights);
-        }
         gi::direct_lighting(&mut surfels, &frame.lights, &params.gi);
-        if let Ok(dir) = std::env::var("HAIRGI_TMP_DUMP_DIRECT") {
-            let b: Vec<u8> = surfels.radiosity.iter().flat_map(|v| v.to_array()).flat_map(|f| f.to_le_bytes()).collect();
-            std::fs::write(format!("{dir}/radiosity.f32"), b).unwrap();
-        }
         report.record("direct", t0, surfels.p.len(), surfels.p.len(), None);
         ended(progress, report);
     }
@@ -642,23 +635,4 @@ fn run_gi(
         result.meshes[k].indirect = out.indirect.as_ref().map(|ind| ind[a..b].to_vec());
         result.meshes[k].environment = out.environment.as_ref().map(|env| env[a..b].to_vec());
     }
-}
-
-fn tmp_dump_direct(dir: &str, s: &gi::Surfels, lights: &[crate::types::Light]) {
-    use crate::types::LightKind;
-    std::fs::create_dir_all(dir).unwrap();
-    let v3 = |name: &str, v: &[Vec3]| std::fs::write(format!("{dir}/{name}.f32"), v.iter().flat_map(|v| v.to_array()).flat_map(|f| f.to_le_bytes()).collect::<Vec<u8>>()).unwrap();
-    let f1 = |name: &str, v: &[f32]| std::fs::write(format!("{dir}/{name}.f32"), v.iter().flat_map(|f| f.to_le_bytes()).collect::<Vec<u8>>()).unwrap();
-    v3("p", &s.p); v3("n", &s.n); v3("albedo", &s.albedo); v3("tangent", &s.tangent);
-    f1("area", &s.area); f1("length", &s.length); f1("spread", &s.spread);
-    std::fs::write(format!("{dir}/two_sided.u8"), s.two_sided.iter().map(|&b| b as u8).collect::<Vec<u8>>()).unwrap();
-    let mut l = String::new();
-    for light in lights {
-        match &light.kind {
-            LightKind::Distant { direction, angle_deg } => l += &format!("distant {} {} {} {} {} {} {}\n", direction.x, direction.y, direction.z, angle_deg, light.color.x, light.color.y, light.color.z),
-            LightKind::Dome { local_from_dome, .. } => { let a = local_from_dome.to_cols_array(); l += &format!("dome {} {} {} {}\n", light.color.x, light.color.y, light.color.z, a.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(" ")) }
-            _ => panic!("light kind"),
-        }
-    }
-    std::fs::write(format!("{dir}/lights.txt"), l).unwrap();
 }

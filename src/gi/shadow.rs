@@ -391,3 +391,137 @@ fn tight_bounds(tree: &Octree) -> (Vec<Vec3>, Vec<Vec3>) {
     }
     (lo, hi)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gi::Surfels;
+    use crate::rng::SplitMix64 as Rng;
+
+    /// Clumps of strands (pieces of several lengths and widths), a tiled
+    /// floor of one-sided discs, two-sided discs at random tilts, and a few
+    /// surfels stacked on one point (a leaf of more than 8).
+    fn scene(rng: &mut Rng) -> Surfels {
+        let mut s = Surfels::default();
+        for i in 0..30 {
+            for j in 0..30 {
+                s.push(Vec3::new(i as f32 * 0.1 - 1.5, j as f32 * 0.1 - 1.5, 0.0), Vec3::Z, 0.01, Vec3::splat(0.5), false);
+            }
+        }
+        for _ in 0..12 {
+            let root = Vec3::new(rng.next_f32() * 2.0 - 1.0, rng.next_f32() * 2.0 - 1.0, 0.2 + rng.next_f32());
+            for _ in 0..20 {
+                let mut p = root + rng.unit_vector() * 0.1;
+                let mut dir = rng.unit_vector();
+                let step = 0.01 + 0.05 * rng.next_f32();
+                for _ in 0..30 {
+                    dir = (dir + rng.unit_vector() * 0.3).normalize();
+                    s.push_strand(p, Vec3::ZERO, dir, step, step * (0.002 + 0.02 * rng.next_f32()), Vec3::ONE, 0.0);
+                    p += dir * step;
+                }
+            }
+        }
+        for _ in 0..200 {
+            let p = Vec3::new(rng.next_f32() * 3.0 - 1.5, rng.next_f32() * 3.0 - 1.5, rng.next_f32() * 1.5);
+            s.push(p, rng.unit_vector(), 0.002 + 0.01 * rng.next_f32(), Vec3::ONE, true);
+        }
+        for k in 0..20 {
+            s.push(Vec3::new(0.3, 0.3, 0.6), if k % 2 == 0 { Vec3::X } else { Vec3::Y }, 0.004, Vec3::ONE, true);
+        }
+        // An axis-aligned strand piece and a disc facing an axis: zero
+        // components of the tangent and normal.
+        s.push_strand(Vec3::new(-0.2, 0.1, 0.4), Vec3::ZERO, Vec3::Z, 0.2, 0.004, Vec3::ONE, 0.0);
+        s.push(Vec3::new(0.1, -0.2, 0.5), Vec3::X, 0.003, Vec3::ONE, true);
+        s
+    }
+
+    #[test]
+    fn transmittance_is_the_octrees_to_the_bit() {
+        let mut rng = Rng::new(11);
+        let s = scene(&mut rng);
+        let tree = Octree::build(&s);
+        let shadow = ShadowTree::new(&tree);
+        let (mut stack, mut stack2) = (Vec::new(), Vec::new());
+        let (mut blocked, mut partial, mut clear) = (0, 0, 0);
+        for i in 0..20_000 {
+            // From just off a surfel (skipped: it would be hit) or from
+            // anywhere; along an axis now and then (slab tests with infinite
+            // inverses).
+            let k = (rng.next_u64() % tree.p.len() as u64) as u32;
+            let (o, skip) = if i % 3 == 0 { (Vec3::new(rng.next_f32() * 4.0 - 2.0, rng.next_f32() * 4.0 - 2.0, rng.next_f32() * 2.0), u32::MAX) } else { (tree.p[k as usize] + rng.unit_vector() * 0.002, k) };
+            let d = match i % 50 {
+                0 => Vec3::Z,
+                1 => -Vec3::X,
+                2 => Vec3::new(0.0, 1.0, 1.0).normalize(),
+                _ => rng.unit_vector(),
+            };
+            let t_max = if i % 4 == 0 { 0.1 + rng.next_f32() } else { f32::INFINITY };
+            let t_min = if i % 7 == 0 { 0.01 } else { 0.0 };
+            let want = tree.transmittance(o, d, t_min, t_max, skip, &mut stack);
+            let got = shadow.transmittance(o, d, t_min, t_max, skip, &mut stack2);
+            assert_eq!(got.to_bits(), want.to_bits(), "ray {i}: from {o} along {d}, skip {skip}");
+            match want {
+                0.0 => blocked += 1,
+                1.0 => clear += 1,
+                _ => partial += 1,
+            }
+        }
+        // Every kind of answer was checked.
+        assert!(blocked > 1000 && partial > 1000 && clear > 1000, "{blocked} blocked, {partial} partial, {clear} clear");
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn four_lanes_at_a_time_are_the_lanes_one_by_one() {
+        let mut rng = Rng::new(5);
+        let s = scene(&mut rng);
+        let tree = Octree::build(&s);
+        let shadow = ShadowTree::new(&tree);
+        let (mut hits, mut blocks) = (0, 0);
+        for i in 0..200_000 {
+            let block = &shadow.blocks[i % shadow.blocks.len()];
+            // Aimed at one of the block's surfels, or random.
+            let l = (rng.next_u64() % LANES as u64) as usize;
+            let target = Vec3::new(block.p[0][l], block.p[1][l], block.p[2][l]);
+            let o = target + rng.unit_vector() * (0.01 + rng.next_f32());
+            let d = if i % 2 == 0 { (target + rng.unit_vector() * 0.01 - o).normalize() } else { rng.unit_vector() };
+            let d = if i % 97 == 0 { Vec3::new(block.axis[0][l], block.axis[1][l], block.axis[2][l]) } else { d };
+            let skip = if i % 5 == 0 { block.first + l as u32 } else { u32::MAX };
+            let t_max = if i % 3 == 0 { rng.next_f32() } else { f32::INFINITY };
+            let want = block.crossed_lanes(o, d, 0.0, t_max, skip);
+            assert_eq!(block.crossed(o, d, 0.0, t_max, skip), want, "block {i}, from {o} along {d}");
+            hits += want.1.count_ones();
+            blocks += want.0 as u32;
+        }
+        assert!(hits > 10_000 && blocks > 1_000, "{hits} strand hits, {blocks} blocked");
+    }
+
+    #[test]
+    fn tight_bounds_hold_every_surfel_and_fit_in_the_octrees() {
+        let mut rng = Rng::new(3);
+        let s = scene(&mut rng);
+        let tree = Octree::build(&s);
+        let (lo, hi) = tight_bounds(&tree);
+        let mut smaller = 0.0f64;
+        for (ni, node) in tree.nodes.iter().enumerate() {
+            assert!(lo[ni].cmpge(node.bmin).all() && hi[ni].cmple(node.bmax).all(), "node {ni}");
+            smaller += ((hi[ni] - lo[ni]).element_product() / (node.bmax - node.bmin).element_product()) as f64;
+            for k in node.start as usize..node.end as usize {
+                // The segment's ends, or the disc's rim in the two
+                // directions of its plane along an axis.
+                let pts: Vec<Vec3> = if tree.length[k] > 0.0 {
+                    let h = 0.5 * tree.length[k] * tree.tangent[k];
+                    vec![tree.p[k] - h, tree.p[k] + h]
+                } else {
+                    let nk = tree.n[k];
+                    [Vec3::X, Vec3::Y, Vec3::Z].iter().filter_map(|&a| (a - nk * nk.dot(a)).try_normalize()).flat_map(|u| [tree.p[k] + u * tree.radius[k], tree.p[k] - u * tree.radius[k]]).collect()
+                };
+                for q in pts {
+                    assert!(q.cmpge(lo[ni]).all() && q.cmple(hi[ni]).all(), "surfel {k} of node {ni}: {q} outside {} .. {}", lo[ni], hi[ni]);
+                }
+            }
+        }
+        // And they are tighter on the whole: a mean volume ratio below 1/2.
+        assert!(smaller / (tree.nodes.len() as f64) < 0.5, "{}", smaller / tree.nodes.len() as f64);
+    }
+}

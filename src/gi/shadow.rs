@@ -20,7 +20,8 @@ use glam::Vec3;
 const KIDS: usize = 8;
 
 /// The bounds of one inner node's children, coordinate by coordinate. Unused
-/// lanes hold an empty box (lo = +∞, hi = −∞), which no ray enters.
+/// lanes (lo = +∞, hi = −∞) are never read: the traversal looks at the
+/// node's children only.
 #[derive(Clone, Copy, Debug)]
 struct ChildBounds {
     lo: [[f32; KIDS]; 3],
@@ -168,8 +169,10 @@ impl ShadowTree {
     }
 
     /// Bit l set when the ray enters child l's box: the slab test of
-    /// [`Octree::transmittance`], lane by lane (the same operations, so the
-    /// same answers, NaN and signed zeros included).
+    /// [`Octree::transmittance`], child by child (the same operations, so
+    /// the same answers, NaN and signed zeros included). Four children at a
+    /// time with SSE made no difference: the time goes to fetching the
+    /// nodes.
     #[inline]
     fn children_entered(&self, b: &ChildBounds, o: Vec3, inv: Vec3, t_min: f32, t_max: f32) -> u32 {
         let (o, inv) = (o.to_array(), inv.to_array());

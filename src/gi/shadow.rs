@@ -26,19 +26,21 @@ const KIDS: usize = 8;
 struct ChildBounds {
     lo: [[f32; KIDS]; 3],
     hi: [[f32; KIDS]; 3],
+    /// Each child as a [`NodeRef`].
+    kids: [u32; KIDS],
+    /// Children in use (lanes `0..n`).
+    n: u32,
 }
 
-/// A node as a shadow ray sees it.
-#[derive(Clone, Copy, Debug)]
-struct ShadowNode {
-    /// Inner node: its first child (children are contiguous) and the index
-    /// of its [`ChildBounds`]. Leaf: its blocks `start..end`.
-    first_child: u32,
-    bounds: u32,
-    start: u32,
-    end: u32,
-    n_children: u32,
-}
+/// A node, from its parent: an inner node is the index of its
+/// [`ChildBounds`]; a leaf is [`LEAF`] | the index of its first
+/// [`LeafBlock`] (its blocks are consecutive, the last one marked). The
+/// parent holds what the traversal reads next, so a node's own record is
+/// never fetched just to learn what it is.
+type NodeRef = u32;
+
+/// The bit of a [`NodeRef`] that makes it a leaf.
+const LEAF: u32 = 1 << 31;
 
 /// Up to [`LANES`] surfels of one leaf as a shadow ray sees them, one array
 /// per number. Unused lanes are discs of radius² −1, which nothing hits.
@@ -58,6 +60,8 @@ struct LeafBlock {
     /// Which lanes are strands, which discs (bit l for lane l).
     strands: u8,
     discs: u8,
+    /// The leaf's last block.
+    last: bool,
 }
 
 /// Surfels a [`LeafBlock`] holds.
@@ -65,7 +69,8 @@ const LANES: usize = 8;
 
 /// What shadow rays read of an [`Octree`]; see the module documentation.
 pub struct ShadowTree {
-    nodes: Vec<ShadowNode>,
+    /// The root, `None` for an empty tree.
+    root: Option<NodeRef>,
     bounds: Vec<ChildBounds>,
     blocks: Vec<LeafBlock>,
     /// The root's bounds (the only node not tested as somebody's child).
@@ -76,42 +81,45 @@ pub struct ShadowTree {
 impl ShadowTree {
     pub fn new(tree: &Octree) -> ShadowTree {
         let (lo, hi) = tight_bounds(tree);
-        let mut bounds = Vec::new();
-        let mut nodes: Vec<ShadowNode> = tree
-            .nodes
-            .iter()
-            .map(|node| {
-                let n = node.n_children as usize;
-                let mut b = u32::MAX;
-                if n > 0 {
-                    assert!(n <= KIDS, "an octree node has at most 8 children");
-                    let mut cb = ChildBounds { lo: [[f32::INFINITY; KIDS]; 3], hi: [[f32::NEG_INFINITY; KIDS]; 3] };
-                    for l in 0..n {
-                        let c = node.first_child as usize + l;
-                        for a in 0..3 {
-                            cb.lo[a][l] = lo[c][a];
-                            cb.hi[a][l] = hi[c][a];
-                        }
-                    }
-                    b = bounds.len() as u32;
-                    bounds.push(cb);
+        // Every leaf's blocks, then every inner node's bounds (by node index).
+        let mut blocks = Vec::new();
+        let mut refs: Vec<NodeRef> = vec![0; tree.nodes.len()];
+        for (ni, node) in tree.nodes.iter().enumerate() {
+            if node.n_children == 0 {
+                assert!(blocks.len() < LEAF as usize, "blocks are indexed in 31 bits");
+                refs[ni] = LEAF | blocks.len() as u32;
+                for first in (node.start..node.end).step_by(LANES) {
+                    blocks.push(LeafBlock::new(tree, first..node.end.min(first + LANES as u32)));
                 }
-                ShadowNode { first_child: node.first_child, bounds: b, start: node.start, end: node.end, n_children: node.n_children }
+                if let Some(b) = blocks.last_mut() {
+                    b.last = true;
+                }
+            }
+        }
+        let inner: Vec<usize> = (0..tree.nodes.len()).filter(|&ni| tree.nodes[ni].n_children > 0).collect();
+        for (b, &ni) in inner.iter().enumerate() {
+            refs[ni] = b as u32;
+        }
+        let bounds = inner
+            .iter()
+            .map(|&ni| {
+                let node = &tree.nodes[ni];
+                let n = node.n_children as usize;
+                assert!(n <= KIDS, "an octree node has at most 8 children");
+                let mut cb = ChildBounds { lo: [[f32::INFINITY; KIDS]; 3], hi: [[f32::NEG_INFINITY; KIDS]; 3], kids: [0; KIDS], n: n as u32 };
+                for l in 0..n {
+                    let c = node.first_child as usize + l;
+                    for a in 0..3 {
+                        cb.lo[a][l] = lo[c][a];
+                        cb.hi[a][l] = hi[c][a];
+                    }
+                    cb.kids[l] = refs[c];
+                }
+                cb
             })
             .collect();
-        let mut blocks = Vec::new();
-        for (node, shadow) in tree.nodes.iter().zip(&mut nodes) {
-            if node.n_children > 0 {
-                continue;
-            }
-            shadow.start = blocks.len() as u32;
-            for first in (node.start..node.end).step_by(LANES) {
-                blocks.push(LeafBlock::new(tree, first..node.end.min(first + LANES as u32)));
-            }
-            shadow.end = blocks.len() as u32;
-        }
         let (root_lo, root_hi) = (lo.first().copied().unwrap_or(Vec3::ZERO), hi.first().copied().unwrap_or(Vec3::ZERO));
-        ShadowTree { nodes, bounds, blocks, root_lo, root_hi }
+        ShadowTree { root: refs.first().copied(), bounds, blocks, root_lo, root_hi }
     }
 
     /// Transmittance along the ray `o + t d` (unit `d`), `t_min < t < t_max`,
@@ -119,10 +127,10 @@ impl ShadowTree {
     /// block from both sides), else the product of `exp(−τ)` over the strand
     /// bundles it crosses (0 once τ passes [`OPAQUE_DEPTH`]). A strand piece
     /// is a capsule of its bundle radius. `stack` is scratch space.
-    pub fn transmittance(&self, o: Vec3, d: Vec3, t_min: f32, t_max: f32, skip: u32, stack: &mut Vec<u32>) -> f32 {
-        if self.nodes.is_empty() {
+    pub fn transmittance(&self, o: Vec3, d: Vec3, t_min: f32, t_max: f32, skip: u32, stack: &mut Vec<NodeRef>) -> f32 {
+        let Some(root) = self.root else {
             return 1.0;
-        }
+        };
         let inv = Vec3::ONE / d;
         let enters = |lo: Vec3, hi: Vec3| {
             let t0 = (lo - o) * inv;
@@ -136,11 +144,10 @@ impl ShadowTree {
         }
         let mut tau = 0.0f32;
         stack.clear();
-        stack.push(0);
-        while let Some(ni) = stack.pop() {
-            let node = &self.nodes[ni as usize];
-            if node.n_children == 0 {
-                for block in &self.blocks[node.start as usize..node.end as usize] {
+        stack.push(root);
+        while let Some(node) = stack.pop() {
+            if node & LEAF != 0 {
+                for block in &self.blocks[(node & !LEAF) as usize..] {
                     let (blocked, mut strands) = block.crossed(o, d, t_min, t_max, skip);
                     if blocked {
                         return 0.0;
@@ -155,17 +162,43 @@ impl ShadowTree {
                     if tau > OPAQUE_DEPTH {
                         return 0.0;
                     }
+                    if block.last {
+                        break;
+                    }
                 }
             } else {
-                let hits = self.children_entered(&self.bounds[node.bounds as usize], o, inv, t_min, t_max);
-                for l in 0..node.n_children {
+                let b = &self.bounds[node as usize];
+                let hits = Self::children_entered(b, o, inv, t_min, t_max);
+                for (l, &kid) in b.kids.iter().enumerate().take(b.n as usize) {
                     if hits & (1 << l) != 0 {
-                        stack.push(node.first_child + l);
+                        self.prefetch(kid);
+                        stack.push(kid);
                     }
                 }
             }
         }
         (-tau).exp()
+    }
+
+    /// Asks for the first cache lines of what `node` will read (a hint: no
+    /// effect on any result).
+    #[inline(always)]
+    fn prefetch(&self, node: NodeRef) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+            let p: *const i8 = if node & LEAF != 0 {
+                self.blocks.as_ptr().wrapping_add((node & !LEAF) as usize).cast()
+            } else {
+                self.bounds.as_ptr().wrapping_add(node as usize).cast()
+            };
+            // SAFETY: a prefetch never faults, whatever the address.
+            unsafe {
+                for line in 0..3 {
+                    _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(64 * line));
+                }
+            }
+        }
     }
 
     /// Bit l set when the ray enters child l's box: the slab test of
@@ -174,7 +207,7 @@ impl ShadowTree {
     /// time with SSE made no difference: the time goes to fetching the
     /// nodes.
     #[inline]
-    fn children_entered(&self, b: &ChildBounds, o: Vec3, inv: Vec3, t_min: f32, t_max: f32) -> u32 {
+    fn children_entered(b: &ChildBounds, o: Vec3, inv: Vec3, t_min: f32, t_max: f32) -> u32 {
         let (o, inv) = (o.to_array(), inv.to_array());
         let mut tn = [t_min; KIDS];
         let mut tf = [t_max; KIDS];
@@ -210,6 +243,7 @@ impl LeafBlock {
             first: surfels.start,
             strands: 0,
             discs: 0,
+            last: false,
         };
         for (l, k) in surfels.map(|k| k as usize).enumerate() {
             let strand = tree.length[k] > 0.0;

@@ -180,22 +180,22 @@ impl ShadowTree {
         (-tau).exp()
     }
 
-    /// Asks for the first cache lines of what `node` will read (a hint: no
+    /// Asks for the cache lines of what `node` will read first (a hint: no
     /// effect on any result).
     #[inline(always)]
     fn prefetch(&self, node: NodeRef) {
         #[cfg(target_arch = "x86_64")]
         {
             use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-            let p: *const i8 = if node & LEAF != 0 {
-                self.blocks.as_ptr().wrapping_add((node & !LEAF) as usize).cast()
+            let (p, bytes): (*const i8, usize) = if node & LEAF != 0 {
+                (self.blocks.as_ptr().wrapping_add((node & !LEAF) as usize).cast(), std::mem::size_of::<LeafBlock>())
             } else {
-                self.bounds.as_ptr().wrapping_add(node as usize).cast()
+                (self.bounds.as_ptr().wrapping_add(node as usize).cast(), std::mem::size_of::<ChildBounds>())
             };
             // SAFETY: a prefetch never faults, whatever the address.
             unsafe {
-                for line in 0..3 {
-                    _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(64 * line));
+                for offset in (0..bytes).step_by(64) {
+                    _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(offset));
                 }
             }
         }

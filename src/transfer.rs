@@ -783,17 +783,42 @@ fn ranks<const N: usize>(parts: &[Vec<f32>], qs: [f64; N]) -> Option<[f32; N]> {
     if n == 0 {
         return None;
     }
-    Some(qs.map(|q| {
+    // Each rank's bin and its rank within the bin.
+    let at = qs.map(|q| {
         let r = ((n - 1) as f64 * q).round() as u64;
         let (mut bin, mut before) = (0usize, 0u64);
         while before + hist[bin] <= r {
             before += hist[bin];
             bin += 1;
         }
-        let mut inside: Vec<f32> = chunks()
-            .flat_map_iter(|c| c.iter().copied().filter(move |v| !v.is_nan() && (key(*v) >> SHIFT) as usize == bin))
-            .collect();
-        *inside.select_nth_unstable_by((r - before) as usize, f32::total_cmp).1
+        (bin, (r - before) as usize)
+    });
+    let mut bins: Vec<usize> = at.iter().map(|&(b, _)| b).collect();
+    bins.sort_unstable();
+    bins.dedup();
+    // The values of those bins, in one pass (in any order: a selection does not depend on it).
+    let mut inside = chunks()
+        .fold(
+            || vec![Vec::new(); bins.len()],
+            |mut acc: Vec<Vec<f32>>, c| {
+                for &v in c.iter().filter(|v| !v.is_nan()) {
+                    if let Some(j) = bins.iter().position(|&b| b == (key(v) >> SHIFT) as usize) {
+                        acc[j].push(v);
+                    }
+                }
+                acc
+            },
+        )
+        .reduce(
+            || vec![Vec::new(); bins.len()],
+            |mut a, b| {
+                a.iter_mut().zip(b).for_each(|(x, y)| x.extend(y));
+                a
+            },
+        );
+    Some(at.map(|(bin, r)| {
+        let j = bins.iter().position(|&b| b == bin).expect("a bin of the ranks");
+        *inside[j].select_nth_unstable_by(r, f32::total_cmp).1
     }))
 }
 
@@ -845,26 +870,29 @@ pub fn transfer_with(
     let mut out = Vec::with_capacity(prims.len());
     for (prim, cvs) in prims {
         assert_eq!(cvs.p.len(), cvs.valid.len(), "one validity flag per CV");
-        // The prim's own points (rows ascend, so (distance, row) order is kept).
-        let own = if params.same_prim {
-            let own = Searcher::new(cloud.p, (0..cloud_prim.len() as u32).filter(|&r| cloud_prim[r as usize] == *prim), params.k);
-            if own.is_none() {
-                stats.prims_using_whole_cloud += 1;
+        let n = cvs.p.len();
+        // The prim's own points (rows ascend, so (distance, row) order is kept),
+        // their tree built (one thread) while the outputs are allocated.
+        let own_search = || params.same_prim.then(|| Searcher::new(cloud.p, (0..cloud_prim.len() as u32).filter(|&r| cloud_prim[r as usize] == *prim), params.k)).flatten();
+        let outputs = || {
+            // `ao` and `nearest` zeroed by the allocator (every value is
+            // written by its curve below); `indirect` filled in parallel.
+            let mut indirect = Vec::new();
+            if cloud.indirect.is_some() {
+                indirect.par_extend(rayon::iter::repeat_n(Vec3::ZERO, n));
             }
-            own
-        } else {
-            None
+            (vec![0.0f32; n], indirect, vec![0.0f32; n])
         };
+        let (own, (mut ao, mut indirect, mut nearest)) = rayon::join(own_search, outputs);
+        if params.same_prim && own.is_none() {
+            stats.prims_using_whole_cloud += 1;
+        }
         let searcher = match &own {
             Some(s) => s,
             None => whole_search(),
         };
         spacings.push(searcher.spacing);
         let job = PrimJob { cloud, searcher, params, queries };
-        let n = cvs.p.len();
-        let mut ao = vec![0.0f32; n];
-        let mut indirect = vec![Vec3::ZERO; if cloud.indirect.is_some() { n } else { 0 }];
-        let mut nearest = vec![f32::NAN; n];
         // The curves, as disjoint pieces of the outputs. CVs beyond the
         // counts (which validation makes add up) are one curve each.
         let mut pieces = Vec::with_capacity(cvs.curve_vertex_counts.len());
@@ -903,7 +931,7 @@ pub fn transfer_with(
             .reduce(Counts::default, |a, b| a + b);
         counts = counts + sum;
         stats.cvs += n;
-        stats.invalid_curve_cvs += cvs.valid.iter().filter(|v| !**v).count();
+        stats.invalid_curve_cvs += cvs.valid.par_iter().filter(|v| !**v).count();
         nearest_parts.push(nearest);
         out.push(CvValues { ao, indirect: cloud.indirect.map(|_| indirect) });
     }

@@ -438,19 +438,56 @@ fn run_transfer(
 /// Every valid curve of every hair prim cut into pieces of at most half the
 /// near radius (evenly in u, at most [`MAX_NEAR_PIECES`] a curve), each a
 /// strand piece of the curve's width: the GI's near field.
+///
+/// In two parallel passes over the curves and without copies: the pieces
+/// per curve from its arc length, then each curve's pieces written into its
+/// own range of the columns. A piece that is not usable (zero length, a
+/// non-finite end, no positive width) is left out; the ranges are closed up
+/// after (serially) only when there was one.
 fn near_hair(sets: &[CurveSet], source: &[u32], radius: f32, default_width: f32) -> gi::NearHair {
     use rayon::prelude::*;
     let piece = 0.5 * radius;
     let jobs: Vec<(usize, usize)> = sets.iter().enumerate().flat_map(|(si, set)| (0..set.n_curves()).filter(move |&i| set.is_valid(i)).map(move |i| (si, i))).collect();
-    let parts: Vec<(gi::Surfels, Vec<u64>)> = jobs
+    let pieces: Vec<usize> = jobs
         .par_iter()
         .map(|&(si, i)| {
+            let arc = bake::arc_length(&sets[si], i, 0.0, 1.0) as f32;
+            if arc.is_finite() && arc > 0.0 { ((arc / piece).ceil() as usize).clamp(1, MAX_NEAR_PIECES) } else { 0 }
+        })
+        .collect();
+    let total: usize = pieces.iter().sum();
+    // The float and key columns zeroed by the allocator, the vector ones
+    // filled in parallel; every curve then overwrites its own range.
+    let zeros = || {
+        let mut v = Vec::with_capacity(total);
+        v.par_extend(rayon::iter::repeat_n(Vec3::ZERO, total));
+        v
+    };
+    let (mut p, mut tangent) = rayon::join(zeros, zeros);
+    let (mut length, mut area, mut strand) = (vec![0.0f32; total], vec![0.0f32; total], vec![0u64; total]);
+    // Each curve's range of every column.
+    let mut ranges = Vec::with_capacity(jobs.len());
+    {
+        let (mut rp, mut rt, mut rl, mut ra, mut rs) = (&mut p[..], &mut tangent[..], &mut length[..], &mut area[..], &mut strand[..]);
+        for &n in &pieces {
+            let (hp, tp) = std::mem::take(&mut rp).split_at_mut(n);
+            let (ht, tt) = std::mem::take(&mut rt).split_at_mut(n);
+            let (hl, tl) = std::mem::take(&mut rl).split_at_mut(n);
+            let (ha, ta) = std::mem::take(&mut ra).split_at_mut(n);
+            let (hs, ts) = std::mem::take(&mut rs).split_at_mut(n);
+            ranges.push((hp, ht, hl, ha, hs));
+            (rp, rt, rl, ra, rs) = (tp, tt, tl, ta, ts);
+        }
+    }
+    // Per curve, the usable pieces, written at the start of its range.
+    let kept: Vec<usize> = ranges
+        .into_par_iter()
+        .zip(&jobs)
+        .map(|((op, ot, ol, oa, os), &(si, i))| {
             let set = &sets[si];
             let key = strand_key(source[si], i as u32);
-            let arc = bake::arc_length(set, i, 0.0, 1.0) as f32;
-            let n = if arc.is_finite() && arc > 0.0 { ((arc / piece).ceil() as usize).clamp(1, MAX_NEAR_PIECES) } else { 0 };
-            let mut out = gi::Surfels::default();
-            let mut keys = Vec::new();
+            let n = op.len();
+            let mut m = 0;
             let mut eval = set.positions(i);
             let mut a = eval.at(0.0);
             for j in 0..n {
@@ -460,33 +497,35 @@ fn near_hair(sets: &[CurveSet], source: &[u32], radius: f32, default_width: f32)
                 let len = d.length();
                 let w = set.width(i, (j as f32 + 0.5) / n as f32).unwrap_or(default_width);
                 if len > 0.0 && len.is_finite() && w.is_finite() && w > 0.0 && a.is_finite() && b.is_finite() {
-                    out.push_strand((a + b) * 0.5, Vec3::ZERO, d / len, len, w * len, Vec3::ZERO, 0.0);
-                    keys.push(key);
+                    let (t, l) = gi::NearHair::piece(d / len, len);
+                    (op[m], ot[m], ol[m], oa[m], os[m]) = ((a + b) * 0.5, t, l, w * len, key);
+                    m += 1;
                 }
                 a = b;
             }
-            (out, keys)
+            m
         })
         .collect();
-    // One allocation of the final size per column, and each curve's part freed
-    // as soon as it is copied: growing by doubling while every part is still
-    // alive held about twice the pieces at once (1.2 GB at 30,000 × 400 CVs).
-    let total: usize = parts.iter().map(|(s, _)| s.len()).sum();
-    let pieces = gi::Surfels {
-        p: Vec::with_capacity(total),
-        n: Vec::with_capacity(total),
-        area: Vec::with_capacity(total),
-        albedo: Vec::with_capacity(total),
-        radiosity: Vec::with_capacity(total),
-        two_sided: Vec::with_capacity(total),
-        tangent: Vec::with_capacity(total),
-        length: Vec::with_capacity(total),
-        spread: Vec::with_capacity(total),
-    };
-    let mut near = gi::NearHair { radius, pieces, strand: Vec::with_capacity(total) };
-    for (s, k) in parts {
-        near.pieces.extend(&s);
-        near.strand.extend(k);
+    let mut near = gi::NearHair { p, tangent, length, area, strand, radius };
+    if kept.iter().sum::<usize>() < total {
+        // Close the gaps the unusable pieces left, in curve order.
+        let (mut from, mut to) = (0usize, 0usize);
+        for (&n, &m) in pieces.iter().zip(&kept) {
+            if from != to {
+                near.p.copy_within(from..from + m, to);
+                near.tangent.copy_within(from..from + m, to);
+                near.length.copy_within(from..from + m, to);
+                near.area.copy_within(from..from + m, to);
+                near.strand.copy_within(from..from + m, to);
+            }
+            from += n;
+            to += m;
+        }
+        near.p.truncate(to);
+        near.tangent.truncate(to);
+        near.length.truncate(to);
+        near.area.truncate(to);
+        near.strand.truncate(to);
     }
     near
 }
@@ -586,7 +625,7 @@ fn run_gi(
         radii.sort_by(f32::total_cmp);
         let radius = NEAR_RADIUS_BUNDLES * radii.get(radii.len() / 2).copied().unwrap_or(0.0);
         let near = (radius > 0.0).then(|| near_hair(sets, source, radius, params.bake.default_width));
-        let n_pieces = near.as_ref().map_or(0, |h| h.pieces.len());
+        let n_pieces = near.as_ref().map_or(0, |h| h.len());
         report.record("near field", t0, sets.iter().map(|s| s.n_valid()).sum(), n_pieces, Some(serde_json::json!({ "radius": radius })));
         ended(progress, report);
         near
@@ -634,5 +673,98 @@ fn run_gi(
         result.meshes[k].ao = Some(split(&out.ao, a, b));
         result.meshes[k].indirect = out.indirect.as_ref().map(|ind| ind[a..b].to_vec());
         result.meshes[k].environment = out.environment.as_ref().map(|env| env[a..b].to_vec());
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::types::{CurveBasis, CurveType, CurveWrap, HairCurves, Interpolation, Primvar};
+
+    /// The near field piece by piece, in curve order, one curve after the
+    /// other: what [`near_hair`] must give.
+    /// Also the pieces planned, the unusable ones with them.
+    fn near_hair_one_by_one(sets: &[CurveSet], source: &[u32], radius: f32, default_width: f32) -> (gi::NearHair, usize) {
+        let piece = 0.5 * radius;
+        let mut near = gi::NearHair { radius, ..Default::default() };
+        let mut planned = 0;
+        for (si, set) in sets.iter().enumerate() {
+            for i in (0..set.n_curves()).filter(|&i| set.is_valid(i)) {
+                let arc = bake::arc_length(set, i, 0.0, 1.0) as f32;
+                let n = if arc.is_finite() && arc > 0.0 { ((arc / piece).ceil() as usize).clamp(1, MAX_NEAR_PIECES) } else { 0 };
+                planned += n;
+                for j in 0..n {
+                    let (a, b) = (set.position(i, j as f32 / n as f32), set.position(i, (j + 1) as f32 / n as f32));
+                    let (d, w) = (b - a, set.width(i, (j as f32 + 0.5) / n as f32).unwrap_or(default_width));
+                    let len = d.length();
+                    if len > 0.0 && len.is_finite() && w.is_finite() && w > 0.0 && a.is_finite() && b.is_finite() {
+                        near.push((a + b) * 0.5, d / len, len, w * len, strand_key(source[si], i as u32));
+                    }
+                }
+            }
+        }
+        (near, planned)
+    }
+
+    /// `still`: curve 1 stands still over its first 5 CVs (zero-length pieces).
+    fn groom(seed: u64, widths: Option<Vec<f32>>, n_curves: usize, cvs: usize, still: bool) -> CurveSet {
+        let mut r = crate::rng::SplitMix64::new(seed);
+        let mut points = Vec::new();
+        for c in 0..n_curves {
+            let root = Vec3::new(r.next_f32(), 0.0, r.next_f32());
+            for k in 0..cvs {
+                let jitter = Vec3::new(0.01 * r.next_f32(), 0.0, 0.01 * r.next_f32());
+                if still && c == 1 {
+                    points.push(root + Vec3::Y * 0.05 * (k as f32 - 4.0).max(0.0));
+                } else {
+                    points.push(root + jitter + Vec3::Y * 0.05 * k as f32);
+                }
+            }
+        }
+        let widths = widths.map(|values| Primvar { values, interpolation: Interpolation::Vertex });
+        let hair = HairCurves {
+            name: "/World/hair".into(),
+            curve_type: CurveType::Linear,
+            basis: CurveBasis::Bezier,
+            wrap: CurveWrap::Nonperiodic,
+            curve_vertex_counts: vec![cvs as i32; n_curves],
+            points,
+            widths,
+            display_color: None,
+            curve_ids: None,
+        };
+        curves::validate(hair).expect("a valid groom").0
+    }
+
+    #[test]
+    fn near_hair_is_the_pieces_one_by_one() {
+        let (n_curves, cvs) = (40, 12);
+        // Widths with a stretch of zero on curve 3: those pieces are left out.
+        let mut w = vec![0.002f32; n_curves * cvs];
+        w[3 * cvs + 2..3 * cvs + 7].fill(0.0);
+        let sets = [groom(3, Some(w), n_curves, cvs, true), groom(4, None, 7, 30, true)];
+        let source = [5, 9];
+        let (want, planned) = near_hair_one_by_one(&sets, &source, 0.03, 0.001);
+        // Some pieces left out (zero length, zero width), in more than one curve.
+        assert!(want.len() > 1000 && want.len() + 10 < planned && want.length.iter().all(|&l| l > 0.0), "{} of {planned}", want.len());
+        let kept = |c: u32| want.strand.iter().filter(|&&s| s == strand_key(5, c)).count();
+        assert!(kept(1) < kept(0) && kept(3) < kept(0) && kept(1) > 0 && kept(3) > 0, "{} {} {}", kept(0), kept(1), kept(3));
+        for threads in [1, 2, 3] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let got = pool.install(|| near_hair(&sets, &source, 0.03, 0.001));
+            let bits = |v: &[Vec3]| v.iter().map(|x| x.to_array().map(f32::to_bits)).collect::<Vec<_>>();
+            let fbits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&got.p), bits(&want.p), "{threads} threads");
+            assert_eq!(bits(&got.tangent), bits(&want.tangent));
+            assert_eq!(fbits(&got.length), fbits(&want.length));
+            assert_eq!(fbits(&got.area), fbits(&want.area));
+            assert_eq!(got.strand, want.strand);
+            assert_eq!(got.radius, want.radius);
+        }
+        // Without the left-out pieces (no gaps to close), the same.
+        let sets = [groom(6, None, 20, 12, false)];
+        let (want, planned) = near_hair_one_by_one(&sets, &[0], 0.03, 0.001);
+        assert_eq!(want.len(), planned);
+        assert_eq!(near_hair(&sets, &[0], 0.03, 0.001), want);
     }
 }

@@ -69,18 +69,17 @@ fn splat_near(cfg: &GatherCfg, near: &Near, x: Vec3, n: Vec3, omni: bool, own: O
     s.found.clear();
     near.index.within_unsorted_into(x, r * r, &mut s.found);
     crate::spatial::sort_by_distance(&mut s.found);
-    let pcs = &h.pieces;
     for k in 0..s.found.len() {
         let j = s.found[k].0 as usize;
-        if h.strand[j] == own.strand || pcs.length[j] <= 0.0 {
+        if h.strand[j] == own.strand || h.length[j] <= 0.0 {
             continue;
         }
         let piece = StrandPiece {
-            centre: pcs.p[j],
-            tangent: pcs.tangent[j],
-            length: pcs.length[j],
-            area: pcs.area[j],
-            rho: super::octree::bundle_radius(pcs.area[j], pcs.length[j]),
+            centre: h.p[j],
+            tangent: h.tangent[j],
+            length: h.length[j],
+            area: h.area[j],
+            rho: super::octree::bundle_radius(h.area[j], h.length[j]),
             spread: 0.0,
             col: own.radiosity,
         };

@@ -193,15 +193,59 @@ pub struct Receivers {
 /// to these (the strands that are really there, each of its own width), so
 /// that a receiver's nearest neighbours are the real ones, not a bundle
 /// standing in for them.
-#[derive(Clone, Debug, Default)]
+///
+/// Only what the near field reads is held, one column per quantity (all of
+/// the same length): a piece has no normal, albedo or spread, and no
+/// radiosity of its own (a near piece shows the receiver's own,
+/// `Receivers::self_radiosity`).
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct NearHair {
-    /// Strand pieces (`Surfels::push_strand`, no spread); their radiosity is
-    /// not used: a near piece shows the receiver's own (`Receivers::self_radiosity`).
-    pub pieces: Surfels,
+    /// Piece centres, local space.
+    pub p: Vec<Vec3>,
+    /// Unit strand direction; zero (with `length` 0) for a piece that
+    /// has none, which the near field skips.
+    pub tangent: Vec<Vec3>,
+    /// Piece length, scene units.
+    pub length: Vec<f32>,
+    /// Strand area of the piece (width × length), scene units squared.
+    pub area: Vec<f32>,
     /// The strand each piece belongs to (compared with `Receivers::strand`).
     pub strand: Vec<u64>,
     /// Near-field radius, scene units.
     pub radius: f32,
+}
+
+impl NearHair {
+    pub fn len(&self) -> usize {
+        self.p.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.p.is_empty()
+    }
+
+    /// Appends one piece of `strand`, as [`Surfels::push_strand`] would set
+    /// its columns: the tangent normalised, and a zero tangent or a
+    /// non-positive or non-finite length giving tangent and length 0.
+    pub fn push(&mut self, p: Vec3, tangent: Vec3, length: f32, area: f32, strand: u64) {
+        let (t, l) = Self::piece(tangent, length);
+        self.p.push(p);
+        self.tangent.push(t);
+        self.length.push(l);
+        self.area.push(area);
+        self.strand.push(strand);
+    }
+
+    /// The tangent and length a piece is stored with ([`Self::push`]).
+    #[inline]
+    pub fn piece(tangent: Vec3, length: f32) -> (Vec3, f32) {
+        let t = tangent.normalize_or_zero();
+        if t != Vec3::ZERO && length > 0.0 && length.is_finite() {
+            (t, length)
+        } else {
+            (Vec3::ZERO, 0.0)
+        }
+    }
 }
 
 /// How occlusion is computed.
@@ -505,7 +549,7 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
     let bounce_seconds = t1.elapsed().as_secs_f64();
 
     let t2 = Instant::now();
-    let near_index = near.filter(|h| h.radius > 0.0 && !h.pieces.is_empty()).map(|h| (h, crate::spatial::PointIndex::new(&h.pieces.p)));
+    let near_index = near.filter(|h| h.radius > 0.0 && !h.is_empty()).map(|h| (h, crate::spatial::PointIndex::new(&h.p)));
     let cfg = gather_cfg(params, &layout, env.as_deref(), want_color, near_index.as_ref().map(|(hair, index)| Near { hair, index }));
     let own = |i: usize| Own {
         strand: receivers.strand.get(i).copied().unwrap_or(u64::MAX),

@@ -522,8 +522,7 @@ fn near_field_stands_in_for_the_decimated_neighbours() {
         for k in 0..n_along {
             let p = *root + Vec3::Y * (piece * (k as f32 + 0.5));
             all.push_strand(p, Vec3::X, Vec3::Y, piece, width * piece, Vec3::ONE, 0.0);
-            near.pieces.push_strand(p, Vec3::ZERO, Vec3::Y, piece, width * piece, Vec3::ZERO, 0.0);
-            near.strand.push(s as u64);
+            near.push(p, Vec3::Y, piece, width * piece, s as u64);
             if s % 5 == 0 {
                 decimated.push_strand(p, Vec3::X, Vec3::Y, piece, 5.0 * width * piece, Vec3::ONE, 0.0);
             }
@@ -561,4 +560,35 @@ fn near_field_stands_in_for_the_decimated_neighbours() {
     assert!(mean(&whole) > 0.1, "the scene should occlude: {}", mean(&whole));
     assert!(err(&with_near) < 0.02, "near field: {} against {} (without: {})", mean(&with_near), mean(&whole), mean(&without));
     assert!(err(&with_near) < 0.5 * err(&without), "near {} vs without {}", err(&with_near), err(&without));
+}
+
+#[test]
+fn near_pieces_are_stored_as_strand_surfels() {
+    // The near field's columns hold what `Surfels::push_strand` would: the
+    // tangent normalised, no tangent or length for a degenerate piece.
+    let cases = [
+        (Vec3::new(0.0, 2.0, 0.0), 0.5),
+        (Vec3::new(0.3, -0.4, 1.2), 0.01),
+        (Vec3::ZERO, 0.5),
+        (Vec3::X, 0.0),
+        (Vec3::Y, -1.0),
+        (Vec3::Z, f32::INFINITY),
+        (Vec3::new(f32::NAN, 0.0, 0.0), 0.5),
+    ];
+    let mut s = Surfels::default();
+    let mut near = NearHair::default();
+    for (k, &(t, l)) in cases.iter().enumerate() {
+        let p = Vec3::new(k as f32, 1.0, -2.0);
+        s.push_strand(p, Vec3::ZERO, t, l, 0.25 * k as f32, Vec3::ZERO, 0.0);
+        near.push(p, t, l, 0.25 * k as f32, 7 + k as u64);
+    }
+    let bits = |v: &[Vec3]| v.iter().map(|x| x.to_array().map(f32::to_bits)).collect::<Vec<_>>();
+    assert_eq!(near.len(), cases.len());
+    assert_eq!(bits(&near.p), bits(&s.p));
+    assert_eq!(bits(&near.tangent), bits(&s.tangent));
+    assert_eq!(near.length.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), s.length.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+    assert_eq!(near.area, s.area);
+    assert_eq!(near.strand, (7..7 + cases.len() as u64).collect::<Vec<_>>());
+    // The usable ones keep their length; the degenerate ones have none.
+    assert_eq!(near.length.iter().filter(|&&l| l > 0.0).count(), 2);
 }

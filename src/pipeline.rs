@@ -441,7 +441,8 @@ fn run_transfer(
 ///
 /// In two parallel passes over the curves and without copies: the pieces
 /// per curve from its arc length, then each curve's pieces written into its
-/// own range of the columns. A piece that is not usable (zero length, a
+/// own range of the columns (the vector columns written once, never
+/// initialised before). A piece that is not usable (zero length, a
 /// non-finite end, no positive width) is left out; the ranges are closed up
 /// after (serially) only when there was one.
 fn near_hair(sets: &[CurveSet], source: &[u32], radius: f32, default_width: f32) -> gi::NearHair {
@@ -456,19 +457,15 @@ fn near_hair(sets: &[CurveSet], source: &[u32], radius: f32, default_width: f32)
         })
         .collect();
     let total: usize = pieces.iter().sum();
-    // The float and key columns zeroed by the allocator, the vector ones
-    // filled in parallel; every curve then overwrites its own range.
-    let zeros = || {
-        let mut v = Vec::with_capacity(total);
-        v.par_extend(rayon::iter::repeat_n(Vec3::ZERO, total));
-        v
-    };
-    let (mut p, mut tangent) = rayon::join(zeros, zeros);
+    // The float and key columns zeroed by the allocator; the vector ones
+    // left uninitialised, every curve writing each value of its range.
+    let (mut p, mut tangent): (Vec<Vec3>, Vec<Vec3>) = (Vec::with_capacity(total), Vec::with_capacity(total));
     let (mut length, mut area, mut strand) = (vec![0.0f32; total], vec![0.0f32; total], vec![0u64; total]);
     // Each curve's range of every column.
     let mut ranges = Vec::with_capacity(jobs.len());
     {
-        let (mut rp, mut rt, mut rl, mut ra, mut rs) = (&mut p[..], &mut tangent[..], &mut length[..], &mut area[..], &mut strand[..]);
+        let (mut rp, mut rt) = (&mut p.spare_capacity_mut()[..total], &mut tangent.spare_capacity_mut()[..total]);
+        let (mut rl, mut ra, mut rs) = (&mut length[..], &mut area[..], &mut strand[..]);
         for &n in &pieces {
             let (hp, tp) = std::mem::take(&mut rp).split_at_mut(n);
             let (ht, tt) = std::mem::take(&mut rt).split_at_mut(n);
@@ -498,14 +495,28 @@ fn near_hair(sets: &[CurveSet], source: &[u32], radius: f32, default_width: f32)
                 let w = set.width(i, (j as f32 + 0.5) / n as f32).unwrap_or(default_width);
                 if len > 0.0 && len.is_finite() && w.is_finite() && w > 0.0 && a.is_finite() && b.is_finite() {
                     let (t, l) = gi::NearHair::piece(d / len, len);
-                    (op[m], ot[m], ol[m], oa[m], os[m]) = ((a + b) * 0.5, t, l, w * len, key);
+                    op[m].write((a + b) * 0.5);
+                    ot[m].write(t);
+                    (ol[m], oa[m], os[m]) = (l, w * len, key);
                     m += 1;
                 }
                 a = b;
             }
+            // The range's rest (left out below) initialised all the same.
+            for j in m..n {
+                op[j].write(Vec3::ZERO);
+                ot[j].write(Vec3::ZERO);
+            }
             m
         })
         .collect();
+    // SAFETY: the ranges tile `0..total` of both columns' capacity (they are
+    // split from it above, one per curve, with the lengths summed into
+    // `total`), and every curve wrote each value of its range.
+    unsafe {
+        p.set_len(total);
+        tangent.set_len(total);
+    }
     let mut near = gi::NearHair { p, tangent, length, area, strand, radius };
     if kept.iter().sum::<usize>() < total {
         // Close the gaps the unusable pieces left, in curve order.

@@ -59,7 +59,9 @@
 //! first finite CV of a run is searched in a kd-tree (kiddo's
 //! `ImmutableKdTree`, as [`crate::spatial`]); each next CV's `k` nearest lie
 //! within the farthest of the previous CV's `k` neighbours from it, so it
-//! is searched within that distance, in a grid of cells of about the cloud's
+//! is searched within that distance (first within a tighter guess, the
+//! previous CV's own `k`-th distance a little enlarged, which gives the
+//! same `k` when it holds `k` points), in a grid of cells of about the cloud's
 //! own `k`-th-neighbour distance, a row of cells along x being one range of
 //! points (rows beyond the current `k`-th distance are skipped), held one
 //! array per axis and compared four points at a time. The

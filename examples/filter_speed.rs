@@ -149,9 +149,11 @@ fn main() {
     );
 }
 
-/// FNV-1a over the bits of every output array (kept points' positions,
-/// areas and own areas, the field, the occluders' positions and areas): two
-/// runs give the same digest when their outputs are bit for bit the same.
+/// FNV-1a over the bits of the output arrays the filter computes (kept
+/// points' positions, areas and own areas, the field, the occluders'
+/// positions and areas; the other columns are copied rows, checked by
+/// `HairPoints::select_rows`'s test and by comparing bakes): two runs give
+/// the same digest when those are bit for bit the same.
 fn digest(out: &FilterOutput) -> u64 {
     let mut h = 0xcbf2_9ce4_8422_2325u64;
     let mut eat = |bits: u32| {

@@ -305,7 +305,7 @@ impl Searcher {
 /// The first, guessed bound of a CV's search: the previous CV's squared
 /// distance to its k-th neighbour times this (a distance 1.14 times as
 /// far). On the 30,000 x 400 groom it cuts the CPU time by 6 % (1.0: more
-/// time, most guesses too small; 1.75: less than half the gain).
+/// time, most guesses too small; 1.75: almost none of the gain).
 const GUESS_SQ: f32 = 1.3;
 
 /// Cells a bounded grid search visits at most; a wider one goes to the tree.

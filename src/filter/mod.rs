@@ -162,7 +162,6 @@ const DEFAULT_RADIUS_REACH: f64 = 1.25;
 /// Pairs summed side by side in the field's inner loop (separate sums).
 const LANES: usize = 4;
 
-
 /// Instruction set of the field's inner loop.
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Simd {

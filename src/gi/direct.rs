@@ -141,6 +141,8 @@ pub fn direct_lighting(surfels: &mut Surfels, lights: &[Light], params: &GiParam
     // turn, so that their rays find the same nodes and surfels in cache.
     // Each surfel's value depends on it alone, not on this order.
     let visit: Vec<u32> = octree.order.iter().copied().chain((0..n_surfels as u32).filter(|&i| octree_index[i as usize] == u32::MAX)).collect();
+    // Only the shadow tree is needed from here on.
+    drop(octree);
     let s: &Surfels = surfels;
     let lit: Vec<Vec3> = visit
         .par_iter()

@@ -465,10 +465,6 @@ impl Octree {
         }
     }
 
-    /// The reference for [`super::shadow::ShadowTree::transmittance`], which
-    /// shadow rays use: the same answer to the bit (tested), from the nodes
-    /// themselves, each tested when popped.
-    #[cfg(test)]
     /// Transmittance along the ray `o + t d` (unit `d`), `t_min < t < t_max`,
     /// skipping surfel `skip` (octree order): 0 when a disc is hit (discs
     /// block from both sides), else the product of `exp(−τ)` over the strand
@@ -476,6 +472,11 @@ impl Octree {
     /// [`bundle_radius`] ρ about its segment, and a ray through it meets the
     /// optical depth τ = area / (2ρ · length) (its projected area over its
     /// silhouette's). Stops early once the transmittance is below 1e-4.
+    ///
+    /// The reference for [`super::shadow::ShadowTree::transmittance`], which
+    /// shadow rays use: the same answer to the bit (tested), from the nodes
+    /// themselves, each tested when popped.
+    #[cfg(test)]
     pub fn transmittance(&self, o: Vec3, d: Vec3, t_min: f32, t_max: f32, skip: u32, stack: &mut Vec<u32>) -> f32 {
         if self.nodes.is_empty() {
             return 1.0;

@@ -20,9 +20,11 @@ use glam::Vec3;
 const KIDS: usize = 8;
 
 /// The bounds of one inner node's children, coordinate by coordinate. Unused
-/// lanes (lo = +∞, hi = −∞) are never read: the traversal looks at the
-/// node's children only.
+/// lanes hold lo = +∞, hi = −∞, which the slab test lets every ray into
+/// (near −∞, far +∞): the traversal looks at the first `n` lanes only.
+/// Aligned to cache lines, so that a prefetch of its lines covers it.
 #[derive(Clone, Copy, Debug)]
+#[repr(align(64))]
 struct ChildBounds {
     lo: [[f32; KIDS]; 3],
     hi: [[f32; KIDS]; 3],
@@ -45,6 +47,7 @@ const LEAF: u32 = 1 << 31;
 /// Up to [`LANES`] surfels of one leaf as a shadow ray sees them, one array
 /// per number. Unused lanes are discs of radius² −1, which nothing hits.
 #[derive(Clone, Copy, Debug)]
+#[repr(align(64))]
 struct LeafBlock {
     p: [[f32; LANES]; 3],
     /// Strand: its unit tangent; disc: its unit normal.
@@ -153,8 +156,9 @@ impl ShadowTree {
                         return 0.0;
                     }
                     // In lane order, as the surfels' order; depths are
-                    // positive, so past the threshold within the block means
-                    // past it at the block's end.
+                    // positive (the octree holds surfels of positive finite
+                    // area and length only), so past the threshold within
+                    // the block means past it at the block's end.
                     while strands != 0 {
                         tau += block.depth[strands.trailing_zeros() as usize];
                         strands &= strands - 1;
@@ -392,21 +396,28 @@ fn clamp(x: f32, lo: f32, hi: f32) -> f32 {
 /// (its centre ± radius · √(1 − n_a²) along axis a), not the cube of the
 /// surfel's extent the octree's own bounds use (a long strand piece or a
 /// tilted disc fills a small part of that cube). Grown by a margin far above
-/// rounding, and never past the octree's cube, so every point a ray hits on
-/// a surfel lies inside its node's bounds: the same surfels are hit.
+/// rounding (rays start and end inside the scene), and never past the
+/// octree's cube, so every point a ray hits on a surfel lies inside its
+/// node's bounds: the same surfels are hit.
 fn tight_bounds(tree: &Octree) -> (Vec<Vec3>, Vec<Vec3>) {
     let n = tree.nodes.len();
     let mut lo = vec![Vec3::splat(f32::INFINITY); n];
     let mut hi = vec![Vec3::splat(f32::NEG_INFINITY); n];
+    // Rounding in a ray's tests grows with the distances it spans, which
+    // the scene's extent bounds: the margin is 32 ε of the largest
+    // coordinate of the whole tree's bounds, and 1e-4 of the surfel's size.
+    let scale = tree.nodes.first().map_or(0.0, |r| r.bmin.abs().max(r.bmax.abs()).max_element());
+    let rounding = 32.0 * f32::EPSILON * scale;
     // Children have larger indices than their parent.
     for ni in (0..n).rev() {
         let node = &tree.nodes[ni];
         let (mut l, mut h) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
         if node.n_children == 0 {
+            debug_assert!(node.start < node.end, "the octree has no empty leaf");
             for k in node.start as usize..node.end as usize {
                 let p = tree.p[k];
                 let cube = Vec3::splat(tree.radius[k]);
-                let slack = Vec3::splat(1e-4 * tree.radius[k] + 8.0 * f32::EPSILON * p.abs().max_element());
+                let slack = Vec3::splat(1e-4 * tree.radius[k] + rounding);
                 let extent = if tree.length[k] > 0.0 {
                     tree.tangent[k].abs() * (0.5 * tree.length[k]) + Vec3::splat(tree.rho[k])
                 } else {
@@ -505,6 +516,43 @@ mod tests {
         }
         // Every kind of answer was checked.
         assert!(blocked > 1000 && partial > 1000 && clear > 1000, "{blocked} blocked, {partial} partial, {clear} clear");
+    }
+
+    /// Far from the origin and across long distances (rays 50 units long
+    /// past surfels of radius 0.003–0.05), aimed at surfels: the tight
+    /// bounds' margin holds where rounding is largest.
+    #[test]
+    fn transmittance_is_the_octrees_far_out_and_far_across() {
+        let mut rng = Rng::new(23);
+        let near = scene(&mut rng);
+        let offset = Vec3::new(300.0, -200.0, 100.0);
+        let mut s = Surfels::default();
+        for shift in [Vec3::ZERO, Vec3::new(50.0, 10.0, -5.0)] {
+            let mut part = near.clone();
+            part.p.iter_mut().for_each(|p| *p += offset + shift);
+            s.extend(&part);
+        }
+        let tree = Octree::build(&s);
+        let shadow = ShadowTree::new(&tree);
+        let (mut stack, mut stack2) = (Vec::new(), Vec::new());
+        let (mut hit, mut n) = (0, 0);
+        let half = tree.p.len() / 2;
+        for i in 0..20_000 {
+            // From a surfel of one copy at one of the other, or at a point
+            // just off it (grazing its capsule or rim).
+            let (from, to) = if i % 2 == 0 { (0, half) } else { (half, 0) };
+            let k = from + (rng.next_u64() % half as u64) as usize;
+            let j = to + (rng.next_u64() % half as u64) as usize;
+            let o = tree.p[k] + rng.unit_vector() * 0.002;
+            let aim = tree.p[j] + rng.unit_vector() * (tree.radius[j] * rng.next_f32());
+            let d = (aim - o).normalize();
+            let want = tree.transmittance(o, d, 0.0, f32::INFINITY, k as u32, &mut stack);
+            let got = shadow.transmittance(o, d, 0.0, f32::INFINITY, k as u32, &mut stack2);
+            assert_eq!(got.to_bits(), want.to_bits(), "ray {i}: from {o} along {d}");
+            hit += (want < 1.0) as u32;
+            n += 1;
+        }
+        assert!(hit > n / 4, "{hit} of {n} rays met something");
     }
 
     #[cfg(target_arch = "x86_64")]

@@ -47,6 +47,12 @@ pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, own: Own, s: &mu
     }
     s.px.clamp = cfg.clamp;
     s.px.sort = cfg.sort_bleeding;
+    // Fullness is tracked (for the traversal's occlusion culling) from the
+    // first fragment on, the near strands' too: set here, per receiver, not
+    // left to the traversal, or the first receiver of a scratch would be
+    // gathered without it and the result would depend on which receivers
+    // shared its scratch (rayon's work stealing).
+    s.px.track = cfg.clamp && !cfg.exact;
     let r_near = cfg.near_radius();
     // Near strands first: they are the nearest (and hide what is behind).
     if let (Some(near), true) = (cfg.near, r_near > 0.0) {

@@ -592,3 +592,53 @@ fn near_pieces_are_stored_as_strand_surfels() {
     // The usable ones keep their length; the degenerate ones have none.
     assert_eq!(near.length.iter().filter(|&&l| l > 0.0).count(), 2);
 }
+
+/// A gather's result is a function of its receiver alone, not of what the
+/// same scratch gathered before (rayon hands each job a fresh one, and which
+/// receivers share one depends on the work stealing): the near strands of
+/// the first receiver a scratch sees are composited as those of every later
+/// one, their fullness tracked for the occlusion culling.
+#[test]
+fn gather_does_not_depend_on_the_scratch_history() {
+    use super::gather::{gather, Near, Own, Scratch};
+    let mut r = Rng::new(9);
+    let (n_strands, n_along, length, width) = (600usize, 40usize, 2.0f32, 0.02f32);
+    let piece = length / n_along as f32;
+    let mut decimated = Surfels::default();
+    let mut near = NearHair { radius: 0.1, ..Default::default() };
+    let mut roots = Vec::new();
+    for s in 0..n_strands {
+        let root = Vec3::new(r.next_f32() * 0.5 - 0.25, 0.0, r.next_f32() * 0.5 - 0.25);
+        roots.push(root);
+        for k in 0..n_along {
+            let p = root + Vec3::Y * (piece * (k as f32 + 0.5));
+            near.push(p, Vec3::Y, piece, width * piece, s as u64);
+            if s % 5 == 0 {
+                decimated.push_strand(p, Vec3::X, Vec3::Y, piece, 5.0 * width * piece, Vec3::ONE, 0.0);
+            }
+        }
+    }
+    let params = GiParams::default();
+    let layout = CubeLayout::new(params.resolution as usize);
+    let tree = octree::Octree::build(&decimated);
+    let index = crate::spatial::PointIndex::new(&near.p);
+    let cfg = gather_cfg(&params, &layout, None, true, Some(Near { hair: &near, index: &index }));
+    let receivers: Vec<(Vec3, Vec3, Own)> = (0..n_strands)
+        .step_by(7)
+        .map(|s| {
+            let n = if s % 2 == 0 { Vec3::X } else { Vec3::new(0.3, 1.0, -0.2) };
+            (roots[s] + Vec3::Y * (0.2 + 1.5 * (s as f32 / n_strands as f32)), n, Own { strand: s as u64, radiosity: Vec3::new(0.2, 0.1, 0.05) })
+        })
+        .collect();
+    let key = |o: &GatherOut| (o.ao.to_bits(), o.indirect.to_array().map(f32::to_bits), o.n_clusters, o.n_culled, o.n_strands);
+    let fresh: Vec<_> = receivers.iter().map(|&(p, n, own)| key(&gather(&tree, &cfg, p, n, own, &mut Scratch::new(&layout)))).collect();
+    assert!(fresh.iter().any(|k| k.3 > 0), "the scene should cull");
+    let mut s = Scratch::new(&layout);
+    let forward: Vec<_> = receivers.iter().map(|&(p, n, own)| key(&gather(&tree, &cfg, p, n, own, &mut s))).collect();
+    let mut backward: Vec<_> = receivers.iter().rev().map(|&(p, n, own)| key(&gather(&tree, &cfg, p, n, own, &mut s))).collect();
+    backward.reverse();
+    for i in 0..receivers.len() {
+        assert_eq!(forward[i], fresh[i], "receiver {i}: a used scratch against a fresh one");
+        assert_eq!(backward[i], fresh[i], "receiver {i}: in reverse order against a fresh scratch");
+    }
+}

@@ -58,6 +58,12 @@ impl GatherCfg<'_> {
     pub fn near_radius(&self) -> f32 {
         self.near.as_ref().map_or(0.0, |n| n.hair.radius)
     }
+    /// Whether the traversal culls nodes behind full pixels (so pixels'
+    /// fullness is tracked from a receiver's first fragment on).
+    #[inline]
+    pub fn culls(&self) -> bool {
+        self.clamp && !self.exact
+    }
     /// Occluder weight at distance `d` (`falloff`).
     #[inline]
     pub fn falloff_weight(&self, d: f32) -> f32 {

@@ -52,7 +52,7 @@ pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, own: Own, s: &mu
     // left to the traversal, or the first receiver of a scratch would be
     // gathered without it and the result would depend on which receivers
     // shared its scratch (rayon's work stealing).
-    s.px.track = cfg.clamp && !cfg.exact;
+    s.px.track = cfg.culls();
     let r_near = cfg.near_radius();
     // Near strands first: they are the nearest (and hide what is behind).
     if let (Some(near), true) = (cfg.near, r_near > 0.0) {

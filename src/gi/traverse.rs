@@ -26,8 +26,8 @@ pub fn traverse(tree: &Octree, cfg: &GatherCfg, x: Vec3, n: Vec3, omni: bool, r_
     let l = cfg.layout;
     // Discs wider than about two pixels are ray-cast, smaller ones splatted.
     let pixel_angle = 2.0 / l.res as f32;
-    let cull = cfg.clamp && !cfg.exact;
-    px.track = cull;
+    // `px.track` was set by the gather, before the near strands.
+    let cull = cfg.culls();
     // Fragments land in pixels whose centre lies within the node's reach
     // cone widened by a splat's minimum radius and ramp (< 2 pixels; the
     // margin is 3 of the widest pixels).

@@ -96,6 +96,9 @@ impl Params {
             check(s.is_finite() && s > 0.0, "gi.mesh_spacing", s, "> 0")?;
         }
         check(g.light_samples >= 1, "gi.light_samples", g.light_samples, ">= 1")?;
+        check((1..=64).contains(&g.far_resolution), "gi.far_resolution", g.far_resolution, "in [1, 64]")?;
+        check(g.far_voxel.is_finite() && g.far_voxel > 0.0, "gi.far_voxel", g.far_voxel, "> 0")?;
+        check(g.far_max_voxels >= 1000, "gi.far_max_voxels", g.far_max_voxels, ">= 1000")?;
         self.transfer.validate()?;
         Ok(())
     }

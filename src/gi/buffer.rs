@@ -32,6 +32,17 @@ pub struct GatherCfg<'a> {
     pub want_bent: bool,
     /// The near field of hair receivers, if any.
     pub near: Option<Near<'a>>,
+    /// How a receiver's far field (per shared direction) maps onto the
+    /// pixels, when the far hair is a volume.
+    pub far: Option<&'a super::sweep::FarTaps>,
+}
+
+/// One receiver's far field: per shared direction the far hair's
+/// transmittance and radiance (`l` empty without colour).
+#[derive(Clone, Copy)]
+pub struct FarSample<'a> {
+    pub t: &'a [f32],
+    pub l: &'a [Vec3],
 }
 
 /// The near field as a gather reads it.
@@ -95,6 +106,8 @@ pub struct GatherOut {
     pub n_discs_splat: u32,
     /// Strand pieces splatted one by one (each in one or more sub-pieces).
     pub n_strands: u32,
+    /// Of those, near-field pieces.
+    pub n_near: u32,
     /// Nodes skipped by occlusion culling.
     pub n_culled: u32,
 }

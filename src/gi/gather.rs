@@ -5,7 +5,7 @@
 
 use super::buffer::Pixels;
 use super::far::FarLayer;
-pub use super::buffer::{GatherCfg, GatherOut, Near, Own};
+pub use super::buffer::{FarSample, GatherCfg, GatherOut, Near, Own};
 use super::splat::{splat_strand, StrandPiece};
 use super::integrate::{integrate, weights};
 use super::microbuffer::CubeLayout;
@@ -32,13 +32,13 @@ impl Scratch {
 ///
 /// `n` is normalised here; a zero normal means "all directions, uniform
 /// weight" (a point with no normal).
-pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, own: Own, s: &mut Scratch) -> GatherOut {
+pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, own: Own, far: Option<FarSample>, s: &mut Scratch) -> GatherOut {
     let n = n.normalize_or_zero();
     let omni = n == Vec3::ZERO;
     let x = p + n * cfg.bias;
     let mut out = GatherOut::default();
     let open = weights(cfg, n, omni, &mut s.px);
-    if !(open.wsum > 0.0) || tree.nodes.is_empty() {
+    if !(open.wsum > 0.0) || (tree.nodes.is_empty() && far.is_none() && cfg.near.is_none()) {
         out.bent = if cfg.want_bent { n } else { Vec3::ZERO };
         if open.wsum > 0.0 {
             out.environment = open.env / open.wsum;
@@ -58,9 +58,11 @@ pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, own: Own, s: &mu
     if let (Some(near), true) = (cfg.near, r_near > 0.0) {
         splat_near(cfg, &near, x, n, omni, own, s, &mut out);
     }
-    traverse(tree, cfg, x, n, omni, r_near, &mut s.px, &mut s.far, &mut s.stack, &mut s.hits, &mut out);
+    if !tree.nodes.is_empty() {
+        traverse(tree, cfg, x, n, omni, r_near, &mut s.px, &mut s.far, &mut s.stack, &mut s.hits, &mut out);
+    }
     s.far.resolve();
-    integrate(cfg, &s.px, &s.far, &open, n, omni, &mut out);
+    integrate(cfg, &s.px, &s.far, far, &open, n, omni, &mut out);
     s.px.reset();
     s.far.clear();
     out
@@ -90,5 +92,6 @@ fn splat_near(cfg: &GatherCfg, near: &Near, x: Vec3, n: Vec3, omni: bool, own: O
             col: own.radiosity,
         };
         splat_strand(cfg, &mut s.px, &mut s.hits, x, n, omni, &piece, out);
+        out.n_near += 1;
     }
 }

@@ -1,7 +1,7 @@
 //! The first and last steps of a gather: the receiver's cosine weights over
 //! the micro-buffer, and the composited pixels integrated against them.
 
-use super::buffer::{GatherCfg, GatherOut, Pixels};
+use super::buffer::{FarSample, GatherCfg, GatherOut, Pixels};
 use super::far::FarLayer;
 use glam::Vec3;
 
@@ -44,10 +44,13 @@ pub fn weights(cfg: &GatherCfg, n: Vec3, omni: bool, px: &mut Pixels) -> Open {
 }
 
 /// AO, colour bleeding, environment and bent normal from the composited
-/// pixels, the near layer (`px`) in front of the far one (`far`, resolved);
-/// `out`'s counters are kept.
-pub fn integrate(cfg: &GatherCfg, px: &Pixels, far: &FarLayer, open: &Open, n: Vec3, omni: bool, out: &mut GatherOut) {
+/// pixels, the near layer (`px`) in front of the far one (`far`, resolved),
+/// and behind both the far hair (`hair`, when it is a volume); `out`'s
+/// counters are kept.
+#[allow(clippy::too_many_arguments)]
+pub fn integrate(cfg: &GatherCfg, px: &Pixels, far: &FarLayer, hair: Option<FarSample>, open: &Open, n: Vec3, omni: bool, out: &mut GatherOut) {
     let any_far = far.used;
+    let volume = cfg.far.zip(hair);
     let l = cfg.layout;
     let mut occ = 0.0f32;
     let mut col = Vec3::ZERO;
@@ -78,6 +81,24 @@ pub fn integrate(cfg: &GatherCfg, px: &Pixels, far: &FarLayer, open: &Open, n: V
                 }
             }
         }
+        if let Some((taps, h)) = volume {
+            // The far hair behind everything nearer: it lets its
+            // transmittance of what is still open through, and shows its
+            // radiance there.
+            let t = taps.at(p, h.t);
+            if cfg.clamp {
+                let open = (1.0 - o).max(0.0);
+                o = 1.0 - open * t;
+                if !h.l.is_empty() {
+                    c += taps.at3(p, h.l) * open;
+                }
+            } else {
+                o += 1.0 - t;
+                if !h.l.is_empty() {
+                    c += taps.at3(p, h.l);
+                }
+            }
+        }
         occ += w * o;
         col += c * w;
         let o1 = o.min(1.0);
@@ -88,7 +109,7 @@ pub fn integrate(cfg: &GatherCfg, px: &Pixels, far: &FarLayer, open: &Open, n: V
             dir_blocked += l.dir[p] * (w * o1);
         }
     };
-    if any_far {
+    if any_far || volume.is_some() {
         (0..l.n_pixels()).for_each(&mut pixel);
     } else {
         px.touched.iter().for_each(|&p| pixel(p as usize));

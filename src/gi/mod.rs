@@ -46,12 +46,14 @@ mod sh;
 mod shadow;
 mod splat;
 mod surfels;
+mod sweep;
 mod traverse;
+mod volume;
 #[cfg(test)]
 mod tests;
 
 use crate::types::{Light, Progress, TriMesh};
-use gather::{gather, GatherCfg, GatherOut, Near, Own, Scratch};
+use gather::{gather, FarSample, GatherCfg, GatherOut, Near, Own, Scratch};
 use glam::Vec3;
 use microbuffer::CubeLayout;
 use octree::Octree;
@@ -139,6 +141,25 @@ impl Surfels {
             *self.tangent.last_mut().expect("just pushed") = t;
             *self.length.last_mut().expect("just pushed") = length;
             *self.spread.last_mut().expect("just pushed") = if spread.is_finite() { spread.max(0.0) } else { 0.0 };
+        }
+    }
+
+    /// A copy of the surfels `keep` says yes to, in order.
+    pub fn select(&self, keep: impl Fn(usize) -> bool) -> Surfels {
+        let rows: Vec<usize> = (0..self.len()).filter(|&i| keep(i)).collect();
+        fn pick<T: Copy>(v: &[T], rows: &[usize]) -> Vec<T> {
+            rows.iter().map(|&i| v[i]).collect()
+        }
+        Surfels {
+            p: pick(&self.p, &rows),
+            n: pick(&self.n, &rows),
+            area: pick(&self.area, &rows),
+            albedo: pick(&self.albedo, &rows),
+            radiosity: pick(&self.radiosity, &rows),
+            two_sided: pick(&self.two_sided, &rows),
+            tangent: pick(&self.tangent, &rows),
+            length: pick(&self.length, &rows),
+            spread: pick(&self.spread, &rows),
         }
     }
 
@@ -286,6 +307,21 @@ pub enum HairModel {
     Discs,
 }
 
+/// What the hair beyond the near field is made of, for the gather.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FarModel {
+    /// The octree's clusters of strand surfels, splatted per receiver
+    /// (before 0.7): the cut follows the hair's optical depth.
+    Clusters,
+    /// A fibre volume of every strand, read along directions shared by all
+    /// receivers from where the near field ends (`volume.rs`, `sweep.rs`):
+    /// its cost does not grow with the hair's density. Needs the near field;
+    /// without one the clusters are used.
+    #[default]
+    Volume,
+}
+
 /// The knobs of the GI stage (ptfilter's, under our names).
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
@@ -344,6 +380,17 @@ pub struct GiParams {
     /// fraction) within a near radius: four median bundle radii of the baked
     /// strands (`pipeline::NEAR_RADIUS_BUNDLES`). Default true.
     pub near_field: bool,
+    /// The far hair: `volume` (default) or `clusters`.
+    pub far: FarModel,
+    /// Directions of the far field per cube-face side (6 faces): 6 · n²
+    /// directions shared by every receiver. Default 6 (216 directions),
+    /// interpolated bilinearly to the micro-buffer's pixels.
+    pub far_resolution: u32,
+    /// Voxel edge of the fibre volume in near-field radii. Default 1.
+    pub far_voxel: f32,
+    /// Most voxels of the fibre volume (a memory bound: 40 bytes each, three
+    /// times); a larger hair gets larger voxels. Default 8,000,000.
+    pub far_max_voxels: u32,
 }
 
 impl Default for GiParams {
@@ -366,6 +413,10 @@ impl Default for GiParams {
             hair: HairModel::Strands,
             occlude_dropped: true,
             near_field: true,
+            far: FarModel::Volume,
+            far_resolution: 6,
+            far_voxel: 1.0,
+            far_max_voxels: 8_000_000,
         }
     }
 }
@@ -403,10 +454,79 @@ pub struct GiStats {
     /// surfels at leaves and near-field pieces).
     #[serde(default)]
     pub mean_strands: f64,
+    /// Of those, near-field pieces.
+    #[serde(default)]
+    pub mean_near: f64,
+    /// The far field, when the far hair is a volume.
+    #[serde(default)]
+    pub far: FarStats,
     pub build_seconds: f64,
     /// Extra bounces (gathers at the surfels).
     pub bounce_seconds: f64,
     pub gather_seconds: f64,
+}
+
+/// The fibre volume and its sweeps (`GiStats::far`); all zero when the far
+/// hair is the clusters'.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct FarStats {
+    /// `volume` when it ran, else `clusters`.
+    pub model: FarModel,
+    /// Shared directions.
+    pub directions: usize,
+    /// Voxel edge, scene units, and voxels per axis.
+    pub voxel: f32,
+    pub grid: [usize; 3],
+    /// Voxels holding strands; of those, voxels no lit surfel reached.
+    pub occupied: usize,
+    pub unlit: usize,
+    /// Where each receiver's far field starts (the near radius), scene units.
+    pub start: f32,
+    pub volume_seconds: f64,
+    pub sweep_seconds: f64,
+}
+
+/// Builds the fibre volume of `hair`, sweeps it along the shared directions
+/// for every receiver, and returns the far field, its taps onto the
+/// micro-buffer, the octree of the meshes alone (what the gather still
+/// traverses) and the stats.
+fn far_volume(surfels: &Surfels, hair: &NearHair, receivers: &Receivers, layout: &CubeLayout, params: &GiParams, want_color: bool) -> (sweep::FarField, sweep::FarTaps, Octree, FarStats) {
+    let t0 = Instant::now();
+    let mesh_tree = Octree::build(&surfels.select(|i| !surfels.two_sided[i]));
+    let hair_rows: Vec<usize> = (0..surfels.len()).filter(|&i| surfels.two_sided[i]).collect();
+    let hp: Vec<Vec3> = hair_rows.iter().map(|&i| surfels.p[i]).collect();
+    let ha: Vec<f32> = hair_rows.iter().map(|&i| surfels.area[i]).collect();
+    let hr: Vec<Vec3> = hair_rows.iter().map(|&i| surfels.radiosity[i]).collect();
+    let (mut lo, mut hi) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
+    for (j, &p) in hair.p.iter().enumerate() {
+        if hair.length[j] > 0.0 && p.is_finite() {
+            lo = lo.min(p);
+            hi = hi.max(p);
+        }
+    }
+    let max_voxels = params.far_max_voxels as usize;
+    let h = volume::VoxelGrid::edge_within(lo, hi, params.far_voxel * hair.radius, 2, max_voxels);
+    let grid = volume::VoxelGrid::around(lo, hi, h, 2, max_voxels).unwrap_or(volume::VoxelGrid { origin: Vec3::ZERO, h: 1.0, n: [0, 0, 0] });
+    let vol = volume::FibreVolume::build(grid, hair, (&hp, &ha, &hr));
+    let volume_seconds = t0.elapsed().as_secs_f64();
+    let t1 = Instant::now();
+    let dirs = CubeLayout::new(params.far_resolution.clamp(1, 64) as usize);
+    let bias = params.bias.max(0.0);
+    let x: Vec<Vec3> = receivers.p.iter().zip(&receivers.n).map(|(&p, &n)| p + n.normalize_or_zero() * bias).collect();
+    let far = sweep::far_field(&vol, &dirs, &x, hair.radius, want_color);
+    let taps = sweep::FarTaps::new(layout, &dirs);
+    let stats = FarStats {
+        model: FarModel::Volume,
+        directions: dirs.n_pixels(),
+        voxel: grid.h,
+        grid: grid.n,
+        occupied: vol.n_occupied,
+        unlit: vol.n_unlit,
+        start: hair.radius,
+        volume_seconds,
+        sweep_seconds: t1.elapsed().as_secs_f64(),
+    };
+    (far, taps, mesh_tree, stats)
 }
 
 /// What [`gi`] returns, one entry per receiver.
@@ -463,11 +583,14 @@ fn gather_cfg<'a>(params: &GiParams, layout: &'a CubeLayout, env: Option<&'a [Ve
         want_color,
         want_bent: params.bent_normals,
         near,
+        far: None,
     }
 }
 
-/// Gathers at every point, in parallel, results in input order.
-fn gather_all(tree: &Octree, cfg: &GatherCfg, p: &[Vec3], n: &[Vec3], own: &(dyn Fn(usize) -> Own + Sync), progress: Option<&dyn Progress>) -> Vec<GatherOut> {
+/// Gathers at every point, in parallel, results in input order; with a far
+/// field, point i's is `far`'s receiver i.
+#[allow(clippy::too_many_arguments)]
+fn gather_all(tree: &Octree, cfg: &GatherCfg, p: &[Vec3], n: &[Vec3], own: &(dyn Fn(usize) -> Own + Sync), far: Option<&sweep::FarField>, progress: Option<&dyn Progress>) -> Vec<GatherOut> {
     let total = p.len();
     let chunk = (total / 100).max(1024);
     let mut out = Vec::with_capacity(total);
@@ -476,7 +599,7 @@ fn gather_all(tree: &Octree, cfg: &GatherCfg, p: &[Vec3], n: &[Vec3], own: &(dyn
         let end = (start + chunk).min(total);
         let part: Vec<GatherOut> = (start..end)
             .into_par_iter()
-            .map_init(|| Scratch::new(cfg.layout), |s, i| gather(tree, cfg, p[i], n[i], own(i), s))
+            .map_init(|| Scratch::new(cfg.layout), |s, i| gather(tree, cfg, p[i], n[i], own(i), far.map(|f| FarSample { t: f.t_of(i), l: f.l_of(i) }), s))
             .collect();
         out.extend(part);
         start = end;
@@ -540,7 +663,7 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
         let mut radiosity = surfels.radiosity.clone();
         let nobody = |_: usize| Own { strand: u64::MAX, radiosity: Vec3::ZERO };
         for _ in 1..bounces {
-            let g = gather_all(&tree, &cfg, &surfels.p, &surfels.n, &nobody, None);
+            let g = gather_all(&tree, &cfg, &surfels.p, &surfels.n, &nobody, None, None);
             for i in 0..ns {
                 radiosity[i] = surfels.radiosity[i] + surfels.albedo[i] * g[i].indirect;
             }
@@ -551,12 +674,23 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
 
     let t2 = Instant::now();
     let near_index = near.filter(|h| h.radius > 0.0 && !h.is_empty()).map(|h| (h, crate::spatial::PointIndex::new(&h.p)));
-    let cfg = gather_cfg(params, &layout, env.as_deref(), want_color, near_index.as_ref().map(|(hair, index)| Near { hair, index }));
+    let mut cfg = gather_cfg(params, &layout, env.as_deref(), want_color, near_index.as_ref().map(|(hair, index)| Near { hair, index }));
     let own = |i: usize| Own {
         strand: receivers.strand.get(i).copied().unwrap_or(u64::MAX),
         radiosity: receivers.self_radiosity.get(i).copied().unwrap_or(Vec3::ZERO),
     };
-    let mut g = gather_all(&tree, &cfg, &receivers.p, &receivers.n, &own, Some(progress));
+    let mut far_stats = FarStats { model: FarModel::Clusters, ..Default::default() };
+    let mut g = match near_index.as_ref().filter(|_| params.far == FarModel::Volume) {
+        Some((hair, _)) => {
+            // The hair beyond the near field is the fibre volume's; the
+            // gather's tree holds the meshes only.
+            let (far, taps, mesh_tree, st) = far_volume(surfels, hair, receivers, &layout, params, want_color);
+            far_stats = st;
+            cfg.far = Some(&taps);
+            gather_all(&mesh_tree, &cfg, &receivers.p, &receivers.n, &own, Some(&far), Some(progress))
+        }
+        None => gather_all(&tree, &cfg, &receivers.p, &receivers.n, &own, None, Some(progress)),
+    };
     // The receiver's own bundle is nearest of all: it hides the rest.
     for (i, &tau) in receivers.self_depth.iter().enumerate().take(g.len()) {
         if tau > 0.0 {
@@ -586,6 +720,8 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
         mean_discs_splat: g.iter().map(|o| o.n_discs_splat as f64).sum::<f64>() / nr,
         mean_culled: g.iter().map(|o| o.n_culled as f64).sum::<f64>() / nr,
         mean_strands: g.iter().map(|o| o.n_strands as f64).sum::<f64>() / nr,
+        mean_near: g.iter().map(|o| o.n_near as f64).sum::<f64>() / nr,
+        far: far_stats,
         build_seconds,
         bounce_seconds,
         gather_seconds,

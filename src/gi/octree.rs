@@ -152,7 +152,7 @@ impl StrandSum {
 /// sphere (its mean of √(1 − (d·t)²) is π/4 within 0.15% for any t).
 const N_CALIBRATION: usize = 128;
 
-fn calibration_dirs() -> &'static [Vec3] {
+pub(super) fn calibration_dirs() -> &'static [Vec3] {
     static DIRS: std::sync::OnceLock<Vec<Vec3>> = std::sync::OnceLock::new();
     DIRS.get_or_init(|| {
         (0..N_CALIBRATION)

@@ -631,11 +631,11 @@ fn gather_does_not_depend_on_the_scratch_history() {
         })
         .collect();
     let key = |o: &GatherOut| (o.ao.to_bits(), o.indirect.to_array().map(f32::to_bits), o.n_clusters, o.n_culled, o.n_strands);
-    let fresh: Vec<_> = receivers.iter().map(|&(p, n, own)| key(&gather(&tree, &cfg, p, n, own, &mut Scratch::new(&layout)))).collect();
+    let fresh: Vec<_> = receivers.iter().map(|&(p, n, own)| key(&gather(&tree, &cfg, p, n, own, None, &mut Scratch::new(&layout)))).collect();
     assert!(fresh.iter().any(|k| k.3 > 0), "the scene should cull");
     let mut s = Scratch::new(&layout);
-    let forward: Vec<_> = receivers.iter().map(|&(p, n, own)| key(&gather(&tree, &cfg, p, n, own, &mut s))).collect();
-    let mut backward: Vec<_> = receivers.iter().rev().map(|&(p, n, own)| key(&gather(&tree, &cfg, p, n, own, &mut s))).collect();
+    let forward: Vec<_> = receivers.iter().map(|&(p, n, own)| key(&gather(&tree, &cfg, p, n, own, None, &mut s))).collect();
+    let mut backward: Vec<_> = receivers.iter().rev().map(|&(p, n, own)| key(&gather(&tree, &cfg, p, n, own, None, &mut s))).collect();
     backward.reverse();
     for i in 0..receivers.len() {
         assert_eq!(forward[i], fresh[i], "receiver {i}: a used scratch against a fresh one");

@@ -1,0 +1,467 @@
+//! The far field by directions shared by every receiver: for each direction
+//! ω of a fixed set (the pixel centres of a coarse world-aligned cube, the
+//! same on every frame), one sweep of the fibre volume (`volume.rs`) gives
+//! the hair's optical depth and radiance from any point to the grid's edge
+//! along ω; each receiver reads them at `x + start · ω`, where its near
+//! field ends (after Ren et al. 2010's per-direction optical depth, and
+//! Sillion 1995's clusters as volumes).
+//!
+//! A sweep runs slice by slice across the grid along ω's dominant axis,
+//! from where the rays leave the grid back to where they enter. A voxel's
+//! ray crosses the next slice (towards the exit) at a fixed offset within
+//! it, so each voxel takes that slice's values, interpolated bilinearly
+//! with the same four weights for the whole slice, and adds its own step:
+//!
+//! ```text
+//! τ(v) = τ(up) + d,                d = ½ (σ(v) + σ(up)) · Δ     (Δ = h / |ω_a|)
+//! L(v) = (1 − e^{−d}) · J̄ + e^{−d} · L(up),   J̄ the extinction-weighted mean radiance
+//! ```
+//!
+//! Interpolating transmitted values (not extinction) keeps the mean of the
+//! transmittances over a footprint, which wide cones lose (their exponential
+//! of a mean optical depth over-occludes dense hair). Only two slices are
+//! held per sweep; the lookups are served as the sweep passes them.
+//!
+//! Each direction's sweep depends on nothing but the volume and the lookup
+//! points, so the far field is the same whatever the thread count.
+
+use super::microbuffer::CubeLayout;
+use super::volume::{axis_order, quadric, FibreVolume, VoxelRecord};
+use glam::Vec3;
+use rayon::prelude::*;
+
+/// Lateral padding of the slice buffers (zeros: nothing beyond the grid).
+const PAD: usize = 2;
+
+/// Directions swept together: their results are scattered into the
+/// receiver-major arrays a batch at a time, which bounds the memory.
+const BATCH: usize = 16;
+
+/// The far field of every receiver: per receiver and direction (receiver
+/// major, `dirs` directions each), the transmittance of the far hair and
+/// the radiance it sends back.
+#[derive(Clone, Debug, Default)]
+pub struct FarField {
+    pub n_dirs: usize,
+    /// `t[r · n_dirs + k]`: transmittance from receiver r's start point to
+    /// the grid's edge along direction k.
+    pub t: Vec<f32>,
+    /// The same for the radiance of the far hair (empty without colour).
+    pub l: Vec<Vec3>,
+}
+
+impl FarField {
+    /// Receiver `r`'s transmittances, one per direction.
+    #[inline]
+    pub fn t_of(&self, r: usize) -> &[f32] {
+        &self.t[r * self.n_dirs..(r + 1) * self.n_dirs]
+    }
+
+    /// Receiver `r`'s far radiance, one per direction (empty without colour).
+    #[inline]
+    pub fn l_of(&self, r: usize) -> &[Vec3] {
+        if self.l.is_empty() {
+            &[]
+        } else {
+            &self.l[r * self.n_dirs..(r + 1) * self.n_dirs]
+        }
+    }
+}
+
+/// The far field of the receivers at `x`, along every direction of
+/// `dirs`, each read from `x + start · ω`.
+pub fn far_field(vol: &FibreVolume, dirs: &CubeLayout, x: &[Vec3], start: f32, want_color: bool) -> FarField {
+    let k_total = dirs.n_pixels();
+    let n = x.len();
+    let mut out = FarField { n_dirs: k_total, t: vec![1.0; n * k_total], l: if want_color { vec![Vec3::ZERO; n * k_total] } else { Vec::new() } };
+    if n == 0 || vol.grid.is_empty() {
+        return out;
+    }
+    for k0 in (0..k_total).step_by(BATCH) {
+        let k1 = (k0 + BATCH).min(k_total);
+        let batch: Vec<Sweep> = (k0..k1).into_par_iter().map(|k| sweep(vol, dirs.dir[k], x, start, want_color)).collect();
+        let nb = k1 - k0;
+        out.t.par_chunks_mut(k_total).enumerate().for_each(|(r, row)| {
+            for (j, s) in batch.iter().enumerate() {
+                row[k0 + j] = (-s.tau[r]).exp();
+            }
+        });
+        if want_color {
+            out.l.par_chunks_mut(k_total).enumerate().for_each(|(r, row)| {
+                for (j, s) in batch.iter().enumerate() {
+                    row[k0 + j] = s.l[r];
+                }
+            });
+        }
+        debug_assert_eq!(batch.len(), nb);
+    }
+    out
+}
+
+/// For each pixel of the micro-buffer, the four far directions around its
+/// centre on its face and their bilinear weights (clamped at the face's
+/// edges): how a receiver's far field, one value per direction, becomes one
+/// per pixel. With as many directions as pixels, each pixel takes its own.
+#[derive(Clone, Debug)]
+pub struct FarTaps {
+    pub idx: Vec<[u32; 4]>,
+    pub w: Vec<[f32; 4]>,
+}
+
+impl FarTaps {
+    pub fn new(layout: &CubeLayout, far: &CubeLayout) -> FarTaps {
+        let (res, rf) = (layout.res, far.res);
+        let mut idx = Vec::with_capacity(layout.n_pixels());
+        let mut wts = Vec::with_capacity(layout.n_pixels());
+        // Far column (or row) coordinate of a pixel's, and the two taps.
+        let taps = |i: usize| -> (usize, usize, f32) {
+            let u = (i as f32 + 0.5) / res as f32; // in (0, 1) across the face
+            let c = (u * rf as f32 - 0.5).clamp(0.0, (rf - 1) as f32);
+            let c0 = (c.floor() as usize).min(rf - 1);
+            let c1 = (c0 + 1).min(rf - 1);
+            (c0, c1, if c1 == c0 { 0.0 } else { c - c0 as f32 })
+        };
+        for face in 0..6 {
+            for row in 0..res {
+                let (r0, r1, wr) = taps(row);
+                for col in 0..res {
+                    let (c0, c1, wc) = taps(col);
+                    let at = |r: usize, c: usize| (face * rf * rf + r * rf + c) as u32;
+                    idx.push([at(r0, c0), at(r0, c1), at(r1, c0), at(r1, c1)]);
+                    wts.push([(1.0 - wr) * (1.0 - wc), (1.0 - wr) * wc, wr * (1.0 - wc), wr * wc]);
+                }
+            }
+        }
+        FarTaps { idx, w: wts }
+    }
+
+    /// Pixel `p`'s value of per-direction `t`.
+    #[inline]
+    pub fn at(&self, p: usize, t: &[f32]) -> f32 {
+        let (i, w) = (&self.idx[p], &self.w[p]);
+        t[i[0] as usize] * w[0] + t[i[1] as usize] * w[1] + t[i[2] as usize] * w[2] + t[i[3] as usize] * w[3]
+    }
+
+    /// Pixel `p`'s value of per-direction `l`.
+    #[inline]
+    pub fn at3(&self, p: usize, l: &[Vec3]) -> Vec3 {
+        let (i, w) = (&self.idx[p], &self.w[p]);
+        l[i[0] as usize] * w[0] + l[i[1] as usize] * w[1] + l[i[2] as usize] * w[2] + l[i[3] as usize] * w[3]
+    }
+}
+
+/// One direction's answers, per lookup point: optical depth and radiance.
+struct Sweep {
+    tau: Vec<f32>,
+    l: Vec<Vec3>,
+}
+
+/// A lookup waiting for its slice: receiver, fraction of a step to the
+/// upstream slice, lateral coordinates (row axis, column axis) in voxels.
+#[derive(Clone, Copy)]
+struct Lookup {
+    r: u32,
+    f: f32,
+    cm: f32,
+    cf: f32,
+}
+
+/// The channels of one slice, padded by [`PAD`] on every side.
+struct Slice {
+    tau: Vec<f32>,
+    l: [Vec<f32>; 3],
+    sig: Vec<f32>,
+    sj: [Vec<f32>; 3],
+}
+
+impl Slice {
+    fn new(len: usize) -> Slice {
+        Slice { tau: vec![0.0; len], l: [vec![0.0; len], vec![0.0; len], vec![0.0; len]], sig: vec![0.0; len], sj: [vec![0.0; len], vec![0.0; len], vec![0.0; len]] }
+    }
+}
+
+/// Bilinear sample of `c` (padded rows of `w`) at padded position (pm, pf).
+#[inline]
+fn bilerp(c: &[f32], w: usize, pm: f32, pf: f32) -> f32 {
+    let (m0, f0) = (pm.floor(), pf.floor());
+    let (wm, wf) = (pm - m0, pf - f0);
+    let i = m0 as usize * w + f0 as usize;
+    let a = c[i] * (1.0 - wf) + c[i + 1] * wf;
+    let b = c[i + w] * (1.0 - wf) + c[i + w + 1] * wf;
+    a * (1.0 - wm) + b * wm
+}
+
+/// The extinction-weighted mean radiance of a step from its two ends'
+/// extinctions and premultiplied radiances.
+#[inline]
+fn mean_radiance(s0: f32, s1: f32, j0: f32, j1: f32) -> f32 {
+    let s = s0 + s1;
+    if s > 0.0 {
+        (j0 + j1) / s
+    } else {
+        0.0
+    }
+}
+
+/// Sweeps the volume along unit `w` and answers every lookup `x[r] + start·w`.
+fn sweep(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bool) -> Sweep {
+    let g = &vol.grid;
+    let aw = w.abs();
+    let a = if aw.x >= aw.y && aw.x >= aw.z { 0 } else if aw.y >= aw.z { 1 } else { 2 };
+    let (_, am, af) = axis_order(a);
+    let (na, nm, nf) = (g.n[a], g.n[am], g.n[af]);
+    let s = if w[a] >= 0.0 { 1i64 } else { -1 };
+    let inv = 1.0 / w[a].abs();
+    // Offsets (voxels) of the ray within the next slice towards the exit.
+    let (om, of) = (w[am] * inv, w[af] * inv);
+    let delta = g.h * inv;
+    let q = quadric(w);
+    let records: &[VoxelRecord] = &vol.by_axis[a];
+    let plane = nm * nf;
+    let (pw, ph) = (nf + 2 * PAD, nm + 2 * PAD);
+    let len = pw * ph;
+
+    // Lookups into the slice they are served from.
+    let mut buckets: Vec<Vec<Lookup>> = vec![Vec::new(); na];
+    let mut res = Sweep { tau: vec![0.0; x.len()], l: if want_color { vec![Vec3::ZERO; x.len()] } else { Vec::new() } };
+    let hi = Vec3::new((g.n[0] - 1) as f32, (g.n[1] - 1) as f32, (g.n[2] - 1) as f32);
+    for (r, &xr) in x.iter().enumerate() {
+        let Some(c) = enter(g.coords(xr + w * start), w, hi) else { continue };
+        let u = c[a];
+        // The slice served from and the fraction of a step to its upstream one.
+        let (i, f) = if s > 0 {
+            let i = (u.floor() as i64).clamp(0, na as i64 - 1);
+            (i, (i + 1) as f32 - u)
+        } else {
+            let i = (u.ceil() as i64).clamp(0, na as i64 - 1);
+            (i, u - (i - 1) as f32)
+        };
+        buckets[i as usize].push(Lookup { r: r as u32, f: f.clamp(0.0, 1.0), cm: c[am], cf: c[af] });
+    }
+
+    let (mut cur, mut up) = (Slice::new(len), Slice::new(len));
+    // Integer and fractional parts of the upstream offset.
+    let (bm, bf) = (om.floor(), of.floor());
+    let (wm, wf) = (om - bm, of - bf);
+    let (bm, bf) = (bm as isize, bf as isize);
+    let order: Box<dyn Iterator<Item = usize>> = if s > 0 { Box::new((0..na).rev()) } else { Box::new(0..na) };
+    for i in order {
+        let recs = &records[i * plane..(i + 1) * plane];
+        for rm in 0..nm {
+            let row = (rm + PAD) * pw + PAD;
+            let urow = ((rm + PAD) as isize + bm) as usize * pw;
+            for cf in 0..nf {
+                let p = row + cf;
+                let u0 = urow + ((cf + PAD) as isize + bf) as usize;
+                let (w00, w01, w10, w11) = ((1.0 - wm) * (1.0 - wf), (1.0 - wm) * wf, wm * (1.0 - wf), wm * wf);
+                let lerp4 = |c: &[f32]| c[u0] * w00 + c[u0 + 1] * w01 + c[u0 + pw] * w10 + c[u0 + pw + 1] * w11;
+                let rec = &recs[rm * nf + cf];
+                let sig_h = if rec.a2 > 0.0 { rec.sigma(&q) } else { 0.0 };
+                let sig_u = lerp4(&up.sig);
+                let d = 0.5 * (sig_h + sig_u) * delta;
+                cur.tau[p] = lerp4(&up.tau) + d;
+                cur.sig[p] = sig_h;
+                if want_color {
+                    let e = (-d).exp();
+                    for ch in 0..3 {
+                        let sj_h = sig_h * rec.radiance[ch];
+                        let sj_u = lerp4(&up.sj[ch]);
+                        cur.sj[ch][p] = sj_h;
+                        cur.l[ch][p] = (1.0 - e) * mean_radiance(sig_h, sig_u, sj_h, sj_u) + e * lerp4(&up.l[ch]);
+                    }
+                }
+            }
+        }
+        // Lookups between this slice and the upstream one.
+        for lk in &buckets[i] {
+            let pad = PAD as f32;
+            let (um, uf) = (lk.cm + om * lk.f + pad, lk.cf + of * lk.f + pad);
+            let (dm, df) = (lk.cm - om * (1.0 - lk.f) + pad, lk.cf - of * (1.0 - lk.f) + pad);
+            let sig_u = bilerp(&up.sig, pw, um, uf);
+            let sig_y = bilerp(&cur.sig, pw, dm, df) * lk.f + sig_u * (1.0 - lk.f);
+            let d = 0.5 * (sig_y + sig_u) * lk.f * delta;
+            let r = lk.r as usize;
+            res.tau[r] = bilerp(&up.tau, pw, um, uf) + d;
+            if want_color {
+                let e = (-d).exp();
+                let mut l = [0.0f32; 3];
+                for ch in 0..3 {
+                    let sj_u = bilerp(&up.sj[ch], pw, um, uf);
+                    let sj_y = bilerp(&cur.sj[ch], pw, dm, df) * lk.f + sj_u * (1.0 - lk.f);
+                    l[ch] = (1.0 - e) * mean_radiance(sig_y, sig_u, sj_y, sj_u) + e * bilerp(&up.l[ch], pw, um, uf);
+                }
+                res.l[r] = Vec3::from_array(l);
+            }
+        }
+        std::mem::swap(&mut cur, &mut up);
+    }
+    let _ = ph;
+    res
+}
+
+/// Continuous voxel coordinates `c` moved along `w` to where the ray enters
+/// the box of voxel centres `[0, hi]` (`c` itself when inside); `None` when
+/// the ray misses the box.
+fn enter(c: Vec3, w: Vec3, hi: Vec3) -> Option<Vec3> {
+    let (mut t0, mut t1) = (0.0f32, f32::INFINITY);
+    for a in 0..3 {
+        if w[a].abs() < 1e-12 {
+            if c[a] < 0.0 || c[a] > hi[a] {
+                return None;
+            }
+            continue;
+        }
+        let (ta, tb) = ((0.0 - c[a]) / w[a], (hi[a] - c[a]) / w[a]);
+        t0 = t0.max(ta.min(tb));
+        t1 = t1.min(ta.max(tb));
+    }
+    if !(t0 <= t1) {
+        return None;
+    }
+    let e = c + w * t0;
+    Some(e.clamp(Vec3::ZERO, hi))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::volume::VoxelGrid;
+    use super::super::NearHair;
+    use super::*;
+
+    /// A slab of random straight fibres (isotropic in the slab's plane or
+    /// in all directions), its volume built at `h`.
+    fn slab(n: usize, along_x: bool, h: f32, seed: u64) -> (FibreVolume, f32) {
+        let mut rng = crate::rng::SplitMix64::new(seed);
+        let mut near = NearHair { radius: h, ..Default::default() };
+        let (size, thick) = (8.0f32, 2.0f32);
+        let (len, width) = (0.1f32, 0.01f32);
+        for i in 0..n {
+            let p = Vec3::new(rng.next_f32() * size, rng.next_f32() * size, rng.next_f32() * thick);
+            let t = if along_x { Vec3::X } else { rng.unit_vector() };
+            near.push(p, t, len, width * len, i as u64);
+        }
+        let grid = VoxelGrid::around(Vec3::ZERO, Vec3::new(size, size, thick), h, 2, 1 << 24).unwrap();
+        let a_perp = n as f32 * width * len / (size * size * thick);
+        (FibreVolume::build(grid, &near, (&[], &[], &[])), a_perp)
+    }
+
+    #[test]
+    fn a_slab_transmits_exp_of_its_optical_depth() {
+        // Isotropic fibres: σ = π/4 · A in every direction; from below the
+        // slab, up through it at angle θ: exp(−σ · thickness / cos θ) (the
+        // mean optical depth over a grid of points below the slab's middle).
+        let (vol, a) = slab(40_000, false, 0.25, 1);
+        let sigma = std::f32::consts::FRAC_PI_4 * a;
+        let dirs = CubeLayout::new(4);
+        let x: Vec<Vec3> = (0..64).map(|i| Vec3::new(3.0 + 2.0 * (i % 8) as f32 / 7.0, 3.0 + 2.0 * (i / 8) as f32 / 7.0, -1.0)).collect();
+        let far = far_field(&vol, &dirs, &x, 0.0, false);
+        let mut checked = 0;
+        for k in 0..dirs.n_pixels() {
+            let w = dirs.dir[k];
+            if w.z < 0.7 {
+                continue;
+            }
+            let expect = sigma * 2.0 / w.z;
+            let got = (0..x.len()).map(|r| -far.t_of(r)[k].ln()).sum::<f32>() / x.len() as f32;
+            assert!((got - expect).abs() < 0.04 * expect, "dir {w}: τ {got} against {expect}");
+            checked += 1;
+        }
+        assert!(checked >= 4);
+        // Away from the slab: nothing.
+        for k in 0..dirs.n_pixels() {
+            if dirs.dir[k].z < -0.2 {
+                assert!((0..x.len()).all(|r| far.t_of(r)[k] == 1.0));
+            }
+        }
+    }
+
+    #[test]
+    fn aligned_fibres_hide_across_and_not_along() {
+        let (vol, a) = slab(20_000, true, 0.25, 2);
+        // From the slab's middle plane: along x the fibres show no area; in y
+        // they show all of it, through 4 units of slab to its edge (the mean
+        // optical depth over a row of points, each column holding about 40
+        // pieces).
+        let dirs = CubeLayout::new(1);
+        let x: Vec<Vec3> = (0..64).map(|i| Vec3::new(1.0 + 6.0 * (i % 8) as f32 / 7.0, 4.0, 0.5 + (i / 8) as f32 / 7.0)).collect();
+        let far = far_field(&vol, &dirs, &x, 0.0, false);
+        let (px, py) = (dirs.pixel_of(Vec3::X), dirs.pixel_of(Vec3::Y));
+        let mean_tau = |k: usize| (0..x.len()).map(|r| -far.t_of(r)[k].ln()).sum::<f32>() / x.len() as f32;
+        assert!(mean_tau(px) < 0.01, "along the fibres: τ {}", mean_tau(px));
+        let expect = a * 4.0;
+        assert!((mean_tau(py) - expect).abs() < 0.04 * expect, "across: τ {} against {expect}", mean_tau(py));
+    }
+
+    #[test]
+    fn radiance_of_a_thick_uniform_slab_is_its_own() {
+        // A lit slab much thicker than its mean free path sends back its own
+        // radiance; its far side none; transmittance ~0 through it.
+        let mut rng = crate::rng::SplitMix64::new(4);
+        let mut near = NearHair { radius: 0.25, ..Default::default() };
+        let (mut sp, mut sa, mut sr) = (Vec::new(), Vec::new(), Vec::new());
+        for i in 0..60_000 {
+            let p = Vec3::new(rng.next_f32() * 8.0, rng.next_f32() * 8.0, rng.next_f32() * 2.0);
+            near.push(p, rng.unit_vector(), 0.1, 0.02, i);
+            sp.push(p);
+            sa.push(1.0);
+            sr.push(Vec3::new(0.5, 0.25, 0.125));
+        }
+        let grid = VoxelGrid::around(Vec3::ZERO, Vec3::new(8.0, 8.0, 2.0), 0.25, 2, 1 << 24).unwrap();
+        let vol = FibreVolume::build(grid, &near, (&sp, &sa, &sr));
+        let dirs = CubeLayout::new(2);
+        let x = vec![Vec3::new(4.0, 4.0, -0.5)];
+        let far = far_field(&vol, &dirs, &x, 0.0, true);
+        let k = dirs.pixel_of(Vec3::new(0.1, 0.1, 1.0));
+        assert!(far.t_of(0)[k] < 1e-3, "opaque slab lets {} through", far.t_of(0)[k]);
+        let l = far.l_of(0)[k];
+        assert!((l - Vec3::new(0.5, 0.25, 0.125)).abs().max_element() < 0.02, "radiance {l}");
+        let down = dirs.pixel_of(-Vec3::Z);
+        assert_eq!(far.l_of(0)[down], Vec3::ZERO);
+    }
+
+    #[test]
+    fn a_start_point_beyond_the_grid_misses_it() {
+        let (vol, _) = slab(2000, false, 0.5, 3);
+        let dirs = CubeLayout::new(1);
+        let x = vec![Vec3::new(50.0, 4.0, 1.0)];
+        let far = far_field(&vol, &dirs, &x, 0.0, true);
+        for k in 0..dirs.n_pixels() {
+            if dirs.dir[k].x > 0.0 {
+                assert_eq!(far.t_of(0)[k], 1.0);
+            }
+        }
+        // Looking back at the slab from outside it, something is seen.
+        let back = dirs.pixel_of(-Vec3::X);
+        assert!(far.t_of(0)[back] < 1.0);
+    }
+
+    #[test]
+    fn taps_interpolate_within_a_face_and_are_the_identity_at_equal_resolution() {
+        let (l, f) = (CubeLayout::new(12), CubeLayout::new(6));
+        let taps = FarTaps::new(&l, &f);
+        for p in 0..l.n_pixels() {
+            let w = taps.w[p];
+            assert!((w.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+            // The taps lie on the pixel's face, and their weighted direction
+            // points near the pixel's.
+            let d: Vec3 = (0..4).map(|j| f.dir[taps.idx[p][j] as usize] * w[j]).sum();
+            assert_eq!(taps.idx[p][0] as usize / 36, p / 144);
+            assert!(d.normalize().dot(l.dir[p]) > 0.97, "pixel {p}");
+        }
+        let same = FarTaps::new(&l, &l);
+        let t: Vec<f32> = (0..l.n_pixels()).map(|p| p as f32).collect();
+        assert!((0..l.n_pixels()).all(|p| same.at(p, &t) == p as f32));
+    }
+
+    #[test]
+    fn the_far_field_is_the_same_on_any_thread_count() {
+        let (vol, _) = slab(5000, false, 0.3, 5);
+        let dirs = CubeLayout::new(3);
+        let mut rng = crate::rng::SplitMix64::new(6);
+        let x: Vec<Vec3> = (0..200).map(|_| Vec3::new(rng.next_f32() * 9.0 - 0.5, rng.next_f32() * 9.0 - 0.5, rng.next_f32() * 3.0 - 0.5)).collect();
+        let run = |t: usize| rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap().install(|| far_field(&vol, &dirs, &x, 0.2, true));
+        let (a, b) = (run(1), run(2));
+        assert_eq!(a.t, b.t);
+        assert_eq!(a.l, b.l);
+    }
+}

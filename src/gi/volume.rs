@@ -1,0 +1,428 @@
+//! The fibre volume: the whole hair as a grid of anisotropic extinction and
+//! radiance, the far field's representation (`docs/gi.md`, "Far hair as a
+//! fibre volume").
+//!
+//! Every strand piece of the near field (`NearHair`: every valid curve, not
+//! only the baked fraction) is splatted trilinearly by its centre into a
+//! uniform grid: per voxel the projected area per volume of the strands,
+//! `A = Σ wᵢ·ℓᵢ / V` (width × length, so the area they show to a ray across
+//! them), and their orientation tensor `M = Σ wᵢ·ℓᵢ·tᵢtᵢᵀ / V`. A ray along
+//! unit ω then meets the extinction
+//!
+//! ```text
+//! σ(ω) = κ·√(A·(A − ωᵀMω))      (= κ·A·√(1 − ωᵀTω), T = M / A)
+//! ```
+//!
+//! exact for strands that share a direction (σ = A·sinθ) and, with κ
+//! calibrated per voxel so that σ's mean over the sphere is Cauchy's π/4·A,
+//! within a few per cent for any mixture (the octree's `StrandSum` does the
+//! same for a cluster). The hair's outgoing radiance `J` per voxel is the
+//! area-weighted mean radiosity of the lit hair surfels splatted the same way.
+//!
+//! The records are kept three times, once with each axis slowest, so that
+//! a sweep along any axis reads its slices contiguously (`sweep.rs`).
+
+use super::NearHair;
+use glam::Vec3;
+use rayon::prelude::*;
+
+/// A uniform grid of cubic voxels: voxel `(i, j, k)` has its centre at
+/// `origin + (i, j, k) · h`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct VoxelGrid {
+    /// Centre of voxel (0, 0, 0), local space.
+    pub origin: Vec3,
+    /// Voxel edge, scene units.
+    pub h: f32,
+    /// Voxels per axis.
+    pub n: [usize; 3],
+}
+
+impl VoxelGrid {
+    /// The grid of voxels of edge `h` whose centres cover `[lo, hi]` with
+    /// `pad` voxels more on every side. `None` for an empty or non-finite box,
+    /// a non-positive `h`, or more than `max_voxels` voxels.
+    pub fn around(lo: Vec3, hi: Vec3, h: f32, pad: usize, max_voxels: usize) -> Option<VoxelGrid> {
+        if !(lo.is_finite() && hi.is_finite() && h > 0.0 && h.is_finite()) || lo.cmpgt(hi).any() {
+            return None;
+        }
+        let mut n = [0usize; 3];
+        for a in 0..3 {
+            let span = ((hi[a] - lo[a]) / h).ceil() as usize;
+            n[a] = span + 1 + 2 * pad;
+        }
+        let total = n[0].checked_mul(n[1])?.checked_mul(n[2])?;
+        if total > max_voxels {
+            return None;
+        }
+        let origin = lo - Vec3::splat(pad as f32 * h);
+        Some(VoxelGrid { origin, h, n })
+    }
+
+    pub fn len(&self) -> usize {
+        self.n[0] * self.n[1] * self.n[2]
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Index of voxel (i, j, k), x fastest.
+    #[inline]
+    pub fn index(&self, i: usize, j: usize, k: usize) -> usize {
+        i + self.n[0] * (j + self.n[1] * k)
+    }
+
+    /// Continuous voxel coordinates of `p` (voxel centres at integers).
+    #[inline]
+    pub fn coords(&self, p: Vec3) -> Vec3 {
+        (p - self.origin) / self.h
+    }
+
+    /// The voxel edge that keeps a box of `lo..hi` (padded by `pad`) within
+    /// `max_voxels`, at least `h`.
+    pub fn edge_within(lo: Vec3, hi: Vec3, h: f32, pad: usize, max_voxels: usize) -> f32 {
+        let mut h = h;
+        for _ in 0..64 {
+            let n: f64 = (0..3).map(|a| (((hi[a] - lo[a]) / h).ceil() as f64 + 1.0 + 2.0 * pad as f64)).product();
+            if n <= max_voxels as f64 {
+                return h;
+            }
+            h *= ((n / max_voxels as f64).cbrt() as f32).max(1.01);
+        }
+        h
+    }
+}
+
+/// What a ray meets in one voxel, packed for the sweeps: σ(ω)² = `a2 −
+/// ωᵀ·m·ω` (κ folded in), and the hair's radiance.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[repr(C)]
+pub struct VoxelRecord {
+    /// κ²·A².
+    pub a2: f32,
+    /// κ²·A·M: xx, yy, zz, and twice xy, xz, yz (so that ωᵀMω is a dot product
+    /// with ω's six products).
+    pub m: [f32; 6],
+    /// Outgoing radiance of the hair in the voxel, linear RGB.
+    pub radiance: [f32; 3],
+}
+
+impl VoxelRecord {
+    /// Extinction along unit `w`, 1 / scene units, from `w`'s products
+    /// ([`quadric`]).
+    #[inline]
+    pub fn sigma(&self, q: &[f32; 6]) -> f32 {
+        let m = &self.m;
+        let dmd = m[0] * q[0] + m[1] * q[1] + m[2] * q[2] + m[3] * q[3] + m[4] * q[4] + m[5] * q[5];
+        (self.a2 - dmd).max(0.0).sqrt()
+    }
+}
+
+/// The six products of `w` a record's quadric takes: x², y², z², xy, xz, yz.
+#[inline]
+pub fn quadric(w: Vec3) -> [f32; 6] {
+    [w.x * w.x, w.y * w.y, w.z * w.z, w.x * w.y, w.x * w.z, w.y * w.z]
+}
+
+/// The hair as a fibre volume; see the module doc.
+#[derive(Clone, Debug)]
+pub struct FibreVolume {
+    pub grid: VoxelGrid,
+    /// Records in three orders: `by_axis[a]` has axis `a` slowest and then
+    /// `(a + 2) % 3`, `(a + 1) % 3` fastest (`sweep.rs`'s slices of axis `a`
+    /// are contiguous, rows along `(a + 1) % 3`).
+    pub by_axis: [Vec<VoxelRecord>; 3],
+    /// Voxels holding strands.
+    pub n_occupied: usize,
+    /// Voxels holding strands but no lit hair surfel (their radiance is
+    /// taken from the mean of the hair's).
+    pub n_unlit: usize,
+}
+
+/// The strands' sums in one voxel, before packing.
+#[derive(Clone, Copy, Debug, Default)]
+struct Sums {
+    a: f32,
+    m: [f32; 6],
+    /// Σ area · radiosity and Σ area of the lit hair surfels.
+    power: Vec3,
+    lit: f32,
+}
+
+/// Trilinear weights of the 8 voxels around continuous coordinates `c`:
+/// the base voxel (lower corner) and the fractions.
+#[inline]
+fn base_and_frac(c: Vec3) -> ([i64; 3], Vec3) {
+    let f = c.floor();
+    ([f.x as i64, f.y as i64, f.z as i64], c - f)
+}
+
+impl FibreVolume {
+    /// Splats every usable piece of `near` (strand area and orientation)
+    /// and every hair surfel of `radiance_from` (position, area, radiosity;
+    /// only its radiance) into `grid`. Deterministic whatever the thread
+    /// count: each plane of voxels sums its pieces in their input order.
+    pub fn build(grid: VoxelGrid, near: &NearHair, radiance_from: (&[Vec3], &[f32], &[Vec3])) -> FibreVolume {
+        let inv_v = 1.0 / (grid.h * grid.h * grid.h);
+        let n = grid.n;
+        // Pieces and surfels bucketed by the z of their base voxel (stable).
+        let bucket = |c: Vec3| -> Option<usize> {
+            let (b, _) = base_and_frac(c);
+            (b[2] >= -1 && b[2] < n[2] as i64).then(|| (b[2] + 1) as usize)
+        };
+        let strands: Vec<u32> = (0..near.len() as u32).filter(|&j| near.length[j as usize] > 0.0 && near.area[j as usize] > 0.0 && near.p[j as usize].is_finite()).collect();
+        let (sp, sa, sr) = radiance_from;
+        let lit: Vec<u32> = (0..sp.len() as u32).filter(|&j| sa[j as usize] > 0.0 && sp[j as usize].is_finite() && sr[j as usize].is_finite()).collect();
+        let by_plane = |items: &[u32], pos: &dyn Fn(u32) -> Vec3| -> Vec<Vec<u32>> {
+            let mut planes: Vec<Vec<u32>> = vec![Vec::new(); n[2] + 1];
+            for &j in items {
+                if let Some(b) = bucket(grid.coords(pos(j))) {
+                    planes[b].push(j);
+                }
+            }
+            planes
+        };
+        let strand_planes = by_plane(&strands, &|j| near.p[j as usize]);
+        let lit_planes = by_plane(&lit, &|j| sp[j as usize]);
+        let plane_len = n[0] * n[1];
+        let mut sums = vec![Sums::default(); grid.len()];
+        // Each voxel plane k takes the items whose base is k − 1 or k.
+        sums.par_chunks_mut(plane_len).enumerate().for_each(|(k, plane)| {
+            for b in [k, k + 1] {
+                for &j in &strand_planes[b] {
+                    let j = j as usize;
+                    let (base, f) = base_and_frac(grid.coords(near.p[j]));
+                    let wz = if base[2] == k as i64 { 1.0 - f.z } else { f.z };
+                    let t = near.tangent[j];
+                    let a = near.area[j] * inv_v * wz;
+                    let m = [a * t.x * t.x, a * t.y * t.y, a * t.z * t.z, a * t.x * t.y, a * t.x * t.z, a * t.y * t.z];
+                    splat_plane(plane, n, base, f, |s, w| {
+                        s.a += a * w;
+                        for q in 0..6 {
+                            s.m[q] += m[q] * w;
+                        }
+                    });
+                }
+                for &j in &lit_planes[b] {
+                    let j = j as usize;
+                    let (base, f) = base_and_frac(grid.coords(sp[j]));
+                    let wz = if base[2] == k as i64 { 1.0 - f.z } else { f.z };
+                    let a = sa[j] * wz;
+                    let r = sr[j];
+                    splat_plane(plane, n, base, f, |s, w| {
+                        s.power += r * (a * w);
+                        s.lit += a * w;
+                    });
+                }
+            }
+        });
+        // The hair's mean radiance, for voxels no lit surfel reached.
+        let (mut total_power, mut total_lit) = (Vec3::ZERO, 0.0f64);
+        for &j in &lit {
+            let j = j as usize;
+            total_power += sr[j] * sa[j];
+            total_lit += sa[j] as f64;
+        }
+        let mean_radiance = if total_lit > 0.0 { total_power / total_lit as f32 } else { Vec3::ZERO };
+        let dirs = super::octree::calibration_dirs();
+        let packed: Vec<(VoxelRecord, bool, bool)> = sums
+            .par_iter()
+            .map(|s| {
+                if !(s.a > 0.0) {
+                    return (VoxelRecord::default(), false, false);
+                }
+                let mut rec = VoxelRecord { a2: s.a * s.a, ..Default::default() };
+                let m = [s.m[0], s.m[1], s.m[2], 2.0 * s.m[3], 2.0 * s.m[4], 2.0 * s.m[5]];
+                rec.m = [s.a * m[0], s.a * m[1], s.a * m[2], s.a * m[3], s.a * m[4], s.a * m[5]];
+                // κ: the mean of σ over the sphere is π/4 · A.
+                let mean = dirs.iter().map(|&d| rec.sigma(&quadric(d))).sum::<f32>() / dirs.len() as f32;
+                if mean > 0.0 {
+                    let k2 = (std::f32::consts::FRAC_PI_4 * s.a / mean).powi(2);
+                    rec.a2 *= k2;
+                    for q in rec.m.iter_mut() {
+                        *q *= k2;
+                    }
+                }
+                let unlit = !(s.lit > 0.0);
+                let r = if unlit { mean_radiance } else { s.power / s.lit };
+                rec.radiance = r.max(Vec3::ZERO).to_array();
+                (rec, true, unlit)
+            })
+            .collect();
+        let n_occupied = packed.iter().filter(|x| x.1).count();
+        let n_unlit = packed.iter().filter(|x| x.2).count();
+        let records: Vec<VoxelRecord> = packed.into_iter().map(|x| x.0).collect();
+        let by_axis = [transpose_for_axis(&grid, &records, 0), transpose_for_axis(&grid, &records, 1), records];
+        FibreVolume { grid, by_axis, n_occupied, n_unlit }
+    }
+
+    /// The record of voxel (i, j, k).
+    pub fn record(&self, i: usize, j: usize, k: usize) -> &VoxelRecord {
+        &self.by_axis[2][self.grid.index(i, j, k)]
+    }
+
+    /// Extinction along unit `w` at voxel (i, j, k).
+    pub fn sigma_at(&self, i: usize, j: usize, k: usize, w: Vec3) -> f32 {
+        self.record(i, j, k).sigma(&quadric(w))
+    }
+}
+
+/// Adds `f(sums, weight)` to the 4 voxels of `plane` (one z plane, x fastest)
+/// of the bilinear footprint in x and y of base `base` and fractions `f`.
+#[inline]
+fn splat_plane(plane: &mut [Sums], n: [usize; 3], base: [i64; 3], f: Vec3, mut add: impl FnMut(&mut Sums, f32)) {
+    for (dy, wy) in [(0i64, 1.0 - f.y), (1, f.y)] {
+        let y = base[1] + dy;
+        if y < 0 || y >= n[1] as i64 {
+            continue;
+        }
+        for (dx, wx) in [(0i64, 1.0 - f.x), (1, f.x)] {
+            let x = base[0] + dx;
+            if x < 0 || x >= n[0] as i64 {
+                continue;
+            }
+            add(&mut plane[x as usize + n[0] * y as usize], wx * wy);
+        }
+    }
+}
+
+/// The axis order of `by_axis[a]`: (slowest, middle, fastest).
+#[inline]
+pub fn axis_order(a: usize) -> (usize, usize, usize) {
+    (a, (a + 2) % 3, (a + 1) % 3)
+}
+
+/// `records` (x fastest, then y, z) reordered with axis `a` slowest, then
+/// `(a + 2) % 3`, then `(a + 1) % 3` fastest.
+fn transpose_for_axis(grid: &VoxelGrid, records: &[VoxelRecord], a: usize) -> Vec<VoxelRecord> {
+    let (s, m, f) = axis_order(a);
+    let n = grid.n;
+    let (ns, nm, nf) = (n[s], n[m], n[f]);
+    let mut out = vec![VoxelRecord::default(); records.len()];
+    out.par_chunks_mut(nm * nf).enumerate().for_each(|(is, slice)| {
+        let mut ijk = [0usize; 3];
+        ijk[s] = is;
+        for im in 0..nm {
+            ijk[m] = im;
+            for jf in 0..nf {
+                ijk[f] = jf;
+                slice[im * nf + jf] = records[grid.index(ijk[0], ijk[1], ijk[2])];
+            }
+        }
+    });
+    debug_assert_eq!(out.len(), ns * nm * nf);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn piece_cloud(pieces: &[(Vec3, Vec3, f32, f32)]) -> NearHair {
+        let mut near = NearHair { radius: 1.0, ..Default::default() };
+        for (i, &(p, t, l, a)) in pieces.iter().enumerate() {
+            near.push(p, t, l, a, i as u64);
+        }
+        near
+    }
+
+    #[test]
+    fn area_and_orientation_are_conserved() {
+        // Pieces along x at random positions inside the grid: the voxels'
+        // A sums to Σ area / V, and σ across them is A, along them 0.
+        let mut rng = crate::rng::SplitMix64::new(3);
+        let pieces: Vec<_> = (0..500).map(|_| (Vec3::new(rng.next_f32() * 4.0 + 1.0, rng.next_f32() * 4.0 + 1.0, rng.next_f32() * 4.0 + 1.0), Vec3::X, 0.1, 0.002)).collect();
+        let near = piece_cloud(&pieces);
+        let grid = VoxelGrid::around(Vec3::ZERO, Vec3::splat(6.0), 0.5, 1, 1 << 20).unwrap();
+        let vol = FibreVolume::build(grid, &near, (&[], &[], &[]));
+        let v = grid.h.powi(3);
+        let (mut across, mut along) = (0.0f64, 0.0f64);
+        for k in 0..grid.n[2] {
+            for j in 0..grid.n[1] {
+                for i in 0..grid.n[0] {
+                    across += vol.sigma_at(i, j, k, Vec3::Y) as f64 * v as f64;
+                    along += vol.sigma_at(i, j, k, Vec3::X) as f64 * v as f64;
+                }
+            }
+        }
+        let total: f64 = pieces.iter().map(|p| p.3 as f64).sum();
+        assert!((across - total).abs() < 1e-3 * total, "across {across} total {total}");
+        assert!(along < 1e-3 * total, "along {along}");
+        assert!(vol.n_occupied > 0 && vol.n_unlit == vol.n_occupied);
+    }
+
+    #[test]
+    fn isotropic_strands_show_cauchys_mean() {
+        // Many directions in one voxel: σ is π/4 · A in every direction.
+        let mut rng = crate::rng::SplitMix64::new(5);
+        let c = Vec3::splat(2.0);
+        let pieces: Vec<_> = (0..4000)
+            .map(|_| {
+                let z = rng.next_f32() * 2.0 - 1.0;
+                let phi = rng.next_f32() * std::f32::consts::TAU;
+                let r = (1.0 - z * z).sqrt();
+                (c, Vec3::new(r * phi.cos(), r * phi.sin(), z), 0.1, 0.001)
+            })
+            .collect();
+        let near = piece_cloud(&pieces);
+        let grid = VoxelGrid::around(Vec3::ZERO, Vec3::splat(4.0), 1.0, 0, 1 << 20).unwrap();
+        let vol = FibreVolume::build(grid, &near, (&[], &[], &[]));
+        let a = 4.0 / grid.h.powi(3);
+        for w in [Vec3::X, Vec3::Y, Vec3::Z, Vec3::ONE.normalize()] {
+            let s = vol.sigma_at(2, 2, 2, w);
+            assert!((s - std::f32::consts::FRAC_PI_4 * a).abs() < 0.03 * a, "σ({w}) = {s}, π/4·A = {}", std::f32::consts::FRAC_PI_4 * a);
+        }
+    }
+
+    #[test]
+    fn radiance_is_the_area_weighted_mean_and_unlit_voxels_take_the_hairs() {
+        let near = piece_cloud(&[(Vec3::splat(1.0), Vec3::X, 0.1, 0.01), (Vec3::splat(5.0), Vec3::X, 0.1, 0.01)]);
+        let grid = VoxelGrid::around(Vec3::ZERO, Vec3::splat(6.0), 1.0, 0, 1 << 20).unwrap();
+        let p = [Vec3::splat(1.0), Vec3::splat(1.0)];
+        let a = [1.0, 3.0];
+        let r = [Vec3::new(1.0, 0.0, 0.0), Vec3::new(0.0, 1.0, 0.0)];
+        let vol = FibreVolume::build(grid, &near, (&p, &a, &r));
+        let lit = vol.record(1, 1, 1).radiance;
+        assert!((lit[0] - 0.25).abs() < 1e-6 && (lit[1] - 0.75).abs() < 1e-6 && lit[2] == 0.0, "{lit:?}");
+        // The voxel at (5, 5, 5) has strands but no surfel: the hair's mean.
+        assert_eq!(vol.record(5, 5, 5).radiance, lit);
+        assert_eq!(vol.n_unlit, 1);
+    }
+
+    #[test]
+    fn transposed_records_agree() {
+        let mut rng = crate::rng::SplitMix64::new(9);
+        let pieces: Vec<_> = (0..300).map(|_| (Vec3::new(rng.next_f32() * 3.0, rng.next_f32() * 5.0, rng.next_f32() * 2.0), Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()), 0.1, 0.001)).collect();
+        let near = piece_cloud(&pieces);
+        let grid = VoxelGrid::around(Vec3::ZERO, Vec3::new(3.0, 5.0, 2.0), 0.4, 1, 1 << 20).unwrap();
+        let vol = FibreVolume::build(grid, &near, (&[], &[], &[]));
+        let n = grid.n;
+        for a in 0..2 {
+            let (s, m, f) = axis_order(a);
+            for k in 0..n[2] {
+                for j in 0..n[1] {
+                    for i in 0..n[0] {
+                        let ijk = [i, j, k];
+                        let idx = ijk[f] + n[f] * (ijk[m] + n[m] * ijk[s]);
+                        assert_eq!(vol.by_axis[a][idx], *vol.record(i, j, k));
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn build_is_the_same_on_any_thread_count() {
+        let mut rng = crate::rng::SplitMix64::new(11);
+        let pieces: Vec<_> = (0..5000).map(|_| (Vec3::new(rng.next_f32() * 3.0, rng.next_f32() * 3.0, rng.next_f32() * 3.0), Vec3::new(rng.next_f32() - 0.5, rng.next_f32() - 0.5, 1.0), 0.05, 0.0005)).collect();
+        let near = piece_cloud(&pieces);
+        let sp: Vec<Vec3> = near.p.iter().step_by(7).copied().collect();
+        let sa = vec![0.01; sp.len()];
+        let sr: Vec<Vec3> = (0..sp.len()).map(|i| Vec3::splat(i as f32 * 0.001)).collect();
+        let grid = VoxelGrid::around(Vec3::ZERO, Vec3::splat(3.0), 0.2, 1, 1 << 20).unwrap();
+        let run = |t: usize| rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap().install(|| FibreVolume::build(grid, &near, (&sp, &sa, &sr)));
+        let (a, b) = (run(1), run(3));
+        assert!(a.by_axis.iter().zip(&b.by_axis).all(|(x, y)| x == y));
+    }
+}

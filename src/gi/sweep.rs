@@ -13,13 +13,15 @@
 //! with the same four weights for the whole slice, and adds its own step:
 //!
 //! ```text
-//! τ(v) = τ(up) + d,                d = ½ (σ(v) + σ(up)) · Δ     (Δ = h / |ω_a|)
+//! T(v) = e^{−d} · T(up),           d = ½ (σ(v) + σ(up)) · Δ     (Δ = h / |ω_a|)
 //! L(v) = (1 − e^{−d}) · J̄ + e^{−d} · L(up),   J̄ the extinction-weighted mean radiance
 //! ```
 //!
-//! Interpolating transmitted values (not extinction) keeps the mean of the
-//! transmittances over a footprint, which wide cones lose (their exponential
-//! of a mean optical depth over-occludes dense hair). Only two slices are
+//! Interpolating transmittances (not optical depths) keeps the mean of the
+//! transmittances over the footprint the interpolation blurs, which grows
+//! along the sweep: an exponential of mean optical depths there over-occludes
+//! clumped hair as wide cones do (on the example groom, hair bias +0.029
+//! against +0.003 with transmittances). Only two slices are
 //! held per sweep; the lookups are served as the sweep passes them.
 //!
 //! Each direction's sweep depends on nothing but the volume and the lookup
@@ -83,7 +85,7 @@ pub fn far_field(vol: &FibreVolume, dirs: &CubeLayout, x: &[Vec3], start: f32, w
         let nb = k1 - k0;
         out.t.par_chunks_mut(k_total).enumerate().for_each(|(r, row)| {
             for (j, s) in batch.iter().enumerate() {
-                row[k0 + j] = (-s.tau[r]).exp();
+                row[k0 + j] = s.t[r];
             }
         });
         if want_color {
@@ -150,9 +152,9 @@ impl FarTaps {
     }
 }
 
-/// One direction's answers, per lookup point: optical depth and radiance.
+/// One direction's answers, per lookup point: transmittance and radiance.
 struct Sweep {
-    tau: Vec<f32>,
+    t: Vec<f32>,
     l: Vec<Vec3>,
 }
 
@@ -166,9 +168,10 @@ struct Lookup {
     cf: f32,
 }
 
-/// The channels of one slice, padded by [`PAD`] on every side.
+/// The channels of one slice, padded by [`PAD`] on every side (nothing
+/// there: transmittance 1, no extinction, no radiance).
 struct Slice {
-    tau: Vec<f32>,
+    t: Vec<f32>,
     l: [Vec<f32>; 3],
     sig: Vec<f32>,
     sj: [Vec<f32>; 3],
@@ -176,7 +179,7 @@ struct Slice {
 
 impl Slice {
     fn new(len: usize) -> Slice {
-        Slice { tau: vec![0.0; len], l: [vec![0.0; len], vec![0.0; len], vec![0.0; len]], sig: vec![0.0; len], sj: [vec![0.0; len], vec![0.0; len], vec![0.0; len]] }
+        Slice { t: vec![1.0; len], l: [vec![0.0; len], vec![0.0; len], vec![0.0; len]], sig: vec![0.0; len], sj: [vec![0.0; len], vec![0.0; len], vec![0.0; len]] }
     }
 }
 
@@ -223,7 +226,7 @@ fn sweep(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bool) -
 
     // Lookups into the slice they are served from.
     let mut buckets: Vec<Vec<Lookup>> = vec![Vec::new(); na];
-    let mut res = Sweep { tau: vec![0.0; x.len()], l: if want_color { vec![Vec3::ZERO; x.len()] } else { Vec::new() } };
+    let mut res = Sweep { t: vec![1.0; x.len()], l: if want_color { vec![Vec3::ZERO; x.len()] } else { Vec::new() } };
     let hi = Vec3::new((g.n[0] - 1) as f32, (g.n[1] - 1) as f32, (g.n[2] - 1) as f32);
     for (r, &xr) in x.iter().enumerate() {
         let Some(c) = enter(g.coords(xr + w * start), w, hi) else { continue };
@@ -259,10 +262,10 @@ fn sweep(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bool) -
                 let sig_h = if rec.a2 > 0.0 { rec.sigma(&q) } else { 0.0 };
                 let sig_u = lerp4(&up.sig);
                 let d = 0.5 * (sig_h + sig_u) * delta;
-                cur.tau[p] = lerp4(&up.tau) + d;
+                let e = if d > 0.0 { (-d).exp() } else { 1.0 };
+                cur.t[p] = lerp4(&up.t) * e;
                 cur.sig[p] = sig_h;
                 if want_color {
-                    let e = (-d).exp();
                     for ch in 0..3 {
                         let sj_h = sig_h * rec.radiance[ch];
                         let sj_u = lerp4(&up.sj[ch]);
@@ -281,9 +284,9 @@ fn sweep(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bool) -
             let sig_y = bilerp(&cur.sig, pw, dm, df) * lk.f + sig_u * (1.0 - lk.f);
             let d = 0.5 * (sig_y + sig_u) * lk.f * delta;
             let r = lk.r as usize;
-            res.tau[r] = bilerp(&up.tau, pw, um, uf) + d;
+            let e = (-d).exp();
+            res.t[r] = bilerp(&up.t, pw, um, uf) * e;
             if want_color {
-                let e = (-d).exp();
                 let mut l = [0.0f32; 3];
                 for ch in 0..3 {
                     let sj_u = bilerp(&up.sj[ch], pw, um, uf);

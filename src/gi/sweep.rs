@@ -28,7 +28,7 @@
 //! points, so the far field is the same whatever the thread count.
 
 use super::microbuffer::CubeLayout;
-use super::volume::{axis_order, quadric, FibreVolume, VoxelRecord};
+use super::volume::{axis_order, quadric, FibreVolume, Occupied};
 use glam::Vec3;
 use rayon::prelude::*;
 
@@ -169,17 +169,70 @@ struct Lookup {
 }
 
 /// The channels of one slice, padded by [`PAD`] on every side (nothing
-/// there: transmittance 1, no extinction, no radiance).
+/// there: transmittance 1, no extinction, no radiance), with what is needed
+/// to skip the rows where nothing is: which rows hold anything but those
+/// defaults, and where the slice's own voxels were written.
 struct Slice {
     t: Vec<f32>,
     l: [Vec<f32>; 3],
     sig: Vec<f32>,
     sj: [Vec<f32>; 3],
+    /// Per padded row: anything but the defaults in `t` or `l`.
+    live: Vec<bool>,
+    /// Padded positions of the occupied voxels written into `sig` and `sj`.
+    written: Vec<u32>,
 }
 
 impl Slice {
-    fn new(len: usize) -> Slice {
-        Slice { t: vec![1.0; len], l: [vec![0.0; len], vec![0.0; len], vec![0.0; len]], sig: vec![0.0; len], sj: [vec![0.0; len], vec![0.0; len], vec![0.0; len]] }
+    fn new(pw: usize, ph: usize) -> Slice {
+        let len = pw * ph;
+        Slice {
+            t: vec![1.0; len],
+            l: [vec![0.0; len], vec![0.0; len], vec![0.0; len]],
+            sig: vec![0.0; len],
+            sj: [vec![0.0; len], vec![0.0; len], vec![0.0; len]],
+            live: vec![false; ph],
+            written: Vec::new(),
+        }
+    }
+
+    /// Clears what the previous slice wrote into `sig` and `sj`, then writes
+    /// the extinction along the sweep (`q`, [`quadric`]) and the premultiplied
+    /// radiance of slice `i`'s occupied voxels; marks the rows they are in.
+    fn load(&mut self, occ: &Occupied, i: usize, q: &[f32; 6], nf: usize, pw: usize, want_color: bool, rows: &mut [bool]) {
+        for &p in &self.written {
+            let p = p as usize;
+            self.sig[p] = 0.0;
+            for ch in 0..3 {
+                self.sj[ch][p] = 0.0;
+            }
+        }
+        self.written.clear();
+        let (at, recs) = occ.slice(i);
+        for (&q_at, rec) in at.iter().zip(recs) {
+            let (rm, cf) = (q_at as usize / nf, q_at as usize % nf);
+            let p = (rm + PAD) * pw + cf + PAD;
+            let sig = rec.sigma(q);
+            self.sig[p] = sig;
+            if want_color {
+                for ch in 0..3 {
+                    self.sj[ch][p] = sig * rec.radiance[ch];
+                }
+            }
+            self.written.push(p as u32);
+            rows[rm + PAD] = true;
+        }
+    }
+
+    /// Puts padded row `pr` back to the defaults if it held anything.
+    fn clear_row(&mut self, pr: usize, pw: usize) {
+        if std::mem::take(&mut self.live[pr]) {
+            let r = pr * pw..(pr + 1) * pw;
+            self.t[r.clone()].fill(1.0);
+            for ch in 0..3 {
+                self.l[ch][r.clone()].fill(0.0);
+            }
+        }
     }
 }
 
@@ -206,6 +259,121 @@ fn mean_radiance(s0: f32, s1: f32, j0: f32, j1: f32) -> f32 {
     }
 }
 
+/// The four bilinear weights of the fixed upstream offset, and the
+/// interpolation of one row of a padded channel: `out[c]` from the
+/// channel's row `u0..` and the one below it.
+#[derive(Clone, Copy)]
+struct Lerp4 {
+    w: [f32; 4],
+    pw: usize,
+}
+
+impl Lerp4 {
+    #[inline]
+    fn row(&self, c: &[f32], u0: usize, out: &mut [f32]) {
+        let n = out.len();
+        let (a, b) = (&c[u0..u0 + n + 1], &c[u0 + self.pw..u0 + self.pw + n + 1]);
+        let [w00, w01, w10, w11] = self.w;
+        for j in 0..n {
+            out[j] = a[j] * w00 + a[j + 1] * w01 + b[j] * w10 + b[j + 1] * w11;
+        }
+    }
+}
+
+/// Scratch rows of one sweep.
+struct Rows {
+    sig_u: Vec<f32>,
+    e: Vec<f32>,
+    a: Vec<f32>,
+    b: Vec<f32>,
+}
+
+/// `e^{−d}` for `d ≥ 0`, in plain arithmetic the compiler can put in
+/// vector registers (a call to `exp` cannot be): `2^{−d·log₂e}` as an
+/// exponent set in the bits times a degree-6 Taylor polynomial of `2^f` on
+/// `|f| ≤ ½`; relative error below 2·10⁻⁷·(1 + d) (the rounding of `d·log₂e`
+/// in f32), exactly 1 at 0, flushed to 0 below 2⁻¹²⁶ (`d` beyond 87).
+#[inline(always)]
+fn exp_neg(d: f32) -> f32 {
+    const ROUND: f32 = 12_582_912.0; // 1.5 · 2²³: adding it rounds to an integer
+    let y = (-d * std::f32::consts::LOG2_E).max(-126.0);
+    let n = (y + ROUND) - ROUND;
+    let f = y - n;
+    let ln2 = std::f32::consts::LN_2;
+    let (c2, c3, c4, c5, c6) = (ln2 * ln2 / 2.0, ln2 * ln2 * ln2 / 6.0, ln2.powi(4) / 24.0, ln2.powi(5) / 120.0, ln2.powi(6) / 720.0);
+    let p = 1.0 + f * (ln2 + f * (c2 + f * (c3 + f * (c4 + f * (c5 + f * c6)))));
+    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    if y <= -126.0 {
+        0.0
+    } else {
+        p * scale
+    }
+}
+
+/// One row of the step (the module doc's recurrence) from the upstream
+/// slice `up`, whose row `u0..` lies behind `cur`'s row `p0..`; compiled
+/// for the CPU's vector unit where it has AVX2 ([`step_row`]).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn step_row_body(cur: &mut Slice, up: &Slice, lerp: Lerp4, p0: usize, u0: usize, delta: f32, want_color: bool, s: &mut Rows) {
+    let n = s.e.len();
+    // Extinction upstream, the step's optical depth and its transmittance.
+    lerp.row(&up.sig, u0, &mut s.sig_u);
+    let sig_h = &cur.sig[p0..p0 + n];
+    for j in 0..n {
+        s.e[j] = exp_neg(0.5 * (sig_h[j] + s.sig_u[j]) * delta);
+    }
+    lerp.row(&up.t, u0, &mut s.a);
+    for j in 0..n {
+        cur.t[p0 + j] = s.a[j] * s.e[j];
+    }
+    if want_color {
+        for ch in 0..3 {
+            lerp.row(&up.sj[ch], u0, &mut s.a);
+            lerp.row(&up.l[ch], u0, &mut s.b);
+            let (sj_h, l) = (&cur.sj[ch][p0..p0 + n], &mut cur.l[ch][p0..p0 + n]);
+            for j in 0..n {
+                let e = s.e[j];
+                l[j] = (1.0 - e) * mean_radiance(sig_h[j], s.sig_u[j], sj_h[j], s.a[j]) + e * s.b[j];
+            }
+        }
+    }
+}
+
+/// [`step_row_body`] compiled with AVX2 (8 lanes; no fused multiply-add,
+/// so every lane does the portable build's operations in its order and
+/// the results have the same bits).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn step_row_avx2(cur: &mut Slice, up: &Slice, lerp: Lerp4, p0: usize, u0: usize, delta: f32, want_color: bool, s: &mut Rows) {
+    step_row_body(cur, up, lerp, p0, u0, delta, want_color, s)
+}
+
+/// One row of the step, on the best vector unit the CPU has.
+#[allow(clippy::too_many_arguments)]
+fn step_row(avx2: bool, cur: &mut Slice, up: &Slice, lerp: Lerp4, p0: usize, u0: usize, delta: f32, want_color: bool, s: &mut Rows) {
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        // SAFETY: the CPU has AVX2 (`has_avx2`).
+        return unsafe { step_row_avx2(cur, up, lerp, p0, u0, delta, want_color, s) };
+    }
+    let _ = avx2;
+    step_row_body(cur, up, lerp, p0, u0, delta, want_color, s)
+}
+
+/// Whether the CPU has AVX2, for [`step_row`].
+fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 /// Sweeps the volume along unit `w` and answers every lookup `x[r] + start·w`.
 fn sweep(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bool) -> Sweep {
     let g = &vol.grid;
@@ -219,15 +387,14 @@ fn sweep(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bool) -
     let (om, of) = (w[am] * inv, w[af] * inv);
     let delta = g.h * inv;
     let q = quadric(w);
-    let records: &[VoxelRecord] = &vol.by_axis[a];
-    let plane = nm * nf;
+    let occ = &vol.by_axis[a];
     let (pw, ph) = (nf + 2 * PAD, nm + 2 * PAD);
-    let len = pw * ph;
 
     // Lookups into the slice they are served from.
     let mut buckets: Vec<Vec<Lookup>> = vec![Vec::new(); na];
     let mut res = Sweep { t: vec![1.0; x.len()], l: if want_color { vec![Vec3::ZERO; x.len()] } else { Vec::new() } };
     let hi = Vec3::new((g.n[0] - 1) as f32, (g.n[1] - 1) as f32, (g.n[2] - 1) as f32);
+    let mut waiting = 0usize;
     for (r, &xr) in x.iter().enumerate() {
         let Some(c) = enter(g.coords(xr + w * start), w, hi) else { continue };
         let u = c[a];
@@ -240,40 +407,36 @@ fn sweep(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bool) -
             (i, u - (i - 1) as f32)
         };
         buckets[i as usize].push(Lookup { r: r as u32, f: f.clamp(0.0, 1.0), cm: c[am], cf: c[af] });
+        waiting += 1;
     }
 
-    let (mut cur, mut up) = (Slice::new(len), Slice::new(len));
+    let (mut cur, mut up) = (Slice::new(pw, ph), Slice::new(pw, ph));
     // Integer and fractional parts of the upstream offset.
     let (bm, bf) = (om.floor(), of.floor());
     let (wm, wf) = (om - bm, of - bf);
     let (bm, bf) = (bm as isize, bf as isize);
+    let lerp = Lerp4 { w: [(1.0 - wm) * (1.0 - wf), (1.0 - wm) * wf, wm * (1.0 - wf), wm * wf], pw };
+    let mut scratch = Rows { sig_u: vec![0.0; nf], e: vec![0.0; nf], a: vec![0.0; nf], b: vec![0.0; nf] };
+    let mut occupied_rows = vec![false; ph];
+    let avx2 = has_avx2();
     let order: Box<dyn Iterator<Item = usize>> = if s > 0 { Box::new((0..na).rev()) } else { Box::new(0..na) };
     for i in order {
-        let recs = &records[i * plane..(i + 1) * plane];
+        if waiting == 0 {
+            break; // every lookup served: the rest of the sweep is not read
+        }
+        occupied_rows.fill(false);
+        cur.load(occ, i, &q, nf, pw, want_color, &mut occupied_rows);
         for rm in 0..nm {
-            let row = (rm + PAD) * pw + PAD;
-            let urow = ((rm + PAD) as isize + bm) as usize * pw;
-            for cf in 0..nf {
-                let p = row + cf;
-                let u0 = urow + ((cf + PAD) as isize + bf) as usize;
-                let (w00, w01, w10, w11) = ((1.0 - wm) * (1.0 - wf), (1.0 - wm) * wf, wm * (1.0 - wf), wm * wf);
-                let lerp4 = |c: &[f32]| c[u0] * w00 + c[u0 + 1] * w01 + c[u0 + pw] * w10 + c[u0 + pw + 1] * w11;
-                let rec = &recs[rm * nf + cf];
-                let sig_h = if rec.a2 > 0.0 { rec.sigma(&q) } else { 0.0 };
-                let sig_u = lerp4(&up.sig);
-                let d = 0.5 * (sig_h + sig_u) * delta;
-                let e = if d > 0.0 { (-d).exp() } else { 1.0 };
-                cur.t[p] = lerp4(&up.t) * e;
-                cur.sig[p] = sig_h;
-                if want_color {
-                    for ch in 0..3 {
-                        let sj_h = sig_h * rec.radiance[ch];
-                        let sj_u = lerp4(&up.sj[ch]);
-                        cur.sj[ch][p] = sj_h;
-                        cur.l[ch][p] = (1.0 - e) * mean_radiance(sig_h, sig_u, sj_h, sj_u) + e * lerp4(&up.l[ch]);
-                    }
-                }
+            let pr = rm + PAD;
+            let ur = (pr as isize + bm) as usize;
+            // A row is computed only when it holds hair or sees some upstream.
+            if !(occupied_rows[pr] || up.live[ur] || up.live[ur + 1]) {
+                cur.clear_row(pr, pw);
+                continue;
             }
+            cur.live[pr] = true;
+            let u0 = ur * pw + (PAD as isize + bf) as usize;
+            step_row(avx2, &mut cur, &up, lerp, pr * pw + PAD, u0, delta, want_color, &mut scratch);
         }
         // Lookups between this slice and the upstream one.
         for lk in &buckets[i] {
@@ -284,7 +447,7 @@ fn sweep(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bool) -
             let sig_y = bilerp(&cur.sig, pw, dm, df) * lk.f + sig_u * (1.0 - lk.f);
             let d = 0.5 * (sig_y + sig_u) * lk.f * delta;
             let r = lk.r as usize;
-            let e = (-d).exp();
+            let e = exp_neg(d);
             res.t[r] = bilerp(&up.t, pw, um, uf) * e;
             if want_color {
                 let mut l = [0.0f32; 3];
@@ -296,9 +459,9 @@ fn sweep(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bool) -
                 res.l[r] = Vec3::from_array(l);
             }
         }
+        waiting -= buckets[i].len();
         std::mem::swap(&mut cur, &mut up);
     }
-    let _ = ph;
     res
 }
 
@@ -346,6 +509,45 @@ mod tests {
         let grid = VoxelGrid::around(Vec3::ZERO, Vec3::new(size, size, thick), h, 2, 1 << 24).unwrap();
         let a_perp = n as f32 * width * len / (size * size * thick);
         (FibreVolume::build(grid, &near, (&[], &[], &[])), a_perp)
+    }
+
+    #[test]
+    fn exp_neg_is_the_exponential_within_its_bound() {
+        assert_eq!(exp_neg(0.0), 1.0);
+        assert_eq!(exp_neg(88.0), 0.0);
+        assert_eq!(exp_neg(f32::INFINITY), 0.0);
+        let mut worst = 0.0f64;
+        for i in 0..200_000 {
+            let d = i as f32 * 4.3e-4; // 0 … 86
+            let want = (-(d as f64)).exp();
+            let rel = ((exp_neg(d) as f64 - want) / want).abs();
+            worst = worst.max(rel / (1.0 + d as f64));
+        }
+        assert!(worst < 2e-7, "relative error over 1 + d: {worst}");
+    }
+
+    #[test]
+    fn a_row_has_the_same_bits_on_either_vector_unit() {
+        let (pw, ph, nf) = (20usize, 6usize, 16usize);
+        let mut rng = crate::rng::SplitMix64::new(8);
+        let mut up = Slice::new(pw, ph);
+        let [l0, l1, l2] = &mut up.l;
+        let [j0, j1, j2] = &mut up.sj;
+        for c in [&mut up.t, &mut up.sig, l0, l1, l2, j0, j1, j2] {
+            c.iter_mut().for_each(|v| *v = rng.next_f32());
+        }
+        let rows = || Rows { sig_u: vec![0.0; nf], e: vec![0.0; nf], a: vec![0.0; nf], b: vec![0.0; nf] };
+        let lerp = Lerp4 { w: [0.1, 0.2, 0.3, 0.4], pw };
+        let run = |avx2: bool, s: &mut Rows| {
+            let mut cur = Slice::new(pw, ph);
+            cur.sig.iter_mut().enumerate().for_each(|(i, v)| *v = (i % 7) as f32 * 0.3);
+            cur.sj[1].iter_mut().enumerate().for_each(|(i, v)| *v = (i % 5) as f32 * 0.1);
+            step_row(avx2, &mut cur, &up, lerp, 2 * pw + 2, pw + 1, 0.7, true, s);
+            (cur.t, cur.l)
+        };
+        let portable = run(false, &mut rows());
+        assert!(portable.0[2 * pw + 2..2 * pw + 2 + nf].iter().all(|&t| t > 0.0 && t < 1.0));
+        assert_eq!(portable, run(has_avx2(), &mut rows()));
     }
 
     #[test]

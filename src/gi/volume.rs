@@ -19,8 +19,9 @@
 //! same for a cluster). The hair's outgoing radiance `J` per voxel is the
 //! area-weighted mean radiosity of the lit hair surfels splatted the same way.
 //!
-//! The records are kept three times, once with each axis slowest, so that
-//! a sweep along any axis reads its slices contiguously (`sweep.rs`).
+//! The occupied voxels are also listed three times, slice by slice along
+//! each axis, so that a sweep along any axis reads only the voxels that hold
+//! hair, contiguously (`sweep.rs`); the grid is mostly empty.
 
 use super::NearHair;
 use glam::Vec3;
@@ -84,7 +85,7 @@ impl VoxelGrid {
     pub fn edge_within(lo: Vec3, hi: Vec3, h: f32, pad: usize, max_voxels: usize) -> f32 {
         let mut h = h;
         for _ in 0..64 {
-            let n: f64 = (0..3).map(|a| (((hi[a] - lo[a]) / h).ceil() as f64 + 1.0 + 2.0 * pad as f64)).product();
+            let n: f64 = (0..3).map(|a| ((hi[a] - lo[a]) / h).ceil() as f64 + 1.0 + 2.0 * pad as f64).product();
             if n <= max_voxels as f64 {
                 return h;
             }
@@ -129,10 +130,12 @@ pub fn quadric(w: Vec3) -> [f32; 6] {
 #[derive(Clone, Debug)]
 pub struct FibreVolume {
     pub grid: VoxelGrid,
-    /// Records in three orders: `by_axis[a]` has axis `a` slowest and then
-    /// `(a + 2) % 3`, `(a + 1) % 3` fastest (`sweep.rs`'s slices of axis `a`
-    /// are contiguous, rows along `(a + 1) % 3`).
-    pub by_axis: [Vec<VoxelRecord>; 3],
+    /// Every voxel's record, x fastest, then y, z.
+    pub records: Vec<VoxelRecord>,
+    /// The occupied voxels by slices of each axis: `by_axis[a]`'s slices
+    /// are along axis `a`, with positions in the slice's plane row-major
+    /// over `(a + 2) % 3` (rows) and `(a + 1) % 3` (columns).
+    pub by_axis: [Occupied; 3],
     /// Voxels holding strands.
     pub n_occupied: usize,
     /// Voxels holding strands but no lit hair surfel (their radiance is
@@ -253,13 +256,13 @@ impl FibreVolume {
         let n_occupied = packed.iter().filter(|x| x.1).count();
         let n_unlit = packed.iter().filter(|x| x.2).count();
         let records: Vec<VoxelRecord> = packed.into_iter().map(|x| x.0).collect();
-        let by_axis = [transpose_for_axis(&grid, &records, 0), transpose_for_axis(&grid, &records, 1), records];
-        FibreVolume { grid, by_axis, n_occupied, n_unlit }
+        let by_axis = [occupied_along(&grid, &records, 0), occupied_along(&grid, &records, 1), occupied_along(&grid, &records, 2)];
+        FibreVolume { grid, records, by_axis, n_occupied, n_unlit }
     }
 
     /// The record of voxel (i, j, k).
     pub fn record(&self, i: usize, j: usize, k: usize) -> &VoxelRecord {
-        &self.by_axis[2][self.grid.index(i, j, k)]
+        &self.records[self.grid.index(i, j, k)]
     }
 
     /// Extinction along unit `w` at voxel (i, j, k).
@@ -293,25 +296,59 @@ pub fn axis_order(a: usize) -> (usize, usize, usize) {
     (a, (a + 2) % 3, (a + 1) % 3)
 }
 
-/// `records` (x fastest, then y, z) reordered with axis `a` slowest, then
-/// `(a + 2) % 3`, then `(a + 1) % 3` fastest.
-fn transpose_for_axis(grid: &VoxelGrid, records: &[VoxelRecord], a: usize) -> Vec<VoxelRecord> {
+/// The occupied voxels of a grid, slice by slice along one axis.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Occupied {
+    /// Slice `i`'s entries are `start[i]..start[i + 1]`.
+    pub start: Vec<u32>,
+    /// Each entry's position in its slice's plane: `row · columns + column`.
+    pub at: Vec<u32>,
+    pub rec: Vec<VoxelRecord>,
+}
+
+impl Occupied {
+    /// Slice `i`'s positions and records.
+    #[inline]
+    pub fn slice(&self, i: usize) -> (&[u32], &[VoxelRecord]) {
+        let r = self.start[i] as usize..self.start[i + 1] as usize;
+        (&self.at[r.clone()], &self.rec[r])
+    }
+}
+
+/// The voxels of `records` (x fastest, then y, z) that hold strands
+/// (`a2 > 0`), by slices along axis `a`, rows along `(a + 2) % 3` and columns
+/// along `(a + 1) % 3`, each slice in row-major order.
+fn occupied_along(grid: &VoxelGrid, records: &[VoxelRecord], a: usize) -> Occupied {
     let (s, m, f) = axis_order(a);
     let n = grid.n;
     let (ns, nm, nf) = (n[s], n[m], n[f]);
-    let mut out = vec![VoxelRecord::default(); records.len()];
-    out.par_chunks_mut(nm * nf).enumerate().for_each(|(is, slice)| {
-        let mut ijk = [0usize; 3];
-        ijk[s] = is;
-        for im in 0..nm {
-            ijk[m] = im;
-            for jf in 0..nf {
-                ijk[f] = jf;
-                slice[im * nf + jf] = records[grid.index(ijk[0], ijk[1], ijk[2])];
+    let per_slice: Vec<(Vec<u32>, Vec<VoxelRecord>)> = (0..ns)
+        .into_par_iter()
+        .map(|is| {
+            let (mut at, mut rec) = (Vec::new(), Vec::new());
+            let mut ijk = [0usize; 3];
+            ijk[s] = is;
+            for im in 0..nm {
+                ijk[m] = im;
+                for jf in 0..nf {
+                    ijk[f] = jf;
+                    let r = &records[grid.index(ijk[0], ijk[1], ijk[2])];
+                    if r.a2 > 0.0 {
+                        at.push((im * nf + jf) as u32);
+                        rec.push(*r);
+                    }
+                }
             }
-        }
-    });
-    debug_assert_eq!(out.len(), ns * nm * nf);
+            (at, rec)
+        })
+        .collect();
+    let mut out = Occupied { start: Vec::with_capacity(ns + 1), ..Default::default() };
+    out.start.push(0);
+    for (at, rec) in per_slice {
+        out.at.extend_from_slice(&at);
+        out.rec.extend_from_slice(&rec);
+        out.start.push(out.at.len() as u32);
+    }
     out
 }
 
@@ -398,15 +435,19 @@ mod tests {
         let grid = VoxelGrid::around(Vec3::ZERO, Vec3::new(3.0, 5.0, 2.0), 0.4, 1, 1 << 20).unwrap();
         let vol = FibreVolume::build(grid, &near, (&[], &[], &[]));
         let n = grid.n;
-        for a in 0..2 {
+        let occupied = vol.records.iter().filter(|r| r.a2 > 0.0).count();
+        assert!(occupied > 0 && occupied < vol.records.len());
+        for a in 0..3 {
             let (s, m, f) = axis_order(a);
-            for k in 0..n[2] {
-                for j in 0..n[1] {
-                    for i in 0..n[0] {
-                        let ijk = [i, j, k];
-                        let idx = ijk[f] + n[f] * (ijk[m] + n[m] * ijk[s]);
-                        assert_eq!(vol.by_axis[a][idx], *vol.record(i, j, k));
-                    }
+            let by = &vol.by_axis[a];
+            assert_eq!(by.at.len(), occupied);
+            for is in 0..n[s] {
+                let (at, rec) = by.slice(is);
+                assert!(at.windows(2).all(|w| w[0] < w[1]), "slice {is} of axis {a} in row-major order");
+                for (&q, r) in at.iter().zip(rec) {
+                    let mut ijk = [0usize; 3];
+                    (ijk[s], ijk[m], ijk[f]) = (is, q as usize / n[f], q as usize % n[f]);
+                    assert_eq!(*r, *vol.record(ijk[0], ijk[1], ijk[2]));
                 }
             }
         }
@@ -423,6 +464,7 @@ mod tests {
         let grid = VoxelGrid::around(Vec3::ZERO, Vec3::splat(3.0), 0.2, 1, 1 << 20).unwrap();
         let run = |t: usize| rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap().install(|| FibreVolume::build(grid, &near, (&sp, &sa, &sr)));
         let (a, b) = (run(1), run(3));
+        assert_eq!(a.records, b.records);
         assert!(a.by_axis.iter().zip(&b.by_axis).all(|(x, y)| x == y));
     }
 }

@@ -386,10 +386,14 @@ pub struct GiParams {
     /// directions shared by every receiver. Default 6 (216 directions),
     /// interpolated bilinearly to the micro-buffer's pixels.
     pub far_resolution: u32,
-    /// Voxel edge of the fibre volume in near-field radii. Default 1.
+    /// Voxel edge of the fibre volume in near-field radii. Default 0.5. The
+    /// volume's blur overlaps the near field where it hands over, which biases
+    /// the hair's AO up by an amount that grows with the voxel (head groom:
+    /// +0.007 at 0.5, +0.023 at 1; `docs/gi.md`).
     pub far_voxel: f32,
-    /// Most voxels of the fibre volume (a memory bound: 40 bytes each, three
-    /// times); a larger hair gets larger voxels. Default 8,000,000.
+    /// Most voxels of the fibre volume (a memory bound: 44 bytes a voxel
+    /// while it is built, 40 kept, and 40 more per occupied voxel); a larger
+    /// hair gets larger voxels. Default 8,000,000.
     pub far_max_voxels: u32,
 }
 
@@ -415,7 +419,7 @@ impl Default for GiParams {
             near_field: true,
             far: FarModel::Volume,
             far_resolution: 6,
-            far_voxel: 1.0,
+            far_voxel: 0.5,
             far_max_voxels: 8_000_000,
         }
     }
@@ -434,7 +438,9 @@ impl GiParams {
 pub struct GiStats {
     pub mode: GiMode,
     pub n_surfels: usize,
-    /// Surfels in the octree (finite position, positive area).
+    /// Surfels in the octree the gather traversed (finite position, positive
+    /// area; the meshes' alone when the far hair is a volume), its nodes and
+    /// depth.
     pub n_surfels_used: usize,
     pub n_receivers: usize,
     pub n_nodes: usize,
@@ -484,6 +490,9 @@ pub struct FarStats {
     pub start: f32,
     pub volume_seconds: f64,
     pub sweep_seconds: f64,
+    /// Building the meshes' octree (counted in `GiStats::build_seconds`).
+    #[serde(skip)]
+    pub mesh_tree_seconds: f64,
 }
 
 /// Builds the fibre volume of `hair`, sweeps it along the shared directions
@@ -491,8 +500,10 @@ pub struct FarStats {
 /// micro-buffer, the octree of the meshes alone (what the gather still
 /// traverses) and the stats.
 fn far_volume(surfels: &Surfels, hair: &NearHair, receivers: &Receivers, layout: &CubeLayout, params: &GiParams, want_color: bool) -> (sweep::FarField, sweep::FarTaps, Octree, FarStats) {
-    let t0 = Instant::now();
+    let t_tree = Instant::now();
     let mesh_tree = Octree::build(&surfels.select(|i| !surfels.two_sided[i]));
+    let mesh_tree_seconds = t_tree.elapsed().as_secs_f64();
+    let t0 = Instant::now();
     let hair_rows: Vec<usize> = (0..surfels.len()).filter(|&i| surfels.two_sided[i]).collect();
     let hp: Vec<Vec3> = hair_rows.iter().map(|&i| surfels.p[i]).collect();
     let ha: Vec<f32> = hair_rows.iter().map(|&i| surfels.area[i]).collect();
@@ -525,6 +536,7 @@ fn far_volume(surfels: &Surfels, hair: &NearHair, receivers: &Receivers, layout:
         start: hair.radius,
         volume_seconds,
         sweep_seconds: t1.elapsed().as_secs_f64(),
+        mesh_tree_seconds,
     };
     (far, taps, mesh_tree, stats)
 }
@@ -650,15 +662,20 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
     let layout = CubeLayout::new(params.resolution.clamp(1, 256) as usize);
     let env = env::env_per_pixel(lights, &layout);
 
+    // The octree of every surfel: what the cluster gather traverses, and
+    // what extra bounces gather from; with the far hair as a volume and one
+    // bounce, only the meshes' tree is needed (`far_volume`).
+    let bounces = params.bounces.max(1);
+    let volume_far = params.far == FarModel::Volume && near.is_some_and(|h| h.radius > 0.0 && !h.is_empty());
+    let extra_bounces = want_color && bounces > 1 && ns > 0;
     let t0 = Instant::now();
-    let mut tree = Octree::build(surfels);
-    let build_seconds = t0.elapsed().as_secs_f64();
+    let mut tree = if volume_far && !extra_bounces { Octree::build(&Surfels::default()) } else { Octree::build(surfels) };
+    let mut build_seconds = t0.elapsed().as_secs_f64();
 
     // Extra bounces: gather at the surfels (no dome: direct lighting already
     // holds it) and add the reflected part to the direct radiosity.
     let t1 = Instant::now();
-    let bounces = params.bounces.max(1);
-    if want_color && bounces > 1 && ns > 0 {
+    if extra_bounces {
         let cfg = gather_cfg(params, &layout, None, true, None);
         let mut radiosity = surfels.radiosity.clone();
         let nobody = |_: usize| Own { strand: u64::MAX, radiosity: Vec3::ZERO };
@@ -680,12 +697,16 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
         radiosity: receivers.self_radiosity.get(i).copied().unwrap_or(Vec3::ZERO),
     };
     let mut far_stats = FarStats { model: FarModel::Clusters, ..Default::default() };
-    let mut g = match near_index.as_ref().filter(|_| params.far == FarModel::Volume) {
+    // The tree the gather traversed: (surfels, nodes, depth).
+    let mut traversed = (tree.p.len(), tree.nodes.len(), tree.depth);
+    let mut g = match near_index.as_ref().filter(|_| volume_far) {
         Some((hair, _)) => {
             // The hair beyond the near field is the fibre volume's; the
             // gather's tree holds the meshes only.
             let (far, taps, mesh_tree, st) = far_volume(surfels, hair, receivers, &layout, params, want_color);
+            build_seconds += st.mesh_tree_seconds;
             far_stats = st;
+            traversed = (mesh_tree.p.len(), mesh_tree.nodes.len(), mesh_tree.depth);
             cfg.far = Some(&taps);
             gather_all(&mesh_tree, &cfg, &receivers.p, &receivers.n, &own, Some(&far), Some(progress))
         }
@@ -708,10 +729,10 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
     let stats = GiStats {
         mode: params.mode,
         n_surfels: ns,
-        n_surfels_used: tree.p.len(),
+        n_surfels_used: traversed.0,
         n_receivers: receivers.p.len(),
-        n_nodes: tree.nodes.len(),
-        octree_depth: tree.depth,
+        n_nodes: traversed.1,
+        octree_depth: traversed.2,
         n_pixels: layout.n_pixels(),
         has_environment: env.is_some(),
         bounces,

@@ -130,8 +130,6 @@ pub fn quadric(w: Vec3) -> [f32; 6] {
 #[derive(Clone, Debug)]
 pub struct FibreVolume {
     pub grid: VoxelGrid,
-    /// Every voxel's record, x fastest, then y, z.
-    pub records: Vec<VoxelRecord>,
     /// The occupied voxels by slices of each axis: `by_axis[a]`'s slices
     /// are along axis `a`, with positions in the slice's plane row-major
     /// over `(a + 2) % 3` (rows) and `(a + 1) % 3` (columns).
@@ -257,15 +255,20 @@ impl FibreVolume {
         let n_unlit = packed.iter().filter(|x| x.2).count();
         let records: Vec<VoxelRecord> = packed.into_iter().map(|x| x.0).collect();
         let by_axis = [occupied_along(&grid, &records, 0), occupied_along(&grid, &records, 1), occupied_along(&grid, &records, 2)];
-        FibreVolume { grid, records, by_axis, n_occupied, n_unlit }
+        FibreVolume { grid, by_axis, n_occupied, n_unlit }
     }
 
-    /// The record of voxel (i, j, k).
-    pub fn record(&self, i: usize, j: usize, k: usize) -> &VoxelRecord {
-        &self.records[self.grid.index(i, j, k)]
+    /// The record of voxel (i, j, k) (the empty record where no strand is).
+    #[cfg(test)]
+    pub fn record(&self, i: usize, j: usize, k: usize) -> VoxelRecord {
+        // Axis 2's slices are z planes, rows along y, columns along x.
+        let (at, rec) = self.by_axis[2].slice(k);
+        let q = (j * self.grid.n[0] + i) as u32;
+        at.binary_search(&q).map_or(VoxelRecord::default(), |e| rec[e])
     }
 
     /// Extinction along unit `w` at voxel (i, j, k).
+    #[cfg(test)]
     pub fn sigma_at(&self, i: usize, j: usize, k: usize, w: Vec3) -> f32 {
         self.record(i, j, k).sigma(&quadric(w))
     }
@@ -435,8 +438,8 @@ mod tests {
         let grid = VoxelGrid::around(Vec3::ZERO, Vec3::new(3.0, 5.0, 2.0), 0.4, 1, 1 << 20).unwrap();
         let vol = FibreVolume::build(grid, &near, (&[], &[], &[]));
         let n = grid.n;
-        let occupied = vol.records.iter().filter(|r| r.a2 > 0.0).count();
-        assert!(occupied > 0 && occupied < vol.records.len());
+        let occupied = vol.n_occupied;
+        assert!(occupied > 0 && occupied < grid.len());
         for a in 0..3 {
             let (s, m, f) = axis_order(a);
             let by = &vol.by_axis[a];
@@ -447,7 +450,7 @@ mod tests {
                 for (&q, r) in at.iter().zip(rec) {
                     let mut ijk = [0usize; 3];
                     (ijk[s], ijk[m], ijk[f]) = (is, q as usize / n[f], q as usize % n[f]);
-                    assert_eq!(*r, *vol.record(ijk[0], ijk[1], ijk[2]));
+                    assert_eq!(*r, vol.record(ijk[0], ijk[1], ijk[2]));
                 }
             }
         }
@@ -464,7 +467,6 @@ mod tests {
         let grid = VoxelGrid::around(Vec3::ZERO, Vec3::splat(3.0), 0.2, 1, 1 << 20).unwrap();
         let run = |t: usize| rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap().install(|| FibreVolume::build(grid, &near, (&sp, &sa, &sr)));
         let (a, b) = (run(1), run(3));
-        assert_eq!(a.records, b.records);
         assert!(a.by_axis.iter().zip(&b.by_axis).all(|(x, y)| x == y));
     }
 }

@@ -391,8 +391,8 @@ pub struct GiParams {
     /// the hair's AO up by an amount that grows with the voxel (head groom:
     /// +0.007 at 0.5, +0.023 at 1; `docs/gi.md`).
     pub far_voxel: f32,
-    /// Most voxels of the fibre volume (a memory bound: 44 bytes a voxel
-    /// while it is built, 40 kept, and 40 more per occupied voxel); a larger
+    /// Most voxels of the fibre volume (a memory bound: about 130 bytes a
+    /// voxel while it is built; kept: 132 bytes per occupied voxel); a larger
     /// hair gets larger voxels. Default 8,000,000.
     pub far_max_voxels: u32,
 }

@@ -431,7 +431,7 @@ mod tests {
     }
 
     #[test]
-    fn transposed_records_agree() {
+    fn occupied_lists_agree_with_the_records() {
         let mut rng = crate::rng::SplitMix64::new(9);
         let pieces: Vec<_> = (0..300).map(|_| (Vec3::new(rng.next_f32() * 3.0, rng.next_f32() * 5.0, rng.next_f32() * 2.0), Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()), 0.1, 0.001)).collect();
         let near = piece_cloud(&pieces);

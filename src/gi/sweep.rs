@@ -374,8 +374,29 @@ fn has_avx2() -> bool {
     }
 }
 
+/// The optical depth the volume's blur moves across a lookup's start point,
+/// to first order: the splat (a tent of half-width `h` on each axis) and the
+/// linear steps (`delta` along the ray) blur the extinction along the ray
+/// with variance `v = (h² + delta²) / 6`, which carries `−½·v·σ′` of optical
+/// depth across the start towards where the extinction falls. Where the
+/// far field starts on the near field's edge that is strand area counted
+/// twice (the extinction falls away from the receiver: positive) or not at
+/// all (it rises: negative); subtracting it removes the near field's
+/// hand-off bias to first order. `σ′` from the extinctions where the ray
+/// crosses the slices on either side of the start, `delta` apart.
+#[inline]
+fn handoff_depth(sig_before: f32, sig_after: f32, h: f32, delta: f32) -> f32 {
+    let v = (h * h + delta * delta) / 6.0;
+    -0.5 * v * (sig_after - sig_before) / delta
+}
+
 /// Sweeps the volume along unit `w` and answers every lookup `x[r] + start·w`.
 fn sweep(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bool) -> Sweep {
+    sweep_with(vol, w, x, start, want_color, true)
+}
+
+/// [`sweep`], with or without [`handoff_depth`]'s correction.
+fn sweep_with(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bool, handoff: bool) -> Sweep {
     let g = &vol.grid;
     let aw = w.abs();
     let a = if aw.x >= aw.y && aw.x >= aw.z { 0 } else if aw.y >= aw.z { 1 } else { 2 };
@@ -444,11 +465,14 @@ fn sweep(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bool) -
             let (um, uf) = (lk.cm + om * lk.f + pad, lk.cf + of * lk.f + pad);
             let (dm, df) = (lk.cm - om * (1.0 - lk.f) + pad, lk.cf - of * (1.0 - lk.f) + pad);
             let sig_u = bilerp(&up.sig, pw, um, uf);
-            let sig_y = bilerp(&cur.sig, pw, dm, df) * lk.f + sig_u * (1.0 - lk.f);
+            let sig_c = bilerp(&cur.sig, pw, dm, df);
+            let sig_y = sig_c * lk.f + sig_u * (1.0 - lk.f);
             let d = 0.5 * (sig_y + sig_u) * lk.f * delta;
             let r = lk.r as usize;
             let e = exp_neg(d);
-            res.t[r] = bilerp(&up.t, pw, um, uf) * e;
+            let t = bilerp(&up.t, pw, um, uf) * e;
+            res.t[r] = if handoff { (t * handoff_depth(sig_c, sig_u, g.h, delta).exp()).min(1.0) } else { t };
+            // (`handoff`: off only in the test that measures what it corrects.)
             if want_color {
                 let mut l = [0.0f32; 3];
                 for ch in 0..3 {
@@ -578,6 +602,42 @@ mod tests {
                 assert!((0..x.len()).all(|r| far.t_of(r)[k] == 1.0));
             }
         }
+    }
+
+    #[test]
+    fn the_handoff_correction_takes_out_what_the_blur_moves_across_the_start() {
+        // Fibres whose density falls linearly with height, ρ ∝ 1 − z/L on
+        // [0, L], in voxels of h = 1: from z₀ straight up, the optical depth
+        // left is σ₀·(L − z₀)² / 2L. The blurred volume counts about
+        // ½·v·|σ′| = σ₀ / 36 more (v = (h² + h²)/6, σ′ = −σ₀/L, L = 6), which
+        // the correction takes out.
+        let mut rng = crate::rng::SplitMix64::new(12);
+        let (size, l, h) = (8.0f32, 6.0f32, 1.0f32);
+        let mut near = NearHair { radius: h, ..Default::default() };
+        let (len, area) = (0.1f32, 0.001f32);
+        let n = 300_000;
+        while near.len() < n {
+            let z = rng.next_f32() * l;
+            if rng.next_f32() < 1.0 - z / l {
+                let p = Vec3::new(rng.next_f32() * size, rng.next_f32() * size, z);
+                near.push(p, rng.unit_vector(), len, area, near.len() as u64);
+            }
+        }
+        let grid = VoxelGrid::around(Vec3::ZERO, Vec3::new(size, size, l), h, 2, 1 << 24).unwrap();
+        let vol = FibreVolume::build(grid, &near, (&[], &[], &[]));
+        // σ₀ at z = 0: the density's mean over the slab is half of it.
+        let sigma0 = std::f32::consts::FRAC_PI_4 * (n as f32 * area) / (size * size * l) * 2.0;
+        let z0 = 3.0;
+        let x: Vec<Vec3> = (0..256).map(|i| Vec3::new(2.0 + 4.0 * (i % 16) as f32 / 15.0, 2.0 + 4.0 * (i / 16) as f32 / 15.0, z0)).collect();
+        let want = sigma0 * (l - z0) * (l - z0) / (2.0 * l);
+        let tau = |handoff: bool| {
+            let s = sweep_with(&vol, Vec3::Z, &x, 0.0, false, handoff);
+            s.t.iter().map(|&t| -t.ln()).sum::<f32>() / x.len() as f32
+        };
+        let (with, without) = (tau(true), tau(false));
+        let moved = sigma0 / 36.0;
+        assert!((without - want - moved).abs() < 0.3 * moved, "uncorrected τ {without}: want {want} + {moved}");
+        assert!((with - want).abs() < 0.3 * moved, "corrected τ {with} against {want}");
     }
 
     #[test]

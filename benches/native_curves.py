@@ -43,6 +43,27 @@ from hairgi import groundtruth as gt
 from hairgi import verify as hv
 from hairgi.native_curves import NativeCurvesScene
 
+def _errors(est, truth, ok) -> dict:
+    """MAE, RMS, bias and the count of points off by more than 0.3."""
+    d = (est - truth)[ok]
+    return {"mae": float(np.abs(d).mean()), "rms": float(np.sqrt((d * d).mean())), "bias": float(d.mean()),
+            "over_0_3": int((np.abs(d) > 0.3).sum())}
+
+
+def _at_equal_error(rays: list, metric: str, target: float, our_frame: float) -> dict:
+    """The native tracer's rays and frame time at hairgi's error, interpolated
+    log-log between the two ray counts that bracket it (error falls as a power
+    of the rays); the speed ratio is the native frame over hairgi's."""
+    pts = sorted((r["k"], r[metric], r["frame_seconds"]) for r in rays)
+    for (k0, e0, f0), (k1, e1, f1) in zip(pts, pts[1:]):
+        if e0 >= target >= e1 and e0 > e1 > 0:
+            w = np.log(e0 / target) / np.log(e0 / e1)
+            k = float(np.exp(np.log(k0) + w * np.log(k1 / k0)))
+            frame = float(f0 + (f1 - f0) * (k - k0) / (k1 - k0))
+            return {"rays": k, "frame_seconds": frame, "speed_ratio": frame / our_frame}
+    return {"rays": None, "frame_seconds": None, "speed_ratio": None}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("scene")
@@ -115,7 +136,7 @@ def main(argv=None) -> int:
         "native": {"segments": native.n_segments, "triangles": native.n_triangles,
                    "build_seconds": native.build_seconds, "threads": os.cpu_count()},
         "tubes_build_seconds": tube_build,
-        "hairgi": {"mae": float(np.abs(ours - truth)[ok].mean()), "bias": float((ours - truth)[ok].mean())},
+        "hairgi": _errors(ours, truth, ok),
         "rays": [],
     }
     if a.report:
@@ -127,16 +148,24 @@ def main(argv=None) -> int:
         est = np.concatenate(ests)
         per_ray = native_trace[k] / max(queried * k, 1)
         frame = native.build_seconds + per_ray * k * n_points_frame
-        result["rays"].append({"k": k, "mae": float(np.abs(est - truth)[ok].mean()),
-                               "bias": float((est - truth)[ok].mean()), "trace_rays_per_second": 1.0 / per_ray if per_ray else None,
+        result["rays"].append({"k": k, **_errors(est, truth, ok), "trace_rays_per_second": 1.0 / per_ray if per_ray else None,
                                "frame_seconds": frame})
+    if "frame_seconds" in result["hairgi"]:
+        for m in ("mae", "rms"):
+            result["equal_" + m] = _at_equal_error(result["rays"], m, result["hairgi"][m], result["hairgi"]["frame_seconds"])
     print(f"{a.scene} t={result['time']}: {result['points']} points, truth {a.truth_rays} rays ({a.truth}); "
           f"native curves {native.n_segments} segments + {native.n_triangles} triangles, BVH {native.build_seconds:.3f} s")
     h = result["hairgi"]
-    print(f"hairgi: MAE {h['mae']:.4f} bias {h['bias']:+.4f}" + (f", GI {h['gi_seconds']:.2f} s, frame {h['frame_seconds']:.2f} s" if "gi_seconds" in h else ""))
-    print(f"{'rays':>5} {'MAE':>7} {'bias':>8} {'Mrays/s':>8} {'frame s':>8}")
+    print(f"hairgi: MAE {h['mae']:.4f} RMS {h['rms']:.4f} bias {h['bias']:+.4f}, {h['over_0_3']} points off by > 0.3"
+          + (f", GI {h['gi_seconds']:.2f} s, frame {h['frame_seconds']:.2f} s" if "gi_seconds" in h else ""))
+    print(f"{'rays':>5} {'MAE':>7} {'RMS':>7} {'bias':>8} {'Mrays/s':>8} {'frame s':>8}")
     for r in result["rays"]:
-        print(f"{r['k']:>5} {r['mae']:7.4f} {r['bias']:+8.4f} {r['trace_rays_per_second'] / 1e6:8.2f} {r['frame_seconds']:8.3f}")
+        print(f"{r['k']:>5} {r['mae']:7.4f} {r['rms']:7.4f} {r['bias']:+8.4f} {r['trace_rays_per_second'] / 1e6:8.2f} {r['frame_seconds']:8.3f}")
+    for m in ("mae", "rms"):
+        e = result.get("equal_" + m)
+        if e:
+            print(f"at hairgi's {m.upper()}: native ≈ {e['rays']:.0f} rays, {e['frame_seconds']:.2f} s a frame; hairgi / native speed {e['speed_ratio']:.2f}×"
+                  if e["rays"] else f"at hairgi's {m.upper()}: outside the rays measured")
     if a.json:
         Path(a.json).write_text(json.dumps(result, indent=1))
     return 0

@@ -20,9 +20,11 @@
 //! Interpolating transmittances (not optical depths) keeps the mean of the
 //! transmittances over the footprint the interpolation blurs, which grows
 //! along the sweep: an exponential of mean optical depths there over-occludes
-//! clumped hair as wide cones do (on the example groom, hair bias +0.029
-//! against +0.003 with transmittances). Only two slices are
-//! held per sweep; the lookups are served as the sweep passes them.
+//! clumped hair as wide cones do (on the example groom at a voxel of one
+//! near radius, hair bias +0.029 with optical depths, +0.025 with
+//! transmittances; most of what is left is the hand-off, [`handoff_depth`]).
+//! Only two slices are held per sweep; the lookups are served as the sweep
+//! passes them.
 //!
 //! Each direction's sweep depends on nothing but the volume and the lookup
 //! points, so the far field is the same whatever the thread count.

@@ -191,8 +191,13 @@ def test_preview_is_written_and_decodes(baked):
     fg = (ao_panel != BACKGROUND).any(axis=2)
     assert fg.mean() > 0.2
     assert (ao_panel[fg][:, 0] == ao_panel[fg][:, 2]).all()
-    ind = img[:, PANEL_W:][fg]
-    assert (ind[:, 0] != ind[:, 2]).mean() > 0.5
+    # Among the indirect pixels bright enough to see (the ground far from the
+    # clump gets a few 1e-5 of the hair's bounce: 8-bit levels 0 to 3), nearly
+    # all are coloured.
+    ind = img[:, PANEL_W:][fg].astype(int)
+    seen = ind.max(axis=1) >= 4
+    assert seen.mean() > 0.03
+    assert (ind[seen][:, 0] != ind[seen][:, 2]).mean() > 0.9
 
 
 def test_hair_pixels_show_the_hair_ao_of_the_layer(baked_width, clump):

@@ -413,8 +413,12 @@ def test_curves_preview_grey_follows_the_per_cv_ao(baked_curves, clump):
     b = np.array([ao[ok][tile_pt == t].mean() for t in tiles])
     assert len(tiles) > 20 and b.std() > 0.03, (len(tiles), b.std())
     assert np.corrcoef(a, b)[0, 1] > 0.8, np.corrcoef(a, b)[0, 1]
-    # The hair is grey (AO panel) and the indirect panel has colour.
-    assert (img[:, PANEL_W:][fg][:, 0] != img[:, PANEL_W:][fg][:, 2]).mean() > 0.5
+    # The hair is grey (AO panel) and the indirect panel has colour where it
+    # is bright enough to see (as in test_preview_is_written_and_decodes).
+    ind = img[:, PANEL_W:][fg].astype(int)
+    seen = ind.max(axis=1) >= 4
+    assert seen.mean() > 0.03
+    assert (ind[seen][:, 0] != ind[seen][:, 2]).mean() > 0.9
 
 
 def test_a_groom_of_uniform_ao_is_one_grey_within_one_level(clump, tmp_path, monkeypatch):

@@ -493,6 +493,29 @@ pub struct FarStats {
     /// Building the meshes' octree (counted in `GiStats::build_seconds`).
     #[serde(skip)]
     pub mesh_tree_seconds: f64,
+    /// The part of the near field's strand area in pieces wider than the
+    /// voxel asked for: above one half the strands are not fibres at the
+    /// volume's scale (a splat by centre would shrink them to their centres)
+    /// and the far hair stays the clusters' (`model` says which ran).
+    pub thick_fraction: f32,
+}
+
+/// The part of `hair`'s strand area in pieces wider than `voxel`.
+fn thick_fraction(hair: &NearHair, voxel: f32) -> f32 {
+    let (mut thick, mut total) = (0.0f64, 0.0f64);
+    for (&a, &l) in hair.area.iter().zip(&hair.length) {
+        if a > 0.0 && l > 0.0 && a.is_finite() {
+            total += a as f64;
+            if a > voxel * l {
+                thick += a as f64;
+            }
+        }
+    }
+    if total > 0.0 {
+        (thick / total) as f32
+    } else {
+        0.0
+    }
 }
 
 /// Builds the fibre volume of `hair`, sweeps it along the shared directions
@@ -537,6 +560,7 @@ fn far_volume(surfels: &Surfels, hair: &NearHair, receivers: &Receivers, layout:
         volume_seconds,
         sweep_seconds: t1.elapsed().as_secs_f64(),
         mesh_tree_seconds,
+        thick_fraction: 0.0,
     };
     (far, taps, mesh_tree, stats)
 }
@@ -666,7 +690,8 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
     // what extra bounces gather from; with the far hair as a volume and one
     // bounce, only the meshes' tree is needed (`far_volume`).
     let bounces = params.bounces.max(1);
-    let volume_far = params.far == FarModel::Volume && near.is_some_and(|h| h.radius > 0.0 && !h.is_empty());
+    let thick = near.map_or(0.0, |h| thick_fraction(h, params.far_voxel * h.radius));
+    let volume_far = params.far == FarModel::Volume && near.is_some_and(|h| h.radius > 0.0 && !h.is_empty()) && thick <= 0.5;
     let extra_bounces = want_color && bounces > 1 && ns > 0;
     let t0 = Instant::now();
     let mut tree = if volume_far && !extra_bounces { Octree::build(&Surfels::default()) } else { Octree::build(surfels) };
@@ -696,7 +721,7 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
         strand: receivers.strand.get(i).copied().unwrap_or(u64::MAX),
         radiosity: receivers.self_radiosity.get(i).copied().unwrap_or(Vec3::ZERO),
     };
-    let mut far_stats = FarStats { model: FarModel::Clusters, ..Default::default() };
+    let mut far_stats = FarStats { model: FarModel::Clusters, thick_fraction: thick, ..Default::default() };
     // The tree the gather traversed: (surfels, nodes, depth).
     let mut traversed = (tree.p.len(), tree.nodes.len(), tree.depth);
     let mut g = match near_index.as_ref().filter(|_| volume_far) {
@@ -705,7 +730,7 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
             // gather's tree holds the meshes only.
             let (far, taps, mesh_tree, st) = far_volume(surfels, hair, receivers, &layout, params, want_color);
             build_seconds += st.mesh_tree_seconds;
-            far_stats = st;
+            far_stats = FarStats { thick_fraction: thick, ..st };
             traversed = (mesh_tree.p.len(), mesh_tree.nodes.len(), mesh_tree.depth);
             cfg.far = Some(&taps);
             gather_all(&mesh_tree, &cfg, &receivers.p, &receivers.n, &own, Some(&far), Some(progress))

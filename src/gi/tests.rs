@@ -642,3 +642,38 @@ fn gather_does_not_depend_on_the_scratch_history() {
         assert_eq!(backward[i], fresh[i], "receiver {i}: in reverse order against a fresh scratch");
     }
 }
+
+/// Strands much wider than the volume's voxel are not fibres at its scale:
+/// the far hair stays the clusters' (and says so), and a ground far from
+/// the strands is shaded as the cluster gather shades it; thin strands go
+/// to the volume.
+#[test]
+fn strands_wider_than_the_voxel_keep_the_cluster_far_field() {
+    let build = |width: f32| {
+        let mut s = Surfels::default();
+        let mut near = NearHair { radius: 0.2, ..Default::default() };
+        for c in 0..15 {
+            let root = Vec3::new(0.2 * (c % 4) as f32, 0.0, 0.2 * (c / 4) as f32);
+            for k in 0..20 {
+                let p = root + Vec3::Y * (0.2 * k as f32 + 0.1);
+                s.push_strand(p, Vec3::X, Vec3::Y, 0.2, width * 0.2, Vec3::ONE, 0.0);
+                near.push(p, Vec3::Y, 0.2, width * 0.2, c as u64);
+            }
+        }
+        (s, near)
+    };
+    // Ground receivers well away from the strands, looking up.
+    let receivers = Receivers { p: (0..4).map(|i| Vec3::new(3.0 + i as f32, -1.0, 3.0)).collect(), n: vec![Vec3::Y; 4], ..Default::default() };
+    let params = GiParams::default();
+    let (s, near) = build(1000.0);
+    let wide = gi_near(&s, Some(&near), &receivers, &[], &params, &NoProgress);
+    assert_eq!(wide.stats.far.model, FarModel::Clusters);
+    assert!(wide.stats.far.thick_fraction > 0.99, "{}", wide.stats.far.thick_fraction);
+    let clusters = gi_near(&s, Some(&near), &receivers, &[], &GiParams { far: FarModel::Clusters, ..params.clone() }, &NoProgress);
+    assert_eq!(wide.ao, clusters.ao);
+    assert!(wide.ao.iter().all(|&a| a > 0.2), "{:?}", wide.ao);
+    let (s, near) = build(0.001);
+    let thin = gi_near(&s, Some(&near), &receivers, &[], &params, &NoProgress);
+    assert_eq!(thin.stats.far.model, FarModel::Volume);
+    assert_eq!(thin.stats.far.thick_fraction, 0.0);
+}

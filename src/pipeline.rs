@@ -224,130 +224,13 @@ pub fn run_frame_owned(mut frame: Frame, plan: &BakePlan, params: &Params, progr
 fn run_frame_hair(frame: &Frame, hair: Vec<HairCurves>, plan: &BakePlan, params: &Params, progress: &dyn Progress) -> FrameResult {
     let mut report = FrameReport::default();
     let (sets, source) = validate_hair(hair, &mut report);
-    let n_cvs: usize = report.hair_prims.iter().map(|s| s.cvs).sum();
-
-    // Bake.
-    progress.begin("bake", n_cvs);
-    let (mut points, bake_warnings) = report.time(
-        "bake",
-        n_cvs,
-        || {
-            let (points, stats, warnings) = bake::bake_with_progress(&sets, plan, &params.bake, progress);
-            ((points, warnings), stats)
-        },
-        |((p, _), stats)| (p.len(), stats_json(stats)),
-    ).0;
-    ended(progress, &report);
-    report.warnings.extend(bake_warnings);
-    // `prim` indexes the validated sets; map it back to the frame's hair list.
-    for prim in points.prim.iter_mut() {
-        *prim = source[*prim as usize];
-    }
+    let mut points = run_bake(&sets, &source, plan, params, progress, &mut report);
     let hair_names = source.iter().zip(&sets).map(|(&i, set)| (i, set.name().to_string())).collect();
-
-    // Filter and normals.
-    let mut have_normals = false;
-    // Rows the filter dropped (interior, thinned): occluders only in the GI;
-    // the kept rows occlude with their own area.
-    let mut dropped = HairPoints::default();
-    if !params.stages.filter {
-        report.skip("filter", "turned off (stages.filter = false)");
-        report.skip("normals", "needs the field of the filter stage");
-    } else if points.is_empty() {
-        report.skip("filter", "no hair points");
-        report.skip("normals", "no hair points");
-    } else {
-        let n_in = points.len();
-        let taken = std::mem::take(&mut points);
-        progress.begin("filter", n_in);
-        let result = report.time("filter", n_in, || filter::filter(taken, &params.filter), |r| match r {
-            Ok(out) => (out.points.len(), stats_json(&out.stats)),
-            Err(_) => (0, None),
-        });
-        ended(progress, &report);
-        match result {
-            Ok(out) => {
-                points = out.points;
-                if params.gi.occlude_dropped {
-                    // The GI takes the thinned area with the rows it came from.
-                    dropped = out.occluders;
-                }
-                // The degenerate count goes to the report; the normals to the points.
-                let (normals, _) = report.time("normals", points.len(), || normals::normals(&out.field), |(n, d)| {
-                    (n.len(), Some(serde_json::json!({ "degenerate": d })))
-                });
-                points.normal = normals;
-                have_normals = true;
-            }
-            Err(e) => {
-                report.warnings.push(Warning {
-                    prim: String::new(),
-                    attribute: None,
-                    curve: None,
-                    message: format!("filter: {e}; the frame has no hair points"),
-                });
-                report.skip("normals", "the filter stage failed");
-            }
-        }
-    }
-
+    let (mut dropped, have_normals) = run_filter(&mut points, params, progress, &mut report);
     // Meshes: triangulated once, used by fade (colliders) and GI (occluders, receivers).
-    let mut tris: Vec<TriMesh> = Vec::new();
-    let mut tri_source: Vec<usize> = Vec::new();
-    if !frame.meshes.is_empty() {
-        let t0 = Instant::now();
-        let n_faces: usize = frame.meshes.iter().map(|m| m.face_vertex_counts.len()).sum();
-        let mut stats = Vec::new();
-        for (i, m) in frame.meshes.iter().enumerate() {
-            match mesh::triangulate(m, DEFAULT_MESH_ALBEDO) {
-                Ok((t, s, warnings)) => {
-                    report.warnings.extend(warnings);
-                    stats.push(s);
-                    tris.push(t);
-                    tri_source.push(i);
-                }
-                Err(e) => report.skipped_prims.push(SkippedPrim {
-                    prim: m.name.clone(),
-                    attribute: Some(e.attribute().to_string()),
-                    message: format!("{e}; mesh skipped"),
-                }),
-            }
-        }
-        let n_tris = tris.iter().map(|t| t.triangles.len()).sum();
-        report.record("triangulate", t0, n_faces, n_tris, stats_json(&stats));
-    }
+    let (tris, tri_source) = triangulate_meshes(frame, &mut report);
+    run_fade(&mut points, &mut dropped, &tris, params, progress, &mut report);
 
-    // Fade.
-    let colliders: Vec<&TriMesh> = tris.iter().filter(|t| t.collide && !t.triangles.is_empty()).collect();
-    if !params.stages.fade {
-        report.skip("fade", "turned off (stages.fade = false)");
-    } else if colliders.is_empty() {
-        report.skip("fade", "no collision meshes in the scene: nothing to fade towards");
-    } else if points.is_empty() {
-        report.skip("fade", "no hair points");
-    } else {
-        let t0 = Instant::now();
-        let n_in = points.len();
-        progress.begin("fade", n_in);
-        let bvh = TriangleBvh::build(&colliders);
-        let stats = fade::fade_with_progress(&mut points, &bvh, &params.fade, progress);
-        report.warnings.extend(stats.warnings.iter().cloned());
-        let mut json = stats_json(&stats);
-        if !dropped.is_empty() {
-            // The dropped occluders fade with the same distance (their own
-            // warnings would repeat the surface's).
-            let same = FadeParams { distance: Some(stats.distance), ..params.fade.clone() };
-            let n = dropped.len();
-            let inner = fade::fade(&mut dropped, &bvh, &same);
-            if let Some(serde_json::Value::Object(m)) = json.as_mut() {
-                m.insert("dropped_occluders".into(), serde_json::json!({ "n_in": n, "n_out": inner.points_out, "mean_weight": inner.mean_weight }));
-            }
-        }
-        report.record("fade", t0, n_in, points.len(), json);
-        ended(progress, &report);
-    }
-
-    // GI.
     let mut result = FrameResult { hair_names, ..Default::default() };
     result.meshes = tri_source
         .iter()
@@ -387,6 +270,148 @@ fn run_frame_hair(frame: &Frame, hair: Vec<HairCurves>, plan: &BakePlan, params:
     result.points = points;
     result.report = report;
     result
+}
+
+/// The bake stage: the planned points of every validated curve set, their
+/// `prim` mapped back to the frame's hair list.
+fn run_bake(sets: &[CurveSet], source: &[u32], plan: &BakePlan, params: &Params, progress: &dyn Progress, report: &mut FrameReport) -> HairPoints {
+    let n_cvs: usize = report.hair_prims.iter().map(|s| s.cvs).sum();
+    progress.begin("bake", n_cvs);
+    let (mut points, bake_warnings) = report.time(
+        "bake",
+        n_cvs,
+        || {
+            let (points, stats, warnings) = bake::bake_with_progress(sets, plan, &params.bake, progress);
+            ((points, warnings), stats)
+        },
+        |((p, _), stats)| (p.len(), stats_json(stats)),
+    ).0;
+    ended(progress, report);
+    report.warnings.extend(bake_warnings);
+    // `prim` indexes the validated sets; map it back to the frame's hair list.
+    for prim in points.prim.iter_mut() {
+        *prim = source[*prim as usize];
+    }
+    points
+}
+
+/// The filter and normals stages: `points` becomes the kept rows with their
+/// normals. Returns the rows the filter dropped (interior, thinned), which
+/// occlude in the GI when `gi.occlude_dropped` (the kept rows occlude with
+/// their own area), and whether the points have normals.
+fn run_filter(points: &mut HairPoints, params: &Params, progress: &dyn Progress, report: &mut FrameReport) -> (HairPoints, bool) {
+    let mut dropped = HairPoints::default();
+    if !params.stages.filter {
+        report.skip("filter", "turned off (stages.filter = false)");
+        report.skip("normals", "needs the field of the filter stage");
+        return (dropped, false);
+    }
+    if points.is_empty() {
+        report.skip("filter", "no hair points");
+        report.skip("normals", "no hair points");
+        return (dropped, false);
+    }
+    let n_in = points.len();
+    let taken = std::mem::take(points);
+    progress.begin("filter", n_in);
+    let result = report.time("filter", n_in, || filter::filter(taken, &params.filter), |r| match r {
+        Ok(out) => (out.points.len(), stats_json(&out.stats)),
+        Err(_) => (0, None),
+    });
+    ended(progress, report);
+    match result {
+        Ok(out) => {
+            *points = out.points;
+            if params.gi.occlude_dropped {
+                // The GI takes the thinned area with the rows it came from.
+                dropped = out.occluders;
+            }
+            // The degenerate count goes to the report; the normals to the points.
+            let (normals, _) = report.time("normals", points.len(), || normals::normals(&out.field), |(n, d)| {
+                (n.len(), Some(serde_json::json!({ "degenerate": d })))
+            });
+            points.normal = normals;
+            (dropped, true)
+        }
+        Err(e) => {
+            report.warnings.push(Warning {
+                prim: String::new(),
+                attribute: None,
+                curve: None,
+                message: format!("filter: {e}; the frame has no hair points"),
+            });
+            report.skip("normals", "the filter stage failed");
+            (dropped, false)
+        }
+    }
+}
+
+/// The triangulate stage: every mesh of the frame that triangulates, and
+/// its index in the frame's mesh list; the others are reported as skipped.
+fn triangulate_meshes(frame: &Frame, report: &mut FrameReport) -> (Vec<TriMesh>, Vec<usize>) {
+    let mut tris: Vec<TriMesh> = Vec::new();
+    let mut tri_source: Vec<usize> = Vec::new();
+    if frame.meshes.is_empty() {
+        return (tris, tri_source);
+    }
+    let t0 = Instant::now();
+    let n_faces: usize = frame.meshes.iter().map(|m| m.face_vertex_counts.len()).sum();
+    let mut stats = Vec::new();
+    for (i, m) in frame.meshes.iter().enumerate() {
+        match mesh::triangulate(m, DEFAULT_MESH_ALBEDO) {
+            Ok((t, s, warnings)) => {
+                report.warnings.extend(warnings);
+                stats.push(s);
+                tris.push(t);
+                tri_source.push(i);
+            }
+            Err(e) => report.skipped_prims.push(SkippedPrim {
+                prim: m.name.clone(),
+                attribute: Some(e.attribute().to_string()),
+                message: format!("{e}; mesh skipped"),
+            }),
+        }
+    }
+    let n_tris = tris.iter().map(|t| t.triangles.len()).sum();
+    report.record("triangulate", t0, n_faces, n_tris, stats_json(&stats));
+    (tris, tri_source)
+}
+
+/// The fade stage: the hair points, and the dropped occluders at the same
+/// distance, fade towards the collision meshes.
+fn run_fade(points: &mut HairPoints, dropped: &mut HairPoints, tris: &[TriMesh], params: &Params, progress: &dyn Progress, report: &mut FrameReport) {
+    let colliders: Vec<&TriMesh> = tris.iter().filter(|t| t.collide && !t.triangles.is_empty()).collect();
+    if !params.stages.fade {
+        report.skip("fade", "turned off (stages.fade = false)");
+        return;
+    }
+    if colliders.is_empty() {
+        report.skip("fade", "no collision meshes in the scene: nothing to fade towards");
+        return;
+    }
+    if points.is_empty() {
+        report.skip("fade", "no hair points");
+        return;
+    }
+    let t0 = Instant::now();
+    let n_in = points.len();
+    progress.begin("fade", n_in);
+    let bvh = TriangleBvh::build(&colliders);
+    let stats = fade::fade_with_progress(points, &bvh, &params.fade, progress);
+    report.warnings.extend(stats.warnings.iter().cloned());
+    let mut json = stats_json(&stats);
+    if !dropped.is_empty() {
+        // The dropped occluders fade with the same distance (their own
+        // warnings would repeat the surface's).
+        let same = FadeParams { distance: Some(stats.distance), ..params.fade.clone() };
+        let n = dropped.len();
+        let inner = fade::fade(dropped, &bvh, &same);
+        if let Some(serde_json::Value::Object(m)) = json.as_mut() {
+            m.insert("dropped_occluders".into(), serde_json::json!({ "n_in": n, "n_out": inner.points_out, "mean_weight": inner.mean_weight }));
+        }
+    }
+    report.record("fade", t0, n_in, points.len(), json);
+    ended(progress, report);
 }
 
 /// Tells `progress` that the stage `report` recorded last has ended.
@@ -522,26 +547,31 @@ fn near_hair(sets: &[CurveSet], source: &[u32], radius: f32, default_width: f32)
     }
     let mut near = gi::NearHair { p, tangent, length, area, strand, radius };
     if kept.iter().sum::<usize>() < total {
-        // Close the gaps the unusable pieces left, in curve order.
-        let (mut from, mut to) = (0usize, 0usize);
-        for (&n, &m) in pieces.iter().zip(&kept) {
-            if from != to {
-                near.p.copy_within(from..from + m, to);
-                near.tangent.copy_within(from..from + m, to);
-                near.length.copy_within(from..from + m, to);
-                near.area.copy_within(from..from + m, to);
-                near.strand.copy_within(from..from + m, to);
-            }
-            from += n;
-            to += m;
-        }
-        near.p.truncate(to);
-        near.tangent.truncate(to);
-        near.length.truncate(to);
-        near.area.truncate(to);
-        near.strand.truncate(to);
+        close_gaps(&mut near, &pieces, &kept);
     }
     near
+}
+
+/// Closes the gaps the unusable pieces left, in curve order: curve `k` has
+/// `pieces[k]` slots, of which the first `kept[k]` hold its pieces.
+fn close_gaps(near: &mut gi::NearHair, pieces: &[usize], kept: &[usize]) {
+    let (mut from, mut to) = (0usize, 0usize);
+    for (&n, &m) in pieces.iter().zip(kept) {
+        if from != to {
+            near.p.copy_within(from..from + m, to);
+            near.tangent.copy_within(from..from + m, to);
+            near.length.copy_within(from..from + m, to);
+            near.area.copy_within(from..from + m, to);
+            near.strand.copy_within(from..from + m, to);
+        }
+        from += n;
+        to += m;
+    }
+    near.p.truncate(to);
+    near.tangent.truncate(to);
+    near.length.truncate(to);
+    near.area.truncate(to);
+    near.strand.truncate(to);
 }
 
 /// The identity of a strand across the GI's inputs: (hair prim, curve).
@@ -584,7 +614,7 @@ fn push_hair_surfels(surfels: &mut gi::Surfels, points: &HairPoints, strands: bo
 
 /// Builds the surfel cloud (hair, dropped occluders, meshes) and the
 /// receivers (hair rows and mesh vertices), runs GI and splits its output
-/// back onto them.
+/// back onto them: the surfels, direct light, near field and GI stages.
 #[allow(clippy::too_many_arguments)]
 fn run_gi(
     points: &HairPoints,
@@ -598,6 +628,41 @@ fn run_gi(
     report: &mut FrameReport,
     result: &mut FrameResult,
 ) {
+    let HairSurfels { mut surfels, n_mesh_surfels, bundle } = hair_surfels(points, dropped, tris, params, progress, report);
+    if !frame.lights.is_empty() {
+        let t0 = Instant::now();
+        progress.begin("direct", surfels.p.len());
+        gi::direct_lighting(&mut surfels, &frame.lights, &params.gi);
+        report.record("direct", t0, surfels.p.len(), surfels.p.len(), None);
+        ended(progress, report);
+    }
+    let strands = params.gi.hair == gi::HairModel::Strands;
+    let near = if strands && params.gi.near_field && !points.tangent.is_empty() {
+        near_field(sets, source, &bundle, params, progress, report)
+    } else {
+        None
+    };
+    let (receivers, offsets) = gi_receivers(points, &surfels, n_mesh_surfels, near.is_some(), &bundle, tris, params);
+    let t0 = Instant::now();
+    progress.begin("gi", receivers.p.len());
+    let out = gi::gi_near(&surfels, near.as_ref(), &receivers, &frame.lights, &params.gi, progress);
+    report.record("gi", t0, receivers.p.len(), out.ao.len(), stats_json(&out.stats));
+    ended(progress, report);
+    split_gi_output(&out, points.len(), tris, &offsets, result);
+}
+
+/// The surfel cloud before direct light: mesh surfels first, then the hair
+/// rows, then the dropped occluders.
+struct HairSurfels {
+    surfels: gi::Surfels,
+    n_mesh_surfels: usize,
+    /// Bundle radius per hair row then per dropped row (strand model only).
+    bundle: Vec<f32>,
+}
+
+/// The surfels stage: the meshes' surfels, and every hair row (kept and
+/// dropped) as a strand piece with its bundle radius, or as a disc.
+fn hair_surfels(points: &HairPoints, dropped: &HairPoints, tris: &[TriMesh], params: &Params, progress: &dyn Progress, report: &mut FrameReport) -> HairSurfels {
     let t0 = Instant::now();
     progress.begin("surfels", points.len() + dropped.len() + tris.len());
     let spacing = params.gi.mesh_spacing_for(tris);
@@ -622,32 +687,42 @@ fn run_gi(
         "mesh_spacing": spacing, "hair_model": params.gi.hair,
     })));
     ended(progress, report);
+    HairSurfels { surfels, n_mesh_surfels, bundle }
+}
 
-    if !frame.lights.is_empty() {
-        let t0 = Instant::now();
-        progress.begin("direct", surfels.p.len());
-        gi::direct_lighting(&mut surfels, &frame.lights, &params.gi);
-        report.record("direct", t0, surfels.p.len(), surfels.p.len(), None);
-        ended(progress, report);
-    }
+/// The near field stage: every valid curve cut into pieces ([`near_hair`])
+/// at [`NEAR_RADIUS_BUNDLES`] median bundle radii; `None` without a bundle
+/// radius.
+fn near_field(sets: &[CurveSet], source: &[u32], bundle: &[f32], params: &Params, progress: &dyn Progress, report: &mut FrameReport) -> Option<gi::NearHair> {
+    let t0 = Instant::now();
+    progress.begin("near field", sets.iter().map(|s| s.n_valid()).sum());
+    let mut radii: Vec<f32> = bundle.iter().copied().filter(|r| *r > 0.0 && r.is_finite()).collect();
+    radii.sort_by(f32::total_cmp);
+    let radius = NEAR_RADIUS_BUNDLES * radii.get(radii.len() / 2).copied().unwrap_or(0.0);
+    let near = (radius > 0.0).then(|| near_hair(sets, source, radius, params.bake.default_width));
+    let n_pieces = near.as_ref().map_or(0, |h| h.len());
+    report.record("near field", t0, sets.iter().map(|s| s.n_valid()).sum(), n_pieces, Some(serde_json::json!({ "radius": radius })));
+    ended(progress, report);
+    near
+}
 
+/// The GI's receivers: the hair rows (with their strand and own radiosity
+/// for the near field, or their own bundle's depth without it), then every
+/// mesh's vertices; and where each mesh's vertices start.
+fn gi_receivers(
+    points: &HairPoints,
+    surfels: &gi::Surfels,
+    n_mesh_surfels: usize,
+    with_near: bool,
+    bundle: &[f32],
+    tris: &[TriMesh],
+    params: &Params,
+) -> (Receivers, Vec<usize>) {
+    let n_hair = points.len();
+    let strands = params.gi.hair == gi::HairModel::Strands;
     let mut receivers = Receivers { p: points.p.clone(), n: points.normal.clone(), ..Default::default() };
-    let near = if strands && params.gi.near_field && !points.tangent.is_empty() {
-        let t0 = Instant::now();
-        progress.begin("near field", sets.iter().map(|s| s.n_valid()).sum());
-        let mut radii: Vec<f32> = bundle.iter().copied().filter(|r| *r > 0.0 && r.is_finite()).collect();
-        radii.sort_by(f32::total_cmp);
-        let radius = NEAR_RADIUS_BUNDLES * radii.get(radii.len() / 2).copied().unwrap_or(0.0);
-        let near = (radius > 0.0).then(|| near_hair(sets, source, radius, params.bake.default_width));
-        let n_pieces = near.as_ref().map_or(0, |h| h.len());
-        report.record("near field", t0, sets.iter().map(|s| s.n_valid()).sum(), n_pieces, Some(serde_json::json!({ "radius": radius })));
-        ended(progress, report);
-        near
-    } else {
-        None
-    };
     let own_radiosity = || surfels.radiosity[n_mesh_surfels..n_mesh_surfels + n_hair].to_vec();
-    if near.is_some() {
+    if with_near {
         receivers.strand = (0..n_hair).map(|i| strand_key(points.prim[i], points.curve[i])).collect();
         receivers.self_radiosity = own_radiosity();
     } else if strands && !points.tangent.is_empty() {
@@ -665,12 +740,12 @@ fn run_gi(
         receivers.p.extend_from_slice(&t.positions);
         receivers.n.extend_from_slice(&t.vertex_normals);
     }
-    let t0 = Instant::now();
-    progress.begin("gi", receivers.p.len());
-    let out = gi::gi_near(&surfels, near.as_ref(), &receivers, &frame.lights, &params.gi, progress);
-    report.record("gi", t0, receivers.p.len(), out.ao.len(), stats_json(&out.stats));
-    ended(progress, report);
+    (receivers, offsets)
+}
 
+/// The GI's output split back onto the hair rows (the first `n_hair`
+/// receivers) and the meshes (from `offsets`).
+fn split_gi_output(out: &gi::GiOutput, n_hair: usize, tris: &[TriMesh], offsets: &[usize], result: &mut FrameResult) {
     let split = |v: &[f32], a: usize, b: usize| v[a..b].to_vec();
     result.ao = Some(split(&out.ao, 0, n_hair));
     if let Some(ind) = &out.indirect {

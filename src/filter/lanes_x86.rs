@@ -10,7 +10,7 @@
 //! lane at a time; and each run's lanes are added up here four sums at a
 //! time (a 4 × 4 transpose), in the portable loop's order.
 
-use super::LANES;
+use super::field::LANES;
 use glam::{DVec3, Vec3};
 use std::arch::x86_64::*;
 use std::ops::Range;

@@ -40,7 +40,7 @@ fn bench_filter(c: &mut Criterion) {
             }
         }
     }
-    // The speed target (`docs/filter.md`, "Speed"): 1M and 1.3M points at
+    // The speed target (`docs/experiments/filter.md`, "Speed"): 1M and 1.3M points at
     // the defaults (default R included), 2 threads.
     for n_points in [1_000_000usize, 1_300_000] {
         let groom = Groom::default();

@@ -1,5 +1,5 @@
 //! Time of the filter at its defaults on a synthetic clumped groom, and its
-//! error against the exact filter (see `docs/filter.md`, "Speed").
+//! error against the exact filter (see `docs/experiments/filter.md`, "Speed").
 //!
 //! ```text
 //! cargo run --release --example filter_speed [n_points] [repeats] [--exact] [--points FILE] [--eval-spacing S] [--digest]

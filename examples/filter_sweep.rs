@@ -1,5 +1,5 @@
 //! Speed/accuracy sweep of the filter's two speed-ups on a synthetic clumped
-//! groom (see `docs/filter.md`).
+//! groom (see `docs/experiments/filter.md`, "Sweep").
 //!
 //! ```text
 //! cargo run --release --example filter_sweep [n_points] [radius]

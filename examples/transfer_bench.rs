@@ -1,6 +1,6 @@
 //! Time and error of the transfer stage's three ways of querying the CVs
-//! (`transfer::Queries`), in one run, on a dumped frame (`docs/transfer.md`,
-//! "Speed").
+//! (`transfer::Queries`), in one run, on a dumped frame (`docs/experiments/transfer.md`,
+//! "The search, step by step").
 //!
 //! ```text
 //! python benches/transfer_dump.py BAKED.usdc DIR

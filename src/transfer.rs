@@ -82,7 +82,7 @@
 //! step exceeds that (every curve of the example grooms) has every CV
 //! queried, with the same result as [`Queries::EveryCv`]. It is not the
 //! default: on a production groom the baked values vary from point to point
-//! too fast for the interpolation (`docs/transfer.md`, "Speed").
+//! too fast for the interpolation (`docs/experiments/transfer.md`, "Along the curve").
 //!
 //! # Invalid curves
 //!
@@ -221,7 +221,7 @@ pub enum Queries {
 /// most this times the local length scale apart (at both of them) have the
 /// CVs between them interpolated. At 0.5 a 400-CV production groom still has
 /// 98 % of its CVs queried, and the other 2 % are off by up to 0.5 in ao
-/// (`docs/transfer.md`, "Speed"): the default stays [`Queries::EveryCv`].
+/// (`docs/experiments/transfer.md`, "Along the curve"): the default stays [`Queries::EveryCv`].
 pub const STEP_FRACTION: f64 = 0.5;
 
 /// Cloud points (at most) whose nearest neighbour gives the cloud's spacing.

@@ -489,7 +489,7 @@ pub fn plan(sets: &[CurveSet], camera: Option<&Camera>, params: &BakeParams) -> 
                 if unit_f64(h) < fraction {
                     chosen.push(i);
                 }
-                if best.map_or(true, |(bh, _)| h < bh) {
+                if best.is_none_or(|(bh, _)| h < bh) {
                     best = Some((h, i));
                 }
             }
@@ -658,7 +658,7 @@ pub fn bake_with_progress(
         .map(|job| {
             let out = bake_curve(&sets[job.prim], job, &params);
             let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-            if d % step == 0 || d == jobs.len() {
+            if d.is_multiple_of(step) || d == jobs.len() {
                 progress.update("bake", d, jobs.len());
             }
             out

@@ -577,7 +577,7 @@ fn sah_split(order: &mut [u32], tri_bounds: &[Aabb], centroids: &[Vec3]) -> Opti
                 continue;
             }
             let cost = acc.half_area() * n as f32 + right_cost[i + 1];
-            if best.map_or(true, |b| cost < b.0) {
+            if best.is_none_or(|b| cost < b.0) {
                 best = Some((cost, axis, i + 1));
             }
         }

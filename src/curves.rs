@@ -917,6 +917,13 @@ mod tests {
     use CurveType::*;
     use CurveWrap::*;
 
+    /// (name, type, basis, wrap, counts, varying length, expected size by the doc's rules, by usd-core 26.11's)
+    type SizeCase<'a> = (&'a str, CurveType, CurveBasis, CurveWrap, &'a [i32], usize, Option<usize>);
+    /// (type, basis, wrap, counts, segments per curve, varying values per curve)
+    type CountRow<'a> = (CurveType, CurveBasis, CurveWrap, &'a [i32], &'a [usize], &'a [usize]);
+    /// (name, type, basis, wrap, counts, invalid curve indices)
+    type InvalidCase<'a> = (&'a str, CurveType, CurveBasis, CurveWrap, &'a [i32], &'a [usize]);
+
     const EPS: f32 = 1e-5;
 
     fn hair(t: CurveType, b: CurveBasis, w: CurveWrap, counts: Vec<i32>, points: Vec<Vec3>) -> HairCurves {
@@ -959,7 +966,7 @@ mod tests {
     /// (file/prim, type, basis, wrap, counts, varying len, expected_doc, expected_usd2611)
     #[test]
     fn varying_sizes_match_manifest() {
-        let cases: &[(&str, CurveType, CurveBasis, CurveWrap, &[i32], usize, Option<usize>)] = &[
+        let cases: &[SizeCase] = &[
             // issue2775/pinnedBsplineVaryingWidths.usda /Bspline: doc 7, 26.11 5
             ("issue2775 /Bspline", Cubic, Bspline, Pinned, &[7], 7, Some(5)),
             // synthetic/missingCombos.usda /World/cubic_catmullRom_periodic_varyingWidths
@@ -999,7 +1006,7 @@ mod tests {
     fn schema_doc_example_table() {
         // The worked example in UsdGeomBasisCurves' class doc: segment and
         // varying counts per curve.
-        let rows: &[(CurveType, CurveBasis, CurveWrap, &[i32], &[usize], &[usize])] = &[
+        let rows: &[CountRow] = &[
             (Linear, Bezier, Nonperiodic, &[2, 3, 2, 5], &[1, 2, 1, 4], &[2, 3, 2, 5]),
             (Cubic, Bezier, Nonperiodic, &[4, 7, 10, 4, 7], &[1, 2, 3, 1, 2], &[2, 3, 4, 2, 3]),
             (Cubic, Bspline, Nonperiodic, &[5, 4, 6, 7], &[2, 1, 3, 4], &[3, 2, 4, 5]),
@@ -1033,7 +1040,7 @@ mod tests {
     #[test]
     fn invalid_curves_match_manifest() {
         // synthetic/invalidCurves.usda and others: invalidCurveIndices(docRules)
-        let cases: &[(&str, CurveType, CurveBasis, CurveWrap, &[i32], &[usize])] = &[
+        let cases: &[InvalidCase] = &[
             ("bezierCountNotMultipleOfVstep", Cubic, Bezier, Nonperiodic, &[5], &[0]),
             ("cubicTooFewCVs", Cubic, Bspline, Nonperiodic, &[3], &[0]),
             ("bezierTooFewCVs", Cubic, Bezier, Nonperiodic, &[3], &[0]),
@@ -1268,8 +1275,8 @@ mod tests {
         // Pinned Catmull-Rom also passes through every CV, at u = k/(n−1).
         let pts = wiggle(5);
         let s = set1(Cubic, CatmullRom, Pinned, pts.clone());
-        for k in 0..5 {
-            assert!(close(s.position(0, k as f32 / 4.0), pts[k]));
+        for (k, &p) in pts.iter().enumerate() {
+            assert!(close(s.position(0, k as f32 / 4.0), p));
         }
         // Pinned 2-CV B-spline: the phantoms make a straight, uniformly
         // parameterised line from P0 to P1.

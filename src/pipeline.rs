@@ -439,7 +439,7 @@ fn run_transfer(
         .map(|set| {
             let mut v = Vec::with_capacity(set.points().len());
             for c in 0..set.n_curves() {
-                v.extend(std::iter::repeat(set.is_valid(c)).take(set.cvs(c).len()));
+                v.extend(std::iter::repeat_n(set.is_valid(c), set.cvs(c).len()));
             }
             v
         })

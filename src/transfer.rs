@@ -91,6 +91,9 @@
 //! that draws them anyway sees a plausible value); a non-finite CV gets
 //! `ao = 0` (open) and `indirect = 0`. Both are counted.
 
+// `!(x > y)` comparisons are deliberate: they also reject NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use glam::Vec3;
 use kiddo::immutable::float::kdtree::ImmutableKdTree;
 use kiddo::SquaredEuclidean;
@@ -493,10 +496,10 @@ impl Grid {
     fn lanes_within_scalar(&self, i: usize, x: Vec3, worst: f32) -> ([f32; LANES], u32) {
         let mut out = [0.0f32; LANES];
         let mut hits = 0u32;
-        for l in 0..LANES {
+        for (l, d_sq) in out.iter_mut().enumerate() {
             let (dx, dy, dz) = (self.xs[i + l] - x.x, self.ys[i + l] - x.y, self.zs[i + l] - x.z);
-            out[l] = dx * dx + dy * dy + dz * dz;
-            hits |= u32::from(out[l] <= worst) << l;
+            *d_sq = dx * dx + dy * dy + dz * dz;
+            hits |= u32::from(*d_sq <= worst) << l;
         }
         (out, hits)
     }

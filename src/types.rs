@@ -153,6 +153,8 @@ impl Camera {
     /// Pixel position of a local-space point, `None` behind the camera.
     ///
     /// Pixel (0, 0) is the top-left corner; x grows right, y grows down.
+    // `!(w > …)` also rejects a NaN w.
+    #[allow(clippy::neg_cmp_op_on_partial_ord)]
     pub fn project(&self, p: Vec3) -> Option<Vec2> {
         let clip = self.clip_from_local * p.extend(1.0);
         if !(clip.w > 1e-12) {

@@ -134,7 +134,7 @@ fn greedy_merge_with(xs: &[Vec3], order: &[u32], keys: &[[i64; 3]], spacing: f64
             cells.find(at, keys[at], |s| {
                 if (s.at as usize) < at {
                     let d_sq = (s.x.as_dvec3() - x).length_squared();
-                    if d_sq < spacing_sq && best.map_or(true, |b| (d_sq, s.c) < b) {
+                    if d_sq < spacing_sq && best.is_none_or(|b| (d_sq, s.c) < b) {
                         best = Some((d_sq, s.c));
                     }
                 }
@@ -163,7 +163,7 @@ fn greedy_merge_in_one_pass(xs: &[Vec3], order: &[u32], spacing: f64) -> Vec<u32
                     let near = [key[0].saturating_add(dx), key[1].saturating_add(dy), key[2].saturating_add(dz)];
                     for &s in cells.get(&near).into_iter().flatten() {
                         let d_sq = (xs[s as usize].as_dvec3() - x).length_squared();
-                        if d_sq < spacing_sq && best.map_or(true, |b| (d_sq, s) < b) {
+                        if d_sq < spacing_sq && best.is_none_or(|b| (d_sq, s) < b) {
                             best = Some((d_sq, s));
                         }
                     }

@@ -8,6 +8,8 @@ use glam::Vec3;
 /// Area of each test point: a power of two, so sums of a few thousand are exact in f32.
 pub(super) const AREA: f32 = 1.0 / 1024.0;
 
+/// Points of width 0.01 and area [`AREA`], `curve` = row (the identity the
+/// tests follow through the filter).
 pub(super) fn cloud(ps: Vec<Vec3>) -> HairPoints {
     let n = ps.len();
     HairPoints {
@@ -19,6 +21,7 @@ pub(super) fn cloud(ps: Vec<Vec3>) -> HairPoints {
     }
 }
 
+/// The defaults at `radius`, both speed-ups off.
 pub(super) fn exact(radius: f32) -> FilterParams {
     FilterParams {
         radius: Some(radius),
@@ -26,11 +29,13 @@ pub(super) fn exact(radius: f32) -> FilterParams {
     }
 }
 
+/// `n` seeded points uniform in a ball of `radius` about the origin.
 pub(super) fn ball(n: usize, radius: f32, seed: u64) -> Vec<Vec3> {
     let mut rng = Rng::new(seed);
     (0..n).map(|_| rng.in_ball() * radius).collect()
 }
 
+/// Angle between two directions, degrees.
 pub(super) fn angle_deg(a: Vec3, b: Vec3) -> f32 {
     a.normalize()
         .dot(b.normalize())

@@ -33,6 +33,9 @@
 //! orthographically, filling the image but for [`FALLBACK_MARGIN`]
 //! ([`fallback_camera`] frames a box the same way).
 
+// `!(x > y)` comparisons are deliberate: they also reject NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use std::io::Cursor;
 
 use glam::{Mat4, Vec2, Vec3, Vec4};
@@ -1133,7 +1136,7 @@ mod tests {
         let layer = &image.layer_data;
         assert_eq!(layer.size, Vec2(4, 4));
         let get = |name: &str, x: usize, y: usize| {
-            let c = layer.channel_data.list.iter().find(|c| c.name == Text::from(name)).unwrap_or_else(|| panic!("{name}"));
+            let c = layer.channel_data.list.iter().find(|c| c.name == *name).unwrap_or_else(|| panic!("{name}"));
             c.sample_data.value_by_flat_index(y * 4 + x).to_f32()
         };
         assert_eq!(get("ao", 0, 0), 0.25);

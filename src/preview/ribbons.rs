@@ -466,7 +466,7 @@ mod tests {
             indirect: None,
         };
         let hair = |z: f32| prim(CurveType::Linear, CurveBasis::Bezier, vec![2], vec![Vec3::new(0.0, 10.2, z), Vec3::new(32.0, 10.2, z)], 2.0, vec![0.9, 0.9]);
-        let (behind, _) = render_with_strands(&cam, &HairLayer::default(), &[hair(-0.5)], &[wall.clone()]).unwrap();
+        let (behind, _) = render_with_strands(&cam, &HairLayer::default(), &[hair(-0.5)], std::slice::from_ref(&wall)).unwrap();
         let (front, _) = render_with_strands(&cam, &HairLayer::default(), &[hair(0.5)], &[wall]).unwrap();
         let i_left = 10 * 32 + 8;
         let i_right = 10 * 32 + 24;

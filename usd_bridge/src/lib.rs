@@ -570,7 +570,7 @@ fn render_preview<'py>(
             // No normals (filter off): zero, which the preview draws facing the camera.
             match item(&h, "normal")? {
                 Some(nrm) => hair_normal.extend(vec3s(&nrm, &format!("{name} normal"))?.into_iter().map(Vec3::from)),
-                None => hair_normal.extend(std::iter::repeat(Vec3::ZERO).take(n)),
+                None => hair_normal.extend(std::iter::repeat_n(Vec3::ZERO, n)),
             }
         }
         match item(&h, "ao")? {
@@ -583,7 +583,7 @@ fn render_preview<'py>(
                 any_indirect = true;
                 hair_indirect.extend(vec3s(&ind, &format!("{name} indirect"))?.into_iter().map(Vec3::from));
             }
-            None => hair_indirect.extend(std::iter::repeat(Vec3::ZERO).take(n)),
+            None => hair_indirect.extend(std::iter::repeat_n(Vec3::ZERO, n)),
         }
     }
     if any_indirect {

@@ -82,7 +82,7 @@
 //! step exceeds that (every curve of the example grooms) has every CV
 //! queried, with the same result as [`Queries::EveryCv`]. It is not the
 //! default: on a production groom the baked values vary from point to point
-//! too fast for the interpolation (`docs/transfer.md`, "Speed").
+//! too fast for the interpolation (`docs/experiments/transfer.md`, "Along the curve").
 //!
 //! # Invalid curves
 //!
@@ -90,6 +90,9 @@
 //! position is finite (it is interpolated like any other CV's, so a renderer
 //! that draws them anyway sees a plausible value); a non-finite CV gets
 //! `ao = 0` (open) and `indirect = 0`. Both are counted.
+
+// `!(x > y)` comparisons are deliberate: they also reject NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 use glam::Vec3;
 use kiddo::immutable::float::kdtree::ImmutableKdTree;
@@ -221,7 +224,7 @@ pub enum Queries {
 /// most this times the local length scale apart (at both of them) have the
 /// CVs between them interpolated. At 0.5 a 400-CV production groom still has
 /// 98 % of its CVs queried, and the other 2 % are off by up to 0.5 in ao
-/// (`docs/transfer.md`, "Speed"): the default stays [`Queries::EveryCv`].
+/// (`docs/experiments/transfer.md`, "Along the curve"): the default stays [`Queries::EveryCv`].
 pub const STEP_FRACTION: f64 = 0.5;
 
 /// Cloud points (at most) whose nearest neighbour gives the cloud's spacing.
@@ -493,10 +496,10 @@ impl Grid {
     fn lanes_within_scalar(&self, i: usize, x: Vec3, worst: f32) -> ([f32; LANES], u32) {
         let mut out = [0.0f32; LANES];
         let mut hits = 0u32;
-        for l in 0..LANES {
+        for (l, d_sq) in out.iter_mut().enumerate() {
             let (dx, dy, dz) = (self.xs[i + l] - x.x, self.ys[i + l] - x.y, self.zs[i + l] - x.z);
-            out[l] = dx * dx + dy * dy + dz * dz;
-            hits |= u32::from(out[l] <= worst) << l;
+            *d_sq = dx * dx + dy * dy + dz * dz;
+            hits |= u32::from(*d_sq <= worst) << l;
         }
         (out, hits)
     }

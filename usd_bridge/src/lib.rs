@@ -203,10 +203,19 @@ fn light_from_py(d: &Bound<'_, PyDict>, origin: DVec3) -> PyResult<Light> {
             let rot: [f32; 9] = req(d, "local_from_dome")?.extract()?;
             // Rows of USD's matrix are the images of the axes: glam columns.
             let local_from_dome = Mat3::from_cols_array(&rot);
+            // The texels, read once per run by `read_env_texture` (the reader
+            // turns a texture that cannot be read into a warning).
             let texture = match item(d, "texture")? {
-                Some(path) => {
-                    let path: String = path.extract()?;
-                    Some(hairgi::io::read_latlong_exr(std::path::Path::new(&path)).map_err(|e| err(format!("{name}.inputs:texture:file: {e}")))?)
+                Some(t) => {
+                    let arr: numpy::PyReadonlyArray3<f32> =
+                        t.extract().map_err(|_| err(format!("{name}: texture: expected a float32 (H, W, 3) array")))?;
+                    let view = arr.as_array();
+                    let (h, w, c) = view.dim();
+                    if c != 3 || w == 0 || h == 0 {
+                        return Err(err(format!("{name}: texture: expected (H, W, 3), got {:?}", view.shape())));
+                    }
+                    let texels = view.as_standard_layout().as_slice().unwrap_or(&[]).chunks_exact(3).map(|p| Vec3::new(p[0], p[1], p[2])).collect();
+                    Some(hairgi::types::EnvMap { width: w, height: h, texels })
                 }
                 None => None,
             };
@@ -673,6 +682,22 @@ fn render_preview<'py>(
     Ok(out)
 }
 
+/// `read_env_texture(path)`: a lat-long environment map (OpenEXR or Radiance
+/// RGBE, `hairgi::io::read_latlong`) as a float32 (H, W, 3) array, top row
+/// first; raises ValueError naming the file and the formats read.
+#[pyfunction]
+fn read_env_texture<'py>(py: Python<'py>, path: &str) -> PyResult<Bound<'py, PyAny>> {
+    let map = py.allow_threads(|| hairgi::io::read_latlong(std::path::Path::new(path))).map_err(err)?;
+    let flat: Vec<f32> = map.texels.iter().flat_map(|t| [t.x, t.y, t.z]).collect();
+    Ok(flat.into_pyarray(py).reshape([map.height, map.width, 3])?.into_any())
+}
+
+/// The formats `read_env_texture` reads, as the warnings name them.
+#[pyfunction]
+fn env_texture_formats() -> &'static str {
+    hairgi::io::ENV_FORMATS
+}
+
 #[pyfunction]
 fn core_version() -> &'static str {
     env!("CARGO_PKG_VERSION")
@@ -684,5 +709,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Session>()?;
     m.add_function(wrap_pyfunction!(core_version, m)?)?;
     m.add_function(wrap_pyfunction!(render_preview, m)?)?;
+    m.add_function(wrap_pyfunction!(read_env_texture, m)?)?;
+    m.add_function(wrap_pyfunction!(env_texture_formats, m)?)?;
     Ok(())
 }

@@ -45,7 +45,11 @@ def _add_bake_args(p):
     p.add_argument("--camera", metavar="PATH", help="camera prim (default: the only camera, else the render settings' camera)")
     p.add_argument("--frames", help="A:B[:step] (inclusive) or f1,f2,... (default: the stage's start..end, else the default time)")
     p.add_argument("--reference-frame", type=float, help="frame at which sample positions are fixed (default: startTimeCode, else the first frame)")
-    p.add_argument("--resolution", type=_resolution, default=(1920, 1080), help="image size when the stage has no render settings (default: 1920x1080)")
+    p.add_argument("--resolution", type=_resolution, help="image size of the screen-space density when the stage has no render "
+                   "settings (default: 1920x1080; the report's scene.resolution says which was used)")
+    p.add_argument("--dome-pole", choices=("y", "z"), help="top pole of a plain DomeLight (not DomeLight_1, which says it with "
+                   "poleAxis): y = +Y, as UsdLux defines it, z = +Z, what an exporter writing a Z-up stage without a "
+                   "rotation on the dome means (default: y, with a warning for an unrotated DomeLight in a Z-up stage)")
     p.add_argument("--threads", type=int, default=0, help="worker threads, 0 = all cores (default: 0); results do not depend on it")
     p.add_argument("--strict", action="store_true", help="fail (exit 1, write nothing) if anything in the input had to be skipped")
     p.add_argument("--params", metavar="JSON", help="core parameters as a JSON file or string (see schemas/params.schema.json); flags override it")
@@ -87,7 +91,8 @@ def _add_bake_args(p):
     g.add_argument("--gi", choices=["approx", "exact"], help="approx: octree + clusters + micro-buffer; exact: every disc (default: approx)")
     g.add_argument("--max-solid-angle", type=float, help="cluster solid-angle threshold, steradians (default: 0.05)")
     g.add_argument("--microbuffer", type=int, help="micro-buffer resolution, pixels per cube face side (default: 12)")
-    g.add_argument("--bias", type=float, help="receiver offset along its normal, scene units (default: 0.001)")
+    g.add_argument("--bias", type=float, help="receiver offset along its normal, scene units (default: 0.01 mm, converted "
+                   "with the stage's metersPerUnit: 0.001 in centimetres)")
     g.add_argument("--max-distance", type=float, help="occluders further than this are ignored, scene units (default: no limit)")
     g.add_argument("--falloff", choices=["none", "exponential", "polynomial"], help="distance falloff of occlusion (default: none)")
     g.add_argument("--falloff-power", type=float, help="rate or exponent of --falloff (default: 1)")
@@ -186,11 +191,15 @@ def _cmd_bake(args):
         verify_truth=args.verify_truth,
         preview_discs=args.preview_discs,
         preview_hair=args.preview_hair,
+        dome_pole=args.dome_pole,
     )
     rep = result.report
     n_points = [sum(s["n_out"] for s in f["stages"] if s["stage"] == "write") for f in rep["frame_reports"]]
     print(f"hairgi: wrote {result.out_path} ({len(rep['frames'])} frame(s), {max(n_points, default=0)} points at most per frame, "
           f"{rep['n_warnings']} warning(s), {rep['seconds']:.2f} s)")
+    res = rep.get("scene", {}).get("resolution")
+    if res and res["source"] == "default" and rep.get("camera"):
+        print(f"hairgi: resolution {res['width']} x {res['height']}: {res['note']}")
     for f in rep["frame_reports"][:1]:
         for s in f.get("skipped_stages", []):
             print(f"hairgi: skipped {s['stage']}: {s['reason']}")

@@ -34,8 +34,9 @@ from pxr import Usd, UsdGeom
 DEFAULT_SIDES = 8
 #: Rings per cubic segment (linear curves: one per segment, they are straight).
 DEFAULT_RINGS_PER_SEGMENT = 4
-#: Hair diameter used for a prim without usable widths, scene units (hairgi's
-#: ``bake.default_width``).
+#: Hair diameter used for a prim without usable widths, scene units of a
+#: centimetre stage (hairgi's ``bake.default_width``: 0.1 mm, converted with the
+#: stage's metersPerUnit, ``hairgi.units``; ``read_hair`` does the same).
 DEFAULT_WIDTH = 0.01
 #: A receiver's own strand does not occlude it within this many local hair
 #: widths of arc length either side (plus the ring interval containing it),
@@ -318,7 +319,9 @@ def read_hair(prim, time) -> HairCurvesWorld | None:
         if wv is not None and len(wv) > 0:
             widths = curve_widths(str(ctype), str(basis), str(wrap), counts, np.asarray(wv), str(c.GetWidthsInterpolation()))
     if widths is None:
-        widths = [("const", np.array([DEFAULT_WIDTH]))] * len(counts)
+        from .units import default_width
+
+        widths = [("const", np.array([default_width(prim.GetStage())]))] * len(counts)
     widths = [(k, v * scale) for k, v in widths]
     return HairCurvesWorld(str(prim.GetPath()), str(ctype), str(basis), str(wrap), counts, cvs, widths, scale)
 

@@ -11,11 +11,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _core, usd_io
+from . import _core, units, usd_io
 from . import preview as _preview
 from .errors import InputError, StrictError
 
 REPORT_FORMAT = "hairgi.report/1"
+#: Image size of the screen-space density when the stage has no render settings
+#: and the caller gives none.
+DEFAULT_RESOLUTION = (1920, 1080)
 
 
 @dataclass
@@ -48,7 +51,7 @@ def bake(
     camera: str | None = None,
     frames: str | None = None,
     reference_frame: float | None = None,
-    resolution=(1920, 1080),
+    resolution=None,
     params: dict | None = None,
     threads: int = 0,
     report: str | None = None,
@@ -62,6 +65,7 @@ def bake(
     verify_truth: str | None = None,
     preview_discs: str = "surfel",
     preview_hair: str = "curves",
+    dome_pole: str | None = None,
 ) -> BakeResult:
     """Bakes hair points with AO and colour bleeding for an open ``Usd.Stage``.
 
@@ -77,7 +81,8 @@ def bake(
             start..end time codes, else the default time.
         reference_frame: where sample positions are fixed; default: the stage's
             startTimeCode if authored, else the first frame computed.
-        resolution: image size when the stage has no render settings.
+        resolution: ``(width, height)`` when the stage has no render settings;
+            ``None``: 1920 x 1080 (the report's ``scene.resolution`` says which was used).
         params: the core's parameters, ``{"bake": {...}, "filter": {...}, ...}``
             (see ``schemas/params.schema.json``); unknown keys are an error.
         threads: worker threads (0: all cores). Results do not depend on it.
@@ -103,6 +108,9 @@ def bake(
         preview_hair: ``"curves"``: every hair curve drawn as a ribbon of its
             width, shaded by the transfer stage's per-CV ``ao`` / ``indirect``;
             ``"points"``: the baked hair points as discs (``preview_discs``).
+        dome_pole: the top pole of a plain ``DomeLight`` (not ``DomeLight_1``):
+            ``"y"`` (UsdLux's definition) or ``"z"``; ``None``: ``"y"``, with a
+            warning for an unrotated one in a Z-up stage.
 
     Returns:
         A :class:`BakeResult`.
@@ -120,6 +128,11 @@ def bake(
         _check_output_path(out, input_path, label)
     if progress is None:
         progress = _stderr_is_terminal()
+    resolution_given = resolution is not None
+    if resolution is None:
+        resolution = DEFAULT_RESOLUTION
+    if dome_pole is not None and dome_pole not in ("y", "z"):
+        raise InputError(f"--dome-pole {dome_pole!r}: expected y or z")
     try:
         width, height = (int(resolution[0]), int(resolution[1]))
     except (TypeError, ValueError, IndexError):
@@ -127,6 +140,8 @@ def bake(
     if width <= 0 or height <= 0:
         raise InputError(f"resolution {resolution!r}: expected two positive integers")
     params = dict(params or {})
+    # bake.default_width and gi.bias: lengths in metres, in the stage's units (hairgi.units).
+    scene_info = units.fill_defaults(stage, params)
     previewer = _preview.Preview(preview, params, stage, (width, height), preview_width, preview_discs,
                                   preview_hair) if preview else None
     if verify_samples is not None or verify_rays is not None or verify_truth is not None:
@@ -141,6 +156,10 @@ def bake(
         times = usd_io.frame_times(stage, frames)
         ref_time = usd_io.reference_time(stage, times) if reference_frame is None else usd_io.time_code(reference_frame)
         index = usd_io.index_stage(stage, selection, ref_time)
+        index.dome_pole = dome_pole
+        index.default_width = json.loads(session.params_json())["bake"]["default_width"]
+        scene_info["resolution"] = _resolution_info(index, (width, height), resolution_given)
+        once: set = set()  # the warnings of the run said once, not once per frame (usd_io "once")
         warnings: list = []
         t0 = _time.perf_counter()
         ref_warnings: list = []
@@ -225,7 +244,7 @@ def bake(
                 rep["stages"].append(previewer.render(session, frame, result))
                 last = rep["stages"][-1]
                 session.progress_end("preview", last["n_in"], last["n_out"], last["seconds"])
-            rep["warnings"] = frame_warnings + rep.get("warnings", [])
+            rep["warnings"] = _once(frame_warnings, once) + rep.get("warnings", [])
             warnings.extend(rep["warnings"])
             frame_reports.append(rep)
             del frame, result  # before the next frame is read
@@ -241,6 +260,7 @@ def bake(
             "plan": plan_report,
             "left_out": index.left_out,
             "camera": str(index.camera.GetPath()) if index.camera is not None else None,
+            "scene": scene_info,
             "frame_reports": frame_reports,
             "n_warnings": len(warnings),
             "seconds": 0.0,
@@ -283,6 +303,33 @@ def bake(
         return BakeResult(out_layer.layer, run_report, os.path.abspath(out) if out else None)
     finally:
         session.progress_close()  # the status line blanked, whatever happened
+
+
+def _once(warnings, seen):
+    """``warnings`` without those the run already gave (the reader marks a fact of
+    the scene, as a prim without widths, with a ``once`` key)."""
+    out = []
+    for w in warnings:
+        key = w.pop("once", None)
+        if key is not None:
+            if key in seen:
+                continue
+            seen.add(key)
+        out.append(w)
+    return out
+
+
+def _resolution_info(index, size, given):
+    """What the report says of the image size the density used."""
+    width, height = index.resolution or size
+    if index.resolution is not None:
+        source, note = "render settings", f"{index.resolution_prim}.resolution"
+    elif given:
+        source, note = "argument", "no usable render settings: the resolution given (--resolution) used"
+    else:
+        source, note = "default", (f"no render settings: the default {width} x {height} used (--resolution sets it)"
+                                   + ("" if index.camera is not None else "; no camera, so it sets no density"))
+    return {"width": int(width), "height": int(height), "source": source, "note": note}
 
 
 def _time_label(tc):

@@ -52,6 +52,17 @@ class SceneIndex:
     lights: list  # Usd.Prim
     resolution: tuple[int, int] | None
     left_out: list  # {"prim", "reason"} for the report
+    # The render settings prim the resolution came from; None: no usable one.
+    resolution_prim: str | None = None
+    up_axis: str = "Y"
+    # --dome-pole: how a plain DomeLight is oriented ("y", the schema's, or "z");
+    # None: the schema's, with a warning in a Z-up stage (read_light).
+    dome_pole: str | None = None
+    # bake.default_width in force, scene units (the missing-widths warning names it).
+    default_width: float | None = None
+    # Dome textures read this run: resolved path -> texels or the reason they
+    # cannot be read (each file is read once, not once per frame).
+    textures: dict = field(default_factory=dict)
 
 
 def stage_label(stage) -> str:
@@ -162,7 +173,7 @@ def index_stage(stage, selection: Selection, time) -> SceneIndex:
     if collide_roots and not any(c for _, c in meshes):
         raise InputError(f"{label}: --collide {', '.join(map(str, collide_roots))} selects no visible Mesh prim")
 
-    render_camera, resolution = None, None
+    render_camera, resolution, resolution_prim = None, None, None
     settings_path = stage.GetMetadata("renderSettingsPrimPath")
     if settings_path:
         settings.sort(key=lambda p: str(p.GetPath()) != settings_path)
@@ -178,6 +189,7 @@ def index_stage(stage, selection: Selection, time) -> SceneIndex:
             left_out.append({"prim": rs_path, "reason": f"resolution {res} is not two positive integers: --resolution used"})
         elif res is not None:
             resolution = res
+            resolution_prim = rs_path
         targets = rs.GetCameraRel().GetForwardedTargets()
         if targets:
             target = stage.GetPrimAtPath(targets[0])
@@ -197,7 +209,8 @@ def index_stage(stage, selection: Selection, time) -> SceneIndex:
         camera = render_camera
     elif len(cameras) > 1:
         left_out.append({"prim": "", "reason": f"{len(cameras)} cameras and no --camera: none used (world-space spacing)"})
-    return SceneIndex(hair, meshes, camera, lights, resolution, left_out)
+    up = str(UsdGeom.GetStageUpAxis(stage))
+    return SceneIndex(hair, meshes, camera, lights, resolution, left_out, resolution_prim, up_axis=up)
 
 
 # ---------------------------------------------------------------- reading
@@ -444,8 +457,11 @@ def _read_curves(prim, curves, path, ctype, basis, wrap, time, label):
             if str(interp) not in _INTERPOLATIONS:
                 raise BadAttribute("widths", f"interpolation = {str(interp)!r} is not one of {', '.join(_INTERPOLATIONS)}")
             widths = {"values": wvalue, "interpolation": str(interp)}
-    color = _primvar(prim, "displayColor", time, np.float32, (3,))
-    if color is not None and len(color["values"]) == 1 and not color["authored_interpolation"]:
+    # As for meshes: the bound material's constant diffuseColor (what a
+    # renderer shades with), else displayColor (also when diffuseColor is
+    # connected, to a primvar reader say).
+    color = _material_diffuse(prim, time) or _primvar(prim, "displayColor", time, np.float32, (3,))
+    if color is not None and len(color["values"]) == 1 and not color.get("authored_interpolation", True):
         color["interpolation"] = "constant"
     if color is not None and color["interpolation"] not in _INTERPOLATIONS:
         raise BadAttribute("primvars:displayColor", f"interpolation = {color['interpolation']!r} is not one of {', '.join(_INTERPOLATIONS)}")
@@ -505,6 +521,7 @@ def read_mesh(prim, collide, time):
     indices = _read(mesh.GetFaceVertexIndicesAttr(), time, np.int32)
     holes = _read(mesh.GetHoleIndicesAttr(), time, np.int32)
     return {
+        "subdivision": _subdivision_scheme(mesh),
         "name": str(prim.GetPath()),
         "points": empty((3,)) if points is None else points,
         "face_vertex_counts": empty() if counts is None else counts,
@@ -514,6 +531,17 @@ def read_mesh(prim, collide, time):
         "albedo": albedo,
         "collide": bool(collide),
     }
+
+
+def _subdivision_scheme(mesh):
+    """``(scheme, authored)`` of a Mesh; USD's fallback is catmullClark."""
+    attr = mesh.GetSubdivisionSchemeAttr()
+    try:
+        scheme = attr.Get()
+    except Exception:  # noqa: BLE001  a value of another type: the fallback
+        scheme = None
+    authored = bool(attr and attr.HasAuthoredValue())
+    return (str(scheme) if scheme else "catmullClark"), authored
 
 
 def _conform_window(frustum, aspect):
@@ -587,17 +615,19 @@ def _light_number(light, name, default, time, lo=-math.inf):
     return x
 
 
-def read_light(prim, time, warnings):
-    """One UsdLux light as a dict, or None (with a warning) when unsupported or unusable."""
+def read_light(prim, time, warnings, index=None):
+    """One UsdLux light as a dict, or None (with a warning) when unsupported or unusable.
+    ``index`` (the run's SceneIndex) gives the stage's up axis, ``--dome-pole`` and the
+    texture cache; without it the dome textures are read anew."""
     path = str(prim.GetPath())
     try:
-        return _read_light(prim, path, time, warnings)
+        return _read_light(prim, path, time, warnings, index)
     except BadAttribute as exc:
         warnings.append({"prim": path, "attribute": exc.attribute, "message": f"{path}.{exc.attribute} {exc}; light ignored"})
         return None
 
 
-def _read_light(prim, path, time, warnings):
+def _read_light(prim, path, time, warnings, index=None):
     light = UsdLux.LightAPI(prim)
     color = _light_input(light, "color", Gf.Vec3f(1, 1, 1), time)
     try:
@@ -625,7 +655,7 @@ def _read_light(prim, path, time, warnings):
     if prim.IsA(UsdLux.SphereLight):
         return {"name": path, "kind": "sphere", "color": radiance, "position": world[3, :3].tolist(),
                 "radius": _light_number(light, "radius", 0.5, time, lo=0.0)}
-    if prim.IsA(UsdLux.DomeLight) or prim.GetTypeName() == "DomeLight_1":
+    if prim.IsA(UsdLux.DomeLight) or _is_dome_1(prim):
         tex = _light_input(light, "texture:file", None, time)
         tex_path = None
         if tex is not None and not isinstance(tex, Sdf.AssetPath):
@@ -634,11 +664,89 @@ def _read_light(prim, path, time, warnings):
             tex_path = tex.resolvedPath or tex.path or None
             if tex_path and not os.path.isabs(tex_path):
                 tex_path = os.path.join(os.path.dirname(prim.GetStage().GetRootLayer().realPath or "."), tex_path)
-        rot = world[:3, :3]
-        return {"name": path, "kind": "dome", "color": radiance, "texture": tex_path,
+        texture = _dome_texture(light, path, tex_path, time, warnings, index) if tex_path else None
+        rot = _dome_pole(prim, path, world[:3, :3], warnings, index) @ world[:3, :3]
+        return {"name": path, "kind": "dome", "color": radiance, "texture": texture,
                 "local_from_dome": np.ascontiguousarray(rot, dtype=np.float64).reshape(9).tolist()}
     warnings.append({"prim": path, "message": f"{prim.GetTypeName()} is not supported for colour bleeding; light ignored"})
     return None
+
+
+#: Turns the dome's own frame (OpenEXR's lat-long: +Y the top pole, longitude 0
+#: along +Z) so that its top pole is +Z and longitude 0 is -Y, as UsdLuxDomeLight_1
+#: defines poleAxis "Z" (a rotation of +90 degrees about X; USD's row-vector
+#: convention: the rows are the images of the dome's axes).
+POLE_Z = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+_POLE_AXES = ("scene", "Y", "Z")
+_TEXTURE_FORMATS = ("automatic", "latlong")
+
+
+def _is_dome_1(prim):
+    dome_1 = getattr(UsdLux, "DomeLight_1", None)
+    return prim.GetTypeName() == "DomeLight_1" or (dome_1 is not None and prim.IsA(dome_1))
+
+
+def _rotation_free(m3):
+    """Whether a 3x3 transform has no rotation (scale aside)."""
+    norms = np.linalg.norm(m3, axis=1)
+    if not np.all(norms > 0):
+        return False
+    return bool(np.allclose(m3 / norms[:, None], np.eye(3), atol=1e-6))
+
+
+def _dome_pole(prim, path, m3, warnings, index):
+    """The pole alignment of a dome (applied before its transform, to the dome alone):
+    identity for a +Y pole, ``POLE_Z`` for +Z."""
+    up = index.up_axis if index is not None else str(UsdGeom.GetStageUpAxis(prim.GetStage()))
+    if _is_dome_1(prim):
+        # UsdLuxDomeLight_1: poleAxis "scene" (fallback) follows the stage's up axis.
+        attr = prim.GetAttribute("poleAxis")
+        pole = attr.Get() if attr else None
+        pole = "scene" if pole is None else str(pole)
+        if pole not in _POLE_AXES:
+            warnings.append({"prim": path, "attribute": "poleAxis", "once": ("poleAxis", path),
+                             "message": f"{path}.poleAxis = {pole!r} is not scene, Y or Z; scene used (the stage's up axis, {up})"})
+            pole = "scene"
+        axis = up if pole == "scene" else pole
+        return POLE_Z if axis == "Z" else np.eye(3)
+    # A plain DomeLight's pole is +Y whatever the stage's up axis (UsdLux), unless --dome-pole says.
+    chosen = index.dome_pole if index is not None else None
+    if chosen is None and up == "Z" and _rotation_free(m3):
+        warnings.append({"prim": path, "once": ("dome pole", path),
+                         "message": f"{path}: a DomeLight (not DomeLight_1) in a Z-up stage without a rotation: its top pole "
+                                    "is +Y, as UsdLux defines it, so its sky lies on its side here (an exporter that writes "
+                                    "no rotation, as Blender 5.0, means +Z); --dome-pole z takes +Z, --dome-pole y keeps +Y "
+                                    "and this warning away, or rotate the light or make it a DomeLight_1 (poleAxis)"})
+    return POLE_Z if chosen == "z" else np.eye(3)
+
+
+def _dome_texture(light, path, tex_path, time, warnings, index):
+    """The dome's texels, float32 (H, W, 3), or None with a warning: the light is kept
+    without its texture (its colour alone, from every direction)."""
+    fmt = _light_input(light, "texture:format", "automatic", time)
+    if str(fmt) not in _TEXTURE_FORMATS:
+        warnings.append({"prim": path, "attribute": "inputs:texture:format", "once": ("texture format", path, str(fmt)),
+                         "message": f"{path}.inputs:texture:format = {str(fmt)!r}: only latlong maps are read; the light is "
+                                    "kept without its texture (its colour from every direction)"})
+        return None
+    cache = index.textures if index is not None else {}
+    if tex_path not in cache:
+        from . import _core
+
+        try:
+            cache[tex_path] = _core.read_env_texture(tex_path)
+        except ValueError as exc:
+            cache[tex_path] = str(exc)
+    texture = cache[tex_path]
+    if isinstance(texture, str):
+        from . import _core
+
+        warnings.append({"prim": path, "attribute": "inputs:texture:file", "once": ("texture", path, tex_path),
+                         "message": f"{path}.inputs:texture:file cannot be read: {texture} (hairgi reads "
+                                    f"{_core.env_texture_formats()}); the light is kept without its texture (its colour "
+                                    "from every direction)"})
+        return None
+    return texture
 
 
 @_damaged
@@ -653,20 +761,37 @@ def read_frame(stage, index: SceneIndex, time, default_resolution, warnings):
             attribute = err.split(f"{path}.", 1)[1].split(" ", 1)[0] if f"{path}." in err else None
             warnings.append({"prim": path, "attribute": attribute, "message": err + "; prim skipped"})
             continue
+        if data["widths"] is None:
+            path = data["name"]
+            width = "" if index.default_width is None else f"{index.default_width:g} scene units, "
+            warnings.append({"prim": path, "attribute": "widths", "once": ("widths", path),
+                             "message": f"{path} has no widths (particle hair, say): every curve is the default width "
+                                        f"thick ({width}bake.default_width; 0.1 mm by default, converted with the stage's "
+                                        "metersPerUnit); author widths for the occlusion of the real hair"})
         hair.append(data)
     meshes = []
     for prim, collide in index.meshes:
         try:
-            meshes.append(read_mesh(prim, collide, time))
+            mesh = read_mesh(prim, collide, time)
         except BadAttribute as exc:
             path = str(prim.GetPath())
             warnings.append({"prim": path, "attribute": exc.attribute,
                              "message": f"{label}: {path}.{exc.attribute} {exc}; mesh skipped (neither fades nor occludes)"})
+            continue
+        scheme, authored = mesh.pop("subdivision")
+        if scheme != "none":
+            path = mesh["name"]
+            why = "authored" if authored else "USD's fallback: not authored"
+            warnings.append({"prim": path, "attribute": "subdivisionScheme", "once": ("subdivision", path),
+                             "message": f"{path}.subdivisionScheme is {scheme} ({why}): a renderer draws its smooth limit "
+                                        "surface, hairgi bakes the control cage (its faces as they are); author "
+                                        "subdivisionScheme = \"none\" if the cage is the surface, or subdivide the mesh before the bake"})
+        meshes.append(mesh)
     resolution = index.resolution or default_resolution
     camera = read_camera(index.camera, time, resolution, label) if index.camera is not None else None
     lights = []
     for prim in index.lights:
-        light = read_light(prim, time, warnings)
+        light = read_light(prim, time, warnings, index)
         if light is not None:
             lights.append(light)
     return {"time": _time_value(time), "hair": hair, "meshes": meshes, "camera": camera, "lights": lights}

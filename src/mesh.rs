@@ -12,6 +12,11 @@
 //! - touching a NaN or infinite point: skipped;
 //! - a triangle: kept unless degenerate ([`DEGENERATE_SIN`]);
 //! - a convex polygon (in its best-fit plane): fan from its first vertex;
+//!   for the GI ([`triangulate_for_gi`]), one of [`POKE_MIN_CORNERS`] or more
+//!   corners is split round a vertex added at its centre instead (a fan's
+//!   long thin triangles all meet at the first vertex, and the surfels cut
+//!   from them crowd round it, so a vertex's AO would come from them and not
+//!   from the surface around it);
 //! - a concave polygon: ear clipping in its best-fit plane, or the fan when ear
 //!   clipping fails (a self-intersecting polygon);
 //! - triangles of zero area are dropped from every face; a face left with no
@@ -36,6 +41,11 @@ pub const DEGENERATE_SIN: f32 = 1e-6;
 /// (a cross product of unit edge directions, i.e. a sine), so that nearly
 /// straight runs of vertices do not send it to ear clipping.
 const CONVEX_TURN_TOL: f32 = 1e-5;
+
+/// Convex polygons of this many corners or more are split round their centre
+/// by [`triangulate_for_gi`] (a pentagon's fan has at most three triangles at
+/// its first vertex, the angles there still wide).
+pub const POKE_MIN_CORNERS: usize = 5;
 
 /// Why `triangulate` cannot read a mesh at all.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -127,6 +137,10 @@ pub struct MeshStats {
     pub degenerate_triangles: usize,
     /// Polygons with more than 3 vertices split as a fan (convex).
     pub polygons_fan: usize,
+    /// Of `polygons_fan`, those of [`POKE_MIN_CORNERS`] or more corners that
+    /// [`triangulate_for_gi`] split round a vertex at their centre (0 from
+    /// [`triangulate`]).
+    pub polygons_poked: usize,
     /// Concave polygons split by ear clipping.
     pub polygons_ear_clipped: usize,
     /// Concave polygons where ear clipping failed and the fan was used.
@@ -176,6 +190,37 @@ pub struct MeshStats {
 pub fn triangulate(
     mesh: &Mesh,
     default_albedo: Vec3,
+) -> Result<(TriMesh, MeshStats, Vec<Warning>), MeshError> {
+    triangulate_inner(mesh, default_albedo, false)
+}
+
+/// [`triangulate`] for the GI: convex polygons of [`POKE_MIN_CORNERS`] or
+/// more corners are split into one triangle per edge round a vertex added at
+/// their centre (the mean of their corners, inside a convex polygon), not as
+/// a fan. The surface and the vertex normals are those of [`triangulate`];
+/// `positions[..mesh.points.len()]` are the mesh's points (the results per
+/// vertex are theirs) and the added centres follow, one per such polygon,
+/// with the polygon's normal and the mean albedo of its corners.
+///
+/// A fan's triangles all meet at the polygon's first vertex: the GI cuts each
+/// triangle into similar pieces, so the pieces of every long thin triangle of
+/// a 32-gon crowd round that vertex, and the vertex (a receiver there) is
+/// occluded by them as by a wall (AO 0.75 where the surface gives 0.27).
+/// Round the centre, each corner has two triangles with wide angles at it.
+///
+/// # Errors
+/// As [`triangulate`].
+pub fn triangulate_for_gi(
+    mesh: &Mesh,
+    default_albedo: Vec3,
+) -> Result<(TriMesh, MeshStats, Vec<Warning>), MeshError> {
+    triangulate_inner(mesh, default_albedo, true)
+}
+
+fn triangulate_inner(
+    mesh: &Mesh,
+    default_albedo: Vec3,
+    poke: bool,
 ) -> Result<(TriMesh, MeshStats, Vec<Warning>), MeshError> {
     let n_points = mesh.points.len();
     let sum: i64 = mesh.face_vertex_counts.iter().map(|&c| c.max(0) as i64).sum();
@@ -244,6 +289,8 @@ pub fn triangulate(
     let mut ear = EarClipper::default();
     let mut start = 0usize;
     let mut lp: Vec<u32> = Vec::new();
+    // Convex polygons to split round their centre: corners, kept triangles.
+    let mut poked: Vec<(Vec<u32>, std::ops::Range<usize>)> = Vec::new();
     for (i_face, &count) in mesh.face_vertex_counts.iter().enumerate() {
         if count < 0 {
             stats.faces_skipped.negative_count += 1;
@@ -275,11 +322,15 @@ pub fn triangulate(
         }
         let before = triangles.len();
         let mut candidates = Vec::new();
+        let mut poke_this = false;
         if lp.len() == 3 {
             candidates.push([lp[0], lp[1], lp[2]]);
         } else {
             match ear.triangulate(&mesh.points, &lp, &mut candidates) {
-                Split::Fan => stats.polygons_fan += 1,
+                Split::Fan => {
+                    stats.polygons_fan += 1;
+                    poke_this = poke && lp.len() >= POKE_MIN_CORNERS;
+                }
                 Split::EarClipped => stats.polygons_ear_clipped += 1,
                 Split::EarClipFailed => stats.polygons_ear_clip_failed += 1,
             }
@@ -295,6 +346,9 @@ pub fn triangulate(
             stats.faces_skipped.degenerate += 1;
         } else {
             kept_faces.push((i_face, corners.start, corners.end));
+            if poke_this {
+                poked.push((lp.clone(), before..triangles.len()));
+            }
         }
     }
     stats.triangles_out = triangles.len();
@@ -349,18 +403,66 @@ pub fn triangulate(
 
     let vertex_albedo = vertex_albedo(mesh, &kept_faces, default_albedo, &mut warnings);
 
-    Ok((
-        TriMesh {
-            name: mesh.name.clone(),
-            positions: mesh.points.clone(),
-            triangles,
-            vertex_normals,
-            vertex_albedo,
-            collide: mesh.collide,
-        },
-        stats,
-        warnings,
-    ))
+    let mut tri = TriMesh {
+        name: mesh.name.clone(),
+        positions: mesh.points.clone(),
+        triangles,
+        vertex_normals,
+        vertex_albedo,
+        collide: mesh.collide,
+    };
+    if !poked.is_empty() {
+        stats.polygons_poked = poke_round_centres(&mut tri, &poked);
+        stats.triangles_out = tri.triangles.len();
+    }
+    Ok((tri, stats, warnings))
+}
+
+/// Replaces the fan triangles of each polygon in `polygons` (its corners in
+/// order, the range of its triangles in `tri.triangles`, ranges in order and
+/// apart) by one triangle per edge round a vertex appended at the mean of its
+/// corners. Returns how many polygons were split so (a polygon whose centre
+/// triangles would all be degenerate keeps its fan).
+fn poke_round_centres(tri: &mut TriMesh, polygons: &[(Vec<u32>, std::ops::Range<usize>)]) -> usize {
+    let old = std::mem::take(&mut tri.triangles);
+    let mut out = Vec::with_capacity(old.len() + 2 * polygons.len());
+    let mut next = 0usize;
+    let mut n_poked = 0usize;
+    let mut ring: Vec<[u32; 3]> = Vec::new();
+    for (corners, range) in polygons {
+        out.extend_from_slice(&old[next..range.start]);
+        next = range.end;
+        let n = corners.len();
+        let centre = corners.iter().map(|&i| tri.positions[i as usize]).sum::<Vec3>() / n as f32;
+        let c = tri.positions.len() as u32;
+        tri.positions.push(centre);
+        ring.clear();
+        for k in 0..n {
+            ring.push([corners[k], corners[(k + 1) % n], c]);
+        }
+        ring.retain(|&t| !is_degenerate(&tri.positions, t));
+        if ring.is_empty() || !centre.is_finite() {
+            tri.positions.pop();
+            out.extend_from_slice(&old[range.clone()]);
+            continue;
+        }
+        let normal = ring
+            .iter()
+            .map(|&[a, b, c]| {
+                let [a, b, c] = [a, b, c].map(|v| tri.positions[v as usize]);
+                (b - a).cross(c - a)
+            })
+            .sum::<Vec3>()
+            .normalize_or_zero();
+        let albedo = corners.iter().map(|&i| tri.vertex_albedo[i as usize]).sum::<Vec3>() / n as f32;
+        tri.vertex_normals.push(normal);
+        tri.vertex_albedo.push(albedo);
+        out.extend_from_slice(&ring);
+        n_poked += 1;
+    }
+    out.extend_from_slice(&old[next..]);
+    tri.triangles = out;
+    n_poked
 }
 
 fn is_degenerate(points: &[Vec3], [a, b, c]: [u32; 3]) -> bool {
@@ -893,6 +995,65 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn large_convex_polygons_are_split_round_their_centre_for_the_gi() {
+        // A 32-gon in z = 1 and a quad beside it.
+        let n = 32;
+        let mut points: Vec<Vec3> = (0..n).map(|k| {
+            let a = std::f32::consts::TAU * k as f32 / n as f32;
+            Vec3::new(a.cos(), a.sin(), 1.0)
+        }).collect();
+        points.extend([Vec3::new(2.0, 0.0, 1.0), Vec3::new(3.0, 0.0, 1.0), Vec3::new(3.0, 1.0, 1.0), Vec3::new(2.0, 1.0, 1.0)]);
+        let mut indices: Vec<i32> = (0..n as i32).collect();
+        indices.extend([32, 33, 34, 35]);
+        let m = mesh(points.clone(), vec![n as i32, 4], indices);
+        let (fan, fan_stats, _) = triangulate(&m, grey()).unwrap();
+        let (gi, gi_stats, warnings) = triangulate_for_gi(&m, grey()).unwrap();
+        assert!(warnings.is_empty());
+        assert_eq!((fan.triangles.len(), fan_stats.polygons_poked), (30 + 2, 0));
+        assert_eq!((gi.triangles.len(), gi_stats.polygons_poked, gi_stats.triangles_out), (32 + 2, 1, 34));
+        // The mesh's points first, as they were, then the centre.
+        assert_eq!(gi.positions.len(), points.len() + 1);
+        assert_eq!(&gi.positions[..points.len()], &points[..]);
+        assert!((gi.positions[points.len()] - Vec3::new(0.0, 0.0, 1.0)).length() < 1e-5);
+        assert_eq!(&gi.vertex_normals[..points.len()], &fan.vertex_normals[..]);
+        assert!((gi.vertex_normals[points.len()] - Vec3::Z).length() < 1e-6);
+        assert_eq!(gi.vertex_albedo.len(), gi.positions.len());
+        // The same surface, facing the same way.
+        assert!((area(&gi) - area(&fan)).abs() < 1e-5 * area(&fan));
+        assert!(all_facing(&gi, Vec3::Z));
+        // The quad is split as before.
+        assert_eq!(&gi.triangles[gi.triangles.len() - 2..], &fan.triangles[fan.triangles.len() - 2..]);
+        // Every corner of the 32-gon is in two triangles (the fan: its first in 30).
+        let uses = |t: &TriMesh, v: u32| t.triangles.iter().filter(|tri| tri.contains(&v)).count();
+        assert_eq!(uses(&fan, 0), 30);
+        assert!((0..n as u32).all(|v| uses(&gi, v) == 2));
+        // The smallest angle at a corner of the 32-gon: about 84 degrees, not 5.6.
+        let corner_angle = |t: &TriMesh| {
+            t.triangles.iter().filter(|tri| tri.iter().all(|&v| v < n as u32 || v == 36)).flat_map(|tri| {
+                (0..3).filter(|&i| tri[i] < n as u32).map(move |i| (tri[i], tri[(i + 1) % 3], tri[(i + 2) % 3]))
+            }).map(|(a, b, c)| {
+                let (a, b, c) = (t.positions[a as usize], t.positions[b as usize], t.positions[c as usize]);
+                (b - a).angle_between(c - a).to_degrees()
+            }).fold(f32::INFINITY, f32::min)
+        };
+        assert!(corner_angle(&fan) < 6.0 && corner_angle(&gi) > 80.0, "{} {}", corner_angle(&fan), corner_angle(&gi));
+        // Pentagons are split so too; concave polygons are not.
+        let penta: Vec<Vec3> = (0..5).map(|k| {
+            let a = std::f32::consts::TAU * k as f32 / 5.0;
+            Vec3::new(a.cos(), a.sin(), 0.0)
+        }).collect();
+        let (t, st, _) = triangulate_for_gi(&mesh(penta, vec![5], (0..5).collect()), grey()).unwrap();
+        assert_eq!((t.triangles.len(), st.polygons_poked), (5, 1));
+        let star: Vec<Vec3> = (0..10).map(|k| {
+            let a = std::f32::consts::TAU * k as f32 / 10.0;
+            let r = if k % 2 == 0 { 2.0 } else { 1.0 };
+            Vec3::new(r * a.cos(), r * a.sin(), 0.0)
+        }).collect();
+        let (t, st, _) = triangulate_for_gi(&mesh(star, vec![10], (0..10).collect()), grey()).unwrap();
+        assert_eq!((t.triangles.len(), st.polygons_poked, t.positions.len()), (8, 0, 10));
     }
 
     #[test]

@@ -299,7 +299,9 @@ fn run_frame_hair(frame: &Frame, hair: Vec<HairCurves>, plan: &BakePlan, params:
         let n_faces: usize = frame.meshes.iter().map(|m| m.face_vertex_counts.len()).sum();
         let mut stats = Vec::new();
         for (i, m) in frame.meshes.iter().enumerate() {
-            match mesh::triangulate(m, DEFAULT_MESH_ALBEDO) {
+            // Large convex polygons split round their centre (an added vertex
+            // after the mesh's points; results are the mesh's points' only).
+            match mesh::triangulate_for_gi(m, DEFAULT_MESH_ALBEDO) {
                 Ok((t, s, warnings)) => {
                     report.warnings.extend(warnings);
                     stats.push(s);
@@ -360,7 +362,7 @@ fn run_frame_hair(frame: &Frame, hair: Vec<HairCurves>, plan: &BakePlan, params:
     } else if points.is_empty() && tris.is_empty() {
         report.skip("gi", "nothing to shade: no hair points and no meshes");
     } else {
-        run_gi(&points, &dropped, &sets, &source, &tris, frame, params, progress, &mut report, &mut result);
+        run_gi(&points, &dropped, &sets, &source, &tris, &tri_source, frame, params, progress, &mut report, &mut result);
     }
     if frame.lights.is_empty() && params.stages.gi {
         report.skip("colour bleeding", "no lights in the scene: ao only, no indirect primvar");
@@ -582,6 +584,101 @@ fn push_hair_surfels(surfels: &mut gi::Surfels, points: &HairPoints, strands: bo
     }
 }
 
+/// Most surfels the meshes of one frame are split into. A mesh surfel costs
+/// about 60 bytes in the cloud and as much again in the octree and the direct
+/// light's shadow tree, so this is about 1 GB, and far more than the GI of a
+/// frame needs (4M receivers' worth of surface); a spacing that asks for more
+/// (a huge triangle and a small `gi.mesh_spacing`) is enlarged until the count
+/// fits, with a warning.
+pub const MAX_MESH_SURFELS: u64 = 4_000_000;
+
+/// What [`capped_mesh_spacing`] found when the spacing asked for too many surfels.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MeshSurfelCap {
+    /// Surfels the asked spacing would have made, in all.
+    pub asked_surfels: u64,
+    /// The mesh that would have had the most, and its count.
+    pub worst_mesh: usize,
+    pub worst_surfels: u64,
+    /// Surfels at the spacing used.
+    pub used_surfels: u64,
+    pub worst_name: String,
+}
+
+impl MeshSurfelCap {
+    fn warning(&self, asked: f32, used: f32) -> Warning {
+        Warning {
+            prim: self.worst_name.clone(),
+            attribute: None,
+            curve: None,
+            message: format!(
+                "gi.mesh_spacing {asked} asks for {} mesh surfels ({} of them on this mesh), more than the {MAX_MESH_SURFELS} a frame \
+                 holds: spacing {used} used ({} surfels); give a larger --mesh-spacing, or split the large faces",
+                self.asked_surfels, self.worst_surfels, self.used_surfels
+            ),
+        }
+    }
+}
+
+/// How many surfels [`gi::mesh_surfels`] makes of each mesh at `spacing`
+/// (its own rule: a triangle of area A is split into k² pieces,
+/// k = ⌈√A / spacing⌉ clamped to 1..=4096; degenerate triangles none),
+/// counted without making them. The test `mesh_surfel_count_is_that_of_gi`
+/// holds it to the GI's.
+pub fn mesh_surfel_counts(tris: &[TriMesh], spacing: f32) -> Vec<u64> {
+    tris.iter()
+        .map(|m| {
+            m.triangles
+                .iter()
+                .map(|tri| {
+                    let idx = tri.map(|v| v as usize);
+                    if idx.iter().any(|&v| v >= m.positions.len()) {
+                        return 0;
+                    }
+                    let [a, b, c] = idx.map(|v| m.positions[v]);
+                    let area = 0.5 * (b - a).cross(c - a).length();
+                    if !(area > 0.0) || !area.is_finite() {
+                        return 0;
+                    }
+                    let k = if spacing > 0.0 && spacing.is_finite() {
+                        ((area.sqrt() / spacing).ceil() as u64).clamp(1, 1 << 12)
+                    } else {
+                        1
+                    };
+                    // Upward k(k+1)/2 and downward k(k-1)/2 sub-triangles.
+                    k * k
+                })
+                .sum()
+        })
+        .collect()
+}
+
+/// The mesh spacing to use: `asked`, or, when it would make more than
+/// [`MAX_MESH_SURFELS`], the smallest spacing found (in steps of 1%) that
+/// makes no more, with what was asked.
+pub fn capped_mesh_spacing(tris: &[TriMesh], asked: f32) -> (f32, Option<MeshSurfelCap>) {
+    let counts = mesh_surfel_counts(tris, asked);
+    let total: u64 = counts.iter().sum();
+    if total <= MAX_MESH_SURFELS {
+        return (asked, None);
+    }
+    let (worst_mesh, &worst_surfels) = counts.iter().enumerate().max_by_key(|(_, &c)| c).expect("total > 0");
+    // The count falls as the spacing grows (about as 1 / spacing²): jump by
+    // that ratio, then creep up by 1% until it fits.
+    let mut spacing = if asked > 0.0 && asked.is_finite() { asked } else { f32::MIN_POSITIVE };
+    let mut n = total;
+    for _ in 0..10_000 {
+        if n <= MAX_MESH_SURFELS {
+            break;
+        }
+        let ratio = ((n as f64 / MAX_MESH_SURFELS as f64).sqrt() as f32).clamp(1.01, 1e6);
+        spacing *= if ratio > 1.5 { ratio * 0.9 } else { 1.01 };
+        n = mesh_surfel_counts(tris, spacing).iter().sum();
+    }
+    let cap = MeshSurfelCap { asked_surfels: total, worst_mesh, worst_surfels, used_surfels: n, worst_name: tris[worst_mesh].name.clone() };
+    (spacing, Some(cap))
+}
+
 /// Builds the surfel cloud (hair, dropped occluders, meshes) and the
 /// receivers (hair rows and mesh vertices), runs GI and splits its output
 /// back onto them.
@@ -592,6 +689,7 @@ fn run_gi(
     sets: &[CurveSet],
     source: &[u32],
     tris: &[TriMesh],
+    source_mesh: &[usize],
     frame: &Frame,
     params: &Params,
     progress: &dyn Progress,
@@ -600,7 +698,11 @@ fn run_gi(
 ) {
     let t0 = Instant::now();
     progress.begin("surfels", points.len() + dropped.len() + tris.len());
-    let spacing = params.gi.mesh_spacing_for(tris);
+    let asked = params.gi.mesh_spacing_for(tris);
+    let (spacing, capped) = capped_mesh_spacing(tris, asked);
+    if let Some(c) = &capped {
+        report.warnings.push(c.warning(asked, spacing));
+    }
     let (mut surfels, _origin) = gi::mesh_surfels(tris, spacing);
     let n_mesh_surfels = surfels.p.len();
     let n_hair = points.len();
@@ -619,7 +721,7 @@ fn run_gi(
     push_hair_surfels(&mut surfels, dropped, strands, false, bundle.get(n_hair..).unwrap_or(&[]));
     report.record("surfels", t0, n_hair + dropped.len() + tris.len(), surfels.p.len(), Some(serde_json::json!({
         "mesh_surfels": n_mesh_surfels, "hair_surfels": n_hair, "dropped_occluders": dropped.len(),
-        "mesh_spacing": spacing, "hair_model": params.gi.hair,
+        "mesh_spacing": spacing, "mesh_spacing_asked": asked, "mesh_surfels_capped": capped.is_some(), "hair_model": params.gi.hair,
     })));
     ended(progress, report);
 
@@ -659,11 +761,14 @@ fn run_gi(
             .collect();
         receivers.self_radiosity = own_radiosity();
     }
+    // The mesh's own points receive; the centres `triangulate_for_gi` added
+    // after them only occlude.
     let mut offsets = Vec::with_capacity(tris.len());
-    for t in tris {
+    let n_own = |k: usize| frame.meshes[source_mesh[k]].points.len().min(tris[k].positions.len());
+    for (k, t) in tris.iter().enumerate() {
         offsets.push(receivers.p.len());
-        receivers.p.extend_from_slice(&t.positions);
-        receivers.n.extend_from_slice(&t.vertex_normals);
+        receivers.p.extend_from_slice(&t.positions[..n_own(k)]);
+        receivers.n.extend_from_slice(&t.vertex_normals[..n_own(k)]);
     }
     let t0 = Instant::now();
     progress.begin("gi", receivers.p.len());
@@ -682,8 +787,8 @@ fn run_gi(
     if let Some(bent) = &out.bent_normal {
         result.bent_normal = Some(bent[..n_hair].to_vec());
     }
-    for (k, t) in tris.iter().enumerate() {
-        let (a, b) = (offsets[k], offsets[k] + t.positions.len());
+    for k in 0..tris.len() {
+        let (a, b) = (offsets[k], offsets[k] + n_own(k));
         result.meshes[k].ao = Some(split(&out.ao, a, b));
         result.meshes[k].indirect = out.indirect.as_ref().map(|ind| ind[a..b].to_vec());
         result.meshes[k].environment = out.environment.as_ref().map(|env| env[a..b].to_vec());
@@ -693,7 +798,72 @@ fn run_gi(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::types::{CurveBasis, CurveType, CurveWrap, HairCurves, Interpolation, Primvar};
+    use crate::types::{CurveBasis, CurveType, CurveWrap, HairCurves, Interpolation, Mesh, Primvar};
+
+    fn tri_mesh(name: &str, positions: Vec<Vec3>, triangles: Vec<[u32; 3]>) -> TriMesh {
+        TriMesh { name: name.into(), positions, triangles, ..Default::default() }
+    }
+
+    #[test]
+    fn mesh_surfel_count_is_that_of_gi() {
+        let big = tri_mesh("/Big", vec![Vec3::ZERO, Vec3::new(10.0, 0.0, 0.0), Vec3::new(0.0, 3.0, 0.0)], vec![[0, 1, 2]]);
+        let many = tri_mesh(
+            "/Many",
+            vec![Vec3::ZERO, Vec3::X, Vec3::Y, Vec3::new(1.0, 1.0, 0.0), Vec3::new(5.0, 5.0, 5.0)],
+            vec![[0, 1, 2], [1, 3, 2], [0, 0, 1], [0, 1, 9], [0, 1, 4]],
+        );
+        let meshes = [big, many];
+        for spacing in [0.0, 0.05, 0.3, 1.0, 7.0, f32::NAN] {
+            let counts = mesh_surfel_counts(&meshes, spacing);
+            let (surfels, origin) = gi::mesh_surfels(&meshes, spacing);
+            assert_eq!(counts.iter().sum::<u64>(), surfels.p.len() as u64, "spacing {spacing}");
+            let on_first = origin.iter().filter(|(m, _)| *m == 0).count() as u64;
+            assert_eq!(counts[0], on_first, "spacing {spacing}");
+        }
+    }
+
+    #[test]
+    fn huge_triangle_and_small_spacing_are_capped_with_a_warning() {
+        // 10 km on a side at 1 mm: 5e13 surfels asked; the GI's own per-triangle
+        // clamp (4096²) alone would still make 16.7M per triangle, unbounded in all.
+        let tris: Vec<TriMesh> = (0..4)
+            .map(|i| {
+                let o = Vec3::new(0.0, 0.0, i as f32);
+                tri_mesh(&format!("/Huge{i}"), vec![o, o + Vec3::new(1e4, 0.0, 0.0), o + Vec3::new(0.0, 1e4, 0.0)], vec![[0, 1, 2]])
+            })
+            .collect();
+        let (spacing, cap) = capped_mesh_spacing(&tris, 1e-3);
+        let cap = cap.expect("capped");
+        assert_eq!(cap.asked_surfels, 4 * (1u64 << 24));
+        assert!(cap.used_surfels <= MAX_MESH_SURFELS && cap.used_surfels > MAX_MESH_SURFELS / 2, "{cap:?}");
+        assert_eq!(mesh_surfel_counts(&tris, spacing).iter().sum::<u64>(), cap.used_surfels);
+        assert!(spacing > 1.0, "{spacing}");
+        let w = cap.warning(1e-3, spacing);
+        assert!(w.prim.starts_with("/Huge") && w.message.contains("mesh_spacing") && w.message.contains("16777216"), "{}", w.message);
+        // Under the cap, the spacing is kept and nothing is said.
+        assert_eq!(capped_mesh_spacing(&tris, 100.0), (100.0, None));
+    }
+
+    #[test]
+    fn run_frame_warns_when_it_caps_the_mesh_surfels() {
+        let mesh = Mesh {
+            name: "/Huge".into(),
+            points: vec![Vec3::new(-1e3, 0.0, -1e3), Vec3::new(1e3, 0.0, -1e3), Vec3::new(1e3, 0.0, 1e3), Vec3::new(-1e3, 0.0, 1e3)],
+            face_vertex_counts: vec![4],
+            face_vertex_indices: vec![0, 3, 2, 1],
+            hole_indices: vec![],
+            albedo: None,
+            collide: false,
+        };
+        let frame = Frame { time: 1.0, origin: glam::DVec3::ZERO, hair: vec![], meshes: vec![mesh], camera: None, lights: vec![] };
+        let mut params = Params::default();
+        params.gi.mesh_spacing = Some(0.01);
+        let (bake_plan, _) = plan(&frame, &params);
+        let r = run_frame(&frame, &bake_plan, &params, &crate::types::NoProgress);
+        let warned: Vec<_> = r.report.warnings.iter().filter(|w| w.prim == "/Huge" && w.message.contains("mesh surfels")).collect();
+        assert_eq!(warned.len(), 1, "{:?}", r.report.warnings);
+        assert_eq!(r.meshes[0].ao.as_ref().map(|a| a.len()), Some(4));
+    }
 
     /// The near field piece by piece, in curve order, one curve after the
     /// other: what [`near_hair`] must give.

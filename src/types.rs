@@ -124,7 +124,9 @@ pub struct Mesh {
 pub struct TriMesh {
     /// Prim path; for messages and output naming only.
     pub name: String,
-    /// Vertices, local space; index-aligned with the input mesh's points.
+    /// Vertices, local space; index-aligned with the input mesh's points
+    /// (`mesh::triangulate_for_gi` appends the centres of the large convex
+    /// polygons it splits after them: they occlude, they receive nothing).
     pub positions: Vec<Vec3>,
     /// Triangles with non-zero area, counter-clockwise as USD's default
     /// `rightHanded` orientation.

@@ -36,7 +36,7 @@ def write_rgbe(path, texels):
 
 def tuft(path, *, metres_per_unit=0.01, up="Y", widths=True, n_side=12, hair_material=None,
          dome=None, dome_texture=None, pole_axis=None, dome_rotate_x=None, distant=True,
-         ngon=None, catmull_clark=False, subdivision_authored=True, seed=3):
+         ngon=None, fan_caps=False, catmull_clark=False, subdivision_authored=True, seed=3):
     """Writes the scene to ``path`` and returns it.
 
     ``n_side`` x ``n_side`` linear curves 4 cm tall, 0.4 cm apart, standing on a
@@ -45,7 +45,8 @@ def tuft(path, *, metres_per_unit=0.01, up="Y", widths=True, n_side=12, hair_mat
     bound to the curves. ``dome``: None, ``"DomeLight"`` or ``"DomeLight_1"``,
     with ``dome_texture`` (a path), ``pole_axis`` (DomeLight_1) and
     ``dome_rotate_x`` (degrees). ``ngon``: a cylinder of that many sides beside
-    the hair, its caps one ``ngon``-gon each.
+    the hair, its caps one ``ngon``-gon each (``fan_caps``: each cap as the fan of
+    triangles from its first corner a plain triangulation makes).
     """
     s = 0.01 / metres_per_unit  # scene units per centimetre
     stage = Usd.Stage.CreateNew(str(path))
@@ -106,19 +107,26 @@ def tuft(path, *, metres_per_unit=0.01, up="Y", widths=True, n_side=12, hair_mat
     mesh("/World/Ground", grid, [4] * (n * n), quads, (0.5, 0.5, 0.5))
 
     if ngon:
-        # A cylinder (radius 1.5 cm, 3 cm tall) beside the tuft: ngon quads round
-        # it and one ngon-gon cap at each end.
+        # A cylinder (radius 1.5 cm, 3 cm tall, 1 cm above the ground) beside the
+        # tuft: ngon quads round it and one ngon-gon cap at each end.
         cx, cz, r, hgt = 5.0, 0.0, 1.5, 3.0
         ring = [[cx + r * np.cos(2 * np.pi * k / ngon), y, cz + r * np.sin(2 * np.pi * k / ngon)]
-                for y in (0.0, hgt) for k in range(ngon)]
+                for y in (1.0, 1.0 + hgt) for k in range(ngon)]
         counts_c, idx = [], []
         for k in range(ngon):
             k1 = (k + 1) % ngon
             counts_c.append(4)
             idx += [k, k + ngon, k1 + ngon, k1]  # outward (right-handed)
-        counts_c += [ngon, ngon]
-        idx += list(range(2 * ngon - 1, ngon - 1, -1))  # top cap, facing +Y (angle decreasing)
-        idx += list(range(ngon))  # bottom cap, facing -Y
+        caps = [list(range(2 * ngon - 1, ngon - 1, -1)),  # top, facing +Y (angle decreasing)
+                list(range(ngon))]  # bottom, facing -Y
+        for cap in caps:
+            if fan_caps:
+                for k in range(1, ngon - 1):
+                    counts_c.append(3)
+                    idx += [cap[0], cap[k], cap[k + 1]]
+            else:
+                counts_c.append(ngon)
+                idx += cap
         mesh("/World/Torso", ring, counts_c, idx, (0.6, 0.5, 0.4))
 
     if distant:

@@ -47,11 +47,11 @@ def test_radiance_hdr_dome_texture_is_read(tmp_path):
         src = dcc_scenes.tuft(tmp_path / f"{name}.usda", dome="DomeLight", dome_texture=tex, distant=False)
         out, rep, _ = bake_cli(src, tmp_path, *SPARSE, name=f"{name}_gi.usda")
         assert not _warnings(rep), _warnings(rep)
-        (env,) = _arrays(out, "/HairGI/World/Ground", "primvars:hairgi:environment")
+        (env,) = _arrays(out, "/World/Ground", "primvars:hairgi:environment")
         results[name] = env[:, 0]
     plain = dcc_scenes.tuft(tmp_path / "plain.usda", dome="DomeLight", distant=False)
     out, rep, _ = bake_cli(plain, tmp_path, *SPARSE, name="plain_gi.usda")
-    (env_plain,) = _arrays(out, "/HairGI/World/Ground", "primvars:hairgi:environment")
+    (env_plain,) = _arrays(out, "/World/Ground", "primvars:hairgi:environment")
     np.testing.assert_allclose(results["ones"], env_plain[:, 0], rtol=1e-4, atol=1e-5)
     assert results["sky"].mean() > 5 * max(results["ground"].mean(), 1e-3), (results["sky"].mean(), results["ground"].mean())
 
@@ -69,10 +69,10 @@ def test_unreadable_texture_is_a_warning_and_the_light_is_kept(tmp_path):
     w = warned[0]
     assert w["prim"] == "/World/Sky" and w["attribute"] == "inputs:texture:file", w
     assert "sky.png" in w["message"] and ".exr" in w["message"] and ".hdr" in w["message"], w
-    (env,) = _arrays(out, "/HairGI/World/Ground", "primvars:hairgi:environment")
+    (env,) = _arrays(out, "/World/Ground", "primvars:hairgi:environment")
     plain = dcc_scenes.tuft(tmp_path / "plain.usda", dome="DomeLight", distant=False)
     out_plain, _, _ = bake_cli(plain, tmp_path, *SPARSE, name="plain_gi.usda")
-    (env_plain,) = _arrays(out_plain, "/HairGI/World/Ground", "primvars:hairgi:environment")
+    (env_plain,) = _arrays(out_plain, "/World/Ground", "primvars:hairgi:environment")
     np.testing.assert_allclose(env, env_plain, rtol=1e-5, atol=1e-6)
     proc = run_cli("bake", src, "--out", tmp_path / "strict.usda", "--strict", "--no-progress", *SPARSE, check=1)
     assert "sky.png" in proc.stderr and "Traceback" not in proc.stderr
@@ -83,7 +83,7 @@ def test_unreadable_texture_is_a_warning_and_the_light_is_kept(tmp_path):
 def _ground_env(tmp_path, name, *extra, **scene):
     src = dcc_scenes.tuft(tmp_path / f"{name}.usda", distant=False, **scene)
     out, rep, _ = bake_cli(src, tmp_path, *SPARSE, *extra, name=f"{name}_gi.usda")
-    (env,) = _arrays(out, "/HairGI/World/Ground", "primvars:hairgi:environment")
+    (env,) = _arrays(out, "/World/Ground", "primvars:hairgi:environment")
     return env[:, 0], _warnings(rep)
 
 
@@ -96,7 +96,7 @@ def test_dome_pole_axis(tmp_path):
     sky = _sky(tmp_path, "sky.hdr", 1.0, 0.0, h=8, w=4)
     ref, warned = _ground_env(tmp_path, "yup", up="Y", dome="DomeLight", dome_texture=sky)
     assert not warned, warned
-    assert ref.mean() > 1.0, ref.mean()  # about pi x the open fraction
+    assert ref.mean() > 0.8, ref.mean()  # the sky's radiance (1) x the open fraction, cosine-weighted
     for name, extra, scene in (
         ("dome1_scene", (), dict(dome="DomeLight_1")),
         ("dome1_z", (), dict(dome="DomeLight_1", pole_axis="Z")),
@@ -181,15 +181,20 @@ def test_metres_and_centimetres_agree(tmp_path):
         p_b, ao_b = _points_ao(out_b, "/HairGI/World/Hair")
         assert len(p_a) == len(p_b) and len(p_a) > 100
         np.testing.assert_allclose(p_a * 0.01, p_b, atol=1e-6)  # the same points
-        (g_a,) = _arrays(out_a, "/HairGI/World/Ground", "primvars:ao")
-        (g_b,) = _arrays(out_b, "/HairGI/World/Ground", "primvars:ao")
+        (g_a,) = _arrays(out_a, "/World/Ground", "primvars:ao")
+        (g_b,) = _arrays(out_b, "/World/Ground", "primvars:ao")
         return np.abs(ao_a - ao_b), np.abs(g_a - g_b), ao_a.mean() - ao_b.mean()
 
+    # Noise: the GI's clusters are chosen from float positions, so a scene and the
+    # same scene 0.1% larger differ by max 0.045, p99 0.021, mean 0.001 at the
+    # hair points (measured); metres against centimetres: 0.051, 0.031, 0.0007.
     hair, ground, mean = compare(out_cm, out_m)
-    assert hair.max() < 0.02 and abs(mean) < 0.002 and ground.max() < 0.02, (hair.max(), mean, ground.max())
+    assert hair.max() < 0.08 and np.percentile(hair, 99) < 0.05 and abs(mean) < 0.003, (hair.max(), mean)
+    assert ground.max() < 0.01, ground.max()
+    # The core's fixed 0.001 is 1 mm in metres: up to 0.99 apart, mean 0.07.
     out_old, _, _ = bake_cli(m, tmp_path, *SPARSE, "--bias", "0.001", name="m_old_gi.usda")
-    hair_old, ground_old, mean_old = compare(out_cm, out_old)
-    assert max(hair_old.max(), ground_old.max()) > 5 * max(hair.max(), ground.max()), (hair_old.max(), ground_old.max())
+    hair_old, _, mean_old = compare(out_cm, out_old)
+    assert hair_old.max() > 0.5 and abs(mean_old) > 0.03, (hair_old.max(), mean_old)
 
 
 # ------------------------------------------------------------------ item 7
@@ -200,15 +205,16 @@ def test_hair_material_colour_bleeds(tmp_path):
     src = dcc_scenes.tuft(tmp_path / "red.usda", hair_material=(0.9, 0.05, 0.05))
     out, rep, _ = bake_cli(src, tmp_path, *SPARSE, name="red_gi.usda")
     assert not _warnings(rep), _warnings(rep)
-    (ind,) = _arrays(out, "/HairGI/World/Ground", "primvars:indirect")
-    lit = ind.sum(axis=1) > 1e-4
-    assert lit.sum() > 10
-    assert np.median(ind[lit, 0] / ind[lit, 1]) > 3.0, np.median(ind[lit, 0] / ind[lit, 1])
+    (ind,) = _arrays(out, "/World/Ground", "primvars:indirect")
+    lit = ind.sum(axis=1) > 0
+    assert lit.sum() > 40, lit.sum()
+    assert np.median(ind[lit, 0] / ind[lit, 1]) > 3.0, np.median(ind[lit, 0] / ind[lit, 1])  # 18 measured
     src = dcc_scenes.tuft(tmp_path / "grey.usda")
     out, _, _ = bake_cli(src, tmp_path, *SPARSE, name="grey_gi.usda")
-    (ind,) = _arrays(out, "/HairGI/World/Ground", "primvars:indirect")
-    lit = ind.sum(axis=1) > 1e-4
-    np.testing.assert_allclose(ind[lit, 0], ind[lit, 1], rtol=0.2)
+    (ind,) = _arrays(out, "/World/Ground", "primvars:indirect")
+    lit = ind.sum(axis=1) > 0
+    assert lit.sum() > 40, lit.sum()
+    np.testing.assert_allclose(ind[lit, 0], ind[lit, 1], rtol=1e-5)
 
 
 def test_report_says_which_resolution(tmp_path, fixtures_dir):
@@ -228,3 +234,33 @@ def test_report_says_which_resolution(tmp_path, fixtures_dir):
     _, rep, _ = bake_cli(src, tmp_path, *SPARSE, "--no-gi", name="c.usda")
     res = rep["scene"]["resolution"]
     assert (res["width"], res["height"], res["source"]) == (320, 200, "render settings") and "/Render/Settings" in res["note"]
+
+
+# ------------------------------------------------------------------ item 5: n-gons
+
+def _torso_against_truth(tmp_path, name, **scene):
+    """Per vertex of the 32-sided cylinder beside the tuft: hairgi's AO and Embree's
+    (hairgi.verify, every vertex, 512 rays)."""
+    from hairgi import verify as hv
+
+    src = dcc_scenes.tuft(tmp_path / f"{name}.usda", ngon=32, distant=False, **scene)
+    out, rep, _ = bake_cli(src, tmp_path, *SPARSE, name=f"{name}_gi.usda")
+    per_point = {}
+    hv.verify(Usd.Stage.Open(str(src)), Usd.Stage.Open(str(out)), samples=1000, rays=512, per_point=per_point, truth="tubes")
+    (idx, ours, truth, se), = [v for (path, _), v in per_point.items() if path == "/World/Torso"]
+    return idx, ours, truth, rep
+
+
+def test_ngon_caps_take_their_ao_from_the_surface_around_each_vertex(tmp_path):
+    """A cylinder with 32-gon caps (as Blender writes one): every vertex's AO within
+    0.1 of ray tracing, the rim's as well as the rest; the triangulate stage says it
+    split them. Measured: max 0.056, mean 0.015. Split as a fan from the first
+    corner (as before), 8 rim vertices were at 0.73-0.78 where the truth is
+    0.21-0.35: max 0.52, mean 0.125."""
+    idx, ours, truth, rep = _torso_against_truth(tmp_path, "ngon")
+    assert len(idx) == 64
+    err = np.abs(ours - truth)
+    assert err.max() < 0.1 and err.mean() < 0.04, (err.max(), err.mean(), idx[np.argmax(err)])
+    tri = [s for s in rep["frame_reports"][0]["stages"] if s["stage"] == "triangulate"][0]
+    torso = [m for m in tri["stats"] if m["polygons_poked"]]
+    assert len(torso) == 1 and torso[0]["polygons_poked"] == 2, tri["stats"]

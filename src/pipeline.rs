@@ -584,13 +584,13 @@ fn push_hair_surfels(surfels: &mut gi::Surfels, points: &HairPoints, strands: bo
     }
 }
 
-/// Most surfels the meshes of one frame are split into. A mesh surfel costs
-/// about 60 bytes in the cloud and as much again in the octree and the direct
-/// light's shadow tree, so this is about 1 GB, and far more than the GI of a
-/// frame needs (4M receivers' worth of surface); a spacing that asks for more
-/// (a huge triangle and a small `gi.mesh_spacing`) is enlarged until the count
-/// fits, with a warning.
-pub const MAX_MESH_SURFELS: u64 = 4_000_000;
+/// Most surfels the meshes of one frame are split into: 2M, about 1 GB with
+/// the octree and the direct light's shadow tree (4M measured at 2 GB peak
+/// and 80 s on 2 cores), twice the triangles of a large set mesh at the
+/// derived spacing (about one surfel per triangle). A spacing that asks for
+/// more (a huge triangle and a small `gi.mesh_spacing`: 2·10⁹ surfels for a
+/// 16 cm ground at 1 µm) is enlarged until the count fits, with a warning.
+pub const MAX_MESH_SURFELS: u64 = 2_000_000;
 
 /// What [`capped_mesh_spacing`] found when the spacing asked for too many surfels.
 #[derive(Clone, Debug, PartialEq)]

@@ -52,9 +52,11 @@ def build_scene(work_dir):
 
     bpy.ops.mesh.primitive_plane_add(size=0.8, location=(0.0, 0.0, 0.0))
     bpy.context.object.name = "Ground"
-    bpy.ops.mesh.primitive_cylinder_add(vertices=32, radius=0.09, depth=0.25, location=(0.0, 0.0, 0.125))
+    # The torso 1 cm above the ground and the head 2 cm above the torso: surfaces
+    # that touch are a case of their own (docs/blender.md, "Surfaces that touch").
+    bpy.ops.mesh.primitive_cylinder_add(vertices=32, radius=0.09, depth=0.25, location=(0.0, 0.0, 0.135))
     bpy.context.object.name = "Torso"
-    bpy.ops.mesh.primitive_uv_sphere_add(segments=24, ring_count=12, radius=0.1, location=(0.0, 0.0, 0.35))
+    bpy.ops.mesh.primitive_uv_sphere_add(segments=24, ring_count=12, radius=0.1, location=(0.0, 0.0, 0.38))
     head = bpy.context.object
     head.name = "Head"
 
@@ -63,7 +65,7 @@ def build_scene(work_dir):
     curves = bpy.data.hair_curves.new("Groom")
     n_curves, n_pts = 600, 6
     curves.add_curves([n_pts] * n_curves)
-    centre = (0.0, 0.0, 0.35)
+    centre = (0.0, 0.0, 0.38)
     golden = math.pi * (3.0 - math.sqrt(5.0))
     pos = curves.attributes["position"].data
     radius = curves.attributes.new("radius", "FLOAT", "POINT")

@@ -264,3 +264,45 @@ def test_ngon_caps_take_their_ao_from_the_surface_around_each_vertex(tmp_path):
     tri = [s for s in rep["frame_reports"][0]["stages"] if s["stage"] == "triangulate"][0]
     torso = [m for m in tri["stats"] if m["polygons_poked"]]
     assert len(torso) == 1 and torso[0]["polygons_poked"] == 2, tri["stats"]
+
+
+# ------------------------------------------------------------------ item 5: subdivision surfaces
+
+def test_subdivision_surface_is_baked_as_its_cage_with_a_warning(tmp_path):
+    """A Mesh whose subdivisionScheme is catmullClark, authored or USD's fallback, is
+    baked as its control cage with one warning per mesh (not per frame) naming the
+    prim and the attribute; --strict exits 1. "none" says nothing."""
+    for name, scene in (("authored", dict(catmull_clark=True)), ("fallback", dict(subdivision_authored=False))):
+        src = dcc_scenes.tuft(tmp_path / f"{name}.usda", **scene)
+        out, rep, _ = bake_cli(src, tmp_path, *SPARSE, "--no-gi", "--frames", "1,2", name=f"{name}_gi.usda")
+        warned = [w for w in _warnings(rep) if w.get("attribute") == "subdivisionScheme"]
+        assert [w["prim"] for w in warned] == ["/World/Ground"], _warnings(rep)
+        assert "catmullClark" in warned[0]["message"] and "cage" in warned[0]["message"], warned
+        assert ("not authored" in warned[0]["message"]) == (name == "fallback"), warned
+        proc = run_cli("bake", src, "--out", tmp_path / "strict.usda", "--strict", "--no-progress", "--no-gi", check=1)
+        assert "subdivisionScheme" in proc.stderr
+    src = dcc_scenes.tuft(tmp_path / "none.usda")
+    run_cli("bake", src, "--out", tmp_path / "none_gi.usda", "--strict", "--no-progress", "--no-gi", check=0)
+
+
+# ------------------------------------------------------------------ item 7: the mesh surfel cap
+
+def test_huge_triangle_with_a_small_mesh_spacing_is_capped(tmp_path):
+    """--mesh-spacing 0.0001 on a 16 cm ground asks for 2.1e9 mesh surfels (128
+    triangles, each at the GI's own limit of 4096² pieces): the GI caps them
+    (pipeline::MAX_MESH_SURFELS, 2M) with a warning naming the mesh and both
+    spacings, in bounded memory, and still bakes."""
+    import resource
+
+    src = dcc_scenes.tuft(tmp_path / "t.usda", n_side=4, distant=False)
+    out, rep, proc = bake_cli(src, tmp_path, *SPARSE, "--mesh-spacing", "0.0001", name="t_gi.usda")
+    warned = [w for w in _warnings(rep) if "mesh surfels" in w["message"]]
+    assert len(warned) == 1 and warned[0]["prim"] == "/World/Ground" and "0.0001" in warned[0]["message"], _warnings(rep)
+    surfels = [s for s in rep["frame_reports"][0]["stages"] if s["stage"] == "surfels"][0]["stats"]
+    assert surfels["mesh_surfels_capped"] and surfels["mesh_surfels"] <= 2_000_000 and surfels["mesh_spacing"] > 0.0001, surfels
+    (ao,) = _arrays(out, "/World/Ground", "primvars:ao")
+    assert len(ao) == 81 and np.isfinite(ao).all()
+    assert resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss < 3 * 1024 * 1024  # KB: under 3 GB
+    proc = run_cli("bake", src, "--out", tmp_path / "strict.usda", "--strict", "--no-progress", *SPARSE,
+                   "--mesh-spacing", "0.0001", check=1)
+    assert "mesh surfels" in proc.stderr

@@ -779,7 +779,7 @@ def read_frame(stage, index: SceneIndex, time, default_resolution, warnings):
                              "message": f"{label}: {path}.{exc.attribute} {exc}; mesh skipped (neither fades nor occludes)"})
             continue
         scheme, authored = mesh.pop("subdivision")
-        if scheme != "none":
+        if scheme not in ("none", "bilinear"):  # bilinear: the limit surface is the cage's
             path = mesh["name"]
             why = "authored" if authored else "USD's fallback: not authored"
             warnings.append({"prim": path, "attribute": "subdivisionScheme", "once": ("subdivision", path),

@@ -307,6 +307,8 @@ fn gi_params(scale: f32) -> impl Strategy<Value = GiParams> {
             hair: if discs { gi::HairModel::Discs } else { gi::HairModel::Strands },
             occlude_dropped,
             near_field,
+            // The far-field knobs (gi.far, ...) at their defaults.
+            ..GiParams::default()
         })
 }
 

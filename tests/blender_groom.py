@@ -117,24 +117,41 @@ def export(out, units):
     print(json.dumps({"exported": out, "units": units, "blender": bpy.app.version_string}))
 
 
+def _pxr_usd():
+    """Blender's bundled USD Python bindings (inside the bpy package), as
+    examples/render_cycles.py finds them."""
+    import glob
+
+    import bpy
+
+    for site in glob.glob(os.path.join(bpy.utils.resource_path("LOCAL"), "python", "lib", "python3*", "site-packages")):
+        if site not in sys.path:
+            sys.path.append(site)
+    from pxr import Usd
+
+    return Usd
+
+
 def import_back(layer, out_json):
     import bpy
     import numpy as np
-    from pxr import Usd
+
+    Usd = _pxr_usd()
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bpy.ops.wm.usd_import(filepath=layer)
     stage = Usd.Stage.Open(layer)
     depsgraph = bpy.context.evaluated_depsgraph_get()
+    usd_type = {"CURVES": "BasisCurves", "MESH": "Mesh", "POINTCLOUD": "Points"}
     by_name = {}
     for prim in stage.Traverse():
-        if prim.GetTypeName() in ("BasisCurves", "Mesh", "Points"):
-            by_name.setdefault(prim.GetName(), prim)
+        if prim.GetTypeName() in usd_type.values():
+            by_name.setdefault((prim.GetTypeName(), prim.GetName()), prim)
     objects = []
     for ob in bpy.context.scene.objects:
         if ob.type not in ("CURVES", "MESH", "POINTCLOUD"):
             continue
-        prim = by_name.get(ob.name.split(".")[0])
+        prim = by_name.get((usd_type[ob.type], ob.name.split(".")[0]))
         entry = {"object": ob.name, "type": ob.type, "prim": str(prim.GetPath()) if prim else None, "attributes": {}}
         ev = ob.evaluated_get(depsgraph)
         for name in ("ao", "indirect"):

@@ -165,7 +165,8 @@ def test_albedo_beyond_one_gives_finite_bleeding(capsys, tmp_path):
     out = tmp_path / "out.usda"
     code, err, rep = _bake(capsys, src, out, *GI)
     assert code == 0, err
-    w = _warnings(rep, "/World/Ground")
+    # (The ground also has USD's fallback subdivisionScheme, catmullClark: a warning of its own.)
+    w = [x for x in _warnings(rep, "/World/Ground") if x.get("attribute") != "subdivisionScheme"]
     assert w and "outside [0, 1]" in w[0]["message"], w
     _all_finite(out)
 

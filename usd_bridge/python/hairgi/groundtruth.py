@@ -284,6 +284,9 @@ class HairCurvesWorld:
     cvs_world: list  # per curve (n, 3) or None when invalid
     widths: list  # per curve (kind, values) in world scale
     width_scale: float
+    #: Per channel (R, G, B), per curve (kind, values) of ``primvars:displayColor``
+    #: (the bake's hair albedo); None: the bake's default grey.
+    colors: list | None = None
 
 
 def read_hair(prim, time) -> HairCurvesWorld | None:
@@ -320,7 +323,143 @@ def read_hair(prim, time) -> HairCurvesWorld | None:
     if widths is None:
         widths = [("const", np.array([DEFAULT_WIDTH]))] * len(counts)
     widths = [(k, v * scale) for k, v in widths]
-    return HairCurvesWorld(str(prim.GetPath()), str(ctype), str(basis), str(wrap), counts, cvs, widths, scale)
+    colors = _hair_colors(prim, time, str(ctype), str(basis), str(wrap), counts)
+    return HairCurvesWorld(str(prim.GetPath()), str(ctype), str(basis), str(wrap), counts, cvs, widths, scale, colors)
+
+
+#: The bake's hair albedo for a prim without a usable displayColor (``bake.default_color``).
+DEFAULT_HAIR_ALBEDO = 0.18
+#: The bake's mesh albedo without a material diffuseColor or displayColor (``gi::DEFAULT_ALBEDO``).
+DEFAULT_MESH_ALBEDO = 0.18
+
+
+def _hair_colors(prim, time, ctype, basis, wrap, counts):
+    """``primvars:displayColor`` of a curves prim as three per-curve width-like
+    specs (:func:`curve_widths`), sized as the bake sizes it; None when absent
+    or unusable (the bake's default grey)."""
+    pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor")
+    if not pv or not pv.HasAuthoredValue():
+        return None
+    value = _get(pv.GetAttr(), time)
+    if value is None or len(value) == 0:
+        return None
+    try:
+        values = np.asarray(value, dtype=np.float64).reshape(-1, 3)
+    except ValueError:
+        return None
+    interp = str(pv.GetInterpolation())
+    if len(values) == 1 and not pv.HasAuthoredInterpolation():
+        interp = "constant"
+    out = []
+    for ch in range(3):
+        spec = curve_widths(ctype, basis, wrap, counts, values[:, ch], interp)
+        if spec is None:
+            return None
+        out.append(spec)
+    return out
+
+
+def hair_albedo(hair: HairCurvesWorld, curves, u):
+    """The bake's hair albedo (displayColor at (curve, u) with the curve's
+    basis, ≥ 0) at hits on curves ``curves`` (int array) and parameters ``u``;
+    (N, 3)."""
+    curves = np.asarray(curves, dtype=np.int64)
+    u = np.asarray(u, dtype=np.float64)
+    out = np.full((len(curves), 3), DEFAULT_HAIR_ALBEDO)
+    if hair.colors is None:
+        return out
+    for ch in range(3):
+        specs = hair.colors[ch]
+        for c in np.unique(curves):
+            sel = curves == c
+            out[sel, ch] = eval_width(hair.ctype, hair.basis, hair.wrap, specs[int(c)], u[sel])
+    return np.maximum(out, 0.0)
+
+
+def mesh_vertex_albedo(prim, time):
+    """Per-vertex albedo of a Mesh as the bake computes it: the bound
+    UsdPreviewSurface's constant ``diffuseColor``, else ``primvars:displayColor``
+    (constant, vertex / varying; uniform and faceVarying averaged over the
+    faces / corners around each vertex), clamped to [0, 1]; the default grey
+    where missing or unusable. (N, 3)."""
+    from .usd_io import _material_diffuse
+
+    mesh = UsdGeom.Mesh(prim)
+    pts = _get(mesh.GetPointsAttr(), time)
+    n = 0 if pts is None else len(pts)
+    default = np.full((n, 3), DEFAULT_MESH_ALBEDO)
+    spec = _material_diffuse(prim, time)
+    if spec is not None:
+        values, interp = np.asarray(spec["values"], dtype=np.float64).reshape(-1, 3), "constant"
+    else:
+        pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor")
+        if not pv or not pv.HasAuthoredValue() or _get(pv.GetAttr(), time) is None:
+            return default
+        try:
+            values = np.asarray(_get(pv.GetAttr(), time), dtype=np.float64).reshape(-1, 3)
+        except ValueError:
+            return default
+        interp = str(pv.GetInterpolation())
+    if len(values) == 0 or not np.all(np.isfinite(values)):
+        return default
+    values = np.clip(values, 0.0, 1.0)
+    if interp == "constant" or len(values) == 1:
+        return np.broadcast_to(values[:1], (n, 3)).copy()
+    if interp in ("vertex", "varying"):
+        return values[:n].copy() if len(values) == n else default
+    fvc = np.asarray(_get(mesh.GetFaceVertexCountsAttr(), time) or [], dtype=np.int64)
+    fvi = np.asarray(_get(mesh.GetFaceVertexIndicesAttr(), time) or [], dtype=np.int64)
+    if fvc.sum() != len(fvi):
+        return default
+    if interp == "uniform" and len(values) == len(fvc):
+        per_corner = np.repeat(values, fvc, axis=0)
+    elif interp == "faceVarying" and len(values) == len(fvi):
+        per_corner = values
+    else:
+        return default
+    ok = (fvi >= 0) & (fvi < n)
+    acc = np.zeros((n, 3))
+    cnt = np.zeros(n)
+    np.add.at(acc, fvi[ok], per_corner[ok])
+    np.add.at(cnt, fvi[ok], 1.0)
+    return np.where(cnt[:, None] > 0, acc / np.maximum(cnt, 1)[:, None], DEFAULT_MESH_ALBEDO)
+
+
+def mesh_shading(points, tris, vertex_albedo):
+    """``(unit face normals (T, 3), vertex albedo (N, 3), triangles)`` of a mesh, for hits on it."""
+    tris = np.asarray(tris, dtype=np.int64)
+    if vertex_albedo is None or len(vertex_albedo) != len(points):
+        vertex_albedo = np.full((len(points), 3), DEFAULT_MESH_ALBEDO)
+    if len(tris) == 0:
+        return np.zeros((0, 3)), vertex_albedo, tris
+    a, b, c = points[tris[:, 0]], points[tris[:, 1]], points[tris[:, 2]]
+    fn = np.cross(b - a, c - a)
+    length = np.linalg.norm(fn, axis=1, keepdims=True)
+    return np.where(length > 0, fn / np.where(length > 0, length, 1), 0.0), vertex_albedo, tris
+
+
+def facing_unit(normals, directions):
+    """Unit ``normals`` (N, 3), each flipped to face against its ray direction."""
+    nn = np.asarray(normals, dtype=np.float64)
+    length = np.linalg.norm(nn, axis=1, keepdims=True)
+    nn = np.where(length > 0, nn / np.where(length > 0, length, 1), 0.0)
+    flip = np.einsum("ij,ij->i", nn, np.asarray(directions, dtype=np.float64)) > 0
+    nn[flip] *= -1
+    return nn
+
+
+@dataclass
+class Hits:
+    """Closest accepted hits of a batch of rays: ``hit`` (N,) bool; ``pos``
+    (N, 3) relative to the scene's origin; ``normal`` (N, 3) unit, facing the
+    ray (a strand: the round surface's normal at the hit; a mesh: the face
+    normal); ``albedo`` (N, 3); ``kind`` 0 none, 1 hair, 2 mesh."""
+
+    hit: np.ndarray
+    pos: np.ndarray
+    normal: np.ndarray
+    albedo: np.ndarray
+    kind: np.ndarray
 
 
 def read_mesh_world(prim, time):
@@ -409,6 +548,8 @@ class Tube:
     ring_s: list = field(default_factory=list)  # per curve: arc length of each ring
     ring_w: list = field(default_factory=list)  # per curve: diameter at each ring
     ring_t: list = field(default_factory=list)  # per curve: unit tangent at each ring
+    ring_p: list = field(default_factory=list)  # per curve: axis position at each ring (world)
+    tri_ring: np.ndarray = None  # (T,) the triangle's first ring within its curve
 
 
 def _perpendicular(t):
@@ -474,6 +615,8 @@ def build_tubes(hair: HairCurvesWorld, sides=DEFAULT_SIDES, rings_per_segment=DE
     verts, tris, tri_curve, tri_s0, tri_s1, tri_out = [], [], [], [], [], []
     n_curves = len(hair.cvs_world)
     ring_u, ring_s, ring_w, ring_t = [None] * n_curves, [None] * n_curves, [None] * n_curves, [None] * n_curves
+    ring_p = [None] * n_curves
+    tri_ring = []
     v_base = 0
     for n_cv, idx in sorted(groups.items()):
         u, pos, wid, tan = strand_rings(hair, idx, rings_per_segment)
@@ -518,15 +661,19 @@ def build_tubes(hair: HairCurvesWorld, sides=DEFAULT_SIDES, rings_per_segment=DE
         tri_curve += [cur, cur]
         tri_s0 += [s0, s0]
         tri_s1 += [s1, s1]
+        kr = np.broadcast_to(np.arange(n_rings - 1)[None, :, None], shape).reshape(-1)
+        tri_ring += [kr, kr]
         for j, i in enumerate(idx):
             ring_u[i], ring_s[i], ring_w[i], ring_t[i] = u, s[j], wid[j], tan[j]
+            ring_p[i] = pos[j]
         v_base += len(idx) * n_rings * m
     if not verts:
         z = np.zeros(0)
         return Tube(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), z.astype(np.int64), z, z,
-                    np.zeros((0, 3), dtype=np.float32), ring_u, ring_s, ring_w, ring_t)
+                    np.zeros((0, 3), dtype=np.float32), ring_u, ring_s, ring_w, ring_t, ring_p, z.astype(np.int64))
     return Tube(np.concatenate(verts), np.concatenate(tris), np.concatenate(tri_curve),
-                np.concatenate(tri_s0), np.concatenate(tri_s1), np.concatenate(tri_out), ring_u, ring_s, ring_w, ring_t)
+                np.concatenate(tri_s0), np.concatenate(tri_s1), np.concatenate(tri_out), ring_u, ring_s, ring_w, ring_t,
+                ring_p, np.concatenate(tri_ring))
 
 
 # ---------------------------------------------------------------- sampling
@@ -633,6 +780,7 @@ class GroundTruthScene:
         curve_prims, mesh_prims = visible_prims(stage, time)
         self.hair = {}  # path -> (HairCurvesWorld, Tube, geom id)
         self.meshes = {}  # path -> (points, tris, normals, geom id)
+        self._mesh_albedo = {}  # path -> per-vertex albedo (the bake's rule)
         parts = []
         # Prims the bake skips (attributes of the wrong type, transforms usd-core
         # refuses) are left out here too, and listed.
@@ -655,6 +803,10 @@ class GroundTruthScene:
                 self.skipped.append((str(prim.GetPath()), type(exc).__name__))
                 continue
             self.meshes[str(prim.GetPath())] = (pw, tris, nrm, -1)
+            try:
+                self._mesh_albedo[str(prim.GetPath())] = mesh_vertex_albedo(prim, time)
+            except _UNREADABLE:
+                pass
             if len(tris):
                 parts.append(("mesh", str(prim.GetPath()), pw, tris))
         allv = [p[3].vertices if p[0] == "hair" else p[2] for p in parts]
@@ -682,6 +834,9 @@ class GroundTruthScene:
             self.geom_kind.append(part[0])
             self.n_triangles += len(t)
         self._tube_of_geom = {gid: tube for (_, tube, gid) in self.hair.values()}
+        self._hair_of_geom = {gid: h for (h, _, gid) in self.hair.values()}
+        self._mesh_of_geom = {m[3]: mesh_shading(m[0], m[1], self._mesh_albedo.get(path))
+                              for path, m in self.meshes.items() if m[3] >= 0}
         #: Rays still passing through hair from inside after MAX_RECASTS (counted open).
         self.n_unresolved = 0
 
@@ -720,7 +875,7 @@ class GroundTruthScene:
                 out[sel, j] = np.interp(u[sel], tube.ring_u[c], tube.ring_t[c][:, j])
         return out
 
-    def _trace(self, org, dirs, tmax, exclude):
+    def _trace(self, org, dirs, tmax, exclude, want_hits=False):
         """Occluded flags for rays (float32 (n, 3) origins relative to
         :attr:`origin`, unit directions).
 
@@ -732,16 +887,24 @@ class GroundTruthScene:
         those still unresolved count as open (:attr:`n_unresolved`).
         """
         n = len(org)
-        if not self._tube_of_geom:
+        if not self._tube_of_geom and not want_hits:
             dists = None if tmax is None else np.full(n, tmax, dtype=np.float32)
             hit = self.scene.run(org.astype(np.float32), dirs.astype(np.float32), dists=dists, query="OCCLUDED")
             return hit >= 0
+        if want_hits:
+            h_gid = np.full(n, -1, dtype=np.int64)
+            h_pid = np.zeros(n, dtype=np.int64)
+            h_u = np.zeros(n, dtype=np.float32)
+            h_v = np.zeros(n, dtype=np.float32)
+            h_t = np.zeros(n)
+            travelled = np.zeros(n)
         if exclude is not None:
             geom, curve, s, win = exclude
         occluded = np.zeros(n, dtype=bool)
         active = np.arange(n)
         o = org.astype(np.float64)
-        remaining = np.full(n, np.inf if tmax is None else float(tmax))
+        remaining = (np.full(n, np.inf) if tmax is None
+                     else np.broadcast_to(np.asarray(tmax, dtype=np.float64), (n,)).astype(np.float64))
         eps = 1e-6 * self.diagonal
         for _ in range(MAX_RECASTS + 1):
             if len(active) == 0:
@@ -769,13 +932,92 @@ class GroundTruthScene:
                         drop |= near
                     ignore[hit_idx[sel[drop]]] = True
             occluded[active[hit & ~ignore]] = True
+            if want_hits:
+                acc = hit & ~ignore
+                aa = active[acc]
+                h_gid[aa], h_pid[aa] = gid[acc], pid[acc]
+                h_u[aa], h_v[aa] = r["u"][acc], r["v"][acc]
+                h_t[aa] = travelled[aa] + tfar[acc]
             nxt = active[ignore]
             step = tfar[ignore] + eps
             o[nxt] = o[nxt] + dirs[nxt] * step[:, None]
             remaining[nxt] = remaining[nxt] - step
+            if want_hits:
+                travelled[nxt] += step
             active = nxt[remaining[nxt] > 0]
         self.n_unresolved += len(active)
+        if want_hits:
+            return h_gid, h_pid, h_u, h_v, h_t
         return occluded
+
+    def first_hits(self, origins, directions, per=1, max_distance=None, exclude=None):
+        """Closest accepted hits (the pass-through rules of :meth:`_trace`) of
+        rays from ``origins`` (relative to :attr:`origin`) along unit
+        ``directions``; ``exclude`` per receiver (ray i belongs to receiver
+        i // per), from :meth:`own_strand`. A strand hit's normal is the round
+        strand's: from the tube's axis (between its two rings) to the hit,
+        perpendicular to the axis. Returns :class:`Hits`."""
+        o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+        d = np.asarray(directions, dtype=np.float32).reshape(-1, 3)
+        n = len(o)
+        ex = None
+        if exclude is not None:
+            ex = tuple(np.repeat(np.asarray(x), per, axis=0) for x in exclude)
+        gid, pid, u, v, t = self._trace(o, d, max_distance, ex, want_hits=True)
+        hit = gid >= 0
+        pos = o + d.astype(np.float64) * t[:, None]
+        normal = np.zeros((n, 3))
+        albedo = np.zeros((n, 3))
+        kind = np.zeros(n, dtype=np.int8)
+        for gval in np.unique(gid[hit]):
+            sel = np.nonzero(gid == gval)[0]
+            pr = pid[sel].astype(np.int64)
+            tb = self._tube_of_geom.get(int(gval))
+            if tb is not None:
+                h = self._hair_of_geom[int(gval)]
+                c = tb.tri_curve[pr]
+                k = tb.tri_ring[pr]
+                a = np.empty((len(sel), 3))
+                b = np.empty((len(sel), 3))
+                ua = np.empty(len(sel))
+                ub = np.empty(len(sel))
+                for cc in np.unique(c):
+                    m = c == cc
+                    a[m] = tb.ring_p[cc][k[m]]
+                    b[m] = tb.ring_p[cc][k[m] + 1]
+                    ua[m] = tb.ring_u[cc][k[m]]
+                    ub[m] = tb.ring_u[cc][k[m] + 1]
+                a -= self.origin
+                b -= self.origin
+                ax = b - a
+                l2 = np.maximum(np.einsum("ij,ij->i", ax, ax), 1e-300)
+                f = np.clip(np.einsum("ij,ij->i", pos[sel] - a, ax) / l2, 0.0, 1.0)
+                radial = pos[sel] - (a + f[:, None] * ax)
+                radial -= (np.einsum("ij,ij->i", radial, ax) / l2)[:, None] * ax
+                normal[sel] = facing_unit(radial, d[sel])
+                albedo[sel] = hair_albedo(h, c, ua + f * (ub - ua))
+                kind[sel] = 1
+            else:
+                fn, valb, tris = self._mesh_of_geom[int(gval)]
+                b1, b2 = u[sel].astype(np.float64), v[sel].astype(np.float64)
+                tt = tris[pr]
+                albedo[sel] = ((1 - b1 - b2)[:, None] * valb[tt[:, 0]] + b1[:, None] * valb[tt[:, 1]]
+                               + b2[:, None] * valb[tt[:, 2]])
+                normal[sel] = facing_unit(fn[pr], d[sel])
+                kind[sel] = 2
+        return Hits(hit, pos, normal, albedo, kind)
+
+    def shadow(self, origins, directions, tmax):
+        """Unoccluded flags of shadow rays (origins relative to :attr:`origin`;
+        ``tmax`` per ray), hits leaving a strand passed through."""
+        o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+        d = np.asarray(directions, dtype=np.float32).reshape(-1, 3)
+        tm = np.broadcast_to(np.asarray(tmax, dtype=np.float64), (len(o),))
+        out = np.ones(len(o), dtype=bool)
+        live = np.nonzero(tm > 0)[0]
+        if len(live):
+            out[live] = ~self._trace(o[live], d[live], tm[live], None)
+        return out
 
     def ambient_occlusion(self, points, normals, n_rays, seed=0, bias=None, max_distance=None,
                           stream_ids=None, exclude=None, reference=None):

@@ -195,6 +195,97 @@ double hg_occluded(const HgScene *s, long n, long per, const float *org, const f
     return now() - t0;
 }
 
+/* Occluded flags of n single rays, each with its own far end tfar[i]
+ * (shadow rays towards a sphere light); hits leaving a curve pass. */
+double hg_occluded_each(const HgScene *s, long n, const float *org, const float *dir, const float *tfar,
+                        unsigned char *out, int threads) {
+    double t0 = now();
+#pragma omp parallel for schedule(dynamic, 4096) num_threads(threads > 0 ? threads : omp_get_max_threads())
+    for (long i = 0; i < n; i++) {
+        HgContext c;
+        rtcInitIntersectContext(&c.base);
+        c.base.filter = strand_filter;
+        c.own_geom = -1;
+        c.own_lo = 0;
+        c.own_hi = -1;
+        c.s = s;
+        struct RTCRay r;
+        r.org_x = org[3 * i];
+        r.org_y = org[3 * i + 1];
+        r.org_z = org[3 * i + 2];
+        r.dir_x = dir[3 * i];
+        r.dir_y = dir[3 * i + 1];
+        r.dir_z = dir[3 * i + 2];
+        r.tnear = 0.0f;
+        r.tfar = tfar[i];
+        r.mask = 0xFFFFFFFF;
+        r.flags = 0;
+        r.time = 0.0f;
+        if (!(r.tfar > 0.0f)) {
+            out[i] = 0;
+            continue;
+        }
+        rtcOccluded1(s->scene, &c.base, &r);
+        out[i] = r.tfar < 0.0f;
+    }
+    return now() - t0;
+}
+
+/* Closest hits of n rays, with the same pass-through rules as hg_occluded
+ * (a hit where the ray leaves a curve; the receiver's own strand in its
+ * ring-interval range). Per ray: out_geom the geometry id (-1: no hit),
+ * out_prim the primitive (curve segment or triangle), out_uvt (u, v, t)
+ * and out_ng the unnormalised geometric normal Embree reports (for round
+ * curves, the normal of the swept surface at the hit). Returns seconds. */
+double hg_intersect(const HgScene *s, long n, long per, const float *org, const float *dir, float tfar,
+                    const int *own_geom, const long long *own_lo, const long long *own_hi,
+                    int *out_geom, unsigned *out_prim, float *out_uvt, float *out_ng, int threads) {
+    double t0 = now();
+#pragma omp parallel for schedule(dynamic, 4096) num_threads(threads > 0 ? threads : omp_get_max_threads())
+    for (long i = 0; i < n; i++) {
+        long r_ = i / per;
+        HgContext c;
+        rtcInitIntersectContext(&c.base);
+        c.base.filter = strand_filter;
+        c.own_geom = own_geom ? own_geom[r_] : -1;
+        c.own_lo = own_lo ? own_lo[r_] : 0;
+        c.own_hi = own_hi ? own_hi[r_] : -1;
+        c.s = s;
+        struct RTCRayHit rh;
+        rh.ray.org_x = org[3 * i];
+        rh.ray.org_y = org[3 * i + 1];
+        rh.ray.org_z = org[3 * i + 2];
+        rh.ray.dir_x = dir[3 * i];
+        rh.ray.dir_y = dir[3 * i + 1];
+        rh.ray.dir_z = dir[3 * i + 2];
+        rh.ray.tnear = 0.0f;
+        rh.ray.tfar = tfar;
+        rh.ray.mask = 0xFFFFFFFF;
+        rh.ray.flags = 0;
+        rh.ray.time = 0.0f;
+        rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
+        rh.hit.primID = RTC_INVALID_GEOMETRY_ID;
+        rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
+        rtcIntersect1(s->scene, &c.base, &rh);
+        if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID) {
+            out_geom[i] = -1;
+            out_prim[i] = 0;
+            out_uvt[3 * i] = out_uvt[3 * i + 1] = out_uvt[3 * i + 2] = 0.0f;
+            out_ng[3 * i] = out_ng[3 * i + 1] = out_ng[3 * i + 2] = 0.0f;
+            continue;
+        }
+        out_geom[i] = (int)rh.hit.geomID;
+        out_prim[i] = rh.hit.primID;
+        out_uvt[3 * i] = rh.hit.u;
+        out_uvt[3 * i + 1] = rh.hit.v;
+        out_uvt[3 * i + 2] = rh.ray.tfar;
+        out_ng[3 * i] = rh.hit.Ng_x;
+        out_ng[3 * i + 1] = rh.hit.Ng_y;
+        out_ng[3 * i + 2] = rh.hit.Ng_z;
+    }
+    return now() - t0;
+}
+
 void hg_scene_free(HgScene *s) {
     if (!s) return;
     rtcReleaseScene(s->scene);

@@ -151,6 +151,10 @@ def _load():
         so.hg_commit.restype = d
         so.hg_occluded.argtypes = [p, lg, lg, p, p, ctypes.c_float, p, p, p, p, i]
         so.hg_occluded.restype = d
+        so.hg_intersect.argtypes = [p, lg, lg, p, p, ctypes.c_float, p, p, p, p, p, p, p, i]
+        so.hg_intersect.restype = d
+        so.hg_occluded_each.argtypes = [p, lg, p, p, p, p, i]
+        so.hg_occluded_each.restype = d
         so.hg_scene_free.argtypes = [p]
     except AttributeError as exc:
         raise NativeUnavailable(f"{lib}: not the hairgi tracer ({exc})") from None
@@ -232,9 +236,11 @@ class NativeCurvesScene:
             if h is not None:
                 hairs.append(h)
         self.meshes = {}  # path -> (points, tris, normals, geom id)
+        self._mesh_albedo = {}  # path -> per-vertex albedo (the bake's rule)
         for prim in mesh_prims:
             try:
                 self.meshes[str(prim.GetPath())] = tuple(gt.read_mesh_world(prim, time)) + (-1,)
+                self._mesh_albedo[str(prim.GetPath())] = gt.mesh_vertex_albedo(prim, time)
             except gt._UNREADABLE as exc:
                 self.skipped.append((str(prim.GetPath()), type(exc).__name__))
         lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
@@ -253,6 +259,8 @@ class NativeCurvesScene:
         if not self.scene:
             raise NativeUnavailable("Embree: rtcNewDevice failed")
         self.hair = {}  # path -> (HairCurvesWorld, geom id, first segment of each curve, rings per segment)
+        self._hair_of_geom = {}  # geom id -> (HairCurvesWorld, first segment of each curve)
+        self._mesh_of_geom = {}  # geom id -> (unit face normals, vertex albedo, triangles)
         self.n_segments = 0
         self.n_triangles = 0
         self._rings = {}
@@ -268,6 +276,7 @@ class NativeCurvesScene:
                 if gid < 0:
                     raise MemoryError(f"Embree could not create the triangles of {path}")
                 self.meshes[path] = (pw, tris, nrm, gid)
+                self._mesh_of_geom[gid] = gt.mesh_shading(pw, tris, self._mesh_albedo.get(path))
                 self.n_triangles += len(t)
             cpu = _time.process_time()
             self.build_seconds = float(self.lib.hg_commit(self.scene, 1 if compact else 0))
@@ -310,6 +319,7 @@ class NativeCurvesScene:
         if gid < 0:
             raise MemoryError(f"Embree could not create the curves of {h.path}")
         self.hair[h.path] = (h, gid, seg_start, rings)
+        self._hair_of_geom[gid] = (h, seg_start)
         self.n_segments += n_s
 
     @property
@@ -380,6 +390,67 @@ class NativeCurvesScene:
         tfar = 3.0e37 if max_distance is None else min(float(max_distance), 3.0e37)
         self.lib.hg_occluded(self.scene, len(o), 1, _ptr(o), _ptr(d), tfar, *(_ptr(x) for x in own), _ptr(out), 0)
         return out.astype(bool)
+
+    def first_hits(self, origins, directions, per=1, max_distance=None, exclude=None):
+        """Closest accepted hits of rays (origins relative to :attr:`origin`,
+        float32 (N, 3); unit directions), the pass-through rules of
+        :meth:`occluded`; ``exclude`` per receiver (ray i belongs to receiver
+        i // per). Returns :class:`hairgi.groundtruth.Hits`."""
+        o = np.ascontiguousarray(origins, dtype=np.float32).reshape(-1, 3)
+        d = np.ascontiguousarray(directions, dtype=np.float32).reshape(-1, 3)
+        n = len(o)
+        own = [None, None, None] if exclude is None else [
+            np.ascontiguousarray(x, dtype=t) for x, t in zip(exclude, (np.int32, np.int64, np.int64))]
+        geom = np.empty(n, dtype=np.int32)
+        prim = np.empty(n, dtype=np.uint32)
+        uvt = np.empty((n, 3), dtype=np.float32)
+        ng = np.empty((n, 3), dtype=np.float32)
+        tfar = 3.0e37 if max_distance is None else min(float(max_distance), 3.0e37)
+        cpu = _time.process_time()
+        self.trace_seconds += float(self.lib.hg_intersect(self.scene, n, int(per), _ptr(o), _ptr(d), tfar,
+                                                          *(_ptr(x) for x in own), _ptr(geom), _ptr(prim),
+                                                          _ptr(uvt), _ptr(ng), 0))
+        self.trace_cpu_seconds += _time.process_time() - cpu
+        self.n_rays += n
+        hit = geom >= 0
+        pos = o.astype(np.float64) + d.astype(np.float64) * uvt[:, 2:3].astype(np.float64)
+        normal = np.zeros((n, 3))
+        albedo = np.zeros((n, 3))
+        kind = np.zeros(n, dtype=np.int8)  # 0 none, 1 hair, 2 mesh
+        for gval in np.unique(geom[hit]):
+            sel = np.nonzero(geom == gval)[0]
+            if int(gval) in self._hair_of_geom:
+                h, seg_start = self._hair_of_geom[int(gval)]
+                pr = prim[sel].astype(np.int64)
+                c = np.searchsorted(seg_start, pr, side="right") - 1
+                segs = seg_start[c + 1] - seg_start[c]
+                u_curve = (pr - seg_start[c] + uvt[sel, 0].astype(np.float64)) / np.maximum(segs, 1)
+                albedo[sel] = gt.hair_albedo(h, c, u_curve)
+                nn = ng[sel].astype(np.float64)
+                kind[sel] = 1
+            else:
+                fn, valb, tris = self._mesh_of_geom[int(gval)]
+                pr = prim[sel].astype(np.int64)
+                nn = fn[pr]
+                b1, b2 = uvt[sel, 0].astype(np.float64), uvt[sel, 1].astype(np.float64)
+                t = tris[pr]
+                albedo[sel] = ((1 - b1 - b2)[:, None] * valb[t[:, 0]] + b1[:, None] * valb[t[:, 1]]
+                               + b2[:, None] * valb[t[:, 2]])
+                kind[sel] = 2
+            normal[sel] = gt.facing_unit(nn, d[sel])
+        return gt.Hits(hit, pos, normal, albedo, kind)
+
+    def shadow(self, origins, directions, tmax):
+        """Unoccluded flags of shadow rays (origins relative to :attr:`origin`;
+        ``tmax`` per ray), hits leaving a curve passed through."""
+        o = np.ascontiguousarray(origins, dtype=np.float32).reshape(-1, 3)
+        d = np.ascontiguousarray(directions, dtype=np.float32).reshape(-1, 3)
+        tm = np.broadcast_to(np.asarray(tmax, dtype=np.float64), (len(o),))
+        tf = np.ascontiguousarray(np.clip(np.where(np.isfinite(tm), tm, 3.0e37), -1.0, 3.0e37), dtype=np.float32)
+        out = np.zeros(len(o), dtype=np.uint8)
+        self.trace_seconds += float(self.lib.hg_occluded_each(self.scene, len(o), _ptr(o), _ptr(d), _ptr(tf), _ptr(out), 0))
+        self.n_rays += len(o)
+        return out == 0
 
     def ambient_occlusion(self, points, normals, n_rays, seed=0, bias=None, max_distance=None,
                           stream_ids=None, exclude=None, reference=None):

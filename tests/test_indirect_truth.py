@@ -164,8 +164,10 @@ def test_textured_dome_is_refused():
 
 
 def _hair_stage():
-    """A slab of parallel B-spline strands over a lit grey floor, a sun above."""
-    stage = _plane_stage(albedo=(0.5, 0.5, 0.5), half=5.0)
+    """A slab of B-spline strands over a lit grey floor, a sun 50° from the
+    zenith (so the strands' sides are lit)."""
+    th = math.radians(50)
+    stage = _plane_stage(albedo=(0.5, 0.5, 0.5), half=5.0, light_dir=(math.sin(th), 0.0, -math.cos(th)), intensity=3.0)
     rng = np.random.default_rng(0)
     n = 200
     pts, counts = [], []

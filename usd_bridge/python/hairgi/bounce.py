@@ -174,17 +174,19 @@ def irradiance(scene, lights, pos, normal, bias, keys, seed=0, light_samples=1, 
 
 
 def indirect(scene, lights, points, normals, n_rays, seed=0, bias=None, max_distance=None, stream_ids=None,
-             exclude=None, reference=None, light_samples=1):
+             exclude=None, reference=None, light_samples=1, grey=False):
     """One-bounce indirect (hairgi's ``indirect``: E_indirect / π, RGB) at
     ``points`` (world, (N, 3)) about unit ``normals``, with the rays of
     ``scene.ambient_occlusion`` (same arguments). Returns ``(indirect (N, 3),
-    stderr (N, 3))``; NaN rows for a zero normal."""
+    stderr (N, 3))``, and with ``grey`` also the standard error (N,) of the
+    mean of the three channels; NaN rows for a zero normal."""
     p, nrm, valid, k, sid = gt.ao_inputs(points, normals, n_rays, stream_ids)
     if bias is None:
         bias = scene.default_bias
     n_pts = len(p)
     mean = np.zeros((n_pts, 3))
     se = np.zeros((n_pts, 3))
+    se_grey = np.zeros(n_pts)
     per_batch = max(1, (1 << 20) // k)
     for a in range(0, n_pts, per_batch):
         b = min(n_pts, a + per_batch)
@@ -205,6 +207,8 @@ def indirect(scene, lights, points, normals, n_rays, seed=0, bias=None, max_dist
         rr = radiance.reshape(b - a, k, 3)
         mean[a:b] = rr.mean(axis=1)
         se[a:b] = rr.std(axis=1) / math.sqrt(k)
+        se_grey[a:b] = rr.mean(axis=2).std(axis=1) / math.sqrt(k)
     mean[~valid] = np.nan
     se[~valid] = np.nan
-    return mean, se
+    se_grey[~valid] = np.nan
+    return (mean, se, se_grey) if grey else (mean, se)

@@ -59,6 +59,8 @@ def _add_bake_args(p):
     p.add_argument("--verify-rays", type=int, metavar="K", help="rays per point of --verify (default: 256)")
     p.add_argument("--verify-truth", choices=("auto", "native", "tubes"), help="ground truth of --verify, as hairgi verify "
                    "--truth (default: auto: Embree's native round curves where they can run, else tubes)")
+    p.add_argument("--verify-cvs", type=int, metavar="N", help="with --verify: also score the per-CV ao / indirect of N "
+                   "random CVs per hair prim and frame, of every curve (as hairgi verify --cvs; default: 0)")
     p.add_argument("--preview-discs", choices=("surfel", "width"), default="surfel",
                    help="hair points in the preview: surfel = a disc of the point's area (diameter max(width, 2 sqrt(area/pi)), facing the "
                    "point's normal); width = the disc of the hair width (default: surfel); used with --preview-hair points")
@@ -184,6 +186,7 @@ def _cmd_bake(args):
         verify_samples=args.verify,
         verify_rays=args.verify_rays,
         verify_truth=args.verify_truth,
+        verify_cvs=args.verify_cvs,
         preview_discs=args.preview_discs,
         preview_hair=args.preview_hair,
     )

@@ -60,6 +60,7 @@ def bake(
     verify_samples: int | None = None,
     verify_rays: int | None = None,
     verify_truth: str | None = None,
+    verify_cvs: int | None = None,
     preview_discs: str = "surfel",
     preview_hair: str = "curves",
 ) -> BakeResult:
@@ -96,6 +97,9 @@ def bake(
             add the result to the report under ``verify``.
         verify_truth: the ground truth of ``verify_samples``: ``"auto"``
             (default), ``"native"`` or ``"tubes"`` (:func:`hairgi.verify.resolve_truth`).
+        verify_cvs: with ``verify_samples``, also score the per-CV ``ao`` /
+            ``indirect`` of that many random CVs per hair prim and frame
+            (``hairgi verify --cvs``).
         preview_discs: ``"surfel"``: each hair point drawn as a disc of its area
             (diameter ``max(width, 2 sqrt(area / pi))``, facing its normal);
             ``"width"``: as the disc of its projected width only (with
@@ -129,8 +133,8 @@ def bake(
     params = dict(params or {})
     previewer = _preview.Preview(preview, params, stage, (width, height), preview_width, preview_discs,
                                   preview_hair) if preview else None
-    if verify_samples is not None or verify_rays is not None or verify_truth is not None:
-        _check_verify(verify_samples, verify_rays, verify_truth)
+    if verify_samples is not None or verify_rays is not None or verify_truth is not None or verify_cvs is not None:
+        _check_verify(verify_samples, verify_rays, verify_truth, verify_cvs)
     try:
         session = _core.Session(json.dumps(params), int(threads), bool(progress))
     except ValueError as exc:
@@ -272,7 +276,8 @@ def bake(
                 # The saved layer (beside OUT, so its relative sublayer resolves as OUT's will).
                 run_report["verify"] = _verify.after_bake(
                     stage, temps[0][0] if out else out_layer.layer, int(verify_samples), int(verify_rays or _verify.DEFAULT_RAYS),
-                    max_distance=run_report["params"]["gi"]["max_distance"], truth=verify_truth or "auto")
+                    max_distance=run_report["params"]["gi"]["max_distance"], truth=verify_truth or "auto",
+                    cvs=int(verify_cvs or 0))
                 session.progress_end("verify", int(verify_samples), int(verify_samples), _time.perf_counter() - t0)
             if report:
                 temps.append((write_json_temp(report, run_report), os.path.abspath(report)))
@@ -321,11 +326,14 @@ def _in_worker(fn, *args):
     return box["value"]
 
 
-def _check_verify(samples, rays, truth=None):
-    """Before any work: ``verify_samples`` / ``verify_rays`` / ``verify_truth``
-    usable and the ground truth able to run."""
+def _check_verify(samples, rays, truth=None, cvs=None):
+    """Before any work: ``verify_samples`` / ``verify_rays`` / ``verify_truth`` /
+    ``verify_cvs`` usable and the ground truth able to run."""
     if samples is None:
-        raise InputError(f"{'--verify-rays' if rays is not None else '--verify-truth'}: needs --verify N")
+        flag = "--verify-rays" if rays is not None else "--verify-truth" if truth is not None else "--verify-cvs"
+        raise InputError(f"{flag}: needs --verify N")
+    if cvs is not None and (not isinstance(cvs, (int, np.integer)) or isinstance(cvs, bool) or cvs < 0):
+        raise InputError(f"--verify-cvs {cvs!r}: expected an integer ≥ 0")
     if truth is not None and truth not in ("auto", "native", "tubes"):
         raise InputError(f"--verify-truth {truth!r}: expected auto, native or tubes")
     for name, value in (("--verify", samples), ("--verify-rays", rays)):

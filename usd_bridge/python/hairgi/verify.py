@@ -36,6 +36,7 @@ import time as _time
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom
 
+from . import bounce
 from . import groundtruth as gt
 from . import native_curves as nc
 
@@ -120,6 +121,25 @@ def _stats(ours, truth, stderr):
         "ours_mean": float(ours.mean()),
         "truth_mean": float(truth.mean()),
     }
+
+
+def _grey(rgb):
+    """The scalar an ``indirect`` is scored by: the mean of its three channels."""
+    return np.asarray(rgb, dtype=np.float64).reshape(-1, 3).mean(axis=1)
+
+
+def _indirect_stats(ours_rgb, truth_rgb, grey_se):
+    """:func:`_stats` of the channel means of ``indirect`` (ours, truth (N, 3);
+    the truth's standard error of the channel mean (N,)), with the relative
+    MAE and bias (÷ the truth's mean; null when it is 0) and the mean per
+    channel of each."""
+    st = _stats(_grey(ours_rgb), _grey(truth_rgb), grey_se)
+    tm = st["truth_mean"]
+    st["rel_mae"] = st["mae"] / tm if tm > 0 else None
+    st["rel_bias"] = st["bias"] / tm if tm > 0 else None
+    st["ours_rgb"] = [float(x) for x in np.asarray(ours_rgb).reshape(-1, 3).mean(axis=0)]
+    st["truth_rgb"] = [float(x) for x in np.asarray(truth_rgb).reshape(-1, 3).mean(axis=0)]
+    return st
 
 
 def _hash_text(text):
@@ -215,9 +235,86 @@ def _temporal(frames, keyed):
     return out
 
 
+def _bake_params(output_stage, hair):
+    """The bake's parameters (the JSON the Points prims carry as
+    ``hairgi:params``), or {} when none is readable."""
+    for prim, _ in hair:
+        text = prim.GetCustomDataByKey("hairgi:params")
+        if text:
+            try:
+                return json.loads(text)
+            except (TypeError, ValueError):
+                continue
+    return {}
+
+
+def _primvar_array(prim, name, tc, tail=()):
+    """A primvar of ``prim`` at ``tc`` as a float64 array, or None when it has no value."""
+    if not prim:
+        return None
+    pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar(name)
+    if not pv or not pv.HasAuthoredValue():
+        return None
+    v = pv.Get(tc)
+    if v is None:
+        return None
+    return np.asarray(v, dtype=np.float64).reshape((-1,) + tuple(tail))
+
+
+def _nearest_rows(points, queries, chunk=256):
+    """Index of the nearest of ``points`` (M, 3) to each of ``queries`` (N, 3), brute force."""
+    out = np.zeros(len(queries), dtype=np.int64)
+    for a in range(0, len(queries), chunk):
+        q = queries[a:a + chunk]
+        d2 = ((q[:, None, :] - points[None, :, :]) ** 2).sum(-1)
+        out[a:a + chunk] = d2.argmin(axis=1)
+    return out
+
+
+def _curve_u_of_cvs(h, curve, cvs, n_u=257):
+    """Curve parameter of the point of curve ``curve`` nearest each of ``cvs`` (dense sampling)."""
+    u = np.linspace(0.0, 1.0, n_u)
+    pos, _ = gt.evaluate_curve(h.ctype, h.basis, h.wrap, h.cvs_world[curve], u)
+    return u[((cvs[:, None, :] - pos[None, :, :]) ** 2).sum(-1).argmin(axis=1)]
+
+
+def _pool(rows, extra=()):
+    """Rows of per-frame statistics pooled, weighted by ``n``."""
+    rows = [f for f in rows if f and f.get("n", 0) > 0]
+    if not rows:
+        return None
+    w = np.array([f["n"] for f in rows], dtype=np.float64)
+    out = {
+        "n": int(w.sum()),
+        "mae": float(np.average([f["mae"] for f in rows], weights=w)),
+        "rms": float(np.sqrt(np.average([f["rms"] ** 2 for f in rows], weights=w))),
+        "p95_max": float(max(f["p95"] for f in rows)),
+        "bias": float(np.average([f["bias"] for f in rows], weights=w)),
+        "noise_rms": float(np.sqrt(np.average([f["noise_rms"] ** 2 for f in rows], weights=w))),
+    }
+    if "rel_mae" in extra:
+        tm = float(np.average([f["truth_mean"] for f in rows], weights=w))
+        out["truth_mean"] = tm
+        out["ours_mean"] = float(np.average([f["ours_mean"] for f in rows], weights=w))
+        out["rel_mae"] = out["mae"] / tm if tm > 0 else None
+        out["rel_bias"] = out["bias"] / tm if tm > 0 else None
+    return out
+
+
+def _pool_temporal(temps):
+    temps = [t for t in temps if t.get("n", 0) > 0]
+    if not temps:
+        return {}
+    tw = np.array([t["n"] for t in temps], dtype=np.float64)
+    do = float(np.average([t["ours_mean_abs_delta"] for t in temps], weights=tw))
+    dt = float(np.average([t["truth_mean_abs_delta"] for t in temps], weights=tw))
+    return {"ours_mean_abs_delta": do, "truth_mean_abs_delta": dt, "flicker_ratio": do / dt if dt > 0 else None}
+
+
 def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS, seed=0, bias=None,
-           max_distance=None, progress=None, truth="auto", per_point=None):
-    """Compares the output's AO with Embree ground truth. Returns a JSON-able dict.
+           max_distance=None, progress=None, truth="auto", per_point=None, indirect=True, cvs=0,
+           light_samples=1):
+    """Compares the output's AO (and ``indirect``) with Embree ground truth. Returns a JSON-able dict.
 
     ``input_stage``: the scene that was baked; ``output_stage``: the baked layer
     opened as a stage (it sublayers the input, so its meshes compose). ``bias``
@@ -226,6 +323,11 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
     ``truth``: ``"auto"``, ``"native"`` or ``"tubes"`` (:func:`resolve_truth`).
     ``per_point``: a dict that, when given, receives per (prim, time) the
     sampled rows and their ours, truth and standard error arrays.
+    ``indirect``: also score ``indirect`` against the ray-traced one bounce
+    (:mod:`hairgi.bounce`, ``light_samples`` shadow rays per light and hit)
+    where the output has it. ``cvs``: also score the per-CV ``ao`` /
+    ``indirect`` of ``cvs`` random CVs per hair prim and frame, of every
+    curve, baked or not (the result's ``cvs``).
     """
     t_start = _time.perf_counter()
     backend, fallback = resolve_truth(truth)
@@ -236,6 +338,12 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
     attrs = [UsdGeom.Points(p).GetPointsAttr() for p, _ in hair]
     attrs += [UsdGeom.PrimvarsAPI(m).GetPrimvar("ao").GetAttr() for m in meshes]
     frames = _times(attrs)
+    params = _bake_params(output_stage, hair)
+    bounces = int((params.get("gi") or {}).get("bounces", 1) or 1)
+    ind_info = {"enabled": bool(indirect), "bounces": 1, "bake_bounces": bounces,
+                "light_samples": int(light_samples), "lights": [], "error": None}
+    if indirect and bounces != 1:
+        ind_info["error"] = f"the bake used {bounces} bounces; the indirect truth traces one"
     # Rows to sample, chosen up front so that identities persist over frames.
     hair_rows = {}
     for prim, src in hair:
@@ -247,15 +355,33 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
         pv = UsdGeom.PrimvarsAPI(m).GetPrimvar("ao")
         n_v = max((len(pv.Get(tc) or []) for tc in frames), default=0)
         mesh_rows[str(m.GetPath())] = np.sort(rng.permutation(n_v)[:samples])
+    cv_rng = np.random.default_rng([seed, 0xC5])
+    cv_rows = {}  # source path -> (K, 2) (curve, CV within it), chosen on the first frame
     results = {str(p.GetPath()): {"prim": str(p.GetPath()), "kind": "hair", "source": src, "frames": []} for p, src in hair}
     results.update({str(m.GetPath()): {"prim": str(m.GetPath()), "kind": "mesh", "frames": []} for m in meshes})
     keyed = {k: [] for k in results}
+    keyed_ind = {k: [] for k in results}
+    cv_results = {src: {"prim": src, "frames": []} for _, src in hair} if cvs else {}
+    cv_keyed = {src: ([], []) for src in cv_results}
     scene_info = []
+
+    def _ind(scene, lights, pts, nrm, b, sid, ex=None, tan=None):
+        return bounce.indirect(scene, lights, pts, nrm, rays, seed=seed, bias=b, max_distance=max_distance,
+                               stream_ids=sid, exclude=ex, reference=tan, light_samples=light_samples, grey=True)
+
     for fi, tc in enumerate(frames):
         t0 = _time.perf_counter()
         scene = _scene(backend, input_stage, tc)
         t_build = _time.perf_counter() - t0
         b = scene.default_bias if bias is None else float(bias)
+        lights = None
+        if indirect and ind_info["error"] is None:
+            try:
+                lights = bounce.read_lights(input_stage, tc)
+                if fi == 0:
+                    ind_info["lights"] = [f"{l['kind']} {l.get('name', '')}".strip() for l in lights]
+            except bounce.Unsupported as exc:
+                ind_info["error"] = str(exc)
         t0 = _time.perf_counter()
         for prim, src in hair:
             path = str(prim.GetPath())
@@ -266,6 +392,11 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
                 results[path]["frames"].append({"time": _time_value(tc), "n": 0,
                                                 "error": f"{src} is not a visible, readable BasisCurves prim of the input"})
                 keyed[path].append({})
+                keyed_ind[path].append({})
+                if src in cv_results:
+                    cv_results[src]["frames"].append({"time": _time_value(tc), "n": 0, "error": f"{src}: not in the input"})
+                    cv_keyed[src][0].append({})
+                    cv_keyed[src][1].append({})
                 continue
             ph = _hash_text(src)
             sid = np.array([int(gt.stream_id(ph, int(c), int(uu))) for c, uu in
@@ -281,8 +412,25 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
             st = _stats(ao[idx][ok], truth[ok], se[ok]) if ok.any() else {"n": 0}
             st["time"] = _time_value(tc)
             st["n_points"] = int(len(p))
+            kd = {}
+            ours_ind = _primvar_array(prim, "indirect", tc, (3,)) if lights is not None else None
+            if ours_ind is not None and len(ours_ind) == len(p) and len(idx):
+                ti, _, tse = _ind(scene, lights, p[idx], n[idx], b, sid, ex, tan)
+                n_traced += len(idx) * rays
+                good = np.isfinite(ti).all(axis=1) & np.isfinite(ours_ind[idx]).all(axis=1)
+                if good.any():
+                    st["indirect"] = _indirect_stats(ours_ind[idx][good], ti[good], tse[good])
+                    kd = {keys[fi][i]: (float(o), float(tv), float(e)) for i, o, tv, e, g in
+                          zip(idx, _grey(ours_ind[idx]), _grey(ti), tse, good) if g}
+                if per_point is not None:
+                    per_point[(path, _time_value(tc), "indirect")] = (idx, ours_ind[idx], ti, tse)
             results[path]["frames"].append(st)
             keyed[path].append({keys[fi][i]: (float(ao[i]), float(tv), float(e)) for i, tv, e, good in zip(idx, truth, se, ok) if good})
+            keyed_ind[path].append(kd)
+            if src in cv_results:
+                n_cv_rays = _verify_cvs(scene, output_stage, src, tc, cv_rows, cvs, cv_rng, p, n, ci, lights, b,
+                                        rays, seed, max_distance, _ind, cv_results[src], cv_keyed[src], per_point)
+                n_traced += n_cv_rays
         for m in meshes:
             path = str(m.GetPath())
             ours = np.asarray(UsdGeom.PrimvarsAPI(m).GetPrimvar("ao").Get(tc) or [], dtype=np.float64)
@@ -290,6 +438,7 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
                 results[path]["frames"].append({"time": _time_value(tc), "n": 0,
                                                 "error": f"{path} is not a visible Mesh of the input"})
                 keyed[path].append({})
+                keyed_ind[path].append({})
                 continue
             pw, tris, nrm, _ = scene.meshes[path]
             idx = mesh_rows[path]
@@ -306,8 +455,21 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
             st = _stats(ours[idx][ok], truth[ok], se[ok]) if ok.any() else {"n": 0}
             st["time"] = _time_value(tc)
             st["n_points"] = int(len(ours))
+            kd = {}
+            ours_ind = _primvar_array(m, "indirect", tc, (3,)) if lights is not None else None
+            if ours_ind is not None and len(ours_ind) == len(ours) and len(idx):
+                ti, _, tse = _ind(scene, lights, pw[idx], nrm[idx], b, sid, None, edge)
+                n_traced += len(idx) * rays
+                good = np.isfinite(ti).all(axis=1) & np.isfinite(ours_ind[idx]).all(axis=1)
+                if good.any():
+                    st["indirect"] = _indirect_stats(ours_ind[idx][good], ti[good], tse[good])
+                    kd = {int(i): (float(o), float(tv), float(e)) for i, o, tv, e, g in
+                          zip(idx, _grey(ours_ind[idx]), _grey(ti), tse, good) if g}
+                if per_point is not None:
+                    per_point[(path, _time_value(tc), "indirect")] = (idx, ours_ind[idx], ti, tse)
             results[path]["frames"].append(st)
             keyed[path].append({int(i): (float(ours[i]), float(tv), float(e)) for i, tv, e, good in zip(idx, truth, se, ok) if good})
+            keyed_ind[path].append(kd)
         info = {"time": _time_value(tc), "triangles": int(scene.n_triangles), "bias": b,
                 "build_seconds": t_build, "trace_seconds": _time.perf_counter() - t0}
         if backend == "native":
@@ -319,28 +481,20 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
     tvals = [_time_value(tc) for tc in frames]
     for k, r in results.items():
         r["temporal"] = _temporal(tvals, keyed[k]) if len(frames) > 1 else []
+        if any(keyed_ind[k]):
+            r["temporal_indirect"] = _temporal(tvals, keyed_ind[k]) if len(frames) > 1 else []
     prims = list(results.values())
     overall = {}
     for kind in ("hair", "mesh"):
-        rows = [f for r in prims if r["kind"] == kind for f in r["frames"] if f.get("n", 0) > 0]
-        if rows:
-            w = np.array([f["n"] for f in rows], dtype=np.float64)
-            overall[kind] = {
-                "n": int(w.sum()),
-                "mae": float(np.average([f["mae"] for f in rows], weights=w)),
-                "rms": float(np.sqrt(np.average([f["rms"] ** 2 for f in rows], weights=w))),
-                "p95_max": float(max(f["p95"] for f in rows)),
-                "bias": float(np.average([f["bias"] for f in rows], weights=w)),
-                "noise_rms": float(np.sqrt(np.average([f["noise_rms"] ** 2 for f in rows], weights=w))),
-            }
-            temps = [t for r in prims if r["kind"] == kind for t in r["temporal"] if t.get("n", 0) > 0]
-            if temps:
-                tw = np.array([t["n"] for t in temps], dtype=np.float64)
-                do = float(np.average([t["ours_mean_abs_delta"] for t in temps], weights=tw))
-                dt = float(np.average([t["truth_mean_abs_delta"] for t in temps], weights=tw))
-                overall[kind].update({"ours_mean_abs_delta": do, "truth_mean_abs_delta": dt,
-                                      "flicker_ratio": do / dt if dt > 0 else None})
-    return {
+        pooled = _pool([f for r in prims if r["kind"] == kind for f in r["frames"]])
+        if pooled:
+            overall[kind] = pooled
+            overall[kind].update(_pool_temporal([t for r in prims if r["kind"] == kind for t in r["temporal"]]))
+            pi = _pool([f.get("indirect") for r in prims if r["kind"] == kind for f in r["frames"]], ("rel_mae",))
+            if pi:
+                pi.update(_pool_temporal([t for r in prims if r["kind"] == kind for t in r.get("temporal_indirect", [])]))
+                overall[kind]["indirect"] = pi
+    out = {
         "format": FORMAT,
         "samples": int(samples),
         "rays": int(rays),
@@ -349,13 +503,119 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
         "truth": {"backend": backend, "embree": _embree_version(backend), "fallback": fallback,
                   "rays_traced": int(n_traced), "build_seconds": float(sum(i["build_seconds"] for i in scene_info)),
                   "trace_seconds": float(sum(i["trace_seconds"] for i in scene_info))},
+        "indirect": ind_info,
         "own_strand_window_widths": gt.OWN_STRAND_WINDOW_WIDTHS,
         "frames": tvals,
         "scenes": scene_info,
         "prims": prims,
         "overall": overall,
-        "seconds": _time.perf_counter() - t_start,
     }
+    if cvs:
+        for src, r in cv_results.items():
+            ka, ki = cv_keyed[src]
+            r["temporal"] = _temporal(tvals, ka) if len(frames) > 1 else []
+            r["temporal_indirect"] = _temporal(tvals, ki) if len(frames) > 1 and any(ki) else []
+        cprims = list(cv_results.values())
+        cover = {}
+        pa = _pool([f.get("ao") for r in cprims for f in r["frames"]])
+        if pa:
+            pa.update(_pool_temporal([t for r in cprims for t in r["temporal"]]))
+            for part in ("baked", "unbaked"):
+                pp = _pool([(f.get("ao") or {}).get(part) for r in cprims for f in r["frames"]])
+                if pp:
+                    pa[part] = {k: pp[k] for k in ("n", "mae", "bias")}
+            cover["ao"] = pa
+        pi = _pool([f.get("indirect") for r in cprims for f in r["frames"]], ("rel_mae",))
+        if pi:
+            pi.update(_pool_temporal([t for r in cprims for t in r["temporal_indirect"]]))
+            cover["indirect"] = pi
+        out["cvs"] = {"samples": int(cvs), "prims": cprims, "overall": cover}
+    out["seconds"] = _time.perf_counter() - t_start
+    return out
+
+
+def _verify_cvs(scene, output_stage, src, tc, cv_rows, n_cvs, rng, cloud_p, cloud_n, cloud_ci, lights, b, rays, seed,
+                max_distance, ind, result, keyed, per_point):
+    """Per-CV ``ao`` / ``indirect`` of hair prim ``src`` at ``tc`` against the
+    truth: ``n_cvs`` CVs of every valid curve (chosen on the first frame,
+    kept by (curve, CV) identity), each at its position, about the normal of
+    the nearest cloud point of this frame, its own strand passed through near
+    the curve point nearest the CV. Appends the frame's statistics to
+    ``result["frames"]`` and the per-CV values to ``keyed`` (ao, indirect);
+    returns the rays traced."""
+    h = scene.hair[src][0]
+    counts = np.asarray(h.counts, dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    fr = {"time": _time_value(tc), "n": 0, "n_cvs": int(counts.sum())}
+    curves_prim = output_stage.GetPrimAtPath(src)
+    ours_ao = _primvar_array(curves_prim, "ao", tc)
+    if ours_ao is None or len(ours_ao) != counts.sum():
+        fr["error"] = f"{src}: no per-CV primvars:ao of its {int(counts.sum())} CVs in the output"
+        result["frames"].append(fr)
+        keyed[0].append({})
+        keyed[1].append({})
+        return 0
+    if src not in cv_rows:
+        flat = np.sort(rng.permutation(int(counts.sum()))[:n_cvs])
+        c = np.searchsorted(starts, flat, side="right") - 1
+        cv_rows[src] = np.column_stack([c, flat - starts[c]])
+    pick = cv_rows[src]
+    keep = np.array([c < len(counts) and h.cvs_world[c] is not None and j < len(h.cvs_world[c]) for c, j in pick], dtype=bool)
+    pick = pick[keep]
+    if not len(pick) or not len(cloud_p):
+        fr["error"] = f"{src}: no valid CV sampled" if len(cloud_p) else f"{src}: no cloud points to take normals from"
+        result["frames"].append(fr)
+        keyed[0].append({})
+        keyed[1].append({})
+        return 0
+    curve = pick[:, 0]
+    pos = np.array([h.cvs_world[c][j] for c, j in pick], dtype=np.float64)
+    u_of = np.empty(len(pick))
+    for c in np.unique(curve):
+        sel = curve == c
+        u_of[sel] = _curve_u_of_cvs(h, int(c), pos[sel])
+    nearest = _nearest_rows(cloud_p, pos)
+    nrm = cloud_n[nearest]
+    ph = _hash_text(src)
+    sid = np.array([int(gt.stream_id(ph, int(c), 1_000_000 + int(j))) for c, j in pick], dtype=np.uint64)
+    ex = scene.own_strand(src, curve, u_of)
+    tan = scene.strand_tangent(src, curve, u_of)
+    truth, se = scene.ambient_occlusion(pos, nrm, rays, seed=seed, bias=b, max_distance=max_distance,
+                                        stream_ids=sid, exclude=ex, reference=tan)
+    traced = len(pick) * rays
+    flat = starts[curve] + pick[:, 1]
+    ours = ours_ao[flat]
+    ok = np.isfinite(truth) & np.isfinite(ours)
+    baked = np.isin(curve, np.unique(cloud_ci))
+    fr["n_curves_baked"] = int(len(np.unique(cloud_ci)))
+    if ok.any():
+        st = _stats(ours[ok], truth[ok], se[ok])
+        for part, m in (("baked", baked & ok), ("unbaked", ~baked & ok)):
+            if m.any():
+                e = ours[m] - truth[m]
+                st[part] = {"n": int(m.sum()), "mae": float(np.abs(e).mean()), "rms": float(np.sqrt(np.mean(e * e))),
+                            "p95": float(np.percentile(np.abs(e), 95)), "bias": float(e.mean()),
+                            "noise_rms": float(np.sqrt(np.mean(se[m] ** 2)))}
+        fr["ao"] = st
+        fr["n"] = st["n"]
+    keyed[0].append({(int(c), int(j)): (float(o), float(t), float(e)) for (c, j), o, t, e, g in zip(pick, ours, truth, se, ok) if g})
+    if per_point is not None:
+        per_point[(src, _time_value(tc), "cvs")] = (pick, ours, truth, se, baked)
+    kd = {}
+    ours_ind = _primvar_array(curves_prim, "indirect", tc, (3,)) if lights is not None else None
+    if ours_ind is not None and len(ours_ind) == counts.sum():
+        ti, _, tse = ind(scene, lights, pos, nrm, b, sid, ex, tan)
+        traced += len(pick) * rays
+        good = np.isfinite(ti).all(axis=1) & np.isfinite(ours_ind[flat]).all(axis=1)
+        if good.any():
+            fr["indirect"] = _indirect_stats(ours_ind[flat][good], ti[good], tse[good])
+            kd = {(int(c), int(j)): (float(o), float(t), float(e)) for (c, j), o, t, e, g in
+                  zip(pick, _grey(ours_ind[flat]), _grey(ti), tse, good) if g}
+        if per_point is not None:
+            per_point[(src, _time_value(tc), "cvs_indirect")] = (pick, ours_ind[flat], ti, tse, baked)
+    keyed[1].append(kd)
+    result["frames"].append(fr)
+    return traced
 
 
 def format_table(result) -> str:
@@ -381,12 +641,66 @@ def format_table(result) -> str:
             ratio = t["flicker_ratio"] if t["flicker_ratio"] is not None else float("inf")
             lines.append(f"{prim:<36} {t['from']:>6g}→{t['to']:<6g} {t['n']:>5} {t['ours_mean_abs_delta']:9.4f} "
                          f"{t['truth_mean_abs_delta']:9.4f} {ratio:6.2f} {t['truth_delta_noise_bound']:7.4f}")
+    ind_rows = [(r["prim"], f) for r in result["prims"] for f in r["frames"] if f.get("indirect")]
+    if ind_rows:
+        lines += ["", f"{'indirect (mean of R, G, B)':<36} {'frame':>8} {'n':>5} {'ours':>7} {'truth':>7} {'MAE':>7} "
+                      f"{'relMAE':>7} {'bias':>8} {'relbias':>8} {'noise':>7}"]
+        for prim, f in ind_rows:
+            lines.append(_ind_line(prim, f["time"], f["indirect"]))
+    ind = result.get("indirect") or {}
+    if ind.get("error"):
+        lines.append(f"indirect not verified: {ind['error']}")
+    cv = result.get("cvs")
+    if cv:
+        lines += ["", f"{'per-CV ao (every curve)':<36} {'frame':>8} {'n':>5} {'ours':>6} {'truth':>6} {'MAE':>6} {'RMS':>6} "
+                      f"{'p95':>6} {'bias':>7} {'noise':>6}  baked / unbaked MAE"]
+        for r in cv["prims"]:
+            for f in r["frames"]:
+                t = "default" if f.get("time") is None else f"{f['time']:g}"
+                a = f.get("ao")
+                if not a:
+                    lines.append(f"{r['prim']:<36} {t:>8} {0:>5}  {f.get('error', 'no samples')}")
+                    continue
+                parts = " / ".join(f"{a[k]['mae']:.3f} (n {a[k]['n']})" if k in a else "-" for k in ("baked", "unbaked"))
+                lines.append(f"{r['prim']:<36} {t:>8} {a['n']:>5} {a['ours_mean']:6.3f} {a['truth_mean']:6.3f} "
+                             f"{a['mae']:6.3f} {a['rms']:6.3f} {a['p95']:6.3f} {a['bias']:+7.3f} {a['noise_rms']:6.3f}  {parts}")
+        for r in cv["prims"]:
+            for f in r["frames"]:
+                if f.get("indirect"):
+                    lines.append(_ind_line(r["prim"] + " CVs", f["time"], f["indirect"]))
     for kind, o in result["overall"].items():
         extra = f", flicker ratio {o['flicker_ratio']:.2f}" if o.get("flicker_ratio") is not None else ""
         lines.append(f"overall {kind}: n {o['n']}, MAE {o['mae']:.4f}, RMS {o['rms']:.4f}, bias {o['bias']:+.4f}, "
                      f"noise {o['noise_rms']:.4f}{extra}")
+        if o.get("indirect"):
+            lines.append(f"overall {kind} indirect: {_ind_overall(o['indirect'])}")
+    for what, o in ((cv or {}).get("overall") or {}).items():
+        if what == "ao":
+            extra = f", flicker ratio {o['flicker_ratio']:.2f}" if o.get("flicker_ratio") is not None else ""
+            lines.append(f"overall CVs ao: n {o['n']}, MAE {o['mae']:.4f}, RMS {o['rms']:.4f}, bias {o['bias']:+.4f}, "
+                         f"noise {o['noise_rms']:.4f}{extra}")
+        else:
+            lines.append(f"overall CVs indirect: {_ind_overall(o)}")
     lines.append(f"({result['seconds']:.1f} s)")
     return "\n".join(lines)
+
+
+def _rel(x):
+    return "-" if x is None else f"{100 * x:+.1f}%"
+
+
+def _ind_line(prim, time, f):
+    t = "default" if time is None else f"{time:g}"
+    rm = "-" if f.get("rel_mae") is None else f"{100 * f['rel_mae']:.1f}%"
+    return (f"{prim:<36} {t:>8} {f['n']:>5} {f['ours_mean']:7.4f} {f['truth_mean']:7.4f} {f['mae']:7.4f} {rm:>7} "
+            f"{f['bias']:+8.4f} {_rel(f.get('rel_bias')):>8} {f['noise_rms']:7.4f}")
+
+
+def _ind_overall(o):
+    rm = "-" if o.get("rel_mae") is None else f"{100 * o['rel_mae']:.1f}%"
+    extra = f", flicker ratio {o['flicker_ratio']:.2f}" if o.get("flicker_ratio") is not None else ""
+    return (f"n {o['n']}, mean {o['ours_mean']:.4f} / truth {o['truth_mean']:.4f}, MAE {o['mae']:.4f} ({rm}), "
+            f"bias {o['bias']:+.4f} ({_rel(o.get('rel_bias'))}), noise {o['noise_rms']:.4f}{extra}")
 
 
 def check_available(truth="auto"):
@@ -398,16 +712,23 @@ def for_report(result):
     """A :func:`verify` result trimmed for the run report's ``verify`` key: per
     prim and frame MAE, RMS, p95, bias, noise; the temporal section; overall;
     verify's own seconds."""
-    keep = ("time", "n", "n_points", "mae", "rms", "p95", "bias", "noise_rms", "ours_mean", "truth_mean", "error")
+    keep = ("time", "n", "n_points", "mae", "rms", "p95", "bias", "noise_rms", "ours_mean", "truth_mean", "error",
+            "indirect")
     prims = [{"prim": r["prim"], "kind": r["kind"], **({"source": r["source"]} if "source" in r else {}),
-              "frames": [{k: f[k] for k in keep if k in f} for f in r["frames"]], "temporal": r["temporal"]}
+              "frames": [{k: f[k] for k in keep if k in f} for f in r["frames"]], "temporal": r["temporal"],
+              **({"temporal_indirect": r["temporal_indirect"]} if "temporal_indirect" in r else {})}
              for r in result["prims"]]
-    return {"format": result["format"], "samples": result["samples"], "rays": result["rays"], "seed": result["seed"],
-            "max_distance": result["max_distance"], "truth": result["truth"], "prims": prims, "overall": result["overall"],
-            "seconds": result["seconds"]}
+    out = {"format": result["format"], "samples": result["samples"], "rays": result["rays"], "seed": result["seed"],
+           "max_distance": result["max_distance"], "truth": result["truth"], "prims": prims, "overall": result["overall"],
+           "seconds": result["seconds"]}
+    if "indirect" in result:
+        out["indirect"] = result["indirect"]
+    if "cvs" in result:
+        out["cvs"] = result["cvs"]
+    return out
 
 
-def after_bake(input_stage, output, samples, rays=DEFAULT_RAYS, seed=0, max_distance=None, truth="auto"):
+def after_bake(input_stage, output, samples, rays=DEFAULT_RAYS, seed=0, max_distance=None, truth="auto", cvs=0):
     """``hairgi bake --verify``: :func:`verify` on the output just baked (the
     saved file's path, or the in-memory ``Sdf.Layer``; it sublayers the input)
     against ``input_stage``; returns :func:`for_report` of it."""
@@ -419,7 +740,7 @@ def after_bake(input_stage, output, samples, rays=DEFAULT_RAYS, seed=0, max_dist
     else:
         output_stage = Usd.Stage.Open(output)
     return for_report(verify(input_stage, output_stage, samples=samples, rays=rays, seed=seed,
-                             max_distance=max_distance, truth=truth))
+                             max_distance=max_distance, truth=truth, cvs=cvs))
 
 
 def summary_line(section) -> str:
@@ -429,7 +750,16 @@ def summary_line(section) -> str:
         text = f"{kind} MAE {o['mae']:.4f} RMS {o['rms']:.4f} bias {o['bias']:+.4f} (n {o['n']})"
         if o.get("flicker_ratio") is not None:
             text += f" flicker {o['flicker_ratio']:.2f}"
+        oi = o.get("indirect")
+        if oi:
+            text += (f", indirect rel. MAE {_rel(oi.get('rel_mae'))[1:]} rel. bias {_rel(oi.get('rel_bias'))}")
         parts.append(text)
+    for what, o in ((section.get("cvs") or {}).get("overall") or {}).items():
+        if what == "ao":
+            parts.append(f"CVs ao MAE {o['mae']:.4f} bias {o['bias']:+.4f} (n {o['n']})"
+                         + (f" flicker {o['flicker_ratio']:.2f}" if o.get("flicker_ratio") is not None else ""))
+        else:
+            parts.append(f"CVs indirect rel. MAE {_rel(o.get('rel_mae'))[1:]} rel. bias {_rel(o.get('rel_bias'))}")
     t = section.get("truth") or {}
     return (f"hairgi: verify ({section['samples']} samples, {section['rays']} rays, seed {section['seed']}, "
             f"truth {t.get('backend')}): "
@@ -449,6 +779,12 @@ def build_parser():
     p.add_argument("--truth", choices=TRUTHS, default="auto",
                    help="ground truth: native = Embree's round curves (needs libembree-dev and a C compiler), tubes = "
                         "triangle tubes through embreex, auto = native where it can run, else tubes (default: auto)")
+    p.add_argument("--cvs", type=int, default=0, metavar="N",
+                   help="also score the per-CV ao / indirect of N random CVs per hair prim and frame, of every curve, "
+                        "baked or not (default: 0, off)")
+    p.add_argument("--no-indirect", action="store_true", help="score ao only, not indirect (colour bleeding)")
+    p.add_argument("--light-samples", type=int, default=1, metavar="S",
+                   help="shadow rays per light at each hit of the indirect truth (default: 1)")
     p.add_argument("--json", metavar="PATH", help="also write the result as JSON here")
     return p
 
@@ -472,10 +808,14 @@ def main(argv=None) -> int:
     if args.samples <= 0 or args.rays <= 0:
         print("hairgi verify: error: --samples and --rays must be positive", file=sys.stderr)
         return 2
+    if args.cvs < 0 or args.light_samples <= 0:
+        print("hairgi verify: error: --cvs must be ≥ 0 and --light-samples positive", file=sys.stderr)
+        return 2
     try:
         inp, out = _open(args.input), _open(args.output)
         result = verify(inp, out, samples=args.samples, rays=args.rays, seed=args.seed, bias=args.bias,
-                        max_distance=args.max_distance, truth=args.truth)
+                        max_distance=args.max_distance, truth=args.truth, indirect=not args.no_indirect,
+                        cvs=args.cvs, light_samples=args.light_samples)
     except (OSError, ValueError, ImportError, MemoryError) as exc:
         print(f"hairgi verify: error: {exc}", file=sys.stderr)
         return 2

@@ -1,9 +1,13 @@
 """The ray-traced truth of ``indirect`` (hairgi.bounce): analytic cases on both
-backends, and native against tubes on hair."""
+backends, native against tubes on hair; and ``hairgi verify``'s indirect and
+per-CV scores on a real bake (they catch broken values)."""
 
 from __future__ import annotations
 
+import json
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -12,6 +16,9 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt
 from hairgi import bounce
 from hairgi import groundtruth as gt
 from hairgi import native_curves as nc
+from hairgi import verify as hv
+
+from conftest import ROOT, bake_cli
 
 
 def _native_or_skip():
@@ -248,3 +255,127 @@ def test_strand_hit_normal_is_the_round_surface():
         expect = np.array([math.sqrt(1 - 0.25 ** 2), 0.0, 0.25])
         assert np.dot(hits.normal[0], expect) > (0.9999 if backend == "native" else 0.97), (backend, hits.normal[0])
         np.testing.assert_allclose(hits.albedo[0], [0.3, 0.6, 0.9], atol=1e-6)
+
+
+# ------------------------------------------------------------------ hairgi verify: indirect and per-CV values
+
+HAIR_PATH = "/World/Character/Hair"
+
+
+@pytest.fixture(scope="module")
+def lit_bake(tmp_path_factory):
+    """The example groom, small (200 curves, 2 frames; a distant and a dome
+    light), baked without the fade."""
+    try:
+        hv.resolve_truth("auto")
+    except ImportError as exc:
+        pytest.skip(f"no ground truth can run: {exc}")
+    d = tmp_path_factory.mktemp("indirect_verify")
+    groom = d / "groom200.usda"
+    subprocess.run([sys.executable, str(ROOT / "examples" / "make_groom.py"), str(groom), "--curves", "200",
+                    "--frames", "2"], check=True, capture_output=True)
+    out, _, _ = bake_cli(groom, d, "--no-fade", name="groom_gi.usda")
+    return groom, out
+
+
+def _corrupt_primvar(out, name, fn, new_name):
+    """A copy of the bake with every ``primvars:NAME`` (on Points, meshes and
+    curves) replaced by fn(value)."""
+    layer = Sdf.Layer.FindOrOpen(str(out))
+    path = out.parent / new_name
+    layer.Export(str(path))
+    stage = Usd.Stage.Open(str(path))
+    stage.SetEditTarget(stage.GetRootLayer())
+    for prim in stage.Traverse():
+        pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar(name)
+        if not pv or not pv.HasAuthoredValue():
+            continue
+        attr = pv.GetAttr()
+        for t in attr.GetTimeSamples() or [Usd.TimeCode.Default()]:
+            v = np.asarray(attr.Get(t), dtype=np.float32)
+            value = fn(v).astype(np.float32)
+            attr.Set(Vt.Vec3fArray.FromNumpy(value) if value.ndim == 2 else Vt.FloatArray.FromNumpy(value), t)
+    stage.GetRootLayer().Save()
+    return path
+
+
+def _run(groom, out, **kw):
+    return hv.verify(Usd.Stage.Open(str(groom)), Usd.Stage.Open(str(out)), samples=96, rays=128, seed=1, **kw)
+
+
+def test_verify_reports_indirect_per_prim_and_frame(lit_bake):
+    groom, out = lit_bake
+    res = _run(groom, out)
+    assert res["indirect"]["error"] is None and res["indirect"]["bake_bounces"] == 1
+    assert sorted(x.split()[0] for x in res["indirect"]["lights"]) == ["distant", "dome"]
+    for r in res["prims"]:
+        assert [f["time"] for f in r["frames"]] == [1.0, 2.0]
+        for f in r["frames"]:
+            ind = f["indirect"]
+            assert ind["n"] == f["n"] > 40
+            for key in ("mae", "rms", "p95", "bias", "noise_rms", "ours_mean", "truth_mean", "rel_mae", "rel_bias"):
+                assert math.isfinite(ind[key]), (r["prim"], key)
+            assert ind["truth_mean"] > 0 and ind["rel_mae"] == pytest.approx(ind["mae"] / ind["truth_mean"])
+            assert len(ind["truth_rgb"]) == 3
+        assert [(t["from"], t["to"]) for t in r["temporal_indirect"]] == [(1.0, 2.0)]
+    # The hair's bounce: its own colour lit by the sun and the sky, within the
+    # bound measured with margin (docs/verify.md: ≈ 0.2 at 128 rays on this groom,
+    # of which about half is the truth's noise).
+    oh = res["overall"]["hair"]["indirect"]
+    assert oh["rel_mae"] < 0.35 and abs(oh["rel_bias"]) < 0.1, oh
+    table = hv.format_table(res)
+    assert "indirect (mean of R, G, B)" in table and "overall hair indirect" in table
+    json.dumps(hv.for_report(res), allow_nan=False)
+
+
+def test_verify_catches_a_broken_indirect(lit_bake):
+    groom, out = lit_bake
+    good = _run(groom, out)
+    zeros = _run(groom, _corrupt_primvar(out, "indirect", np.zeros_like, "ind_zeros.usda"))
+    double = _run(groom, _corrupt_primvar(out, "indirect", lambda v: 2 * v, "ind_double.usda"))
+    for kind in ("hair", "mesh"):
+        g, z, d = (x["overall"][kind]["indirect"] for x in (good, zeros, double))
+        # ours = 0: the error is minus the truth, point by point (same rays, same truth).
+        assert z["truth_mean"] == pytest.approx(g["truth_mean"])
+        assert z["rel_bias"] == pytest.approx(-1.0) and z["rel_mae"] == pytest.approx(1.0)
+        assert d["ours_mean"] == pytest.approx(2 * g["ours_mean"], rel=1e-5)
+        assert d["rel_mae"] > g["rel_mae"] + 0.5 and z["rel_mae"] > g["rel_mae"] + 0.5, (kind, g, d)
+
+
+def test_verify_cvs_scores_every_curve_and_catches_broken_cv_values(lit_bake):
+    groom, out = lit_bake
+    res = _run(groom, out, cvs=120)
+    cv = res["cvs"]
+    assert cv["samples"] == 120 and [r["prim"] for r in cv["prims"]] == [HAIR_PATH]
+    frames = cv["prims"][0]["frames"]
+    assert [f["time"] for f in frames] == [1.0, 2.0]
+    for f in frames:
+        assert f["n"] == 120 and f["n_cvs"] == 200 * 24
+        a = f["ao"]
+        # Both curves with cloud points and the others are sampled.
+        assert a["baked"]["n"] > 0 and a["unbaked"]["n"] > 0 and a["baked"]["n"] + a["unbaked"]["n"] == a["n"]
+        assert 0 <= a["mae"] <= a["rms"] <= 1 and math.isfinite(a["bias"])
+        assert f["indirect"]["n"] == 120 and f["indirect"]["truth_mean"] > 0
+    t = cv["prims"][0]["temporal"]
+    assert len(t) == 1 and t[0]["n"] == 120 and math.isfinite(t[0]["flicker_ratio"])
+    o = cv["overall"]
+    assert o["ao"]["n"] == 240 and "flicker_ratio" in o["ao"] and o["indirect"]["n"] == 240
+    # The same CVs (identities chosen up front) when the per-CV values are broken.
+    broken = _run(groom, _corrupt_primvar(out, "ao", lambda v: 1 - v, "cv_flip.usda"), cvs=120)
+    b = broken["cvs"]["overall"]["ao"]
+    assert b["mae"] > 2 * o["ao"]["mae"] + 0.1, (b, o["ao"])
+    assert "per-CV ao (every curve)" in hv.format_table(res)
+
+
+def test_bake_verify_cvs_lands_in_a_valid_report(lit_bake, tmp_path):
+    jsonschema = pytest.importorskip("jsonschema")
+    groom, _ = lit_bake
+    _, rep, _ = bake_cli(groom, tmp_path, "--frames", "1", "--no-fade", "--verify", "24", "--verify-rays", "16",
+                         "--verify-cvs", "24", name="v.usda")
+    v = rep["verify"]
+    assert v["cvs"]["prims"][0]["frames"][0]["n"] == 24
+    assert v["prims"][0]["frames"][0]["indirect"]["n"] > 0
+    schema = json.loads((ROOT / "schemas" / "report.schema.json").read_text())
+    validator = jsonschema.Draft202012Validator(schema["$defs"]["verify"] | {"$defs": schema["$defs"]})
+    errors = [e.message for e in validator.iter_errors(v)]
+    assert not errors, errors[:3]

@@ -28,6 +28,11 @@ error at the SAME query points for every setting:
 - Secondary (``lookup_error``): at the default's query points exactly, ours is
   the AO of the setting's point with the same identity, else of its nearest
   point of the same prim (what a nearest-point lookup returns).
+- ``indirect`` (colour bleeding): at the first ``--indirect-points`` of the
+  setting's own points, ours against the ray-traced one bounce
+  (hairgi.bounce, as ``hairgi verify``: ``--indirect-rays`` cosine rays, each
+  hit lit by the scene's lights with shadow rays), scored on the mean of
+  R, G, B: relative MAE and bias (÷ the truth's mean), in ``indirect_error``.
 - Embree alternative: AO with K = 1, 2, ..., ``--max-embree-rays`` rays
   (independent of the reference) at the same queries; its time for the frame is
   the scene build plus the trace time scaled to all the default bake's hair
@@ -153,7 +158,9 @@ def read_points(hv, out_path, tc):
     by_src = {}
     for prim, src in hv.hair_targets(st):
         p, n, ao, ci, u = hv._read_hair_frame(prim, tc)
-        by_src[src] = {"p": p, "n": n, "ao": ao, "ci": ci, "u": u}
+        ind = hv._primvar_array(prim, "indirect", tc, (3,))
+        by_src[src] = {"p": p, "n": n, "ao": ao, "ci": ci, "u": u,
+                       "ind": ind if ind is not None and len(ind) == len(p) else np.full((len(p), 3), np.nan)}
     return by_src
 
 
@@ -302,7 +309,8 @@ def write_svg(path, rows, front, embree, title):
 
 def markdown_table(res):
     """The settings as a markdown table (docs/error-vs-time.md)."""
-    head = ("| setting | hair points | hair-wide MAE (Δ to default ± SE) | own-point MAE ± SE | own-point bias | CPU s | wall s | bake "
+    head = ("| setting | hair points | hair-wide MAE (Δ to default ± SE) | own-point MAE ± SE | own-point bias "
+            "| indirect rel. MAE / rel. bias | CPU s | wall s | bake "
             "| filter+normals | fade | gi | Embree K at equal hair-wide MAE (CPU s) | Embree K at equal own-point MAE (CPU s) "
             "| Pareto |")
     out = [head, "|" + "---|" * (head.count("|") - 1)]
@@ -317,8 +325,11 @@ def markdown_table(res):
 
         delta = (f" ({hw['mae_minus_default']:+.4f} ± {hw['mae_minus_default_se']:.4f})"
                  if "mae_minus_default" in hw else "")
+        ie = r.get("indirect_error") or {}
+        ind = ("—" if ie.get("rel_mae") is None else
+               f"{100 * ie['rel_mae']:.1f} % / {100 * ie['rel_bias']:+.1f} %")
         out.append(f"| {r['name']} | {r['n_points']} | {hw['mae']:.4f}{delta} | {e['mae']:.4f} ± {e['mae_se']:.4f} | "
-                   f"{e['bias']:+.4f} | {r['cpu_seconds']:.1f} | {r['wall_seconds']:.1f} | "
+                   f"{e['bias']:+.4f} | {ind} | {r['cpu_seconds']:.1f} | {r['wall_seconds']:.1f} | "
                    f"{st.get('bake', 0):.2f} | {st.get('filter', 0) + st.get('normals', 0):.2f} | {st.get('fade', 0):.2f} | "
                    f"{st.get('gi', 0):.1f} | {keq(hw['embree_k_at_equal_error'], hw['embree_cpu_seconds_at_equal_error'])} | "
                    f"{keq(r['embree_k_at_equal_error'], r['embree_cpu_seconds_at_equal_error'])} | "
@@ -335,6 +346,9 @@ def main(argv=None):
     ap.add_argument("--points", type=int, default=2000, help="query points (default: 2000)")
     ap.add_argument("--rays", type=int, default=4096, help="rays of the reference, two halves (default: 4096)")
     ap.add_argument("--max-embree-rays", type=int, default=512, help="largest K of the Embree curve (default: 512)")
+    ap.add_argument("--indirect-points", type=int, default=500,
+                    help="own points per setting whose indirect is scored (default: 500; 0: no indirect column)")
+    ap.add_argument("--indirect-rays", type=int, default=512, help="rays of the indirect truth (default: 512)")
     ap.add_argument("--threads", type=int, default=0, help="hairgi bake threads (default: 0 = all cores)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workdir", help="scene and bakes go here (default: a temporary folder)")
@@ -349,6 +363,7 @@ def main(argv=None):
         return 0
 
     import hairgi
+    from hairgi import bounce
     from hairgi import groundtruth as gt
     from hairgi import verify as hv
     from pxr import Usd, UsdGeom
@@ -539,7 +554,7 @@ def main(argv=None):
         extra = [rest[i] for i in rng2.permutation(len(rest))[:max(0, n_q - len(keep))]]
         chosen = keep + extra
         at = {"src": np.array([c[0] for c in chosen])}
-        for key in ("ci", "u", "p", "n", "ao"):
+        for key in ("ci", "u", "p", "n", "ao", "ind"):
             at[key] = np.array([pts[src][key][i] for src, i in chosen])
         at["ubits"] = at["u"].view(np.uint32)
         h = np.full((2, len(chosen)), np.nan)
@@ -555,7 +570,48 @@ def main(argv=None):
             sub = {k: v[todo_idx] for k, v in at.items()}
             for side in (0, 1):
                 h[side, todo_idx] = trace(half, seeds[side], sub)
-        return at["ao"], (h[0], h[1]), len(chosen) - len(todo_idx)
+        return at["ao"], (h[0], h[1]), len(chosen) - len(todo_idx), at
+
+    lights = bounce.read_lights(stage, frame) if args.indirect_points > 0 else []
+    ind_cache = {}
+
+    def indirect_error(at):
+        """``indirect`` of the first ``--indirect-points`` of ``at`` (own points)
+        against the one-bounce truth, traced once per (identity, position, normal)."""
+        m = min(args.indirect_points, len(at["ci"]))
+        if m == 0 or not lights:
+            return None
+        truth = np.full((m, 3), np.nan)
+        todo_idx = []
+        keys = [(str(at["src"][j]), int(at["ci"][j]), int(at["ubits"][j]), at["p"][j].tobytes(), at["n"][j].tobytes())
+                for j in range(m)]
+        for j, key in enumerate(keys):
+            if key in ind_cache:
+                truth[j] = ind_cache[key]
+            else:
+                todo_idx.append(j)
+        for src in np.unique(at["src"][todo_idx]) if todo_idx else []:
+            sel = np.array([j for j in todo_idx if at["src"][j] == src])
+            ph = hv._hash_text(str(src))
+            sid = np.array([int(gt.stream_id(ph, int(c), int(u))) for c, u in zip(at["ci"][sel], at["ubits"][sel])],
+                           dtype=np.uint64)
+            u64 = at["u"][sel].astype(np.float64)
+            truth[sel], _ = bounce.indirect(sc, lights, at["p"][sel], at["n"][sel], args.indirect_rays, seed=args.seed,
+                                            stream_ids=sid, exclude=sc.own_strand(str(src), at["ci"][sel], u64),
+                                            reference=sc.strand_tangent(str(src), at["ci"][sel], u64))
+            for j in sel:
+                ind_cache[keys[j]] = truth[j]
+        ours = at["ind"][:m].mean(axis=1)
+        t = truth.mean(axis=1)
+        ok = np.isfinite(ours) & np.isfinite(t)
+        if not ok.any():
+            return None
+        e = ours[ok] - t[ok]
+        tm = float(t[ok].mean())
+        return {"n": int(ok.sum()), "rays": args.indirect_rays, "mae": float(np.abs(e).mean()), "bias": float(e.mean()),
+                "ours_mean": float(ours[ok].mean()), "truth_mean": tm,
+                "rel_mae": float(np.abs(e).mean()) / tm if tm > 0 else None,
+                "rel_bias": float(e.mean()) / tm if tm > 0 else None}
 
     rows = []
     err_default = hw_err_default = None
@@ -574,7 +630,8 @@ def main(argv=None):
         lk, _ = error_stats(ours, ref, halves, err_default)
         if name == "default":
             err_default = ours - ref
-        own, own_halves, n_paired = own_points(pts)
+        own, own_halves, n_paired, own_at = own_points(pts)
+        ie = indirect_error(own_at)
         st, e = error_stats(own, 0.5 * (own_halves[0] + own_halves[1]), own_halves)
         st["mae_se"] = float(np.abs(e).std(ddof=1) / math.sqrt(len(e)))
         st["n_same_as_default_queries"] = int(n_paired)
@@ -588,13 +645,16 @@ def main(argv=None):
         hwst["embree_k_at_equal_error"] = kk_hw
         hwst["embree_cpu_seconds_at_equal_error"] = None if kk_hw is None else build_cpu + float(np.interp(
             math.log2(kk_hw), np.log2(ks), [e["trace_cpu_seconds_hairwide"] for e in embree])) * n_total / len(np.unique(hw_def_idx))
-        row = {"name": name, "knobs": knobs, **b, "error": st, "hairwide_error": hwst, "lookup_error": lk, "exact_matches": int(exact.sum()),
+        row = {"name": name, "knobs": knobs, **b, "error": st, "hairwide_error": hwst, "lookup_error": lk,
+               "indirect_error": ie, "exact_matches": int(exact.sum()),
                "mean_lookup_distance": float(dist[~exact].mean()) if (~exact).any() else 0.0,
                "embree_k_at_equal_error": kk, "embree_cpu_seconds_at_equal_error": ecpu,
                "embree_wall_seconds_at_equal_error": ewall}
         rows.append(row)
         print(f"  {name}: MAE {st['mae']:.4f} ± {st['mae_se']:.4f} (halves {st['mae_half_a']:.4f}/{st['mae_half_b']:.4f}, "
               f"{n_paired} paired), hair-wide MAE {hwst['mae']:.4f}, lookup MAE {lk['mae']:.4f}, "
+              + ("" if not ie or ie["rel_mae"] is None else
+                 f"indirect rel. MAE {100 * ie['rel_mae']:.1f} % bias {100 * ie['rel_bias']:+.1f} %, ") +
               f"{b['cpu_seconds']:.1f} CPU s, {b['wall_seconds']:.1f} wall s, {b['n_points']} points, "
               f"exact {int(exact.sum())}/{n_q}, Embree K={kk}", flush=True)
         del pts

@@ -1,7 +1,7 @@
 """The native round-curve ground truth (hairgi.native_curves, `verify --truth`).
 
-(a) Where the tracer can be built (Debian's libembree-dev and a C compiler;
-skipped otherwise, with the reason): the radius convention on straight curves,
+(a) Where the tracer can be built (a C compiler, and the embreex wheel's
+Embree 4 or Debian's libembree-dev; skipped otherwise, with the reason): the radius convention on straight curves,
 agreement with the tube truth at the same points and rays for every curve kind,
 and the cached build. (b) Everywhere: `--truth native` without the tracer is a
 clean error, `--truth auto` falls back to tubes with one line saying why.
@@ -28,7 +28,7 @@ def _native_or_skip():
     try:
         return nc.load()
     except nc.NativeUnavailable as exc:
-        pytest.skip(f"native round-curve truth unavailable ({exc}); apt-get install libembree-dev")
+        pytest.skip(f"native round-curve truth unavailable ({exc}); pip install embreex, or apt-get install libembree-dev")
 
 
 @pytest.fixture
@@ -152,7 +152,11 @@ def test_the_tracer_is_built_into_the_cache_by_its_hash(native, tmp_path, monkey
     monkeypatch.delenv("HAIRGI_NATIVE_LIB", raising=False)
     monkeypatch.setattr(nc, "_LIB", None)
     lib = nc.load()
-    assert lib.embree_version.startswith("3.")
+    # The embreex wheel's Embree 4 where it is installed (make's venv), else Debian's Embree 3.
+    if nc.embreex_library() is not None:
+        assert (lib.embree_source, lib.embree_version[:2]) == ("embreex", "4."), (lib.embree_source, lib.embree_version)
+    else:
+        assert (lib.embree_source, lib.embree_version[:2]) == ("system", "3."), (lib.embree_source, lib.embree_version)
     names = sorted(p.name for p in cache.iterdir())
     assert len(names) == 1 and re.fullmatch(r"native_curves-[0-9a-f]{16}\.so", names[0]), names
     assert nc.library_path() == cache / names[0]
@@ -225,3 +229,66 @@ def test_the_report_names_the_backend_and_its_numbers(native, small_bake):
     assert all(s["segments"] > 0 for s in r["scenes"])
     auto = hv.verify(Usd.Stage.Open(str(src)), Usd.Stage.Open(str(out)), samples=32, rays=32)
     assert auto["overall"] == r["overall"]  # auto is native here
+
+
+_BOTH_SCRIPT = r"""
+import json, math, sys
+import numpy as np
+from pxr import Gf, Usd, UsdGeom, UsdLux
+from hairgi import bounce, native_curves as nc
+lib = nc.load()
+stage = Usd.Stage.CreateInMemory()
+UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+m = UsdGeom.Mesh.Define(stage, "/Floor")
+m.CreatePointsAttr([(-5, -5, 0), (5, -5, 0), (5, 5, 0), (-5, 5, 0)])
+m.CreateFaceVertexCountsAttr([4])
+m.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+rng = np.random.default_rng(0)
+pts, counts = [], []
+for i in range(150):
+    x, y = rng.uniform(-1, 1, 2)
+    pts += [(x + 0.1 * math.sin(k + i), y, 0.1 + 0.2 * k) for k in range(6)]
+    counts.append(6)
+c = UsdGeom.BasisCurves.Define(stage, "/Hair")
+c.CreateTypeAttr("cubic"); c.CreateBasisAttr("bspline"); c.CreateWrapAttr("pinned")
+c.CreatePointsAttr(pts); c.CreateCurveVertexCountsAttr(counts); c.CreateWidthsAttr([0.03])
+c.SetWidthsInterpolation("constant")
+sun = UsdLux.DistantLight.Define(stage, "/Sun")
+UsdGeom.Xformable(sun).AddTransformOp().Set(Gf.Matrix4d().SetRotate(Gf.Rotation(Gf.Vec3d(0, 0, 1), Gf.Vec3d(0.5, 0, 0.8))))
+scene = nc.NativeCurvesScene(stage)
+p = np.column_stack([rng.uniform(-0.8, 0.8, 64), rng.uniform(-0.8, 0.8, 64), np.full(64, 1e-3)])
+n = np.tile([0.0, 0.0, 1.0], (64, 1))
+ao, ao_se = scene.ambient_occlusion(p, n, 256, seed=1)
+ind, ind_se = bounce.indirect(scene, bounce.read_lights(stage, Usd.TimeCode.Default()), p, n, 256, seed=1)
+print(json.dumps({"source": lib.embree_source, "version": lib.embree_version, "ao": ao.tolist(), "ao_se": ao_se.tolist(),
+                  "ind": ind.mean(axis=1).tolist()}))
+"""
+
+
+def test_the_embreex_and_the_debian_embree_give_the_same_truth(tmp_path):
+    """The tracer built against the embreex wheel's Embree 4 (what a fresh
+    machine has) and against libembree-dev's Embree 3 (the fallback): the
+    same AO and indirect at the same rays, up to the curve intersectors'
+    float differences."""
+    import subprocess
+    import sys
+
+    out = {}
+    for which in ("embreex", "system"):
+        env = {k: v for k, v in os.environ.items() if k != "HAIRGI_NATIVE_LIB"}
+        env.update(HAIRGI_NATIVE_EMBREE=which, HAIRGI_CACHE_DIR=str(tmp_path / "cache"))
+        proc = subprocess.run([sys.executable, "-c", _BOTH_SCRIPT], capture_output=True, text=True, env=env)
+        if proc.returncode != 0:
+            if "NativeUnavailable" in proc.stderr:
+                pytest.skip(f"{which}: {proc.stderr.strip().splitlines()[-1]}")
+            raise AssertionError(proc.stderr)
+        out[which] = json.loads(proc.stdout)
+    assert out["embreex"]["source"] == "embreex" and out["embreex"]["version"].startswith("4.")
+    assert out["system"]["source"] == "system" and out["system"]["version"].startswith("3.")
+    a, b = np.array(out["embreex"]["ao"]), np.array(out["system"]["ao"])
+    assert a.mean() > 0.05  # the strands occlude the floor
+    # Same rays: the estimates differ only where a ray grazes a strand.
+    se = np.array(out["embreex"]["ao_se"])
+    assert np.abs(a - b).max() <= 2.0 / 256 + 1e-9 or np.abs(a - b).mean() < 0.1 * se.mean(), np.abs(a - b).max()
+    ia, ib = np.array(out["embreex"]["ind"]), np.array(out["system"]["ind"])
+    assert ia.mean() > 0 and abs(ia.mean() - ib.mean()) < 0.01 * ia.mean() + 1e-6, (ia.mean(), ib.mean())

@@ -3,8 +3,13 @@
  * (hairgi/native_curves.py loads it through ctypes and compiles it on first
  * use into a per-user cache).
  *
- * Build: cc -O2 -fPIC -shared -fopenmp native_curves.c -lembree3 -o libhg_embree.so
- * (Debian's libembree-dev, Embree 3.13).
+ * Build (hairgi/native_curves.py does it on first use), against the Embree 4
+ * library of the embreex wheel (no headers there: native_curves_embree4.h
+ * declares what is used):
+ *   cc -O2 -fPIC -shared -fopenmp -DHG_EMBREE4 native_curves.c \
+ *      .../embreex.libs/libembree4-*.so.4 -Wl,-rpath,.../embreex.libs -o libhg_embree.so
+ * or against Debian's libembree-dev (Embree 3.13), the fallback:
+ *   cc -O2 -fPIC -shared -fopenmp native_curves.c -lembree3 -o libhg_embree.so
  *
  * Each ray belongs to a receiver (ray i to receiver i / rays_per_receiver).
  * A receiver may carry its own strand: a geometry and a range [lo, hi] of
@@ -14,7 +19,15 @@
  * tube triangles of the own strand near the receiver; and so is a hit where
  * the ray leaves a curve (it started inside a strand).
  */
+#ifdef HG_EMBREE4
+#include "native_curves_embree4.h"
+#define HG_SCENE_FILTER_FLAG RTC_SCENE_FLAG_FILTER_FUNCTION_IN_ARGUMENTS
+typedef struct RTCRayQueryContext HgBaseContext;
+#else
 #include <embree3/rtcore.h>
+#define HG_SCENE_FILTER_FLAG RTC_SCENE_FLAG_CONTEXT_FILTER_FUNCTION
+typedef struct RTCIntersectContext HgBaseContext;
+#endif
 #include <math.h>
 #include <stdlib.h>
 #include <time.h>
@@ -29,7 +42,7 @@ typedef struct {
 } HgScene;
 
 typedef struct {
-    struct RTCIntersectContext base; /* first: Embree passes this pointer */
+    HgBaseContext base; /* first: Embree passes this pointer to the filter */
     int own_geom;
     long long own_lo, own_hi;
     const HgScene *s;
@@ -124,7 +137,7 @@ int hg_add_mesh(HgScene *s, const float *xyz, long n_vertices, const unsigned *t
  * there the build and the memory count; a speed peer traces more. */
 double hg_commit(HgScene *s, int compact) {
     double t0 = now();
-    rtcSetSceneFlags(s->scene, RTC_SCENE_FLAG_CONTEXT_FILTER_FUNCTION | (compact ? RTC_SCENE_FLAG_COMPACT : 0));
+    rtcSetSceneFlags(s->scene, HG_SCENE_FILTER_FLAG | (compact ? RTC_SCENE_FLAG_COMPACT : 0));
     rtcSetSceneBuildQuality(s->scene, RTC_BUILD_QUALITY_MEDIUM);
     rtcCommitScene(s->scene);
     if (rtcGetDeviceError(s->device) != RTC_ERROR_NONE) return -1.0;
@@ -159,6 +172,46 @@ static void strand_filter(const struct RTCFilterFunctionNArguments *args) {
     }
 }
 
+/* A ray's context: the receiver's own strand (geometry, ring-interval range; -1: none). */
+static void init_context(HgContext *c, const HgScene *s, int own_geom, long long lo, long long hi) {
+#ifdef HG_EMBREE4
+    for (int k = 0; k < 16; k++) c->base.words[k] = RTC_INVALID_GEOMETRY_ID;
+#else
+    rtcInitIntersectContext(&c->base);
+    c->base.filter = strand_filter;
+#endif
+    c->own_geom = own_geom;
+    c->own_lo = lo;
+    c->own_hi = hi;
+    c->s = s;
+}
+
+static void occluded1(const HgScene *s, HgContext *c, struct RTCRay *r) {
+#ifdef HG_EMBREE4
+    struct RTCOccludedArguments a = {0};
+    a.flags = RTC_RAY_QUERY_FLAG_INVOKE_ARGUMENT_FILTER;
+    a.feature_mask = RTC_FEATURE_FLAG_ALL;
+    a.context = &c->base;
+    a.filter = strand_filter;
+    rtcOccluded1(s->scene, r, &a);
+#else
+    rtcOccluded1(s->scene, &c->base, r);
+#endif
+}
+
+static void intersect1(const HgScene *s, HgContext *c, struct RTCRayHit *rh) {
+#ifdef HG_EMBREE4
+    struct RTCIntersectArguments a = {0};
+    a.flags = RTC_RAY_QUERY_FLAG_INVOKE_ARGUMENT_FILTER;
+    a.feature_mask = RTC_FEATURE_FLAG_ALL;
+    a.context = &c->base;
+    a.filter = strand_filter;
+    rtcIntersect1(s->scene, rh, &a);
+#else
+    rtcIntersect1(s->scene, &c->base, rh);
+#endif
+}
+
 /* Occluded flags of n rays (origins, unit directions, relative to the
  * scene; far end tfar) into `out`, on `threads` threads (0: all). Ray i
  * belongs to receiver i / per; own_geom[r] (-1: none), own_lo[r],
@@ -171,12 +224,7 @@ double hg_occluded(const HgScene *s, long n, long per, const float *org, const f
     for (long i = 0; i < n; i++) {
         long r_ = i / per;
         HgContext c;
-        rtcInitIntersectContext(&c.base);
-        c.base.filter = strand_filter;
-        c.own_geom = own_geom ? own_geom[r_] : -1;
-        c.own_lo = own_lo ? own_lo[r_] : 0;
-        c.own_hi = own_hi ? own_hi[r_] : -1;
-        c.s = s;
+        init_context(&c, s, own_geom ? own_geom[r_] : -1, own_lo ? own_lo[r_] : 0, own_hi ? own_hi[r_] : -1);
         struct RTCRay r;
         r.org_x = org[3 * i];
         r.org_y = org[3 * i + 1];
@@ -189,7 +237,7 @@ double hg_occluded(const HgScene *s, long n, long per, const float *org, const f
         r.mask = 0xFFFFFFFF;
         r.flags = 0;
         r.time = 0.0f;
-        rtcOccluded1(s->scene, &c.base, &r);
+        occluded1(s, &c, &r);
         out[i] = r.tfar < 0.0f; /* Embree sets tfar to -inf on a hit */
     }
     return now() - t0;
@@ -203,12 +251,7 @@ double hg_occluded_each(const HgScene *s, long n, const float *org, const float 
 #pragma omp parallel for schedule(dynamic, 4096) num_threads(threads > 0 ? threads : omp_get_max_threads())
     for (long i = 0; i < n; i++) {
         HgContext c;
-        rtcInitIntersectContext(&c.base);
-        c.base.filter = strand_filter;
-        c.own_geom = -1;
-        c.own_lo = 0;
-        c.own_hi = -1;
-        c.s = s;
+        init_context(&c, s, -1, 0, -1);
         struct RTCRay r;
         r.org_x = org[3 * i];
         r.org_y = org[3 * i + 1];
@@ -225,7 +268,7 @@ double hg_occluded_each(const HgScene *s, long n, const float *org, const float 
             out[i] = 0;
             continue;
         }
-        rtcOccluded1(s->scene, &c.base, &r);
+        occluded1(s, &c, &r);
         out[i] = r.tfar < 0.0f;
     }
     return now() - t0;
@@ -245,12 +288,7 @@ double hg_intersect(const HgScene *s, long n, long per, const float *org, const 
     for (long i = 0; i < n; i++) {
         long r_ = i / per;
         HgContext c;
-        rtcInitIntersectContext(&c.base);
-        c.base.filter = strand_filter;
-        c.own_geom = own_geom ? own_geom[r_] : -1;
-        c.own_lo = own_lo ? own_lo[r_] : 0;
-        c.own_hi = own_hi ? own_hi[r_] : -1;
-        c.s = s;
+        init_context(&c, s, own_geom ? own_geom[r_] : -1, own_lo ? own_lo[r_] : 0, own_hi ? own_hi[r_] : -1);
         struct RTCRayHit rh;
         rh.ray.org_x = org[3 * i];
         rh.ray.org_y = org[3 * i + 1];
@@ -265,8 +303,12 @@ double hg_intersect(const HgScene *s, long n, long per, const float *org, const 
         rh.ray.time = 0.0f;
         rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
         rh.hit.primID = RTC_INVALID_GEOMETRY_ID;
+#ifdef HG_EMBREE4
+        rh.hit.inst[0] = RTC_INVALID_GEOMETRY_ID;
+#else
         rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
-        rtcIntersect1(s->scene, &c.base, &rh);
+#endif
+        intersect1(s, &c, &rh);
         if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID) {
             out_geom[i] = -1;
             out_prim[i] = 0;

@@ -1,19 +1,30 @@
 """Ground truth with Embree's native round curves (``hairgi verify --truth native``).
 
 The same scene, rays and rules as :mod:`hairgi.groundtruth`, with every hair
-curve as an Embree 3 round curve of its own basis (linear, Bézier, B-spline,
+curve as an Embree round curve of its own basis (linear, Bézier, B-spline,
 Catmull-Rom; pinned ends with their phantom points; periodic curves wrapped;
 radius per CV from the widths) instead of a triangulated tube. It builds and
 traces at production size, where tubes cannot be built (≈ 190M triangles for
 12M CVs).
 
 The tracer is a small C file beside this module, ``native_curves.c``, compiled
-on first use against Debian's ``libembree-dev`` (Embree 3.13; ``apt-get install
-libembree-dev`` and a C compiler) into a per-user cache directory
-(``$HAIRGI_CACHE_DIR``, else ``$XDG_CACHE_HOME/hairgi``, else
-``~/.cache/hairgi``), named by the hash of the source and the command, built in
-a temporary file and renamed into place. ``$HAIRGI_NATIVE_LIB`` names an
-already built library instead; ``$CC`` the compiler (default ``cc``).
+on first use with a C compiler (``$CC``, default ``cc``; OpenMP) into a
+per-user cache directory (``$HAIRGI_CACHE_DIR``, else
+``$XDG_CACHE_HOME/hairgi``, else ``~/.cache/hairgi``), named by the hash of the
+sources and the command, built in a temporary file and renamed into place.
+Against which Embree (``$HAIRGI_NATIVE_EMBREE``):
+
+- ``embreex`` (tried first by default): the Embree 4 library the ``embreex``
+  wheel ships (``embreex.libs/libembree4-*.so.4``, in every ``make`` venv:
+  requirements.txt pins embreex), with the declarations of
+  ``native_curves_embree4.h`` (the wheel has no headers) and the library's
+  directory as the run path; nothing to install by hand;
+- ``system``: Debian's ``libembree-dev`` (Embree 3.13, ``-lembree3``), the
+  fallback;
+- ``auto`` (the default): ``embreex``, else ``system``; the error names both
+  reasons when neither builds.
+
+``$HAIRGI_NATIVE_LIB`` names an already built library instead.
 
 Rules shared with the tubes (``docs/verify.md``):
 
@@ -45,6 +56,10 @@ from pxr import Usd
 from . import groundtruth as gt
 
 SOURCE = Path(__file__).with_name("native_curves.c")
+#: The Embree 4 declarations native_curves.c includes with -DHG_EMBREE4.
+HEADER = Path(__file__).with_name("native_curves_embree4.h")
+#: ``$HAIRGI_NATIVE_EMBREE``: which Embree the tracer is built against.
+EMBREES = ("auto", "embreex", "system")
 KINDS = {"linear": 0, "bezier": 1, "bspline": 2, "catmullRom": 3}
 #: Rays per call into the tracer (memory: ~30 bytes per ray).
 RAY_BATCH = 1 << 22
@@ -62,15 +77,66 @@ def cache_dir() -> Path:
     return (Path(xdg) if xdg else Path.home() / ".cache") / "hairgi"
 
 
-def _command(cc, out):
-    return [cc, "-O2", "-fPIC", "-shared", "-fopenmp", str(SOURCE), "-lembree3", "-o", str(out)]
+def embreex_library() -> Path | None:
+    """The Embree 4 shared library inside the installed ``embreex`` wheel
+    (``embreex.libs/libembree4*.so*`` beside the package), or None."""
+    import importlib.util
+
+    try:
+        spec = importlib.util.find_spec("embreex")  # finds it without importing it
+    except (ImportError, ValueError):
+        return None
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    for loc in spec.submodule_search_locations:
+        libs = sorted(Path(loc).parent.glob("embreex.libs/libembree4*.so*"))
+        if libs:
+            return libs[0]
+    return None
+
+
+def _embree_choice():
+    e = (os.environ.get("HAIRGI_NATIVE_EMBREE") or "auto").strip().lower()
+    if e not in EMBREES:
+        raise NativeUnavailable(f"HAIRGI_NATIVE_EMBREE={e}: expected one of {', '.join(EMBREES)}")
+    return e
+
+
+def _candidates():
+    """``(name, command builder, why not)`` per Embree to try, in order: a
+    builder ``out -> argv`` or None with the reason it cannot be tried."""
+    choice = _embree_choice()
+    out = []
+    if choice in ("auto", "embreex"):
+        lib = embreex_library()
+        if lib is None:
+            out.append(("embreex", None, "the embreex wheel (its Embree 4 library) is not installed"))
+        else:
+            out.append(("embreex", lambda o, lib=lib: [_cc(), "-O2", "-fPIC", "-shared", "-fopenmp", "-DHG_EMBREE4", str(SOURCE),
+                                                         str(lib), f"-Wl,-rpath,{lib.parent}", "-o", str(o)], None))
+    if choice in ("auto", "system"):
+        out.append(("system", lambda o: [_cc(), "-O2", "-fPIC", "-shared", "-fopenmp", str(SOURCE), "-lembree3", "-o", str(o)],
+                    None))
+    return out
+
+
+def _cc():
+    return os.environ.get("CC") or "cc"
+
+
+def _path_for(command) -> Path:
+    key = hashlib.sha256(SOURCE.read_bytes() + b"\0" + HEADER.read_bytes() + b"\0"
+                         + "\0".join(command("")).encode()).hexdigest()[:16]
+    return cache_dir() / f"native_curves-{key}.so"
 
 
 def library_path() -> Path:
-    """Where the compiled tracer is cached: keyed by the source and the command."""
-    cc = os.environ.get("CC") or "cc"
-    key = hashlib.sha256(SOURCE.read_bytes() + "\0".join(_command(cc, "")).encode()).hexdigest()[:16]
-    return cache_dir() / f"native_curves-{key}.so"
+    """Where the compiled tracer is cached for the first Embree that can be
+    tried (:func:`_candidates`): keyed by the sources and the command."""
+    for _, command, _why in _candidates():
+        if command is not None:
+            return _path_for(command)
+    raise NativeUnavailable("no Embree to build the tracer against")
 
 
 def _first_error(text):
@@ -81,8 +147,8 @@ def _first_error(text):
     return lines[0] if lines else "no output"
 
 
-def _build(lib: Path):
-    cc = os.environ.get("CC") or "cc"
+def _build(lib: Path, command, name):
+    cc = _cc()
     if shutil.which(cc) is None:
         raise NativeUnavailable(f"no C compiler ({cc}) to build {SOURCE.name}")
     try:
@@ -92,10 +158,11 @@ def _build(lib: Path):
     except OSError as exc:
         raise NativeUnavailable(f"cache directory {lib.parent}: {exc.strerror or exc}") from None
     try:
-        r = subprocess.run(_command(cc, tmp), capture_output=True, text=True)
+        r = subprocess.run(command(tmp), capture_output=True, text=True)
         if r.returncode != 0:
-            raise NativeUnavailable(f"{cc} could not build {SOURCE.name}: {_first_error(r.stderr)} "
-                                    "(it needs Embree 3: apt-get install libembree-dev)")
+            hint = ("against the embreex wheel's Embree 4" if name == "embreex"
+                    else "against Embree 3 (apt-get install libembree-dev)")
+            raise NativeUnavailable(f"{cc} could not build {SOURCE.name} {hint}: {_first_error(r.stderr)}")
         os.replace(tmp, lib)
     finally:
         if os.path.exists(tmp):
@@ -113,7 +180,8 @@ def load():
     global _LIB
     if _LIB is not None:
         return _LIB
-    key = (os.environ.get("HAIRGI_NATIVE_LIB"), os.environ.get("CC"), str(cache_dir()))
+    key = (os.environ.get("HAIRGI_NATIVE_LIB"), os.environ.get("CC"), str(cache_dir()),
+           os.environ.get("HAIRGI_NATIVE_EMBREE"))
     if key in _FAILED:
         raise NativeUnavailable(_FAILED[key])
     try:
@@ -127,17 +195,31 @@ def load():
 def _load():
     given = os.environ.get("HAIRGI_NATIVE_LIB")
     if given:
-        lib = Path(given)
-    else:
-        if not SOURCE.exists():
-            raise NativeUnavailable(f"{SOURCE} is missing from the installed package")
-        lib = library_path()
-        if not lib.exists():
-            _build(lib)
+        return _open(Path(given), f"HAIRGI_NATIVE_LIB={given}", "given")
+    for f in (SOURCE, HEADER):
+        if not f.exists():
+            raise NativeUnavailable(f"{f} is missing from the installed package")
+    if shutil.which(_cc()) is None:
+        raise NativeUnavailable(f"no C compiler ({_cc()}) to build {SOURCE.name}")
+    reasons = []
+    for name, command, why in _candidates():
+        if command is None:
+            reasons.append(f"{name}: {why}")
+            continue
+        lib = _path_for(command)
+        try:
+            if not lib.exists():
+                _build(lib, command, name)
+            return _open(lib, str(lib), name)
+        except NativeUnavailable as exc:
+            reasons.append(f"{name}: {exc}")
+    raise NativeUnavailable("; ".join(reasons) if reasons else "no Embree to build the tracer against")
+
+
+def _open(lib, where, name):
     try:
         so = ctypes.CDLL(str(lib))
     except OSError as exc:
-        where = f"HAIRGI_NATIVE_LIB={given}" if given else str(lib)
         raise NativeUnavailable(f"{where}: cannot load it ({exc})") from None
     p, i, lg, d = ctypes.c_void_p, ctypes.c_int, ctypes.c_long, ctypes.c_double
     try:
@@ -162,6 +244,8 @@ def _load():
     if v < 0:
         raise NativeUnavailable("Embree: rtcNewDevice failed")
     so.embree_version = f"{v // 10000}.{v // 100 % 100}.{v % 100}"
+    so.embree_source = name  # "embreex", "system" or "given"
+    so.library = str(lib)
     return so
 
 

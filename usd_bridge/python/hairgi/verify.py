@@ -332,6 +332,7 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
     t_start = _time.perf_counter()
     backend, fallback = resolve_truth(truth)
     n_traced = 0
+    n_ind_traced = 0
     rng = np.random.default_rng(seed)
     hair = hair_targets(output_stage)
     meshes = mesh_targets(output_stage)
@@ -416,7 +417,7 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
             ours_ind = _primvar_array(prim, "indirect", tc, (3,)) if lights is not None else None
             if ours_ind is not None and len(ours_ind) == len(p) and len(idx):
                 ti, _, tse = _ind(scene, lights, p[idx], n[idx], b, sid, ex, tan)
-                n_traced += len(idx) * rays
+                n_ind_traced += len(idx) * rays
                 good = np.isfinite(ti).all(axis=1) & np.isfinite(ours_ind[idx]).all(axis=1)
                 if good.any():
                     st["indirect"] = _indirect_stats(ours_ind[idx][good], ti[good], tse[good])
@@ -428,9 +429,10 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
             keyed[path].append({keys[fi][i]: (float(ao[i]), float(tv), float(e)) for i, tv, e, good in zip(idx, truth, se, ok) if good})
             keyed_ind[path].append(kd)
             if src in cv_results:
-                n_cv_rays = _verify_cvs(scene, output_stage, src, tc, cv_rows, cvs, cv_rng, p, n, ci, lights, b,
-                                        rays, seed, max_distance, _ind, cv_results[src], cv_keyed[src], per_point)
-                n_traced += n_cv_rays
+                n_cv_ao, n_cv_ind = _verify_cvs(scene, output_stage, src, tc, cv_rows, cvs, cv_rng, p, n, ci, lights, b,
+                                                rays, seed, max_distance, _ind, cv_results[src], cv_keyed[src], per_point)
+                n_traced += n_cv_ao
+                n_ind_traced += n_cv_ind
         for m in meshes:
             path = str(m.GetPath())
             ours = np.asarray(UsdGeom.PrimvarsAPI(m).GetPrimvar("ao").Get(tc) or [], dtype=np.float64)
@@ -459,7 +461,7 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
             ours_ind = _primvar_array(m, "indirect", tc, (3,)) if lights is not None else None
             if ours_ind is not None and len(ours_ind) == len(ours) and len(idx):
                 ti, _, tse = _ind(scene, lights, pw[idx], nrm[idx], b, sid, None, edge)
-                n_traced += len(idx) * rays
+                n_ind_traced += len(idx) * rays
                 good = np.isfinite(ti).all(axis=1) & np.isfinite(ours_ind[idx]).all(axis=1)
                 if good.any():
                     st["indirect"] = _indirect_stats(ours_ind[idx][good], ti[good], tse[good])
@@ -502,7 +504,8 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
         "max_distance": max_distance,
         "truth": {"backend": backend, "embree": _embree_version(backend), "fallback": fallback,
                   "rays_traced": int(n_traced), "build_seconds": float(sum(i["build_seconds"] for i in scene_info)),
-                  "trace_seconds": float(sum(i["trace_seconds"] for i in scene_info))},
+                  "trace_seconds": float(sum(i["trace_seconds"] for i in scene_info)),
+                  "indirect_rays_traced": int(n_ind_traced)},
         "indirect": ind_info,
         "own_strand_window_widths": gt.OWN_STRAND_WINDOW_WIDTHS,
         "frames": tvals,
@@ -542,7 +545,7 @@ def _verify_cvs(scene, output_stage, src, tc, cv_rows, n_cvs, rng, cloud_p, clou
     the nearest cloud point of this frame, its own strand passed through near
     the curve point nearest the CV. Appends the frame's statistics to
     ``result["frames"]`` and the per-CV values to ``keyed`` (ao, indirect);
-    returns the rays traced."""
+    returns the rays traced (ao, indirect)."""
     h = scene.hair[src][0]
     counts = np.asarray(h.counts, dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(counts)])
@@ -554,7 +557,7 @@ def _verify_cvs(scene, output_stage, src, tc, cv_rows, n_cvs, rng, cloud_p, clou
         result["frames"].append(fr)
         keyed[0].append({})
         keyed[1].append({})
-        return 0
+        return 0, 0
     if src not in cv_rows:
         flat = np.sort(rng.permutation(int(counts.sum()))[:n_cvs])
         c = np.searchsorted(starts, flat, side="right") - 1
@@ -567,7 +570,7 @@ def _verify_cvs(scene, output_stage, src, tc, cv_rows, n_cvs, rng, cloud_p, clou
         result["frames"].append(fr)
         keyed[0].append({})
         keyed[1].append({})
-        return 0
+        return 0, 0
     curve = pick[:, 0]
     pos = np.array([h.cvs_world[c][j] for c, j in pick], dtype=np.float64)
     u_of = np.empty(len(pick))
@@ -583,6 +586,7 @@ def _verify_cvs(scene, output_stage, src, tc, cv_rows, n_cvs, rng, cloud_p, clou
     truth, se = scene.ambient_occlusion(pos, nrm, rays, seed=seed, bias=b, max_distance=max_distance,
                                         stream_ids=sid, exclude=ex, reference=tan)
     traced = len(pick) * rays
+    traced_ind = 0
     flat = starts[curve] + pick[:, 1]
     ours = ours_ao[flat]
     ok = np.isfinite(truth) & np.isfinite(ours)
@@ -605,7 +609,7 @@ def _verify_cvs(scene, output_stage, src, tc, cv_rows, n_cvs, rng, cloud_p, clou
     ours_ind = _primvar_array(curves_prim, "indirect", tc, (3,)) if lights is not None else None
     if ours_ind is not None and len(ours_ind) == counts.sum():
         ti, _, tse = ind(scene, lights, pos, nrm, b, sid, ex, tan)
-        traced += len(pick) * rays
+        traced_ind = len(pick) * rays
         good = np.isfinite(ti).all(axis=1) & np.isfinite(ours_ind[flat]).all(axis=1)
         if good.any():
             fr["indirect"] = _indirect_stats(ours_ind[flat][good], ti[good], tse[good])
@@ -615,7 +619,7 @@ def _verify_cvs(scene, output_stage, src, tc, cv_rows, n_cvs, rng, cloud_p, clou
             per_point[(src, _time_value(tc), "cvs_indirect")] = (pick, ours_ind[flat], ti, tse, baked)
     keyed[1].append(kd)
     result["frames"].append(fr)
-    return traced
+    return traced, traced_ind
 
 
 def format_table(result) -> str:

@@ -379,3 +379,33 @@ def test_bake_verify_cvs_lands_in_a_valid_report(lit_bake, tmp_path):
     validator = jsonschema.Draft202012Validator(schema["$defs"]["verify"] | {"$defs": schema["$defs"]})
     errors = [e.message for e in validator.iter_errors(v)]
     assert not errors, errors[:3]
+
+
+def test_what_the_indirect_truth_cannot_model_is_said_and_ao_still_scored(lit_bake):
+    groom, out = lit_bake
+    # A textured dome in the input: not modelled by the truth.
+    inp = Usd.Stage.Open(str(groom))
+    inp.SetEditTarget(inp.GetSessionLayer())
+    UsdLux.DomeLight.Define(inp, "/World/TexturedSky").CreateTextureFileAttr(Sdf.AssetPath("sky.exr"))
+    res = hv.verify(inp, Usd.Stage.Open(str(out)), samples=16, rays=16, seed=1)
+    assert "textured DomeLight" in res["indirect"]["error"]
+    assert all(f["n"] > 0 and "indirect" not in f for r in res["prims"] for f in r["frames"])
+    assert "overall" in res and "indirect" not in res["overall"]["hair"]
+    assert "indirect not verified: " in hv.format_table(res)
+    # A bake of two bounces (its hairgi:params say so): the truth traces one.
+    layer = Sdf.Layer.FindOrOpen(str(out))
+    two = out.parent / "two_bounces.usda"
+    layer.Export(str(two))
+    st = Usd.Stage.Open(str(two))
+    for prim, _ in hv.hair_targets(st):
+        params = json.loads(prim.GetCustomDataByKey("hairgi:params"))
+        params["gi"]["bounces"] = 2
+        prim.SetCustomDataByKey("hairgi:params", json.dumps(params))
+    st.GetRootLayer().Save()
+    res = _run(groom, two)
+    assert res["indirect"]["bake_bounces"] == 2 and "2 bounces" in res["indirect"]["error"]
+    assert all("indirect" not in f for r in res["prims"] for f in r["frames"])
+    # --no-indirect: nothing traced for it.
+    res = hv.verify(Usd.Stage.Open(str(groom)), Usd.Stage.Open(str(out)), samples=16, rays=16, indirect=False)
+    assert res["indirect"]["enabled"] is False and res["truth"]["indirect_rays_traced"] == 0
+    assert all("indirect" not in f for r in res["prims"] for f in r["frames"])

@@ -313,7 +313,7 @@ def _pool_temporal(temps):
 
 def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS, seed=0, bias=None,
            max_distance=None, progress=None, truth="auto", per_point=None, indirect=True, cvs=0,
-           light_samples=1):
+           light_samples=1, per_point_extra=None):
     """Compares the output's AO (and ``indirect``) with Embree ground truth. Returns a JSON-able dict.
 
     ``input_stage``: the scene that was baked; ``output_stage``: the baked layer
@@ -322,7 +322,11 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
     beyond are ignored (use the bake's ``gi.max_distance`` if it set one).
     ``truth``: ``"auto"``, ``"native"`` or ``"tubes"`` (:func:`resolve_truth`).
     ``per_point``: a dict that, when given, receives per (prim, time) the
-    sampled rows and their ours, truth and standard error arrays.
+    sampled rows and their ours, truth and standard error arrays (AO).
+    ``per_point_extra``: the same for ``indirect`` (keys (prim, time,
+    "indirect"): rows, ours (N, 3), truth (N, 3), standard error of the
+    channel mean) and the CVs (keys (hair prim, time, "cvs") and (…,
+    "cvs_indirect"): (curve, CV) pairs, ours, truth, standard error, baked).
     ``indirect``: also score ``indirect`` against the ray-traced one bounce
     (:mod:`hairgi.bounce`, ``light_samples`` shadow rays per light and hit)
     where the output has it. ``cvs``: also score the per-CV ``ao`` /
@@ -423,14 +427,15 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
                     st["indirect"] = _indirect_stats(ours_ind[idx][good], ti[good], tse[good])
                     kd = {keys[fi][i]: (float(o), float(tv), float(e)) for i, o, tv, e, g in
                           zip(idx, _grey(ours_ind[idx]), _grey(ti), tse, good) if g}
-                if per_point is not None:
-                    per_point[(path, _time_value(tc), "indirect")] = (idx, ours_ind[idx], ti, tse)
+                if per_point_extra is not None:
+                    per_point_extra[(path, _time_value(tc), "indirect")] = (idx, ours_ind[idx], ti, tse)
             results[path]["frames"].append(st)
             keyed[path].append({keys[fi][i]: (float(ao[i]), float(tv), float(e)) for i, tv, e, good in zip(idx, truth, se, ok) if good})
             keyed_ind[path].append(kd)
             if src in cv_results:
                 n_cv_ao, n_cv_ind = _verify_cvs(scene, output_stage, src, tc, cv_rows, cvs, cv_rng, p, n, ci, lights, b,
-                                                rays, seed, max_distance, _ind, cv_results[src], cv_keyed[src], per_point)
+                                                rays, seed, max_distance, _ind, cv_results[src], cv_keyed[src],
+                                                per_point_extra)
                 n_traced += n_cv_ao
                 n_ind_traced += n_cv_ind
         for m in meshes:
@@ -467,8 +472,8 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
                     st["indirect"] = _indirect_stats(ours_ind[idx][good], ti[good], tse[good])
                     kd = {int(i): (float(o), float(tv), float(e)) for i, o, tv, e, g in
                           zip(idx, _grey(ours_ind[idx]), _grey(ti), tse, good) if g}
-                if per_point is not None:
-                    per_point[(path, _time_value(tc), "indirect")] = (idx, ours_ind[idx], ti, tse)
+                if per_point_extra is not None:
+                    per_point_extra[(path, _time_value(tc), "indirect")] = (idx, ours_ind[idx], ti, tse)
             results[path]["frames"].append(st)
             keyed[path].append({int(i): (float(ours[i]), float(tv), float(e)) for i, tv, e, good in zip(idx, truth, se, ok) if good})
             keyed_ind[path].append(kd)
@@ -538,7 +543,7 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
 
 
 def _verify_cvs(scene, output_stage, src, tc, cv_rows, n_cvs, rng, cloud_p, cloud_n, cloud_ci, lights, b, rays, seed,
-                max_distance, ind, result, keyed, per_point):
+                max_distance, ind, result, keyed, extra):
     """Per-CV ``ao`` / ``indirect`` of hair prim ``src`` at ``tc`` against the
     truth: ``n_cvs`` CVs of every valid curve (chosen on the first frame,
     kept by (curve, CV) identity), each at its position, about the normal of
@@ -603,8 +608,8 @@ def _verify_cvs(scene, output_stage, src, tc, cv_rows, n_cvs, rng, cloud_p, clou
         fr["ao"] = st
         fr["n"] = st["n"]
     keyed[0].append({(int(c), int(j)): (float(o), float(t), float(e)) for (c, j), o, t, e, g in zip(pick, ours, truth, se, ok) if g})
-    if per_point is not None:
-        per_point[(src, _time_value(tc), "cvs")] = (pick, ours, truth, se, baked)
+    if extra is not None:
+        extra[(src, _time_value(tc), "cvs")] = (pick, ours, truth, se, baked)
     kd = {}
     ours_ind = _primvar_array(curves_prim, "indirect", tc, (3,)) if lights is not None else None
     if ours_ind is not None and len(ours_ind) == counts.sum():
@@ -615,8 +620,8 @@ def _verify_cvs(scene, output_stage, src, tc, cv_rows, n_cvs, rng, cloud_p, clou
             fr["indirect"] = _indirect_stats(ours_ind[flat][good], ti[good], tse[good])
             kd = {(int(c), int(j)): (float(o), float(t), float(e)) for (c, j), o, t, e, g in
                   zip(pick, _grey(ours_ind[flat]), _grey(ti), tse, good) if g}
-        if per_point is not None:
-            per_point[(src, _time_value(tc), "cvs_indirect")] = (pick, ours_ind[flat], ti, tse, baked)
+        if extra is not None:
+            extra[(src, _time_value(tc), "cvs_indirect")] = (pick, ours_ind[flat], ti, tse, baked)
     keyed[1].append(kd)
     result["frames"].append(fr)
     return traced, traced_ind

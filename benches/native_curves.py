@@ -5,7 +5,8 @@ renderer would use, at equal error.
     .venv/bin/python benches/native_curves.py SCENE.usd BAKED.usdc [--report BAKED.report.json]
         [--frame F] [--points 300] [--truth-rays 1024] [--truth tubes|native] [--rays 4,8,16,...] [--json OUT.json]
 
-Needs Debian's libembree-dev (Embree 3.13) and a C compiler: the tracer is
+Needs a C compiler and an Embree (the embreex wheel's Embree 4, else Debian's
+libembree-dev, Embree 3.13): the tracer is
 ``hairgi.native_curves`` (``hairgi verify --truth native``), compiled on first
 use into the per-user cache. It builds one scene per frame: every visible
 BasisCurves prim as Embree round curves of its own basis (bspline, Catmull-Rom,

@@ -8,7 +8,7 @@ native round curves (``--truth native``) and triangle tubes through embreex
 Runs :func:`hairgi.verify.verify` once per backend with the same seed (so the
 same points, the same directions per point) and prints, per prim and frame:
 native − tubes truth (mean, mean |·|, 95th percentile of |·|), and hairgi's MAE
-and bias against each. Needs libembree-dev (native) and embreex (tubes).
+and bias against each. Needs a C compiler (native: the embreex wheel's Embree 4, or libembree-dev) and embreex (tubes).
 """
 
 from __future__ import annotations

@@ -5,8 +5,8 @@ each mesh with ``primvars:ao`` in the output, at every frame (time sample) of
 the output, the AO is recomputed with K cosine-distributed rays against every
 hair curve and every mesh of the input, at the same positions and about the
 same normals as ours. The truth's backend (``--truth``): ``native``, Embree's
-round curves of each prim's basis (:mod:`hairgi.native_curves`, needs
-Debian's libembree-dev and a C compiler); ``tubes``, triangulated tubes of the
+round curves of each prim's basis (:mod:`hairgi.native_curves`, needs a C
+compiler and the embreex wheel's Embree 4, else Debian's libembree-dev); ``tubes``, triangulated tubes of the
 curves' width through embreex (:mod:`hairgi.groundtruth`); ``auto`` (the
 default), native where it can be built and loaded, else tubes. Per prim and frame: mean absolute error, RMS, 95th percentile of
 |error|, bias (mean of ours − truth) and the ray-noise floor (RMS of the
@@ -786,7 +786,7 @@ def build_parser():
     p.add_argument("--max-distance", type=float, help="occluders farther than this are ignored, scene units (default: none; "
                                                       "set it to the bake's --max-distance if it used one)")
     p.add_argument("--truth", choices=TRUTHS, default="auto",
-                   help="ground truth: native = Embree's round curves (needs libembree-dev and a C compiler), tubes = "
+                   help="ground truth: native = Embree's round curves (needs a C compiler and the embreex wheel, or libembree-dev), tubes = "
                         "triangle tubes through embreex, auto = native where it can run, else tubes (default: auto)")
     p.add_argument("--cvs", type=int, default=0, metavar="N",
                    help="also score the per-CV ao / indirect of N random CVs per hair prim and frame, of every curve, "

@@ -22,7 +22,15 @@ strand within ``OWN_STRAND_WINDOW_WIDTHS`` hair widths of arc length is not an
 occluder (the point stands for the strand's surface), farther along it is.
 See ``docs/verify.md``.
 
-    hairgi verify INPUT OUTPUT [--samples N] [--rays K] [--seed S] [--truth auto|native|tubes] [--json PATH]
+Where the output has ``indirect`` (the scene has lights), the same points are
+scored against a ray-traced one bounce (:mod:`hairgi.bounce`: the same rays,
+each hit lit by the bake's lights with shadow rays), on the mean of R, G, B,
+with the relative MAE and bias. With ``--cvs N``, N random CVs per hair prim
+of every curve (baked or not) score the per-CV ``ao`` / ``indirect`` a hair
+shader reads, at the CV, about the nearest cloud point's normal.
+
+    hairgi verify INPUT OUTPUT [--samples N] [--rays K] [--seed S] [--truth auto|native|tubes] [--cvs N]
+                  [--no-indirect] [--light-samples S] [--json PATH]
 """
 
 from __future__ import annotations

@@ -307,6 +307,8 @@ fn gi_params(scale: f32) -> impl Strategy<Value = GiParams> {
             hair: if discs { gi::HairModel::Discs } else { gi::HairModel::Strands },
             occlude_dropped,
             near_field,
+            // The far field's own knobs (gi.far, far_resolution, far_voxel, far_max_voxels) at their defaults.
+            ..GiParams::default()
         })
 }
 

@@ -252,7 +252,9 @@ def test_strand_hit_normal_is_the_round_surface():
         d = np.array([[-1.0, 0.0, 0.0]], dtype=np.float32)
         hits = scene.first_hits(o.astype(np.float32), d)
         assert hits.hit[0] and hits.kind[0] == 1
-        expect = np.array([math.sqrt(1 - 0.25 ** 2), 0.0, 0.25])
+        # Width 0.2: radius 0.1; the ray at height 0.05 meets the round surface at
+        # sin = 0.05 / 0.1 = 0.5 above the axis' horizontal plane.
+        expect = np.array([math.sqrt(1 - 0.5 ** 2), 0.0, 0.5])
         assert np.dot(hits.normal[0], expect) > (0.9999 if backend == "native" else 0.97), (backend, hits.normal[0])
         np.testing.assert_allclose(hits.albedo[0], [0.3, 0.6, 0.9], atol=1e-6)
 

@@ -320,11 +320,11 @@ def test_verify_reports_indirect_per_prim_and_frame(lit_bake):
             assert ind["truth_mean"] > 0 and ind["rel_mae"] == pytest.approx(ind["mae"] / ind["truth_mean"])
             assert len(ind["truth_rgb"]) == 3
         assert [(t["from"], t["to"]) for t in r["temporal_indirect"]] == [(1.0, 2.0)]
-    # The hair's bounce: its own colour lit by the sun and the sky, within the
-    # bound measured with margin (docs/verify.md: ≈ 0.2 at 128 rays on this groom,
-    # of which about half is the truth's noise).
+    # The hair's bounce against the truth, within about twice what was measured
+    # on this bake (2026-12-24: relative MAE 0.17, of which about half is the
+    # truth's noise at 128 rays, relative bias -0.07; docs/verify.md).
     oh = res["overall"]["hair"]["indirect"]
-    assert oh["rel_mae"] < 0.35 and abs(oh["rel_bias"]) < 0.1, oh
+    assert oh["rel_mae"] < 0.35 and abs(oh["rel_bias"]) < 0.15, oh
     table = hv.format_table(res)
     assert "indirect (mean of R, G, B)" in table and "overall hair indirect" in table
     json.dumps(hv.for_report(res), allow_nan=False)

@@ -116,7 +116,7 @@ mod tests {
         write_rgba_file(&path, 4, 2, |x, y| (x as f32, y as f32, 0.5, 1.0)).unwrap();
         for map in [read_latlong_exr(&path).unwrap(), read_latlong(&path).unwrap()] {
             assert_eq!((map.width, map.height), (4, 2));
-            assert_eq!(map.texels[1 * 4 + 3], Vec3::new(3.0, 1.0, 0.5));
+            assert_eq!(map.texels[4 + 3], Vec3::new(3.0, 1.0, 0.5)); // row 1, column 3
         }
         std::fs::remove_dir_all(&dir).unwrap();
     }

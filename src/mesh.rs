@@ -1000,15 +1000,15 @@ mod tests {
     #[test]
     fn large_convex_polygons_are_split_round_their_centre_for_the_gi() {
         // A 32-gon in z = 1 and a quad beside it.
-        let n = 32;
+        let n: i32 = 32;
         let mut points: Vec<Vec3> = (0..n).map(|k| {
             let a = std::f32::consts::TAU * k as f32 / n as f32;
             Vec3::new(a.cos(), a.sin(), 1.0)
         }).collect();
         points.extend([Vec3::new(2.0, 0.0, 1.0), Vec3::new(3.0, 0.0, 1.0), Vec3::new(3.0, 1.0, 1.0), Vec3::new(2.0, 1.0, 1.0)]);
-        let mut indices: Vec<i32> = (0..n as i32).collect();
+        let mut indices: Vec<i32> = (0..n).collect();
         indices.extend([32, 33, 34, 35]);
-        let m = mesh(points.clone(), vec![n as i32, 4], indices);
+        let m = mesh(points.clone(), vec![n, 4], indices);
         let (fan, fan_stats, _) = triangulate(&m, grey()).unwrap();
         let (gi, gi_stats, warnings) = triangulate_for_gi(&m, grey()).unwrap();
         assert!(warnings.is_empty());

@@ -667,7 +667,7 @@ pub fn mesh_surfel_counts(tris: &[TriMesh], spacing: f32) -> Vec<u64> {
                     }
                     let [a, b, c] = idx.map(|v| m.positions[v]);
                     let area = 0.5 * (b - a).cross(c - a).length();
-                    if !(area > 0.0) || !area.is_finite() {
+                    if area.is_nan() || area <= 0.0 || !area.is_finite() {
                         return 0;
                     }
                     let k = if spacing > 0.0 && spacing.is_finite() {

@@ -143,7 +143,7 @@ impl FarLayer {
         let mut domega: Vec<Vec<f32>> = Vec::new();
         let mut down = Vec::new();
         let mut r = layout.res;
-        while levels.len() < MAX_LEVELS && r % 2 == 0 && r / 2 >= 2 {
+        while levels.len() < MAX_LEVELS && r.is_multiple_of(2) && r / 2 >= 2 {
             r /= 2;
             levels.push(Layer::new(r));
             let d = CubeLayout::new(r).domega;

@@ -38,7 +38,7 @@ pub struct CubeLayout {
 #[inline]
 fn face_axes(face: usize) -> (usize, f32, usize, usize) {
     let k = face / 2;
-    let s = if face % 2 == 0 { 1.0 } else { -1.0 };
+    let s = if face.is_multiple_of(2) { 1.0 } else { -1.0 };
     (k, s, (k + 1) % 3, (k + 2) % 3)
 }
 
@@ -224,9 +224,9 @@ mod tests {
             let axis = axis.normalize();
             let mut cand = vec![false; l.n_pixels()];
             l.for_candidates(axis, ang, |p| cand[p] = true);
-            for p in 0..l.n_pixels() {
-                if l.dir[p].dot(axis) >= ang.cos() {
-                    assert!(cand[p], "pixel {p} missed for axis {axis} angle {ang}");
+            for (p, (d, &c)) in l.dir.iter().zip(&cand).enumerate() {
+                if d.dot(axis) >= ang.cos() {
+                    assert!(c, "pixel {p} missed for axis {axis} angle {ang}");
                 }
             }
         }

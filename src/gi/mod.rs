@@ -33,6 +33,9 @@
 //! assert!(out.indirect.is_none()); // no lights
 //! ```
 
+// `!(x > y)` comparisons are deliberate: they also reject NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 mod buffer;
 mod composite;
 mod direct;

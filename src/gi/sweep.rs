@@ -201,6 +201,7 @@ impl Slice {
     /// Clears what the previous slice wrote into `sig` and `sj`, then writes
     /// the extinction along the sweep (`q`, [`quadric`]) and the premultiplied
     /// radiance of slice `i`'s occupied voxels; marks the rows they are in.
+    #[allow(clippy::too_many_arguments)]
     fn load(&mut self, occ: &Occupied, i: usize, q: &[f32; 6], nf: usize, pw: usize, want_color: bool, rows: &mut [bool]) {
         for &p in &self.written {
             let p = p as usize;
@@ -316,7 +317,7 @@ fn exp_neg(d: f32) -> f32 {
 /// slice `up`, whose row `u0..` lies behind `cur`'s row `p0..`; compiled
 /// for the CPU's vector unit where it has AVX2 ([`step_row`]).
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
+#[allow(clippy::too_many_arguments, clippy::needless_range_loop)] // index loops: what the compiler vectorises
 fn step_row_body(cur: &mut Slice, up: &Slice, lerp: Lerp4, p0: usize, u0: usize, delta: f32, want_color: bool, s: &mut Rows) {
     let n = s.e.len();
     // Extinction upstream, the step's optical depth and its transmittance.
@@ -477,10 +478,10 @@ fn sweep_with(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bo
             // (`handoff`: off only in the test that measures what it corrects.)
             if want_color {
                 let mut l = [0.0f32; 3];
-                for ch in 0..3 {
+                for (ch, lc) in l.iter_mut().enumerate() {
                     let sj_u = bilerp(&up.sj[ch], pw, um, uf);
                     let sj_y = bilerp(&cur.sj[ch], pw, dm, df) * lk.f + sj_u * (1.0 - lk.f);
-                    l[ch] = (1.0 - e) * mean_radiance(sig_y, sig_u, sj_y, sj_u) + e * bilerp(&up.l[ch], pw, um, uf);
+                    *lc = (1.0 - e) * mean_radiance(sig_y, sig_u, sj_y, sj_u) + e * bilerp(&up.l[ch], pw, um, uf);
                 }
                 res.l[r] = Vec3::from_array(l);
             }

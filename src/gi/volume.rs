@@ -200,8 +200,8 @@ impl FibreVolume {
                     let m = [a * t.x * t.x, a * t.y * t.y, a * t.z * t.z, a * t.x * t.y, a * t.x * t.z, a * t.y * t.z];
                     splat_plane(plane, n, base, f, |s, w| {
                         s.a += a * w;
-                        for q in 0..6 {
-                            s.m[q] += m[q] * w;
+                        for (sq, mq) in s.m.iter_mut().zip(&m) {
+                            *sq += mq * w;
                         }
                     });
                 }

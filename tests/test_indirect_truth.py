@@ -162,12 +162,27 @@ def test_sphere_and_dome_lights(backend):
     np.testing.assert_allclose(e[1], math.pi * 0.5 + far, rtol=0.03)
 
 
-def test_textured_dome_is_refused():
+def _sky_texture(path):
+    """A small latlong Radiance map the bake reads (bright above, dark below)."""
+    import dcc_scenes
+
+    tex = np.zeros((4, 4, 3))
+    tex[:2] = 1.0
+    dcc_scenes.write_rgbe(path, tex)
+    return path
+
+
+def test_textured_dome_is_refused(tmp_path):
     stage = _plane_stage()
     dome = UsdLux.DomeLight.Define(stage, "/World/Sky")
-    dome.CreateTextureFileAttr(Sdf.AssetPath("/nonexistent/sky.exr"))
+    dome.CreateTextureFileAttr(Sdf.AssetPath(str(_sky_texture(tmp_path / "sky.hdr"))))
     with pytest.raises(bounce.Unsupported, match="textured DomeLight"):
         bounce.read_lights(stage, Usd.TimeCode.Default())
+    # A texture that cannot be read leaves the dome untextured, as the bake
+    # uses it: the truth models that.
+    dome.GetTextureFileAttr().Set(Sdf.AssetPath("/nonexistent/sky.exr"))
+    (light,) = [x for x in bounce.read_lights(stage, Usd.TimeCode.Default()) if x["kind"] == "dome"]
+    assert light["texture"] is None
 
 
 def _hair_stage():
@@ -383,12 +398,13 @@ def test_bake_verify_cvs_lands_in_a_valid_report(lit_bake, tmp_path):
     assert not errors, errors[:3]
 
 
-def test_what_the_indirect_truth_cannot_model_is_said_and_ao_still_scored(lit_bake):
+def test_what_the_indirect_truth_cannot_model_is_said_and_ao_still_scored(lit_bake, tmp_path):
     groom, out = lit_bake
     # A textured dome in the input: not modelled by the truth.
     inp = Usd.Stage.Open(str(groom))
     inp.SetEditTarget(inp.GetSessionLayer())
-    UsdLux.DomeLight.Define(inp, "/World/TexturedSky").CreateTextureFileAttr(Sdf.AssetPath("sky.exr"))
+    sky = _sky_texture(tmp_path / "sky.hdr")
+    UsdLux.DomeLight.Define(inp, "/World/TexturedSky").CreateTextureFileAttr(Sdf.AssetPath(str(sky)))
     res = hv.verify(inp, Usd.Stage.Open(str(out)), samples=16, rays=16, seed=1)
     assert "textured DomeLight" in res["indirect"]["error"]
     assert all(f["n"] > 0 and "indirect" not in f for r in res["prims"] for f in r["frames"])

@@ -72,9 +72,10 @@ def read_lights(stage, time):
             light = read_light(prim, time, [])
             if light is None:
                 continue
-            if light["kind"] == "dome" and light.get("texture"):
-                raise Unsupported(f"{light['name']}: a textured DomeLight ({light['texture']}) is not modelled by the "
-                                  "indirect truth")
+            # A texture that could not be read left the light untextured, as
+            # the bake uses it (usd_io warns); one that was read is not modelled.
+            if light["kind"] == "dome" and light.get("texture") is not None:
+                raise Unsupported(f"{light['name']}: a textured DomeLight is not modelled by the indirect truth")
             out.append(light)
     return out
 

@@ -125,3 +125,23 @@ def test_stale_temporary_files_do_not_disturb_the_next_run(long_groom, tmp_path)
     for p in stale:
         assert p.read_text() == "#usda 1.0\n(half a layer", f"{p.name} was written through"
     assert sorted(_temps(tmp_path)) == sorted(p.name for p in stale)
+
+
+def test_an_interrupt_python_could_not_raise_is_sent_again(monkeypatch):
+    """Where the signal handler runs inside a callback (an import lock's clean-up),
+    Python reports its exception as unraisable and carries on: the run's hook
+    sends the signal again instead of printing it; anything else is printed as
+    before."""
+    import types
+
+    from hairgi import cli
+    from hairgi.errors import Interrupted
+
+    sent, printed = [], []
+    monkeypatch.setattr(cli.os, "kill", lambda pid, signum: sent.append((pid, signum)))
+    hook = cli._interrupt_again_when_swallowed(printed.append)
+    hook(types.SimpleNamespace(exc_value=Interrupted(signal.SIGTERM)))
+    assert sent == [(os.getpid(), signal.SIGTERM)] and printed == []
+    other = types.SimpleNamespace(exc_value=ValueError("x"))
+    hook(other)
+    assert printed == [other] and len(sent) == 1

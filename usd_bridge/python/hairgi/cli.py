@@ -256,15 +256,33 @@ def _raise_interrupted(signum, frame):
     raise Interrupted(signum)
 
 
+def _interrupt_again_when_swallowed(hook):
+    """A ``sys.unraisablehook`` for the run: an interrupt raised where Python
+    cannot propagate it (the signal handler ran inside a callback, e.g. an
+    import lock's clean-up during a first import in verify) is not printed as
+    an ignored exception; the signal is sent again, to land at the next
+    instruction of the run. Anything else goes to ``hook``."""
+
+    def unraisable(info):
+        if isinstance(info.exc_value, Interrupted):
+            os.kill(os.getpid(), info.exc_value.signum)
+            return
+        hook(info)
+
+    return unraisable
+
+
 def main(argv=None) -> int:
     as_program = argv is None  # the console script or ``python -m hairgi``
     argv = sys.argv[1:] if argv is None else list(argv)
     # SIGINT and SIGTERM unwind the run as an exception, so that every
     # temporary file is removed on the way out; exit 128 + the signal number.
     handlers = {}
+    unraisable = sys.unraisablehook
     if threading.current_thread() is threading.main_thread():
         for signum in (signal.SIGINT, signal.SIGTERM):
             handlers[signum] = signal.signal(signum, _raise_interrupted)
+        sys.unraisablehook = _interrupt_again_when_swallowed(unraisable)
     try:
         return _main(argv)
     except KeyboardInterrupt as exc:
@@ -283,6 +301,7 @@ def main(argv=None) -> int:
     finally:
         for signum, handler in handlers.items():
             signal.signal(signum, handler)
+        sys.unraisablehook = unraisable
 
 
 def _main(argv):

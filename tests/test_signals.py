@@ -81,9 +81,11 @@ def test_signal_while_the_layer_is_in_its_temporary_file(long_groom, tmp_path, s
     _wait_for(proc, lambda: any(n.startswith("gi.tmp-") and n.endswith(".usdc") for n in _temps(tmp_path)),
               "temporary layer beside the output")
     # Sent again every 0.25 s until the run ends, as a user presses Ctrl-C
-    # again: about one first signal in six sent during the tube truth was
-    # lost (the run went on and wrote its outputs; where in the verify it is
-    # swallowed is not known), a second one always landed.
+    # again: about one first signal in six sent during the tube truth used to
+    # be lost. One place where Python swallows it is a callback (an import
+    # lock's clean-up: "Exception ignored in ... _get_module_lock"), which the
+    # run's unraisable hook now answers by sending the signal again
+    # (test_an_interrupt_python_could_not_raise_is_sent_again).
     t0 = time.monotonic()
     while proc.poll() is None and time.monotonic() - t0 < 120:
         proc.send_signal(signum)

@@ -365,6 +365,11 @@ EXPECTED = {4910: "exit 0"}
 def test_bench_mutant(fuzz_material, tmp_path, i):
     import fuzz_usd
 
+    if not (fuzz_usd.CONFORMANCE / "manifest.json").exists():
+        # The bench's seed material includes the conformance files: without
+        # them mutant i is another file (test_conformance skips the same way).
+        pytest.skip(f"no conformance set at {fuzz_usd.CONFORMANCE} (set HAIRGI_SHARED)")
+
     desc = fuzz_usd.make_mutant(0, i, fuzz_material, tmp_path / f"m{i}")
     before = fuzz_usd._digest(desc["inputs"])
     code, escaped, stderr = fuzz_usd.run_in_process(desc)

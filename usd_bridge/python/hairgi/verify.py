@@ -382,6 +382,24 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
         return bounce.indirect(scene, lights, pts, nrm, rays, seed=seed, bias=b, max_distance=max_distance,
                                stream_ids=sid, exclude=ex, reference=tan, light_samples=light_samples, grey=True)
 
+    def _score_indirect(scene, lights, b, prim, path, tc, n_rows, idx, pts, nrm, sid, ex, ref, key_of, st):
+        """``prim``'s ``indirect`` at rows ``idx`` (of ``n_rows``) against the
+        one-bounce truth into ``st["indirect"]``; returns the values keyed by
+        ``key_of(row)`` for the flicker and the rays traced."""
+        ours_ind = _primvar_array(prim, "indirect", tc, (3,)) if lights is not None else None
+        if ours_ind is None or len(ours_ind) != n_rows or not len(idx):
+            return {}, 0
+        ti, _, tse = _ind(scene, lights, pts, nrm, b, sid, ex, ref)
+        good = np.isfinite(ti).all(axis=1) & np.isfinite(ours_ind[idx]).all(axis=1)
+        kd = {}
+        if good.any():
+            st["indirect"] = _indirect_stats(ours_ind[idx][good], ti[good], tse[good])
+            kd = {key_of(i): (float(o), float(tv), float(e)) for i, o, tv, e, g in
+                  zip(idx, _grey(ours_ind[idx]), _grey(ti), tse, good) if g}
+        if per_point_extra is not None:
+            per_point_extra[(path, _time_value(tc), "indirect")] = (idx, ours_ind[idx], ti, tse)
+        return kd, len(idx) * rays
+
     for fi, tc in enumerate(frames):
         t0 = _time.perf_counter()
         scene = _scene(backend, input_stage, tc)
@@ -425,18 +443,9 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
             st = _stats(ao[idx][ok], truth[ok], se[ok]) if ok.any() else {"n": 0}
             st["time"] = _time_value(tc)
             st["n_points"] = int(len(p))
-            kd = {}
-            ours_ind = _primvar_array(prim, "indirect", tc, (3,)) if lights is not None else None
-            if ours_ind is not None and len(ours_ind) == len(p) and len(idx):
-                ti, _, tse = _ind(scene, lights, p[idx], n[idx], b, sid, ex, tan)
-                n_ind_traced += len(idx) * rays
-                good = np.isfinite(ti).all(axis=1) & np.isfinite(ours_ind[idx]).all(axis=1)
-                if good.any():
-                    st["indirect"] = _indirect_stats(ours_ind[idx][good], ti[good], tse[good])
-                    kd = {keys[fi][i]: (float(o), float(tv), float(e)) for i, o, tv, e, g in
-                          zip(idx, _grey(ours_ind[idx]), _grey(ti), tse, good) if g}
-                if per_point_extra is not None:
-                    per_point_extra[(path, _time_value(tc), "indirect")] = (idx, ours_ind[idx], ti, tse)
+            kd, traced = _score_indirect(scene, lights, b, prim, path, tc, len(p), idx, p[idx], n[idx], sid, ex, tan,
+                                         lambda i: keys[fi][i], st)
+            n_ind_traced += traced
             results[path]["frames"].append(st)
             keyed[path].append({keys[fi][i]: (float(ao[i]), float(tv), float(e)) for i, tv, e, good in zip(idx, truth, se, ok) if good})
             keyed_ind[path].append(kd)
@@ -470,18 +479,9 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
             st = _stats(ours[idx][ok], truth[ok], se[ok]) if ok.any() else {"n": 0}
             st["time"] = _time_value(tc)
             st["n_points"] = int(len(ours))
-            kd = {}
-            ours_ind = _primvar_array(m, "indirect", tc, (3,)) if lights is not None else None
-            if ours_ind is not None and len(ours_ind) == len(ours) and len(idx):
-                ti, _, tse = _ind(scene, lights, pw[idx], nrm[idx], b, sid, None, edge)
-                n_ind_traced += len(idx) * rays
-                good = np.isfinite(ti).all(axis=1) & np.isfinite(ours_ind[idx]).all(axis=1)
-                if good.any():
-                    st["indirect"] = _indirect_stats(ours_ind[idx][good], ti[good], tse[good])
-                    kd = {int(i): (float(o), float(tv), float(e)) for i, o, tv, e, g in
-                          zip(idx, _grey(ours_ind[idx]), _grey(ti), tse, good) if g}
-                if per_point_extra is not None:
-                    per_point_extra[(path, _time_value(tc), "indirect")] = (idx, ours_ind[idx], ti, tse)
+            kd, traced = _score_indirect(scene, lights, b, m, path, tc, len(ours), idx, pw[idx], nrm[idx], sid, None, edge,
+                                         int, st)
+            n_ind_traced += traced
             results[path]["frames"].append(st)
             keyed[path].append({int(i): (float(ours[i]), float(tv), float(e)) for i, tv, e, good in zip(idx, truth, se, ok) if good})
             keyed_ind[path].append(kd)

@@ -5,7 +5,7 @@ bundled example), long straight hair on the same character, or short curly fur o
     python examples/make_groom.py OUT.usda [--style head|long|fur] [--curves N]
                                            [--cvs M] [--frames F] [--seed S]
 
-Three grooms of different character, for accuracy tests of the hair AO:
+Four grooms of different character, for accuracy tests of the hair AO:
 
     head  (the default; the bundled example) 35-46 cm blonde hair in tight clumps of
           about 35 curves, rooted on the upper back of the scalp, combed back and
@@ -14,6 +14,10 @@ Three grooms of different character, for accuracy tests of the hair AO:
           loose clumps of about 15 and with hardly any frizz, falling well below the
           shoulders: down the back and, from the sides, over the shoulders. The same
           head, torso and hair widths as head.
+    locks 400 thick locks (0.9 cm wide at the root, 0.6 at the tip: about as wide as
+          their spacing on the scalp), 28-40 cm, from the whole scalp in loose groups of
+          about 6: hair that is thick against its spacing (dreadlocks, stylised hair, a
+          DCC's default strand radius). The same head and torso.
     fur   short curly fur on a ball (radius 10 cm, resting on y = 0; no head or torso):
           curves rooted evenly over the whole sphere, 1.5-3 cm long, thinner than hair,
           each a small helix (0.15-0.3 cm radius, 1-1.5 turns, at most 100 degrees per
@@ -317,6 +321,16 @@ LONG_LOOK = SimpleNamespace(
     sway=(0.6, 1.4),
     color=(0.30, 0.19, 0.11),               # dark brown
     typical_length=55.0)
+LOCKS_LOOK = SimpleNamespace(
+    scalp=on_full_scalp, comb=comb_parted,
+    curves_per_clump=6, max_clumps=80,      # locks hang in loose groups
+    length=(28.0, 40.0), sim_steps=97,
+    tip_tight=(0.7, 0.95),
+    frizz=(0.1, 0.4),
+    sway=(0.8, 1.8),
+    color=(0.22, 0.14, 0.09),               # dark brown
+    typical_length=35.0,
+    width=(0.9, 0.6))                       # cm, root -> tip: about the locks' spacing
 
 
 def build_hair(rng, n_curves, n_cvs, n_frames, look=HEAD_LOOK):
@@ -358,7 +372,8 @@ def build_hair(rng, n_curves, n_cvs, n_frames, look=HEAD_LOOK):
     # B-spline curves cut inside their CVs where they bend round a shape: keep the CVs
     # further out when they are sparse (chord sag ~ seg^2 / 8r, r >= 5 cm here)
     seg = look.typical_length / (n_cvs - 1)
-    extra = 1.5 * seg * seg / (8.0 * 5.0)
+    root_w, tip_w = getattr(look, "width", (0.02, 0.004))
+    extra = 1.5 * seg * seg / (8.0 * 5.0) + 0.5 * root_w    # a thick strand's surface clear too
 
     # The CVs, a block of curves at a time: every step is per CV or per curve, so the
     # blocks give the same numbers as one pass, without whole-groom temporaries (at
@@ -381,7 +396,7 @@ def build_hair(rng, n_curves, n_cvs, n_frames, look=HEAD_LOOK):
             pts[:, 0] = roots[c]
             frames[fi][c] = pts
 
-    widths = 0.004 + (0.02 - 0.004) * (1.0 - t[0]) ** 1.2           # root 0.02 -> tip 0.004
+    widths = tip_w + (root_w - tip_w) * (1.0 - t[0]) ** 1.2          # root 0.02 -> tip 0.004 cm
     base_col = np.array(look.color)
     clump_tint = rng.normal(0, 0.035, (n_clumps, 1))
     col = base_col * (1.0 + clump_tint[clump] + rng.normal(0, 0.025, (n_curves, 1)))
@@ -693,6 +708,12 @@ STYLES = {
         doc="hairgi example groom (--style long): head and shoulders with %d loosely clumped, "
             "straight long-hair curves falling past the shoulders (cubic bspline, %d CVs each), "
             "%d frames, seed %d. Written by examples/make_groom.py; centimetres, Y up."),
+    "locks": SimpleNamespace(
+        subject=head_and_shoulders, look=LOCKS_LOOK, cvs=24, curves=400,
+        camera=((120.0, 158.0, -180.0), (0.0, 128.0, -4.0), 215.0),  # behind, 3/4
+        doc="hairgi example groom (--style locks): head and shoulders with %d thick locks "
+            "(0.9 cm wide at the root, about their spacing; cubic bspline, %d CVs each), %d frames, "
+            "seed %d. Written by examples/make_groom.py; centimetres, Y up."),
     "fur": SimpleNamespace(
         subject=ball_with_fur, look=None, cvs=6,
         camera=((55.0, 40.0, 72.0), (0.0, 10.0, 0.0), 95.0),         # the ball, front right above
@@ -721,14 +742,18 @@ def main(argv=None):
     ap.add_argument("out", help="output layer (.usda; .usdc or .usd also work)")
     ap.add_argument("--style", choices=list(STYLES), default="head",
                     help="head (default): the bundled example; long: long straight hair; "
-                         "fur: short curly fur on a ball (meant for --curves 20000)")
-    ap.add_argument("--curves", type=int, default=3000)
+                         "locks: 400 thick locks; fur: short curly fur on a ball (meant for "
+                         "--curves 20000)")
+    ap.add_argument("--curves", type=int, default=None,
+                    help="number of curves (default 3000; 400 for --style locks)")
     ap.add_argument("--cvs", "--cvs-per-curve", dest="cvs_per_curve", type=int, default=None,
                     help="CVs per curve, at least 4 (default 24; 6 for --style fur)")
     ap.add_argument("--frames", type=int, default=4)
     ap.add_argument("--seed", type=int, default=7)
     a = ap.parse_args(argv)
     n_cvs = STYLES[a.style].cvs if a.cvs_per_curve is None else a.cvs_per_curve
+    if a.curves is None:
+        a.curves = getattr(STYLES[a.style], "curves", 3000)
     if a.curves < 1:
         ap.error("--curves must be at least 1")
     if n_cvs < 4:

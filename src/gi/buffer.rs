@@ -108,6 +108,8 @@ pub struct GatherOut {
     pub n_strands: u32,
     /// Of those, near-field pieces.
     pub n_near: u32,
+    /// Of the near pieces, those wide enough to be ray-cast as capsules.
+    pub n_strands_raster: u32,
     /// Nodes skipped by occlusion culling.
     pub n_culled: u32,
 }

@@ -4,9 +4,10 @@
 //! The types the steps share are in `buffer.rs`.
 
 use super::buffer::Pixels;
+use super::NearHair;
 use super::far::FarLayer;
 pub use super::buffer::{FarSample, GatherCfg, GatherOut, Near, Own};
-use super::splat::{splat_strand, StrandPiece};
+use super::splat::{raster_strand, ray_segment, splat_strand, strand_is_wide, Joints, StrandPiece};
 use super::integrate::{integrate, weights};
 use super::microbuffer::CubeLayout;
 use super::octree::Octree;
@@ -20,11 +21,13 @@ pub struct Scratch {
     stack: Vec<u32>,
     hits: Vec<(u32, f32)>,
     found: Vec<(u32, f32)>,
+    /// The strands whose tube holds the receiver (`splat_near`).
+    inside: Vec<u64>,
 }
 
 impl Scratch {
     pub fn new(layout: &CubeLayout) -> Scratch {
-        Scratch { px: Pixels::new(layout), far: FarLayer::new(layout), stack: Vec::new(), hits: Vec::new(), found: Vec::new() }
+        Scratch { px: Pixels::new(layout), far: FarLayer::new(layout), stack: Vec::new(), hits: Vec::new(), found: Vec::new(), inside: Vec::new() }
     }
 }
 
@@ -69,17 +72,33 @@ pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, own: Own, far: O
 }
 
 /// Splats every near piece whose centre lies within the near radius of `x`,
-/// but those of the receiver's own strand, nearest first.
+/// but those of the receiver's own strand and of strands it is inside,
+/// nearest first.
 #[allow(clippy::too_many_arguments)]
 fn splat_near(cfg: &GatherCfg, near: &Near, x: Vec3, n: Vec3, omni: bool, own: Own, s: &mut Scratch, out: &mut GatherOut) {
     let h = near.hair;
     let r = h.radius;
+    let pixel_angle = 2.0 / cfg.layout.res as f32;
     s.found.clear();
     near.index.within_unsorted_into(x, r * r, &mut s.found);
     crate::spatial::sort_by_distance(&mut s.found);
+    // A receiver inside a strand's tube sees none of that strand (its rays
+    // leave it; as in the ray-traced truth).
+    s.inside.clear();
+    for &(j, d2) in &s.found {
+        let j = j as usize;
+        let (l, r) = (h.length[j], 0.5 * h.area[j] / h.length[j].max(f32::MIN_POSITIVE));
+        if !(l > 0.0) || d2 > (0.5 * l + r) * (0.5 * l + r) {
+            continue;
+        }
+        let start = h.p[j] - x - h.tangent[j] * (0.5 * l);
+        if ray_segment(Vec3::ZERO, start, h.tangent[j], l).1 <= r && !s.inside.contains(&h.strand[j]) {
+            s.inside.push(h.strand[j]);
+        }
+    }
     for k in 0..s.found.len() {
         let j = s.found[k].0 as usize;
-        if h.strand[j] == own.strand || h.length[j] <= 0.0 {
+        if h.strand[j] == own.strand || h.length[j] <= 0.0 || s.inside.contains(&h.strand[j]) {
             continue;
         }
         let piece = StrandPiece {
@@ -91,7 +110,34 @@ fn splat_near(cfg: &GatherCfg, near: &Near, x: Vec3, n: Vec3, omni: bool, own: O
             spread: 0.0,
             col: own.radiosity,
         };
-        splat_strand(cfg, &mut s.px, &mut s.hits, x, n, omni, &piece, out);
         out.n_near += 1;
+        // A near piece is one strand: where it is wider than about two
+        // pixels it is opaque over them, which optical depth spread over
+        // round splats is not (a strand as wide as its spacing came out 0.06
+        // too open).
+        let r = 0.5 * h.area[j] / h.length[j];
+        let start = h.p[j] - x - h.tangent[j] * (0.5 * h.length[j]);
+        let (_, axis_dist) = ray_segment(Vec3::ZERO, start, h.tangent[j], h.length[j]);
+        if strand_is_wide(r, axis_dist, pixel_angle) {
+            out.n_strands_raster += 1;
+            raster_strand(cfg, &mut s.px, x, &piece, r, joints(h, j));
+            continue;
+        }
+        splat_strand(cfg, &mut s.px, &mut s.hits, x, n, omni, &piece, out);
+    }
+}
+
+/// The tangents of the pieces joined to piece `j`'s ends: the strand's
+/// pieces are consecutive, in order, and joined where one's end is the
+/// next's start (a piece left out for bad data breaks the joint).
+fn joints(h: &NearHair, j: usize) -> Joints {
+    let end = |k: usize| h.p[k] + h.tangent[k] * (0.5 * h.length[k]);
+    let start = |k: usize| h.p[k] - h.tangent[k] * (0.5 * h.length[k]);
+    let joined = |k0: usize, k1: usize| {
+        h.strand[k0] == h.strand[k1] && h.length[k0] > 0.0 && h.length[k1] > 0.0 && (end(k0) - start(k1)).length() <= 1e-3 * h.length[k0].min(h.length[k1])
+    };
+    Joints {
+        prev: (j > 0 && joined(j - 1, j)).then(|| h.tangent[j - 1]),
+        next: (j + 1 < h.len() && joined(j, j + 1)).then(|| h.tangent[j + 1]),
     }
 }

@@ -466,6 +466,10 @@ pub struct GiStats {
     /// Of those, near-field pieces.
     #[serde(default)]
     pub mean_near: f64,
+    /// Of the near pieces, those wider than about two pixels, ray-cast as
+    /// opaque capsules.
+    #[serde(default)]
+    pub mean_near_raster: f64,
     /// The far field, when the far hair is a volume.
     #[serde(default)]
     pub far: FarStats,
@@ -501,6 +505,10 @@ pub struct FarStats {
     /// volume's scale (a splat by centre would shrink them to their centres)
     /// and the far hair stays the clusters' (`model` says which ran).
     pub thick_fraction: f32,
+    /// Why the far hair is the clusters' although `gi.far` asked for the
+    /// volume; absent when it ran as asked.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fallback: Option<String>,
 }
 
 /// The part of `hair`'s strand area in pieces wider than `voxel`.
@@ -564,6 +572,7 @@ fn far_volume(surfels: &Surfels, hair: &NearHair, receivers: &Receivers, layout:
         sweep_seconds: t1.elapsed().as_secs_f64(),
         mesh_tree_seconds,
         thick_fraction: 0.0,
+        fallback: None,
     };
     (far, taps, mesh_tree, stats)
 }
@@ -694,7 +703,10 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
     // bounce, only the meshes' tree is needed (`far_volume`).
     let bounces = params.bounces.max(1);
     let thick = near.map_or(0.0, |h| thick_fraction(h, params.far_voxel * h.radius));
-    let volume_far = params.far == FarModel::Volume && near.is_some_and(|h| h.radius > 0.0 && !h.is_empty()) && thick <= 0.5;
+    // The sweeps run to the grid's edge at full weight: a distance limit or
+    // an exponential falloff is the clusters' to honour.
+    let limited = params.max_distance.is_some_and(|d| d > 0.0 && d.is_finite()) || params.falloff == Falloff::Exponential;
+    let volume_far = params.far == FarModel::Volume && near.is_some_and(|h| h.radius > 0.0 && !h.is_empty()) && thick <= 0.5 && !limited;
     let extra_bounces = want_color && bounces > 1 && ns > 0;
     let t0 = Instant::now();
     let mut tree = if volume_far && !extra_bounces { Octree::build(&Surfels::default()) } else { Octree::build(surfels) };
@@ -724,7 +736,16 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
         strand: receivers.strand.get(i).copied().unwrap_or(u64::MAX),
         radiosity: receivers.self_radiosity.get(i).copied().unwrap_or(Vec3::ZERO),
     };
-    let mut far_stats = FarStats { model: FarModel::Clusters, thick_fraction: thick, ..Default::default() };
+    let fallback = (params.far == FarModel::Volume && !volume_far).then_some(
+        if limited {
+            "gi.max_distance or an exponential falloff is set (the volume's sweeps are not limited)"
+        } else if thick > 0.5 {
+            "more than half the strand area is in pieces wider than the voxel"
+        } else {
+            "no near field (gi.near_field off, or no hair)"
+        },
+    );
+    let mut far_stats = FarStats { model: FarModel::Clusters, thick_fraction: thick, fallback: fallback.map(str::to_string), ..Default::default() };
     // The tree the gather traversed: (surfels, nodes, depth).
     let mut traversed = (tree.p.len(), tree.nodes.len(), tree.depth);
     let mut g = match near_index.as_ref().filter(|_| volume_far) {
@@ -733,7 +754,7 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
             // gather's tree holds the meshes only.
             let (far, taps, mesh_tree, st) = far_volume(surfels, hair, receivers, &layout, params, want_color);
             build_seconds += st.mesh_tree_seconds;
-            far_stats = FarStats { thick_fraction: thick, ..st };
+            far_stats = FarStats { thick_fraction: thick, fallback: None, ..st };
             traversed = (mesh_tree.p.len(), mesh_tree.nodes.len(), mesh_tree.depth);
             cfg.far = Some(&taps);
             gather_all(&mesh_tree, &cfg, &receivers.p, &receivers.n, &own, Some(&far), Some(progress))
@@ -770,6 +791,7 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
         mean_culled: g.iter().map(|o| o.n_culled as f64).sum::<f64>() / nr,
         mean_strands: g.iter().map(|o| o.n_strands as f64).sum::<f64>() / nr,
         mean_near: g.iter().map(|o| o.n_near as f64).sum::<f64>() / nr,
+        mean_near_raster: g.iter().map(|o| o.n_strands_raster as f64).sum::<f64>() / nr,
         far: far_stats,
         build_seconds,
         bounce_seconds,

@@ -5,7 +5,9 @@
 //! - [`raster_disc`]: a near disc ray-cast through every candidate pixel
 //!   (exact visibility);
 //! - [`splat_strand`]: a strand piece, cut into sub-pieces no longer than a
-//!   pixel, each splatted with its own distance and projected area.
+//!   pixel, each splatted with its own distance and projected area;
+//! - [`raster_strand`]: a near strand wider than about two pixels, ray-cast
+//!   as an opaque capsule (exact visibility, as for wide discs).
 
 use super::buffer::{GatherCfg, GatherOut, Kind, Pixels};
 use super::microbuffer::CubeLayout;
@@ -299,9 +301,148 @@ pub fn splat_strand(cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>
     }
 }
 
+/// Whether a single strand of radius `r` whose axis passes `dist` from the
+/// receiver is wide enough to be ray-cast ([`raster_strand`]) rather than
+/// splatted as optical depth: its angular radius above a pixel (`pixel_angle`,
+/// a face pixel's width at the face centre), the rule wide discs follow.
+#[inline]
+pub fn strand_is_wide(r: f32, dist: f32, pixel_angle: f32) -> bool {
+    r > pixel_angle * dist
+}
+
+/// The closest approach of the ray `s·d` (s ≥ 0, `d` unit) to the segment
+/// `a + u·t` (u ∈ [0, `len`], `t` unit), both relative to the ray's origin:
+/// `(s, distance)`.
+#[inline]
+pub fn ray_segment(d: Vec3, a: Vec3, t: Vec3, len: f32) -> (f32, f32) {
+    let b = d.dot(t);
+    let (da, ta) = (d.dot(a), t.dot(a));
+    let denom = 1.0 - b * b;
+    // Unclamped closest points (parallel: the segment's start), then the
+    // segment's clamp, then the ray's, then the segment's again.
+    let s0 = if denom > 1e-6 { (da - b * ta) / denom } else { da };
+    let u0 = (s0 * b - ta).clamp(0.0, len);
+    let s = (u0 * b + da).max(0.0);
+    let u = (s * b - ta).clamp(0.0, len);
+    (s, (d * s - a - t * u).length())
+}
+
+/// The neighbours of a strand piece along its strand: the unit tangents of
+/// the pieces joined to its start and to its end (`None`: the strand ends
+/// there, rounded).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Joints {
+    pub prev: Option<Vec3>,
+    pub next: Option<Vec3>,
+}
+
+/// Ray-casts a single strand piece as an opaque tube of radius `r` about its
+/// axis: every candidate pixel whose central ray passes within `r` of the
+/// axis is covered (as [`Kind::Piece`], so that pieces of other strands
+/// behind it add up as pieces do), the fraction ramped over a pixel's width
+/// at the hit's distance so that the edge is anti-aliased; the distance of
+/// closest approach is the fragment's depth. Where the strand goes on
+/// (`joints`), the tube ends at the plane that bisects the joint (mitred),
+/// so that consecutive pieces tile the strand without overlapping (capsules
+/// doubled the edge pixels at every joint: +0.04 of AO on thick locks) or
+/// leaving gaps at bends; where it ends, the end is rounded, as a round
+/// curve's is. A receiver inside the tube does not see it (a ray leaving a
+/// strand it starts in is not occluded, as in the ray-traced truth). Returns
+/// whether anything was splatted.
+pub fn raster_strand(cfg: &GatherCfg, px: &mut Pixels, x: Vec3, s: &StrandPiece, r: f32, joints: Joints) -> bool {
+    let l = cfg.layout;
+    let half = 0.5 * s.length;
+    let t = s.tangent;
+    let a = s.centre - x - t * half; // start, relative to the receiver
+    let b = a + t * s.length;
+    let mitre = |o: Option<Vec3>| o.filter(|o| o.dot(t) > 0.0).map(|o| (o + t).normalize());
+    let (m0, m1) = (mitre(joints.prev), mitre(joints.next));
+    let within = |q: Vec3| m0.is_none_or(|m| (q - a).dot(m) >= 0.0) && m1.is_none_or(|m| (q - b).dot(m) < 0.0);
+    if within(Vec3::ZERO) && ray_segment(Vec3::ZERO, a, t, s.length).1 <= r {
+        return false;
+    }
+    let v = s.centre - x;
+    let dist = v.length();
+    let axis = v / dist;
+    // The mitred ends reach at most r beyond the axis' ends (a joint is
+    // mitred only where it bends by less than a right angle; a sharper one
+    // is rounded on both sides).
+    let reach = half + 2.0 * r;
+    let half_angle = if dist > reach { (reach / dist).asin() + 2.0 / l.res as f32 } else { std::f32::consts::PI };
+    let mut any = false;
+    l.for_candidates(axis, half_angle, |p| {
+        if px.w[p] <= 0.0 {
+            return;
+        }
+        let d = l.dir[p];
+        let Some((depth, miss)) = tube_hit(d, a, t, s.length, m0.is_some(), m1.is_some()) else { return };
+        if !(depth > 0.0) || depth > cfg.max_distance || !within(d * depth) {
+            return;
+        }
+        let frac = ((r - miss) / (depth * l.domega[p].sqrt()) + 0.5).clamp(0.0, 1.0);
+        if frac > 0.0 {
+            any = true;
+            px.add(p, depth, frac * cfg.falloff_weight(depth), Kind::Piece, s.col);
+        }
+    });
+    any
+}
+
+/// The closest approach `(s, distance)` of the ray `s·d` to a piece's axis
+/// `a + u·t`: to the axis' infinite line where a joint goes on at that end
+/// (the mitre plane bounds it), to its end point where the strand ends
+/// (the rounded end); `None` for a ray parallel to the axis.
+#[inline]
+fn tube_hit(d: Vec3, a: Vec3, t: Vec3, len: f32, open_start: bool, open_end: bool) -> Option<(f32, f32)> {
+    let bt = d.dot(t);
+    let denom = 1.0 - bt * bt;
+    if denom <= 1e-6 {
+        return None;
+    }
+    let (da, ta) = (d.dot(a), t.dot(a));
+    let s = (da - bt * ta) / denom;
+    let u = s * bt - ta;
+    if (u < 0.0 && !open_start) || (u > len && !open_end) {
+        return Some(ray_segment(d, a, t, len));
+    }
+    Some((s, (d * s - a - t * u).length()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn ray_segment_finds_the_closest_approach() {
+        // A segment along x at height 1 above the ray along z, from x = −1 to 1.
+        let (s, d) = ray_segment(Vec3::Z, Vec3::new(-1.0, 1.0, 3.0), Vec3::X, 2.0);
+        assert!((s - 3.0).abs() < 1e-6 && (d - 1.0).abs() < 1e-6, "{s} {d}");
+        // The segment ends before the ray's line: its end is the closest point.
+        let (s, d) = ray_segment(Vec3::Z, Vec3::new(1.0, 0.0, 2.0), Vec3::X, 2.0);
+        assert!((s - 2.0).abs() < 1e-6 && (d - 1.0).abs() < 1e-6, "{s} {d}");
+        // Behind the origin: the origin is the ray's closest point.
+        let (s, d) = ray_segment(Vec3::Z, Vec3::new(-1.0, 0.0, -2.0), Vec3::X, 2.0);
+        assert!(s == 0.0 && (d - 2.0).abs() < 1e-6, "{s} {d}");
+        // Parallel to the ray, beside it.
+        let (_, d) = ray_segment(Vec3::Z, Vec3::new(0.5, 0.0, 1.0), Vec3::Z, 2.0);
+        assert!((d - 0.5).abs() < 1e-6, "{d}");
+        // Brute force on random cases.
+        let mut rng = crate::rng::SplitMix64::new(5);
+        for _ in 0..500 {
+            let d = rng.unit_vector();
+            let t = rng.unit_vector();
+            let a = rng.unit_vector() * 3.0 * rng.next_f32();
+            let len = 0.1 + 2.0 * rng.next_f32();
+            let (_, got) = ray_segment(d, a, t, len);
+            let mut best = f32::INFINITY;
+            for i in 0..=400 {
+                let q = a + t * (len * i as f32 / 400.0);
+                let s = q.dot(d).max(0.0);
+                best = best.min((d * s - q).length());
+            }
+            assert!(got <= best + 1e-4 && got >= best - 0.01 * len, "{got} vs {best}");
+        }
+    }
 
     #[test]
     fn cap_radius_inverts_the_cap_solid_angle() {
@@ -352,5 +493,37 @@ mod tests {
         for x in [-2.5f32, -2.0, -1e-3, 0.0, 1e-3, 0.999, 1.0, 7.5] {
             assert_eq!(floor_i(x), x.floor() as i32, "{x}");
         }
+    }
+
+    #[test]
+    fn mitred_pieces_tile_a_strand_as_one_piece_does() {
+        use super::super::{gather_cfg, GiParams};
+        let layout = CubeLayout::new(12);
+        let cfg = gather_cfg(&GiParams::default(), &layout, None, false, None);
+        let blank = || {
+            let mut px = Pixels::new(&layout);
+            (px.clamp, px.sort) = (true, true);
+            px.w.fill(1.0);
+            px
+        };
+        let r = 0.3;
+        let whole = StrandPiece { centre: Vec3::new(1.0, 0.2, 0.0), tangent: Vec3::Z, length: 12.0, area: 0.0, rho: 0.0, spread: 0.0, col: Vec3::ZERO };
+        let mut one = blank();
+        raster_strand(&cfg, &mut one, Vec3::ZERO, &whole, r, Joints::default());
+        // The same strand in 48 pieces, joined (mitred) or as capsules.
+        let tiled = |mitred: bool| {
+            let mut px = blank();
+            let n = 48;
+            for k in 0..n {
+                let z = -6.0 + 0.25 * (k as f32 + 0.5);
+                let piece = StrandPiece { centre: Vec3::new(1.0, 0.2, z), length: 0.25, ..whole };
+                let j = Joints { prev: (mitred && k > 0).then_some(Vec3::Z), next: (mitred && k + 1 < n).then_some(Vec3::Z) };
+                raster_strand(&cfg, &mut px, Vec3::ZERO, &piece, r, j);
+            }
+            (0..layout.n_pixels()).map(|p| (px.open(p) - one.open(p)).abs()).fold(0.0f32, f32::max)
+        };
+        assert!(tiled(true) < 1e-4, "mitred pieces differ from the whole strand by {}", tiled(true));
+        // Capsules double the edge pixels at the joints.
+        assert!(tiled(false) > 0.05, "capsules should overlap at the joints: {}", tiled(false));
     }
 }

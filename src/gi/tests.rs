@@ -676,4 +676,59 @@ fn strands_wider_than_the_voxel_keep_the_cluster_far_field() {
     let thin = gi_near(&s, Some(&near), &receivers, &[], &params, &NoProgress);
     assert_eq!(thin.stats.far.model, FarModel::Volume);
     assert_eq!(thin.stats.far.thick_fraction, 0.0);
+    assert_eq!(thin.stats.far.fallback, None);
+    assert!(wide.stats.far.fallback.as_deref().is_some_and(|w| w.contains("wider than the voxel")), "{:?}", wide.stats.far.fallback);
+    // A distance limit is the clusters' to honour (the sweeps run to the
+    // grid's edge): the far hair beyond it is not seen.
+    let limited = GiParams { max_distance: Some(0.5), ..params.clone() };
+    let near_only = gi_near(&s, Some(&near), &receivers, &[], &limited, &NoProgress);
+    assert_eq!(near_only.stats.far.model, FarModel::Clusters);
+    assert!(near_only.stats.far.fallback.as_deref().is_some_and(|w| w.contains("max_distance")), "{:?}", near_only.stats.far.fallback);
+    assert!(thin.ao.iter().all(|&a| a > 0.0), "{:?}", thin.ao);
+    assert!(near_only.ao.iter().all(|&a| a == 0.0), "the ground is 1 from the strands: {:?}", near_only.ao);
+}
+
+/// A long straight opaque strand of radius r, its axis D from a receiver
+/// whose normal points at it, occludes sin α = r / D of the cosine-weighted
+/// hemisphere (the wedge |γ| < α about the axis, for every elevation). Cut
+/// into near pieces, those wider than about two pixels ray-cast as mitred
+/// tubes (the rest, far along it, splatted), straight or bent across the
+/// receiver's view; a receiver inside it does not see it.
+#[test]
+fn a_thick_near_strand_occludes_its_wedge() {
+    let params = GiParams::default();
+    let layout = CubeLayout::new(params.resolution as usize);
+    let tree = octree::Octree::build(&Surfels::default());
+    let (d, half_len) = (1.0f32, 60.0f32);
+    for (r, pieces, zigzag) in [(0.3f32, 240usize, 0.0f32), (0.45, 480, 0.0), (0.3, 240, 0.2)] {
+        let mut near = NearHair { radius: 1.5 * half_len, ..Default::default() };
+        // Along z at x = d; `zigzag`: every piece tilted alternately by that
+        // angle (radians) in the yz-plane, across the receiver's view, the
+        // axis wobbling by ±step·tan(zigzag)/2 about y = 0.
+        let step = 2.0 * half_len / pieces as f32;
+        let mut a = Vec3::new(d, -0.5 * step * zigzag.tan(), -half_len);
+        for k in 0..pieces {
+            let tilt = if k % 2 == 0 { zigzag } else { -zigzag };
+            let t = Vec3::new(0.0, tilt.sin(), tilt.cos());
+            let l = step / tilt.cos();
+            let b = a + t * l;
+            near.push((a + b) * 0.5, t, l, 2.0 * r * l, 7);
+            a = b;
+        }
+        let own = Own { strand: 0, radiosity: Vec3::ZERO };
+        let ao_at = |near: &NearHair, x: Vec3| {
+            let index = crate::spatial::PointIndex::new(&near.p);
+            let cfg = gather_cfg(&params, &layout, None, false, Some(Near { hair: near, index: &index }));
+            gather(&tree, &cfg, x, Vec3::X, own, None, &mut Scratch::new(&layout))
+        };
+        let out = ao_at(&near, Vec3::ZERO);
+        assert!(out.n_strands_raster > 0, "the strand should be ray-cast");
+        // The strand's finite length, the zigzag's wobble (0.05 across the
+        // view at 1) and the pixels take under 0.01 from r/D.
+        let want = r / d;
+        assert!((out.ao - want).abs() < 0.015, "r {r} zigzag {zigzag}: AO {} against {want}", out.ao);
+        // A receiver inside the strand does not see it.
+        let inside = ao_at(&near, Vec3::new(d - 0.5 * r, 0.0, 0.0));
+        assert!(inside.ao < 1e-6, "inside the strand: AO {}", inside.ao);
+    }
 }

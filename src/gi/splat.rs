@@ -358,42 +358,54 @@ pub fn raster_strand(cfg: &GatherCfg, px: &mut Pixels, x: Vec3, s: &StrandPiece,
     let mitre = |o: Option<Vec3>| o.filter(|o| o.dot(t) > 0.0).map(|o| (o + t).normalize());
     let (m0, m1) = (mitre(joints.prev), mitre(joints.next));
     let within = |q: Vec3| m0.is_none_or(|m| (q - a).dot(m) >= 0.0) && m1.is_none_or(|m| (q - b).dot(m) < 0.0);
-    if within(Vec3::ZERO) && ray_segment(Vec3::ZERO, a, t, s.length).1 <= r {
+    let axis_dist = ray_segment(Vec3::ZERO, a, t, s.length).1;
+    if within(Vec3::ZERO) && axis_dist <= r {
         return false;
     }
-    let v = s.centre - x;
-    let dist = v.length();
-    let axis = v / dist;
-    // The mitred ends reach at most r beyond the axis' ends (a joint is
-    // mitred only where it bends by less than a right angle; a sharper one
-    // is rounded on both sides).
-    let reach = half + 2.0 * r;
-    let half_angle = if dist > reach { (reach / dist).asin() + 2.0 / l.res as f32 } else { std::f32::consts::PI };
+    // A piece close to the receiver fills much of the sphere: its pixels
+    // are looked for in stretches of it about as long as it is far (each
+    // stretch's cone small, each pixel claimed by the one stretch its ray's
+    // closest approach falls in), not in one cone of the whole sphere.
+    let m = ((s.length / (2.0 * axis_dist.max(r))).ceil() as usize).clamp(1, MAX_STRAND_PIECES);
+    let stretch = s.length / m as f32;
+    let pixel = 2.0 / l.res as f32;
     let mut any = false;
-    l.for_candidates(axis, half_angle, |p| {
-        if px.w[p] <= 0.0 {
-            return;
-        }
-        let d = l.dir[p];
-        let Some((depth, miss)) = tube_hit(d, a, t, s.length, m0.is_some(), m1.is_some()) else { return };
-        if !(depth > 0.0) || depth > cfg.max_distance || !within(d * depth) {
-            return;
-        }
-        let frac = ((r - miss) / (depth * l.domega[p].sqrt()) + 0.5).clamp(0.0, 1.0);
-        if frac > 0.0 {
-            any = true;
-            px.add(p, depth, frac * cfg.falloff_weight(depth), Kind::Piece, s.col);
-        }
-    });
+    for i in 0..m {
+        let (lo, hi) = (if i == 0 { f32::NEG_INFINITY } else { i as f32 * stretch }, if i + 1 == m { f32::INFINITY } else { (i + 1) as f32 * stretch });
+        let v = a + t * ((i as f32 + 0.5) * stretch);
+        let dist = v.length();
+        let axis = v / dist;
+        // The mitred ends reach at most r beyond the axis' ends (a joint is
+        // mitred only where it bends by less than a right angle; a sharper
+        // one is rounded on both sides).
+        let reach = 0.5 * stretch + 2.0 * r;
+        let half_angle = if dist > reach { (reach / dist).asin() + pixel } else { std::f32::consts::PI };
+        l.for_candidates(axis, half_angle, |p| {
+            if px.w[p] <= 0.0 {
+                return;
+            }
+            let d = l.dir[p];
+            let Some((depth, miss, u)) = tube_hit(d, a, t, s.length, m0.is_some(), m1.is_some()) else { return };
+            if !(u >= lo && u < hi) || !(depth > 0.0) || depth > cfg.max_distance || !within(d * depth) {
+                return;
+            }
+            let frac = ((r - miss) / (depth * l.domega[p].sqrt()) + 0.5).clamp(0.0, 1.0);
+            if frac > 0.0 {
+                any = true;
+                px.add(p, depth, frac * cfg.falloff_weight(depth), Kind::Piece, s.col);
+            }
+        });
+    }
     any
 }
 
-/// The closest approach `(s, distance)` of the ray `s·d` to a piece's axis
-/// `a + u·t`: to the axis' infinite line where a joint goes on at that end
-/// (the mitre plane bounds it), to its end point where the strand ends
-/// (the rounded end); `None` for a ray parallel to the axis.
+/// The closest approach `(s, distance, u)` of the ray `s·d` to a piece's
+/// axis `a + u·t`: to the axis' infinite line where a joint goes on at that
+/// end (the mitre plane bounds it), to its end point where the strand ends
+/// (the rounded end; `u` then clamped to the piece); `None` for a ray
+/// parallel to the axis.
 #[inline]
-fn tube_hit(d: Vec3, a: Vec3, t: Vec3, len: f32, open_start: bool, open_end: bool) -> Option<(f32, f32)> {
+fn tube_hit(d: Vec3, a: Vec3, t: Vec3, len: f32, open_start: bool, open_end: bool) -> Option<(f32, f32, f32)> {
     let bt = d.dot(t);
     let denom = 1.0 - bt * bt;
     if denom <= 1e-6 {
@@ -403,9 +415,10 @@ fn tube_hit(d: Vec3, a: Vec3, t: Vec3, len: f32, open_start: bool, open_end: boo
     let s = (da - bt * ta) / denom;
     let u = s * bt - ta;
     if (u < 0.0 && !open_start) || (u > len && !open_end) {
-        return Some(ray_segment(d, a, t, len));
+        let (s, miss) = ray_segment(d, a, t, len);
+        return Some((s, miss, u.clamp(0.0, len)));
     }
-    Some((s, (d * s - a - t * u).length()))
+    Some((s, (d * s - a - t * u).length(), u))
 }
 
 #[cfg(test)]

@@ -386,7 +386,7 @@ pub fn raster_strand(cfg: &GatherCfg, px: &mut Pixels, x: Vec3, s: &StrandPiece,
             }
             let d = l.dir[p];
             let Some((depth, miss, u)) = tube_hit(d, a, t, s.length, m0.is_some(), m1.is_some()) else { return };
-            if !(u >= lo && u < hi) || !(depth > 0.0) || depth > cfg.max_distance || !within(d * depth) {
+            if !(u >= lo && u < hi && depth > 0.0 && depth <= cfg.max_distance && within(d * depth)) {
                 return;
             }
             let frac = ((r - miss) / (depth * l.domega[p].sqrt()) + 0.5).clamp(0.0, 1.0);

@@ -500,16 +500,26 @@ pub struct FarStats {
     /// Building the meshes' octree (counted in `GiStats::build_seconds`).
     #[serde(skip)]
     pub mesh_tree_seconds: f64,
-    /// The part of the near field's strand area in pieces wider than the
-    /// voxel asked for: above one half the strands are not fibres at the
-    /// volume's scale (a splat by centre would shrink them to their centres)
-    /// and the far hair stays the clusters' (`model` says which ran).
+    /// The part of the near field's strand area in pieces wider than a
+    /// quarter of the voxel asked for (`THICK_OF_VOXEL`): above one half the
+    /// strands are not fibres at the volume's scale (a splat by centre would
+    /// shrink them to their centres, and too few fill a voxel for its random
+    /// medium) and the far hair stays the clusters' (`model` says which ran).
     pub thick_fraction: f32,
     /// Why the far hair is the clusters' although `gi.far` asked for the
     /// volume; absent when it ran as asked.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fallback: Option<String>,
 }
+
+/// A strand wider than this part of the voxel is thick: fewer than four of
+/// them side by side fill a voxel across, and the volume's statistics (a
+/// random medium of fibres thin at its scale, each splatted by its centre)
+/// do not hold. Measured on strands 0.4–0.6 of the voxel wide (400 locks as
+/// wide as their spacing, `make_groom.py --style locks`): hair AO bias
+/// +0.015 with the volume, +0.003 with the clusters; the example grooms'
+/// strands are at most 0.1 of theirs.
+const THICK_OF_VOXEL: f32 = 0.25;
 
 /// The part of `hair`'s strand area in pieces wider than `voxel`.
 fn thick_fraction(hair: &NearHair, voxel: f32) -> f32 {
@@ -702,7 +712,7 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
     // what extra bounces gather from; with the far hair as a volume and one
     // bounce, only the meshes' tree is needed (`far_volume`).
     let bounces = params.bounces.max(1);
-    let thick = near.map_or(0.0, |h| thick_fraction(h, params.far_voxel * h.radius));
+    let thick = near.map_or(0.0, |h| thick_fraction(h, THICK_OF_VOXEL * params.far_voxel * h.radius));
     // The sweeps run to the grid's edge at full weight: a distance limit or
     // an exponential falloff is the clusters' to honour.
     let limited = params.max_distance.is_some_and(|d| d > 0.0 && d.is_finite()) || params.falloff == Falloff::Exponential;
@@ -740,7 +750,7 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
         if limited {
             "gi.max_distance or an exponential falloff is set (the volume's sweeps are not limited)"
         } else if thick > 0.5 {
-            "more than half the strand area is in pieces wider than the voxel"
+            "more than half the strand area is in strands wider than a quarter of the voxel"
         } else {
             "no near field (gi.near_field off, or no hair)"
         },

@@ -672,12 +672,19 @@ fn strands_wider_than_the_voxel_keep_the_cluster_far_field() {
     let clusters = gi_near(&s, Some(&near), &receivers, &[], &GiParams { far: FarModel::Clusters, ..params.clone() }, &NoProgress);
     assert_eq!(wide.ao, clusters.ao);
     assert!(wide.ao.iter().all(|&a| a > 0.2), "{:?}", wide.ao);
+    // The voxel is half the near radius, 0.1: strands half as wide are
+    // thick, a tenth as wide are not.
+    let (s, near) = build(0.05);
+    let half = gi_near(&s, Some(&near), &receivers, &[], &params, &NoProgress);
+    assert_eq!((half.stats.far.model, half.stats.far.thick_fraction), (FarModel::Clusters, 1.0));
+    let (s, near) = build(0.01);
+    assert_eq!(gi_near(&s, Some(&near), &receivers, &[], &params, &NoProgress).stats.far.model, FarModel::Volume);
     let (s, near) = build(0.001);
     let thin = gi_near(&s, Some(&near), &receivers, &[], &params, &NoProgress);
     assert_eq!(thin.stats.far.model, FarModel::Volume);
     assert_eq!(thin.stats.far.thick_fraction, 0.0);
     assert_eq!(thin.stats.far.fallback, None);
-    assert!(wide.stats.far.fallback.as_deref().is_some_and(|w| w.contains("wider than the voxel")), "{:?}", wide.stats.far.fallback);
+    assert!(wide.stats.far.fallback.as_deref().is_some_and(|w| w.contains("wider than a quarter of the voxel")), "{:?}", wide.stats.far.fallback);
     // A distance limit is the clusters' to honour (the sweeps run to the
     // grid's edge): the far hair beyond it is not seen.
     let limited = GiParams { max_distance: Some(0.5), ..params.clone() };

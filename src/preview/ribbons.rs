@@ -10,9 +10,12 @@
 //! 2. **Sort** the pieces front to back by their mean depth (ties by their
 //!    order in the input: a total order, so the result does not depend on the
 //!    sort's threads) and bin them into [`TILE_PX`]-pixel tiles in that order.
-//! 3. **Draw** (one rayon task per tile): a pixel centre whose projection on a
-//!    piece falls in `[0, 1)` of it (so consecutive pieces do not draw a pixel
-//!    twice) is covered by `clamp(r + 1/2 − d, 0, 1) · min(1, 2 r_w)`, where
+//! 3. **Draw** (one rayon task per tile): a pixel centre between a piece's
+//!    two ends (where the curve goes on, the mitre that bisects the joint;
+//!    where it starts or ends, the square cut: so consecutive pieces neither
+//!    draw a pixel twice on the inside of a bend nor leave a wedge out on the
+//!    outside, which a ribbon wider than its pieces showed as tick marks
+//!    along its edges) is covered by `clamp(r + 1/2 − d, 0, 1) · min(1, 2 r_w)`, where
 //!    `d` is its distance to the piece, `r_w` the ribbon's half width in pixels
 //!    there and `r = max(r_w, 1/2)`: a ribbon is drawn at least one pixel wide,
 //!    and one thinner than a pixel is that much more transparent, so its
@@ -20,7 +23,10 @@
 //!    build up a soft mass. Each piece is composited *under* the ones in front
 //!    of it (premultiplied: coverage, `ao`, `indirect`; the same picture as
 //!    drawing back to front *over*), where it is in front of the opaque layer
-//!    (meshes and hair points) drawn before; a pixel whose ribbon coverage has
+//!    (meshes and hair points) drawn before, and *over* what the pixel holds
+//!    where it is nearer than all of that (the sort is by the pieces' mean
+//!    depth: of two ribbons side by side at about one depth, the one behind
+//!    showed in tick marks along the other's edge); a pixel whose ribbon coverage has
 //!    reached [`OPAQUE`] takes no more pieces (dense hair is drawn only as
 //!    deep as it shows). Each pixel sees the pieces in the same order whatever
 //!    the thread count: deterministic.
@@ -170,6 +176,8 @@ struct TileAccum {
     ao: Vec<f32>,
     indirect: Vec<Vec3>,
     z: Vec<f32>,
+    /// Depth (NDC) of the nearest piece drawn into each pixel.
+    front: Vec<f32>,
 }
 
 /// Draws every valid curve of `strands` over what `buf` holds (see the module doc).
@@ -195,15 +203,15 @@ pub(super) fn draw(buf: &mut Buffers, camera: &Camera, strands: &[StrandPrim], o
         })
         .collect();
     pieces.par_sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    // The pieces' ends in drawing order, so that the tiles read them in sequence.
-    let sorted: Vec<[RibbonVertex; 2]> = pieces.par_iter().map(|&(_, b)| [verts[b - 1], verts[b]]).collect();
+    // The pieces' ends and joints in drawing order, so that the tiles read
+    // them in sequence.
+    let sorted: Vec<Piece> = pieces.par_iter().map(|&(_, b)| Piece::of(&verts, b)).collect();
     drop(verts);
     let (tiles_x, tiles_y) = (buf.width.div_ceil(TILE_PX), buf.height.div_ceil(TILE_PX));
     let mut bins: Vec<Vec<u32>> = vec![Vec::new(); tiles_x * tiles_y];
     let tile_of = |v: f32, n: usize| ((v.max(0.0) as usize) / TILE_PX).min(n - 1);
-    for (k, [va, vb]) in sorted.iter().enumerate() {
-        let reach = va.half_width.max(vb.half_width).max(0.5) + 0.5;
-        let (lo, hi) = (va.xy.min(vb.xy) - reach, va.xy.max(vb.xy) + reach);
+    for (k, piece) in sorted.iter().enumerate() {
+        let (lo, hi) = piece.bounds();
         for ty in tile_of(lo.y, tiles_y)..=tile_of(hi.y, tiles_y) {
             for tx in tile_of(lo.x, tiles_x)..=tile_of(hi.x, tiles_x) {
                 bins[ty * tiles_x + tx].push(k as u32);
@@ -219,15 +227,14 @@ pub(super) fn draw(buf: &mut Buffers, camera: &Camera, strands: &[StrandPrim], o
             let (x0, y0) = ((t % tiles_x) * TILE_PX, (t / tiles_x) * TILE_PX);
             let (x_end, y_end) = ((x0 + TILE_PX).min(width), (y0 + TILE_PX).min(height));
             let n = TILE_PX * TILE_PX;
-            let mut acc = TileAccum { opaque: 0, alpha: vec![0.0; n], ao: vec![0.0; n], indirect: vec![Vec3::ZERO; n], z: vec![f32::INFINITY; n] };
+            let mut acc = TileAccum { opaque: 0, alpha: vec![0.0; n], ao: vec![0.0; n], indirect: vec![Vec3::ZERO; n], z: vec![f32::INFINITY; n], front: vec![f32::INFINITY; n] };
             let n_pixels = (x_end - x0) * (y_end - y0);
             for &k in list {
                 // Every pixel of the tile is opaque: no later piece can change it.
                 if acc.opaque == n_pixels {
                     break;
                 }
-                let [va, vb] = &sorted[k as usize];
-                raster_piece(&mut acc, va, vb, (x0, y0, x_end, y_end), base_depth, width);
+                raster_piece(&mut acc, &sorted[k as usize], (x0, y0, x_end, y_end), base_depth, width);
             }
             acc
         })
@@ -247,15 +254,56 @@ pub(super) fn draw(buf: &mut Buffers, camera: &Camera, strands: &[StrandPrim], o
     RibbonStats { curves, pieces: pieces.len() }
 }
 
+/// One piece of a ribbon, from sample `a` to `b`, with the joints to its
+/// neighbours on the curve: the unit normal of the line that bisects the
+/// joint (the mitre), pointing along the curve; `None` where the ribbon
+/// starts or ends (cut square) or bends by more than a right angle.
+#[derive(Clone, Copy, Debug)]
+struct Piece {
+    a: RibbonVertex,
+    b: RibbonVertex,
+    mitre_a: Option<Vec2>,
+    mitre_b: Option<Vec2>,
+}
+
+impl Piece {
+    /// The piece joining `verts[b - 1]` to `verts[b]` (which is `joined`).
+    fn of(verts: &[RibbonVertex], b: usize) -> Piece {
+        let (a, v) = (verts[b - 1], verts[b]);
+        let dir = |p: &RibbonVertex, q: &RibbonVertex| (q.xy - p.xy).try_normalize();
+        let d = dir(&a, &v);
+        let mitre = |o: Option<Vec2>| match (o, d) {
+            (Some(o), Some(d)) if o.dot(d) > 0.0 => (o + d).try_normalize(),
+            _ => None,
+        };
+        let before = (b >= 2 && a.joined).then(|| dir(&verts[b - 2], &a)).flatten();
+        let after = (b + 1 < verts.len() && verts[b + 1].joined).then(|| dir(&v, &verts[b + 1])).flatten();
+        Piece { a, b: v, mitre_a: mitre(before), mitre_b: mitre(after) }
+    }
+
+    /// A pixel centre farther than this from the piece's line is not covered.
+    fn reach(&self) -> f32 {
+        self.a.half_width.max(self.b.half_width).max(0.5) + 0.5
+    }
+
+    /// The screen box every pixel it covers lies in: a mitred end reaches at
+    /// most `reach` past its sample along the piece (the joint bends by less
+    /// than a right angle), so within twice `reach` of it.
+    fn bounds(&self) -> (Vec2, Vec2) {
+        let reach = self.reach() * if self.mitre_a.is_some() || self.mitre_b.is_some() { 2.0 } else { 1.0 };
+        (self.a.xy.min(self.b.xy) - reach, self.a.xy.max(self.b.xy) + reach)
+    }
+}
+
 /// Composites one piece over the tile (see the module doc). Row by row, only
 /// the pixels whose centre can be covered are visited: on a row, both the
 /// projection parameter `t` and the signed distance across the piece are
 /// linear in x, so each gives an interval.
-fn raster_piece(acc: &mut TileAccum, a: &RibbonVertex, b: &RibbonVertex, tile: (usize, usize, usize, usize), base_depth: &[f32], width: usize) {
+fn raster_piece(acc: &mut TileAccum, piece: &Piece, tile: (usize, usize, usize, usize), base_depth: &[f32], width: usize) {
+    let (a, b) = (&piece.a, &piece.b);
     let (x0, y0, x_end, y_end) = tile;
-    // A pixel centre farther than this from the piece is not covered.
-    let reach = a.half_width.max(b.half_width).max(0.5) + 0.5;
-    let (lo, hi) = (a.xy.min(b.xy) - reach, a.xy.max(b.xy) + reach);
+    let reach = piece.reach();
+    let (lo, hi) = piece.bounds();
     let py0 = (lo.y.floor().max(0.0) as usize).max(y0);
     let py1 = (hi.y.ceil().max(0.0) as usize).min(y_end);
     let bx0 = (lo.x.floor().max(0.0) as usize).max(x0);
@@ -267,9 +315,11 @@ fn raster_piece(acc: &mut TileAccum, a: &RibbonVertex, b: &RibbonVertex, tile: (
     let len_sq = d.length_squared();
     let degenerate = !(len_sq > 1e-12);
     let (inv_len_sq, inv_len) = if degenerate { (0.0, 0.0) } else { (1.0 / len_sq, 1.0 / len_sq.sqrt()) };
+    // How far past its ends (in t) a mitred end can reach.
+    let (ext_a, ext_b) = (if piece.mitre_a.is_some() { reach * inv_len } else { 0.0 }, if piece.mitre_b.is_some() { reach * inv_len } else { 0.0 });
     for y in py0..py1 {
         let py = y as f32 + 0.5;
-        // x interval of the row where 0 <= t < 1 and |distance across| < reach, one pixel wider for safety.
+        // x interval of the row where -ext_a <= t < 1 + ext_b and |distance across| < reach, one pixel wider for safety.
         let (mut xa, mut xb) = (bx0 as f32, bx1 as f32);
         if !degenerate {
             let mut clamp_to = |c0: f32, c1: f32, lo_v: f32, hi_v: f32| {
@@ -283,7 +333,7 @@ fn raster_piece(acc: &mut TileAccum, a: &RibbonVertex, b: &RibbonVertex, tile: (
                 }
             };
             // t(px) = ((px - ax) dx + (py - ay) dy) / L²
-            clamp_to(((py - a.xy.y) * d.y - a.xy.x * d.x) * inv_len_sq, d.x * inv_len_sq, 0.0, 1.0);
+            clamp_to(((py - a.xy.y) * d.y - a.xy.x * d.x) * inv_len_sq, d.x * inv_len_sq, -ext_a, 1.0 + ext_b);
             // s(px) = ((px - ax) dy - (py - ay) dx) / L
             clamp_to((-a.xy.x * d.y - (py - a.xy.y) * d.x) * inv_len, d.y * inv_len, -reach, reach);
         }
@@ -294,16 +344,25 @@ fn raster_piece(acc: &mut TileAccum, a: &RibbonVertex, b: &RibbonVertex, tile: (
         let px1 = (xb.ceil().max(0.0) as usize).min(bx1);
         for x in px0..px1 {
             let j = (y - y0) * TILE_PX + (x - x0);
-            if acc.alpha[j] >= OPAQUE {
-                continue;
-            }
             let p = Vec2::new(x as f32 + 0.5, py);
             let (t, dist) = if !degenerate {
                 let t = (p - a.xy).dot(d) * inv_len_sq;
-                if !(0.0..1.0).contains(&t) {
+                // A pixel belongs to the piece between its two ends: the
+                // mitre of a joint (so that the pieces of a bend tile it, no
+                // pixel drawn twice on the inside nor left out on the
+                // outside), else the square cut through the sample.
+                let after_a = match piece.mitre_a {
+                    Some(m) => (p - a.xy).dot(m) >= 0.0,
+                    None => t >= 0.0,
+                };
+                let before_b = match piece.mitre_b {
+                    Some(m) => (p - b.xy).dot(m) < 0.0,
+                    None => t < 1.0,
+                };
+                if !(after_a && before_b) {
                     continue;
                 }
-                (t, (p - (a.xy + d * t)).length())
+                (t.clamp(0.0, 1.0), (p - (a.xy + d * t)).length())
             } else {
                 (0.0, p.distance(a.xy))
             };
@@ -317,14 +376,35 @@ fn raster_piece(acc: &mut TileAccum, a: &RibbonVertex, b: &RibbonVertex, tile: (
             if !(depth < base_depth[y * width + x]) {
                 continue;
             }
-            // Front to back: this piece shows through what is in front of it.
-            let w = alpha * (1.0 - acc.alpha[j]);
-            acc.alpha[j] += w;
-            if acc.alpha[j] >= OPAQUE {
-                acc.opaque += 1;
+            let (ao, indirect) = (a.ao + (b.ao - a.ao) * t, a.indirect + (b.indirect - a.indirect) * t);
+            if depth < acc.front[j] {
+                // In front of everything the pixel holds (the pieces are
+                // sorted by their mean depth, so two ribbons side by side at
+                // about one depth arrive in alternating order piece by
+                // piece: drawn under, the one behind showed through in tick
+                // marks along the other's edge): over it.
+                let was_opaque = acc.alpha[j] >= OPAQUE;
+                let keep = 1.0 - alpha;
+                acc.alpha[j] = alpha + keep * acc.alpha[j];
+                acc.ao[j] = alpha * ao + keep * acc.ao[j];
+                acc.indirect[j] = indirect * alpha + acc.indirect[j] * keep;
+                acc.front[j] = depth;
+                if !was_opaque && acc.alpha[j] >= OPAQUE {
+                    acc.opaque += 1;
+                }
+            } else {
+                if acc.alpha[j] >= OPAQUE {
+                    continue;
+                }
+                // Front to back: this piece shows through what is in front of it.
+                let w = alpha * (1.0 - acc.alpha[j]);
+                acc.alpha[j] += w;
+                if acc.alpha[j] >= OPAQUE {
+                    acc.opaque += 1;
+                }
+                acc.ao[j] += w * ao;
+                acc.indirect[j] += indirect * w;
             }
-            acc.ao[j] += w * (a.ao + (b.ao - a.ao) * t);
-            acc.indirect[j] += (a.indirect + (b.indirect - a.indirect) * t) * w;
             acc.z[j] = acc.z[j].min(a.z + (b.z - a.z) * t);
         }
     }
@@ -433,6 +513,79 @@ mod tests {
             }
             assert_eq!(buf.cover.iter().filter(|c| **c != Cover::Background).count(), 0);
         }
+    }
+
+    #[test]
+    fn a_wide_ribbon_bent_at_its_joints_has_no_gaps_and_no_doubled_pixels() {
+        let cam = ortho(96);
+        // A linear hair 16 px wide zigzagging by 53° at each of its CVs, ao 0.5.
+        let pts: Vec<Vec3> = (0..5).map(|k| Vec3::new(8.0 + 20.0 * k as f32, if k % 2 == 0 { 40.0 } else { 50.0 }, 0.0)).collect();
+        let strands = [prim(CurveType::Linear, CurveBasis::Bezier, vec![5], pts.clone(), 16.0, vec![0.5; 5])];
+        let (buf, _) = render_with_strands(&cam, &HairLayer::default(), &strands, &[]).unwrap();
+        // The ribbon the mitred pieces make: a pixel belongs to the piece
+        // between the bisectors of its joints and is covered by its distance
+        // to that piece's line (anti-aliased over a pixel).
+        let xy: Vec<Vec2> = pts.iter().map(|p| p.truncate()).collect();
+        let dirs: Vec<Vec2> = xy.windows(2).map(|w| (w[1] - w[0]).normalize()).collect();
+        let coverage = |p: Vec2| {
+            let k = (0..dirs.len())
+                .find(|&k| (k == 0 || (p - xy[k]).dot(dirs[k - 1] + dirs[k]) >= 0.0) && (k + 1 == dirs.len() || (p - xy[k + 1]).dot(dirs[k] + dirs[k + 1]) < 0.0))
+                .unwrap();
+            let d = (p - xy[k]).perp_dot(dirs[k]).abs();
+            (8.5 - d).clamp(0.0, 1.0)
+        };
+        let (mut inside, mut wrong) = (0, Vec::new());
+        for y in 0..96 {
+            for x in 13..84 {
+                // (away from the square-cut ends)
+                let (p, i) = (Vec2::new(x as f32 + 0.5, y as f32 + 0.5), y * 96 + x);
+                let want = coverage(p);
+                inside += (want == 1.0) as usize;
+                if (buf.strand_alpha[i] - want).abs() > 0.02 {
+                    wrong.push((x, y, buf.strand_alpha[i], want));
+                }
+            }
+        }
+        assert!(inside > 1000, "{inside}");
+        // Square cuts at the joints left a wedge out on the outside of every
+        // bend and drew the inside's edge pixels twice.
+        assert!(wrong.is_empty(), "{} pixels off: {:?}", wrong.len(), &wrong[..wrong.len().min(8)]);
+    }
+
+    #[test]
+    fn of_two_ribbons_side_by_side_the_nearer_shows_along_its_whole_length() {
+        let cam = ortho(64);
+        // Two wide vertical ribbons overlapping by 6 px: A (ao 0) flat at
+        // z = 0, B (ao 1) zigzagging in depth between ±0.1 from CV to CV, so
+        // that every piece of B has A's mean depth and is nearer than A over
+        // half its length (the pieces are sorted by their mean depth: drawn
+        // in that order alone, A hid B there, in tick marks piece by piece).
+        let a: Vec<Vec3> = (0..9).map(|k| Vec3::new(26.0, 4.0 + 7.0 * k as f32, 0.0)).collect();
+        let zb = |k: usize| if k % 2 == 0 { 0.1 } else { -0.1 };
+        let b: Vec<Vec3> = (0..9).map(|k| Vec3::new(36.0, 4.0 + 7.0 * k as f32, zb(k))).collect();
+        let strands = [
+            prim(CurveType::Linear, CurveBasis::Bezier, vec![9], a, 16.0, vec![0.0; 9]),
+            prim(CurveType::Linear, CurveBasis::Bezier, vec![9], b, 16.0, vec![1.0; 9]),
+        ];
+        let (buf, _) = render_with_strands(&cam, &HairLayer::default(), &strands, &[]).unwrap();
+        // In the overlap (x in 29..33), the nearer one's ao (larger z is
+        // nearer to the ortho camera).
+        let (mut checked, mut wrong) = (0, 0);
+        for y in 6..58 {
+            let f = (y as f32 + 0.5 - 4.0) / 7.0;
+            let k = f.floor() as usize;
+            let z = zb(k) + (zb(k + 1) - zb(k)) * (f - k as f32);
+            if z.abs() < 0.03 {
+                continue; // where they cross
+            }
+            let want = if z > 0.0 { 1.0 } else { 0.0 };
+            for x in 29..33 {
+                checked += 1;
+                wrong += ((buf.composite(y * 64 + x).ao_value() - want).abs() > 0.02) as usize;
+            }
+        }
+        assert!(checked > 100, "{checked}");
+        assert_eq!(wrong, 0, "of {checked} pixels of the overlap, these show the ribbon behind");
     }
 
     #[test]

@@ -561,7 +561,7 @@ mod tests {
         // half its length (the pieces are sorted by their mean depth: drawn
         // in that order alone, A hid B there, in tick marks piece by piece).
         let a: Vec<Vec3> = (0..9).map(|k| Vec3::new(26.0, 4.0 + 7.0 * k as f32, 0.0)).collect();
-        let zb = |k: usize| if k % 2 == 0 { 0.1 } else { -0.1 };
+        let zb = |k: usize| if k.is_multiple_of(2) { 0.1 } else { -0.1 };
         let b: Vec<Vec3> = (0..9).map(|k| Vec3::new(36.0, 4.0 + 7.0 * k as f32, zb(k))).collect();
         let strands = [
             prim(CurveType::Linear, CurveBasis::Bezier, vec![9], a, 16.0, vec![0.0; 9]),

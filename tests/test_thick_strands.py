@@ -52,5 +52,5 @@ def test_thick_strands_are_left_to_the_cluster_far_field_and_the_report_says_why
         assert gi["far"]["model"] == "clusters"
         assert gi["far"]["thick_fraction"] > 0.5
         assert "wider than a quarter of the voxel" in gi["far"]["fallback"]
-        # The near strands wider than about two pixels are ray-cast.
+        # The near strands wider than three pixels are ray-cast.
         assert gi["mean_near_raster"] > 1.0, gi["mean_near_raster"]

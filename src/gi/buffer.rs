@@ -155,6 +155,11 @@ pub struct Pixels {
     pub full: Vec<f32>,
     pub mark: Vec<bool>,
     pub touched: Vec<u32>,
+    /// Per pixel, the last strand piece that looked at it
+    /// (`splat::raster_strand`, which numbers its pieces by `stamp_now`):
+    /// a pixel in the cones of two of a piece's stretches is composited once.
+    pub stamp: Vec<u32>,
+    pub stamp_now: u32,
     /// Pixels that are full.
     pub n_full: u32,
     /// Track fullness for occlusion culling.
@@ -176,6 +181,8 @@ impl Pixels {
             max_depth: vec![0.0; n],
             full: vec![f32::INFINITY; n],
             mark: vec![false; n],
+            stamp: vec![0; n],
+            stamp_now: 0,
             touched: Vec::new(),
             n_full: 0,
             track: false,

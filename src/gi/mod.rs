@@ -466,7 +466,7 @@ pub struct GiStats {
     /// Of those, near-field pieces.
     #[serde(default)]
     pub mean_near: f64,
-    /// Of the near pieces, those wider than about two pixels, ray-cast as
+    /// Of the near pieces, those wider than three pixels, ray-cast as
     /// opaque capsules.
     #[serde(default)]
     pub mean_near_raster: f64,
@@ -517,7 +517,7 @@ pub struct FarStats {
 /// random medium of fibres thin at its scale, each splatted by its centre)
 /// do not hold. Measured on strands 0.4–0.6 of the voxel wide (400 locks as
 /// wide as their spacing, `make_groom.py --style locks`): hair AO bias
-/// +0.015 with the volume, +0.003 with the clusters; the example grooms'
+/// +0.015 with the volume, +0.001 with the clusters; the example grooms'
 /// strands are at most 0.1 of theirs.
 const THICK_OF_VOXEL: f32 = 0.25;
 

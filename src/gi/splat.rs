@@ -6,7 +6,7 @@
 //!   (exact visibility);
 //! - [`splat_strand`]: a strand piece, cut into sub-pieces no longer than a
 //!   pixel, each splatted with its own distance and projected area;
-//! - [`raster_strand`]: a near strand wider than about two pixels, ray-cast
+//! - [`raster_strand`]: a near strand wider than three pixels, ray-cast
 //!   as an opaque capsule (exact visibility, as for wide discs).
 
 use super::buffer::{GatherCfg, GatherOut, Kind, Pixels};
@@ -301,13 +301,24 @@ pub fn splat_strand(cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>
     }
 }
 
+/// A near strand is ray-cast where its angular radius is above this many
+/// pixels (wider than 3 pixels). Measured (10,000-curve groom, GI less the
+/// sweep, one run each way: never ray-cast 13.5 s; 1.5 pixels +10 %; 1 pixel
+/// +23 %; 2 pixels +5 %) against the error it takes out (head groom hair MAE
+/// never 0.0202, 2 pixels 0.0176, 1 pixel 0.0174; 400 locks, hair bias
+/// 2 pixels −0.006 / −0.008, 1.5 pixels +0.0005 / −0.0010, 1 pixel +0.003 /
+/// +0.002).
+pub const WIDE_STRAND_PIXELS: f32 = 1.5;
+
+
 /// Whether a single strand of radius `r` whose axis passes `dist` from the
 /// receiver is wide enough to be ray-cast ([`raster_strand`]) rather than
-/// splatted as optical depth: its angular radius above a pixel (`pixel_angle`,
-/// a face pixel's width at the face centre), the rule wide discs follow.
+/// splatted as optical depth: its angular radius above
+/// [`WIDE_STRAND_PIXELS`] pixels (`pixel_angle`, a face pixel's width at the
+/// face centre).
 #[inline]
 pub fn strand_is_wide(r: f32, dist: f32, pixel_angle: f32) -> bool {
-    r > pixel_angle * dist
+    r > WIDE_STRAND_PIXELS * pixel_angle * dist
 }
 
 /// The closest approach of the ray `s·d` (s ≥ 0, `d` unit) to the segment
@@ -347,8 +358,13 @@ pub struct Joints {
 /// doubled the edge pixels at every joint: +0.04 of AO on thick locks) or
 /// leaving gaps at bends; where it ends, the end is rounded, as a round
 /// curve's is. A receiver inside the tube does not see it (a ray leaving a
-/// strand it starts in is not occluded, as in the ray-traced truth). Returns
-/// whether anything was splatted.
+/// strand it starts in is not occluded, as in the ray-traced truth). A pixel
+/// belongs to the piece its ray's closest approach to the piece's line falls
+/// in (between the mitres): where the tube is much wider than its pieces are
+/// long and the strand bends, a ray through the tube can approach each
+/// piece's line closest outside that piece, and is missed; the near field's
+/// pieces are half the near radius long, at least as long as their strand is
+/// wide. Returns whether anything was splatted.
 pub fn raster_strand(cfg: &GatherCfg, px: &mut Pixels, x: Vec3, s: &StrandPiece, r: f32, joints: Joints) -> bool {
     let l = cfg.layout;
     let half = 0.5 * s.length;
@@ -363,30 +379,39 @@ pub fn raster_strand(cfg: &GatherCfg, px: &mut Pixels, x: Vec3, s: &StrandPiece,
         return false;
     }
     // A piece close to the receiver fills much of the sphere: its pixels
-    // are looked for in stretches of it about as long as it is far (each
-    // stretch's cone small, each pixel claimed by the one stretch its ray's
-    // closest approach falls in), not in one cone of the whole sphere.
-    let m = ((s.length / (2.0 * axis_dist.max(r))).ceil() as usize).clamp(1, MAX_STRAND_PIECES);
+    // are looked for in stretches of it no longer than about its width and
+    // its distance (each stretch's cone small), each pixel composited once
+    // (the first stretch whose cone holds it stamps it), its coverage from
+    // the whole piece.
+    let m = ((s.length / (2.0 * r).min(axis_dist).max(s.length / MAX_STRETCHES as f32)).ceil() as usize).clamp(1, MAX_STRETCHES);
     let stretch = s.length / m as f32;
     let pixel = 2.0 / l.res as f32;
+    if px.stamp_now == u32::MAX {
+        px.stamp.fill(0);
+        px.stamp_now = 0;
+    }
+    px.stamp_now += 1;
+    let stamp = px.stamp_now;
     let mut any = false;
     for i in 0..m {
-        let (lo, hi) = (if i == 0 { f32::NEG_INFINITY } else { i as f32 * stretch }, if i + 1 == m { f32::INFINITY } else { (i + 1) as f32 * stretch });
         let v = a + t * ((i as f32 + 0.5) * stretch);
         let dist = v.length();
         let axis = v / dist;
-        // The mitred ends reach at most r beyond the axis' ends (a joint is
-        // mitred only where it bends by less than a right angle; a sharper
-        // one is rounded on both sides).
-        let reach = 0.5 * stretch + 2.0 * r;
+        // A stretch's tube lies within half its length and r of its centre;
+        // a mitred end reaches at most r further along (a joint is mitred
+        // only where it bends by less than a right angle; a sharper one is
+        // rounded on both sides).
+        let reach = 0.5 * stretch + r + if i == 0 || i + 1 == m { r } else { 0.0 };
         let half_angle = if dist > reach { (reach / dist).asin() + pixel } else { std::f32::consts::PI };
+        let cos_half = half_angle.cos();
         l.for_candidates(axis, half_angle, |p| {
-            if px.w[p] <= 0.0 {
+            let d = l.dir[p];
+            if px.w[p] <= 0.0 || px.stamp[p] == stamp || d.dot(axis) < cos_half {
                 return;
             }
-            let d = l.dir[p];
-            let Some((depth, miss, u)) = tube_hit(d, a, t, s.length, m0.is_some(), m1.is_some()) else { return };
-            if !(u >= lo && u < hi && depth > 0.0 && depth <= cfg.max_distance && within(d * depth)) {
+            px.stamp[p] = stamp;
+            let Some((depth, miss, _)) = tube_hit(d, a, t, s.length, m0.is_some(), m1.is_some()) else { return };
+            if !(depth > 0.0 && depth <= cfg.max_distance && within(d * depth)) {
                 return;
             }
             let frac = ((r - miss) / (depth * l.domega[p].sqrt()) + 0.5).clamp(0.0, 1.0);
@@ -398,6 +423,9 @@ pub fn raster_strand(cfg: &GatherCfg, px: &mut Pixels, x: Vec3, s: &StrandPiece,
     }
     any
 }
+
+/// At most this many stretches of a ray-cast piece ([`raster_strand`]).
+pub const MAX_STRETCHES: usize = 64;
 
 /// The closest approach `(s, distance, u)` of the ray `s·d` to a piece's
 /// axis `a + u·t`: to the axis' infinite line where a joint goes on at that

@@ -698,7 +698,7 @@ fn strands_wider_than_the_voxel_keep_the_cluster_far_field() {
 /// A long straight opaque strand of radius r, its axis D from a receiver
 /// whose normal points at it, occludes sin α = r / D of the cosine-weighted
 /// hemisphere (the wedge |γ| < α about the axis, for every elevation). Cut
-/// into near pieces, those wider than about two pixels ray-cast as mitred
+/// into near pieces, those wider than three pixels ray-cast as mitred
 /// tubes (the rest, far along it, splatted), straight or bent across the
 /// receiver's view; a receiver inside it does not see it.
 #[test]
@@ -707,7 +707,9 @@ fn a_thick_near_strand_occludes_its_wedge() {
     let layout = CubeLayout::new(params.resolution as usize);
     let tree = octree::Octree::build(&Surfels::default());
     let (d, half_len) = (1.0f32, 60.0f32);
-    for (r, pieces, zigzag) in [(0.3f32, 240usize, 0.0f32), (0.45, 480, 0.0), (0.3, 240, 0.2)] {
+    // Pieces at least as long as the strand is wide, as the near field cuts
+    // them (half the near radius, four or more bundle radii).
+    for (r, pieces, zigzag) in [(0.45f32, 120usize, 0.0f32), (0.6, 100, 0.0), (0.6, 100, 0.2)] {
         let mut near = NearHair { radius: 1.5 * half_len, ..Default::default() };
         // Along z at x = d; `zigzag`: every piece tilted alternately by that
         // angle (radians) in the yz-plane, across the receiver's view, the
@@ -730,8 +732,9 @@ fn a_thick_near_strand_occludes_its_wedge() {
         };
         let out = ao_at(&near, Vec3::ZERO);
         assert!(out.n_strands_raster > 0, "the strand should be ray-cast");
-        // The strand's finite length, the zigzag's wobble (0.05 across the
-        // view at 1) and the pixels take under 0.01 from r/D.
+        // The strand's finite length, the zigzag's wobble (0.12 across the
+        // view at 1), the pixels and the far pieces splatted take under 0.015
+        // from r/D.
         let want = r / d;
         assert!((out.ao - want).abs() < 0.015, "r {r} zigzag {zigzag}: AO {} against {want}", out.ao);
         // A receiver inside the strand does not see it.

@@ -442,7 +442,8 @@ def test_huge_widths(scenes, tmp_path):
     """Widths 1000 on 4-unit strands. The default fade distance is 20 mean widths
     (src/fade.rs), 20,000 here, so every point is "near" the ground and fades out: the
     report says so. With an explicit fade distance the points stay: widths written as
-    authored, finite everywhere, AO in [0, 1], the extent covers the half width."""
+    authored, finite everywhere, AO in [0, 1], the extent covers the half width, and the
+    hair's AO is the ray-traced truth's."""
     args = (*FAST, "--curve-fraction", "1", "--spacing", "0.1")
     out, rep, _ = bake_cli(scenes / "widths_huge.usda", tmp_path, *args, name="default_fade.usda")
     fade = stage_stats(rep, "fade")
@@ -460,15 +461,17 @@ def test_huge_widths(scenes, tmp_path):
     ext = d["extent"]
     assert np.all(ext[0] <= d["p"].min(axis=0) - ss.HUGE_WIDTH / 2 + 1e-3)
     assert np.all(ext[1] >= d["p"].max(axis=0) + ss.HUGE_WIDTH / 2 - 1e-3)
-    # Strand pieces 1000 wide: each is a strand of area 1000 x its length seen edge-on
-    # along the strand, so the hair occludes itself heavily (not every point: those
-    # that look along their neighbours stay open) and shades the ground (with widths
-    # 0, test_zero_widths, the same ground stays open).
-    assert d["ao"].mean() > 0.5, d["ao"].mean()
-    stage = Usd.Stage.Open(str(out))
-    ground = np.asarray(UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/World/Ground")).GetPrimvar("ao").Get())
-    assert ground.min() > 0.2, ground
+    # Strands 1000 wide on 4-unit strands overlap: every hair point lies inside its
+    # neighbours' tubes, and a ray leaving a strand it starts in is not occluded by it
+    # (as in the ray-traced truth), so the hair occludes itself only where a strand's
+    # tube does not hold the point. What the AO is, is what the ray tracer says.
+    assert 0.05 < d["ao"].mean() < 0.95, d["ao"].mean()
     assert assert_all_finite(out) > 5
+    pytest.importorskip("embreex", reason="the truth needs embreex")
+    out, rep, _ = bake_cli(scenes / "widths_huge.usda", tmp_path, *args, "--fade-distance", "1", "--verify", "200",
+                           "--verify-rays", "512", name="verified.usda")
+    hair = rep["verify"]["overall"]["hair"]
+    assert hair["n"] > 50 and hair["mae"] < 0.05 and abs(hair["bias"]) < 0.04, hair
 
 
 def test_nan_and_inf_cvs_in_one_curve_of_many(scenes, tmp_path):

@@ -312,6 +312,7 @@ fn gi_params(scale: f32) -> impl Strategy<Value = GiParams> {
             far_resolution,
             far_voxel,
             far_max_voxels: 1 << 20,
+            mesh_max_solid_angle: 2.0 * max_solid_angle,
         })
 }
 

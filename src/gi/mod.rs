@@ -398,6 +398,11 @@ pub struct GiParams {
     /// voxel while it is built; kept: 132 bytes per occupied voxel); a larger
     /// hair gets larger voxels. Default 8,000,000.
     pub far_max_voxels: u32,
+    /// `max_solid_angle` for the gather's octree when it holds the meshes
+    /// alone (the far hair as the volume), steradians. Default 0.1: opaque
+    /// surfaces clustered twice as coarsely cost a fifth less of the gather
+    /// less the sweep for 0.002 of mesh AO (docs/error-vs-time.md, 0.8).
+    pub mesh_max_solid_angle: f32,
 }
 
 impl Default for GiParams {
@@ -424,6 +429,7 @@ impl Default for GiParams {
             far_resolution: 6,
             far_voxel: 0.5,
             far_max_voxels: 8_000_000,
+            mesh_max_solid_angle: 0.1,
         }
     }
 }
@@ -767,6 +773,7 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
             far_stats = FarStats { thick_fraction: thick, fallback: None, ..st };
             traversed = (mesh_tree.p.len(), mesh_tree.nodes.len(), mesh_tree.depth);
             cfg.far = Some(&taps);
+            cfg.max_solid_angle = params.mesh_max_solid_angle.max(0.0);
             gather_all(&mesh_tree, &cfg, &receivers.p, &receivers.n, &own, Some(&far), Some(progress))
         }
         None => gather_all(&tree, &cfg, &receivers.p, &receivers.n, &own, None, Some(progress)),

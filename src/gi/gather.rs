@@ -111,10 +111,10 @@ fn splat_near(cfg: &GatherCfg, near: &Near, x: Vec3, n: Vec3, omni: bool, own: O
             col: own.radiosity,
         };
         out.n_near += 1;
-        // A near piece is one strand: where it is wider than about two
-        // pixels it is opaque over them, which optical depth spread over
-        // round splats is not (a strand as wide as its spacing came out 0.06
-        // too open).
+        // A near piece is one strand: where it is wider than three pixels
+        // it is opaque over them, which optical depth spread over round
+        // splats is not (a strand as wide as its spacing came out 0.06 too
+        // open).
         let r = 0.5 * h.area[j] / h.length[j];
         let start = h.p[j] - x - h.tangent[j] * (0.5 * h.length[j]);
         let (_, axis_dist) = ray_segment(Vec3::ZERO, start, h.tangent[j], h.length[j]);

@@ -410,7 +410,7 @@ pub fn raster_strand(cfg: &GatherCfg, px: &mut Pixels, x: Vec3, s: &StrandPiece,
                 return;
             }
             px.stamp[p] = stamp;
-            let Some((depth, miss, _)) = tube_hit(d, a, t, s.length, m0.is_some(), m1.is_some()) else { return };
+            let Some((depth, miss)) = tube_hit(d, a, t, s.length, m0.is_some(), m1.is_some()) else { return };
             if !(depth > 0.0 && depth <= cfg.max_distance && within(d * depth)) {
                 return;
             }
@@ -427,13 +427,12 @@ pub fn raster_strand(cfg: &GatherCfg, px: &mut Pixels, x: Vec3, s: &StrandPiece,
 /// At most this many stretches of a ray-cast piece ([`raster_strand`]).
 pub const MAX_STRETCHES: usize = 64;
 
-/// The closest approach `(s, distance, u)` of the ray `s·d` to a piece's
-/// axis `a + u·t`: to the axis' infinite line where a joint goes on at that
-/// end (the mitre plane bounds it), to its end point where the strand ends
-/// (the rounded end; `u` then clamped to the piece); `None` for a ray
-/// parallel to the axis.
+/// The closest approach `(s, distance)` of the ray `s·d` to a piece's axis
+/// `a + u·t`: to the axis' infinite line where a joint goes on at that end
+/// (the mitre plane bounds it), to its end point where the strand ends (the
+/// rounded end); `None` for a ray parallel to the axis.
 #[inline]
-fn tube_hit(d: Vec3, a: Vec3, t: Vec3, len: f32, open_start: bool, open_end: bool) -> Option<(f32, f32, f32)> {
+fn tube_hit(d: Vec3, a: Vec3, t: Vec3, len: f32, open_start: bool, open_end: bool) -> Option<(f32, f32)> {
     let bt = d.dot(t);
     let denom = 1.0 - bt * bt;
     if denom <= 1e-6 {
@@ -443,10 +442,9 @@ fn tube_hit(d: Vec3, a: Vec3, t: Vec3, len: f32, open_start: bool, open_end: boo
     let s = (da - bt * ta) / denom;
     let u = s * bt - ta;
     if (u < 0.0 && !open_start) || (u > len && !open_end) {
-        let (s, miss) = ray_segment(d, a, t, len);
-        return Some((s, miss, u.clamp(0.0, len)));
+        return Some(ray_segment(d, a, t, len));
     }
-    Some((s, (d * s - a - t * u).length(), u))
+    Some((s, (d * s - a - t * u).length()))
 }
 
 #[cfg(test)]

@@ -42,6 +42,7 @@ fn load(dir: &str) -> (Surfels, Vec<Light>) {
         area: floats(dir, "area.f32"),
         albedo: vec3s(dir, "albedo.f32"),
         radiosity: Vec::new(),
+        side: Vec::new(),
         two_sided: std::fs::read(format!("{dir}/two_sided.u8")).expect("two_sided.u8").iter().map(|&b| b != 0).collect(),
         tangent: vec3s(dir, "tangent.f32"),
         length: floats(dir, "length.f32"),

@@ -51,6 +51,9 @@ pub struct Near<'a> {
     pub hair: &'a super::NearHair,
     /// Over the pieces' centres.
     pub index: &'a crate::spatial::PointIndex,
+    /// Each piece's outgoing radiance and lit side (colour bleeding,
+    /// `Surfels::side`); empty: the receiver's own (`Own::radiosity`).
+    pub radiance: &'a [(Vec3, super::Side)],
 }
 
 /// Who a receiver is, for its near field.
@@ -147,6 +150,15 @@ pub struct Pixels {
     pub col: Vec<Vec3>,
     /// Σ weight of the averaged colour (`sort_bleeding` off).
     pub col_w: Vec<f32>,
+    /// With `sort_bleeding`, the colour and the closed fraction of the
+    /// surfaces (coverage) farther than `behind_from`, kept out of `col`:
+    /// the far hair (a volume, composited after the micro-buffer) lies in
+    /// front of them, not behind.
+    pub behind: Vec<Vec3>,
+    pub closed_behind: Vec<f32>,
+    /// Depth beyond which a surface is behind the far hair (infinite: none
+    /// is; the near radius where the far hair is a volume).
+    pub behind_from: f32,
     /// Σ amount with `clamp` off.
     pub sum: Vec<f32>,
     /// Largest depth of the fragments so far (culling).
@@ -177,6 +189,9 @@ impl Pixels {
             trans: vec![1.0; n],
             col: vec![Vec3::ZERO; n],
             col_w: vec![0.0; n],
+            behind: vec![Vec3::ZERO; n],
+            closed_behind: vec![0.0; n],
+            behind_from: f32::INFINITY,
             sum: vec![0.0; n],
             max_depth: vec![0.0; n],
             full: vec![f32::INFINITY; n],
@@ -205,6 +220,8 @@ impl Pixels {
             self.trans[p] = 1.0;
             self.col[p] = Vec3::ZERO;
             self.col_w[p] = 0.0;
+            self.behind[p] = Vec3::ZERO;
+            self.closed_behind[p] = 0.0;
             self.sum[p] = 0.0;
             self.max_depth[p] = 0.0;
             self.full[p] = f32::INFINITY;

@@ -53,7 +53,13 @@ impl Pixels {
         };
         let after = self.open(p);
         if self.sort {
-            self.col[p] += col * (before - after);
+            let closed = before - after;
+            if kind == Kind::Coverage && depth > self.behind_from {
+                self.behind[p] += col * closed;
+                self.closed_behind[p] += closed;
+            } else {
+                self.col[p] += col * closed;
+            }
         } else {
             self.col[p] += col * opacity;
             self.col_w[p] += opacity;

@@ -26,12 +26,16 @@ pub struct Layer {
     /// Σ opacity · colour and Σ opacity: the layer's colour is their ratio.
     pub col: Vec<Vec3>,
     pub opacity: Vec<f32>,
+    /// The part of `col` and `opacity` from surfaces behind the far hair
+    /// (`Pixels::behind_from`).
+    pub col_behind: Vec<Vec3>,
+    pub opacity_behind: Vec<f32>,
 }
 
 impl Layer {
     fn new(res: usize) -> Layer {
         let n = 6 * res * res;
-        Layer { res, cover: vec![0.0; n], depth: vec![0.0; n], col: vec![Vec3::ZERO; n], opacity: vec![0.0; n] }
+        Layer { res, cover: vec![0.0; n], depth: vec![0.0; n], col: vec![Vec3::ZERO; n], opacity: vec![0.0; n], col_behind: vec![Vec3::ZERO; n], opacity_behind: vec![0.0; n] }
     }
 
     fn clear(&mut self) {
@@ -39,15 +43,21 @@ impl Layer {
         self.depth.iter_mut().for_each(|x| *x = 0.0);
         self.col.iter_mut().for_each(|x| *x = Vec3::ZERO);
         self.opacity.iter_mut().for_each(|x| *x = 0.0);
+        self.col_behind.iter_mut().for_each(|x| *x = Vec3::ZERO);
+        self.opacity_behind.iter_mut().for_each(|x| *x = 0.0);
     }
 
     #[inline]
-    fn add(&mut self, p: usize, k: f32, blob: &Blob) {
+    fn add(&mut self, p: usize, k: f32, blob: &Blob, behind: bool) {
         if blob.omega_cover > 0.0 {
             let c = blob.omega_cover * k;
             self.cover[p] += c;
             self.col[p] += blob.col_cover * c;
             self.opacity[p] += c;
+            if behind {
+                self.col_behind[p] += blob.col_cover * c;
+                self.opacity_behind[p] += c;
+            }
         }
         if blob.omega_depth > 0.0 {
             let t = blob.omega_depth * k;
@@ -68,6 +78,8 @@ impl Layer {
                     finer.depth[f] += self.depth[c] * w;
                     finer.col[f] += self.col[c] * w;
                     finer.opacity[f] += self.opacity[c] * w;
+                    finer.col_behind[f] += self.col_behind[c] * w;
+                    finer.opacity_behind[f] += self.opacity_behind[c] * w;
                 }
             }
         }
@@ -174,13 +186,25 @@ impl FarLayer {
 
     /// Splats `blob` bilinearly at face coordinates (`u`, `v`) of `face` into
     /// pyramid level `level`, weighted by `fall`.
-    pub fn splat(&mut self, level: usize, face: usize, u: f32, v: f32, blob: &Blob, fall: f32) {
+    /// `behind`: a surface behind the far hair (its colour also counted
+    /// apart, in `col_behind`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn splat(
+        &mut self,
+        level: usize,
+        face: usize,
+        u: f32,
+        v: f32,
+        blob: &Blob,
+        fall: f32,
+        behind: bool,
+    ) {
         self.used = true;
         let layer = &mut self.levels[level];
         let domega = &self.domega[level];
         for (p, w) in bilinear_taps(layer.res, face, u, v) {
             if w > 0.0 {
-                layer.add(p, fall * w / domega[p], blob);
+                layer.add(p, fall * w / domega[p], blob, behind);
             }
         }
     }
@@ -222,7 +246,7 @@ mod tests {
         // blob's solid angle (to rounding), at every level.
         for level in 0..3 {
             far.clear();
-            far.splat(level, 4, 0.1, -0.05, &blob, 1.0);
+            far.splat(level, 4, 0.1, -0.05, &blob, 1.0, false);
             far.resolve();
             let total: f32 = (0..layout.n_pixels()).map(|p| far.fine.depth[p] * layout.domega[p]).sum();
             assert!((total - 0.05).abs() < 1e-4 * 0.05, "level {level}: {total}");

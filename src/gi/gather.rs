@@ -4,14 +4,14 @@
 //! The types the steps share are in `buffer.rs`.
 
 use super::buffer::Pixels;
-use super::NearHair;
-use super::far::FarLayer;
 pub use super::buffer::{FarSample, GatherCfg, GatherOut, Near, Own};
-use super::splat::{raster_strand, ray_segment, splat_strand, strand_is_wide, Joints, StrandPiece};
+use super::far::FarLayer;
 use super::integrate::{integrate, weights};
 use super::microbuffer::CubeLayout;
 use super::octree::Octree;
+use super::splat::{raster_strand, ray_segment, splat_strand, strand_is_wide, Joints, StrandPiece};
 use super::traverse::traverse;
+use super::NearHair;
 use glam::Vec3;
 
 /// Per-thread buffers, cleared after each receiver.
@@ -57,6 +57,9 @@ pub fn gather(tree: &Octree, cfg: &GatherCfg, p: Vec3, n: Vec3, own: Own, far: O
     // shared its scratch (rayon's work stealing).
     s.px.track = cfg.culls();
     let r_near = cfg.near_radius();
+    // Where the far hair is a volume (composited after everything in the
+    // micro-buffer), a surface beyond the near field lies behind it.
+    s.px.behind_from = if cfg.far.is_some() && far.is_some() && cfg.clamp && cfg.sort_bleeding { r_near } else { f32::INFINITY };
     // Near strands first: they are the nearest (and hide what is behind).
     if let (Some(near), true) = (cfg.near, r_near > 0.0) {
         splat_near(cfg, &near, x, n, omni, own, s, &mut out);
@@ -108,7 +111,7 @@ fn splat_near(cfg: &GatherCfg, near: &Near, x: Vec3, n: Vec3, omni: bool, own: O
             area: h.area[j],
             rho: super::octree::bundle_radius(h.area[j], h.length[j]),
             spread: 0.0,
-            col: own.radiosity,
+            col: near.radiance.get(j).map_or(own.radiosity, |(l, side)| { *l * lit_share(side, h.tangent[j], x - h.p[j]) }),
         };
         out.n_near += 1;
         // A near piece is one strand: where it is wider than three pixels
@@ -125,6 +128,13 @@ fn splat_near(cfg: &GatherCfg, near: &Near, x: Vec3, n: Vec3, omni: bool, own: O
         }
         splat_strand(cfg, &mut s.px, &mut s.hits, x, n, omni, &piece, out);
     }
+}
+
+/// The share of a strand's mean radiance it sends towards `to` (from the
+/// strand to the viewer), by the view across the strand ([`super::Side`]).
+#[inline]
+pub(crate) fn lit_share(side: &super::Side, tangent: Vec3, to: Vec3) -> f32 {
+    side.share((to - tangent * tangent.dot(to)).normalize_or_zero())
 }
 
 /// The tangents of the pieces joined to piece `j`'s ends: the strand's

@@ -45,8 +45,10 @@ pub fn weights(cfg: &GatherCfg, n: Vec3, omni: bool, px: &mut Pixels) -> Open {
 
 /// AO, colour bleeding, environment and bent normal from the composited
 /// pixels, the near layer (`px`) in front of the far one (`far`, resolved),
-/// and behind both the far hair (`hair`, when it is a volume); `out`'s
-/// counters are kept.
+/// and behind both the far hair (`hair`, when it is a volume), but for the
+/// surfaces farther than `px.behind_from`, which lie behind the far hair
+/// (for the colour; the AO does not depend on the order); `out`'s counters
+/// are kept.
 #[allow(clippy::too_many_arguments)]
 pub fn integrate(cfg: &GatherCfg, px: &Pixels, far: &FarLayer, hair: Option<FarSample>, open: &Open, n: Vec3, omni: bool, out: &mut GatherOut) {
     let any_far = far.used;
@@ -62,6 +64,8 @@ pub fn integrate(cfg: &GatherCfg, px: &Pixels, far: &FarLayer, hair: Option<FarS
             return;
         }
         let (mut o, mut c) = px.resolve(p);
+        // Surfaces behind the far hair: their colour and what they close.
+        let (mut c_behind, mut closed_behind) = (px.behind[p], px.closed_behind[p]);
         if any_far {
             let f = &far.fine;
             let (cover, depth, fcol, opacity) = (f.cover[p], f.depth[p], f.col[p], f.opacity[p]);
@@ -73,7 +77,10 @@ pub fn integrate(cfg: &GatherCfg, px: &Pixels, far: &FarLayer, hair: Option<FarS
                     // take the colour of what they add.
                     let open = (1.0 - (px.cover[p] + cover).min(1.0)) * px.trans[p] * (-depth).exp();
                     let occ = 1.0 - open;
-                    c += fcol * ((occ - o).max(0.0) / opacity);
+                    let share = (occ - o).max(0.0) / opacity;
+                    c += (fcol - f.col_behind[p]) * share;
+                    c_behind += f.col_behind[p] * share;
+                    closed_behind += f.opacity_behind[p] * share;
                     o = occ;
                 } else {
                     o += cover + depth;
@@ -87,18 +94,19 @@ pub fn integrate(cfg: &GatherCfg, px: &Pixels, far: &FarLayer, hair: Option<FarS
             // radiance there.
             let t = taps.at(p, h.t);
             if cfg.clamp {
+                // ... and in front of the surfaces behind it, which show
+                // through it (their colour by its transmittance, its
+                // radiance over what they close too).
                 let open = (1.0 - o).max(0.0);
                 o = 1.0 - open * t;
-                if !h.l.is_empty() {
-                    c += taps.at3(p, h.l) * open;
-                }
-            } else {
-                o += 1.0 - t;
+                c += c_behind * t;
+                if !h.l.is_empty() { c += taps.at3(p, h.l) * (open + closed_behind); } } else { o += 1.0 - t;
                 if !h.l.is_empty() {
                     c += taps.at3(p, h.l);
                 }
             }
         }
+        if volume.is_none() { c += c_behind; }
         occ += w * o;
         col += c * w;
         let o1 = o.min(1.0);

@@ -32,7 +32,6 @@
 //! assert!((out.ao[0] - 0.5).abs() < 0.05); // a²/(a²+h²)
 //! assert!(out.indirect.is_none()); // no lights
 //! ```
-
 // `!(x > y)` comparisons are deliberate: they also reject NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
@@ -50,11 +49,11 @@ mod shadow;
 mod splat;
 mod surfels;
 mod sweep;
-mod traverse;
-mod volume;
 #[cfg(test)]
 mod tests;
 
+mod traverse;
+mod volume;
 use crate::types::{Light, Progress, TriMesh};
 use gather::{gather, FarSample, GatherCfg, GatherOut, Near, Own, Scratch};
 use glam::Vec3;
@@ -64,7 +63,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
-pub use direct::irradiance_at;
+pub use direct::{irradiance_at, Side};
 pub use surfels::{bundle_radius_from_spacing, derived_spacing, other_strand_spacing, self_bundle_depth, DEFAULT_ALBEDO};
 
 /// The discs that occlude and bleed colour: hair points and mesh pieces.
@@ -84,6 +83,11 @@ pub struct Surfels {
     /// [`direct_lighting`]), linear RGB; the same on both sides of a
     /// two-sided surfel.
     pub radiosity: Vec<Vec3>,
+    /// Which way a strand is lit about its axis (set by [`direct_lighting`];
+    /// zero for a disc, or when empty or short: the same all round): a
+    /// round strand seen from across it in unit direction `v` sends
+    /// `radiosity · side.share(v)` ([`Side`]).
+    pub side: Vec<Side>,
     /// Two-sided surfels occlude (and emit) on both sides: hair. One-sided
     /// surfels (meshes, from [`mesh_surfels`]) occlude only receivers in
     /// front of them, so that a closed mesh's cluster has the projected area
@@ -125,6 +129,7 @@ impl Surfels {
         self.area.push(area);
         self.albedo.push(albedo);
         self.radiosity.push(Vec3::ZERO);
+        self.side.push(Side::default());
         self.two_sided.push(two_sided);
         self.tangent.push(Vec3::ZERO);
         self.length.push(0.0);
@@ -147,6 +152,9 @@ impl Surfels {
         }
     }
 
+    /// Surfel `i`'s [`Surfels::side`] (zero where the column is short).
+    pub fn side_of(&self, i: usize) -> Side { self.side.get(i).copied().unwrap_or_default() }
+
     /// A copy of the surfels `keep` says yes to, in order.
     pub fn select(&self, keep: impl Fn(usize) -> bool) -> Surfels {
         let rows: Vec<usize> = (0..self.len()).filter(|&i| keep(i)).collect();
@@ -159,6 +167,7 @@ impl Surfels {
             area: pick(&self.area, &rows),
             albedo: pick(&self.albedo, &rows),
             radiosity: pick(&self.radiosity, &rows),
+            side: rows.iter().map(|&i| self.side_of(i)).collect(),
             two_sided: pick(&self.two_sided, &rows),
             tangent: pick(&self.tangent, &rows),
             length: pick(&self.length, &rows),
@@ -172,7 +181,9 @@ impl Surfels {
         self.n.extend_from_slice(&other.n);
         self.area.extend_from_slice(&other.area);
         self.albedo.extend_from_slice(&other.albedo);
+        self.side.resize(self.radiosity.len(), Side::default());
         self.radiosity.extend_from_slice(&other.radiosity);
+        self.side.extend((0..other.len()).map(|i| other.side_of(i)));
         self.two_sided.extend_from_slice(&other.two_sided);
         self.tangent.extend_from_slice(&other.tangent);
         self.length.extend_from_slice(&other.length);
@@ -482,6 +493,8 @@ pub struct GiStats {
     pub build_seconds: f64,
     /// Extra bounces (gathers at the surfels).
     pub bounce_seconds: f64,
+    /// The near pieces' radiance (colour bleeding only).
+    #[serde(default)] pub near_radiance_seconds: f64,
     pub gather_seconds: f64,
 }
 
@@ -545,19 +558,10 @@ fn thick_fraction(hair: &NearHair, voxel: f32) -> f32 {
     }
 }
 
-/// Builds the fibre volume of `hair`, sweeps it along the shared directions
-/// for every receiver, and returns the far field, its taps onto the
-/// micro-buffer, the octree of the meshes alone (what the gather still
-/// traverses) and the stats.
-fn far_volume(surfels: &Surfels, hair: &NearHair, receivers: &Receivers, layout: &CubeLayout, params: &GiParams, want_color: bool) -> (sweep::FarField, sweep::FarTaps, Octree, FarStats) {
-    let t_tree = Instant::now();
-    let mesh_tree = Octree::build(&surfels.select(|i| !surfels.two_sided[i]));
-    let mesh_tree_seconds = t_tree.elapsed().as_secs_f64();
-    let t0 = Instant::now();
-    let hair_rows: Vec<usize> = (0..surfels.len()).filter(|&i| surfels.two_sided[i]).collect();
-    let hp: Vec<Vec3> = hair_rows.iter().map(|&i| surfels.p[i]).collect();
-    let ha: Vec<f32> = hair_rows.iter().map(|&i| surfels.area[i]).collect();
-    let hr: Vec<Vec3> = hair_rows.iter().map(|&i| surfels.radiosity[i]).collect();
+/// The fibre volume's grid: voxels of `far_voxel` near radii about every
+/// piece of `hair`, larger where that would make more than `far_max_voxels`
+/// (empty when the hair has no valid piece).
+fn hair_grid(hair: &NearHair, params: &GiParams) -> volume::VoxelGrid {
     let (mut lo, mut hi) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
     for (j, &p) in hair.p.iter().enumerate() {
         if hair.length[j] > 0.0 && p.is_finite() {
@@ -567,13 +571,63 @@ fn far_volume(surfels: &Surfels, hair: &NearHair, receivers: &Receivers, layout:
     }
     let max_voxels = params.far_max_voxels as usize;
     let h = volume::VoxelGrid::edge_within(lo, hi, params.far_voxel * hair.radius, 2, max_voxels);
-    let grid = volume::VoxelGrid::around(lo, hi, h, 2, max_voxels).unwrap_or(volume::VoxelGrid { origin: Vec3::ZERO, h: 1.0, n: [0, 0, 0] });
-    let vol = volume::FibreVolume::build(grid, hair, (&hp, &ha, &hr));
+    volume::VoxelGrid::around(lo, hi, h, 2, max_voxels).unwrap_or(volume::VoxelGrid {
+        origin: Vec3::ZERO,
+        h: 1.0,
+        n: [0, 0, 0],
+    })
+}
+
+/// The lit hair surfels of `surfels` on `grid`: what the fibre volume's
+/// voxels and the near field's pieces radiate.
+fn hair_radiance(surfels: &Surfels, grid: volume::VoxelGrid) -> volume::RadianceGrid {
+    let rows: Vec<usize> = (0..surfels.len())
+        .filter(|&i| surfels.two_sided[i])
+        .collect();
+    let pick = |v: &[Vec3]| rows.iter().map(|&i| v[i]).collect::<Vec<Vec3>>();
+    let area: Vec<f32> = rows.iter().map(|&i| surfels.area[i]).collect();
+    let side: Vec<Side> = rows.iter().map(|&i| surfels.side_of(i)).collect();
+    volume::RadianceGrid::build(
+        grid,
+        volume::LitHair {
+            p: &pick(&surfels.p),
+            area: &area,
+            radiosity: &pick(&surfels.radiosity),
+            side: &side,
+        },
+    )
+}
+
+/// Builds the fibre volume of `hair`, sweeps it along the shared directions
+/// for every receiver, and returns the far field, its taps onto the
+/// micro-buffer, the octree of the meshes alone (what the gather still
+/// traverses) and the stats.
+#[allow(clippy::too_many_arguments)]
+fn far_volume(
+    surfels: &Surfels,
+    hair: &NearHair,
+    grid: volume::VoxelGrid,
+    radiance: Option<&volume::RadianceGrid>,
+    receivers: &Receivers,
+    layout: &CubeLayout,
+    params: &GiParams,
+    want_color: bool,
+) -> (sweep::FarField, sweep::FarTaps, Octree, FarStats) {
+    let t_tree = Instant::now();
+    let mesh_tree = Octree::build(&surfels.select(|i| !surfels.two_sided[i]));
+    let mesh_tree_seconds = t_tree.elapsed().as_secs_f64();
+    let t0 = Instant::now();
+    let vol = volume::FibreVolume::build(grid, hair, radiance);
     let volume_seconds = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
     let dirs = CubeLayout::new(params.far_resolution.clamp(1, 64) as usize);
     let bias = params.bias.max(0.0);
-    let x: Vec<Vec3> = receivers.p.iter().zip(&receivers.n).map(|(&p, &n)| p + n.normalize_or_zero() * bias).collect();
+    let x: Vec<Vec3> = receivers
+        .p
+        .iter()
+        .zip(&receivers.n)
+        .map(|(&p, &n)| p + n.normalize_or_zero() * bias)
+        .collect();
     let far = sweep::far_field(&vol, &dirs, &x, hair.radius, want_color);
     let taps = sweep::FarTaps::new(layout, &dirs);
     let stats = FarStats {
@@ -616,9 +670,14 @@ pub struct GiOutput {
 }
 
 /// Fills `surfels.radiosity` with the outgoing diffuse radiance from direct
-/// light, `albedo / π · E`, E the irradiance from `lights` over the front
-/// hemisphere of each surfel (also for two-sided ones: hair normals point out
-/// of the hair), shadowed by all surfels.
+/// light, `albedo / π · E`, shadowed by all surfels. For a disc (meshes, hair
+/// without strands) E is the irradiance from `lights` over the front
+/// hemisphere of its normal; for a strand piece (a surfel with a tangent,
+/// with or without a filter normal) the mean irradiance over the
+/// circumference of a round Lambertian strand, `E₀ · sin θ / π` from light
+/// at θ to the strand (from every side: a point inside the hair is lit
+/// through what shadows it), which is what the strand reflects averaged over
+/// the directions it is seen from.
 ///
 /// Light units: `color` of a distant light is the irradiance on a surface
 /// facing it; of sphere and dome lights the emitted radiance. Shadows: rays
@@ -747,7 +806,15 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
 
     let t2 = Instant::now();
     let near_index = near.filter(|h| h.radius > 0.0 && !h.is_empty()).map(|h| (h, crate::spatial::PointIndex::new(&h.p)));
-    let mut cfg = gather_cfg(params, &layout, env.as_deref(), want_color, near_index.as_ref().map(|(hair, index)| Near { hair, index }));
+    // What the near pieces radiate: the lit hair about them (a receiver's
+    // own radiosity, lit about its filter normal, is neither a mesh's nor
+    // that of the strands round a hair point).
+    let t_rad = Instant::now();
+    let grid = near_index.as_ref().map(|(hair, _)| hair_grid(hair, params));
+    let radiance = grid.filter(|_| want_color).map(|g| hair_radiance(surfels, g));
+    let near_colour: Vec<(Vec3, Side)> = match (&near_index, &radiance) { (Some((hair, _)), Some(r)) => hair.p.par_iter().map(|&p| r.at(p)).collect(), _ => Vec::new() };
+    let near_radiance_seconds = t_rad.elapsed().as_secs_f64();
+    let mut cfg = gather_cfg(params, &layout, env.as_deref(), want_color, near_index.as_ref().map(|(hair, index)| Near { hair, index, radiance: &near_colour }));
     let own = |i: usize| Own {
         strand: receivers.strand.get(i).copied().unwrap_or(u64::MAX),
         radiosity: receivers.self_radiosity.get(i).copied().unwrap_or(Vec3::ZERO),
@@ -768,7 +835,7 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
         Some((hair, _)) => {
             // The hair beyond the near field is the fibre volume's; the
             // gather's tree holds the meshes only.
-            let (far, taps, mesh_tree, st) = far_volume(surfels, hair, receivers, &layout, params, want_color);
+            let (far, taps, mesh_tree, st) = far_volume(surfels, hair, grid.expect("a near field has a grid"), radiance.as_ref(), receivers, &layout, params, want_color);
             build_seconds += st.mesh_tree_seconds;
             far_stats = FarStats { thick_fraction: thick, fallback: None, ..st };
             traversed = (mesh_tree.p.len(), mesh_tree.nodes.len(), mesh_tree.depth);
@@ -812,6 +879,7 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
         far: far_stats,
         build_seconds,
         bounce_seconds,
+        near_radiance_seconds,
         gather_seconds,
     };
     GiOutput {

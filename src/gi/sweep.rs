@@ -34,6 +34,10 @@ use super::volume::{axis_order, quadric, FibreVolume, Occupied};
 use glam::Vec3;
 use rayon::prelude::*;
 
+/// The largest share of its mean radiance a strand sends one way (lit from
+/// one direction and seen from it: `Side::share`'s quadratic at 1).
+const MAX_SHARE: f32 = 2.45;
+
 /// Lateral padding of the slice buffers (zeros: nothing beyond the grid).
 const PAD: usize = 2;
 
@@ -202,7 +206,17 @@ impl Slice {
     /// the extinction along the sweep (`q`, [`quadric`]) and the premultiplied
     /// radiance of slice `i`'s occupied voxels; marks the rows they are in.
     #[allow(clippy::too_many_arguments)]
-    fn load(&mut self, occ: &Occupied, i: usize, q: &[f32; 6], nf: usize, pw: usize, want_color: bool, rows: &mut [bool]) {
+    fn load(
+        &mut self,
+        occ: &Occupied,
+        i: usize,
+        w: Vec3,
+        q: &[f32; 6],
+        nf: usize,
+        pw: usize,
+        want_color: bool,
+        rows: &mut [bool],
+    ) {
         for &p in &self.written {
             let p = p as usize;
             self.sig[p] = 0.0;
@@ -218,8 +232,19 @@ impl Slice {
             let sig = rec.sigma(q);
             self.sig[p] = sig;
             if want_color {
+                // Seen from −w (towards the receivers): the lit side's share
+                // (`Side::share`) by the view across the strands; across
+                // strands of one direction t, |w − (w·t)t| = σ(w) / (κA), so
+                // −w·κA/σ is the unit view across them (for a mixture the
+                // same ratio, at most 4).
+                let k = if sig > 0.0 {
+                    let across = (rec.a2.sqrt() / sig).min(4.0);
+                    sig * rec.side.share(-w * across).min(MAX_SHARE)
+                } else {
+                    0.0
+                };
                 for ch in 0..3 {
-                    self.sj[ch][p] = sig * rec.radiance[ch];
+                    self.sj[ch][p] = k * rec.radiance[ch];
                 }
             }
             self.written.push(p as u32);
@@ -449,7 +474,7 @@ fn sweep_with(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bo
             break; // every lookup served: the rest of the sweep is not read
         }
         occupied_rows.fill(false);
-        cur.load(occ, i, &q, nf, pw, want_color, &mut occupied_rows);
+        cur.load(occ, i, w, &q, nf, pw, want_color, &mut occupied_rows);
         for rm in 0..nm {
             let pr = rm + PAD;
             let ur = (pr as isize + bm) as usize;
@@ -517,7 +542,7 @@ fn enter(c: Vec3, w: Vec3, hi: Vec3) -> Option<Vec3> {
 
 #[cfg(test)]
 mod tests {
-    use super::super::volume::VoxelGrid;
+    use super::super::volume::{LitHair, RadianceGrid, VoxelGrid};
     use super::super::NearHair;
     use super::*;
 
@@ -535,7 +560,7 @@ mod tests {
         }
         let grid = VoxelGrid::around(Vec3::ZERO, Vec3::new(size, size, thick), h, 2, 1 << 24).unwrap();
         let a_perp = n as f32 * width * len / (size * size * thick);
-        (FibreVolume::build(grid, &near, (&[], &[], &[])), a_perp)
+        (FibreVolume::build(grid, &near, None), a_perp)
     }
 
     #[test]
@@ -627,7 +652,7 @@ mod tests {
             }
         }
         let grid = VoxelGrid::around(Vec3::ZERO, Vec3::new(size, size, l), h, 2, 1 << 24).unwrap();
-        let vol = FibreVolume::build(grid, &near, (&[], &[], &[]));
+        let vol = FibreVolume::build(grid, &near, None);
         // σ₀ at z = 0: the density's mean over the slab is half of it.
         let sigma0 = std::f32::consts::FRAC_PI_4 * (n as f32 * area) / (size * size * l) * 2.0;
         let z0 = 3.0;
@@ -675,7 +700,7 @@ mod tests {
             sr.push(Vec3::new(0.5, 0.25, 0.125));
         }
         let grid = VoxelGrid::around(Vec3::ZERO, Vec3::new(8.0, 8.0, 2.0), 0.25, 2, 1 << 24).unwrap();
-        let vol = FibreVolume::build(grid, &near, (&sp, &sa, &sr));
+        let vol = FibreVolume::build(grid, &near, Some(&RadianceGrid::build(grid, LitHair { p: &sp, area: &sa, radiosity: &sr, side: &[] })));
         let dirs = CubeLayout::new(2);
         let x = vec![Vec3::new(4.0, 4.0, -0.5)];
         let far = far_field(&vol, &dirs, &x, 0.0, true);

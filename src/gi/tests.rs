@@ -622,7 +622,7 @@ fn gather_does_not_depend_on_the_scratch_history() {
     let layout = CubeLayout::new(params.resolution as usize);
     let tree = octree::Octree::build(&decimated);
     let index = crate::spatial::PointIndex::new(&near.p);
-    let cfg = gather_cfg(&params, &layout, None, true, Some(Near { hair: &near, index: &index }));
+    let cfg = gather_cfg(&params, &layout, None, true, Some(Near { hair: &near, index: &index, radiance: &[] }));
     let receivers: Vec<(Vec3, Vec3, Own)> = (0..n_strands)
         .step_by(7)
         .map(|s| {
@@ -727,7 +727,7 @@ fn a_thick_near_strand_occludes_its_wedge() {
         let own = Own { strand: 0, radiosity: Vec3::ZERO };
         let ao_at = |near: &NearHair, x: Vec3| {
             let index = crate::spatial::PointIndex::new(&near.p);
-            let cfg = gather_cfg(&params, &layout, None, false, Some(Near { hair: near, index: &index }));
+            let cfg = gather_cfg(&params, &layout, None, false, Some(Near { hair: near, index: &index, radiance: &[] }));
             gather(&tree, &cfg, x, Vec3::X, own, None, &mut Scratch::new(&layout))
         };
         let out = ao_at(&near, Vec3::ZERO);
@@ -740,5 +740,69 @@ fn a_thick_near_strand_occludes_its_wedge() {
         // A receiver inside the strand does not see it.
         let inside = ao_at(&near, Vec3::new(d - 0.5 * r, 0.0, 0.0));
         assert!(inside.ao < 1e-6, "inside the strand: AO {}", inside.ao);
+    }
+}
+
+#[test]
+fn a_strand_reflects_as_a_round_lambertian_strand() {
+    // One strand along x, nothing to shadow it. A sun at θ to it gives the
+    // circumference's mean irradiance E₀·sin θ / π; a uniform dome of L all
+    // round πL, as a flat surface under the sky gets.
+    let albedo = Vec3::new(0.5, 0.4, 0.3);
+    let lit = |light: Light, samples: u32| {
+        let mut s = Surfels::default();
+        s.push_strand(Vec3::ZERO, Vec3::Z, Vec3::X, 0.1, 0.001, albedo, 0.0);
+        direct_lighting(&mut s, &[light], &GiParams { light_samples: samples, ..GiParams::default() });
+        (s.radiosity[0], s.side[0])
+    };
+    let sun = |d: Vec3| Light { name: "/Sun".into(), kind: LightKind::Distant { direction: -d, angle_deg: 0.0 }, color: Vec3::ONE };
+    for theta in [90.0f32, 30.0] {
+        let t = theta.to_radians();
+        let (r, side) = lit(sun(Vec3::new(t.cos(), t.sin(), 0.0)), 1);
+        let want = albedo * (t.sin() / PI) / PI;
+        assert!((r - want).abs().max_element() < 1e-6, "θ {theta}: {r}, want {want}");
+        // Lit from +y across the strand: seen from there the lit side, from
+        // below none of it; the one-light curve, within its 0.02.
+        for (alpha, v) in [(0.0f32, Vec3::Y), (90.0, Vec3::Z), (180.0, -Vec3::Y), (60.0, Vec3::new(0.0, 0.5, 0.75f32.sqrt()))] {
+            let a = alpha.to_radians();
+            let exact = ((PI - a) * a.cos() + a.sin()) * PI / 4.0;
+            let got = side.share(v);
+            assert!((got - exact).abs() < 0.02, "θ {theta}, α {alpha}: share {got}, exact {exact}");
+        }
+    }
+    let dome = Light { name: "/D".into(), kind: LightKind::Dome { texture: None, local_from_dome: Mat3::IDENTITY }, color: Vec3::ONE };
+    let (r, side) = lit(dome, 4096);
+    assert!((r - albedo).abs().max_element() < 0.01 * albedo.x, "dome: {r}, want {albedo}");
+    // Lit the same all round: the same share from every side.
+    for v in [Vec3::Y, -Vec3::Y, Vec3::Z, -Vec3::Z] {
+        assert!((side.share(v) - 1.0).abs() < 0.02, "dome share {v}: {}", side.share(v));
+    }
+    // A strand without a side (not lit, or a disc) is the same all round.
+    assert_eq!(Side::default().share(Vec3::Y), 1.0);
+}
+
+#[test]
+fn the_side_of_many_lights_is_the_mean_of_their_curves() {
+    // Two suns across the strand, one twice the other: the share seen from
+    // any side is the weighted mean of the one-light shares.
+    let mut s = Surfels::default();
+    s.push_strand(Vec3::ZERO, Vec3::ZERO, Vec3::X, 0.1, 0.001, Vec3::ONE, 0.0);
+    let (a, b) = (Vec3::Y, Vec3::new(0.0, -0.6, 0.8));
+    let suns = [
+        Light { name: "/A".into(), kind: LightKind::Distant { direction: -a, angle_deg: 0.0 }, color: Vec3::splat(2.0) },
+        Light { name: "/B".into(), kind: LightKind::Distant { direction: -b, angle_deg: 0.0 }, color: Vec3::ONE },
+    ];
+    direct_lighting(&mut s, &suns, &GiParams::default());
+    let one = |l: Vec3, v: Vec3| {
+        let c = l.dot(v).clamp(-1.0, 1.0);
+        let al = c.acos();
+        ((PI - al) * c + al.sin()) * PI / 4.0
+    };
+    for k in 0..12 {
+        let phi = k as f32 * PI / 6.0;
+        let v = Vec3::new(0.0, phi.cos(), phi.sin());
+        let want = (2.0 * one(a, v) + one(b, v)) / 3.0;
+        let got = s.side[0].share(v);
+        assert!((got - want).abs() < 0.02, "view {phi}: {got}, want {want}");
     }
 }

@@ -182,7 +182,7 @@ fn splat_layered(cfg: &GatherCfg, px: &mut Pixels, far: &mut FarLayer, hits: &mu
     let stretch = (1.0 + u * u + v * v).powf(0.75);
     let pixel = 2.0 / cfg.layout.res as f32 / stretch;
     match far.level_for(alpha, pixel) {
-        Some(level) => far.splat(level, face, u, v, blob, fall),
+        Some(level) => far.splat(level, face, u, v, blob, fall, depth > px.behind_from),
         None => splat(cfg, px, hits, dir, blob, depth, fall),
     }
 }

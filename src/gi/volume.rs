@@ -105,8 +105,10 @@ pub struct VoxelRecord {
     /// κ²·A·M: xx, yy, zz, and twice xy, xz, yz (so that ωᵀMω is a dot product
     /// with ω's six products).
     pub m: [f32; 6],
-    /// Outgoing radiance of the hair in the voxel, linear RGB.
+    /// Outgoing radiance of the hair in the voxel, linear RGB: seen from
+    /// unit `v`, `radiance · max(0, 1 + side · v)` (`Surfels::side`).
     pub radiance: [f32; 3],
+    pub side: super::Side,
 }
 
 impl VoxelRecord {
@@ -136,8 +138,9 @@ pub struct FibreVolume {
     pub by_axis: [Occupied; 3],
     /// Voxels holding strands.
     pub n_occupied: usize,
-    /// Voxels holding strands but no lit hair surfel (their radiance is
-    /// taken from the mean of the hair's).
+    /// Voxels holding strands but no lit hair surfel of their own (their
+    /// radiance is that of the smallest block about them that has one,
+    /// [`RadianceGrid::voxel`]).
     pub n_unlit: usize,
 }
 
@@ -146,9 +149,6 @@ pub struct FibreVolume {
 struct Sums {
     a: f32,
     m: [f32; 6],
-    /// Σ area · radiosity and Σ area of the lit hair surfels.
-    power: Vec3,
-    lit: f32,
 }
 
 /// Trilinear weights of the 8 voxels around continuous coordinates `c`:
@@ -161,10 +161,11 @@ fn base_and_frac(c: Vec3) -> ([i64; 3], Vec3) {
 
 impl FibreVolume {
     /// Splats every usable piece of `near` (strand area and orientation)
-    /// and every hair surfel of `radiance_from` (position, area, radiosity;
-    /// only its radiance) into `grid`. Deterministic whatever the thread
-    /// count: each plane of voxels sums its pieces in their input order.
-    pub fn build(grid: VoxelGrid, near: &NearHair, radiance_from: (&[Vec3], &[f32], &[Vec3])) -> FibreVolume {
+    /// into `grid`, and takes each voxel's radiance from `radiance` (on the
+    /// same grid; `None`: no colour, every voxel unlit and black).
+    /// Deterministic whatever the thread count: each plane of voxels sums
+    /// its pieces in their input order.
+    pub fn build(grid: VoxelGrid, near: &NearHair, radiance: Option<&RadianceGrid>) -> FibreVolume {
         let inv_v = 1.0 / (grid.h * grid.h * grid.h);
         let n = grid.n;
         // Pieces and surfels bucketed by the z of their base voxel (stable).
@@ -172,9 +173,13 @@ impl FibreVolume {
             let (b, _) = base_and_frac(c);
             (b[2] >= -1 && b[2] < n[2] as i64).then(|| (b[2] + 1) as usize)
         };
-        let strands: Vec<u32> = (0..near.len() as u32).filter(|&j| near.length[j as usize] > 0.0 && near.area[j as usize] > 0.0 && near.p[j as usize].is_finite()).collect();
-        let (sp, sa, sr) = radiance_from;
-        let lit: Vec<u32> = (0..sp.len() as u32).filter(|&j| sa[j as usize] > 0.0 && sp[j as usize].is_finite() && sr[j as usize].is_finite()).collect();
+        let strands: Vec<u32> = (0..near.len() as u32)
+            .filter(|&j| {
+                near.length[j as usize] > 0.0
+                    && near.area[j as usize] > 0.0
+                    && near.p[j as usize].is_finite()
+            })
+            .collect();
         let by_plane = |items: &[u32], pos: &dyn Fn(u32) -> Vec3| -> Vec<Vec<u32>> {
             let mut planes: Vec<Vec<u32>> = vec![Vec::new(); n[2] + 1];
             for &j in items {
@@ -185,59 +190,67 @@ impl FibreVolume {
             planes
         };
         let strand_planes = by_plane(&strands, &|j| near.p[j as usize]);
-        let lit_planes = by_plane(&lit, &|j| sp[j as usize]);
         let plane_len = n[0] * n[1];
         let mut sums = vec![Sums::default(); grid.len()];
         // Each voxel plane k takes the items whose base is k − 1 or k.
-        sums.par_chunks_mut(plane_len).enumerate().for_each(|(k, plane)| {
-            for b in [k, k + 1] {
-                for &j in &strand_planes[b] {
-                    let j = j as usize;
-                    let (base, f) = base_and_frac(grid.coords(near.p[j]));
-                    let wz = if base[2] == k as i64 { 1.0 - f.z } else { f.z };
-                    let t = near.tangent[j];
-                    let a = near.area[j] * inv_v * wz;
-                    let m = [a * t.x * t.x, a * t.y * t.y, a * t.z * t.z, a * t.x * t.y, a * t.x * t.z, a * t.y * t.z];
-                    splat_plane(plane, n, base, f, |s, w| {
-                        s.a += a * w;
-                        for (sq, mq) in s.m.iter_mut().zip(&m) {
-                            *sq += mq * w;
-                        }
-                    });
+        sums.par_chunks_mut(plane_len)
+            .enumerate()
+            .for_each(|(k, plane)| {
+                for b in [k, k + 1] {
+                    for &j in &strand_planes[b] {
+                        let j = j as usize;
+                        let (base, f) = base_and_frac(grid.coords(near.p[j]));
+                        let wz = if base[2] == k as i64 { 1.0 - f.z } else { f.z };
+                        let t = near.tangent[j];
+                        let a = near.area[j] * inv_v * wz;
+                        let m = [
+                            a * t.x * t.x,
+                            a * t.y * t.y,
+                            a * t.z * t.z,
+                            a * t.x * t.y,
+                            a * t.x * t.z,
+                            a * t.y * t.z,
+                        ];
+                        splat_plane(plane, n, base, f, |s, w| {
+                            s.a += a * w;
+                            for (sq, mq) in s.m.iter_mut().zip(&m) {
+                                *sq += mq * w;
+                            }
+                        });
+                    }
                 }
-                for &j in &lit_planes[b] {
-                    let j = j as usize;
-                    let (base, f) = base_and_frac(grid.coords(sp[j]));
-                    let wz = if base[2] == k as i64 { 1.0 - f.z } else { f.z };
-                    let a = sa[j] * wz;
-                    let r = sr[j];
-                    splat_plane(plane, n, base, f, |s, w| {
-                        s.power += r * (a * w);
-                        s.lit += a * w;
-                    });
-                }
-            }
-        });
-        // The hair's mean radiance, for voxels no lit surfel reached.
-        let (mut total_power, mut total_lit) = (Vec3::ZERO, 0.0f64);
-        for &j in &lit {
-            let j = j as usize;
-            total_power += sr[j] * sa[j];
-            total_lit += sa[j] as f64;
-        }
-        let mean_radiance = if total_lit > 0.0 { total_power / total_lit as f32 } else { Vec3::ZERO };
+            });
         let dirs = super::octree::calibration_dirs();
         let packed: Vec<(VoxelRecord, bool, bool)> = sums
             .par_iter()
-            .map(|s| {
+            .enumerate()
+            .map(|(idx, s)| {
                 if !(s.a > 0.0) {
                     return (VoxelRecord::default(), false, false);
                 }
-                let mut rec = VoxelRecord { a2: s.a * s.a, ..Default::default() };
-                let m = [s.m[0], s.m[1], s.m[2], 2.0 * s.m[3], 2.0 * s.m[4], 2.0 * s.m[5]];
-                rec.m = [s.a * m[0], s.a * m[1], s.a * m[2], s.a * m[3], s.a * m[4], s.a * m[5]];
+                let mut rec = VoxelRecord {
+                    a2: s.a * s.a,
+                    ..Default::default()
+                };
+                let m = [
+                    s.m[0],
+                    s.m[1],
+                    s.m[2],
+                    2.0 * s.m[3],
+                    2.0 * s.m[4],
+                    2.0 * s.m[5],
+                ];
+                rec.m = [
+                    s.a * m[0],
+                    s.a * m[1],
+                    s.a * m[2],
+                    s.a * m[3],
+                    s.a * m[4],
+                    s.a * m[5],
+                ];
                 // κ: the mean of σ over the sphere is π/4 · A.
-                let mean = dirs.iter().map(|&d| rec.sigma(&quadric(d))).sum::<f32>() / dirs.len() as f32;
+                let mean =
+                    dirs.iter().map(|&d| rec.sigma(&quadric(d))).sum::<f32>() / dirs.len() as f32;
                 if mean > 0.0 {
                     let k2 = (std::f32::consts::FRAC_PI_4 * s.a / mean).powi(2);
                     rec.a2 *= k2;
@@ -245,17 +258,27 @@ impl FibreVolume {
                         *q *= k2;
                     }
                 }
-                let unlit = !(s.lit > 0.0);
-                let r = if unlit { mean_radiance } else { s.power / s.lit };
-                rec.radiance = r.max(Vec3::ZERO).to_array();
-                (rec, true, unlit)
+                let lit = radiance.and_then(|g| g.voxel(idx));
+                let (r, side) = lit.unwrap_or((radiance.map_or(Vec3::ZERO, |g| g.mean), super::Side::default()));
+                rec.radiance = r.to_array();
+                rec.side = side;
+                (rec, true, !radiance.is_some_and(|g| g.has_own(idx)))
             })
             .collect();
         let n_occupied = packed.iter().filter(|x| x.1).count();
         let n_unlit = packed.iter().filter(|x| x.2).count();
         let records: Vec<VoxelRecord> = packed.into_iter().map(|x| x.0).collect();
-        let by_axis = [occupied_along(&grid, &records, 0), occupied_along(&grid, &records, 1), occupied_along(&grid, &records, 2)];
-        FibreVolume { grid, by_axis, n_occupied, n_unlit }
+        let by_axis = [
+            occupied_along(&grid, &records, 0),
+            occupied_along(&grid, &records, 1),
+            occupied_along(&grid, &records, 2),
+        ];
+        FibreVolume {
+            grid,
+            by_axis,
+            n_occupied,
+            n_unlit,
+        }
     }
 
     /// The record of voxel (i, j, k) (the empty record where no strand is).
@@ -274,10 +297,243 @@ impl FibreVolume {
     }
 }
 
+/// The lit hair surfels a [`RadianceGrid`] is made of, one entry each
+/// (`side` may be empty: lit the same all round).
+#[derive(Clone, Copy, Debug)]
+pub struct LitHair<'a> {
+    pub p: &'a [Vec3],
+    pub area: &'a [f32],
+    pub radiosity: &'a [Vec3],
+    pub side: &'a [super::Side],
+}
+
+/// The hair's outgoing radiance on a grid: the lit hair surfels splatted
+/// trilinearly as Σ area · radiosity, Σ area and Σ area · grey(radiosity) ·
+/// side (its moments), so that a voxel's radiance is the area-weighted mean
+/// of theirs and its side the radiance-weighted mean of their sides. What the fibre volume
+/// takes per voxel, and the near field's pieces (which have no radiance of
+/// their own) read at their centres.
+#[derive(Clone, Debug)]
+pub struct RadianceGrid {
+    pub grid: VoxelGrid,
+    /// Per level (0 the grid's voxels, each next one 2 × 2 × 2 of the one
+    /// below summed), per voxel: Σ a·r (RGB), Σ a, Σ a·grey(r)·side (its
+    /// `d`, then its `dd`).
+    levels: Vec<(Vec<[f32; SUMS]>, [usize; 3])>,
+    /// The area-weighted mean radiance of all the lit hair, where no level
+    /// has any.
+    pub mean: Vec3,
+}
+
+/// Coarser levels of a [`RadianceGrid`] at most: a voxel without a lit
+/// surfel takes the radiance of the smallest block about it that has one
+/// (blocks of 2, 4, … voxels a side), not the whole hair's: a third of the
+/// example groom's voxels hold strands of curves that were not baked, and
+/// the whole hair's mean there made what the skin sees of the hair (the
+/// dark strands next to it) too bright.
+const RADIANCE_LEVELS: usize = 8;
+
+/// The sums per voxel of a [`RadianceGrid`].
+const SUMS: usize = 13;
+
+impl RadianceGrid {
+    /// Splats `lit` into `grid`. Deterministic whatever the thread count:
+    /// each plane of voxels sums its surfels in their input order.
+    pub fn build(grid: VoxelGrid, lit: LitHair) -> RadianceGrid {
+        let n = grid.n;
+        let LitHair {
+            p: sp,
+            area: sa,
+            radiosity: sr,
+            side,
+        } = lit;
+        let rows: Vec<u32> = (0..sp.len().min(sa.len()).min(sr.len()) as u32)
+            .filter(|&j| {
+                sa[j as usize] > 0.0 && sp[j as usize].is_finite() && sr[j as usize].is_finite()
+            })
+            .collect();
+        let (mut total_power, mut total_area) = (Vec3::ZERO, 0.0f64);
+        for &j in &rows {
+            total_power += sr[j as usize] * sa[j as usize];
+            total_area += sa[j as usize] as f64;
+        }
+        let mean = if total_area > 0.0 {
+            (total_power / total_area as f32).max(Vec3::ZERO)
+        } else {
+            Vec3::ZERO
+        };
+        // Surfels bucketed by the z of their base voxel; each plane k takes
+        // the surfels whose base is k − 1 or k.
+        let mut planes: Vec<Vec<u32>> = vec![Vec::new(); n[2] + 1];
+        for &j in &rows {
+            let (b, _) = base_and_frac(grid.coords(sp[j as usize]));
+            if b[2] >= -1 && b[2] < n[2] as i64 {
+                planes[(b[2] + 1) as usize].push(j);
+            }
+        }
+        let mut sums = vec![[0.0f32; SUMS]; grid.len()];
+        if !grid.is_empty() {
+            sums.par_chunks_mut(n[0] * n[1])
+                .enumerate()
+                .for_each(|(k, plane)| {
+                    for b in [k, k + 1] {
+                        for &j in &planes[b] {
+                            let j = j as usize;
+                            let (base, f) = base_and_frac(grid.coords(sp[j]));
+                            let a = sa[j] * if base[2] == k as i64 { 1.0 - f.z } else { f.z };
+                            let r = sr[j] * a;
+                            let sd = side
+                                .get(j)
+                                .copied()
+                                .filter(|v| v.is_finite())
+                                .unwrap_or_default()
+                                .scaled(super::direct::grey(r));
+                            let q = sd.dd;
+                            let item = [
+                                r.x, r.y, r.z, a, sd.d.x, sd.d.y, sd.d.z, q[0], q[1], q[2], q[3],
+                                q[4], q[5],
+                            ];
+                            splat_plane(plane, n, base, f, |s, w| {
+                                for (q, v) in s.iter_mut().zip(item) {
+                                    *q += v * w;
+                                }
+                            });
+                        }
+                    }
+                });
+        }
+        let mut levels = vec![(sums, n)];
+        while levels.len() < RADIANCE_LEVELS {
+            let (fine, fnn) = levels.last().expect("level 0");
+            if fnn.iter().all(|&x| x <= 1) {
+                break;
+            }
+            let cn = fnn.map(|x| x.div_ceil(2));
+            let coarse: Vec<[f32; SUMS]> = (0..cn[0] * cn[1] * cn[2])
+                .into_par_iter()
+                .map(|ci| {
+                    let (i, j, k) = (ci % cn[0], (ci / cn[0]) % cn[1], ci / (cn[0] * cn[1]));
+                    let mut acc = [0.0f32; SUMS];
+                    for dk in 0..2 {
+                        for dj in 0..2 {
+                            for di in 0..2 {
+                                let (x, y, z) = (2 * i + di, 2 * j + dj, 2 * k + dk);
+                                if x < fnn[0] && y < fnn[1] && z < fnn[2] {
+                                    for (q, v) in
+                                        acc.iter_mut().zip(fine[x + fnn[0] * (y + fnn[1] * z)])
+                                    {
+                                        *q += v;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                    acc
+                })
+                .collect();
+            levels.push((coarse, cn));
+        }
+        RadianceGrid { grid, levels, mean }
+    }
+
+    /// Radiance and side from summed `s`, `None` where no lit area is.
+    #[inline]
+    fn resolve(s: [f32; SUMS]) -> Option<(Vec3, super::Side)> {
+        if !(s[3] > 0.0) {
+            return None;
+        }
+        let power = Vec3::new(s[0], s[1], s[2]);
+        let g = super::direct::grey(power);
+        let side = if g > 0.0 {
+            super::Side {
+                d: Vec3::new(s[4], s[5], s[6]),
+                dd: [s[7], s[8], s[9], s[10], s[11], s[12]],
+            }
+            .scaled(1.0 / g)
+        } else {
+            super::Side::default()
+        };
+        Some(((power / s[3]).max(Vec3::ZERO), side))
+    }
+
+    /// Whether voxel `idx` has lit surfels of its own.
+    pub fn has_own(&self, idx: usize) -> bool {
+        self.levels.first().and_then(|(sums, _)| sums.get(idx)).is_some_and(|s| s[3] > 0.0)
+    }
+
+    /// Voxel `idx`'s radiance and side (`grid.index` order), from its own
+    /// lit surfels, else from the smallest block about it that has some;
+    /// `None` where no level has any.
+    pub fn voxel(&self, idx: usize) -> Option<(Vec3, super::Side)> {
+        let n = self.grid.n;
+        let (mut i, mut j, mut k) = (idx % n[0], (idx / n[0]) % n[1], idx / (n[0] * n[1]));
+        for (sums, ln) in &self.levels {
+            if let Some(v) = sums
+                .get(i + ln[0] * (j + ln[1] * k))
+                .and_then(|&s| Self::resolve(s))
+            {
+                return Some(v);
+            }
+            (i, j, k) = (i / 2, j / 2, k / 2);
+        }
+        None
+    }
+
+    /// Radiance and side at `p`: the trilinear interpolation of the sums,
+    /// resolved, at the finest level that has lit surfels about `p`; the
+    /// mean (and no side) where none has.
+    pub fn at(&self, p: Vec3) -> (Vec3, super::Side) {
+        if !p.is_finite() || self.grid.is_empty() {
+            return (self.mean, super::Side::default());
+        }
+        let c0 = self.grid.coords(p);
+        for (level, (sums, n)) in self.levels.iter().enumerate() {
+            // Level L's voxel i is centred on the finest coordinate 2^L·i + (2^L − 1)/2.
+            let scale = (1u32 << level) as f32;
+            let c = (c0 - Vec3::splat(0.5 * (scale - 1.0))) / scale;
+            let (base, f) = base_and_frac(c);
+            let mut acc = [0.0f32; SUMS];
+            for (dz, wz) in [(0i64, 1.0 - f.z), (1, f.z)] {
+                for (dy, wy) in [(0i64, 1.0 - f.y), (1, f.y)] {
+                    for (dx, wx) in [(0i64, 1.0 - f.x), (1, f.x)] {
+                        let (x, y, z) = (base[0] + dx, base[1] + dy, base[2] + dz);
+                        if x < 0
+                            || y < 0
+                            || z < 0
+                            || x >= n[0] as i64
+                            || y >= n[1] as i64
+                            || z >= n[2] as i64
+                        {
+                            continue;
+                        }
+                        let w = wx * wy * wz;
+                        for (q, v) in acc
+                            .iter_mut()
+                            .zip(sums[x as usize + n[0] * (y as usize + n[1] * z as usize)])
+                        {
+                            *q += v * w;
+                        }
+                    }
+                }
+            }
+            if let Some(v) = Self::resolve(acc) {
+                return v;
+            }
+        }
+        (self.mean, super::Side::default())
+    }
+}
+
 /// Adds `f(sums, weight)` to the 4 voxels of `plane` (one z plane, x fastest)
 /// of the bilinear footprint in x and y of base `base` and fractions `f`.
 #[inline]
-fn splat_plane(plane: &mut [Sums], n: [usize; 3], base: [i64; 3], f: Vec3, mut add: impl FnMut(&mut Sums, f32)) {
+fn splat_plane<T>(
+    plane: &mut [T],
+    n: [usize; 3],
+    base: [i64; 3],
+    f: Vec3,
+    mut add: impl FnMut(&mut T, f32),
+) {
     for (dy, wy) in [(0i64, 1.0 - f.y), (1, f.y)] {
         let y = base[1] + dy;
         if y < 0 || y >= n[1] as i64 {
@@ -375,7 +631,7 @@ mod tests {
         let pieces: Vec<_> = (0..500).map(|_| (Vec3::new(rng.next_f32() * 4.0 + 1.0, rng.next_f32() * 4.0 + 1.0, rng.next_f32() * 4.0 + 1.0), Vec3::X, 0.1, 0.002)).collect();
         let near = piece_cloud(&pieces);
         let grid = VoxelGrid::around(Vec3::ZERO, Vec3::splat(6.0), 0.5, 1, 1 << 20).unwrap();
-        let vol = FibreVolume::build(grid, &near, (&[], &[], &[]));
+        let vol = FibreVolume::build(grid, &near, None);
         let v = grid.h.powi(3);
         let (mut across, mut along) = (0.0f64, 0.0f64);
         for k in 0..grid.n[2] {
@@ -407,7 +663,7 @@ mod tests {
             .collect();
         let near = piece_cloud(&pieces);
         let grid = VoxelGrid::around(Vec3::ZERO, Vec3::splat(4.0), 1.0, 0, 1 << 20).unwrap();
-        let vol = FibreVolume::build(grid, &near, (&[], &[], &[]));
+        let vol = FibreVolume::build(grid, &near, None);
         let a = 4.0 / grid.h.powi(3);
         for w in [Vec3::X, Vec3::Y, Vec3::Z, Vec3::ONE.normalize()] {
             let s = vol.sigma_at(2, 2, 2, w);
@@ -416,18 +672,41 @@ mod tests {
     }
 
     #[test]
-    fn radiance_is_the_area_weighted_mean_and_unlit_voxels_take_the_hairs() {
+    fn radiance_is_the_area_weighted_mean_and_unlit_voxels_take_their_blocks() {
         let near = piece_cloud(&[(Vec3::splat(1.0), Vec3::X, 0.1, 0.01), (Vec3::splat(5.0), Vec3::X, 0.1, 0.01)]);
         let grid = VoxelGrid::around(Vec3::ZERO, Vec3::splat(6.0), 1.0, 0, 1 << 20).unwrap();
         let p = [Vec3::splat(1.0), Vec3::splat(1.0)];
         let a = [1.0, 3.0];
         let r = [Vec3::new(1.0, 0.0, 0.0), Vec3::new(0.0, 1.0, 0.0)];
-        let vol = FibreVolume::build(grid, &near, (&p, &a, &r));
+        let vol = FibreVolume::build(grid, &near, Some(&RadianceGrid::build(grid, LitHair { p: &p, area: &a, radiosity: &r, side: &[] })));
         let lit = vol.record(1, 1, 1).radiance;
         assert!((lit[0] - 0.25).abs() < 1e-6 && (lit[1] - 0.75).abs() < 1e-6 && lit[2] == 0.0, "{lit:?}");
-        // The voxel at (5, 5, 5) has strands but no surfel: the hair's mean.
+        // The voxel at (5, 5, 5) has strands but no surfel: the smallest
+        // block about it with one (here the whole grid's).
         assert_eq!(vol.record(5, 5, 5).radiance, lit);
         assert_eq!(vol.n_unlit, 1);
+    }
+
+    #[test]
+    fn a_voxel_without_lit_surfels_takes_the_nearest_blocks_not_the_hairs_mean() {
+        // Bright surfels in one corner, dark ones in the other: a voxel with
+        // none of its own next to the dark ones is dark (the hair's mean would
+        // be half way), and reads the dark ones' side.
+        let grid = VoxelGrid::around(Vec3::ZERO, Vec3::splat(15.0), 1.0, 0, 1 << 20).unwrap();
+        let p = [Vec3::splat(1.0), Vec3::splat(14.0)];
+        let a = [1.0, 1.0];
+        let r = [Vec3::splat(1.0), Vec3::splat(0.01)];
+        let down = crate::gi::Side { d: -Vec3::Y, dd: [0.0, 1.0, 0.0, 0.0, 0.0, 0.0] };
+        let rad = RadianceGrid::build(grid, LitHair { p: &p, area: &a, radiosity: &r, side: &[crate::gi::Side::default(), down] });
+        let (l, side) = rad.at(Vec3::new(14.0, 14.0, 12.5));
+        assert!((l - Vec3::splat(0.01)).abs().max_element() < 1e-6, "{l}");
+        assert!((side.d - down.d).length() < 1e-5, "{side:?}");
+        let idx = grid.index(14, 14, 12);
+        assert!(!rad.has_own(idx));
+        assert!((rad.voxel(idx).unwrap().0 - Vec3::splat(0.01)).abs().max_element() < 1e-6);
+        // Next to the bright one: bright; the grid's mean is between.
+        assert!(rad.at(Vec3::new(1.0, 1.0, 2.5)).0.x > 0.99);
+        assert!((rad.mean.x - 0.505).abs() < 1e-5);
     }
 
     #[test]
@@ -436,7 +715,7 @@ mod tests {
         let pieces: Vec<_> = (0..300).map(|_| (Vec3::new(rng.next_f32() * 3.0, rng.next_f32() * 5.0, rng.next_f32() * 2.0), Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()), 0.1, 0.001)).collect();
         let near = piece_cloud(&pieces);
         let grid = VoxelGrid::around(Vec3::ZERO, Vec3::new(3.0, 5.0, 2.0), 0.4, 1, 1 << 20).unwrap();
-        let vol = FibreVolume::build(grid, &near, (&[], &[], &[]));
+        let vol = FibreVolume::build(grid, &near, None);
         let n = grid.n;
         let occupied = vol.n_occupied;
         assert!(occupied > 0 && occupied < grid.len());
@@ -465,7 +744,27 @@ mod tests {
         let sa = vec![0.01; sp.len()];
         let sr: Vec<Vec3> = (0..sp.len()).map(|i| Vec3::splat(i as f32 * 0.001)).collect();
         let grid = VoxelGrid::around(Vec3::ZERO, Vec3::splat(3.0), 0.2, 1, 1 << 20).unwrap();
-        let run = |t: usize| rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap().install(|| FibreVolume::build(grid, &near, (&sp, &sa, &sr)));
+        let run = |t: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(t)
+                .build()
+                .unwrap()
+                .install(|| {
+                    FibreVolume::build(
+                        grid,
+                        &near,
+                        Some(&RadianceGrid::build(
+                            grid,
+                            LitHair {
+                                p: &sp,
+                                area: &sa,
+                                radiosity: &sr,
+                                side: &[],
+                            },
+                        )),
+                    )
+                })
+        };
         let (a, b) = (run(1), run(3));
         assert!(a.by_axis.iter().zip(&b.by_axis).all(|(x, y)| x == y));
     }

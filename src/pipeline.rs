@@ -233,6 +233,7 @@ fn run_frame_hair(frame: &Frame, hair: Vec<HairCurves>, plan: &BakePlan, params:
     run_fade(&mut points, &mut dropped, &tris, params, progress, &mut report);
 
     let mut result = FrameResult { hair_names, ..Default::default() };
+    let mut curve_values = None;
     result.meshes = tri_source
         .iter()
         .map(|&i| MeshResult { name: frame.meshes[i].name.clone(), ..Default::default() })
@@ -244,7 +245,7 @@ fn run_frame_hair(frame: &Frame, hair: Vec<HairCurves>, plan: &BakePlan, params:
     } else if points.is_empty() && tris.is_empty() {
         report.skip("gi", "nothing to shade: no hair points and no meshes");
     } else {
-        run_gi(&points, &dropped, &sets, &source, &tris, &tri_source, frame, params, progress, &mut report, &mut result);
+        curve_values = run_gi(&points, &dropped, &sets, &source, &tris, &tri_source, frame, params, progress, &mut report, &mut result);
     }
     if frame.lights.is_empty() && params.stages.gi {
         report.skip("colour bleeding", "no lights in the scene: ao only, no indirect primvar");
@@ -258,7 +259,7 @@ fn run_frame_hair(frame: &Frame, hair: Vec<HairCurves>, plan: &BakePlan, params:
     } else {
         progress.begin("transfer", report.hair_prims.iter().map(|h| h.cvs).sum());
         let n_stages = report.stages.len();
-        run_transfer(&points, &sets, &source, params, &mut report, &mut result);
+        run_transfer(&points, &sets, &source, curve_values.as_ref(), params, &mut report, &mut result);
         if report.stages.len() > n_stages {
             ended(progress, &report);
         }
@@ -429,6 +430,7 @@ fn run_transfer(
     points: &HairPoints,
     sets: &[CurveSet],
     source: &[u32],
+    curve_values: Option<&CurveValues>,
     params: &Params,
     report: &mut FrameReport,
     result: &mut FrameResult,
@@ -457,10 +459,23 @@ fn run_transfer(
         .map(|(((&i, set), v), n)| (i, transfer::Cvs { p: set.points(), valid: v, curve_vertex_counts: n }))
         .collect();
     let n_in: usize = prims.iter().map(|(_, c)| c.p.len()).sum();
-    if let Some((values, stats)) = transfer::transfer(&cloud, &points.prim, &prims, &params.transfer) {
+    if let Some((mut values, stats)) = transfer::transfer(&cloud, &points.prim, &prims, &params.transfer) {
         let n_out = values.iter().map(|v| v.ao.len()).sum();
+        // The valid curves' CVs from their own receivers, where the GI had some.
+        let mut extra = serde_json::Map::new();
+        if let Some(cv) = curve_values {
+            for (k, v) in values.iter_mut().enumerate() {
+                let first = |c: usize| sets[k].first_cv(c);
+                transfer::along_curves(v, &first, &cv.samples[k]);
+            }
+            extra.insert("curve_receivers".into(), serde_json::json!({ "receivers": cv.n, "stride": cv.stride }));
+        }
         result.cvs = source.iter().copied().zip(values).collect();
-        report.record("transfer", t0, n_in, n_out, stats_json(&stats));
+        let mut stats = stats_json(&stats);
+        if let Some(serde_json::Value::Object(m)) = stats.as_mut() {
+            m.extend(extra);
+        }
+        report.record("transfer", t0, n_in, n_out, stats);
     } else {
         report.skip("transfer", "no hair point with a finite position to interpolate from");
     }
@@ -726,7 +741,7 @@ fn run_gi(
     progress: &dyn Progress,
     report: &mut FrameReport,
     result: &mut FrameResult,
-) {
+) -> Option<CurveValues> {
     let HairSurfels { mut surfels, n_mesh_surfels, bundle } = hair_surfels(points, dropped, tris, params, progress, report);
     if !frame.lights.is_empty() {
         let t0 = Instant::now();
@@ -744,13 +759,81 @@ fn run_gi(
     // Each mesh's own points receive; the centres `mesh::triangulate_for_gi`
     // added after them only occlude.
     let n_own: Vec<usize> = tris.iter().zip(source_mesh).map(|(t, &i)| frame.meshes[i].points.len().min(t.positions.len())).collect();
-    let (receivers, offsets) = gi_receivers(points, &surfels, n_mesh_surfels, near.is_some(), &bundle, tris, &n_own, params);
+    let on_curves = (params.stages.transfer && params.transfer.curve_receivers > 0.0).then(|| curve_receivers(points, sets, source, params.transfer.curve_receivers)).flatten();
+    let (receivers, offsets) = gi_receivers(points, &surfels, n_mesh_surfels, near.is_some(), &bundle, on_curves.as_ref(), tris, &n_own, params);
     let t0 = Instant::now();
     progress.begin("gi", receivers.p.len());
     let out = gi::gi_near(&surfels, near.as_ref(), &receivers, &frame.lights, &params.gi, progress);
     report.record("gi", t0, receivers.p.len(), out.ao.len(), stats_json(&out.stats));
     ended(progress, report);
     split_gi_output(&out, points.len(), &n_own, &offsets, result);
+    on_curves.map(|c| c.values(&out, points.len(), sets.len()))
+}
+
+/// GI receivers on the hair's valid curves (`transfer.curve_receivers`): at
+/// CVs of each curve ([`transfer::receiver_cvs`]), each about the normal of
+/// the nearest hair point (as the ground truth scores a CV), on its own
+/// strand (the near field leaves it out).
+struct CurveReceivers {
+    p: Vec<Vec3>,
+    n: Vec<Vec3>,
+    strand: Vec<u64>,
+    /// Per receiver: its set, curve and CV.
+    at: Vec<(u32, u32, u32)>,
+    stride: usize,
+}
+
+/// What the GI gave the curve receivers, per set: (curve, CV, ao, indirect),
+/// in curve and CV order.
+struct CurveValues {
+    samples: Vec<Vec<transfer::CurveSample>>,
+    n: usize,
+    stride: usize,
+}
+
+impl CurveReceivers {
+    /// Their values from the GI's output (they follow the `n_hair` hair rows).
+    fn values(&self, out: &gi::GiOutput, n_hair: usize, n_sets: usize) -> CurveValues {
+        let mut samples = vec![Vec::new(); n_sets];
+        for (k, &(set, c, j)) in self.at.iter().enumerate() {
+            let r = n_hair + k;
+            samples[set as usize].push((c, j, out.ao[r], out.indirect.as_ref().map(|v| v[r])));
+        }
+        CurveValues { samples, n: self.at.len(), stride: self.stride }
+    }
+}
+
+/// The curve receivers of `sets` at the stride that keeps them within
+/// `ratio` times the hair points; `None` without hair points (no normal to
+/// take) or valid curves.
+fn curve_receivers(points: &HairPoints, sets: &[CurveSet], source: &[u32], ratio: f32) -> Option<CurveReceivers> {
+    let finite: Vec<u32> = (0..points.len() as u32).filter(|&i| points.p[i as usize].is_finite() && points.normal.get(i as usize).is_some_and(|n| n.is_finite())).collect();
+    if finite.is_empty() {
+        return None;
+    }
+    let per_curve: Vec<usize> = sets.iter().flat_map(|set| (0..set.n_curves()).filter(|&c| set.is_valid(c)).map(move |c| set.cvs(c).len())).collect();
+    if per_curve.is_empty() {
+        return None;
+    }
+    let stride = transfer::receiver_stride(&per_curve, ratio as f64 * points.len() as f64);
+    let mut rc = CurveReceivers { p: Vec::new(), n: Vec::new(), strand: Vec::new(), at: Vec::new(), stride };
+    for (si, set) in sets.iter().enumerate() {
+        for c in (0..set.n_curves()).filter(|&c| set.is_valid(c)) {
+            let cvs = set.cvs(c);
+            for j in transfer::receiver_cvs(cvs.len(), stride) {
+                if cvs[j].is_finite() {
+                    rc.p.push(cvs[j]);
+                    rc.strand.push(strand_key(source[si], c as u32));
+                    rc.at.push((si as u32, c as u32, j as u32));
+                }
+            }
+        }
+    }
+    use rayon::prelude::*;
+    let fp: Vec<Vec3> = finite.iter().map(|&i| points.p[i as usize]).collect();
+    let index = crate::spatial::PointIndex::new(&fp);
+    rc.n = rc.p.par_iter().map(|&q| index.nearest_n(q, 1).first().map_or(Vec3::ZERO, |&(i, _)| points.normal[finite[i as usize] as usize])).collect();
+    Some(rc)
 }
 
 /// The surfel cloud before direct light: mesh surfels first, then the hair
@@ -822,6 +905,7 @@ fn gi_receivers(
     n_mesh_surfels: usize,
     with_near: bool,
     bundle: &[f32],
+    on_curves: Option<&CurveReceivers>,
     tris: &[TriMesh],
     n_own: &[usize],
     params: &Params,
@@ -841,6 +925,15 @@ fn gi_receivers(
             })
             .collect();
         receivers.self_radiosity = own_radiosity();
+    }
+    // The curve receivers after the hair rows (on their own strand; their
+    // near pieces show the hair's radiance, not an own radiosity).
+    if let Some(c) = on_curves {
+        if with_near {
+            receivers.strand.extend_from_slice(&c.strand);
+        }
+        receivers.p.extend_from_slice(&c.p);
+        receivers.n.extend_from_slice(&c.n);
     }
     let mut offsets = Vec::with_capacity(tris.len());
     for (t, &n) in tris.iter().zip(n_own) {

@@ -123,11 +123,23 @@ pub struct TransferParams {
     pub kernel: Kernel,
     /// Only the cloud points of the CV's own hair prim (true).
     pub same_prim: bool,
+    /// GI receivers on the curves themselves, as a multiple of the hair
+    /// points (0: none, the default; the GI's cost grows with them, and a
+    /// CV's value varies from one CV to the next, so that only a receiver at
+    /// every CV, about 5 × the hair points on the example groom, holds the
+    /// points' accuracy: `docs/transfer.md`): every valid curve gets receivers at
+    /// its first and last CV and every `stride`-th between, the stride the
+    /// smallest that keeps them within this many times the hair points; a
+    /// CV of a valid curve then takes the values of its own curve's
+    /// receivers interpolated along it ([`along_curves`]), not the cloud's
+    /// (which holds the hair's surface: the filter drops the points inside
+    /// it), in [0, 16].
+    pub curve_receivers: f32,
 }
 
 impl Default for TransferParams {
     fn default() -> Self {
-        Self { k: 8, kernel: Kernel::Shepard, same_prim: true }
+        Self { k: 8, kernel: Kernel::Shepard, same_prim: true, curve_receivers: 0.0 }
     }
 }
 
@@ -138,6 +150,9 @@ impl TransferParams {
     pub fn validate(&self) -> Result<(), String> {
         if !(1..=MAX_K).contains(&self.k) {
             return Err(format!("transfer.k = {} is out of range: expected in [1, {MAX_K}]", self.k));
+        }
+        if !(0.0..=16.0).contains(&self.curve_receivers) {
+            return Err(format!("transfer.curve_receivers = {} is out of range: expected in [0, 16]", self.curve_receivers));
         }
         Ok(())
     }
@@ -840,6 +855,72 @@ fn ranks<const N: usize>(parts: &[Vec<f32>], qs: [f64; N]) -> Option<[f32; N]> {
     }))
 }
 
+/// The CVs of a curve the GI gathers at ([`TransferParams::curve_receivers`]):
+/// the first, the last and every `stride`-th between (none for a curve
+/// without CVs).
+pub fn receiver_cvs(n_cvs: usize, stride: usize) -> impl Iterator<Item = usize> {
+    let stride = stride.max(1);
+    (0..n_cvs).filter(move |&j| j % stride == 0 || j + 1 == n_cvs)
+}
+
+/// The stride of [`receiver_cvs`] that keeps the receivers of curves of
+/// `cvs_per_curve` CVs within `budget`: the smallest such, at least 1 (a
+/// curve always has its two ends).
+pub fn receiver_stride(cvs_per_curve: &[usize], budget: f64) -> usize {
+    let count = |s: usize| -> f64 { cvs_per_curve.iter().map(|&n| if n == 0 { 0.0 } else { (n.div_ceil(s) + usize::from((n - 1) % s != 0)) as f64 }).sum() };
+    let longest = cvs_per_curve.iter().copied().max().unwrap_or(1).max(1);
+    // The count falls as the stride grows: bisect.
+    let (mut lo, mut hi) = (1usize, longest);
+    if count(lo) <= budget {
+        return lo;
+    }
+    while lo + 1 < hi {
+        let mid = (lo + hi) / 2;
+        if count(mid) <= budget {
+            hi = mid;
+        } else {
+            lo = mid;
+        }
+    }
+    hi
+}
+
+/// A curve receiver's values: curve, CV, ao, indirect.
+pub type CurveSample = (u32, u32, f32, Option<Vec3>);
+
+/// Overwrites the values of the CVs of each curve that has receivers with
+/// theirs interpolated linearly in CV index between the curve's receivers
+/// (`samples`: curve, CV, ao, indirect; sorted by curve, then CV; a curve's
+/// CVs outside its first and last receiver take the nearer one's). `first_cv`
+/// gives each curve's first CV in `values`.
+pub fn along_curves(values: &mut CvValues, first_cv: &dyn Fn(usize) -> usize, samples: &[CurveSample]) {
+    let mut k = 0;
+    while k < samples.len() {
+        let c = samples[k].0;
+        let end = k + samples[k..].iter().take_while(|s| s.0 == c).count();
+        let run = &samples[k..end];
+        let base = first_cv(c as usize);
+        let last = run.last().expect("a run has a sample").1 as usize;
+        for j in 0..=last {
+            // The receivers on either side of CV j.
+            let b = run.partition_point(|s| (s.1 as usize) < j).min(run.len() - 1);
+            let a = if run[b].1 as usize == j || b == 0 { b } else { b - 1 };
+            let (sa, sb) = (&run[a], &run[b]);
+            let t = if sb.1 > sa.1 { (j as f32 - sa.1 as f32) / (sb.1 - sa.1) as f32 } else { 0.0 };
+            let t = t.clamp(0.0, 1.0);
+            if let Some(v) = values.ao.get_mut(base + j) {
+                *v = sa.2 + (sb.2 - sa.2) * t;
+            }
+            if let (Some(ind), Some(ia), Some(ib)) = (values.indirect.as_mut(), sa.3, sb.3) {
+                if let Some(v) = ind.get_mut(base + j) {
+                    *v = ia + (ib - ia) * t;
+                }
+            }
+        }
+        k = end;
+    }
+}
+
 /// `ao` (and `indirect`) at every CV of every prim, each CV with its own
 /// query ([`Queries::EveryCv`]).
 ///
@@ -1298,4 +1379,37 @@ mod tests {
         assert!(TransferParams { k: MAX_K + 1, ..Default::default() }.validate().is_err());
         assert!(TransferParams::default().validate().is_ok());
     }
+
+    #[test]
+    fn receivers_take_both_ends_and_every_stride_th_cv() {
+        assert_eq!(receiver_cvs(10, 4).collect::<Vec<_>>(), vec![0, 4, 8, 9]);
+        assert_eq!(receiver_cvs(9, 4).collect::<Vec<_>>(), vec![0, 4, 8]);
+        assert_eq!(receiver_cvs(1, 4).collect::<Vec<_>>(), vec![0]);
+        assert_eq!(receiver_cvs(0, 4).count(), 0);
+        assert_eq!(receiver_cvs(5, 1).count(), 5);
+        // The stride is the smallest that fits the budget.
+        let curves = [24usize; 100];
+        let count = |s: usize| curves.iter().map(|&n| receiver_cvs(n, s).count()).sum::<usize>() as f64;
+        for budget in [2400.0, 1300.0, 600.0, 450.0, 10.0] {
+            let s = receiver_stride(&curves, budget);
+            assert!(count(s) <= budget || s == 24, "budget {budget}: stride {s} gives {}", count(s));
+            assert!(s == 1 || count(s - 1) > budget, "budget {budget}: stride {s} is not the smallest");
+        }
+    }
+
+    #[test]
+    fn along_curves_interpolates_between_a_curves_own_receivers() {
+        // Two curves of 5 and 3 CVs; the first has receivers at CVs 0, 2, 4,
+        // the second none (its values stay the cloud's).
+        let mut v = CvValues { ao: vec![9.0; 8], indirect: Some(vec![Vec3::splat(9.0); 8]) };
+        let s = [(0u32, 0u32, 0.2f32, Some(Vec3::X)), (0, 2, 0.6, Some(Vec3::Y)), (0, 4, 1.0, Some(Vec3::Z))];
+        along_curves(&mut v, &|c| [0usize, 5][c], &s);
+        let want = [0.2, 0.4, 0.6, 0.8, 1.0, 9.0, 9.0, 9.0];
+        for (j, (&a, &b)) in v.ao.iter().zip(&want).enumerate() {
+            assert!((a - b).abs() < 1e-6, "cv {j}: {a}, want {b}");
+        }
+        let ind = v.indirect.unwrap();
+        assert!((ind[1] - Vec3::new(0.5, 0.5, 0.0)).length() < 1e-6 && ind[4] == Vec3::Z && ind[6] == Vec3::splat(9.0));
+    }
+
 }

@@ -274,3 +274,33 @@ fn owned_frames_give_the_same_result() {
     assert_eq!(a.report.hair_prims[0].invalid_curves, vec![3]);
     assert_eq!(b.report.hair_prims[0].invalid_curves, vec![3]);
 }
+
+#[test]
+fn curve_receivers_give_each_cv_its_own_gather_deep_in_the_hair() {
+    // The tuft on its ground: the filter keeps the points at the hair's
+    // surface, so the cloud's transfer gives a root CV inside the tuft the
+    // surface's values; with receivers at every CV (a ratio large enough
+    // for a stride of 1) the roots, deep in the tuft and on the ground, are
+    // much more occluded than the tips and than the cloud made them.
+    let frame = frame(vec![sun()], true);
+    let bake = hairgi::bake::BakeParams { curve_fraction: 0.5, ..Default::default() };
+    let at = |ratio: f32| {
+        let params = Params { bake: bake.clone(), transfer: hairgi::transfer::TransferParams { curve_receivers: ratio, ..Default::default() }, ..Default::default() };
+        let (plan, _) = pipeline::plan(&frame, &params);
+        let r = pipeline::run_frame(&frame, &plan, &params, &NoProgress);
+        let stats = r.report.stages.iter().find(|s| s.stage == "transfer").and_then(|s| s.stats.clone()).expect("transfer stats");
+        (r.cvs[0].1.ao.clone(), r.cvs[0].1.indirect.clone().expect("indirect"), stats)
+    };
+    let (cloud, _, stats0) = at(0.0);
+    let (own, own_ind, stats) = at(16.0);
+    assert!(stats0.get("curve_receivers").is_none());
+    assert_eq!(stats["curve_receivers"]["stride"], 1, "{stats}");
+    assert_eq!(stats["curve_receivers"]["receivers"], 1600, "{stats}");
+    assert!(own.iter().all(|v| v.is_finite() && (0.0..=1.0).contains(v)));
+    assert!(own_ind.iter().all(|v| v.is_finite() && v.min_element() >= 0.0));
+    // Root CVs (at the ground, inside the tuft) against tip CVs (outside it).
+    let mean = |v: &[f32], k: usize| (0..200).map(|s| v[8 * s + k] as f64).sum::<f64>() / 200.0;
+    let (root_own, tip_own, root_cloud) = (mean(&own, 0), mean(&own, 7), mean(&cloud, 0));
+    assert!(root_own > tip_own + 0.1, "root {root_own} tip {tip_own}");
+    assert!(root_own > root_cloud + 0.05, "with receivers at the roots {root_own}, from the cloud {root_cloud}");
+}

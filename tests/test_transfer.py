@@ -96,7 +96,7 @@ def test_no_transfer_and_no_gi_write_no_over(groom, tmp_path):
 def test_cli_flags_reach_the_core(groom, tmp_path):
     out, rep, _ = bake_cli(groom, tmp_path, "--frames", "1", "--transfer-k", "1", "--transfer-kernel", "smooth",
                            name="k1.usda")
-    assert rep["params"]["transfer"] == {"k": 1, "kernel": "smooth", "same_prim": True}
+    assert rep["params"]["transfer"] == {"k": 1, "kernel": "smooth", "same_prim": True, "curve_receivers": 0.0}
     stage = Usd.Stage.Open(str(out))
     pts = UsdGeom.Points(stage.GetPrimAtPath("/HairGI" + HAIR))
     p = np.asarray(pts.GetPointsAttr().Get(1.0), dtype=np.float64)
@@ -250,3 +250,24 @@ def test_instanced_hair_gets_no_over_and_is_reported(fixtures_dir, tmp_path):
             assert len(ao) == hp["cvs"], hp["prim"]
             written += 1
     assert len(reasons) == 2 and written >= 10
+
+
+def test_curve_receivers_gather_at_every_cv_when_asked(groom, tmp_path):
+    """``--curve-receivers``: GI receivers on the curves themselves; at a
+    ratio large enough for a stride of 1 every CV of a valid curve has its
+    own, the report says how many, and the per-CV values are no longer the
+    cloud's."""
+    out0, rep0, _ = bake_cli(groom, tmp_path, "--frames", "1", name="off.usda")
+    out, rep, _ = bake_cli(groom, tmp_path, "--frames", "1", "--curve-receivers", "16", name="on.usda")
+    assert rep["params"]["transfer"]["curve_receivers"] == 16.0
+    stages = {s["stage"]: s for s in rep["frame_reports"][0]["stages"]}
+    cr = stages["transfer"]["stats"]["curve_receivers"]
+    n_cvs = rep["frame_reports"][0]["hair_prims"][0]["cvs"]
+    assert cr["stride"] == 1 and cr["receivers"] == n_cvs
+    assert "curve_receivers" not in {s["stage"]: s for s in rep0["frame_reports"][0]["stages"]}["transfer"]["stats"]
+    a0 = _cv_primvar(Usd.Stage.Open(str(out0)), "ao", 1.0)
+    a1 = _cv_primvar(Usd.Stage.Open(str(out)), "ao", 1.0)
+    assert a0.shape == a1.shape and np.isfinite(a1).all() and ((a1 >= 0) & (a1 <= 1)).all()
+    assert np.mean(np.abs(a1 - a0)) > 0.01
+    _, _, proc = bake_cli(groom, tmp_path, "--frames", "1", "--curve-receivers", "17", name="bad.usda", check=2)
+    assert "transfer.curve_receivers" in proc.stderr

@@ -112,6 +112,9 @@ def _add_bake_args(p):
     g.add_argument("--no-transfer", action="store_true", help="do not write ao / indirect onto the hair CVs (primvars of an over of each BasisCurves prim)")
     g.add_argument("--transfer-k", type=int, help="cloud points interpolated per CV (default: 8)")
     g.add_argument("--transfer-kernel", choices=["shepard", "smooth"], help="shepard: interpolating; smooth: averaging (default: shepard)")
+    g.add_argument("--curve-receivers", type=float, metavar="RATIO",
+                   help="GI receivers on the curves, as a multiple of the hair points (default 0: none); "
+                        "large enough for one at every CV (16) makes the per-CV values as accurate as the points, at that many times the GI's cost")
     return p
 
 
@@ -159,6 +162,7 @@ def _params_from_args(args):
     _set(params, "gi", "occlude_dropped", False if args.no_occlude_dropped else None)
     _set(params, "transfer", "k", args.transfer_k)
     _set(params, "transfer", "kernel", args.transfer_kernel)
+    _set(params, "transfer", "curve_receivers", args.curve_receivers)
     for flag, stage in (("no_filter", "filter"), ("no_fade", "fade"), ("no_gi", "gi"), ("no_transfer", "transfer")):
         if getattr(args, flag):
             params.setdefault("stages", {})[stage] = False

@@ -92,15 +92,19 @@ impl Facing {
         }
     }
 
-    /// The facing of surfel `i`: a strand when it has a tangent.
+    /// The facing of surfel `i`: a strand when it has a tangent; none (not
+    /// lit) without a normal: the rows the filter dropped inside the hair
+    /// occlude but are not lit (lighting them too moved the example groom's
+    /// `indirect` by 1–3 points of relative MAE, for four times the direct
+    /// light's time).
     fn of(s: &Surfels, i: usize) -> Option<Facing> {
         let n = s.n[i].normalize_or_zero();
+        if n == Vec3::ZERO {
+            return None;
+        }
         match s.tangent.get(i).copied().filter(|t| *t != Vec3::ZERO) {
-            Some(t) => Some(Facing::Strand {
-                tangent: t,
-                normal: n,
-            }),
-            None => (n != Vec3::ZERO).then_some(Facing::Disc(n)),
+            Some(t) => Some(Facing::Strand { tangent: t, normal: n }),
+            None => Some(Facing::Disc(n)),
         }
     }
 }
@@ -367,7 +371,10 @@ pub fn direct_lighting(surfels: &mut Surfels, lights: &[Light], params: &GiParam
         .collect();
     let mut radiosity = vec![Vec3::ZERO; n_surfels];
     let mut side = vec![Side::default(); n_surfels];
-    for (&i, (v, sd)) in visit.iter().zip(lit) { radiosity[i as usize] = v; side[i as usize] = sd; }
+    for (&i, (v, sd)) in visit.iter().zip(lit) {
+        radiosity[i as usize] = v;
+        side[i as usize] = sd;
+    }
     surfels.radiosity = radiosity;
     surfels.side = side;
 }

@@ -100,13 +100,19 @@ pub fn integrate(cfg: &GatherCfg, px: &Pixels, far: &FarLayer, hair: Option<FarS
                 let open = (1.0 - o).max(0.0);
                 o = 1.0 - open * t;
                 c += c_behind * t;
-                if !h.l.is_empty() { c += taps.at3(p, h.l) * (open + closed_behind); } } else { o += 1.0 - t;
+                if !h.l.is_empty() {
+                    c += taps.at3(p, h.l) * (open + closed_behind);
+                }
+            } else {
+                o += 1.0 - t;
                 if !h.l.is_empty() {
                     c += taps.at3(p, h.l);
                 }
             }
         }
-        if volume.is_none() { c += c_behind; }
+        if volume.is_none() {
+            c += c_behind;
+        }
         occ += w * o;
         col += c * w;
         let o1 = o.min(1.0);

@@ -581,9 +581,9 @@ fn hair_grid(hair: &NearHair, params: &GiParams) -> volume::VoxelGrid {
 /// The lit hair surfels of `surfels` on `grid`: what the fibre volume's
 /// voxels and the near field's pieces radiate.
 fn hair_radiance(surfels: &Surfels, grid: volume::VoxelGrid) -> volume::RadianceGrid {
-    let rows: Vec<usize> = (0..surfels.len())
-        .filter(|&i| surfels.two_sided[i])
-        .collect();
+    // The hair surfels direct lighting lit: those with a normal (not the
+    // rows the filter dropped inside the hair, `direct::Facing::of`).
+    let rows: Vec<usize> = (0..surfels.len()).filter(|&i| surfels.two_sided[i] && surfels.n[i] != Vec3::ZERO).collect();
     let pick = |v: &[Vec3]| rows.iter().map(|&i| v[i]).collect::<Vec<Vec3>>();
     let area: Vec<f32> = rows.iter().map(|&i| surfels.area[i]).collect();
     let side: Vec<Side> = rows.iter().map(|&i| surfels.side_of(i)).collect();
@@ -672,12 +672,12 @@ pub struct GiOutput {
 /// Fills `surfels.radiosity` with the outgoing diffuse radiance from direct
 /// light, `albedo / π · E`, shadowed by all surfels. For a disc (meshes, hair
 /// without strands) E is the irradiance from `lights` over the front
-/// hemisphere of its normal; for a strand piece (a surfel with a tangent,
-/// with or without a filter normal) the mean irradiance over the
-/// circumference of a round Lambertian strand, `E₀ · sin θ / π` from light
-/// at θ to the strand (from every side: a point inside the hair is lit
-/// through what shadows it), which is what the strand reflects averaged over
-/// the directions it is seen from.
+/// hemisphere of its normal; for a strand piece (a surfel with a tangent)
+/// the mean irradiance over the circumference of a round Lambertian strand,
+/// `E₀ · sin θ / π` from light at θ to the strand, from every side, which is
+/// what the strand reflects averaged over the directions it is seen from,
+/// and [`Surfels::side`]. A surfel without a normal (a hair row the filter
+/// dropped inside the hair) is not lit: radiosity 0.
 ///
 /// Light units: `color` of a distant light is the irradiance on a surface
 /// facing it; of sphere and dome lights the emitted radiance. Shadows: rays

@@ -786,7 +786,7 @@ fn the_side_of_many_lights_is_the_mean_of_their_curves() {
     // Two suns across the strand, one twice the other: the share seen from
     // any side is the weighted mean of the one-light shares.
     let mut s = Surfels::default();
-    s.push_strand(Vec3::ZERO, Vec3::ZERO, Vec3::X, 0.1, 0.001, Vec3::ONE, 0.0);
+    s.push_strand(Vec3::ZERO, Vec3::Z, Vec3::X, 0.1, 0.001, Vec3::ONE, 0.0);
     let (a, b) = (Vec3::Y, Vec3::new(0.0, -0.6, 0.8));
     let suns = [
         Light { name: "/A".into(), kind: LightKind::Distant { direction: -a, angle_deg: 0.0 }, color: Vec3::splat(2.0) },

@@ -111,7 +111,7 @@ fn splat_near(cfg: &GatherCfg, near: &Near, x: Vec3, n: Vec3, omni: bool, own: O
             area: h.area[j],
             rho: super::octree::bundle_radius(h.area[j], h.length[j]),
             spread: 0.0,
-            col: near.radiance.get(j).map_or(own.radiosity, |(l, side)| { *l * lit_share(side, h.tangent[j], x - h.p[j]) }),
+            col: near.radiance.get(j).map_or(own.radiosity, |(l, side)| *l * lit_share(side, h.tangent[j], x - h.p[j])),
         };
         out.n_near += 1;
         // A near piece is one strand: where it is wider than three pixels

@@ -806,3 +806,70 @@ fn the_side_of_many_lights_is_the_mean_of_their_curves() {
         assert!((got - want).abs() < 0.02, "view {phi}: {got}, want {want}");
     }
 }
+
+#[test]
+fn a_mesh_behind_the_far_hair_shows_through_it_in_colour() {
+    // A receiver looking up at a red ceiling (radiosity set by hand) through
+    // a slab of black hair far beyond its near field: the far hair (a
+    // volume, composited after the micro-buffer) lies in front of the
+    // ceiling, so the ceiling's colour reaches the receiver only through the
+    // hair's transmittance; the AO does not depend on the order.
+    let mut rng = Rng::new(17);
+    let (width, piece) = (0.01f32, 0.1f32);
+    let mut hair = Surfels::default();
+    let mut near = NearHair { radius: 0.1, ..Default::default() };
+    // Projected area 1.5 per unit area of the slab: e^−1.5 ≈ 0.22 across it.
+    let n = (1.5 * 16.0 / (width * piece)) as usize;
+    for i in 0..n {
+        let p = Vec3::new(rng.next_f32() * 4.0 - 2.0, rng.next_f32() * 4.0 - 2.0, 1.0 + 0.4 * rng.next_f32());
+        let a = rng.next_f32() * std::f32::consts::TAU;
+        let t = Vec3::new(a.cos(), a.sin(), 0.0);
+        hair.push_strand(p, Vec3::Z, t, piece, width * piece, Vec3::ONE, 0.0);
+        near.push(p, t, piece, width * piece, i as u64);
+    }
+    let ceiling = plane(3.0, 0.1, 80, -Vec3::Z, 1.0, Vec3::ONE);
+    let mut with_hair = ceiling.clone();
+    with_hair.extend(&hair);
+    let lit = |s: &mut Surfels| {
+        s.radiosity = (0..s.len()).map(|i| if s.two_sided[i] { Vec3::ZERO } else { Vec3::X }).collect();
+    };
+    let mut bare = ceiling.clone();
+    lit(&mut bare);
+    lit(&mut with_hair);
+    let receivers = Receivers { p: vec![Vec3::ZERO], n: vec![Vec3::Z], ..Default::default() };
+    let sun = [Light { name: "/Sun".into(), kind: LightKind::Distant { direction: -Vec3::Z, angle_deg: 0.0 }, color: Vec3::ONE }];
+    let params = GiParams::default();
+    let open = gi_near(&bare, None, &receivers, &sun, &params, &NoProgress);
+    let behind = gi_near(&with_hair, Some(&near), &receivers, &sun, &params, &NoProgress);
+    assert_eq!(behind.stats.far.model, FarModel::Volume);
+    let (c0, c1) = (open.indirect.as_ref().unwrap()[0].x, behind.indirect.as_ref().unwrap()[0].x);
+    assert!(c0 > 0.3, "the bare ceiling's colour {c0}");
+    // Through e^−1.5 at normal incidence, less at a slant: about a fifth.
+    assert!(c1 < 0.4 * c0 && c1 > 0.05 * c0, "through the hair {c1}, bare {c0}");
+    assert!(behind.ao[0] >= open.ao[0] - 1e-3, "ao {} against {}", behind.ao[0], open.ao[0]);
+}
+
+#[test]
+fn near_strands_show_the_lit_hairs_radiance_to_any_receiver() {
+    // A mesh receiver under strands within its near field: they show the
+    // radiance of the lit hair about them (here 1, the same all round), not
+    // the receiver's own radiosity (a mesh vertex has none: they were black).
+    let mut rng = Rng::new(5);
+    let mut hair = Surfels::default();
+    let mut near = NearHair { radius: 0.5, ..Default::default() };
+    for i in 0..400 {
+        let p = Vec3::new(rng.next_f32() * 0.4 - 0.2, rng.next_f32() * 0.4 - 0.2, 0.1 + 0.1 * rng.next_f32());
+        let a = rng.next_f32() * std::f32::consts::TAU;
+        let t = Vec3::new(a.cos(), a.sin(), 0.0);
+        hair.push_strand(p, Vec3::Z, t, 0.05, 0.002 * 0.05, Vec3::ONE, 0.0);
+        near.push(p, t, 0.05, 0.002 * 0.05, i as u64);
+    }
+    hair.radiosity = vec![Vec3::ONE; hair.len()];
+    let receivers = Receivers { p: vec![Vec3::ZERO], n: vec![Vec3::Z], ..Default::default() };
+    let sun = [Light { name: "/Sun".into(), kind: LightKind::Distant { direction: -Vec3::Z, angle_deg: 0.0 }, color: Vec3::ONE }];
+    let out = gi_near(&hair, Some(&near), &receivers, &sun, &GiParams::default(), &NoProgress);
+    let (ao, ind) = (out.ao[0], out.indirect.unwrap()[0]);
+    assert!(ao > 0.1, "ao {ao}");
+    // Radiance 1 over the occluded part: indirect ≈ ao.
+    assert!((ind.x - ao).abs() < 0.1 * ao, "indirect {ind}, ao {ao}");
+}

@@ -607,7 +607,7 @@ fn far_volume(
     surfels: &Surfels,
     hair: &NearHair,
     grid: volume::VoxelGrid,
-    radiance: Option<&volume::RadianceGrid>,
+    radiance: Option<volume::RadianceGrid>,
     receivers: &Receivers,
     layout: &CubeLayout,
     params: &GiParams,
@@ -617,7 +617,10 @@ fn far_volume(
     let mesh_tree = Octree::build(&surfels.select(|i| !surfels.two_sided[i]));
     let mesh_tree_seconds = t_tree.elapsed().as_secs_f64();
     let t0 = Instant::now();
-    let vol = volume::FibreVolume::build(grid, hair, radiance);
+    let vol = volume::FibreVolume::build(grid, hair, radiance.as_ref());
+    // The dense radiance grid is not needed past the voxels' records (0.5 GB
+    // at 30,000 × 400 beside the far field the sweeps fill).
+    drop(radiance);
     let volume_seconds = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
     let dirs = CubeLayout::new(params.far_resolution.clamp(1, 64) as usize);
@@ -814,6 +817,8 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
     let radiance = grid.filter(|_| want_color).map(|g| hair_radiance(surfels, g));
     let near_colour: Vec<(Vec3, Side)> = match (&near_index, &radiance) { (Some((hair, _)), Some(r)) => hair.p.par_iter().map(|&p| r.at(p)).collect(), _ => Vec::new() };
     let near_radiance_seconds = t_rad.elapsed().as_secs_f64();
+    // Only the fibre volume still reads it.
+    let radiance = radiance.filter(|_| volume_far);
     let mut cfg = gather_cfg(params, &layout, env.as_deref(), want_color, near_index.as_ref().map(|(hair, index)| Near { hair, index, radiance: &near_colour }));
     let own = |i: usize| Own {
         strand: receivers.strand.get(i).copied().unwrap_or(u64::MAX),
@@ -835,7 +840,7 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
         Some((hair, _)) => {
             // The hair beyond the near field is the fibre volume's; the
             // gather's tree holds the meshes only.
-            let (far, taps, mesh_tree, st) = far_volume(surfels, hair, grid.expect("a near field has a grid"), radiance.as_ref(), receivers, &layout, params, want_color);
+            let (far, taps, mesh_tree, st) = far_volume(surfels, hair, grid.expect("a near field has a grid"), radiance, receivers, &layout, params, want_color);
             build_seconds += st.mesh_tree_seconds;
             far_stats = FarStats { thick_fraction: thick, fallback: None, ..st };
             traversed = (mesh_tree.p.len(), mesh_tree.nodes.len(), mesh_tree.depth);

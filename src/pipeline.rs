@@ -97,6 +97,7 @@ impl Params {
         }
         check(g.light_samples >= 1, "gi.light_samples", g.light_samples, ">= 1")?;
         check((1..=64).contains(&g.far_resolution), "gi.far_resolution", g.far_resolution, "in [1, 64]")?;
+        check((1..=64).contains(&g.far_color_resolution), "gi.far_color_resolution", g.far_color_resolution, "in [1, 64]")?;
         check(g.far_voxel.is_finite() && g.far_voxel > 0.0, "gi.far_voxel", g.far_voxel, "> 0")?;
         check(g.far_max_voxels >= 1000, "gi.far_max_voxels", g.far_max_voxels, ">= 1000")?;
         check(g.mesh_max_solid_angle.is_finite() && g.mesh_max_solid_angle > 0.0, "gi.mesh_max_solid_angle", g.mesh_max_solid_angle, "> 0")?;

@@ -287,9 +287,9 @@ fn gi_params(scale: f32) -> impl Strategy<Value = GiParams> {
         (prop::option::of(0.1f32..=4.0), prop_oneof![Just(gi::Falloff::None), Just(gi::Falloff::Exponential), Just(gi::Falloff::Polynomial)], 0.0f32..=3.0),
         (1.0f32..=90.0, any::<bool>(), any::<bool>(), 1u32..=3, any::<bool>(), 1u32..=6),
         (any::<bool>(), any::<bool>(), any::<bool>()),
-        (any::<bool>(), 1u32..=8, 0.25f32..=2.0),
+        (any::<bool>(), 1u32..=8, 0.25f32..=2.0, 1u32..=8),
     )
-        .prop_map(move |((mode, max_solid_angle, resolution, bias), (max_distance, falloff, falloff_power), (cone_angle, clamp, sort_bleeding, bounces, bent_normals, light_samples), (discs, occlude_dropped, near_field), (volume, far_resolution, far_voxel))| GiParams {
+        .prop_map(move |((mode, max_solid_angle, resolution, bias), (max_distance, falloff, falloff_power), (cone_angle, clamp, sort_bleeding, bounces, bent_normals, light_samples), (discs, occlude_dropped, near_field), (volume, far_resolution, far_voxel, far_color_resolution))| GiParams {
             mode,
             max_solid_angle,
             resolution,
@@ -310,6 +310,7 @@ fn gi_params(scale: f32) -> impl Strategy<Value = GiParams> {
             near_field,
             far: if volume { gi::FarModel::Volume } else { gi::FarModel::Clusters },
             far_resolution,
+            far_color_resolution,
             far_voxel,
             far_max_voxels: 1 << 20,
             mesh_max_solid_angle: 2.0 * max_solid_angle,

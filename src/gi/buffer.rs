@@ -43,6 +43,9 @@ pub struct GatherCfg<'a> {
 pub struct FarSample<'a> {
     pub t: &'a [f32],
     pub l: &'a [Vec3],
+    /// The opacity along the colour directions when they are a set of their
+    /// own (`FarField::a`), else empty.
+    pub a: &'a [f32],
 }
 
 /// The near field as a gather reads it.

@@ -101,12 +101,12 @@ pub fn integrate(cfg: &GatherCfg, px: &Pixels, far: &FarLayer, hair: Option<FarS
                 o = 1.0 - open * t;
                 c += c_behind * t;
                 if !h.l.is_empty() {
-                    c += taps.at3(p, h.l) * (open + closed_behind);
+                    c += taps.radiance(p, t, h.l, h.a) * (open + closed_behind);
                 }
             } else {
                 o += 1.0 - t;
                 if !h.l.is_empty() {
-                    c += taps.at3(p, h.l);
+                    c += taps.radiance(p, t, h.l, h.a);
                 }
             }
         }

@@ -400,6 +400,13 @@ pub struct GiParams {
     /// directions shared by every receiver. Default 6 (216 directions),
     /// interpolated bilinearly to the micro-buffer's pixels.
     pub far_resolution: u32,
+    /// Shared directions of the far hair's radiance per cube-face side
+    /// (colour bleeding only). Default 3 (54 directions): the far hair's
+    /// radiance is its lit colour averaged, smooth over directions where its
+    /// transmittance is not, and a sweep that carries it costs about four
+    /// of one that does not. At `far_resolution` or above, the radiance
+    /// rides along the transmittance's sweeps (the exact mode).
+    pub far_color_resolution: u32,
     /// Voxel edge of the fibre volume in near-field radii. Default 0.5. The
     /// volume's blur overlaps the near field where it hands over, which biases
     /// the hair's AO up by an amount that grows with the voxel (head groom:
@@ -438,6 +445,7 @@ impl Default for GiParams {
             near_field: true,
             far: FarModel::Volume,
             far_resolution: 6,
+            far_color_resolution: 3,
             far_voxel: 0.5,
             far_max_voxels: 8_000_000,
             mesh_max_solid_angle: 0.1,
@@ -506,6 +514,9 @@ pub struct FarStats {
     pub model: FarModel,
     /// Shared directions.
     pub directions: usize,
+    /// Shared directions of the far hair's radiance (`far_color_resolution`;
+    /// 0 without colour).
+    pub color_directions: usize,
     /// Voxel edge, scene units, and voxels per axis.
     pub voxel: f32,
     pub grid: [usize; 3],
@@ -624,6 +635,7 @@ fn far_volume(
     let volume_seconds = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
     let dirs = CubeLayout::new(params.far_resolution.clamp(1, 64) as usize);
+    let color_dirs = (want_color && params.far_color_resolution < params.far_resolution).then(|| CubeLayout::new(params.far_color_resolution.max(1) as usize));
     let bias = params.bias.max(0.0);
     let x: Vec<Vec3> = receivers
         .p
@@ -631,11 +643,15 @@ fn far_volume(
         .zip(&receivers.n)
         .map(|(&p, &n)| p + n.normalize_or_zero() * bias)
         .collect();
-    let far = sweep::far_field(&vol, &dirs, &x, hair.radius, want_color);
-    let taps = sweep::FarTaps::new(layout, &dirs);
+    let far = sweep::far_field(&vol, &dirs, color_dirs.as_ref(), &x, hair.radius, want_color);
+    let taps = match &color_dirs {
+        Some(c) => sweep::FarTaps::with_color(layout, &dirs, c),
+        None => sweep::FarTaps::new(layout, &dirs),
+    };
     let stats = FarStats {
         model: FarModel::Volume,
         directions: dirs.n_pixels(),
+        color_directions: if want_color { far.n_color_dirs } else { 0 },
         voxel: grid.h,
         grid: grid.n,
         occupied: vol.n_occupied,
@@ -725,7 +741,7 @@ fn gather_all(tree: &Octree, cfg: &GatherCfg, p: &[Vec3], n: &[Vec3], own: &(dyn
         let end = (start + chunk).min(total);
         let part: Vec<GatherOut> = (start..end)
             .into_par_iter()
-            .map_init(|| Scratch::new(cfg.layout), |s, i| gather(tree, cfg, p[i], n[i], own(i), far.map(|f| FarSample { t: f.t_of(i), l: f.l_of(i) }), s))
+            .map_init(|| Scratch::new(cfg.layout), |s, i| gather(tree, cfg, p[i], n[i], own(i), far.map(|f| FarSample { t: f.t_of(i), l: f.l_of(i), a: f.a_of(i) }), s))
             .collect();
         out.extend(part);
         start = end;

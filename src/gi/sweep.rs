@@ -46,16 +46,27 @@ const PAD: usize = 2;
 const BATCH: usize = 16;
 
 /// The far field of every receiver: per receiver and direction (receiver
-/// major, `dirs` directions each), the transmittance of the far hair and
-/// the radiance it sends back.
+/// major, `n_dirs` directions each), the transmittance of the far hair, and
+/// per receiver and colour direction (`n_color_dirs` each) the radiance it
+/// sends back.
 #[derive(Clone, Debug, Default)]
 pub struct FarField {
     pub n_dirs: usize,
     /// `t[r · n_dirs + k]`: transmittance from receiver r's start point to
     /// the grid's edge along direction k.
     pub t: Vec<f32>,
+    /// Directions of the radiance: the transmittance's, or a coarser set
+    /// of their own ([`far_field`]).
+    pub n_color_dirs: usize,
     /// The same for the radiance of the far hair (empty without colour).
     pub l: Vec<Vec3>,
+    /// With colour directions of their own, the far hair's opacity
+    /// `1 − T` along them (as `l`; empty otherwise): the radiance a pixel
+    /// shows is the mean radiance `l / (1 − T)` of the colour directions
+    /// around it times the opacity of its own transmittance, so that the
+    /// coarse directions carry the hair's colour, not where it is
+    /// ([`FarTaps::radiance`]).
+    pub a: Vec<f32>,
 }
 
 impl FarField {
@@ -65,45 +76,79 @@ impl FarField {
         &self.t[r * self.n_dirs..(r + 1) * self.n_dirs]
     }
 
-    /// Receiver `r`'s far radiance, one per direction (empty without colour).
+    /// Receiver `r`'s far radiance, one per colour direction (empty without
+    /// colour).
     #[inline]
     pub fn l_of(&self, r: usize) -> &[Vec3] {
         if self.l.is_empty() {
             &[]
         } else {
-            &self.l[r * self.n_dirs..(r + 1) * self.n_dirs]
+            &self.l[r * self.n_color_dirs..(r + 1) * self.n_color_dirs]
+        }
+    }
+
+    /// Receiver `r`'s far opacity along the colour directions (empty unless
+    /// they are a set of their own).
+    #[inline]
+    pub fn a_of(&self, r: usize) -> &[f32] {
+        if self.a.is_empty() {
+            &[]
+        } else {
+            &self.a[r * self.n_color_dirs..(r + 1) * self.n_color_dirs]
         }
     }
 }
 
 /// The far field of the receivers at `x`, along every direction of
-/// `dirs`, each read from `x + start · ω`.
-pub fn far_field(vol: &FibreVolume, dirs: &CubeLayout, x: &[Vec3], start: f32, want_color: bool) -> FarField {
-    let k_total = dirs.n_pixels();
+/// `dirs`, each read from `x + start · ω`; the radiance (`want_color`)
+/// along `color_dirs`' directions when given, else along `dirs`'. The
+/// radiance is smooth where the transmittance is not (it is the lit hair's
+/// colour, averaged), and a sweep that carries it costs about four times
+/// one that carries the transmittance alone: with a coarser `color_dirs`,
+/// `dirs` are swept for the transmittance alone and `color_dirs` for the
+/// radiance (and its own transmittance, used for it only).
+pub fn far_field(vol: &FibreVolume, dirs: &CubeLayout, color_dirs: Option<&CubeLayout>, x: &[Vec3], start: f32, want_color: bool) -> FarField {
+    let color_dirs = color_dirs.filter(|c| want_color && c.res != dirs.res);
+    let (k_total, kc_total) = (dirs.n_pixels(), color_dirs.map_or(dirs.n_pixels(), |c| c.n_pixels()));
     let n = x.len();
-    let mut out = FarField { n_dirs: k_total, t: vec![1.0; n * k_total], l: if want_color { vec![Vec3::ZERO; n * k_total] } else { Vec::new() } };
+    let mut out = FarField {
+        n_dirs: k_total,
+        t: vec![1.0; n * k_total],
+        n_color_dirs: kc_total,
+        l: if want_color { vec![Vec3::ZERO; n * kc_total] } else { Vec::new() },
+        a: if color_dirs.is_some() { vec![0.0; n * kc_total] } else { Vec::new() },
+    };
     if n == 0 || vol.grid.is_empty() {
         return out;
     }
+    let together = want_color && color_dirs.is_none();
     for k0 in (0..k_total).step_by(BATCH) {
         let k1 = (k0 + BATCH).min(k_total);
-        let batch: Vec<Sweep> = (k0..k1).into_par_iter().map(|k| sweep(vol, dirs.dir[k], x, start, want_color)).collect();
-        let nb = k1 - k0;
-        out.t.par_chunks_mut(k_total).enumerate().for_each(|(r, row)| {
-            for (j, s) in batch.iter().enumerate() {
-                row[k0 + j] = s.t[r];
-            }
-        });
-        if want_color {
-            out.l.par_chunks_mut(k_total).enumerate().for_each(|(r, row)| {
-                for (j, s) in batch.iter().enumerate() {
-                    row[k0 + j] = s.l[r];
-                }
-            });
+        let batch: Vec<Sweep> = (k0..k1).into_par_iter().map(|k| sweep(vol, dirs.dir[k], x, start, together)).collect();
+        scatter(&mut out.t, k_total, k0, &batch, |s, r| s.t[r]);
+        if together {
+            scatter(&mut out.l, k_total, k0, &batch, |s, r| s.l[r]);
         }
-        debug_assert_eq!(batch.len(), nb);
+    }
+    if let Some(cd) = color_dirs {
+        for k0 in (0..kc_total).step_by(BATCH) {
+            let k1 = (k0 + BATCH).min(kc_total);
+            let batch: Vec<Sweep> = (k0..k1).into_par_iter().map(|k| sweep(vol, cd.dir[k], x, start, true)).collect();
+            scatter(&mut out.l, kc_total, k0, &batch, |s, r| s.l[r]);
+            scatter(&mut out.a, kc_total, k0, &batch, |s, r| 1.0 - s.t[r]);
+        }
     }
     out
+}
+
+/// Writes a batch of sweeps' answers (directions `k0..`) into the receiver
+/// major `out` of `stride` directions a receiver.
+fn scatter<T: Copy + Send>(out: &mut [T], stride: usize, k0: usize, batch: &[Sweep], get: impl Fn(&Sweep, usize) -> T + Sync) {
+    out.par_chunks_mut(stride).enumerate().for_each(|(r, row)| {
+        for (j, s) in batch.iter().enumerate() {
+            row[k0 + j] = get(s, r);
+        }
+    });
 }
 
 /// For each pixel of the micro-buffer, the four far directions around its
@@ -114,33 +159,25 @@ pub fn far_field(vol: &FibreVolume, dirs: &CubeLayout, x: &[Vec3], start: f32, w
 pub struct FarTaps {
     pub idx: Vec<[u32; 4]>,
     pub w: Vec<[f32; 4]>,
+    /// The same onto the colour directions (`FarField::n_color_dirs`).
+    pub color_idx: Vec<[u32; 4]>,
+    pub color_w: Vec<[f32; 4]>,
 }
 
 impl FarTaps {
+    /// Taps of `layout`'s pixels onto `far`'s directions, for the
+    /// transmittance and the radiance alike.
     pub fn new(layout: &CubeLayout, far: &CubeLayout) -> FarTaps {
-        let (res, rf) = (layout.res, far.res);
-        let mut idx = Vec::with_capacity(layout.n_pixels());
-        let mut wts = Vec::with_capacity(layout.n_pixels());
-        // Far column (or row) coordinate of a pixel's, and the two taps.
-        let taps = |i: usize| -> (usize, usize, f32) {
-            let u = (i as f32 + 0.5) / res as f32; // in (0, 1) across the face
-            let c = (u * rf as f32 - 0.5).clamp(0.0, (rf - 1) as f32);
-            let c0 = (c.floor() as usize).min(rf - 1);
-            let c1 = (c0 + 1).min(rf - 1);
-            (c0, c1, if c1 == c0 { 0.0 } else { c - c0 as f32 })
-        };
-        for face in 0..6 {
-            for row in 0..res {
-                let (r0, r1, wr) = taps(row);
-                for col in 0..res {
-                    let (c0, c1, wc) = taps(col);
-                    let at = |r: usize, c: usize| (face * rf * rf + r * rf + c) as u32;
-                    idx.push([at(r0, c0), at(r0, c1), at(r1, c0), at(r1, c1)]);
-                    wts.push([(1.0 - wr) * (1.0 - wc), (1.0 - wr) * wc, wr * (1.0 - wc), wr * wc]);
-                }
-            }
-        }
-        FarTaps { idx, w: wts }
+        let (idx, w) = taps_onto(layout, far);
+        FarTaps { color_idx: idx.clone(), color_w: w.clone(), idx, w }
+    }
+
+    /// Taps onto `far` for the transmittance and onto `color` for the
+    /// radiance.
+    pub fn with_color(layout: &CubeLayout, far: &CubeLayout, color: &CubeLayout) -> FarTaps {
+        let (idx, w) = taps_onto(layout, far);
+        let (color_idx, color_w) = taps_onto(layout, color);
+        FarTaps { idx, w, color_idx, color_w }
     }
 
     /// Pixel `p`'s value of per-direction `t`.
@@ -150,12 +187,59 @@ impl FarTaps {
         t[i[0] as usize] * w[0] + t[i[1] as usize] * w[1] + t[i[2] as usize] * w[2] + t[i[3] as usize] * w[3]
     }
 
-    /// Pixel `p`'s value of per-direction `l`.
+    /// Pixel `p`'s value of per-colour-direction `l`.
     #[inline]
     pub fn at3(&self, p: usize, l: &[Vec3]) -> Vec3 {
-        let (i, w) = (&self.idx[p], &self.w[p]);
+        let (i, w) = (&self.color_idx[p], &self.color_w[p]);
         l[i[0] as usize] * w[0] + l[i[1] as usize] * w[1] + l[i[2] as usize] * w[2] + l[i[3] as usize] * w[3]
     }
+
+    /// Pixel `p`'s far radiance, whose transmittance there is `t`: `l`
+    /// itself when it has the transmittance's directions (`a` empty), else
+    /// the mean radiance of the colour directions around the pixel,
+    /// `Σ w·l / Σ w·a`, times the pixel's own opacity `1 − t`.
+    #[inline]
+    pub fn radiance(&self, p: usize, t: f32, l: &[Vec3], a: &[f32]) -> Vec3 {
+        if a.is_empty() {
+            return self.at3(p, l);
+        }
+        let (i, w) = (&self.color_idx[p], &self.color_w[p]);
+        let opacity = a[i[0] as usize] * w[0] + a[i[1] as usize] * w[1] + a[i[2] as usize] * w[2] + a[i[3] as usize] * w[3];
+        if opacity > 1e-6 {
+            self.at3(p, l) * ((1.0 - t).max(0.0) / opacity)
+        } else {
+            Vec3::ZERO
+        }
+    }
+}
+
+/// For each pixel of `layout`, the four directions of `far` around its
+/// centre on its face and their bilinear weights (clamped at the face's
+/// edges).
+fn taps_onto(layout: &CubeLayout, far: &CubeLayout) -> (Vec<[u32; 4]>, Vec<[f32; 4]>) {
+    let (res, rf) = (layout.res, far.res);
+    let mut idx = Vec::with_capacity(layout.n_pixels());
+    let mut wts = Vec::with_capacity(layout.n_pixels());
+    // Far column (or row) coordinate of a pixel's, and the two taps.
+    let taps = |i: usize| -> (usize, usize, f32) {
+        let u = (i as f32 + 0.5) / res as f32; // in (0, 1) across the face
+        let c = (u * rf as f32 - 0.5).clamp(0.0, (rf - 1) as f32);
+        let c0 = (c.floor() as usize).min(rf - 1);
+        let c1 = (c0 + 1).min(rf - 1);
+        (c0, c1, if c1 == c0 { 0.0 } else { c - c0 as f32 })
+    };
+    for face in 0..6 {
+        for row in 0..res {
+            let (r0, r1, wr) = taps(row);
+            for col in 0..res {
+                let (c0, c1, wc) = taps(col);
+                let at = |r: usize, c: usize| (face * rf * rf + r * rf + c) as u32;
+                idx.push([at(r0, c0), at(r0, c1), at(r1, c0), at(r1, c1)]);
+                wts.push([(1.0 - wr) * (1.0 - wc), (1.0 - wr) * wc, wr * (1.0 - wc), wr * wc]);
+            }
+        }
+    }
+    (idx, wts)
 }
 
 /// One direction's answers, per lookup point: transmittance and radiance.
@@ -343,8 +427,19 @@ fn exp_neg(d: f32) -> f32 {
 /// for the CPU's vector unit where it has AVX2 ([`step_row`]).
 #[inline(always)]
 #[allow(clippy::too_many_arguments, clippy::needless_range_loop)] // index loops: what the compiler vectorises
-fn step_row_body(cur: &mut Slice, up: &Slice, lerp: Lerp4, p0: usize, u0: usize, delta: f32, want_color: bool, s: &mut Rows) {
+fn step_row_body(cur: &mut Slice, up: &Slice, lerp: Lerp4, p0: usize, u0: usize, delta: f32, want_color: bool, clear: bool, s: &mut Rows) {
     let n = s.e.len();
+    if clear {
+        // Nothing to extinguish (`clear`: the row and its upstream rows hold
+        // no extinction): transmittance and radiance move on unchanged.
+        lerp.row(&up.t, u0, &mut cur.t[p0..p0 + n]);
+        if want_color {
+            for ch in 0..3 {
+                lerp.row(&up.l[ch], u0, &mut cur.l[ch][p0..p0 + n]);
+            }
+        }
+        return;
+    }
     // Extinction upstream, the step's optical depth and its transmittance.
     lerp.row(&up.sig, u0, &mut s.sig_u);
     let sig_h = &cur.sig[p0..p0 + n];
@@ -374,20 +469,20 @@ fn step_row_body(cur: &mut Slice, up: &Slice, lerp: Lerp4, p0: usize, u0: usize,
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn step_row_avx2(cur: &mut Slice, up: &Slice, lerp: Lerp4, p0: usize, u0: usize, delta: f32, want_color: bool, s: &mut Rows) {
-    step_row_body(cur, up, lerp, p0, u0, delta, want_color, s)
+unsafe fn step_row_avx2(cur: &mut Slice, up: &Slice, lerp: Lerp4, p0: usize, u0: usize, delta: f32, want_color: bool, clear: bool, s: &mut Rows) {
+    step_row_body(cur, up, lerp, p0, u0, delta, want_color, clear, s)
 }
 
 /// One row of the step, on the best vector unit the CPU has.
 #[allow(clippy::too_many_arguments)]
-fn step_row(avx2: bool, cur: &mut Slice, up: &Slice, lerp: Lerp4, p0: usize, u0: usize, delta: f32, want_color: bool, s: &mut Rows) {
+fn step_row(avx2: bool, cur: &mut Slice, up: &Slice, lerp: Lerp4, p0: usize, u0: usize, delta: f32, want_color: bool, clear: bool, s: &mut Rows) {
     #[cfg(target_arch = "x86_64")]
     if avx2 {
         // SAFETY: the CPU has AVX2 (`has_avx2`).
-        return unsafe { step_row_avx2(cur, up, lerp, p0, u0, delta, want_color, s) };
+        return unsafe { step_row_avx2(cur, up, lerp, p0, u0, delta, want_color, clear, s) };
     }
     let _ = avx2;
-    step_row_body(cur, up, lerp, p0, u0, delta, want_color, s)
+    step_row_body(cur, up, lerp, p0, u0, delta, want_color, clear, s)
 }
 
 /// Whether the CPU has AVX2, for [`step_row`].
@@ -467,12 +562,16 @@ fn sweep_with(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bo
     let lerp = Lerp4 { w: [(1.0 - wm) * (1.0 - wf), (1.0 - wm) * wf, wm * (1.0 - wf), wm * wf], pw };
     let mut scratch = Rows { sig_u: vec![0.0; nf], e: vec![0.0; nf], a: vec![0.0; nf], b: vec![0.0; nf] };
     let mut occupied_rows = vec![false; ph];
+    // The upstream slice's occupied rows (its `sig` and `sj` are zero
+    // elsewhere).
+    let mut up_rows = vec![false; ph];
     let avx2 = has_avx2();
     let order: Box<dyn Iterator<Item = usize>> = if s > 0 { Box::new((0..na).rev()) } else { Box::new(0..na) };
     for i in order {
         if waiting == 0 {
             break; // every lookup served: the rest of the sweep is not read
         }
+        std::mem::swap(&mut occupied_rows, &mut up_rows);
         occupied_rows.fill(false);
         cur.load(occ, i, w, &q, nf, pw, want_color, &mut occupied_rows);
         for rm in 0..nm {
@@ -485,7 +584,11 @@ fn sweep_with(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bo
             }
             cur.live[pr] = true;
             let u0 = ur * pw + (PAD as isize + bf) as usize;
-            step_row(avx2, &mut cur, &up, lerp, pr * pw + PAD, u0, delta, want_color, &mut scratch);
+            // No extinction in the row nor upstream of it: the step moves
+            // what comes from upstream on unchanged (`e^{−0} = 1` exactly,
+            // and no radiance of its own: the same bits as the full step).
+            let clear = !(occupied_rows[pr] || up_rows[ur] || up_rows[ur + 1]);
+            step_row(avx2, &mut cur, &up, lerp, pr * pw + PAD, u0, delta, want_color, clear, &mut scratch);
         }
         // Lookups between this slice and the upstream one.
         for lk in &buckets[i] {
@@ -594,12 +697,33 @@ mod tests {
             let mut cur = Slice::new(pw, ph);
             cur.sig.iter_mut().enumerate().for_each(|(i, v)| *v = (i % 7) as f32 * 0.3);
             cur.sj[1].iter_mut().enumerate().for_each(|(i, v)| *v = (i % 5) as f32 * 0.1);
-            step_row(avx2, &mut cur, &up, lerp, 2 * pw + 2, pw + 1, 0.7, true, s);
+            step_row(avx2, &mut cur, &up, lerp, 2 * pw + 2, pw + 1, 0.7, true, false, s);
             (cur.t, cur.l)
         };
         let portable = run(false, &mut rows());
         assert!(portable.0[2 * pw + 2..2 * pw + 2 + nf].iter().all(|&t| t > 0.0 && t < 1.0));
         assert_eq!(portable, run(has_avx2(), &mut rows()));
+    }
+
+    #[test]
+    fn a_row_without_extinction_moves_on_with_the_full_steps_bits() {
+        let (pw, ph, nf) = (20usize, 6usize, 16usize);
+        let mut rng = crate::rng::SplitMix64::new(11);
+        let mut up = Slice::new(pw, ph);
+        let [l0, l1, l2] = &mut up.l;
+        for c in [&mut up.t, l0, l1, l2] {
+            c.iter_mut().for_each(|v| *v = rng.next_f32());
+        }
+        let lerp = Lerp4 { w: [0.1, 0.2, 0.3, 0.4], pw };
+        let run = |clear: bool| {
+            let mut cur = Slice::new(pw, ph);
+            let mut s = Rows { sig_u: vec![0.0; nf], e: vec![0.0; nf], a: vec![0.0; nf], b: vec![0.0; nf] };
+            step_row(has_avx2(), &mut cur, &up, lerp, 2 * pw + 2, pw + 1, 0.7, true, clear, &mut s);
+            (cur.t, cur.l)
+        };
+        let (full, clear) = (run(false), run(true));
+        assert!(full.0[2 * pw + 2..2 * pw + 2 + nf].iter().all(|&t| t > 0.0 && t < 1.0));
+        assert_eq!(full, clear);
     }
 
     #[test]
@@ -611,7 +735,7 @@ mod tests {
         let sigma = std::f32::consts::FRAC_PI_4 * a;
         let dirs = CubeLayout::new(4);
         let x: Vec<Vec3> = (0..64).map(|i| Vec3::new(3.0 + 2.0 * (i % 8) as f32 / 7.0, 3.0 + 2.0 * (i / 8) as f32 / 7.0, -1.0)).collect();
-        let far = far_field(&vol, &dirs, &x, 0.0, false);
+        let far = far_field(&vol, &dirs, None, &x, 0.0, false);
         let mut checked = 0;
         for k in 0..dirs.n_pixels() {
             let w = dirs.dir[k];
@@ -677,7 +801,7 @@ mod tests {
         // pieces).
         let dirs = CubeLayout::new(1);
         let x: Vec<Vec3> = (0..64).map(|i| Vec3::new(1.0 + 6.0 * (i % 8) as f32 / 7.0, 4.0, 0.5 + (i / 8) as f32 / 7.0)).collect();
-        let far = far_field(&vol, &dirs, &x, 0.0, false);
+        let far = far_field(&vol, &dirs, None, &x, 0.0, false);
         let (px, py) = (dirs.pixel_of(Vec3::X), dirs.pixel_of(Vec3::Y));
         let mean_tau = |k: usize| (0..x.len()).map(|r| -far.t_of(r)[k].ln()).sum::<f32>() / x.len() as f32;
         assert!(mean_tau(px) < 0.01, "along the fibres: τ {}", mean_tau(px));
@@ -703,7 +827,7 @@ mod tests {
         let vol = FibreVolume::build(grid, &near, Some(&RadianceGrid::build(grid, LitHair { p: &sp, area: &sa, radiosity: &sr, side: &[] })));
         let dirs = CubeLayout::new(2);
         let x = vec![Vec3::new(4.0, 4.0, -0.5)];
-        let far = far_field(&vol, &dirs, &x, 0.0, true);
+        let far = far_field(&vol, &dirs, None, &x, 0.0, true);
         let k = dirs.pixel_of(Vec3::new(0.1, 0.1, 1.0));
         assert!(far.t_of(0)[k] < 1e-3, "opaque slab lets {} through", far.t_of(0)[k]);
         let l = far.l_of(0)[k];
@@ -713,11 +837,58 @@ mod tests {
     }
 
     #[test]
+    fn coarse_colour_directions_carry_the_colour_and_the_fine_ones_where_it_is() {
+        // A lit opaque patch seen from below: one colour direction a face
+        // (the patch fills it), the transmittance on 216 directions.
+        let mut rng = crate::rng::SplitMix64::new(9);
+        let mut near = NearHair { radius: 0.25, ..Default::default() };
+        let (mut sp, mut sa, mut sr) = (Vec::new(), Vec::new(), Vec::new());
+        let own = Vec3::new(0.5, 0.25, 0.125);
+        for i in 0..30_000 {
+            let p = Vec3::new(3.0 + rng.next_f32() * 2.0, 3.0 + rng.next_f32() * 2.0, rng.next_f32() * 2.0);
+            near.push(p, rng.unit_vector(), 0.1, 0.02, i);
+            sp.push(p);
+            sa.push(1.0);
+            sr.push(own);
+        }
+        let grid = VoxelGrid::around(Vec3::ZERO, Vec3::new(8.0, 8.0, 2.0), 0.25, 2, 1 << 24).unwrap();
+        let vol = FibreVolume::build(grid, &near, Some(&RadianceGrid::build(grid, LitHair { p: &sp, area: &sa, radiosity: &sr, side: &[] })));
+        let (dirs, coarse, layout) = (CubeLayout::new(6), CubeLayout::new(1), CubeLayout::new(12));
+        let x = vec![Vec3::new(4.0, 4.0, -2.0)];
+        let far = far_field(&vol, &dirs, Some(&coarse), &x, 0.0, true);
+        let exact = far_field(&vol, &dirs, None, &x, 0.0, true);
+        assert_eq!((far.n_color_dirs, far.l.len(), far.a.len()), (6, 6, 6));
+        assert_eq!(far.t, exact.t, "the transmittance is swept the same either way");
+        let taps = FarTaps::with_color(&layout, &dirs, &coarse);
+        let (mut open, mut hidden, mut naive_open) = (0, 0, 0.0f32);
+        for p in (0..layout.n_pixels()).filter(|&p| layout.dir[p].z > 0.5) {
+            let t = taps.at(p, far.t_of(0));
+            let l = taps.radiance(p, t, far.l_of(0), far.a_of(0));
+            let exact_l = FarTaps::new(&layout, &dirs).at3(p, exact.l_of(0));
+            if t > 0.999 {
+                // Nothing that way: no radiance, though the coarse direction
+                // that covers the pixel sees the patch.
+                assert!(l.max_element() < 1e-3, "pixel {p}: {l} through t = {t}");
+                naive_open = naive_open.max(taps.at3(p, far.l_of(0)).max_element());
+                open += 1;
+            } else if t < 0.05 {
+                assert!((l - own).abs().max_element() < 0.03, "pixel {p}: {l}");
+                hidden += 1;
+            }
+            // Everywhere the colour of the exact mode, within the patch's
+            // edge blur.
+            assert!((l - exact_l).abs().max_element() < 0.15, "pixel {p}: {l} against {exact_l}");
+        }
+        assert!(open > 10 && hidden > 4, "{open} open, {hidden} hidden pixels");
+        assert!(naive_open > 0.2, "interpolating the radiance itself would light the open pixels ({naive_open})");
+    }
+
+    #[test]
     fn a_start_point_beyond_the_grid_misses_it() {
         let (vol, _) = slab(2000, false, 0.5, 3);
         let dirs = CubeLayout::new(1);
         let x = vec![Vec3::new(50.0, 4.0, 1.0)];
-        let far = far_field(&vol, &dirs, &x, 0.0, true);
+        let far = far_field(&vol, &dirs, None, &x, 0.0, true);
         for k in 0..dirs.n_pixels() {
             if dirs.dir[k].x > 0.0 {
                 assert_eq!(far.t_of(0)[k], 1.0);
@@ -752,9 +923,10 @@ mod tests {
         let dirs = CubeLayout::new(3);
         let mut rng = crate::rng::SplitMix64::new(6);
         let x: Vec<Vec3> = (0..200).map(|_| Vec3::new(rng.next_f32() * 9.0 - 0.5, rng.next_f32() * 9.0 - 0.5, rng.next_f32() * 3.0 - 0.5)).collect();
-        let run = |t: usize| rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap().install(|| far_field(&vol, &dirs, &x, 0.2, true));
-        let (a, b) = (run(1), run(2));
+        let run = |t: usize| rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap().install(|| (far_field(&vol, &dirs, None, &x, 0.2, true), far_field(&vol, &dirs, Some(&CubeLayout::new(2)), &x, 0.2, true)));
+        let ((a, ac), (b, bc)) = (run(1), run(2));
         assert_eq!(a.t, b.t);
         assert_eq!(a.l, b.l);
+        assert_eq!((&ac.t, &ac.l, &ac.a), (&bc.t, &bc.l, &bc.a));
     }
 }

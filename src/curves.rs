@@ -328,6 +328,13 @@ impl<T> Values<T> {
     }
 }
 
+/// Jacobi steps of [`CurveSet::fit_vertex_f32`] for a B-spline: each at
+/// least halves the interpolation's error at the CVs' own points (the step's
+/// factor is 1 − 1.5 · (4 + 2 cos θ) / 6 ∈ [−½, ½] per wavelength θ;
+/// alternating and smooth values are the slowest), so six leave under 2 %
+/// of it.
+pub const FIT_ITERATIONS: usize = 6;
+
 /// Values that the bases can blend: `f32` and `Vec3`.
 trait Blend: Copy + Add<Output = Self> + Sub<Output = Self> + Mul<f32, Output = Self> {}
 impl<T: Copy + Add<Output = T> + Sub<Output = T> + Mul<f32, Output = T>> Blend for T {}
@@ -693,6 +700,80 @@ impl CurveSet {
         self.eval_basis(i, values, u)
     }
 
+    /// The curve parameter of CV `j`'s own point on curve `i`: where the
+    /// curve passes through it (linear, Catmull-Rom; a Bézier segment's
+    /// ends), or where its weight peaks (B-spline; a Bézier segment's inner
+    /// CVs at a third and two thirds of it), clamped to the curve's ends.
+    ///
+    /// # Panics
+    /// If curve `i` is invalid or out of range.
+    pub fn cv_parameter(&self, i: usize, j: usize) -> f32 {
+        self.check(i);
+        let (n, segs) = (self.cvs(i).len(), self.n_segments[i] as f32);
+        let s = match self.curve_type {
+            CurveType::Linear => j as f32,
+            CurveType::Cubic if has_phantoms(self.curve_type, self.basis, self.wrap) => j as f32,
+            CurveType::Cubic if self.basis == CurveBasis::Bezier => j as f32 / 3.0,
+            // Segment k blends CVs k … k + 3 and peaks on (passes) k + 1 at its start.
+            CurveType::Cubic if self.wrap == CurveWrap::Periodic => ((j + n - 1) % n) as f32,
+            CurveType::Cubic => j as f32 - 1.0,
+        };
+        s.clamp(0.0, segs) / segs
+    }
+
+    /// Per-CV values of curve `i` whose vertex interpolation
+    /// ([`vertex_f32`](Self::vertex_f32): what a renderer reads along the
+    /// curve) is `targets[j]` at each CV's own point
+    /// ([`cv_parameter`](Self::cv_parameter)), written into `out`. Curves
+    /// through their CVs (linear, Catmull-Rom) take the targets; a B-spline
+    /// blends its CVs (a sixth, two thirds, a sixth at a CV's own point), so
+    /// its values are solved for by [`FIT_ITERATIONS`] Jacobi steps (each
+    /// at least halves what is left); the two end CVs of a
+    /// nonperiodic, unpinned B-spline, which no point of the curve is near,
+    /// take their neighbours'. Bézier curves take the targets (their inner
+    /// CVs' weights do not dominate, so the steps would not converge).
+    ///
+    /// # Panics
+    /// If curve `i` is invalid or out of range, or `targets` or `out` is not
+    /// one value per CV.
+    pub fn fit_vertex_f32(&self, i: usize, targets: &[f32], out: &mut [f32]) {
+        self.fit_vertex(i, targets, out)
+    }
+
+    /// [`fit_vertex_f32`](Self::fit_vertex_f32) for a colour or vector.
+    ///
+    /// # Panics
+    /// As [`fit_vertex_f32`](Self::fit_vertex_f32).
+    pub fn fit_vertex_vec3(&self, i: usize, targets: &[Vec3], out: &mut [Vec3]) {
+        self.fit_vertex(i, targets, out)
+    }
+
+    fn fit_vertex<T: Blend>(&self, i: usize, targets: &[T], out: &mut [T]) {
+        let n = self.cvs(i).len();
+        assert!(targets.len() == n && out.len() == n, "curve {i} of {}: one value per CV", self.name);
+        out.copy_from_slice(targets);
+        if self.curve_type != CurveType::Cubic || self.basis != CurveBasis::Bspline {
+            return;
+        }
+        let u: Vec<f32> = (0..n).map(|j| self.cv_parameter(i, j)).collect();
+        // A CV's own weight at its own point (away from the ends): 2/3.
+        let inv_diag = 1.5;
+        let open_ends = self.wrap == CurveWrap::Nonperiodic;
+        let mut residual = vec![targets[0] * 0.0; n];
+        for _ in 0..FIT_ITERATIONS {
+            for j in 0..n {
+                residual[j] = targets[j] - self.eval_basis(i, out, u[j]);
+            }
+            for j in 0..n {
+                out[j] = out[j] + residual[j] * inv_diag;
+            }
+            if open_ends && n >= 4 {
+                out[0] = out[1];
+                out[n - 1] = out[n - 2];
+            }
+        }
+    }
+
     /// [`vertex_f32`](Self::vertex_f32) for a colour or vector.
     ///
     /// # Panics
@@ -959,6 +1040,56 @@ mod tests {
 
     fn close(a: Vec3, b: Vec3) -> bool {
         (a - b).length() <= EPS * (1.0 + a.length().max(b.length()))
+    }
+
+    #[test]
+    fn a_cvs_own_parameter_is_where_the_curve_passes_it() {
+        // Through the CVs: linear and Catmull-Rom (its interior CVs; pinned:
+        // all), a Bézier segment's ends; a pinned B-spline's ends.
+        let pts = wiggle(10);
+        let on = |set: &CurveSet, j: usize| close(set.position(0, set.cv_parameter(0, j)), set.cvs(0)[j]);
+        let linear = set1(Linear, Bspline, Nonperiodic, pts.clone());
+        assert!((0..10).all(|j| on(&linear, j)));
+        let catmull = set1(Cubic, CatmullRom, Nonperiodic, pts.clone());
+        assert!((1..9).all(|j| on(&catmull, j)));
+        let catmull_pinned = set1(Cubic, CatmullRom, Pinned, pts.clone());
+        assert!((0..10).all(|j| on(&catmull_pinned, j)));
+        let bezier = set1(Cubic, Bezier, Nonperiodic, pts.clone());
+        assert!([0, 3, 6, 9].iter().all(|&j| on(&bezier, j)));
+        let bspline_pinned = set1(Cubic, Bspline, Pinned, pts.clone());
+        assert!(on(&bspline_pinned, 0) && on(&bspline_pinned, 9));
+        // A B-spline's interior CV: where its weight peaks, (c₋ + 4c + c₊) / 6.
+        let bspline = set1(Cubic, Bspline, Nonperiodic, pts.clone());
+        let peak = (pts[3] + pts[4] * 4.0 + pts[5]) / 6.0;
+        assert!(close(bspline.position(0, bspline.cv_parameter(0, 4)), peak));
+        let periodic = set1(Cubic, Bspline, Periodic, pts.clone());
+        let wrapped = (pts[9] + pts[0] * 4.0 + pts[1]) / 6.0;
+        assert!(close(periodic.position(0, periodic.cv_parameter(0, 0)), wrapped));
+    }
+
+    #[test]
+    fn fitted_values_read_back_as_the_targets_along_a_b_spline() {
+        // Targets that change fast along the curve (a renderer reading the
+        // targets themselves as CV values blurs them by (1, 4, 1) / 6).
+        let n = 16;
+        let targets: Vec<f32> = (0..n).map(|j| 0.5 + 0.4 * (j as f32 * 1.9).sin()).collect();
+        for wrap in [Nonperiodic, Pinned, Periodic] {
+            let set = set1(Cubic, Bspline, wrap, wiggle(n));
+            let mut fitted = vec![0.0; n];
+            set.fit_vertex_f32(0, &targets, &mut fitted);
+            // The unpinned ends have no point of the curve near them.
+            let inner = if wrap == Nonperiodic { 2..n - 2 } else { 0..n };
+            let read = |v: &[f32], j: usize| set.vertex_f32(0, v, set.cv_parameter(0, j));
+            let worst = |v: &[f32]| inner.clone().map(|j| (read(v, j) - targets[j]).abs()).fold(0.0f32, f32::max);
+            assert!(worst(&fitted) < 0.02, "{wrap:?}: fitted values read back {} off", worst(&fitted));
+            assert!(worst(&targets) > 0.1, "{wrap:?}: the targets themselves read back {} off", worst(&targets));
+            assert!(fitted.iter().all(|v| v.is_finite()));
+        }
+        // Through their CVs: the targets as they are.
+        let set = set1(Cubic, CatmullRom, Nonperiodic, wiggle(n));
+        let mut fitted = vec![0.0; n];
+        set.fit_vertex_f32(0, &targets, &mut fitted);
+        assert_eq!(fitted, targets);
     }
 
     // ---- size rules: cases from /work/shared/usd_conformance/manifest.json ----

@@ -468,6 +468,7 @@ fn run_transfer(
             for (k, v) in values.iter_mut().enumerate() {
                 let first = |c: usize| sets[k].first_cv(c);
                 transfer::along_curves(v, &first, &cv.samples[k]);
+                fit_to_basis(&sets[k], v, &cv.samples[k]);
             }
             extra.insert("curve_receivers".into(), serde_json::json!({ "receivers": cv.n, "stride": cv.stride }));
         }
@@ -479,6 +480,31 @@ fn run_transfer(
         report.record("transfer", t0, n_in, n_out, stats);
     } else {
         report.skip("transfer", "no hair point with a finite position to interpolate from");
+    }
+}
+
+/// The curve receivers gathered on each curve at its CVs' own points
+/// ([`CurveSet::cv_parameter`]); a renderer reads a CV's value blended with
+/// its neighbours' by the curve's basis ([`CurveSet::vertex_f32`]), so the
+/// values along each curve that has receivers are solved for to read back
+/// as gathered there ([`CurveSet::fit_vertex_f32`]).
+fn fit_to_basis(set: &CurveSet, values: &mut transfer::CvValues, samples: &[transfer::CurveSample]) {
+    let mut k = 0;
+    while k < samples.len() {
+        let c = samples[k].0 as usize;
+        k += samples[k..].iter().take_while(|s| s.0 as usize == c).count();
+        let range = set.first_cv(c)..set.first_cv(c) + set.cvs(c).len();
+        if let Some(ao) = values.ao.get_mut(range.clone()) {
+            let targets = ao.to_vec();
+            set.fit_vertex_f32(c, &targets, ao);
+            // The contract's range (a fit may overshoot between strong changes).
+            ao.iter_mut().for_each(|v| *v = v.clamp(0.0, 1.0));
+        }
+        if let Some(ind) = values.indirect.as_mut().and_then(|v| v.get_mut(range)) {
+            let targets = ind.to_vec();
+            set.fit_vertex_vec3(c, &targets, ind);
+            ind.iter_mut().for_each(|v| *v = v.max(Vec3::ZERO));
+        }
     }
 }
 
@@ -822,8 +848,10 @@ fn curve_receivers(points: &HairPoints, sets: &[CurveSet], source: &[u32], ratio
         for c in (0..set.n_curves()).filter(|&c| set.is_valid(c)) {
             let cvs = set.cvs(c);
             for j in transfer::receiver_cvs(cvs.len(), stride) {
-                if cvs[j].is_finite() {
-                    rc.p.push(cvs[j]);
+                // On the curve, where CV j counts most (what a renderer reads there).
+                let at = set.position(c, set.cv_parameter(c, j));
+                if at.is_finite() {
+                    rc.p.push(at);
                     rc.strand.push(strand_key(source[si], c as u32));
                     rc.at.push((si as u32, c as u32, j as u32));
                 }

@@ -384,13 +384,45 @@ def test_verify_cvs_scores_every_curve_and_catches_broken_cv_values(lit_bake):
     assert "per-CV ao (every curve)" in hv.format_table(res)
 
 
+def test_verify_curve_points_read_the_cv_values_through_the_curves_basis(lit_bake):
+    groom, out = lit_bake
+    stage = Usd.Stage.Open(str(groom))
+    curves = UsdGeom.BasisCurves(stage.GetPrimAtPath(HAIR_PATH))
+    assert (curves.GetBasisAttr().Get(), curves.GetWrapAttr().Get()) == ("bspline", "nonperiodic")
+    n = 24
+    # Per-CV values rising linearly along each curve: a uniform B-spline
+    # reproduces them, so a renderer reads (s + 1) / (n - 1) at segment
+    # parameter s (the CVs' value at CV j is j / (n - 1), the curve passes
+    # CV j's weight peak at s = j - 1).
+    ramp = _corrupt_primvar(out, "ao", lambda v: np.tile(np.arange(n) / (n - 1), len(v) // n) if len(v) % n == 0 and len(v) > 1000
+                            else v, "ramp.usda")
+    extra = {}
+    res = _run(groom, ramp, curve_points=120, per_point_extra=extra)
+    got = [v for k, v in extra.items() if k[2] == "curve_points"]
+    assert len(got) == 2
+    for pick, ours, truth, se, baked, u in got:
+        assert len(pick) == 120 and baked.any() and (~baked).any()
+        np.testing.assert_allclose(ours, (u * (n - 3) + 1) / (n - 1), atol=1e-5)
+    cp = res["curve_points"]
+    assert cp["samples"] == 120 and cp["overall"]["ao"]["n"] == 240 and "flicker_ratio" in cp["overall"]["ao"]
+    assert [f["time"] for f in cp["prims"][0]["frames"]] == [1.0, 2.0]
+    # The bake itself, and the same samples with its values flipped.
+    good = _run(groom, out, curve_points=120)["curve_points"]["overall"]["ao"]
+    flipped = _run(groom, _corrupt_primvar(out, "ao", lambda v: 1 - v, "cp_flip.usda"), curve_points=120)
+    assert flipped["curve_points"]["overall"]["ao"]["mae"] > 2 * good["mae"] + 0.1
+    table = hv.format_table(res)
+    assert "ao along the curves (as read)" in table and "overall curve points ao" in table
+    assert "curve points ao MAE" in hv.summary_line(hv.for_report(res))
+
+
 def test_bake_verify_cvs_lands_in_a_valid_report(lit_bake, tmp_path):
     jsonschema = pytest.importorskip("jsonschema")
     groom, _ = lit_bake
     _, rep, _ = bake_cli(groom, tmp_path, "--frames", "1", "--no-fade", "--verify", "24", "--verify-rays", "16",
-                         "--verify-cvs", "24", name="v.usda")
+                         "--verify-cvs", "24", "--verify-curve-points", "20", name="v.usda")
     v = rep["verify"]
     assert v["cvs"]["prims"][0]["frames"][0]["n"] == 24
+    assert v["curve_points"]["prims"][0]["frames"][0]["n"] == 20
     assert v["prims"][0]["frames"][0]["indirect"]["n"] > 0
     schema = json.loads((ROOT / "schemas" / "report.schema.json").read_text())
     validator = jsonschema.Draft202012Validator(schema["$defs"]["verify"] | {"$defs": schema["$defs"]})

@@ -65,6 +65,9 @@ def _add_bake_args(p):
                    "--truth (default: auto: Embree's native round curves where they can run, else tubes)")
     p.add_argument("--verify-cvs", type=int, metavar="N", help="with --verify: also score the per-CV ao / indirect of N "
                    "random CVs per hair prim and frame, of every curve (as hairgi verify --cvs; default: 0)")
+    p.add_argument("--verify-curve-points", type=int, metavar="N", help="with --verify: also score N random points along "
+                   "the curves per hair prim and frame with the per-CV ao / indirect as a renderer interpolates them (as "
+                   "hairgi verify --curve-points; default: 0)")
     p.add_argument("--preview-discs", choices=("surfel", "width"), default="surfel",
                    help="hair points in the preview: surfel = a disc of the point's area (diameter max(width, 2 sqrt(area/pi)), facing the "
                    "point's normal); width = the disc of the hair width (default: surfel); used with --preview-hair points")
@@ -196,6 +199,7 @@ def _cmd_bake(args):
         verify_rays=args.verify_rays,
         verify_truth=args.verify_truth,
         verify_cvs=args.verify_cvs,
+        verify_curve_points=args.verify_curve_points,
         preview_discs=args.preview_discs,
         preview_hair=args.preview_hair,
         dome_pole=args.dome_pole,

@@ -64,6 +64,7 @@ def bake(
     verify_rays: int | None = None,
     verify_truth: str | None = None,
     verify_cvs: int | None = None,
+    verify_curve_points: int | None = None,
     preview_discs: str = "surfel",
     preview_hair: str = "curves",
     dome_pole: str | None = None,
@@ -105,6 +106,10 @@ def bake(
         verify_cvs: with ``verify_samples``, also score the per-CV ``ao`` /
             ``indirect`` of that many random CVs per hair prim and frame
             (``hairgi verify --cvs``).
+        verify_curve_points: with ``verify_samples``, also score that many
+            random points along the curves per hair prim and frame with the
+            per-CV values as a renderer interpolates them (``hairgi verify
+            --curve-points``).
         preview_discs: ``"surfel"``: each hair point drawn as a disc of its area
             (diameter ``max(width, 2 sqrt(area / pi))``, facing its normal);
             ``"width"``: as the disc of its projected width only (with
@@ -148,8 +153,8 @@ def bake(
     scene_info = units.fill_defaults(stage, params)
     previewer = _preview.Preview(preview, params, stage, (width, height), preview_width, preview_discs,
                                   preview_hair) if preview else None
-    if verify_samples is not None or verify_rays is not None or verify_truth is not None or verify_cvs is not None:
-        _check_verify(verify_samples, verify_rays, verify_truth, verify_cvs)
+    if any(v is not None for v in (verify_samples, verify_rays, verify_truth, verify_cvs, verify_curve_points)):
+        _check_verify(verify_samples, verify_rays, verify_truth, verify_cvs, verify_curve_points)
     try:
         session = _core.Session(json.dumps(params), int(threads), bool(progress))
     except ValueError as exc:
@@ -297,7 +302,7 @@ def bake(
                 run_report["verify"] = _verify.after_bake(
                     stage, temps[0][0] if out else out_layer.layer, int(verify_samples), int(verify_rays or _verify.DEFAULT_RAYS),
                     max_distance=run_report["params"]["gi"]["max_distance"], truth=verify_truth or "auto",
-                    cvs=int(verify_cvs or 0))
+                    cvs=int(verify_cvs or 0), curve_points=int(verify_curve_points or 0))
                 session.progress_end("verify", int(verify_samples), int(verify_samples), _time.perf_counter() - t0)
             if report:
                 temps.append((write_json_temp(report, run_report), os.path.abspath(report)))
@@ -373,14 +378,17 @@ def _in_worker(fn, *args):
     return box["value"]
 
 
-def _check_verify(samples, rays, truth=None, cvs=None):
+def _check_verify(samples, rays, truth=None, cvs=None, curve_points=None):
     """Before any work: ``verify_samples`` / ``verify_rays`` / ``verify_truth`` /
-    ``verify_cvs`` usable and the ground truth able to run."""
+    ``verify_cvs`` / ``verify_curve_points`` usable and the ground truth able
+    to run."""
     if samples is None:
-        flag = "--verify-rays" if rays is not None else "--verify-truth" if truth is not None else "--verify-cvs"
+        flag = next(f for f, v in (("--verify-rays", rays), ("--verify-truth", truth), ("--verify-cvs", cvs),
+                                   ("--verify-curve-points", curve_points)) if v is not None)
         raise InputError(f"{flag}: needs --verify N")
-    if cvs is not None and (not isinstance(cvs, (int, np.integer)) or isinstance(cvs, bool) or cvs < 0):
-        raise InputError(f"--verify-cvs {cvs!r}: expected an integer ≥ 0")
+    for name, value in (("--verify-cvs", cvs), ("--verify-curve-points", curve_points)):
+        if value is not None and (not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 0):
+            raise InputError(f"{name} {value!r}: expected an integer ≥ 0")
     if truth is not None and truth not in ("auto", "native", "tubes"):
         raise InputError(f"--verify-truth {truth!r}: expected auto, native or tubes")
     for name, value in (("--verify", samples), ("--verify-rays", rays)):

@@ -321,7 +321,7 @@ def _pool_temporal(temps):
 
 def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS, seed=0, bias=None,
            max_distance=None, progress=None, truth="auto", per_point=None, indirect=True, cvs=0,
-           light_samples=1, per_point_extra=None):
+           light_samples=1, per_point_extra=None, curve_points=0):
     """Compares the output's AO (and ``indirect``) with Embree ground truth. Returns a JSON-able dict.
 
     ``input_stage``: the scene that was baked; ``output_stage``: the baked layer
@@ -334,12 +334,17 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
     ``per_point_extra``: the same for ``indirect`` (keys (prim, time,
     "indirect"): rows, ours (N, 3), truth (N, 3), standard error of the
     channel mean) and the CVs (keys (hair prim, time, "cvs") and (…,
-    "cvs_indirect"): (curve, CV) pairs, ours, truth, standard error, baked).
+    "cvs_indirect"): (curve, CV) pairs, ours, truth, standard error, baked;
+    along the curves (…, "curve_points") the same with (curve, sample)
+    pairs and the samples' curve parameters after them).
     ``indirect``: also score ``indirect`` against the ray-traced one bounce
     (:mod:`hairgi.bounce`, ``light_samples`` shadow rays per light and hit)
     where the output has it. ``cvs``: also score the per-CV ``ao`` /
     ``indirect`` of ``cvs`` random CVs per hair prim and frame, of every
-    curve, baked or not (the result's ``cvs``).
+    curve, baked or not (the result's ``cvs``). ``curve_points``: also
+    score ``curve_points`` random points along the curves per hair prim and
+    frame with what a renderer reads there, the per-CV values interpolated
+    with the curve's basis (the result's ``curve_points``).
     """
     t_start = _time.perf_counter()
     backend, fallback = resolve_truth(truth)
@@ -368,14 +373,15 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
         pv = UsdGeom.PrimvarsAPI(m).GetPrimvar("ao")
         n_v = max((len(pv.Get(tc) or []) for tc in frames), default=0)
         mesh_rows[str(m.GetPath())] = np.sort(rng.permutation(n_v)[:samples])
-    cv_rng = np.random.default_rng([seed, 0xC5])
-    cv_rows = {}  # source path -> (K, 2) (curve, CV within it), chosen on the first frame
+    # The per-CV modes: at the CVs, and along the curves as a renderer reads them.
+    cv_modes = [(name, n, along, np.random.default_rng([seed, salt]), {}) for name, n, along, salt in
+                (("cvs", cvs, False, 0xC5), ("curve_points", curve_points, True, 0xC6)) if n]
     results = {str(p.GetPath()): {"prim": str(p.GetPath()), "kind": "hair", "source": src, "frames": []} for p, src in hair}
     results.update({str(m.GetPath()): {"prim": str(m.GetPath()), "kind": "mesh", "frames": []} for m in meshes})
     keyed = {k: [] for k in results}
     keyed_ind = {k: [] for k in results}
-    cv_results = {src: {"prim": src, "frames": []} for _, src in hair} if cvs else {}
-    cv_keyed = {src: ([], []) for src in cv_results}
+    cv_results = {m[0]: {src: {"prim": src, "frames": []} for _, src in hair} for m in cv_modes}
+    cv_keyed = {m[0]: {src: ([], []) for _, src in hair} for m in cv_modes}
     scene_info = []
 
     def _ind(scene, lights, pts, nrm, b, sid, ex=None, tan=None):
@@ -424,10 +430,10 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
                                                 "error": f"{src} is not a visible, readable BasisCurves prim of the input"})
                 keyed[path].append({})
                 keyed_ind[path].append({})
-                if src in cv_results:
-                    cv_results[src]["frames"].append({"time": _time_value(tc), "n": 0, "error": f"{src}: not in the input"})
-                    cv_keyed[src][0].append({})
-                    cv_keyed[src][1].append({})
+                for name, *_ in cv_modes:
+                    cv_results[name][src]["frames"].append({"time": _time_value(tc), "n": 0, "error": f"{src}: not in the input"})
+                    cv_keyed[name][src][0].append({})
+                    cv_keyed[name][src][1].append({})
                 continue
             ph = _hash_text(src)
             sid = np.array([int(gt.stream_id(ph, int(c), int(uu))) for c, uu in
@@ -449,10 +455,10 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
             results[path]["frames"].append(st)
             keyed[path].append({keys[fi][i]: (float(ao[i]), float(tv), float(e)) for i, tv, e, good in zip(idx, truth, se, ok) if good})
             keyed_ind[path].append(kd)
-            if src in cv_results:
-                n_cv_ao, n_cv_ind = _verify_cvs(scene, output_stage, src, tc, cv_rows, cvs, cv_rng, p, n, ci, lights, b,
-                                                rays, seed, max_distance, _ind, cv_results[src], cv_keyed[src],
-                                                per_point_extra)
+            for name, n_cv, along, cv_rng, cv_rows in cv_modes:
+                n_cv_ao, n_cv_ind = _verify_cvs(scene, output_stage, src, tc, cv_rows, n_cv, cv_rng, p, n, ci, lights, b,
+                                                rays, seed, max_distance, _ind, cv_results[name][src],
+                                                cv_keyed[name][src], per_point_extra, along=along)
                 n_traced += n_cv_ao
                 n_ind_traced += n_cv_ind
         for m in meshes:
@@ -526,12 +532,12 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
         "prims": prims,
         "overall": overall,
     }
-    if cvs:
-        for src, r in cv_results.items():
-            ka, ki = cv_keyed[src]
+    for name, n_cv, *_ in cv_modes:
+        for src, r in cv_results[name].items():
+            ka, ki = cv_keyed[name][src]
             r["temporal"] = _temporal(tvals, ka) if len(frames) > 1 else []
             r["temporal_indirect"] = _temporal(tvals, ki) if len(frames) > 1 and any(ki) else []
-        cprims = list(cv_results.values())
+        cprims = list(cv_results[name].values())
         cover = {}
         pa = _pool([f.get("ao") for r in cprims for f in r["frames"]])
         if pa:
@@ -545,20 +551,27 @@ def verify(input_stage, output_stage, samples=DEFAULT_SAMPLES, rays=DEFAULT_RAYS
         if pi:
             pi.update(_pool_temporal([t for r in cprims for t in r["temporal_indirect"]]))
             cover["indirect"] = pi
-        out["cvs"] = {"samples": int(cvs), "prims": cprims, "overall": cover}
+        out[name] = {"samples": int(n_cv), "prims": cprims, "overall": cover}
     out["seconds"] = _time.perf_counter() - t_start
     return out
 
 
 def _verify_cvs(scene, output_stage, src, tc, cv_rows, n_cvs, rng, cloud_p, cloud_n, cloud_ci, lights, b, rays, seed,
-                max_distance, ind, result, keyed, extra):
+                max_distance, ind, result, keyed, extra, along=False):
     """Per-CV ``ao`` / ``indirect`` of hair prim ``src`` at ``tc`` against the
     truth: ``n_cvs`` CVs of every valid curve (chosen on the first frame,
     kept by (curve, CV) identity), each at its position, about the normal of
     the nearest cloud point of this frame, its own strand passed through near
     the curve point nearest the CV. Appends the frame's statistics to
     ``result["frames"]`` and the per-CV values to ``keyed`` (ao, indirect);
-    returns the rays traced (ao, indirect)."""
+    returns the rays traced (ao, indirect).
+
+    ``along``: instead of CVs, ``n_cvs`` points on the curves (a CV's curve
+    drawn as in the CV mode, then a curve parameter uniform in [0, 1], kept
+    by sample number), each scored with what a renderer reads there: the
+    per-CV values interpolated with the curve's own basis (the ``vertex``
+    interpolation of ``UsdGeomBasisCurves``, as the positions are), at the
+    curve point itself."""
     h = scene.hair[src][0]
     counts = np.asarray(h.counts, dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(counts)])
@@ -574,10 +587,14 @@ def _verify_cvs(scene, output_stage, src, tc, cv_rows, n_cvs, rng, cloud_p, clou
     if src not in cv_rows:
         flat = np.sort(rng.permutation(int(counts.sum()))[:n_cvs])
         c = np.searchsorted(starts, flat, side="right") - 1
-        cv_rows[src] = np.column_stack([c, flat - starts[c]])
-    pick = cv_rows[src]
-    keep = np.array([c < len(counts) and h.cvs_world[c] is not None and j < len(h.cvs_world[c]) for c, j in pick], dtype=bool)
+        # Along the curves: the sample's number and its curve parameter.
+        second = np.arange(len(flat)) if along else flat - starts[c]
+        cv_rows[src] = (np.column_stack([c, second]), rng.random(len(flat)) if along else None)
+    pick, u_pick = cv_rows[src]
+    keep = np.array([c < len(counts) and h.cvs_world[c] is not None and (along or j < len(h.cvs_world[c])) for c, j in pick],
+                    dtype=bool)
     pick = pick[keep]
+    u_pick = u_pick[keep] if along else None
     if not len(pick) or not len(cloud_p):
         fr["error"] = f"{src}: no valid CV sampled" if len(cloud_p) else f"{src}: no cloud points to take normals from"
         result["frames"].append(fr)
@@ -585,23 +602,42 @@ def _verify_cvs(scene, output_stage, src, tc, cv_rows, n_cvs, rng, cloud_p, clou
         keyed[1].append({})
         return 0, 0
     curve = pick[:, 0]
-    pos = np.array([h.cvs_world[c][j] for c, j in pick], dtype=np.float64)
-    u_of = np.empty(len(pick))
-    for c in np.unique(curve):
-        sel = curve == c
-        u_of[sel] = _curve_u_of_cvs(h, int(c), pos[sel])
+    if along:
+        pos = np.empty((len(pick), 3))
+        u_of = u_pick
+        for c in np.unique(curve):
+            sel = curve == c
+            pos[sel] = gt.evaluate_curve(h.ctype, h.basis, h.wrap, h.cvs_world[c], u_of[sel])[0]
+
+        def at_samples(values):
+            """Per-CV ``values`` (one row a CV) as the curve's basis interpolates them at the samples."""
+            v2 = values.reshape(len(values), -1).astype(np.float64)
+            out = np.empty((len(pick), v2.shape[1]))
+            for c in np.unique(curve):
+                sel = curve == c
+                out[sel] = gt.evaluate_curve(h.ctype, h.basis, h.wrap, v2[starts[c]:starts[c + 1]], u_of[sel])[0]
+            return out.reshape((len(pick),) + values.shape[1:])
+    else:
+        pos = np.array([h.cvs_world[c][j] for c, j in pick], dtype=np.float64)
+        u_of = np.empty(len(pick))
+        for c in np.unique(curve):
+            sel = curve == c
+            u_of[sel] = _curve_u_of_cvs(h, int(c), pos[sel])
+
+        def at_samples(values):
+            return values[starts[curve] + pick[:, 1]]
     nearest = _nearest_rows(cloud_p, pos)
     nrm = cloud_n[nearest]
     ph = _hash_text(src)
-    sid = np.array([int(gt.stream_id(ph, int(c), 1_000_000 + int(j))) for c, j in pick], dtype=np.uint64)
+    salt = 2_000_000 if along else 1_000_000
+    sid = np.array([int(gt.stream_id(ph, int(c), salt + int(j))) for c, j in pick], dtype=np.uint64)
     ex = scene.own_strand(src, curve, u_of)
     tan = scene.strand_tangent(src, curve, u_of)
     truth, se = scene.ambient_occlusion(pos, nrm, rays, seed=seed, bias=b, max_distance=max_distance,
                                         stream_ids=sid, exclude=ex, reference=tan)
     traced = len(pick) * rays
     traced_ind = 0
-    flat = starts[curve] + pick[:, 1]
-    ours = ours_ao[flat]
+    ours = at_samples(ours_ao)
     ok = np.isfinite(truth) & np.isfinite(ours)
     baked = np.isin(curve, np.unique(cloud_ci))
     fr["n_curves_baked"] = int(len(np.unique(cloud_ci)))
@@ -617,22 +653,29 @@ def _verify_cvs(scene, output_stage, src, tc, cv_rows, n_cvs, rng, cloud_p, clou
         fr["n"] = st["n"]
     keyed[0].append({(int(c), int(j)): (float(o), float(t), float(e)) for (c, j), o, t, e, g in zip(pick, ours, truth, se, ok) if g})
     if extra is not None:
-        extra[(src, _time_value(tc), "cvs")] = (pick, ours, truth, se, baked)
+        # Along the curves, the samples' curve parameters after the CV mode's five.
+        extra[(src, _time_value(tc), "curve_points" if along else "cvs")] = (pick, ours, truth, se, baked) + ((u_of,) if along else ())
     kd = {}
     ours_ind = _primvar_array(curves_prim, "indirect", tc, (3,)) if lights is not None else None
     if ours_ind is not None and len(ours_ind) == counts.sum():
         ti, _, tse = ind(scene, lights, pos, nrm, b, sid, ex, tan)
         traced_ind = len(pick) * rays
-        good = np.isfinite(ti).all(axis=1) & np.isfinite(ours_ind[flat]).all(axis=1)
+        oi = at_samples(ours_ind)
+        good = np.isfinite(ti).all(axis=1) & np.isfinite(oi).all(axis=1)
         if good.any():
-            fr["indirect"] = _indirect_stats(ours_ind[flat][good], ti[good], tse[good])
+            fr["indirect"] = _indirect_stats(oi[good], ti[good], tse[good])
             kd = {(int(c), int(j)): (float(o), float(t), float(e)) for (c, j), o, t, e, g in
-                  zip(pick, _grey(ours_ind[flat]), _grey(ti), tse, good) if g}
+                  zip(pick, _grey(oi), _grey(ti), tse, good) if g}
         if extra is not None:
-            extra[(src, _time_value(tc), "cvs_indirect")] = (pick, ours_ind[flat], ti, tse, baked)
+            extra[(src, _time_value(tc), "curve_points_indirect" if along else "cvs_indirect")] = (pick, oi, ti, tse, baked)
     keyed[1].append(kd)
     result["frames"].append(fr)
     return traced, traced_ind
+
+
+# The per-CV sections of a result: key, table title, what a line calls them.
+_CV_SECTIONS = (("cvs", "per-CV ao (every curve)", "CVs"),
+                ("curve_points", "ao along the curves (as read)", "curve points"))
 
 
 def format_table(result) -> str:
@@ -667,9 +710,11 @@ def format_table(result) -> str:
     ind = result.get("indirect") or {}
     if ind.get("error"):
         lines.append(f"indirect not verified: {ind['error']}")
-    cv = result.get("cvs")
-    if cv:
-        lines += ["", f"{'per-CV ao (every curve)':<36} {'frame':>8} {'n':>5} {'ours':>6} {'truth':>6} {'MAE':>6} {'RMS':>6} "
+    for name, title, tag in _CV_SECTIONS:
+        cv = result.get(name)
+        if not cv:
+            continue
+        lines += ["", f"{title:<36} {'frame':>8} {'n':>5} {'ours':>6} {'truth':>6} {'MAE':>6} {'RMS':>6} "
                       f"{'p95':>6} {'bias':>7} {'noise':>6}  baked / unbaked MAE"]
         for r in cv["prims"]:
             for f in r["frames"]:
@@ -684,20 +729,21 @@ def format_table(result) -> str:
         for r in cv["prims"]:
             for f in r["frames"]:
                 if f.get("indirect"):
-                    lines.append(_ind_line(r["prim"] + " CVs", f["time"], f["indirect"]))
+                    lines.append(_ind_line(f"{r['prim']} {tag}", f["time"], f["indirect"]))
     for kind, o in result["overall"].items():
         extra = f", flicker ratio {o['flicker_ratio']:.2f}" if o.get("flicker_ratio") is not None else ""
         lines.append(f"overall {kind}: n {o['n']}, MAE {o['mae']:.4f}, RMS {o['rms']:.4f}, bias {o['bias']:+.4f}, "
                      f"noise {o['noise_rms']:.4f}{extra}")
         if o.get("indirect"):
             lines.append(f"overall {kind} indirect: {_ind_overall(o['indirect'])}")
-    for what, o in ((cv or {}).get("overall") or {}).items():
-        if what == "ao":
-            extra = f", flicker ratio {o['flicker_ratio']:.2f}" if o.get("flicker_ratio") is not None else ""
-            lines.append(f"overall CVs ao: n {o['n']}, MAE {o['mae']:.4f}, RMS {o['rms']:.4f}, bias {o['bias']:+.4f}, "
-                         f"noise {o['noise_rms']:.4f}{extra}")
-        else:
-            lines.append(f"overall CVs indirect: {_ind_overall(o)}")
+    for name, _, tag in _CV_SECTIONS:
+        for what, o in ((result.get(name) or {}).get("overall") or {}).items():
+            if what == "ao":
+                extra = f", flicker ratio {o['flicker_ratio']:.2f}" if o.get("flicker_ratio") is not None else ""
+                lines.append(f"overall {tag} ao: n {o['n']}, MAE {o['mae']:.4f}, RMS {o['rms']:.4f}, bias {o['bias']:+.4f}, "
+                             f"noise {o['noise_rms']:.4f}{extra}")
+            else:
+                lines.append(f"overall {tag} indirect: {_ind_overall(o)}")
     lines.append(f"({result['seconds']:.1f} s)")
     return "\n".join(lines)
 
@@ -740,12 +786,14 @@ def for_report(result):
            "seconds": result["seconds"]}
     if "indirect" in result:
         out["indirect"] = result["indirect"]
-    if "cvs" in result:
-        out["cvs"] = result["cvs"]
+    for name, *_ in _CV_SECTIONS:
+        if name in result:
+            out[name] = result[name]
     return out
 
 
-def after_bake(input_stage, output, samples, rays=DEFAULT_RAYS, seed=0, max_distance=None, truth="auto", cvs=0):
+def after_bake(input_stage, output, samples, rays=DEFAULT_RAYS, seed=0, max_distance=None, truth="auto", cvs=0,
+               curve_points=0):
     """``hairgi bake --verify``: :func:`verify` on the output just baked (the
     saved file's path, or the in-memory ``Sdf.Layer``; it sublayers the input)
     against ``input_stage``; returns :func:`for_report` of it."""
@@ -757,7 +805,7 @@ def after_bake(input_stage, output, samples, rays=DEFAULT_RAYS, seed=0, max_dist
     else:
         output_stage = Usd.Stage.Open(output)
     return for_report(verify(input_stage, output_stage, samples=samples, rays=rays, seed=seed,
-                             max_distance=max_distance, truth=truth, cvs=cvs))
+                             max_distance=max_distance, truth=truth, cvs=cvs, curve_points=curve_points))
 
 
 def summary_line(section) -> str:
@@ -771,12 +819,13 @@ def summary_line(section) -> str:
         if oi:
             text += (f", indirect rel. MAE {_rel(oi.get('rel_mae'))[1:]} rel. bias {_rel(oi.get('rel_bias'))}")
         parts.append(text)
-    for what, o in ((section.get("cvs") or {}).get("overall") or {}).items():
-        if what == "ao":
-            parts.append(f"CVs ao MAE {o['mae']:.4f} bias {o['bias']:+.4f} (n {o['n']})"
-                         + (f" flicker {o['flicker_ratio']:.2f}" if o.get("flicker_ratio") is not None else ""))
-        else:
-            parts.append(f"CVs indirect rel. MAE {_rel(o.get('rel_mae'))[1:]} rel. bias {_rel(o.get('rel_bias'))}")
+    for name, _, tag in _CV_SECTIONS:
+        for what, o in ((section.get(name) or {}).get("overall") or {}).items():
+            if what == "ao":
+                parts.append(f"{tag} ao MAE {o['mae']:.4f} bias {o['bias']:+.4f} (n {o['n']})"
+                             + (f" flicker {o['flicker_ratio']:.2f}" if o.get("flicker_ratio") is not None else ""))
+            else:
+                parts.append(f"{tag} indirect rel. MAE {_rel(o.get('rel_mae'))[1:]} rel. bias {_rel(o.get('rel_bias'))}")
     t = section.get("truth") or {}
     return (f"hairgi: verify ({section['samples']} samples, {section['rays']} rays, seed {section['seed']}, "
             f"truth {t.get('backend')}): "
@@ -799,6 +848,10 @@ def build_parser():
     p.add_argument("--cvs", type=int, default=0, metavar="N",
                    help="also score the per-CV ao / indirect of N random CVs per hair prim and frame, of every curve, "
                         "baked or not (default: 0, off)")
+    p.add_argument("--curve-points", type=int, default=0, metavar="N",
+                   help="also score N random points along the curves per hair prim and frame, of every curve, with "
+                        "what a renderer reads there: the per-CV ao / indirect interpolated with the curve's basis "
+                        "(default: 0, off)")
     p.add_argument("--no-indirect", action="store_true", help="score ao only, not indirect (colour bleeding)")
     p.add_argument("--light-samples", type=int, default=1, metavar="S",
                    help="shadow rays per light at each hit of the indirect truth (default: 1)")
@@ -825,14 +878,14 @@ def main(argv=None) -> int:
     if args.samples <= 0 or args.rays <= 0:
         print("hairgi verify: error: --samples and --rays must be positive", file=sys.stderr)
         return 2
-    if args.cvs < 0 or args.light_samples <= 0:
-        print("hairgi verify: error: --cvs must be ≥ 0 and --light-samples positive", file=sys.stderr)
+    if args.cvs < 0 or args.curve_points < 0 or args.light_samples <= 0:
+        print("hairgi verify: error: --cvs and --curve-points must be ≥ 0 and --light-samples positive", file=sys.stderr)
         return 2
     try:
         inp, out = _open(args.input), _open(args.output)
         result = verify(inp, out, samples=args.samples, rays=args.rays, seed=args.seed, bias=args.bias,
                         max_distance=args.max_distance, truth=args.truth, indirect=not args.no_indirect,
-                        cvs=args.cvs, light_samples=args.light_samples)
+                        cvs=args.cvs, light_samples=args.light_samples, curve_points=args.curve_points)
     except (OSError, ValueError, ImportError, MemoryError) as exc:
         print(f"hairgi verify: error: {exc}", file=sys.stderr)
         return 2

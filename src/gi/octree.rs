@@ -220,6 +220,27 @@ pub const TILE_RADIUS_SCALE: f32 = 1.253_314_1;
 /// below 1e-4).
 pub(super) const OPAQUE_DEPTH: f32 = 9.210_34;
 
+/// The optical depth a shadow ray picks up through a strand piece's capsule
+/// (its bundle radius `rho` about a segment of `length`, standing for
+/// strands of projected width `area / length`): the capsule blocks that
+/// width over its own, `fill = area / (2ρ · length)`, as strands side by
+/// side do, `1 − e^{−τ} = fill` (opaque from a fill of 1). Before 0.9 it was
+/// `τ = fill`, a random medium inside each bundle, which blocks only
+/// `1 − e^{−fill}` of it (63 % at a fill of 1): on the example groom the
+/// hair's shadowed undersides came out 1.6 × too bright, and the skin under
+/// the hair, which sees them, 23 % too bright in `indirect` (4 % now;
+/// `docs/gi.md`, "The hair's colour"). At the [`bundle_radius`] every piece
+/// has, the fill is 1: shadow rays see strand pieces as opaque capsules.
+#[inline]
+pub(super) fn shadow_depth(area: f32, rho: f32, length: f32) -> f32 {
+    let fill = area / (2.0 * rho * length);
+    if fill > 0.0 {
+        -(1.0 - fill).max(1e-5).ln()
+    } else {
+        0.0
+    }
+}
+
 /// Where the ray `o + t d` (unit `d`) passes closest to the segment
 /// `c ± h t` (unit `t`), if it comes within `rho` of it: the ray parameter
 /// at the closest approach.
@@ -470,8 +491,8 @@ impl Octree {
     /// block from both sides), else the product of `exp(−τ)` over the strand
     /// bundles it crosses. A strand piece is a capsule of its
     /// [`bundle_radius`] ρ about its segment, and a ray through it meets the
-    /// optical depth τ = area / (2ρ · length) (its projected area over its
-    /// silhouette's). Stops early once the transmittance is below 1e-4.
+    /// optical depth [`shadow_depth`] (its strands' projected area over its
+    /// silhouette's, blocked as side by side strands block). Stops early once the transmittance is below 1e-4.
     ///
     /// The reference for [`super::shadow::ShadowTree::transmittance`], which
     /// shadow rays use: the same answer to the bit (tested), from the nodes
@@ -504,7 +525,7 @@ impl Octree {
                     if self.length[k] > 0.0 {
                         if let Some(t) = ray_capsule(o, d, self.p[k], self.tangent[k], 0.5 * self.length[k], self.rho[k]) {
                             if t > t_min && t < t_max {
-                                tau += self.area[k] / (2.0 * self.rho[k] * self.length[k]);
+                                tau += shadow_depth(self.area[k], self.rho[k], self.length[k]);
                                 if tau > OPAQUE_DEPTH {
                                     return 0.0;
                                 }

@@ -13,7 +13,7 @@
 //! same optical depths in the same order: the transmittance is the same to
 //! the bit (tested against [`Octree::transmittance`]).
 
-use super::octree::{Octree, OPAQUE_DEPTH};
+use super::octree::{shadow_depth, Octree, OPAQUE_DEPTH};
 use glam::Vec3;
 
 /// Children an octree node has at most.
@@ -259,7 +259,7 @@ impl LeafBlock {
             if strand {
                 b.half_length[l] = 0.5 * tree.length[k];
                 b.size_sq[l] = tree.rho[k] * tree.rho[k];
-                b.depth[l] = tree.area[k] / (2.0 * tree.rho[k] * tree.length[k]);
+                b.depth[l] = shadow_depth(tree.area[k], tree.rho[k], tree.length[k]);
                 b.strands |= 1 << l;
             } else {
                 b.size_sq[l] = tree.radius[k] * tree.radius[k];
@@ -514,8 +514,10 @@ mod tests {
                 _ => partial += 1,
             }
         }
-        // Every kind of answer was checked.
-        assert!(blocked > 1000 && partial > 1000 && clear > 1000, "{blocked} blocked, {partial} partial, {clear} clear");
+        // Both kinds of answer were checked. (A strand's capsule is its
+        // bundle, which blocks its strands' projected width: opaque at the
+        // bundle radius every piece has, so nothing is partly let through.)
+        assert!(blocked > 1000 && clear > 1000 && partial == 0, "{blocked} blocked, {partial} partial, {clear} clear");
     }
 
     /// Far from the origin and across long distances (rays 50 units long

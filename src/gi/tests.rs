@@ -225,6 +225,35 @@ fn shadows_from_an_occluder() {
 }
 
 #[test]
+fn a_layer_of_strands_side_by_side_shadows_as_the_strands_do() {
+    // Strands of width 0.01 lying side by side along x, 1 above the middle
+    // of a plane, as decimated pieces: each stands for 5 of them (area
+    // 5 · 0.01 · length, its bundle 0.05 wide) at a spacing of 0.05, so the
+    // pieces together cover the square as the strands do, without gaps.
+    let mut s = plane(0.0, 0.1, 40, Vec3::Z, 1.6, Vec3::ONE);
+    let n_ground = s.len();
+    let (w, k, len) = (0.01f32, 5.0f32, 0.1f32);
+    for i in 0..16 {
+        for j in 0..8 {
+            // (A quarter spacing off the ground grid: no ground point right under two bundles' seam.)
+            let p = Vec3::new(-0.4 + (j as f32 + 0.5) * len, -0.4 + (i as f32 + 0.75) * k * w, 1.0);
+            s.push_strand(p, Vec3::Z, Vec3::X, len, k * w * len, Vec3::ONE, 0.0);
+        }
+    }
+    let sun = Light { name: "/Sun".into(), kind: LightKind::Distant { direction: -Vec3::Z, angle_deg: 0.0 }, color: Vec3::ONE };
+    direct_lighting(&mut s, &[sun], &GiParams::default());
+    let under: Vec<usize> = (0..n_ground).filter(|&i| s.p[i].x.abs() < 0.3 && s.p[i].y.abs() < 0.3).collect();
+    assert!(under.len() > 20);
+    // Side-by-side strands that touch let nothing through (a bundle as a
+    // random medium of optical depth 1 let e^{−1} = 37 % through).
+    for &i in &under {
+        assert_eq!(s.radiosity[i], Vec3::ZERO, "ground surfel {i} at {} under the strands is lit", s.p[i]);
+    }
+    let open = (0..n_ground).find(|&i| s.p[i].x.abs() > 0.6).expect("a surfel beside the layer");
+    assert!((s.radiosity[open].x - 1.0 / PI).abs() < 1e-5);
+}
+
+#[test]
 fn sphere_and_dome_irradiance_match_closed_forms() {
     let empty = Surfels::default();
     let params = GiParams { light_samples: 64, ..GiParams::default() };

@@ -551,13 +551,7 @@ def main(argv=None):
     import render_cycles as rc  # the import, materials and the albedo, as the Cycles render does them
 
     Usd, UsdGeom, UsdLux = rc._pxr()
-    layer = os.path.abspath(args.layer)
-    stage = Usd.Stage.Open(layer)
-    if not stage:
-        raise SystemExit(f"{layer}: cannot be opened as a USD stage")
-    frame = args.frame
-    if frame is None:
-        frame = stage.GetStartTimeCode() if stage.HasAuthoredMetadata("startTimeCode") else 1.0
+    layer, stage, frame = rc.open_layer(args.layer, args.frame)
     tc = Usd.TimeCode(frame)
 
     truth, truth_meta = (None, "not run (--no-truth)") if args.no_truth else run_truth(args, layer, frame)

@@ -56,6 +56,20 @@ def _pxr():
     return Usd, UsdGeom, UsdLux
 
 
+def open_layer(path, frame=None):
+    """The layer's absolute path, its stage (Blender's bundled USD), and the
+    frame to use: ``frame``, else the stage's start time code (1 when it
+    has none)."""
+    Usd = _pxr()[0]
+    layer = os.path.abspath(path)
+    stage = Usd.Stage.Open(layer)
+    if not stage:
+        raise SystemExit(f"{layer}: cannot be opened as a USD stage")
+    if frame is None:
+        frame = stage.GetStartTimeCode() if stage.HasAuthoredMetadata("startTimeCode") else 1.0
+    return layer, stage, frame
+
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("layer", help="the bake's output layer (it sublayers the scene)")
@@ -305,13 +319,7 @@ def main(argv=None):
     import numpy as np
 
     Usd, UsdGeom, UsdLux = _pxr()
-    layer = os.path.abspath(args.layer)
-    stage = Usd.Stage.Open(layer)
-    if not stage:
-        raise SystemExit(f"{layer}: cannot be opened as a USD stage")
-    frame = args.frame
-    if frame is None:
-        frame = stage.GetStartTimeCode() if stage.HasAuthoredMetadata("startTimeCode") else 1.0
+    layer, stage, frame = open_layer(args.layer, args.frame)
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bpy.ops.wm.usd_import(filepath=layer)
     scene = bpy.context.scene

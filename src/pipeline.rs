@@ -797,9 +797,10 @@ fn run_gi(
     on_curves.map(|c| c.values(&out, points.len(), sets.len()))
 }
 
-/// GI receivers on the hair's valid curves (`transfer.curve_receivers`): at
-/// CVs of each curve ([`transfer::receiver_cvs`]), each about the normal of
-/// the nearest hair point (as the ground truth scores a CV), on its own
+/// GI receivers on the hair's valid curves (`transfer.curve_receivers`): for
+/// CVs of each curve ([`transfer::receiver_cvs`]), on the curve at each
+/// one's own point ([`CurveSet::cv_parameter`]), about the normal of the
+/// nearest hair point (as the ground truth scores a curve point), on its own
 /// strand (the near field leaves it out).
 struct CurveReceivers {
     p: Vec<Vec3>,

@@ -131,9 +131,11 @@ pub struct TransferParams {
     /// its first and last CV and every `stride`-th between, the stride the
     /// smallest that keeps them within this many times the hair points; a
     /// CV of a valid curve then takes the values of its own curve's
-    /// receivers interpolated along it ([`along_curves`]), not the cloud's
-    /// (which holds the hair's surface: the filter drops the points inside
-    /// it), in [0, 16].
+    /// receivers (gathered on the curve at each CV's own point) interpolated
+    /// along it ([`along_curves`]) and fitted so that the curve's basis reads
+    /// them back there (`pipeline::fit_to_basis`), not the cloud's (which
+    /// holds the hair's surface: the filter drops the points inside it), in
+    /// [0, 16].
     pub curve_receivers: f32,
 }
 

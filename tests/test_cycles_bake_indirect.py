@@ -19,6 +19,9 @@ from pxr import Gf, Usd, UsdGeom, UsdLux, Vt
 
 from conftest import ROOT, bake_cli
 
+sys.path.insert(0, str(ROOT / "tests" / "fixtures"))
+import make_fixtures as mf  # noqa: E402  (the curve helper)
+
 BLENDER_PY = ROOT / ".venv-blender" / "bin" / "python"
 SCRIPT = ROOT / "examples" / "cycles_bake_indirect.py"
 
@@ -64,15 +67,8 @@ def write_scene(path):
     rng = np.random.default_rng(3)
     n_curves, n_cvs = 40, 6
     roots = rng.uniform(-0.3, 0.3, (n_curves, 2)) + np.array([3.5, 3.5])
-    cvs = [Gf.Vec3f(float(r[0] + 0.05 * s), float(0.6 * s), float(r[1])) for r in roots for s in np.linspace(0, 1, n_cvs)]
-    hair = UsdGeom.BasisCurves.Define(stage, "/World/Tuft")
-    hair.CreateTypeAttr(UsdGeom.Tokens.cubic)
-    hair.CreateBasisAttr(UsdGeom.Tokens.bspline)
-    hair.CreateWrapAttr(UsdGeom.Tokens.nonperiodic)
-    hair.CreateCurveVertexCountsAttr(Vt.IntArray([n_cvs] * n_curves))
-    hair.CreatePointsAttr(Vt.Vec3fArray(cvs))
-    hair.CreateWidthsAttr(Vt.FloatArray([0.02]))
-    hair.SetWidthsInterpolation(UsdGeom.Tokens.constant)
+    cvs = [(r[0] + 0.05 * s, 0.6 * s, r[1]) for r in roots for s in np.linspace(0, 1, n_cvs)]
+    hair = mf.curves(stage, "/World/Tuft", [n_cvs] * n_curves, cvs, widths=[0.02], widths_interp=UsdGeom.Tokens.constant)
     hair.CreateDisplayColorAttr(Vt.Vec3fArray([Gf.Vec3f(0.7, 0.6, 0.5)]))
     sun = UsdLux.DistantLight.Define(stage, "/World/Sun")
     sun.CreateIntensityAttr(SUN)

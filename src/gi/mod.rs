@@ -403,8 +403,9 @@ pub struct GiParams {
     /// Shared directions of the far hair's radiance per cube-face side
     /// (colour bleeding only). Default 3 (54 directions): the far hair's
     /// radiance is its lit colour averaged, smooth over directions where its
-    /// transmittance is not, and a sweep that carries it costs about four
-    /// of one that does not. At `far_resolution` or above, the radiance
+    /// transmittance is not, and a sweep that carries it costs about twice
+    /// one that does not (10,000-curve groom: 216 sweeps with it 6.1 s, 216
+    /// without it and 54 with it 4.75 s, before empty rows were skipped). At `far_resolution` or above, the radiance
     /// rides along the transmittance's sweeps (the exact mode).
     pub far_color_resolution: u32,
     /// Voxel edge of the fibre volume in near-field radii. Default 0.5. The
@@ -644,10 +645,7 @@ fn far_volume(
         .map(|(&p, &n)| p + n.normalize_or_zero() * bias)
         .collect();
     let far = sweep::far_field(&vol, &dirs, color_dirs.as_ref(), &x, hair.radius, want_color);
-    let taps = match &color_dirs {
-        Some(c) => sweep::FarTaps::with_color(layout, &dirs, c),
-        None => sweep::FarTaps::new(layout, &dirs),
-    };
+    let taps = sweep::FarTaps::with_color(layout, &dirs, color_dirs.as_ref().unwrap_or(&dirs));
     let stats = FarStats {
         model: FarModel::Volume,
         directions: dirs.n_pixels(),

@@ -103,8 +103,8 @@ impl FarField {
 /// `dirs`, each read from `x + start · ω`; the radiance (`want_color`)
 /// along `color_dirs`' directions when given, else along `dirs`'. The
 /// radiance is smooth where the transmittance is not (it is the lit hair's
-/// colour, averaged), and a sweep that carries it costs about four times
-/// one that carries the transmittance alone: with a coarser `color_dirs`,
+/// colour, averaged), and a sweep that carries it costs about twice one
+/// that carries the transmittance alone: with a coarser `color_dirs`,
 /// `dirs` are swept for the transmittance alone and `color_dirs` for the
 /// radiance (and its own transmittance, used for it only).
 pub fn far_field(vol: &FibreVolume, dirs: &CubeLayout, color_dirs: Option<&CubeLayout>, x: &[Vec3], start: f32, want_color: bool) -> FarField {
@@ -165,15 +165,9 @@ pub struct FarTaps {
 }
 
 impl FarTaps {
-    /// Taps of `layout`'s pixels onto `far`'s directions, for the
-    /// transmittance and the radiance alike.
-    pub fn new(layout: &CubeLayout, far: &CubeLayout) -> FarTaps {
-        let (idx, w) = taps_onto(layout, far);
-        FarTaps { color_idx: idx.clone(), color_w: w.clone(), idx, w }
-    }
-
-    /// Taps onto `far` for the transmittance and onto `color` for the
-    /// radiance.
+    /// Taps of `layout`'s pixels onto `far`'s directions for the
+    /// transmittance and onto `color`'s for the radiance (`far` itself when
+    /// the radiance rides along the transmittance's sweeps).
     pub fn with_color(layout: &CubeLayout, far: &CubeLayout, color: &CubeLayout) -> FarTaps {
         let (idx, w) = taps_onto(layout, far);
         let (color_idx, color_w) = taps_onto(layout, color);
@@ -864,7 +858,7 @@ mod tests {
         for p in (0..layout.n_pixels()).filter(|&p| layout.dir[p].z > 0.5) {
             let t = taps.at(p, far.t_of(0));
             let l = taps.radiance(p, t, far.l_of(0), far.a_of(0));
-            let exact_l = FarTaps::new(&layout, &dirs).at3(p, exact.l_of(0));
+            let exact_l = FarTaps::with_color(&layout, &dirs, &dirs).at3(p, exact.l_of(0));
             if t > 0.999 {
                 // Nothing that way: no radiance, though the coarse direction
                 // that covers the pixel sees the patch.
@@ -902,7 +896,7 @@ mod tests {
     #[test]
     fn taps_interpolate_within_a_face_and_are_the_identity_at_equal_resolution() {
         let (l, f) = (CubeLayout::new(12), CubeLayout::new(6));
-        let taps = FarTaps::new(&l, &f);
+        let taps = FarTaps::with_color(&l, &f, &f);
         for p in 0..l.n_pixels() {
             let w = taps.w[p];
             assert!((w.iter().sum::<f32>() - 1.0).abs() < 1e-6);
@@ -912,7 +906,7 @@ mod tests {
             assert_eq!(taps.idx[p][0] as usize / 36, p / 144);
             assert!(d.normalize().dot(l.dir[p]) > 0.97, "pixel {p}");
         }
-        let same = FarTaps::new(&l, &l);
+        let same = FarTaps::with_color(&l, &l, &l);
         let t: Vec<f32> = (0..l.n_pixels()).map(|p| p as f32).collect();
         assert!((0..l.n_pixels()).all(|p| same.at(p, &t) == p as f32));
     }

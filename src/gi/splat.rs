@@ -366,6 +366,24 @@ pub struct Joints {
 /// pieces are half the near radius long, at least as long as their strand is
 /// wide. Returns whether anything was splatted.
 pub fn raster_strand(cfg: &GatherCfg, px: &mut Pixels, x: Vec3, s: &StrandPiece, r: f32, joints: Joints) -> bool {
+    raster_strand_in(cfg, px, x, s, r, joints, Search::Fewer)
+}
+
+/// How [`raster_strand`] looks for a piece's pixels.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Search {
+    /// Whichever of the two below visits fewer pixels.
+    Fewer,
+    /// The stretches' cones.
+    Cones,
+    /// Every pixel, against the band.
+    Band,
+    /// Every pixel (the reference the two are tested against).
+    #[cfg(test)]
+    Every,
+}
+
+fn raster_strand_in(cfg: &GatherCfg, px: &mut Pixels, x: Vec3, s: &StrandPiece, r: f32, joints: Joints, search: Search) -> bool {
     let l = cfg.layout;
     let half = 0.5 * s.length;
     let t = s.tangent;
@@ -378,31 +396,71 @@ pub fn raster_strand(cfg: &GatherCfg, px: &mut Pixels, x: Vec3, s: &StrandPiece,
     if within(Vec3::ZERO) && axis_dist <= r {
         return false;
     }
-    // A piece close to the receiver fills much of the sphere: its pixels
-    // are looked for in stretches of it no longer than about its width and
-    // its distance (each stretch's cone small), each pixel composited once
-    // (the first stretch whose cone holds it stamps it), its coverage from
-    // the whole piece.
+    // A piece close to the receiver fills much of the sphere. Its pixels
+    // are looked for in one of two ways, whichever visits fewer: in
+    // stretches of it no longer than about its width and its distance (each
+    // stretch's cone small; each pixel composited once, by the first
+    // stretch whose cone holds it), or, where those cones together would
+    // visit more than the whole sphere, once over every pixel against the
+    // band about the plane of the receiver and the piece's axis that holds
+    // every pixel it covers. Either finds the same pixels, each with its
+    // coverage from the whole piece (so the same bits).
     let m = ((s.length / (2.0 * r).min(axis_dist).max(s.length / MAX_STRETCHES as f32)).ceil() as usize).clamp(1, MAX_STRETCHES);
     let stretch = s.length / m as f32;
     let pixel = 2.0 / l.res as f32;
-    if px.stamp_now == u32::MAX {
-        px.stamp.fill(0);
-        px.stamp_now = 0;
-    }
-    px.stamp_now += 1;
-    let stamp = px.stamp_now;
-    let mut any = false;
-    for i in 0..m {
+    let n_pixels = l.n_pixels();
+    let mut cones = [(Vec3::ZERO, 0.0f32); MAX_STRETCHES];
+    let mut visits = 0.0;
+    for (i, cone) in cones.iter_mut().enumerate().take(m) {
         let v = a + t * ((i as f32 + 0.5) * stretch);
         let dist = v.length();
-        let axis = v / dist;
         // A stretch's tube lies within half its length and r of its centre;
         // a mitred end reaches at most r further along (a joint is mitred
         // only where it bends by less than a right angle; a sharper one is
         // rounded on both sides).
         let reach = 0.5 * stretch + r + if i == 0 || i + 1 == m { r } else { 0.0 };
         let half_angle = if dist > reach { (reach / dist).asin() + pixel } else { std::f32::consts::PI };
+        *cone = (v / dist, half_angle);
+        visits += CONE_VISITS_MIN + n_pixels as f32 * (1.0 - half_angle.cos());
+    }
+    let mut any = false;
+    let mut cover = |px: &mut Pixels, p: usize, d: Vec3| {
+        let Some((depth, miss)) = tube_hit(d, a, t, s.length, m0.is_some(), m1.is_some()) else { return };
+        if !(depth > 0.0 && depth <= cfg.max_distance && within(d * depth)) {
+            return;
+        }
+        let frac = ((r - miss) / (depth * l.domega[p].sqrt()) + 0.5).clamp(0.0, 1.0);
+        if frac > 0.0 {
+            any = true;
+            px.add(p, depth, frac * cfg.falloff_weight(depth), Kind::Piece, s.col);
+        }
+    };
+    #[cfg(test)]
+    if search == Search::Every {
+        for p in 0..n_pixels {
+            if px.w[p] > 0.0 {
+                cover(px, p, l.dir[p]);
+            }
+        }
+        return any;
+    }
+    if search == Search::Band || (search == Search::Fewer && visits > n_pixels as f32) {
+        let band = strand_band(a, t, r, pixel);
+        for p in 0..n_pixels {
+            let d = l.dir[p];
+            if px.w[p] > 0.0 && band.holds(d) {
+                cover(px, p, d);
+            }
+        }
+        return any;
+    }
+    if px.stamp_now == u32::MAX {
+        px.stamp.fill(0);
+        px.stamp_now = 0;
+    }
+    px.stamp_now += 1;
+    let stamp = px.stamp_now;
+    for &(axis, half_angle) in &cones[..m] {
         let cos_half = half_angle.cos();
         l.for_candidates(axis, half_angle, |p| {
             let d = l.dir[p];
@@ -410,18 +468,47 @@ pub fn raster_strand(cfg: &GatherCfg, px: &mut Pixels, x: Vec3, s: &StrandPiece,
                 return;
             }
             px.stamp[p] = stamp;
-            let Some((depth, miss)) = tube_hit(d, a, t, s.length, m0.is_some(), m1.is_some()) else { return };
-            if !(depth > 0.0 && depth <= cfg.max_distance && within(d * depth)) {
-                return;
-            }
-            let frac = ((r - miss) / (depth * l.domega[p].sqrt()) + 0.5).clamp(0.0, 1.0);
-            if frac > 0.0 {
-                any = true;
-                px.add(p, depth, frac * cfg.falloff_weight(depth), Kind::Piece, s.col);
-            }
+            cover(px, p, d);
         });
     }
     any
+}
+
+/// What a stretch's cone costs in [`raster_strand`]'s estimate beyond the
+/// pixels it holds, in pixel visits (the box of face pixels about a small
+/// cone, padded by a pixel, is at least 3 × 3).
+const CONE_VISITS_MIN: f32 = 9.0;
+
+/// The band of directions about the plane through the receiver (the
+/// origin) and a tube's axis `a + u·t` (`t` unit) that holds every
+/// direction whose ray [`raster_strand`] gives a coverage above 0: the ray's
+/// closest approach to the axis `miss < r + ½·depth·√Ω` (√Ω ≤ `pixel`)
+/// is at least `depth·|d·n|` from the plane, and its depth at least
+/// `(D − r)/(1 + ½·pixel)` for the axis' line at distance D, so
+/// `|d·n| < r·(1 + ½·pixel)/(D − r) + ½·pixel`; every direction where the
+/// line passes within `r` of the receiver.
+#[derive(Clone, Copy, Debug)]
+struct StrandBand {
+    normal: Vec3,
+    sin: f32,
+}
+
+impl StrandBand {
+    #[inline]
+    fn holds(&self, d: Vec3) -> bool {
+        d.dot(self.normal).abs() <= self.sin
+    }
+}
+
+fn strand_band(a: Vec3, t: Vec3, r: f32, pixel: f32) -> StrandBand {
+    let c = a.cross(t);
+    let line = c.length();
+    if !(line > r) {
+        return StrandBand { normal: Vec3::ZERO, sin: f32::INFINITY };
+    }
+    let sin = r * (1.0 + 0.5 * pixel) / (line - r) + 0.5 * pixel;
+    // A margin for rounding in the ray-cast itself.
+    StrandBand { normal: c / line, sin: sin * (1.0 + 1e-4) + 1e-5 }
 }
 
 /// At most this many stretches of a ray-cast piece ([`raster_strand`]).
@@ -532,6 +619,45 @@ mod tests {
         for x in [-2.5f32, -2.0, -1e-3, 0.0, 1e-3, 0.999, 1.0, 7.5] {
             assert_eq!(floor_i(x), x.floor() as i32, "{x}");
         }
+    }
+
+    #[test]
+    fn the_band_and_the_cones_find_every_pixel_a_wide_strand_covers() {
+        use super::super::{gather_cfg, GiParams};
+        let layout = CubeLayout::new(12);
+        let cfg = gather_cfg(&GiParams::default(), &layout, None, false, None);
+        let blank = || {
+            let mut px = Pixels::new(&layout);
+            (px.clamp, px.sort) = (true, true);
+            px.w.fill(1.0);
+            px
+        };
+        let mut rng = crate::rng::SplitMix64::new(17);
+        let (mut n, mut close) = (0, 0);
+        for _ in 0..400 {
+            // Pieces from grazing the receiver to well away, wide and thin,
+            // ended or joined at either end.
+            let r = 0.02 + 0.3 * rng.next_f32();
+            let tangent = rng.unit_vector();
+            let length = 0.1 + 2.0 * rng.next_f32();
+            let centre = rng.unit_vector() * (r * (0.5 + 6.0 * rng.next_f32()));
+            let piece = StrandPiece { centre, tangent, length, area: 0.0, rho: 0.0, spread: 0.0, col: Vec3::new(0.2, 0.5, 0.9) };
+            let bend = |on: bool, rng: &mut crate::rng::SplitMix64| on.then(|| (tangent + rng.unit_vector() * 0.4).normalize());
+            let joints = Joints { prev: bend(rng.next_f32() < 0.5, &mut rng), next: bend(rng.next_f32() < 0.5, &mut rng) };
+            let run = |search: Search| {
+                let mut px = blank();
+                let any = raster_strand_in(&cfg, &mut px, Vec3::ZERO, &piece, r, joints, search);
+                let pixels: Vec<(u32, u32, [u32; 3])> = (0..layout.n_pixels()).map(|p| (px.open(p).to_bits(), px.max_depth[p].to_bits(), px.col[p].to_array().map(f32::to_bits))).collect();
+                (any, pixels)
+            };
+            let every = run(Search::Every);
+            assert_eq!(run(Search::Cones), every, "cones: r {r} centre {centre} tangent {tangent} length {length}");
+            assert_eq!(run(Search::Band), every, "band: r {r} centre {centre} tangent {tangent} length {length}");
+            n += every.0 as usize;
+            close += (ray_segment(Vec3::ZERO, centre - tangent * (0.5 * length), tangent, length).1 < 2.0 * r) as usize;
+        }
+        // The cases meant something: most cover pixels, many from close by.
+        assert!(n > 300 && close > 50, "{n} covering, {close} close");
     }
 
     #[test]

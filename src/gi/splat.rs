@@ -374,7 +374,8 @@ pub fn raster_strand(cfg: &GatherCfg, px: &mut Pixels, x: Vec3, s: &StrandPiece,
 enum Search {
     /// Whichever of the two below visits fewer pixels.
     Fewer,
-    /// The stretches' cones.
+    /// The stretches' cones (what `Fewer` does where they visit fewer).
+    #[cfg(test)]
     Cones,
     /// Every pixel, against the band.
     Band,

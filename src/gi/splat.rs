@@ -143,7 +143,9 @@ fn footprint_in(cfg: &GatherCfg, hits: &mut Vec<(u32, f32)>, dir: Vec3, blob: &B
         };
         let [p0, p1] = rim(ea);
         let [p2, p3] = rim(eb);
-        let mut window = |f: usize, hits: &mut Vec<(u32, f32)>| -> (bool, bool, bool, bool) {
+        // The box of face `f`'s pixels about the rim's projection, padded
+        // by a pixel: (first column, last column, first row, last row).
+        let window = |f: usize| -> (i32, i32, i32, i32) {
             let (mut ulo, mut uhi, mut vlo, mut vhi) = (f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::NEG_INFINITY);
             for q in [dir, p0, p1, p2, p3] {
                 match CubeLayout::face_uv_on(f, q) {
@@ -157,20 +159,35 @@ fn footprint_in(cfg: &GatherCfg, hits: &mut Vec<(u32, f32)>, dir: Vec3, blob: &B
                     None => (ulo, uhi, vlo, vhi) = (-2.0, 2.0, -2.0, 2.0),
                 }
             }
-            let (c0, c1) = (floor_i((ulo + 1.0) / h) - 1, floor_i((uhi + 1.0) / h) + 1);
-            let (r0, r1) = (floor_i((vlo + 1.0) / h) - 1, floor_i((vhi + 1.0) / h) + 1);
+            (floor_i((ulo + 1.0) / h) - 1, floor_i((uhi + 1.0) / h) + 1, floor_i((vlo + 1.0) / h) - 1, floor_i((vhi + 1.0) / h) + 1)
+        };
+        let mut scan = |f: usize, (c0, c1, r0, r1): (i32, i32, i32, i32), hits: &mut Vec<(u32, f32)>| {
             let base = f * res * res;
             for row in r0.max(0)..=r1.min(last) {
                 for col in c0.max(0)..=c1.min(last) {
                     visit(base + row as usize * res + col as usize, hits);
                 }
             }
-            (c0 < 0, c1 > last, r0 < 0, r1 > last)
         };
-        let (ulo, uhi, vlo, vhi) = window(face, hits);
+        // The footprint's own face: the box about (u, v) that holds every
+        // direction within the chord `reach` of `dir` (the angle
+        // θ = 2·asin(reach/2)): gnomonic coordinates move by at most
+        // tan θ·(1 + r²)/(1 − r·tan θ) for an angle θ from a point at
+        // r = |(u, v)| (outwards along r, where they stretch most), a box
+        // less than half the padded one of the rim points. The neighbour
+        // faces, where it crosses an edge, take the rim points' box.
+        // (reach < 0.5 and r ≤ √2: the denominator is above 0.2.)
+        let tan = (2.0 * (0.5 * reach).asin()).tan();
+        let r2 = u * u + v * v;
+        let rho = tan * (1.0 + r2) / (1.0 - r2.sqrt() * tan) * (1.0 + 1e-4) + 1e-6;
+        let px_lo = |x: f32| ((x - rho + 1.0) / h - 0.5).ceil() as i32;
+        let px_hi = |x: f32| ((x + rho + 1.0) / h - 0.5).floor() as i32;
+        scan(face, (px_lo(u), px_hi(u), px_lo(v), px_hi(v)), hits);
+        let (ulo, uhi, vlo, vhi) = (u - rho < -1.0, u + rho > 1.0, v - rho < -1.0, v + rho > 1.0);
         for (crossed, across_u, positive) in [(ulo, true, false), (uhi, true, true), (vlo, false, false), (vhi, false, true)] {
             if crossed {
-                window(CubeLayout::neighbour_face(face, across_u, positive), hits);
+                let f = CubeLayout::neighbour_face(face, across_u, positive);
+                scan(f, window(f), hits);
             }
         }
     } else {

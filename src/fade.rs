@@ -189,7 +189,7 @@ pub fn fade_with_progress(points: &mut HairPoints, colliders: &TriangleBvh, para
     // Queries run in Morton order, so that neighbouring queries walk the same
     // BVH nodes (a large speed-up when the points come shuffled); each result
     // depends on its point only, so the order changes nothing else.
-    let order = if colliders.is_empty() { Vec::new() } else { morton_order(&points.p) };
+    let order = if colliders.is_empty() { Vec::new() } else { crate::spatial::morton_order(&points.p) };
     let done = std::sync::atomic::AtomicUsize::new(0);
     let total = order.len();
     let query = Query { colliders, any_closed, distance, falloff: params.falloff };
@@ -375,40 +375,6 @@ impl Query<'_> {
 const ANCHOR_MARGIN: f32 = 0.01;
 /// Relative rounding allowance, of the coordinates' size, for the same.
 const ANCHOR_REL_EPS: f32 = 1e-5;
-
-/// Indices of `p` sorted along a Z-order (Morton) curve over their bounding
-/// box, ties by index; non-finite points last.
-fn morton_order(p: &[Vec3]) -> Vec<u32> {
-    let (lo, hi) = p
-        .iter()
-        .filter(|p| p.is_finite())
-        .fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), &p| (lo.min(p), hi.max(p)));
-    const BITS: u32 = 21;
-    let scale = ((1u32 << BITS) - 1) as f32 / (hi - lo).max_element().max(f32::MIN_POSITIVE);
-    /// Spreads the low 21 bits of `x` to every third bit.
-    fn spread(x: u64) -> u64 {
-        let mut x = x & 0x1f_ffff;
-        x = (x | x << 32) & 0x1f_0000_0000_ffff;
-        x = (x | x << 16) & 0x1f_0000_ff00_00ff;
-        x = (x | x << 8) & 0x100f_00f0_0f00_f00f;
-        x = (x | x << 4) & 0x10c3_0c30_c30c_30c3;
-        (x | x << 2) & 0x1249_2492_4924_9249
-    }
-    let mut keyed: Vec<(u64, u32)> = p
-        .par_iter()
-        .enumerate()
-        .map(|(i, &q)| {
-            if !q.is_finite() {
-                return (u64::MAX, i as u32);
-            }
-            let c = ((q - lo) * scale).as_uvec3();
-            let code = spread(c.x as u64) | spread(c.y as u64) << 1 | spread(c.z as u64) << 2;
-            (code, i as u32)
-        })
-        .collect();
-    keyed.par_sort_unstable();
-    keyed.into_iter().map(|(_, i)| i).collect()
-}
 
 /// The fade distance `D` and where it came from; an unusable explicit
 /// distance gives a warning and the default.
@@ -714,7 +680,7 @@ mod tests {
         // Bounds exactly [0, 1]³, so the octants split at 0.5.
         p[0] = Vec3::ZERO;
         p[1] = Vec3::ONE;
-        let order = morton_order(&p);
+        let order = crate::spatial::morton_order(&p);
         let mut sorted = order.clone();
         sorted.sort_unstable();
         assert_eq!(sorted, (0..1000).collect::<Vec<u32>>());

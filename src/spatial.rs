@@ -189,6 +189,41 @@ pub fn distance_sq(a: Vec3, b: Vec3) -> f32 {
     d.x * d.x + d.y * d.y + d.z * d.z
 }
 
+/// Indices of `p` sorted along a Z-order (Morton) curve over their bounding
+/// box, ties by index; non-finite points last.
+pub fn morton_order(p: &[Vec3]) -> Vec<u32> {
+    use rayon::prelude::*;
+    let (lo, hi) = p
+        .iter()
+        .filter(|p| p.is_finite())
+        .fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), &p| (lo.min(p), hi.max(p)));
+    const BITS: u32 = 21;
+    let scale = ((1u32 << BITS) - 1) as f32 / (hi - lo).max_element().max(f32::MIN_POSITIVE);
+    /// Spreads the low 21 bits of `x` to every third bit.
+    fn spread(x: u64) -> u64 {
+        let mut x = x & 0x1f_ffff;
+        x = (x | x << 32) & 0x1f_0000_0000_ffff;
+        x = (x | x << 16) & 0x1f_0000_ff00_00ff;
+        x = (x | x << 8) & 0x100f_00f0_0f00_f00f;
+        x = (x | x << 4) & 0x10c3_0c30_c30c_30c3;
+        (x | x << 2) & 0x1249_2492_4924_9249
+    }
+    let mut keyed: Vec<(u64, u32)> = p
+        .par_iter()
+        .enumerate()
+        .map(|(i, &q)| {
+            if !q.is_finite() {
+                return (u64::MAX, i as u32);
+            }
+            let c = ((q - lo) * scale).as_uvec3();
+            let code = spread(c.x as u64) | spread(c.y as u64) << 1 | spread(c.z as u64) << 2;
+            (code, i as u32)
+        })
+        .collect();
+    keyed.par_sort_unstable();
+    keyed.into_iter().map(|(_, i)| i).collect()
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;

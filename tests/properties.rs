@@ -287,9 +287,9 @@ fn gi_params(scale: f32) -> impl Strategy<Value = GiParams> {
         (prop::option::of(0.1f32..=4.0), prop_oneof![Just(gi::Falloff::None), Just(gi::Falloff::Exponential), Just(gi::Falloff::Polynomial)], 0.0f32..=3.0),
         (1.0f32..=90.0, any::<bool>(), any::<bool>(), 1u32..=3, any::<bool>(), 1u32..=6),
         (any::<bool>(), any::<bool>(), any::<bool>()),
-        (any::<bool>(), 1u32..=8, 0.25f32..=2.0, 1u32..=8),
+        (any::<bool>(), 1u32..=8, 0.25f32..=2.0, 1u32..=8, any::<bool>()),
     )
-        .prop_map(move |((mode, max_solid_angle, resolution, bias), (max_distance, falloff, falloff_power), (cone_angle, clamp, sort_bleeding, bounces, bent_normals, light_samples), (discs, occlude_dropped, near_field), (volume, far_resolution, far_voxel, far_color_resolution))| GiParams {
+        .prop_map(move |((mode, max_solid_angle, resolution, bias), (max_distance, falloff, falloff_power), (cone_angle, clamp, sort_bleeding, bounces, bent_normals, light_samples), (discs, occlude_dropped, near_field), (volume, far_resolution, far_voxel, far_color_resolution, maps))| GiParams {
             mode,
             max_solid_angle,
             resolution,
@@ -314,6 +314,7 @@ fn gi_params(scale: f32) -> impl Strategy<Value = GiParams> {
             far_voxel,
             far_max_voxels: 1 << 20,
             mesh_max_solid_angle: 2.0 * max_solid_angle,
+            far_meshes: if maps { gi::FarMeshes::Maps } else { gi::FarMeshes::Clusters },
         })
 }
 

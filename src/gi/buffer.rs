@@ -35,6 +35,10 @@ pub struct GatherCfg<'a> {
     /// How a receiver's far field (per shared direction) maps onto the
     /// pixels, when the far hair is a volume.
     pub far: Option<&'a super::sweep::FarTaps>,
+    /// The meshes are the traversal's within this distance of the receiver
+    /// (by a disc's centre) and the maps' beyond it (`MeshSample`);
+    /// `f32::INFINITY`: all the traversal's.
+    pub mesh_reach: f32,
 }
 
 /// One receiver's far field: per shared direction the far hair's
@@ -45,6 +49,19 @@ pub struct FarSample<'a> {
     pub l: &'a [Vec3],
     /// The opacity along the colour directions when they are a set of their
     /// own (`FarField::a`), else empty.
+    pub a: &'a [f32],
+    /// The meshes beyond the near radius, from the maps (`gi.far_meshes`).
+    pub mesh: Option<MeshSample<'a>>,
+}
+
+/// One receiver's meshes beyond the near radius, per shared direction: the
+/// uncovered fraction `t`, the radiosity of what covers `l` (premultiplied
+/// by the coverage, per colour direction; empty without colour) and, with
+/// colour directions of their own, the coverage along them `a`.
+#[derive(Clone, Copy)]
+pub struct MeshSample<'a> {
+    pub t: &'a [f32],
+    pub l: &'a [Vec3],
     pub a: &'a [f32],
 }
 

@@ -4,7 +4,7 @@
 //! The types the steps share are in `buffer.rs`.
 
 use super::buffer::Pixels;
-pub use super::buffer::{FarSample, GatherCfg, GatherOut, Near, Own};
+pub use super::buffer::{FarSample, GatherCfg, GatherOut, MeshSample, Near, Own};
 use super::far::FarLayer;
 use super::integrate::{integrate, weights};
 use super::microbuffer::CubeLayout;

@@ -89,6 +89,34 @@ pub fn integrate(cfg: &GatherCfg, px: &Pixels, far: &FarLayer, hair: Option<FarS
             }
         }
         if let Some((taps, h)) = volume {
+            if let Some(m) = h.mesh {
+                // The meshes beyond the near radius (the maps'): surfaces
+                // behind the far hair, as the traversal's beyond it are. The
+                // directions whose ray meets a disc within the radius first
+                // are the near layer's and left out of the interpolation
+                // (`FarTaps::mesh_cover`); the coverage adds up with the near
+                // layer's (a surface whose discs fall partly within the
+                // radius, partly beyond, covers its pixel once).
+                let cover = taps.mesh_cover(p, m.t);
+                if cover > 0.0 {
+                    let col = if m.l.is_empty() { Vec3::ZERO } else { taps.mesh_radiance(p, cover, m.t, m.l, m.a) };
+                    if cfg.clamp {
+                        let (near_cover, near_trans) = if any_far {
+                            (px.cover[p] + far.fine.cover[p], px.trans[p] * (-far.fine.depth[p]).exp())
+                        } else {
+                            (px.cover[p], px.trans[p])
+                        };
+                        let occ = 1.0 - (1.0 - (near_cover + cover).min(1.0)) * near_trans;
+                        let closed = (occ - o).max(0.0);
+                        c_behind += col * (closed / cover);
+                        closed_behind += closed;
+                        o = occ;
+                    } else {
+                        o += cover;
+                        c_behind += col;
+                    }
+                }
+            }
             // The far hair behind everything nearer: it lets its
             // transmittance of what is still open through, and shows its
             // radiance there.

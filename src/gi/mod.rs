@@ -42,6 +42,7 @@ mod env;
 mod far;
 mod gather;
 mod integrate;
+mod meshmap;
 mod microbuffer;
 mod octree;
 mod sh;
@@ -55,7 +56,7 @@ mod tests;
 mod traverse;
 mod volume;
 use crate::types::{Light, Progress, TriMesh};
-use gather::{gather, FarSample, GatherCfg, GatherOut, Near, Own, Scratch};
+use gather::{gather, FarSample, GatherCfg, GatherOut, MeshSample, Near, Own, Scratch};
 use glam::Vec3;
 use microbuffer::CubeLayout;
 use octree::Octree;
@@ -336,6 +337,20 @@ pub enum FarModel {
     Volume,
 }
 
+/// What the meshes beyond the near radius are, for the gather, when the far
+/// hair is the volume.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FarMeshes {
+    /// The octree's clusters and discs, splatted per receiver.
+    #[default]
+    Clusters,
+    /// Maps along the far hair's shared directions (`meshmap.rs`), read by
+    /// every receiver: the gather traverses the meshes within the near
+    /// radius only.
+    Maps,
+}
+
 /// The knobs of the GI stage (ptfilter's, under our names).
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
@@ -422,6 +437,9 @@ pub struct GiParams {
     /// surfaces clustered twice as coarsely cost a fifth less of the gather
     /// less the sweep for 0.002 of mesh AO (docs/error-vs-time.md, 0.8).
     pub mesh_max_solid_angle: f32,
+    /// The meshes beyond the near radius, with the far hair as the volume:
+    /// `clusters` (default) or `maps`.
+    pub far_meshes: FarMeshes,
 }
 
 impl Default for GiParams {
@@ -450,6 +468,7 @@ impl Default for GiParams {
             far_voxel: 0.5,
             far_max_voxels: 8_000_000,
             mesh_max_solid_angle: 0.1,
+            far_meshes: FarMeshes::Clusters,
         }
     }
 }
@@ -528,6 +547,13 @@ pub struct FarStats {
     pub start: f32,
     pub volume_seconds: f64,
     pub sweep_seconds: f64,
+    /// The meshes beyond the near radius: `maps` when they were read from
+    /// the maps (`gi.far_meshes`, and there are meshes), else `clusters`.
+    #[serde(default)]
+    pub meshes: FarMeshes,
+    /// Building and reading the maps.
+    #[serde(default)]
+    pub mesh_map_seconds: f64,
     /// Building the meshes' octree (counted in `GiStats::build_seconds`).
     #[serde(skip)]
     pub mesh_tree_seconds: f64,
@@ -624,7 +650,7 @@ fn far_volume(
     layout: &CubeLayout,
     params: &GiParams,
     want_color: bool,
-) -> (sweep::FarField, sweep::FarTaps, Octree, FarStats) {
+) -> (sweep::FarField, Option<sweep::FarField>, sweep::FarTaps, Octree, FarStats) {
     let t_tree = Instant::now();
     let mesh_tree = Octree::build(&surfels.select(|i| !surfels.two_sided[i]));
     let mesh_tree_seconds = t_tree.elapsed().as_secs_f64();
@@ -645,6 +671,10 @@ fn far_volume(
         .map(|(&p, &n)| p + n.normalize_or_zero() * bias)
         .collect();
     let far = sweep::far_field(&vol, &dirs, color_dirs.as_ref(), &x, hair.radius, want_color);
+    let sweep_seconds = t1.elapsed().as_secs_f64();
+    let t3 = Instant::now();
+    let mesh_far = (params.far_meshes == FarMeshes::Maps && !mesh_tree.p.is_empty()).then(|| meshmap::mesh_far(&mesh_tree, &dirs, color_dirs.as_ref(), &x, &receivers.n, hair.radius, want_color));
+    let mesh_map_seconds = t3.elapsed().as_secs_f64();
     let taps = sweep::FarTaps::with_color(layout, &dirs, color_dirs.as_ref().unwrap_or(&dirs));
     let stats = FarStats {
         model: FarModel::Volume,
@@ -656,12 +686,14 @@ fn far_volume(
         unlit: vol.n_unlit,
         start: hair.radius,
         volume_seconds,
-        sweep_seconds: t1.elapsed().as_secs_f64(),
+        sweep_seconds,
+        meshes: if mesh_far.is_some() { FarMeshes::Maps } else { FarMeshes::Clusters },
+        mesh_map_seconds,
         mesh_tree_seconds,
         thick_fraction: 0.0,
         fallback: None,
     };
-    (far, taps, mesh_tree, stats)
+    (far, mesh_far, taps, mesh_tree, stats)
 }
 
 /// What [`gi`] returns, one entry per receiver.
@@ -724,13 +756,14 @@ fn gather_cfg<'a>(params: &GiParams, layout: &'a CubeLayout, env: Option<&'a [Ve
         want_bent: params.bent_normals,
         near,
         far: None,
+        mesh_reach: f32::INFINITY,
     }
 }
 
 /// Gathers at every point, in parallel, results in input order; with a far
 /// field, point i's is `far`'s receiver i.
 #[allow(clippy::too_many_arguments)]
-fn gather_all(tree: &Octree, cfg: &GatherCfg, p: &[Vec3], n: &[Vec3], own: &(dyn Fn(usize) -> Own + Sync), far: Option<&sweep::FarField>, progress: Option<&dyn Progress>) -> Vec<GatherOut> {
+fn gather_all(tree: &Octree, cfg: &GatherCfg, p: &[Vec3], n: &[Vec3], own: &(dyn Fn(usize) -> Own + Sync), far: Option<&sweep::FarField>, mesh_far: Option<&sweep::FarField>, progress: Option<&dyn Progress>) -> Vec<GatherOut> {
     let total = p.len();
     let chunk = (total / 100).max(1024);
     let mut out = Vec::with_capacity(total);
@@ -739,7 +772,10 @@ fn gather_all(tree: &Octree, cfg: &GatherCfg, p: &[Vec3], n: &[Vec3], own: &(dyn
         let end = (start + chunk).min(total);
         let part: Vec<GatherOut> = (start..end)
             .into_par_iter()
-            .map_init(|| Scratch::new(cfg.layout), |s, i| gather(tree, cfg, p[i], n[i], own(i), far.map(|f| FarSample { t: f.t_of(i), l: f.l_of(i), a: f.a_of(i) }), s))
+            .map_init(|| Scratch::new(cfg.layout), |s, i| {
+                let mesh = mesh_far.map(|m| MeshSample { t: m.t_of(i), l: m.l_of(i), a: m.a_of(i) });
+                gather(tree, cfg, p[i], n[i], own(i), far.map(|f| FarSample { t: f.t_of(i), l: f.l_of(i), a: f.a_of(i), mesh }), s)
+            })
             .collect();
         out.extend(part);
         start = end;
@@ -812,7 +848,7 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
         let mut radiosity = surfels.radiosity.clone();
         let nobody = |_: usize| Own { strand: u64::MAX, radiosity: Vec3::ZERO };
         for _ in 1..bounces {
-            let g = gather_all(&tree, &cfg, &surfels.p, &surfels.n, &nobody, None, None);
+            let g = gather_all(&tree, &cfg, &surfels.p, &surfels.n, &nobody, None, None, None);
             for i in 0..ns {
                 radiosity[i] = surfels.radiosity[i] + surfels.albedo[i] * g[i].indirect;
             }
@@ -854,15 +890,18 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
         Some((hair, _)) => {
             // The hair beyond the near field is the fibre volume's; the
             // gather's tree holds the meshes only.
-            let (far, taps, mesh_tree, st) = far_volume(surfels, hair, grid.expect("a near field has a grid"), radiance, receivers, &layout, params, want_color);
+            let (far, mesh_far, taps, mesh_tree, st) = far_volume(surfels, hair, grid.expect("a near field has a grid"), radiance, receivers, &layout, params, want_color);
             build_seconds += st.mesh_tree_seconds;
             far_stats = FarStats { thick_fraction: thick, fallback: None, ..st };
             traversed = (mesh_tree.p.len(), mesh_tree.nodes.len(), mesh_tree.depth);
             cfg.far = Some(&taps);
             cfg.max_solid_angle = params.mesh_max_solid_angle.max(0.0);
-            gather_all(&mesh_tree, &cfg, &receivers.p, &receivers.n, &own, Some(&far), Some(progress))
+            if mesh_far.is_some() {
+                cfg.mesh_reach = hair.radius;
+            }
+            gather_all(&mesh_tree, &cfg, &receivers.p, &receivers.n, &own, Some(&far), mesh_far.as_ref(), Some(progress))
         }
-        None => gather_all(&tree, &cfg, &receivers.p, &receivers.n, &own, None, Some(progress)),
+        None => gather_all(&tree, &cfg, &receivers.p, &receivers.n, &own, None, None, Some(progress)),
     };
     // The receiver's own bundle is nearest of all: it hides the rest.
     for (i, &tau) in receivers.self_depth.iter().enumerate().take(g.len()) {

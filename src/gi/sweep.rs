@@ -207,6 +207,58 @@ impl FarTaps {
     }
 }
 
+impl FarTaps {
+    /// Pixel `p`'s covered fraction of the meshes beyond the near radius,
+    /// from their per-direction uncovered fractions `t`
+    /// (`meshmap::mesh_far`), where a negative `t` marks a direction whose
+    /// ray meets a disc within the radius first: those are left out and the
+    /// others' weights renormalised, so that the near layer's surfaces (sharp
+    /// in the micro-buffer) neither thin the coverage beyond them nor
+    /// spread as coverage past their own edges.
+    #[inline]
+    pub fn mesh_cover(&self, p: usize, t: &[f32]) -> f32 {
+        let (i, w) = (&self.idx[p], &self.w[p]);
+        let (mut c, mut sum) = (0.0, 0.0);
+        for j in 0..4 {
+            let tj = t[i[j] as usize];
+            if tj >= 0.0 {
+                c += w[j] * (1.0 - tj);
+                sum += w[j];
+            }
+        }
+        if sum > 0.0 {
+            c / sum
+        } else {
+            0.0
+        }
+    }
+
+    /// Pixel `p`'s radiance of the meshes beyond the near radius, premultiplied
+    /// by its coverage `cover`: the transmittance directions' own colour
+    /// (`a` empty; `t` marks the left-out ones as in
+    /// [`FarTaps::mesh_cover`]) or the colour directions' mean radiance,
+    /// `Σ w·l / Σ w·a` over those not left out (a negative `a`), times
+    /// `cover`.
+    #[inline]
+    pub fn mesh_radiance(&self, p: usize, cover: f32, t: &[f32], l: &[Vec3], a: &[f32]) -> Vec3 {
+        let (i, w) = if a.is_empty() { (&self.idx[p], &self.w[p]) } else { (&self.color_idx[p], &self.color_w[p]) };
+        let (mut col, mut sum) = (Vec3::ZERO, 0.0);
+        for j in 0..4 {
+            let k = i[j] as usize;
+            let covered = if a.is_empty() { if t[k] >= 0.0 { 1.0 - t[k] } else { -1.0 } } else { a[k] };
+            if covered >= 0.0 {
+                col += l[k] * w[j];
+                sum += covered * w[j];
+            }
+        }
+        if sum > 1e-6 {
+            col * (cover / sum)
+        } else {
+            Vec3::ZERO
+        }
+    }
+}
+
 /// For each pixel of `layout`, the four directions of `far` around its
 /// centre on its face and their bilinear weights (clamped at the face's
 /// edges).

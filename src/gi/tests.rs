@@ -902,3 +902,65 @@ fn near_strands_show_the_lit_hairs_radiance_to_any_receiver() {
     // Radiance 1 over the occluded part: indirect ≈ ao.
     assert!((ind.x - ao).abs() < 0.1 * ao, "indirect {ind}, ao {ao}");
 }
+
+#[test]
+fn the_meshes_maps_see_a_lit_ceiling_as_its_closed_form() {
+    // A lit square ceiling (radiosity by hand) over receivers looking up
+    // from under its middle, its edge and beside it; a tuft of strands far
+    // below them (so that the far hair is the volume, out of their view).
+    // The ceiling is beyond every receiver's near radius: with the maps its
+    // AO is the form factor of the square, and its colour the radiosity
+    // times that.
+    let mut rng = Rng::new(23);
+    let mut hair = Surfels::default();
+    let mut near = NearHair { radius: 0.3, ..Default::default() };
+    for i in 0..300 {
+        let p = Vec3::new(rng.next_f32() - 0.5, rng.next_f32() - 0.5, -4.0 - 0.3 * rng.next_f32());
+        let a = rng.next_f32() * std::f32::consts::TAU;
+        let t = Vec3::new(a.cos(), a.sin(), 0.0);
+        hair.push_strand(p, Vec3::Z, t, 0.05, 0.002 * 0.05, Vec3::ONE, 0.0);
+        near.push(p, t, 0.05, 0.002 * 0.05, i as u64);
+    }
+    let (h, half) = (1.5f32, 3.0f32);
+    let mut s = plane(h, 0.1, 60, -Vec3::Z, 1.0, Vec3::ONE);
+    s.extend(&hair);
+    let col = Vec3::new(0.8, 0.4, 0.2);
+    s.radiosity = (0..s.len()).map(|i| if s.two_sided[i] { Vec3::ZERO } else { col }).collect();
+    let xs: Vec<f32> = (0..21).map(|i| -5.0 + 0.5 * i as f32).collect();
+    let receivers = Receivers { p: xs.iter().map(|&x| Vec3::new(x, 0.4, 0.0)).collect(), n: vec![Vec3::Z; xs.len()], ..Default::default() };
+    let sun = [Light { name: "/Sun".into(), kind: LightKind::Distant { direction: -Vec3::Z, angle_deg: 0.0 }, color: Vec3::ONE }];
+    // With a shared direction per micro-buffer pixel (far_resolution =
+    // resolution) every pixel reads its own ray: the closed form to the
+    // pixels' sampling (a binary ray per pixel, up to 0.04 off under the
+    // edge, where it passes overhead between pixel centres); at the default
+    // 216 directions the edge is interpolated between directions 15–26°
+    // apart. Either way the errors cancel along the row.
+    let run = |far_resolution: u32| {
+        let params = GiParams { far_meshes: super::FarMeshes::Maps, far_resolution, far_color_resolution: far_resolution, ..GiParams::default() };
+        gi_near(&s, Some(&near), &receivers, &sun, &params, &NoProgress)
+    };
+    let (fine, shared) = (run(12), run(6));
+    assert_eq!((fine.stats.far.model, fine.stats.far.meshes), (FarModel::Volume, super::FarMeshes::Maps));
+    // The form factor of a rectangle with a corner above the point, odd in
+    // each extent: the square is four of them.
+    let corner = |a: f32, b: f32| {
+        let (x, y) = (a / h, b / h);
+        let (sx, sy) = ((1.0 + x * x).sqrt(), (1.0 + y * y).sqrt());
+        (x / sx * (y / sx).atan() + y / sy * (x / sy).atan()) / std::f32::consts::TAU
+    };
+    let py = 0.4;
+    let want: Vec<f32> = xs.iter().map(|&px| corner(half - px, half - py) + corner(half + px, half - py) + corner(half - px, half + py) + corner(half + px, half + py)).collect();
+    for (out, each, mean) in [(&fine, 0.045, 0.012), (&shared, 0.07, 0.02)] {
+        let err: Vec<f32> = (0..xs.len()).map(|i| out.ao[i] - want[i]).collect();
+        let worst = err.iter().fold(0.0f32, |m, e| m.max(e.abs()));
+        let mae = err.iter().map(|e| e.abs()).sum::<f32>() / err.len() as f32;
+        assert!(worst < each && mae < mean, "ao against the closed form: worst {worst}, mean {mae}: {err:?}");
+        // The colour is the ceiling's radiosity over what it covers.
+        let ind = out.indirect.as_ref().unwrap();
+        for i in 0..xs.len() {
+            assert!((ind[i] - col * out.ao[i]).length() < 0.01 * col.length() * out.ao[i] + 1e-4, "x = {}: indirect {}, ao {}", xs[i], ind[i], out.ao[i]);
+        }
+    }
+    // Under the middle the ceiling covers most of the sky, beside it little.
+    assert!(fine.ao[10] > 0.8 && fine.ao[0] < 0.15, "{:?}", fine.ao);
+}

@@ -43,8 +43,8 @@ pub fn traverse(tree: &Octree, cfg: &GatherCfg, x: Vec3, n: Vec3, omni: bool, r_
             continue; // wholly below the receiver's horizon
         }
         let gap = (node.bmin - x).max(x - node.bmax).max(Vec3::ZERO).length();
-        if gap > cfg.max_distance {
-            continue;
+        if gap > cfg.max_distance || gap >= cfg.mesh_reach {
+            continue; // beyond it the meshes are the maps' (`meshmap.rs`)
         }
         let v = node.centroid - x;
         let dist2 = v.length_squared();
@@ -53,7 +53,10 @@ pub fn traverse(tree: &Octree, cfg: &GatherCfg, x: Vec3, n: Vec3, omni: bool, r_
         // in dense hair the summed area of overlapping discs overstates it.
         let silhouette = std::f32::consts::PI * node.radius * node.radius;
         let clear_of_near = r_near <= 0.0 || tree.strands[ni as usize].area <= 0.0 || gap > r_near;
-        if !cfg.exact && clear_of_near && dist > node.radius && node.area.min(silhouette) < cfg.max_solid_angle * dist2 {
+        // A cluster of mesh discs straddling the maps' reach is opened: the
+        // discs are the traversal's or the maps' by their centres.
+        let within_reach = cfg.mesh_reach == f32::INFINITY || (node.bmax - x).abs().max((node.bmin - x).abs()).length() < cfg.mesh_reach;
+        if !cfg.exact && clear_of_near && within_reach && dist > node.radius && node.area.min(silhouette) < cfg.max_solid_angle * dist2 {
             if dist > cfg.max_distance {
                 continue;
             }
@@ -93,6 +96,9 @@ pub fn traverse(tree: &Octree, cfg: &GatherCfg, x: Vec3, n: Vec3, omni: bool, r_
         }
         for k in node.start as usize..node.end as usize {
             if r_near > 0.0 && tree.length[k] > 0.0 && (tree.p[k] - x).length_squared() < r_near * r_near {
+                continue;
+            }
+            if (tree.p[k] - x).length_squared() >= cfg.mesh_reach * cfg.mesh_reach {
                 continue;
             }
             leaf_surfel(tree, cfg, px, hits, k, x, n, omni, pixel_angle, out);

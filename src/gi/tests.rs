@@ -931,8 +931,8 @@ fn the_meshes_maps_see_a_lit_ceiling_as_its_closed_form() {
     let sun = [Light { name: "/Sun".into(), kind: LightKind::Distant { direction: -Vec3::Z, angle_deg: 0.0 }, color: Vec3::ONE }];
     // With a shared direction per micro-buffer pixel (far_resolution =
     // resolution) every pixel reads its own ray: the closed form to the
-    // pixels' sampling (a binary ray per pixel, up to 0.04 off under the
-    // edge, where it passes overhead between pixel centres); at the default
+    // pixels' sampling (a binary ray per pixel: off where the edge passes
+    // overhead between pixel centres); at the default
     // 216 directions the edge is interpolated between directions 15–26°
     // apart. Either way the errors cancel along the row.
     let run = |far_resolution: u32| {
@@ -950,7 +950,9 @@ fn the_meshes_maps_see_a_lit_ceiling_as_its_closed_form() {
     };
     let py = 0.4;
     let want: Vec<f32> = xs.iter().map(|&px| corner(half - px, half - py) + corner(half + px, half - py) + corner(half - px, half + py) + corner(half + px, half + py)).collect();
-    for (out, each, mean) in [(&fine, 0.045, 0.012), (&shared, 0.07, 0.02)] {
+    // (Measured: worst 0.020, mean 0.007 per pixel; worst 0.039, mean 0.008
+    // at 216 directions.)
+    for (out, each, mean) in [(&fine, 0.03, 0.01), (&shared, 0.05, 0.012)] {
         let err: Vec<f32> = (0..xs.len()).map(|i| out.ao[i] - want[i]).collect();
         let worst = err.iter().fold(0.0f32, |m, e| m.max(e.abs()));
         let mae = err.iter().map(|e| e.abs()).sum::<f32>() / err.len() as f32;

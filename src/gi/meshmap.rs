@@ -248,13 +248,7 @@ pub fn mesh_far(tree: &Octree, dirs: &CubeLayout, color_dirs: Option<&CubeLayout
     let color_dirs = color_dirs.filter(|c| want_color && c.res != dirs.res);
     let (k_total, kc_total) = (dirs.n_pixels(), color_dirs.map_or(dirs.n_pixels(), |c| c.n_pixels()));
     let n = x.len();
-    let mut out = FarField {
-        n_dirs: k_total,
-        t: vec![1.0; n * k_total],
-        n_color_dirs: kc_total,
-        l: if want_color { vec![Vec3::ZERO; n * kc_total] } else { Vec::new() },
-        a: if color_dirs.is_some() { vec![0.0; n * kc_total] } else { Vec::new() },
-    };
+    let mut out = FarField::open(n, dirs, color_dirs, want_color);
     if n == 0 || discs.len() == 0 {
         return out;
     }

@@ -639,17 +639,21 @@ mod tests {
         }
     }
 
+    /// A micro-buffer open all round, every pixel weighted, clamped and
+    /// sorted.
+    fn open_pixels(layout: &CubeLayout) -> Pixels {
+        let mut px = Pixels::new(layout);
+        (px.clamp, px.sort) = (true, true);
+        px.w.fill(1.0);
+        px
+    }
+
     #[test]
     fn the_band_and_the_cones_find_every_pixel_a_wide_strand_covers() {
         use super::super::{gather_cfg, GiParams};
         let layout = CubeLayout::new(12);
         let cfg = gather_cfg(&GiParams::default(), &layout, None, false, None);
-        let blank = || {
-            let mut px = Pixels::new(&layout);
-            (px.clamp, px.sort) = (true, true);
-            px.w.fill(1.0);
-            px
-        };
+        let blank = || open_pixels(&layout);
         let mut rng = crate::rng::SplitMix64::new(17);
         let (mut n, mut close) = (0, 0);
         for _ in 0..400 {
@@ -683,12 +687,7 @@ mod tests {
         use super::super::{gather_cfg, GiParams};
         let layout = CubeLayout::new(12);
         let cfg = gather_cfg(&GiParams::default(), &layout, None, false, None);
-        let blank = || {
-            let mut px = Pixels::new(&layout);
-            (px.clamp, px.sort) = (true, true);
-            px.w.fill(1.0);
-            px
-        };
+        let blank = || open_pixels(&layout);
         let r = 0.3;
         let whole = StrandPiece { centre: Vec3::new(1.0, 0.2, 0.0), tangent: Vec3::Z, length: 12.0, area: 0.0, rho: 0.0, spread: 0.0, col: Vec3::ZERO };
         let mut one = blank();

@@ -70,6 +70,20 @@ pub struct FarField {
 }
 
 impl FarField {
+    /// Nothing along any direction for `n` receivers: transmittance 1,
+    /// radiance 0 (with colour), opacity 0 along `color_dirs` when those are
+    /// a set of their own (already filtered to that).
+    pub fn open(n: usize, dirs: &CubeLayout, color_dirs: Option<&CubeLayout>, want_color: bool) -> FarField {
+        let (k_total, kc_total) = (dirs.n_pixels(), color_dirs.map_or(dirs.n_pixels(), |c| c.n_pixels()));
+        FarField {
+            n_dirs: k_total,
+            t: vec![1.0; n * k_total],
+            n_color_dirs: kc_total,
+            l: if want_color { vec![Vec3::ZERO; n * kc_total] } else { Vec::new() },
+            a: if color_dirs.is_some() { vec![0.0; n * kc_total] } else { Vec::new() },
+        }
+    }
+
     /// Receiver `r`'s transmittances, one per direction.
     #[inline]
     pub fn t_of(&self, r: usize) -> &[f32] {
@@ -111,13 +125,7 @@ pub fn far_field(vol: &FibreVolume, dirs: &CubeLayout, color_dirs: Option<&CubeL
     let color_dirs = color_dirs.filter(|c| want_color && c.res != dirs.res);
     let (k_total, kc_total) = (dirs.n_pixels(), color_dirs.map_or(dirs.n_pixels(), |c| c.n_pixels()));
     let n = x.len();
-    let mut out = FarField {
-        n_dirs: k_total,
-        t: vec![1.0; n * k_total],
-        n_color_dirs: kc_total,
-        l: if want_color { vec![Vec3::ZERO; n * kc_total] } else { Vec::new() },
-        a: if color_dirs.is_some() { vec![0.0; n * kc_total] } else { Vec::new() },
-    };
+    let mut out = FarField::open(n, dirs, color_dirs, want_color);
     if n == 0 || vol.grid.is_empty() {
         return out;
     }

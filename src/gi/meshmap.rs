@@ -16,7 +16,7 @@
 
 use super::microbuffer::CubeLayout;
 use super::octree::Octree;
-use super::sweep::FarField;
+use super::sweep::{scatter, FarField};
 use glam::Vec3;
 use rayon::prelude::*;
 
@@ -223,6 +223,14 @@ impl Hit {
             Hit::Far(_) => 0.0,
         }
     }
+    /// As a coverage: 0 or 1, −1 for `Near`.
+    fn a(self) -> f32 {
+        match self {
+            Hit::Open => 0.0,
+            Hit::Near => -1.0,
+            Hit::Far(_) => 1.0,
+        }
+    }
     fn col(self) -> Vec3 {
         match self {
             Hit::Far(l) => l,
@@ -272,8 +280,8 @@ pub fn mesh_far(tree: &Octree, dirs: &CubeLayout, color_dirs: Option<&CubeLayout
     let reach2 = start * start;
     let read_all = |w: Vec3| -> Vec<Hit> {
         let map = Map::build(&discs, w, texel);
-        // In the receivers' Morton order: neighbours read neighbouring
-        // columns, which stay in cache.
+        // In the receivers' Morton order (`rank[r]`: receiver r's place in
+        // it): neighbours read neighbouring texels, which stay in cache.
         sorted
             .iter()
             .map(|&(xr, nr)| if nr == Vec3::ZERO || nr.dot(w) >= -BELOW_HORIZON { map.read(&discs, xr, reach2) } else { Hit::Open })
@@ -283,31 +291,20 @@ pub fn mesh_far(tree: &Octree, dirs: &CubeLayout, color_dirs: Option<&CubeLayout
     for k0 in (0..k_total).step_by(BATCH) {
         let k1 = (k0 + BATCH).min(k_total);
         let batch: Vec<Vec<Hit>> = (k0..k1).into_par_iter().map(|k| read_all(dirs.dir[k])).collect();
-        put(&mut out.t, k_total, k0, &batch, &rank, Hit::t);
+        scatter(&mut out.t, k_total, k0, &batch, |b, r| b[rank[r] as usize].t());
         if together {
-            put(&mut out.l, k_total, k0, &batch, &rank, Hit::col);
+            scatter(&mut out.l, k_total, k0, &batch, |b, r| b[rank[r] as usize].col());
         }
     }
     if let Some(cd) = color_dirs {
         for k0 in (0..kc_total).step_by(BATCH) {
             let k1 = (k0 + BATCH).min(kc_total);
             let batch: Vec<Vec<Hit>> = (k0..k1).into_par_iter().map(|k| read_all(cd.dir[k])).collect();
-            put(&mut out.l, kc_total, k0, &batch, &rank, Hit::col);
-            put(&mut out.a, kc_total, k0, &batch, &rank, |h| if h == Hit::Near { -1.0 } else { 1.0 - h.t() });
+            scatter(&mut out.l, kc_total, k0, &batch, |b, r| b[rank[r] as usize].col());
+            scatter(&mut out.a, kc_total, k0, &batch, |b, r| b[rank[r] as usize].a());
         }
     }
     out
-}
-
-/// `out[r · stride + k0 + j] = get(batch[j][rank[r]])`: the batch's
-/// answers, in the receivers' Morton order, to their rows.
-fn put<T: Copy + Send>(out: &mut [T], stride: usize, k0: usize, batch: &[Vec<Hit>], rank: &[u32], get: impl Fn(Hit) -> T + Sync) {
-    out.par_chunks_mut(stride).enumerate().for_each(|(r, row)| {
-        let i = rank[r] as usize;
-        for (j, b) in batch.iter().enumerate() {
-            row[k0 + j] = get(b[i]);
-        }
-    });
 }
 
 #[cfg(test)]

@@ -149,9 +149,10 @@ pub fn far_field(vol: &FibreVolume, dirs: &CubeLayout, color_dirs: Option<&CubeL
     out
 }
 
-/// Writes a batch of sweeps' answers (directions `k0..`) into the receiver
-/// major `out` of `stride` directions a receiver.
-fn scatter<T: Copy + Send>(out: &mut [T], stride: usize, k0: usize, batch: &[Sweep], get: impl Fn(&Sweep, usize) -> T + Sync) {
+/// Writes a batch of directions' answers (directions `k0..`, one `B` each,
+/// `get(b, r)` receiver r's) into the receiver major `out` of `stride`
+/// directions a receiver: the sweeps' and the meshes' maps'.
+pub(super) fn scatter<B: Sync, T: Copy + Send>(out: &mut [T], stride: usize, k0: usize, batch: &[B], get: impl Fn(&B, usize) -> T + Sync) {
     out.par_chunks_mut(stride).enumerate().for_each(|(r, row)| {
         for (j, s) in batch.iter().enumerate() {
             row[k0 + j] = get(s, r);

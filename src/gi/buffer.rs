@@ -74,6 +74,11 @@ pub struct Near<'a> {
     /// Each piece's outgoing radiance and lit side (colour bleeding,
     /// `Surfels::side`); empty: the receiver's own (`Own::radiosity`).
     pub radiance: &'a [(Vec3, super::Side)],
+    /// Where `hair` is a reordering of the pieces as the pipeline wrote them
+    /// (each strand's pieces consecutive, in order): those, and the index
+    /// there of each piece of `hair`, for the joints of a strand's pieces.
+    /// `None`: `hair` is in that order.
+    pub joints_from: Option<(&'a super::NearHair, &'a [u32])>,
 }
 
 /// Who a receiver is, for its near field.

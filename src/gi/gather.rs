@@ -123,7 +123,7 @@ fn splat_near(cfg: &GatherCfg, near: &Near, x: Vec3, n: Vec3, omni: bool, own: O
         let (_, axis_dist) = ray_segment(Vec3::ZERO, start, h.tangent[j], h.length[j]);
         if strand_is_wide(r, axis_dist, pixel_angle) {
             out.n_strands_raster += 1;
-            raster_strand(cfg, &mut s.px, x, &piece, r, joints(h, j));
+            raster_strand(cfg, &mut s.px, x, &piece, r, match near.joints_from { Some((given, at)) => joints(given, at[j] as usize), None => joints(h, j) });
             continue;
         }
         splat_strand(cfg, &mut s.px, &mut s.hits, x, n, omni, &piece, out);

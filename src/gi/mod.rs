@@ -273,6 +273,22 @@ impl NearHair {
         self.strand.push(strand);
     }
 
+    /// The pieces in `order` (indices into these), every column alike.
+    pub fn permuted(&self, order: &[u32]) -> NearHair {
+        use rayon::prelude::*;
+        fn pick<T: Copy + Send + Sync>(v: &[T], order: &[u32]) -> Vec<T> {
+            order.par_iter().map(|&i| v[i as usize]).collect()
+        }
+        NearHair {
+            p: pick(&self.p, order),
+            tangent: pick(&self.tangent, order),
+            length: pick(&self.length, order),
+            area: pick(&self.area, order),
+            strand: pick(&self.strand, order),
+            radius: self.radius,
+        }
+    }
+
     /// The tangent and length a piece is stored with ([`Self::push`]).
     #[inline]
     pub fn piece(tangent: Vec3, length: f32) -> (Vec3, f32) {
@@ -766,18 +782,25 @@ fn gather_cfg<'a>(params: &GiParams, layout: &'a CubeLayout, env: Option<&'a [Ve
 fn gather_all(tree: &Octree, cfg: &GatherCfg, p: &[Vec3], n: &[Vec3], own: &(dyn Fn(usize) -> Own + Sync), far: Option<&sweep::FarField>, mesh_far: Option<&sweep::FarField>, progress: Option<&dyn Progress>) -> Vec<GatherOut> {
     let total = p.len();
     let chunk = (total / 100).max(1024);
-    let mut out = Vec::with_capacity(total);
+    // In space order: neighbours in turn read the same near pieces and
+    // tree nodes from cache. Each result is its receiver's alone, so the
+    // order changes nothing but the time.
+    let order = crate::spatial::morton_order(p);
+    let mut out = vec![GatherOut::default(); total];
     let mut start = 0;
     while start < total {
         let end = (start + chunk).min(total);
-        let part: Vec<GatherOut> = (start..end)
-            .into_par_iter()
-            .map_init(|| Scratch::new(cfg.layout), |s, i| {
+        let part: Vec<GatherOut> = order[start..end]
+            .par_iter()
+            .map_init(|| Scratch::new(cfg.layout), |s, &i| {
+                let i = i as usize;
                 let mesh = mesh_far.map(|m| MeshSample { t: m.t_of(i), l: m.l_of(i), a: m.a_of(i) });
                 gather(tree, cfg, p[i], n[i], own(i), far.map(|f| FarSample { t: f.t_of(i), l: f.l_of(i), a: f.a_of(i), mesh }), s)
             })
             .collect();
-        out.extend(part);
+        for (&i, o) in order[start..end].iter().zip(part) {
+            out[i as usize] = o;
+        }
         start = end;
         if let Some(pr) = progress {
             pr.update("gi", start, total);
@@ -858,18 +881,27 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
     let bounce_seconds = t1.elapsed().as_secs_f64();
 
     let t2 = Instant::now();
-    let near_index = near.filter(|h| h.radius > 0.0 && !h.is_empty()).map(|h| (h, crate::spatial::PointIndex::new(&h.p)));
+    // The gather reads the near pieces in space order (a receiver's pieces
+    // and its neighbours' share cache lines, not one line per strand a
+    // piece), the index over them; the volume and the joints of strands
+    // read them as given, strand by strand.
+    let near_index = near.filter(|h| h.radius > 0.0 && !h.is_empty()).map(|h| {
+        let order = crate::spatial::morton_order(&h.p);
+        let spatial = h.permuted(&order);
+        let index = crate::spatial::PointIndex::new(&spatial.p);
+        (h, spatial, order, index)
+    });
     // What the near pieces radiate: the lit hair about them (a receiver's
     // own radiosity, lit about its filter normal, is neither a mesh's nor
     // that of the strands round a hair point).
     let t_rad = Instant::now();
-    let grid = near_index.as_ref().map(|(hair, _)| hair_grid(hair, params));
+    let grid = near_index.as_ref().map(|(hair, ..)| hair_grid(hair, params));
     let radiance = grid.filter(|_| want_color).map(|g| hair_radiance(surfels, g));
-    let near_colour: Vec<(Vec3, Side)> = match (&near_index, &radiance) { (Some((hair, _)), Some(r)) => hair.p.par_iter().map(|&p| r.at(p)).collect(), _ => Vec::new() };
+    let near_colour: Vec<(Vec3, Side)> = match (&near_index, &radiance) { (Some((_, spatial, ..)), Some(r)) => spatial.p.par_iter().map(|&p| r.at(p)).collect(), _ => Vec::new() };
     let near_radiance_seconds = t_rad.elapsed().as_secs_f64();
     // Only the fibre volume still reads it.
     let radiance = radiance.filter(|_| volume_far);
-    let mut cfg = gather_cfg(params, &layout, env.as_deref(), want_color, near_index.as_ref().map(|(hair, index)| Near { hair, index, radiance: &near_colour }));
+    let mut cfg = gather_cfg(params, &layout, env.as_deref(), want_color, near_index.as_ref().map(|(hair, spatial, order, index)| Near { hair: spatial, index, radiance: &near_colour, joints_from: Some((hair, order)) }));
     let own = |i: usize| Own {
         strand: receivers.strand.get(i).copied().unwrap_or(u64::MAX),
         radiosity: receivers.self_radiosity.get(i).copied().unwrap_or(Vec3::ZERO),
@@ -887,7 +919,7 @@ pub fn gi_near(surfels: &Surfels, near: Option<&NearHair>, receivers: &Receivers
     // The tree the gather traversed: (surfels, nodes, depth).
     let mut traversed = (tree.p.len(), tree.nodes.len(), tree.depth);
     let mut g = match near_index.as_ref().filter(|_| volume_far) {
-        Some((hair, _)) => {
+        Some((hair, ..)) => {
             // The hair beyond the near field is the fibre volume's; the
             // gather's tree holds the meshes only.
             let (far, mesh_far, taps, mesh_tree, st) = far_volume(surfels, hair, grid.expect("a near field has a grid"), radiance, receivers, &layout, params, want_color);

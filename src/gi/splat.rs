@@ -20,7 +20,12 @@ pub const RAMP: f32 = 2.0;
 /// A blob narrower than this many pixels (angular radius) is splatted
 /// bilinearly into the 2 × 2 pixels around its direction: a tent two pixels
 /// wide, continuous in the direction, so that the count per pixel of many
-/// small blobs does not fluctuate.
+/// small blobs does not fluctuate. A strand's sub-piece that narrow goes
+/// into the one pixel its direction falls in: its sub-pieces are a pixel
+/// long each, so together they box-filter the strand along its length,
+/// with a quarter of the pixel updates (the near field's splats: −7 to
+/// −16 % of the gather at 30,000 × 400, the AO's error the same or lower;
+/// docs/error-vs-time.md, 0.11).
 pub const BILINEAR_BELOW: f32 = 0.5;
 
 /// A strand piece is cut into at most this many sub-pieces.
@@ -63,7 +68,10 @@ impl Blob {
 ///
 /// The ramp and the minimum width matter: binning sub-pixel discs by their
 /// centre alone makes the count per pixel fluctuate, and clamping then loses
-/// coverage (about 15% on a finely tiled disc).
+/// coverage (about 15% on a finely tiled disc). A strand's sub-piece below
+/// [`BILINEAR_BELOW`] does go to the one pixel of its direction: its amount
+/// there is below π/4 (no clamp) and pieces composite as a product of
+/// transmittances, which binning does not bias.
 pub fn splat(cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>, dir: Vec3, blob: &Blob, depth: f32, fall: f32) {
     footprint(cfg, hits, dir, blob, fall, |p, k| {
         if px.w[p] > 0.0 {
@@ -101,6 +109,10 @@ fn footprint_in(cfg: &GatherCfg, hits: &mut Vec<(u32, f32)>, dir: Vec3, blob: &B
     let omega = blob.omega_cover.max(blob.omega_depth);
     let alpha_blob = cap_radius(omega).max(blob.min_radius);
     if alpha_blob <= BILINEAR_BELOW * pa {
+        if blob.piece {
+            sink(p0, fall / d0);
+            return;
+        }
         for (p, w) in bilinear_taps(res, face, u, v) {
             if w > 0.0 {
                 sink(p, fall * w / l.domega[p]);

@@ -427,7 +427,8 @@ fn params_json_roundtrip_and_unknown_fields() {
 
 /// One strand piece seen from a receiver at the origin looking up: the AO of
 /// a small piece is its solid angle `area · sin(θ_t) / d²` times the cosine
-/// to the normal, over π — zero when the receiver looks along the strand.
+/// to the normal of the pixel it lands in (a piece that small lands in one),
+/// over π — zero when the receiver looks along the strand.
 #[test]
 fn strand_piece_projected_area_is_exact_for_every_direction() {
     let h = 2.0f32;
@@ -444,10 +445,12 @@ fn strand_piece_projected_area_is_exact_for_every_direction() {
         let d = centre.normalize();
         let rho = 0.01f32;
         let sin_t = (1.0 - d.dot(tangent).powi(2)).max(0.0).sqrt();
-        let want = area * sin_t / (centre.length_squared() + rho * rho) * d.dot(Vec3::Z) / PI;
         for res in [16, 32] {
-            let got = ao1(&s, Vec3::ZERO, Vec3::Z, &exact(res));
-            assert!((got - want).abs() <= 0.02 * want, "res {res} centre {centre} tangent {tangent}: {got} vs {want}");
+            let layout = CubeLayout::new(res);
+            let pixel = layout.dir[layout.pixel_of(d)];
+            let want = area * sin_t / (centre.length_squared() + rho * rho) * pixel.dot(Vec3::Z) / PI;
+            let got = ao1(&s, Vec3::ZERO, Vec3::Z, &exact(res as u32));
+            assert!((got - want).abs() <= 0.005 * want, "res {res} centre {centre} tangent {tangent}: {got} vs {want}");
         }
     }
     // Along the tangent: nothing, exactly, in exact and approx mode.
@@ -651,7 +654,7 @@ fn gather_does_not_depend_on_the_scratch_history() {
     let layout = CubeLayout::new(params.resolution as usize);
     let tree = octree::Octree::build(&decimated);
     let index = crate::spatial::PointIndex::new(&near.p);
-    let cfg = gather_cfg(&params, &layout, None, true, Some(Near { hair: &near, index: &index, radiance: &[] }));
+    let cfg = gather_cfg(&params, &layout, None, true, Some(Near { hair: &near, index: &index, radiance: &[], joints_from: None }));
     let receivers: Vec<(Vec3, Vec3, Own)> = (0..n_strands)
         .step_by(7)
         .map(|s| {
@@ -756,7 +759,7 @@ fn a_thick_near_strand_occludes_its_wedge() {
         let own = Own { strand: 0, radiosity: Vec3::ZERO };
         let ao_at = |near: &NearHair, x: Vec3| {
             let index = crate::spatial::PointIndex::new(&near.p);
-            let cfg = gather_cfg(&params, &layout, None, false, Some(Near { hair: near, index: &index, radiance: &[] }));
+            let cfg = gather_cfg(&params, &layout, None, false, Some(Near { hair: near, index: &index, radiance: &[], joints_from: None }));
             gather(&tree, &cfg, x, Vec3::X, own, None, &mut Scratch::new(&layout))
         };
         let out = ao_at(&near, Vec3::ZERO);

@@ -118,10 +118,11 @@ fn splat_near(cfg: &GatherCfg, near: &Near, x: Vec3, n: Vec3, omni: bool, own: O
         // it is opaque over them, which optical depth spread over round
         // splats is not (a strand as wide as its spacing came out 0.06 too
         // open).
+        // (The axis passes no nearer than the centre's distance less half
+        // the length: most pieces are told thin by that alone.)
         let r = 0.5 * h.area[j] / h.length[j];
-        let start = h.p[j] - x - h.tangent[j] * (0.5 * h.length[j]);
-        let (_, axis_dist) = ray_segment(Vec3::ZERO, start, h.tangent[j], h.length[j]);
-        if strand_is_wide(r, axis_dist, pixel_angle) {
+        let may_be_wide = strand_is_wide(r, (s.found[k].1.sqrt() * (1.0 - 1e-5) - 0.5 * h.length[j]).max(0.0), pixel_angle);
+        if may_be_wide && strand_is_wide(r, ray_segment(Vec3::ZERO, h.p[j] - x - h.tangent[j] * (0.5 * h.length[j]), h.tangent[j], h.length[j]).1, pixel_angle) {
             out.n_strands_raster += 1;
             raster_strand(cfg, &mut s.px, x, &piece, r, match near.joints_from { Some((given, at)) => joints(given, at[j] as usize), None => joints(h, j) });
             continue;

@@ -118,13 +118,12 @@ fn splat_near(cfg: &GatherCfg, near: &Near, x: Vec3, n: Vec3, omni: bool, own: O
         // it is opaque over them, which optical depth spread over round
         // splats is not (a strand as wide as its spacing came out 0.06 too
         // open).
-        // (The axis passes no nearer than the centre's distance less half
-        // the length: most pieces are told thin by that alone.)
         let r = 0.5 * h.area[j] / h.length[j];
-        let may_be_wide = strand_is_wide(r, (s.found[k].1.sqrt() * (1.0 - 1e-5) - 0.5 * h.length[j]).max(0.0), pixel_angle);
-        if may_be_wide && strand_is_wide(r, ray_segment(Vec3::ZERO, h.p[j] - x - h.tangent[j] * (0.5 * h.length[j]), h.tangent[j], h.length[j]).1, pixel_angle) {
+        let start = h.p[j] - x - h.tangent[j] * (0.5 * h.length[j]);
+        let (_, axis_dist) = ray_segment(Vec3::ZERO, start, h.tangent[j], h.length[j]);
+        if strand_is_wide(r, axis_dist, pixel_angle) {
             out.n_strands_raster += 1;
-            raster_strand(cfg, &mut s.px, x, &piece, r, match near.joints_from { Some((given, at)) => joints(given, at[j] as usize), None => joints(h, j) });
+            raster_strand(cfg, &mut s.px, x, &piece, r, near_joints(near, j));
             continue;
         }
         splat_strand(cfg, &mut s.px, &mut s.hits, x, n, omni, &piece, out);
@@ -136,6 +135,15 @@ fn splat_near(cfg: &GatherCfg, near: &Near, x: Vec3, n: Vec3, omni: bool, own: O
 #[inline]
 pub(crate) fn lit_share(side: &super::Side, tangent: Vec3, to: Vec3) -> f32 {
     side.share((to - tangent * tangent.dot(to)).normalize_or_zero())
+}
+
+/// Near piece `j`'s joints, read where each strand's pieces are in order
+/// (`Near::joints_from`).
+fn near_joints(near: &Near, j: usize) -> Joints {
+    match near.joints_from {
+        Some((given, at)) => joints(given, at[j] as usize),
+        None => joints(near.hair, j),
+    }
 }
 
 /// The tangents of the pieces joined to piece `j`'s ends: the strand's

@@ -23,8 +23,7 @@ pub const RAMP: f32 = 2.0;
 /// small blobs does not fluctuate. A strand's sub-piece that narrow goes
 /// into the one pixel its direction falls in: its sub-pieces are a pixel
 /// long each, so together they box-filter the strand along its length,
-/// with a quarter of the pixel updates (the near field's splats: −7 to
-/// −16 % of the gather at 30,000 × 400, the AO's error the same or lower;
+/// with a quarter of the pixel updates (the AO's error the same or lower;
 /// docs/error-vs-time.md, 0.11).
 pub const BILINEAR_BELOW: f32 = 0.5;
 

@@ -329,16 +329,40 @@ struct Slice {
 }
 
 impl Slice {
-    fn new(pw: usize, ph: usize) -> Slice {
+    /// A slice of `ph` padded rows of `pw`, at the defaults; the radiance's
+    /// channels (`l`, `sj`) empty unless `color`.
+    fn new(pw: usize, ph: usize, color: bool) -> Slice {
         let len = pw * ph;
+        let channel = |v: f32| if color { vec![v; len] } else { Vec::new() };
         Slice {
             t: vec![1.0; len],
-            l: [vec![0.0; len], vec![0.0; len], vec![0.0; len]],
+            l: [channel(0.0), channel(0.0), channel(0.0)],
             sig: vec![0.0; len],
-            sj: [vec![0.0; len], vec![0.0; len], vec![0.0; len]],
+            sj: [channel(0.0), channel(0.0), channel(0.0)],
             live: vec![false; ph],
             written: Vec::new(),
         }
+    }
+
+    /// Whether the slice carries the radiance.
+    #[inline]
+    fn color(&self) -> bool {
+        !self.l[0].is_empty()
+    }
+
+    /// Zeroes `sig` and `sj` where the last [`Slice::load`] wrote them.
+    fn clear_written(&mut self) {
+        let color = self.color();
+        for &p in &self.written {
+            let p = p as usize;
+            self.sig[p] = 0.0;
+            if color {
+                for ch in 0..3 {
+                    self.sj[ch][p] = 0.0;
+                }
+            }
+        }
+        self.written.clear();
     }
 
     /// Clears what the previous slice wrote into `sig` and `sj`, then writes
@@ -353,21 +377,20 @@ impl Slice {
         q: &[f32; 6],
         nf: usize,
         pw: usize,
-        want_color: bool,
         rows: &mut [bool],
     ) {
-        for &p in &self.written {
-            let p = p as usize;
-            self.sig[p] = 0.0;
-            for ch in 0..3 {
-                self.sj[ch][p] = 0.0;
-            }
-        }
-        self.written.clear();
+        let want_color = self.color();
+        self.clear_written();
         let (at, recs) = occ.slice(i);
+        // The entries are in row-major order: the row moves on, never back
+        // (no division per voxel).
+        let mut rm = 0usize;
         for (&q_at, rec) in at.iter().zip(recs) {
-            let (rm, cf) = (q_at as usize / nf, q_at as usize % nf);
-            let p = (rm + PAD) * pw + cf + PAD;
+            let q_at = q_at as usize;
+            while q_at >= (rm + 1) * nf {
+                rm += 1;
+            }
+            let p = (rm + PAD) * pw + (q_at - rm * nf) + PAD;
             let sig = rec.sigma(q);
             self.sig[p] = sig;
             if want_color {
@@ -396,7 +419,7 @@ impl Slice {
         if std::mem::take(&mut self.live[pr]) {
             let r = pr * pw..(pr + 1) * pw;
             self.t[r.clone()].fill(1.0);
-            for ch in 0..3 {
+            for ch in 0..if self.color() { 3 } else { 0 } {
                 self.l[ch][r.clone()].fill(0.0);
             }
         }
@@ -464,12 +487,17 @@ struct Rows {
 fn exp_neg(d: f32) -> f32 {
     const ROUND: f32 = 12_582_912.0; // 1.5 · 2²³: adding it rounds to an integer
     let y = (-d * std::f32::consts::LOG2_E).max(-126.0);
-    let n = (y + ROUND) - ROUND;
+    let r = y + ROUND;
+    let n = r - ROUND;
+    // n's integer from the rounded sum's bits (ROUND's unit in the last
+    // place is 1): no float-to-integer conversion, which keeps the loops
+    // that call this in vector registers.
+    let k = (r.to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32);
     let f = y - n;
     let ln2 = std::f32::consts::LN_2;
     let (c2, c3, c4, c5, c6) = (ln2 * ln2 / 2.0, ln2 * ln2 * ln2 / 6.0, ln2.powi(4) / 24.0, ln2.powi(5) / 120.0, ln2.powi(6) / 720.0);
     let p = 1.0 + f * (ln2 + f * (c2 + f * (c3 + f * (c4 + f * (c5 + f * c6)))));
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    let scale = f32::from_bits(((k + 127) as u32) << 23);
     if y <= -126.0 {
         0.0
     } else {
@@ -497,14 +525,16 @@ fn step_row_body(cur: &mut Slice, up: &Slice, lerp: Lerp4, p0: usize, u0: usize,
     }
     // Extinction upstream, the step's optical depth and its transmittance.
     lerp.row(&up.sig, u0, &mut s.sig_u);
-    let sig_h = &cur.sig[p0..p0 + n];
-    for j in 0..n {
-        s.e[j] = exp_neg(0.5 * (sig_h[j] + s.sig_u[j]) * delta);
-    }
     lerp.row(&up.t, u0, &mut s.a);
-    for j in 0..n {
-        cur.t[p0 + j] = s.a[j] * s.e[j];
+    {
+        let (sig_h, sig_u, e, a) = (&cur.sig[p0..p0 + n], &s.sig_u[..n], &mut s.e[..n], &s.a[..n]);
+        let t = &mut cur.t[p0..p0 + n];
+        for j in 0..n {
+            e[j] = exp_neg(0.5 * (sig_h[j] + sig_u[j]) * delta);
+            t[j] = a[j] * e[j];
+        }
     }
+    let sig_h = &cur.sig[p0..p0 + n];
     if want_color {
         for ch in 0..3 {
             lerp.row(&up.sj[ch], u0, &mut s.a);
@@ -609,7 +639,7 @@ fn sweep_with(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bo
         waiting += 1;
     }
 
-    let (mut cur, mut up) = (Slice::new(pw, ph), Slice::new(pw, ph));
+    let (mut cur, mut up) = (Slice::new(pw, ph, want_color), Slice::new(pw, ph, want_color));
     // Integer and fractional parts of the upstream offset.
     let (bm, bf) = (om.floor(), of.floor());
     let (wm, wf) = (om - bm, of - bf);
@@ -628,7 +658,7 @@ fn sweep_with(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bo
         }
         std::mem::swap(&mut occupied_rows, &mut up_rows);
         occupied_rows.fill(false);
-        cur.load(occ, i, w, &q, nf, pw, want_color, &mut occupied_rows);
+        cur.load(occ, i, w, &q, nf, pw, &mut occupied_rows);
         for rm in 0..nm {
             let pr = rm + PAD;
             let ur = (pr as isize + bm) as usize;
@@ -740,7 +770,7 @@ mod tests {
     fn a_row_has_the_same_bits_on_either_vector_unit() {
         let (pw, ph, nf) = (20usize, 6usize, 16usize);
         let mut rng = crate::rng::SplitMix64::new(8);
-        let mut up = Slice::new(pw, ph);
+        let mut up = Slice::new(pw, ph, true);
         let [l0, l1, l2] = &mut up.l;
         let [j0, j1, j2] = &mut up.sj;
         for c in [&mut up.t, &mut up.sig, l0, l1, l2, j0, j1, j2] {
@@ -749,7 +779,7 @@ mod tests {
         let rows = || Rows { sig_u: vec![0.0; nf], e: vec![0.0; nf], a: vec![0.0; nf], b: vec![0.0; nf] };
         let lerp = Lerp4 { w: [0.1, 0.2, 0.3, 0.4], pw };
         let run = |avx2: bool, s: &mut Rows| {
-            let mut cur = Slice::new(pw, ph);
+            let mut cur = Slice::new(pw, ph, true);
             cur.sig.iter_mut().enumerate().for_each(|(i, v)| *v = (i % 7) as f32 * 0.3);
             cur.sj[1].iter_mut().enumerate().for_each(|(i, v)| *v = (i % 5) as f32 * 0.1);
             step_row(avx2, &mut cur, &up, lerp, 2 * pw + 2, pw + 1, 0.7, true, false, s);
@@ -764,14 +794,14 @@ mod tests {
     fn a_row_without_extinction_moves_on_with_the_full_steps_bits() {
         let (pw, ph, nf) = (20usize, 6usize, 16usize);
         let mut rng = crate::rng::SplitMix64::new(11);
-        let mut up = Slice::new(pw, ph);
+        let mut up = Slice::new(pw, ph, true);
         let [l0, l1, l2] = &mut up.l;
         for c in [&mut up.t, l0, l1, l2] {
             c.iter_mut().for_each(|v| *v = rng.next_f32());
         }
         let lerp = Lerp4 { w: [0.1, 0.2, 0.3, 0.4], pw };
         let run = |clear: bool| {
-            let mut cur = Slice::new(pw, ph);
+            let mut cur = Slice::new(pw, ph, true);
             let mut s = Rows { sig_u: vec![0.0; nf], e: vec![0.0; nf], a: vec![0.0; nf], b: vec![0.0; nf] };
             step_row(has_avx2(), &mut cur, &up, lerp, 2 * pw + 2, pw + 1, 0.7, true, clear, &mut s);
             (cur.t, cur.l)

@@ -130,9 +130,14 @@ pub fn far_field(vol: &FibreVolume, dirs: &CubeLayout, color_dirs: Option<&CubeL
         return out;
     }
     let together = want_color && color_dirs.is_none();
+    // The lookups in space order: those served from one slice then read
+    // its neighbouring voxels in turn (from cache). Each is its receiver's
+    // alone, so the order changes nothing but the time.
+    let order = crate::spatial::morton_order(x);
+    let sweep = |w: Vec3, color: bool| sweep_with(vol, w, x, &order, start, color, true);
     for k0 in (0..k_total).step_by(BATCH) {
         let k1 = (k0 + BATCH).min(k_total);
-        let batch: Vec<Sweep> = (k0..k1).into_par_iter().map(|k| sweep(vol, dirs.dir[k], x, start, together)).collect();
+        let batch: Vec<Sweep> = (k0..k1).into_par_iter().map(|k| sweep(dirs.dir[k], together)).collect();
         scatter(&mut out.t, k_total, k0, &batch, |s, r| s.t[r]);
         if together {
             scatter(&mut out.l, k_total, k0, &batch, |s, r| s.l[r]);
@@ -141,7 +146,7 @@ pub fn far_field(vol: &FibreVolume, dirs: &CubeLayout, color_dirs: Option<&CubeL
     if let Some(cd) = color_dirs {
         for k0 in (0..kc_total).step_by(BATCH) {
             let k1 = (k0 + BATCH).min(kc_total);
-            let batch: Vec<Sweep> = (k0..k1).into_par_iter().map(|k| sweep(vol, cd.dir[k], x, start, true)).collect();
+            let batch: Vec<Sweep> = (k0..k1).into_par_iter().map(|k| sweep(cd.dir[k], true)).collect();
             scatter(&mut out.l, kc_total, k0, &batch, |s, r| s.l[r]);
             scatter(&mut out.a, kc_total, k0, &batch, |s, r| 1.0 - s.t[r]);
         }
@@ -426,15 +431,32 @@ impl Slice {
     }
 }
 
-/// Bilinear sample of `c` (padded rows of `w`) at padded position (pm, pf).
-#[inline]
-fn bilerp(c: &[f32], w: usize, pm: f32, pf: f32) -> f32 {
-    let (m0, f0) = (pm.floor(), pf.floor());
-    let (wm, wf) = (pm - m0, pf - f0);
-    let i = m0 as usize * w + f0 as usize;
-    let a = c[i] * (1.0 - wf) + c[i + 1] * wf;
-    let b = c[i + w] * (1.0 - wf) + c[i + w + 1] * wf;
-    a * (1.0 - wm) + b * wm
+/// A bilinear sample's place in a padded slice (rows of `w`) at padded
+/// position (pm, pf): its first voxel and weights, the same for every
+/// channel read there.
+#[derive(Clone, Copy)]
+struct Tap {
+    i: usize,
+    w: usize,
+    wm: f32,
+    wf: f32,
+}
+
+impl Tap {
+    #[inline]
+    fn new(w: usize, pm: f32, pf: f32) -> Tap {
+        let (m0, f0) = (pm.floor(), pf.floor());
+        Tap { i: m0 as usize * w + f0 as usize, w, wm: pm - m0, wf: pf - f0 }
+    }
+
+    /// The sample of channel `c`.
+    #[inline]
+    fn of(&self, c: &[f32]) -> f32 {
+        let (i, w, wm, wf) = (self.i, self.w, self.wm, self.wf);
+        let a = c[i] * (1.0 - wf) + c[i + 1] * wf;
+        let b = c[i + w] * (1.0 - wf) + c[i + w + 1] * wf;
+        a * (1.0 - wm) + b * wm
+    }
 }
 
 /// The extinction-weighted mean radiance of a step from its two ends'
@@ -598,13 +620,11 @@ fn handoff_depth(sig_before: f32, sig_after: f32, h: f32, delta: f32) -> f32 {
     -0.5 * v * (sig_after - sig_before) / delta
 }
 
-/// Sweeps the volume along unit `w` and answers every lookup `x[r] + start·w`.
-fn sweep(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bool) -> Sweep {
-    sweep_with(vol, w, x, start, want_color, true)
-}
-
-/// [`sweep`], with or without [`handoff_depth`]'s correction.
-fn sweep_with(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bool, handoff: bool) -> Sweep {
+/// Sweeps the volume along unit `w` and answers every lookup `x[r] +
+/// start·w`, taking them in the order `order` (of `0..x.len()`); with
+/// [`handoff_depth`]'s correction or without (`handoff`: off only in the
+/// test that measures what it corrects).
+fn sweep_with(vol: &FibreVolume, w: Vec3, x: &[Vec3], order: &[u32], start: f32, want_color: bool, handoff: bool) -> Sweep {
     let g = &vol.grid;
     let aw = w.abs();
     let a = if aw.x >= aw.y && aw.x >= aw.z { 0 } else if aw.y >= aw.z { 1 } else { 2 };
@@ -624,8 +644,8 @@ fn sweep_with(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bo
     let mut res = Sweep { t: vec![1.0; x.len()], l: if want_color { vec![Vec3::ZERO; x.len()] } else { Vec::new() } };
     let hi = Vec3::new((g.n[0] - 1) as f32, (g.n[1] - 1) as f32, (g.n[2] - 1) as f32);
     let mut waiting = 0usize;
-    for (r, &xr) in x.iter().enumerate() {
-        let Some(c) = enter(g.coords(xr + w * start), w, hi) else { continue };
+    for &r in order {
+        let Some(c) = enter(g.coords(x[r as usize] + w * start), w, hi) else { continue };
         let u = c[a];
         // The slice served from and the fraction of a step to its upstream one.
         let (i, f) = if s > 0 {
@@ -635,7 +655,7 @@ fn sweep_with(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bo
             let i = (u.ceil() as i64).clamp(0, na as i64 - 1);
             (i, u - (i - 1) as f32)
         };
-        buckets[i as usize].push(Lookup { r: r as u32, f: f.clamp(0.0, 1.0), cm: c[am], cf: c[af] });
+        buckets[i as usize].push(Lookup { r, f: f.clamp(0.0, 1.0), cm: c[am], cf: c[af] });
         waiting += 1;
     }
 
@@ -680,21 +700,21 @@ fn sweep_with(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bo
             let pad = PAD as f32;
             let (um, uf) = (lk.cm + om * lk.f + pad, lk.cf + of * lk.f + pad);
             let (dm, df) = (lk.cm - om * (1.0 - lk.f) + pad, lk.cf - of * (1.0 - lk.f) + pad);
-            let sig_u = bilerp(&up.sig, pw, um, uf);
-            let sig_c = bilerp(&cur.sig, pw, dm, df);
+            let (tu, td) = (Tap::new(pw, um, uf), Tap::new(pw, dm, df));
+            let sig_u = tu.of(&up.sig);
+            let sig_c = td.of(&cur.sig);
             let sig_y = sig_c * lk.f + sig_u * (1.0 - lk.f);
             let d = 0.5 * (sig_y + sig_u) * lk.f * delta;
             let r = lk.r as usize;
             let e = exp_neg(d);
-            let t = bilerp(&up.t, pw, um, uf) * e;
+            let t = tu.of(&up.t) * e;
             res.t[r] = if handoff { (t * handoff_depth(sig_c, sig_u, g.h, delta).exp()).min(1.0) } else { t };
-            // (`handoff`: off only in the test that measures what it corrects.)
             if want_color {
                 let mut l = [0.0f32; 3];
                 for (ch, lc) in l.iter_mut().enumerate() {
-                    let sj_u = bilerp(&up.sj[ch], pw, um, uf);
-                    let sj_y = bilerp(&cur.sj[ch], pw, dm, df) * lk.f + sj_u * (1.0 - lk.f);
-                    *lc = (1.0 - e) * mean_radiance(sig_y, sig_u, sj_y, sj_u) + e * bilerp(&up.l[ch], pw, um, uf);
+                    let sj_u = tu.of(&up.sj[ch]);
+                    let sj_y = td.of(&cur.sj[ch]) * lk.f + sj_u * (1.0 - lk.f);
+                    *lc = (1.0 - e) * mean_radiance(sig_y, sig_u, sj_y, sj_u) + e * tu.of(&up.l[ch]);
                 }
                 res.l[r] = Vec3::from_array(l);
             }
@@ -709,6 +729,9 @@ fn sweep_with(vol: &FibreVolume, w: Vec3, x: &[Vec3], start: f32, want_color: bo
 /// the box of voxel centres `[0, hi]` (`c` itself when inside); `None` when
 /// the ray misses the box.
 fn enter(c: Vec3, w: Vec3, hi: Vec3) -> Option<Vec3> {
+    if c.cmpge(Vec3::ZERO).all() && c.cmple(hi).all() {
+        return Some(c); // inside (most lookups): what the slabs below give
+    }
     let (mut t0, mut t1) = (0.0f32, f32::INFINITY);
     for a in 0..3 {
         if w[a].abs() < 1e-12 {
@@ -868,7 +891,8 @@ mod tests {
         let x: Vec<Vec3> = (0..256).map(|i| Vec3::new(2.0 + 4.0 * (i % 16) as f32 / 15.0, 2.0 + 4.0 * (i / 16) as f32 / 15.0, z0)).collect();
         let want = sigma0 * (l - z0) * (l - z0) / (2.0 * l);
         let tau = |handoff: bool| {
-            let s = sweep_with(&vol, Vec3::Z, &x, 0.0, false, handoff);
+            let order: Vec<u32> = (0..x.len() as u32).collect();
+            let s = sweep_with(&vol, Vec3::Z, &x, &order, 0.0, false, handoff);
             s.t.iter().map(|&t| -t.ln()).sum::<f32>() / x.len() as f32
         };
         let (with, without) = (tau(true), tau(false));

@@ -145,20 +145,23 @@ fn footprint_in(cfg: &GatherCfg, hits: &mut Vec<(u32, f32)>, dir: Vec3, blob: &B
         let last = res as i32 - 1;
         // The cone's rim towards ±u and ±v of the face (the box of these
         // four and the axis, padded by a pixel, holds the rim's projection).
-        let fk = face / 2;
-        let (ea, eb) = (Vec3::AXES[(fk + 1) % 3], Vec3::AXES[(fk + 2) % 3]);
-        let t = reach.tan();
-        let rim = |e: Vec3| {
-            let tangent = (e - dir * e.dot(dir)).normalize_or_zero();
-            [dir + tangent * t, dir - tangent * t]
+        // (Only where the footprint crosses an edge of its face.)
+        let rim_points = || {
+            let fk = face / 2;
+            let (ea, eb) = (Vec3::AXES[(fk + 1) % 3], Vec3::AXES[(fk + 2) % 3]);
+            let t = reach.tan();
+            let rim = |e: Vec3| {
+                let tangent = (e - dir * e.dot(dir)).normalize_or_zero();
+                [dir + tangent * t, dir - tangent * t]
+            };
+            let ([p0, p1], [p2, p3]) = (rim(ea), rim(eb));
+            [dir, p0, p1, p2, p3]
         };
-        let [p0, p1] = rim(ea);
-        let [p2, p3] = rim(eb);
         // The box of face `f`'s pixels about the rim's projection, padded
         // by a pixel: (first column, last column, first row, last row).
-        let window = |f: usize| -> (i32, i32, i32, i32) {
+        let window = |f: usize, rim: &[Vec3; 5]| -> (i32, i32, i32, i32) {
             let (mut ulo, mut uhi, mut vlo, mut vhi) = (f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::NEG_INFINITY);
-            for q in [dir, p0, p1, p2, p3] {
+            for &q in rim {
                 match CubeLayout::face_uv_on(f, q) {
                     Some((qu, qv)) => {
                         ulo = ulo.min(qu);
@@ -188,17 +191,23 @@ fn footprint_in(cfg: &GatherCfg, hits: &mut Vec<(u32, f32)>, dir: Vec3, blob: &B
         // less than half the padded one of the rim points. The neighbour
         // faces, where it crosses an edge, take the rim points' box.
         // (reach < 0.5 and r ≤ √2: the denominator is above 0.2.)
-        let tan = (2.0 * (0.5 * reach).asin()).tan();
+        // tan θ = tan(2φ) with sin φ = reach/2: 2s·√(1 − s²)/(1 − 2s²)
+        // (s < 1/4), no libm call.
+        let s = 0.5 * reach;
+        let tan = 2.0 * s * (1.0 - s * s).sqrt() / (1.0 - 2.0 * s * s);
         let r2 = u * u + v * v;
         let rho = tan * (1.0 + r2) / (1.0 - r2.sqrt() * tan) * (1.0 + 1e-4) + 1e-6;
-        let px_lo = |x: f32| ((x - rho + 1.0) / h - 0.5).ceil() as i32;
-        let px_hi = |x: f32| ((x + rho + 1.0) / h - 0.5).floor() as i32;
+        let px_lo = |x: f32| -floor_i(-((x - rho + 1.0) / h - 0.5));
+        let px_hi = |x: f32| floor_i((x + rho + 1.0) / h - 0.5);
         scan(face, (px_lo(u), px_hi(u), px_lo(v), px_hi(v)), hits);
         let (ulo, uhi, vlo, vhi) = (u - rho < -1.0, u + rho > 1.0, v - rho < -1.0, v + rho > 1.0);
-        for (crossed, across_u, positive) in [(ulo, true, false), (uhi, true, true), (vlo, false, false), (vhi, false, true)] {
-            if crossed {
-                let f = CubeLayout::neighbour_face(face, across_u, positive);
-                scan(f, window(f), hits);
+        if ulo || uhi || vlo || vhi {
+            let rim = rim_points();
+            for (crossed, across_u, positive) in [(ulo, true, false), (uhi, true, true), (vlo, false, false), (vhi, false, true)] {
+                if crossed {
+                    let f = CubeLayout::neighbour_face(face, across_u, positive);
+                    scan(f, window(f, &rim), hits);
+                }
             }
         }
     } else {
@@ -324,7 +333,7 @@ pub fn splat_strand(cfg: &GatherCfg, px: &mut Pixels, hits: &mut Vec<(u32, f32)>
         }
         let c = dir.dot(s.tangent);
         let omega = area * (1.0 - c * c).max(0.0).sqrt() / (d2 + rho2);
-        let blob = Blob { omega_depth: omega, col_depth: s.col, min_radius: (s.spread / d).min(1.0).asin(), piece: true, ..Default::default() };
+        let blob = Blob { omega_depth: omega, col_depth: s.col, min_radius: if s.spread > 0.0 { (s.spread / d).min(1.0).asin() } else { 0.0 }, piece: true, ..Default::default() };
         splat(cfg, px, hits, dir, &blob, d, cfg.falloff_weight(d));
     }
 }

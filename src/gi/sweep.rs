@@ -331,6 +331,8 @@ struct Slice {
     live: Vec<bool>,
     /// Padded positions of the occupied voxels written into `sig` and `sj`.
     written: Vec<u32>,
+    /// σ of the slice's occupied voxels, in their order (scratch).
+    sigmas: Vec<f32>,
 }
 
 impl Slice {
@@ -346,6 +348,7 @@ impl Slice {
             sj: [channel(0.0), channel(0.0), channel(0.0)],
             live: vec![false; ph],
             written: Vec::new(),
+            sigmas: Vec::new(),
         }
     }
 
@@ -387,16 +390,17 @@ impl Slice {
         let want_color = self.color();
         self.clear_written();
         let (at, recs) = occ.slice(i);
+        let mut sigmas = std::mem::take(&mut self.sigmas);
+        occ.sigmas(i, q, &mut sigmas);
         // The entries are in row-major order: the row moves on, never back
         // (no division per voxel).
         let mut rm = 0usize;
-        for (&q_at, rec) in at.iter().zip(recs) {
+        for ((&q_at, rec), &sig) in at.iter().zip(recs).zip(&sigmas) {
             let q_at = q_at as usize;
             while q_at >= (rm + 1) * nf {
                 rm += 1;
             }
             let p = (rm + PAD) * pw + (q_at - rm * nf) + PAD;
-            let sig = rec.sigma(q);
             self.sig[p] = sig;
             if want_color {
                 // Seen from −w (towards the receivers): the lit side's share
@@ -417,6 +421,7 @@ impl Slice {
             self.written.push(p as u32);
             rows[rm + PAD] = true;
         }
+        self.sigmas = sigmas;
     }
 
     /// Puts padded row `pr` back to the defaults if it held anything.

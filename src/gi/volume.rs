@@ -563,6 +563,11 @@ pub struct Occupied {
     /// Each entry's position in its slice's plane: `row · columns + column`.
     pub at: Vec<u32>,
     pub rec: Vec<VoxelRecord>,
+    /// Each entry's quadric (its record's `a2` and `m`) by columns, what a
+    /// sweep that carries the transmittance alone reads: σ for a whole
+    /// slice in vector registers ([`Occupied::sigmas`]).
+    pub a2: Vec<f32>,
+    pub m: [Vec<f32>; 6],
 }
 
 impl Occupied {
@@ -572,6 +577,45 @@ impl Occupied {
         let r = self.start[i] as usize..self.start[i + 1] as usize;
         (&self.at[r.clone()], &self.rec[r])
     }
+
+    /// σ along the direction of products `q` ([`quadric`]) of every entry
+    /// of slice `i`, into `out` (cleared first): the bits of
+    /// [`VoxelRecord::sigma`], entry by entry.
+    pub fn sigmas(&self, i: usize, q: &[f32; 6], out: &mut Vec<f32>) {
+        let r = self.start[i] as usize..self.start[i + 1] as usize;
+        out.clear();
+        out.resize(r.len(), 0.0);
+        let m: [&[f32]; 6] = std::array::from_fn(|k| &self.m[k][r.clone()]);
+        sigmas_into(&self.a2[r.clone()], m, q, out);
+    }
+}
+
+/// `out[j] = √max(0, a2[j] − Σ m[k][j]·q[k])` (the sum left to right, as
+/// [`VoxelRecord::sigma`]), on the best vector unit the CPU has (the same
+/// operations in every lane: the same bits).
+fn sigmas_into(a2: &[f32], m: [&[f32]; 6], q: &[f32; 6], out: &mut [f32]) {
+    #[inline(always)]
+    #[allow(clippy::needless_range_loop)] // index loops: what the compiler vectorises
+    fn body(a2: &[f32], m: [&[f32]; 6], q: &[f32; 6], out: &mut [f32]) {
+        let n = out.len();
+        let (a2, m0, m1, m2, m3, m4, m5) = (&a2[..n], &m[0][..n], &m[1][..n], &m[2][..n], &m[3][..n], &m[4][..n], &m[5][..n]);
+        for j in 0..n {
+            let dmd = m0[j] * q[0] + m1[j] * q[1] + m2[j] * q[2] + m3[j] * q[3] + m4[j] * q[4] + m5[j] * q[5];
+            out[j] = (a2[j] - dmd).max(0.0).sqrt();
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2")]
+        unsafe fn avx2(a2: &[f32], m: [&[f32]; 6], q: &[f32; 6], out: &mut [f32]) {
+            body(a2, m, q, out)
+        }
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2.
+            return unsafe { avx2(a2, m, q, out) };
+        }
+    }
+    body(a2, m, q, out)
 }
 
 /// The voxels of `records` (x fastest, then y, z) that hold strands
@@ -608,6 +652,8 @@ fn occupied_along(grid: &VoxelGrid, records: &[VoxelRecord], a: usize) -> Occupi
         out.rec.extend_from_slice(&rec);
         out.start.push(out.at.len() as u32);
     }
+    out.a2 = out.rec.iter().map(|r| r.a2).collect();
+    out.m = std::array::from_fn(|k| out.rec.iter().map(|r| r.m[k]).collect());
     out
 }
 
@@ -730,6 +776,15 @@ mod tests {
                     let mut ijk = [0usize; 3];
                     (ijk[s], ijk[m], ijk[f]) = (is, q as usize / n[f], q as usize % n[f]);
                     assert_eq!(*r, vol.record(ijk[0], ijk[1], ijk[2]));
+                }
+                // The columns' σ, a slice at a time in vector registers, has
+                // each record's own bits, along any direction.
+                let mut sig = Vec::new();
+                for _ in 0..4 {
+                    let q = quadric(rng.unit_vector());
+                    by.sigmas(is, &q, &mut sig);
+                    assert_eq!(sig.len(), rec.len());
+                    assert!(sig.iter().zip(rec).all(|(&s, r)| s.to_bits() == r.sigma(&q).to_bits()), "slice {is} of axis {a}");
                 }
             }
         }

@@ -69,7 +69,7 @@ impl VoxelGrid {
     }
 
     /// Index of voxel (i, j, k), x fastest.
-    #[inline]
+    #[cfg(test)]
     pub fn index(&self, i: usize, j: usize, k: usize) -> usize {
         i + self.n[0] * (j + self.n[1] * k)
     }
@@ -221,13 +221,13 @@ impl FibreVolume {
                 }
             });
         let dirs = super::octree::calibration_dirs();
-        let packed: Vec<(VoxelRecord, bool, bool)> = sums
+        // The voxels that hold strands (a few percent of the grid), in the
+        // grid's order, and their records: nothing dense past the sums.
+        let held: Vec<u32> = (0..sums.len() as u32).into_par_iter().filter(|&i| sums[i as usize].a > 0.0).collect();
+        let packed: Vec<(VoxelRecord, bool)> = held
             .par_iter()
-            .enumerate()
-            .map(|(idx, s)| {
-                if !(s.a > 0.0) {
-                    return (VoxelRecord::default(), false, false);
-                }
+            .map(|&idx| {
+                let (idx, s) = (idx as usize, &sums[idx as usize]);
                 let mut rec = VoxelRecord {
                     a2: s.a * s.a,
                     ..Default::default()
@@ -262,16 +262,17 @@ impl FibreVolume {
                 let (r, side) = lit.unwrap_or((radiance.map_or(Vec3::ZERO, |g| g.mean), super::Side::default()));
                 rec.radiance = r.to_array();
                 rec.side = side;
-                (rec, true, !radiance.is_some_and(|g| g.has_own(idx)))
+                (rec, !radiance.is_some_and(|g| g.has_own(idx)))
             })
             .collect();
-        let n_occupied = packed.iter().filter(|x| x.1).count();
-        let n_unlit = packed.iter().filter(|x| x.2).count();
+        drop(sums);
+        let n_occupied = held.len();
+        let n_unlit = packed.iter().filter(|x| x.1).count();
         let records: Vec<VoxelRecord> = packed.into_iter().map(|x| x.0).collect();
         let by_axis = [
-            occupied_along(&grid, &records, 0),
-            occupied_along(&grid, &records, 1),
-            occupied_along(&grid, &records, 2),
+            occupied_along(&grid, &held, &records, 0),
+            occupied_along(&grid, &held, &records, 1),
+            occupied_along(&grid, &held, &records, 2),
         ];
         FibreVolume {
             grid,
@@ -618,39 +619,39 @@ fn sigmas_into(a2: &[f32], m: [&[f32]; 6], q: &[f32; 6], out: &mut [f32]) {
     body(a2, m, q, out)
 }
 
-/// The voxels of `records` (x fastest, then y, z) that hold strands
-/// (`a2 > 0`), by slices along axis `a`, rows along `(a + 2) % 3` and columns
-/// along `(a + 1) % 3`, each slice in row-major order.
-fn occupied_along(grid: &VoxelGrid, records: &[VoxelRecord], a: usize) -> Occupied {
+/// The voxels `held` (grid indices, x fastest, then y, z) with their
+/// `records`, those whose record holds strands (`a2 > 0`), by slices along
+/// axis `a`, rows along `(a + 2) % 3` and columns along `(a + 1) % 3`, each
+/// slice in row-major order.
+fn occupied_along(grid: &VoxelGrid, held: &[u32], records: &[VoxelRecord], a: usize) -> Occupied {
     let (s, m, f) = axis_order(a);
     let n = grid.n;
-    let (ns, nm, nf) = (n[s], n[m], n[f]);
-    let per_slice: Vec<(Vec<u32>, Vec<VoxelRecord>)> = (0..ns)
-        .into_par_iter()
-        .map(|is| {
-            let (mut at, mut rec) = (Vec::new(), Vec::new());
-            let mut ijk = [0usize; 3];
-            ijk[s] = is;
-            for im in 0..nm {
-                ijk[m] = im;
-                for jf in 0..nf {
-                    ijk[f] = jf;
-                    let r = &records[grid.index(ijk[0], ijk[1], ijk[2])];
-                    if r.a2 > 0.0 {
-                        at.push((im * nf + jf) as u32);
-                        rec.push(*r);
-                    }
-                }
-            }
-            (at, rec)
+    let (ns, nf) = (n[s], n[f]);
+    // Each entry's slice and position in it, as one key (unique: one per
+    // voxel), in that order.
+    let mut keyed: Vec<(u64, u32)> = held
+        .par_iter()
+        .zip(records)
+        .enumerate()
+        .filter(|(_, (_, r))| r.a2 > 0.0)
+        .map(|(e, (&idx, _))| {
+            let idx = idx as usize;
+            let ijk = [idx % n[0], (idx / n[0]) % n[1], idx / (n[0] * n[1])];
+            let at = ijk[m] * nf + ijk[f];
+            (((ijk[s] as u64) << 32) | at as u64, e as u32)
         })
         .collect();
+    keyed.par_sort_unstable_by_key(|&(k, _)| k);
     let mut out = Occupied { start: Vec::with_capacity(ns + 1), ..Default::default() };
+    out.at = keyed.iter().map(|&(k, _)| k as u32).collect();
+    out.rec = keyed.iter().map(|&(_, e)| records[e as usize]).collect();
     out.start.push(0);
-    for (at, rec) in per_slice {
-        out.at.extend_from_slice(&at);
-        out.rec.extend_from_slice(&rec);
-        out.start.push(out.at.len() as u32);
+    let mut e = 0;
+    for slice in 0..ns as u64 {
+        while e < keyed.len() && keyed[e].0 >> 32 == slice {
+            e += 1;
+        }
+        out.start.push(e as u32);
     }
     out.a2 = out.rec.iter().map(|r| r.a2).collect();
     out.m = std::array::from_fn(|k| out.rec.iter().map(|r| r.m[k]).collect());

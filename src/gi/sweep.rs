@@ -448,10 +448,14 @@ struct Tap {
 }
 
 impl Tap {
+    /// (pm, pf) at least 0, as every lookup's is (a lookup lies in the box
+    /// and its upstream point within a voxel of it, inside the padding):
+    /// the floor is the truncation, no libm call.
     #[inline]
     fn new(w: usize, pm: f32, pf: f32) -> Tap {
-        let (m0, f0) = (pm.floor(), pf.floor());
-        Tap { i: m0 as usize * w + f0 as usize, w, wm: pm - m0, wf: pf - f0 }
+        debug_assert!(pm >= 0.0 && pf >= 0.0);
+        let (m0, f0) = (pm as usize, pf as usize);
+        Tap { i: m0 * w + f0, w, wm: pm - m0 as f32, wf: pf - f0 as f32 }
     }
 
     /// The sample of channel `c`.
@@ -653,11 +657,13 @@ fn sweep_with(vol: &FibreVolume, w: Vec3, x: &[Vec3], order: &[u32], start: f32,
         let Some(c) = enter(g.coords(x[r as usize] + w * start), w, hi) else { continue };
         let u = c[a];
         // The slice served from and the fraction of a step to its upstream one.
+        // (u ≥ 0, in the box: its floor is its truncation, no libm call.)
         let (i, f) = if s > 0 {
-            let i = (u.floor() as i64).clamp(0, na as i64 - 1);
+            let i = (u as i64).clamp(0, na as i64 - 1);
             (i, (i + 1) as f32 - u)
         } else {
-            let i = (u.ceil() as i64).clamp(0, na as i64 - 1);
+            let below = u as i64;
+            let i = (below + ((below as f32) < u) as i64).clamp(0, na as i64 - 1);
             (i, u - (i - 1) as f32)
         };
         buckets[i as usize].push(Lookup { r, f: f.clamp(0.0, 1.0), cm: c[am], cf: c[af] });

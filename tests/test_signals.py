@@ -147,3 +147,30 @@ def test_an_interrupt_python_could_not_raise_is_sent_again(monkeypatch):
     other = types.SimpleNamespace(exc_value=ValueError("x"))
     hook(other)
     assert printed == [other] and len(sent) == 1
+
+
+def test_an_interrupt_a_cpp_call_wrapped_is_still_an_interrupt(monkeypatch, capsys):
+    """Where the signal lands as usd-core's Boost.Python returns, the interrupt
+    comes back as the cause of a SystemError ("returned a result with an
+    exception set"): the run still exits 128 + the signal number and says it
+    was interrupted; any other error propagates as before."""
+    from hairgi import cli
+    from hairgi.errors import Interrupted
+
+    def wrapped(argv):
+        try:
+            raise Interrupted(signal.SIGINT)
+        except Interrupted as exc:
+            raise SystemError("<Boost.Python.function object> returned a result with an exception set") from exc
+
+    monkeypatch.setattr(cli, "_main", wrapped)
+    assert cli.main(["bake"]) == 128 + signal.SIGINT
+    assert "interrupted (SIGINT)" in capsys.readouterr().err
+
+    def failing(argv):
+        raise SystemError("not an interrupt")
+
+    monkeypatch.setattr(cli, "_main", failing)
+    with pytest.raises(SystemError, match="not an interrupt"):
+        cli.main(["bake"])
+

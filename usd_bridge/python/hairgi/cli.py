@@ -293,23 +293,48 @@ def main(argv=None) -> int:
         sys.unraisablehook = _interrupt_again_when_swallowed(unraisable)
     try:
         return _main(argv)
+    except Exception as exc:
+        # The signal handler ran while a C++ call (usd-core's Boost.Python)
+        # was returning: it wraps the interrupt as the cause of a
+        # SystemError ("returned a result with an exception set"). It is
+        # the interrupt all the same, and has unwound the same way.
+        interrupt = _interrupt_within(exc)
+        if interrupt is None:
+            raise
+        return _interrupted(interrupt.signum, as_program)
     except KeyboardInterrupt as exc:
-        signum = getattr(exc, "signum", signal.SIGINT)
-        print(f"hairgi: interrupted ({signal.Signals(signum).name}); nothing written", file=sys.stderr)
-        if as_program:
-            # Leave without finalising the interpreter: the interrupted frame
-            # may still run in the core (its result is not wanted, see
-            # run._in_worker), and a thread coming back into a finalised
-            # interpreter aborts the process. Every temporary file was
-            # removed as the interrupt unwound.
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os._exit(128 + int(signum))
-        return 128 + int(signum)
+        return _interrupted(getattr(exc, "signum", signal.SIGINT), as_program)
     finally:
         for signum, handler in handlers.items():
             signal.signal(signum, handler)
         sys.unraisablehook = unraisable
+
+
+def _interrupt_within(exc):
+    """The ``Interrupted`` among ``exc``'s causes and contexts, if any."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, Interrupted):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ if exc.__cause__ is not None else exc.__context__
+    return None
+
+
+def _interrupted(signum, as_program):
+    """What an interrupted run does: says so, and exits (or returns) 128 +
+    the signal number."""
+    print(f"hairgi: interrupted ({signal.Signals(signum).name}); nothing written", file=sys.stderr)
+    if as_program:
+        # Leave without finalising the interpreter: the interrupted frame
+        # may still run in the core (its result is not wanted, see
+        # run._in_worker), and a thread coming back into a finalised
+        # interpreter aborts the process. Every temporary file was
+        # removed as the interrupt unwound.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(128 + int(signum))
+    return 128 + int(signum)
 
 
 def _main(argv):

@@ -30,7 +30,7 @@
 //! points, so the far field is the same whatever the thread count.
 
 use super::microbuffer::CubeLayout;
-use super::volume::{axis_order, quadric, FibreVolume, Occupied};
+use super::volume::{axis_order, has_avx2, quadric, FibreVolume, Occupied};
 use glam::Vec3;
 use rayon::prelude::*;
 
@@ -429,8 +429,10 @@ impl Slice {
         if std::mem::take(&mut self.live[pr]) {
             let r = pr * pw..(pr + 1) * pw;
             self.t[r.clone()].fill(1.0);
-            for ch in 0..if self.color() { 3 } else { 0 } {
-                self.l[ch][r.clone()].fill(0.0);
+            if self.color() {
+                for ch in 0..3 {
+                    self.l[ch][r.clone()].fill(0.0);
+                }
             }
         }
     }
@@ -521,8 +523,8 @@ fn exp_neg(d: f32) -> f32 {
     let r = y + ROUND;
     let n = r - ROUND;
     // n's integer from the rounded sum's bits (ROUND's unit in the last
-    // place is 1): no float-to-integer conversion, which keeps the loops
-    // that call this in vector registers.
+    // place is 1): no saturating float-to-integer conversion, whose
+    // clamping was most of the cost of the loops that call this.
     let k = (r.to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32);
     let f = y - n;
     let ln2 = std::f32::consts::LN_2;
@@ -599,18 +601,6 @@ fn step_row(avx2: bool, cur: &mut Slice, up: &Slice, lerp: Lerp4, p0: usize, u0:
     }
     let _ = avx2;
     step_row_body(cur, up, lerp, p0, u0, delta, want_color, clear, s)
-}
-
-/// Whether the CPU has AVX2, for [`step_row`].
-fn has_avx2() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx2")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
 }
 
 /// The optical depth the volume's blur moves across a lookup's start point,

@@ -611,12 +611,25 @@ fn sigmas_into(a2: &[f32], m: [&[f32]; 6], q: &[f32; 6], out: &mut [f32]) {
         unsafe fn avx2(a2: &[f32], m: [&[f32]; 6], q: &[f32; 6], out: &mut [f32]) {
             body(a2, m, q, out)
         }
-        if std::is_x86_feature_detected!("avx2") {
+        if has_avx2() {
             // SAFETY: the CPU has AVX2.
             return unsafe { avx2(a2, m, q, out) };
         }
     }
     body(a2, m, q, out)
+}
+
+/// Whether the CPU has AVX2, for the volume's and the sweeps' vector loops
+/// ([`sigmas_into`], `sweep::step_row`).
+pub fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 /// The voxels `held` (grid indices, x fastest, then y, z) with their
